@@ -1,0 +1,82 @@
+"""The ``pushjax`` command line. Each feature module registers its own subcommands.
+
+A feature module exposes ``register(subparsers, common)``, where ``common`` is a parent parser holding
+``--config FILE.json`` and ``--set field.sub=value``; its handlers receive the parsed args and return
+an exit code. Config errors and bad input print one line naming the field and exit with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+from pushjax import config as config_lib
+
+# Modules that add subcommands, in the order they appear in --help.
+COMMAND_MODULES = (
+    "pushjax.sim.commands",
+)
+
+
+def load_settings(args):
+    """The effective :class:`pushjax.settings.Settings` for parsed ``args`` (file, then --set)."""
+    from pushjax.settings import Settings
+
+    return config_lib.load(Settings, getattr(args, "config", None), getattr(args, "set", None) or ())
+
+
+def _config_show(args) -> int:
+    settings = load_settings(args)
+    if args.doc:
+        from pushjax.settings import Settings
+
+        effective = dict(_flatten(config_lib.to_dict(settings)))
+        for name, _, allowed, doc in config_lib.describe(Settings):
+            print(f"{name} = {json.dumps(effective[name])}  # {allowed}{'; ' + doc if doc else ''}")
+    else:
+        print(json.dumps(config_lib.to_dict(settings), indent=2))
+    return 0
+
+
+def _flatten(d, prefix=""):
+    for k, v in d.items():
+        if isinstance(v, dict):
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--config", metavar="FILE.json", help="load a config file (see `pushjax config show`)")
+    common.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
+                        help="override one config field, e.g. --set scene.block_mass=0.9 (repeatable)")
+    parser = argparse.ArgumentParser(prog="pushjax", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    cfg = sub.add_parser("config", help="configuration")
+    cfg_sub = cfg.add_subparsers(dest="config_command", required=True)
+    show = cfg_sub.add_parser("show", parents=[common], help="print the effective config as JSON")
+    show.add_argument("--doc", action="store_true", help="one line per field with its allowed range")
+    show.set_defaults(handler=_config_show)
+    for name in COMMAND_MODULES:
+        importlib.import_module(name).register(sub, common)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except config_lib.ConfigError as e:
+        print(f"pushjax: config error: {e}", file=sys.stderr)
+        return 2
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        print(f"pushjax: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,213 @@
+"""On-disk pushing datasets: shards of trajectories plus a manifest, written atomically.
+
+Layout of a dataset directory::
+
+    manifest.json          schema_version, config, seed, package versions, split, shard list
+    shard-00000.npz        trajectories [0, shard_size), concatenated along time
+
+A shard holds, for its n trajectories with T_i controls each (all float32 unless noted):
+
+    index      (n,) int64     trajectory index in the dataset
+    policy     (n,) int32     0 straight, 1 curved, 2 random
+    lost       (n,) int32     why the episode ended: 0 step limit, 1 no contact, 2 slid off, 3 behind
+    length     (n,) int64     T_i, the number of control steps
+    car_pose   (sum T_i+1, 3) car origin (x m, y m, theta rad) before each control and after the last
+    block_pose (sum T_i+1, 3) block centre pose, same rows
+    contact    (sum T_i+1,)   bool, bumper contact at that row
+    control    (sum T_i, 2)   applied (speed m/s, steer rad), held for one control period dt
+
+Row j of trajectory i's poses is the state before its control j; row j+1 the state after it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from importlib import metadata
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+MANIFEST = "manifest.json"
+POSE_FIELDS = ("car_pose", "block_pose", "contact")
+TRAJ_FIELDS = ("index", "policy", "lost", "length")
+
+
+class DatasetError(ValueError):
+    """A dataset directory that is missing, damaged, or of another schema or config."""
+
+
+@dataclass
+class Trajectory:
+    """One episode at the control rate. ``T`` = number of controls."""
+
+    index: int
+    policy: int
+    lost: int
+    dt: float                # control period, s
+    car_pose: np.ndarray     # (T+1, 3)
+    block_pose: np.ndarray   # (T+1, 3)
+    contact: np.ndarray      # (T+1,) bool
+    control: np.ndarray      # (T, 2)
+
+    @property
+    def block_rel(self) -> np.ndarray:
+        """Block pose in the car frame (T+1, 3) (thesis p^{b->c})."""
+        d = self.block_pose[:, :2] - self.car_pose[:, :2]
+        c, s = np.cos(self.car_pose[:, 2]), np.sin(self.car_pose[:, 2])
+        dth = (self.block_pose[:, 2] - self.car_pose[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        return np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], dth], axis=-1)
+
+    @property
+    def path_length(self) -> float:
+        """Distance travelled by the block, m."""
+        return float(np.sum(np.linalg.norm(np.diff(self.block_pose[:, :2], axis=0), axis=-1)))
+
+
+def package_versions() -> dict[str, str]:
+    out = {}
+    for name in ("pushjax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "numpy"):
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def atomic_write_bytes(path: Path, payload: bytes) -> None:
+    """Writes ``payload`` to ``path`` so that readers see the old file or the new one, never a part."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def pack_shard(trajs: list[dict[str, np.ndarray]]) -> bytes:
+    """Serialises trajectories (dicts of per-trajectory arrays) into npz bytes of the shard schema."""
+    import io
+
+    cols = {k: np.asarray([t[k] for t in trajs]) for k in TRAJ_FIELDS}
+    cols["car_pose"] = np.concatenate([t["car_pose"] for t in trajs]).astype(np.float32)
+    cols["block_pose"] = np.concatenate([t["block_pose"] for t in trajs]).astype(np.float32)
+    cols["contact"] = np.concatenate([t["contact"] for t in trajs]).astype(bool)
+    cols["control"] = np.concatenate([t["control"] for t in trajs]).astype(np.float32).reshape(-1, 2)
+    buf = io.BytesIO()
+    np.savez(buf, schema_version=np.int64(SCHEMA_VERSION), **cols)
+    return buf.getvalue()
+
+
+def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
+    """Reads one shard file into trajectories; raises DatasetError if damaged or of another schema."""
+    try:
+        with np.load(path) as z:
+            cols = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile / pickle / OS errors all mean the same to a user
+        raise DatasetError(f"shard {path} cannot be read ({type(e).__name__}: {e})") from None
+    version = int(cols.get("schema_version", -1))
+    if version != SCHEMA_VERSION:
+        raise DatasetError(f"shard {path} has schema_version {version}; this pushjax reads {SCHEMA_VERSION}")
+    missing = [k for k in TRAJ_FIELDS + POSE_FIELDS + ("control",) if k not in cols]
+    if missing:
+        raise DatasetError(f"shard {path} lacks fields {missing}")
+    out, p, c = [], 0, 0
+    for i, n in enumerate(cols["length"].astype(int)):
+        out.append(Trajectory(index=int(cols["index"][i]), policy=int(cols["policy"][i]),
+                              lost=int(cols["lost"][i]), dt=dt,
+                              car_pose=cols["car_pose"][p:p + n + 1], block_pose=cols["block_pose"][p:p + n + 1],
+                              contact=cols["contact"][p:p + n + 1], control=cols["control"][c:c + n]))
+        p += n + 1
+        c += n
+    if p != len(cols["car_pose"]) or c != len(cols["control"]):
+        raise DatasetError(f"shard {path} is inconsistent: lengths do not add up to its rows")
+    return out
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_manifest(directory: Path) -> dict | None:
+    """The manifest of ``directory``, ``None`` if it has none; DatasetError if it is unreadable."""
+    path = Path(directory) / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{path} is not valid JSON: {e}") from None
+    version = manifest.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise DatasetError(f"{directory} holds a dataset of schema_version {version}; this pushjax "
+                           f"writes and reads {SCHEMA_VERSION}. Use another --out directory.")
+    return manifest
+
+
+def write_manifest(directory: Path, manifest: dict) -> None:
+    atomic_write_bytes(Path(directory) / MANIFEST, json.dumps(manifest, indent=2).encode())
+
+
+def split_indices(n: int, test_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, test) trajectory indices: a seeded shuffle, the last ``test_fraction`` held out."""
+    perm = np.random.default_rng((seed, 0x5EED)).permutation(n)
+    n_test = int(round(test_fraction * n))
+    return np.sort(perm[: n - n_test]), np.sort(perm[n - n_test:])
+
+
+@dataclass
+class Dataset:
+    """A loaded dataset: trajectories by split, with the manifest they came from."""
+
+    manifest: dict
+    trajectories: list[Trajectory]
+
+    @property
+    def dt(self) -> float:
+        return float(self.manifest["dt"])
+
+    def split(self, name: str) -> list[Trajectory]:
+        """``train`` or ``test`` trajectories (80/20 by trajectory by default)."""
+        if name not in ("train", "test"):
+            raise ValueError(f"split must be 'train' or 'test', got {name!r}")
+        keep = set(self.manifest["split"][name])
+        return [t for t in self.trajectories if t.index in keep]
+
+
+def load(directory: str | Path, verify: bool = True) -> Dataset:
+    """Loads every shard of a complete or partial dataset; checks hashes when ``verify``."""
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise DatasetError(f"dataset directory {directory} does not exist")
+    manifest = read_manifest(directory)
+    if manifest is None:
+        raise DatasetError(f"{directory} has no {MANIFEST}: not a pushjax dataset")
+    trajs: list[Trajectory] = []
+    for shard in manifest["shards"]:
+        path = directory / shard["file"]
+        if verify and (not path.exists() or sha256(path) != shard["sha256"]):
+            raise DatasetError(f"shard {path} is missing or does not match its hash in the manifest")
+        trajs += unpack_shard(path, float(manifest["dt"]))
+    trajs.sort(key=lambda t: t.index)
+    return Dataset(manifest=manifest, trajectories=trajs)
+
+
+def iter_windows(trajs: list[Trajectory]) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """(block_rel (T+1, 3), control (T, 2)) per trajectory: what the dynamics models learn from."""
+    for t in trajs:
+        yield t.block_rel, t.control

@@ -1,0 +1,22 @@
+"""The root config of every ``pushjax`` command: one section per layer, each a frozen dataclass.
+
+``pushjax config show`` prints it; ``--config FILE.json`` and ``--set section.field=value`` change it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from pushjax.config import Validated, param
+from pushjax.sim.env import SimConfig
+from pushjax.sim.scene import SceneConfig
+from pushjax.sim.policies import DataConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings(Validated):
+    """Everything a command can be configured with."""
+
+    scene: SceneConfig = param(SceneConfig())
+    sim: SimConfig = param(SimConfig())
+    data: DataConfig = param(DataConfig())

@@ -1,0 +1,125 @@
+"""Subcommands of the simulator layer: ``scene``, ``generate``, ``plot-data`` and the interim ``demo``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _scene(args) -> int:
+    import dataclasses
+
+    import mujoco
+
+    from pushjax.cli import load_settings
+    from pushjax.sim.scene import SceneConfig, build_mjcf, preset
+
+    settings = load_settings(args)
+    scene = settings.scene
+    if args.preset is not None:
+        base = preset(args.preset)
+        # --set scene.* still applies on top of the preset.
+        changed = {f.name: getattr(scene, f.name) for f in dataclasses.fields(SceneConfig)
+                   if getattr(scene, f.name) != getattr(SceneConfig(), f.name)}
+        scene = dataclasses.replace(base, **changed)
+    xml = build_mjcf(scene)
+    mujoco.MjModel.from_xml_string(xml)  # refuse to write a file MuJoCo cannot load
+    if args.out is None:
+        sys.stdout.write(xml + "\n")
+    else:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(xml)
+        print(f"wrote {out}")
+    return 0
+
+
+def _generate(args) -> int:
+    import dataclasses
+
+    from pushjax.cli import load_settings
+    from pushjax.sim.generate import generate
+
+    settings = load_settings(args)
+    data = settings.data
+    if args.trajectories is not None:
+        data = dataclasses.replace(data, trajectories=args.trajectories)
+    if args.seed is not None:
+        data = dataclasses.replace(data, seed=args.seed)
+    settings = dataclasses.replace(settings, data=data)
+    summary = generate(args.out, settings, progress=not args.quiet)
+    if args.plot:
+        from pushjax import data as data_lib
+        from pushjax.plots import plot_trajectories
+
+        plot_trajectories(data_lib.load(args.out).trajectories, args.plot)
+        summary["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        p = summary["block_path_m"]
+        print(f"{summary['trajectories']} trajectories ({summary['train']} train / {summary['test']} test) "
+              f"in {summary['shards']} shards at {summary['out']}; {summary['control_steps']} control steps; "
+              f"block paths {p['min']:.2f}-{p['max']:.2f} m (mean {p['mean']:.2f}); "
+              f"{summary['shards_written']} shards written in {summary['wall_s']:.1f} s")
+    return 0
+
+
+def _plot_data(args) -> int:
+    from pushjax import data as data_lib
+    from pushjax.plots import plot_trajectories
+
+    ds = data_lib.load(args.data)
+    print(f"wrote {plot_trajectories(ds.trajectories, args.out, max_count=args.count)}")
+    return 0
+
+
+def _demo(args) -> int:
+    """Interim demo until the closed-loop demo exists: a small dataset and a plot of it."""
+    import dataclasses
+
+    from pushjax.cli import load_settings
+    from pushjax import data as data_lib
+    from pushjax.plots import plot_trajectories
+    from pushjax.sim.generate import generate
+
+    settings = load_settings(args)
+    settings = dataclasses.replace(
+        settings, data=dataclasses.replace(settings.data, trajectories=args.trajectories, shard_size=args.trajectories),
+        sim=dataclasses.replace(settings.sim, max_steps=args.max_steps))
+    out = Path(args.out)
+    summary = generate(out / "dataset", settings, progress=True)
+    plot = plot_trajectories(data_lib.load(out / "dataset").trajectories, out / "trajectories.png")
+    summary["plot"] = str(plot)
+    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def register(sub, common) -> None:
+    p = sub.add_parser("scene", parents=[common], help="write the MJCF of the pushing scene")
+    p.add_argument("--preset", choices=("thesis", "original"), default=None)
+    p.add_argument("--out", metavar="FILE.xml", default=None, help="default: print to stdout")
+    p.set_defaults(handler=_scene)
+
+    p = sub.add_parser("generate", parents=[common], help="generate a pushing dataset with MJX")
+    p.add_argument("--trajectories", type=int, default=None, help="default: data.trajectories (536)")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--seed", type=int, default=None, help="default: data.seed (0)")
+    p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the first trajectories")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_generate)
+
+    p = sub.add_parser("plot-data", parents=[common], help="plot trajectories of a dataset")
+    p.add_argument("data", metavar="DIR")
+    p.add_argument("--out", required=True, metavar="FILE.png")
+    p.add_argument("--count", type=int, default=12)
+    p.set_defaults(handler=_plot_data)
+
+    p = sub.add_parser("demo", parents=[common], help="the main job on its default settings")
+    p.add_argument("--out", default="results/demo", metavar="DIR")
+    p.add_argument("--trajectories", type=int, default=6)
+    p.add_argument("--max-steps", type=int, default=2000, help="physics steps per episode")
+    p.set_defaults(handler=_demo)

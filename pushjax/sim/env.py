@@ -1,0 +1,242 @@
+"""Batched MJX environment of the pushing scene.
+
+``env = PushEnv(scene, sim)`` compiles the MJCF once; ``env.reset(key, heading)`` and
+``env.step(state, action)`` act on a :class:`State` pytree and vmap over a batch (use
+``env.reset_batch`` / ``env.step_batch``). The action (speed m/s, steering rad) is held for one control
+period of ``sim.control_dt`` s, i.e. ``control_dt / timestep`` physics steps.
+
+The MJX model travels as a jit *argument* (``env.mjx_model``), never as a closure constant:
+closing over it makes XLA fold the model into the program and compiles run for minutes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import partial
+from typing import Optional
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import mjx
+
+from pushjax import car as car_lib
+from pushjax import se2
+from pushjax.config import ConfigError, Validated, param
+from pushjax.sim.scene import SceneConfig, block_rest_height, build_mjcf
+
+LOST_NONE, LOST_TIMEOUT, LOST_SLIDE, LOST_BEHIND = 0, 1, 2, 3
+LOST_REASONS = {LOST_NONE: "none", LOST_TIMEOUT: "no bumper contact for contact_timeout",
+                LOST_SLIDE: "block slid past the end of the bumper", LOST_BEHIND: "block behind the bumper"}
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig(Validated):
+    """Control rate, start poses and contact-loss rules of the environment."""
+
+    control_dt: float = param(0.02, lo=1e-4, hi=1.0, doc="control period, s (50 Hz)")
+    gap: float = param(0.04, lo=0.0, hi=1.0, doc="bumper face to block face at reset, m")
+    contact_timeout: float = param(0.5, lo=0.0, lo_open=True, doc="lost after this long without bumper contact, s")
+    contact_distance: float = param(0.001, lo=0.0, hi=0.05, doc="a bumper contact counts below this distance, m")
+    slide_limit: Optional[float] = param(None, lo=0.0, lo_open=True,
+                                         doc="lost when |slide| exceeds this, m; None: half the bumper length")
+    max_steps: int = param(10000, lo=1, doc="episode limit in physics steps")
+
+
+class Observation(struct.PyTreeNode):
+    """What the environment reports after each control period (leading batch axes allowed)."""
+
+    car: jax.Array        # (3,) car origin pose in the world (x m, y m, theta rad)
+    block: jax.Array      # (3,) block centre pose in the world
+    block_rel: jax.Array  # (3,) block pose in the car frame (thesis p^{b->c})
+    contact: jax.Array    # () bool: block touches the bumper
+    slide: jax.Array      # () block centre offset along the bumper from its centre, m (+ = car's left)
+
+
+class State(struct.PyTreeNode):
+    """Environment state; all leaves are arrays so the state vmaps and scans."""
+
+    data: mjx.Data
+    obs: Observation
+    time: jax.Array          # () s since reset
+    last_contact: jax.Array  # () s, time of the last bumper contact (reset time counts as contact)
+    steps: jax.Array         # () int, physics steps taken
+    done: jax.Array          # () bool: lost, or the step limit reached
+    lost: jax.Array          # () int, one of LOST_* (why the block was lost)
+    action: jax.Array        # (2,) last applied (speed, steer) after clipping
+
+
+def yaw_from_quat(q):
+    """Yaw (rad) of quaternions ``q (..., 4)`` in MuJoCo's (w, x, y, z) order."""
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    return jnp.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def yaw_quat(theta):
+    """Quaternion (w, x, y, z) of a rotation by ``theta`` about z."""
+    return jnp.stack([jnp.cos(0.5 * theta), jnp.zeros_like(theta), jnp.zeros_like(theta),
+                      jnp.sin(0.5 * theta)], axis=-1)
+
+
+def check_action(action, max_abs: float = 1e3) -> None:
+    """Raises ValueError if a concrete action array holds NaN, inf, or has the wrong trailing shape."""
+    if isinstance(action, jax.core.Tracer):
+        return
+    a = np.asarray(action)
+    if a.ndim == 0 or a.shape[-1] != 2:
+        raise ValueError(f"action must have shape (..., 2) = (speed m/s, steer rad), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("action holds NaN or inf; expected finite (speed m/s, steer rad)")
+
+
+class PushEnv:
+    """The pushing scene in MJX. Build once per scene; every function jits with the model as argument."""
+
+    def __init__(self, scene: SceneConfig = SceneConfig(), sim: SimConfig = SimConfig()):
+        ratio = sim.control_dt / scene.physics.timestep
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(f"sim.control_dt={sim.control_dt} must be a whole multiple of "
+                              f"scene.physics.timestep={scene.physics.timestep}")
+        self.scene, self.sim = scene, sim
+        self.substeps = int(round(ratio))
+        self.xml = build_mjcf(scene)
+        self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
+        self.mjx_model = mjx.put_model(self.mj_model)
+        self.wheeled = scene.car_model == "wheeled"
+        m = self.mj_model
+        block_jnt = m.joint("block")
+        self._block_qadr = int(block_jnt.qposadr[0])
+        self._block_vadr = int(block_jnt.dofadr[0])
+        if self.wheeled:
+            self._car_qadr = int(m.joint("car").qposadr[0])
+        else:
+            self._car_qadr = int(m.joint("car_x").qposadr[0])
+        self._block_z = block_rest_height(scene)
+        self._car_z = scene.car.wheel_radius
+        self._slide_limit = sim.slide_limit if sim.slide_limit is not None else 0.5 * scene.bumper_length
+        self._pair = (min(m.geom("block").id, m.geom("bumper").id), max(m.geom("block").id, m.geom("bumper").id))
+        self._step_jit = jax.jit(self._step)
+        self._reset_jit = jax.jit(self._reset)
+        self._step_batch_jit = jax.jit(jax.vmap(self._step, in_axes=(None, 0, 0)))
+        self._reset_batch_jit = jax.jit(jax.vmap(self._reset, in_axes=(None, 0, 0, 0)))
+
+    # ----- poses -------------------------------------------------------------------------------
+    def car_pose(self, data) -> jax.Array:
+        """Car origin pose (3,) from MJX or MuJoCo data."""
+        q = data.qpos
+        a = self._car_qadr
+        if self.wheeled:
+            return jnp.stack([q[a], q[a + 1], yaw_from_quat(q[a + 3:a + 7])])
+        return jnp.stack([q[a], q[a + 1], se2.wrap_angle(q[a + 2])])
+
+    def block_pose(self, data) -> jax.Array:
+        q, a = data.qpos, self._block_qadr
+        return jnp.stack([q[a], q[a + 1], yaw_from_quat(q[a + 3:a + 7])])
+
+    def observe(self, data) -> Observation:
+        car = self.car_pose(data)
+        block = self.block_pose(data)
+        rel = se2.relative(car, block)
+        return Observation(car=car, block=block, block_rel=rel, contact=self.bumper_contact(data), slide=rel[1])
+
+    def bumper_contact(self, data) -> jax.Array:
+        """True where the block touches the bumper (closer than ``sim.contact_distance``)."""
+        con = data._impl.contact
+        g = jnp.sort(con.geom, axis=-1)
+        mine = (g[:, 0] == self._pair[0]) & (g[:, 1] == self._pair[1])
+        return jnp.any(mine & (con.dist < self.sim.contact_distance))
+
+    # ----- reset ------------------------------------------------------------------------------
+    def initial_qpos(self, heading, offset, yaw_offset):
+        """qpos (nq,) for a car at the origin heading ``heading`` rad and the block ahead of it.
+
+        The block's centre sits ``gap`` m beyond the bumper face plus half its side, shifted by
+        ``offset`` m along the bumper (+ = car's left) and turned by ``yaw_offset`` rad.
+        """
+        q = jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32)
+        a = self._car_qadr
+        if self.wheeled:
+            q = q.at[a:a + 3].set(jnp.array([0.0, 0.0, self._car_z]))
+            q = q.at[a + 3:a + 7].set(yaw_quat(heading))
+        else:
+            q = q.at[a:a + 3].set(jnp.stack([0.0, 0.0, heading]))
+        ahead = self.scene.bumper_offset + self.sim.gap + 0.5 * self.scene.block_side
+        rel = jnp.stack([ahead, offset, yaw_offset])
+        block = se2.compose(jnp.stack([0.0, 0.0, heading]), rel)
+        b = self._block_qadr
+        q = q.at[b:b + 3].set(jnp.stack([block[0], block[1], self._block_z]))
+        q = q.at[b + 3:b + 7].set(yaw_quat(block[2]))
+        return q
+
+    def _reset(self, model, heading, offset, yaw_offset) -> State:
+        data = mjx.make_data(model)
+        data = data.replace(qpos=self.initial_qpos(heading, offset, yaw_offset))
+        # No forward pass here (it would double the compile): poses come from qpos, and the gap
+        # means no bumper contact yet; mjx.step runs the full forward pass on the first step.
+        car, block = self.car_pose(data), self.block_pose(data)
+        rel = se2.relative(car, block)
+        obs = Observation(car=car, block=block, block_rel=rel, contact=jnp.zeros((), bool), slide=rel[1])
+        zero = jnp.zeros((), jnp.float32)
+        return State(data=data, obs=obs, time=zero, last_contact=zero, steps=jnp.zeros((), jnp.int32),
+                     done=jnp.zeros((), bool), lost=jnp.zeros((), jnp.int32), action=jnp.zeros(2))
+
+    def reset(self, heading=0.0, offset=0.0, yaw_offset=0.0) -> State:
+        """One environment: car at the origin heading ``heading`` rad, block ``gap`` m ahead."""
+        return self._reset_jit(self.mjx_model, jnp.float32(heading), jnp.float32(offset), jnp.float32(yaw_offset))
+
+    def reset_batch(self, heading, offset, yaw_offset) -> State:
+        """A batch of environments from arrays ``(B,)`` of heading, offset (m) and yaw offset (rad)."""
+        heading, offset, yaw_offset = (jnp.asarray(x, jnp.float32) for x in (heading, offset, yaw_offset))
+        return self._reset_batch_jit(self.mjx_model, heading, offset, yaw_offset)
+
+    # ----- step -------------------------------------------------------------------------------
+    def clip_action(self, action):
+        c = self.scene.car
+        return jnp.stack([jnp.clip(action[0], -c.max_speed, c.max_speed),
+                          jnp.clip(action[1], -c.max_steer, c.max_steer)])
+
+    def _ctrl(self, data, action):
+        """Actuator controls for the (clipped) action at the current state."""
+        if self.wheeled:
+            return jnp.concatenate([car_lib.ackermann_angles(action[1], self.scene.car), action[:1]])
+        # Planar car: the body follows the bicycle twist; velocity actuators act in the world frame.
+        twist = car_lib.body_twist(action, self.scene.car)
+        yaw = data.qpos[self._car_qadr + 2]
+        return jnp.concatenate([se2.rotate(yaw, twist[:2]), twist[2:]])
+
+    def physics_step(self, model, data, action):
+        """One physics step with the action applied (used by the CPU parity reference too)."""
+        return mjx.step(model, data.replace(ctrl=self._ctrl(data, action)))
+
+    def _step(self, model, state: State, action) -> State:
+        action = self.clip_action(jnp.asarray(action, jnp.float32))
+
+        def sub(data, _):
+            return self.physics_step(model, data, action), None
+
+        data, _ = jax.lax.scan(sub, state.data, None, length=self.substeps)
+        obs = self.observe(data)
+        time = state.time + self.sim.control_dt
+        last_contact = jnp.where(obs.contact, time, state.last_contact)
+        behind = obs.block_rel[0] < self.scene.bumper_offset
+        slid = jnp.abs(obs.slide) > self._slide_limit
+        timeout = time - last_contact > self.sim.contact_timeout
+        lost = jnp.where(behind, LOST_BEHIND, jnp.where(slid, LOST_SLIDE, jnp.where(timeout, LOST_TIMEOUT, LOST_NONE)))
+        steps = state.steps + self.substeps
+        new = State(data=data, obs=obs, time=time, last_contact=last_contact, steps=steps,
+                    done=(lost != LOST_NONE) | (steps >= self.sim.max_steps), lost=lost.astype(jnp.int32),
+                    action=action)
+        # A finished episode stays frozen, so batches can run in lockstep.
+        return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+
+    def step(self, state: State, action) -> State:
+        """Advances one environment by one control period. ``action``: (2,) = (speed m/s, steer rad)."""
+        check_action(action)
+        return self._step_jit(self.mjx_model, state, jnp.asarray(action, jnp.float32))
+
+    def step_batch(self, state: State, actions) -> State:
+        """Advances a batch by one control period. ``actions``: (B, 2)."""
+        check_action(actions)
+        return self._step_batch_jit(self.mjx_model, state, jnp.asarray(actions, jnp.float32))

@@ -1,0 +1,211 @@
+"""Batched, resumable dataset generation with the thesis' policies, sharded over local devices.
+
+One dataset shard is one batch of episodes simulated in lockstep (finished episodes freeze). The
+batch axis is split over every local device with ``jax.sharding`` (a 1-D mesh named ``batch``), so
+the same code runs on one CPU, one GPU or many; a trajectory depends only on the seed and its index.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from pushjax import config as config_lib
+from pushjax import data as data_lib
+from pushjax.sim.env import LOST_REASONS, PushEnv
+from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs
+
+DataConfig = DataConfig  # re-exported: the settings' ``data`` section
+
+
+def batch_mesh(devices=None) -> Mesh:
+    """A 1-D mesh over ``devices`` (default: all local devices) with axis name ``batch``."""
+    devices = jax.local_devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("batch",))
+
+
+def _pad(x: np.ndarray, n: int) -> np.ndarray:
+    """Pads axis 0 to length ``n`` by repeating the last row (padding rows are dropped later)."""
+    if len(x) == n:
+        return x
+    return np.concatenate([x, np.repeat(x[-1:], n - len(x), axis=0)])
+
+
+class BatchRunner:
+    """Runs batches of episodes in the MJX environment; compiled once per (env, batch size)."""
+
+    def __init__(self, env: PushEnv, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None):
+        self.env, self.redraw_every, self.chunk_steps = env, redraw_every, chunk_steps
+        self.mesh = mesh if mesh is not None else batch_mesh()
+        self._shard = NamedSharding(self.mesh, PartitionSpec("batch"))
+        self._replicated = NamedSharding(self.mesh, PartitionSpec())
+        self._chunk = jax.jit(self._chunk_fn)
+        self._reset = jax.jit(jax.vmap(env._reset, in_axes=(None, 0, 0, 0)))
+
+    def _chunk_fn(self, model, state, segments):
+        step = jax.vmap(self.env._step, in_axes=(None, 0, 0))
+        rows = jnp.arange(segments.shape[0])
+
+        def body(s, _):
+            seg = jnp.minimum(s.steps // self.redraw_every, segments.shape[1] - 1)
+            s = step(model, s, segments[rows, seg])
+            return s, (s.obs.car, s.obs.block, s.obs.contact, s.action, s.done, s.lost)
+
+        return jax.lax.scan(body, state, None, length=self.chunk_steps)
+
+    def run(self, spec: EpisodeSpec, progress: Optional[Callable[[int], None]] = None) -> list[dict]:
+        """Simulates every episode of ``spec`` until it is done; returns per-trajectory dicts."""
+        n = len(spec.index)
+        n_dev = self.mesh.devices.size
+        b = -(-n // n_dev) * n_dev
+        put = lambda x: jax.device_put(jnp.asarray(_pad(np.asarray(x), b), jnp.float32), self._shard)
+        model = jax.device_put(self.env.mjx_model, self._replicated)
+        state = self._reset(model, put(spec.heading), put(spec.offset), put(spec.yaw_offset))
+        segments = put(spec.segments)
+        first = (np.asarray(state.obs.car), np.asarray(state.obs.block), np.asarray(state.obs.contact))
+        chunks = []
+        limit = -(-self.env.sim.max_steps // self.env.substeps)
+        taken = 0
+        while taken < limit:
+            state, rec = self._chunk(model, state, segments)
+            rec = jax.tree_util.tree_map(np.asarray, rec)
+            chunks.append(rec)
+            taken += self.chunk_steps
+            if progress is not None:
+                progress(self.chunk_steps)
+            if rec[4][-1, :n].all():
+                break
+        car, block, contact, action, done, lost = (np.concatenate(parts, axis=0)
+                                                    for parts in zip(*chunks))
+        out = []
+        for i in range(n):
+            ended = np.flatnonzero(done[:, i])
+            t_len = int(ended[0]) + 1 if len(ended) else len(done)
+            out.append({
+                "index": int(spec.index[i]), "policy": int(spec.policy[i]),
+                "lost": int(lost[t_len - 1, i]), "length": t_len,
+                "car_pose": np.concatenate([first[0][i:i + 1], car[:t_len, i]]),
+                "block_pose": np.concatenate([first[1][i:i + 1], block[:t_len, i]]),
+                "contact": np.concatenate([first[2][i:i + 1], contact[:t_len, i]]),
+                "control": action[:t_len, i],
+            })
+        return out
+
+
+def _config_record(settings) -> dict:
+    """The parts of the settings that define a dataset (a resume must match them)."""
+    return {"scene": config_lib.to_dict(settings.scene), "sim": config_lib.to_dict(settings.sim),
+            "data": config_lib.to_dict(settings.data)}
+
+
+def _differences(a, b, prefix=""):
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            yield from _differences(a.get(k), b.get(k), f"{prefix}{k}.")
+    elif a != b:
+        yield f"{prefix[:-1]} ({a!r} on disk, {b!r} now)"
+
+
+def prepare_output(out: Path, settings) -> dict:
+    """The manifest to continue from in ``out``: a fresh one, or the one a killed run left.
+
+    Refuses (DatasetError, nothing touched) a directory that holds other files, another schema
+    or a dataset made with another config.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise data_lib.DatasetError(f"--out {out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = data_lib.read_manifest(out)
+    record = _config_record(settings)
+    if manifest is None:
+        others = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+        if others:
+            raise data_lib.DatasetError(f"--out {out} holds files that are not a pushjax dataset "
+                                        f"({', '.join(sorted(others)[:3])}...); use an empty or new directory")
+        train, test = data_lib.split_indices(settings.data.trajectories, settings.data.test_fraction,
+                                             settings.data.seed)
+        return {"schema_version": data_lib.SCHEMA_VERSION, "complete": False,
+                "seed": settings.data.seed, "dt": settings.sim.control_dt,
+                "physics_dt": settings.scene.physics.timestep, "config": record,
+                "packages": data_lib.package_versions(),
+                "split": {"train": train.tolist(), "test": test.tolist()}, "shards": []}
+    diffs = list(_differences(manifest.get("config"), record))
+    if diffs:
+        raise data_lib.DatasetError(f"--out {out} holds a dataset made with another config: "
+                                    + "; ".join(diffs[:5]) + ". Use another directory.")
+    return manifest
+
+
+def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Mesh] = None) -> dict:
+    """Writes (or resumes) a dataset in ``out``; returns a summary dict.
+
+    Shards are written atomically and the manifest is updated after each one, so a killed run
+    leaves only whole shards and the next run continues from the first missing one.
+    """
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    cfg: DataConfig = settings.data
+    manifest = prepare_output(out, settings)
+    for stale in out.glob(".*.tmp"):
+        stale.unlink()
+    done = {}
+    for s in manifest["shards"]:
+        if (out / s["file"]).exists() and data_lib.sha256(out / s["file"]) == s["sha256"]:
+            done[s["shard"]] = s
+    n_shards = -(-cfg.trajectories // cfg.shard_size)
+    todo = [k for k in range(n_shards) if k not in done]
+    env = PushEnv(settings.scene, settings.sim)
+    runner = BatchRunner(env, cfg.redraw_every, cfg.chunk_steps, mesh)
+    limit = -(-settings.sim.max_steps // env.substeps)
+    t0 = time.perf_counter()
+    physics_steps = 0
+    bar = tqdm(total=len(todo) * limit, unit="step", desc="generate", disable=not progress,
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} control steps [{elapsed}<{remaining}]")
+    for k in todo:
+        lo, hi = k * cfg.shard_size, min((k + 1) * cfg.shard_size, cfg.trajectories)
+        spec = episode_specs(cfg, np.arange(lo, hi), settings.sim.max_steps)
+        before = bar.n
+        trajs = runner.run(spec, progress=bar.update)
+        bar.update(limit - (bar.n - before))
+        physics_steps += sum(t["length"] for t in trajs) * env.substeps
+        name = f"shard-{k:05d}.npz"
+        data_lib.atomic_write_bytes(out / name, data_lib.pack_shard(trajs))
+        done[k] = {"shard": k, "file": name, "first": lo, "count": hi - lo,
+                   "sha256": data_lib.sha256(out / name), "steps": int(sum(t["length"] for t in trajs))}
+        manifest["shards"] = [done[i] for i in sorted(done)]
+        manifest["complete"] = len(done) == n_shards
+        data_lib.write_manifest(out, manifest)
+    bar.close()
+    wall = time.perf_counter() - t0
+    manifest["complete"] = len(done) == n_shards
+    data_lib.write_manifest(out, manifest)
+    return summarize(out, shards_written=len(todo), wall_s=wall, physics_steps=physics_steps)
+
+
+def summarize(out: Path, shards_written: int = 0, wall_s: float = 0.0, physics_steps: int = 0) -> dict:
+    """Counts, lengths and end reasons of the dataset in ``out``."""
+    ds = data_lib.load(out)
+    lengths = np.array([t.path_length for t in ds.trajectories]) if ds.trajectories else np.zeros(1)
+    steps = sum(len(t.control) for t in ds.trajectories)
+    return {
+        "out": str(out), "complete": bool(ds.manifest["complete"]),
+        "trajectories": len(ds.trajectories), "control_steps": int(steps),
+        "train": len(ds.manifest["split"]["train"]), "test": len(ds.manifest["split"]["test"]),
+        "shards": len(ds.manifest["shards"]), "shards_written": shards_written,
+        "block_path_m": {"min": float(lengths.min()), "mean": float(lengths.mean()), "max": float(lengths.max())},
+        "policies": {p: sum(t.policy == i for t in ds.trajectories) for i, p in enumerate(POLICIES)},
+        "ended_by": {LOST_REASONS[k] if k else "step limit": sum(t.lost == k for t in ds.trajectories)
+                     for k in LOST_REASONS},
+        "wall_s": round(wall_s, 3),
+        "physics_steps_per_s": round(physics_steps / wall_s, 1) if wall_s > 0 else None,
+        "devices": [str(d) for d in jax.local_devices()],
+    }
