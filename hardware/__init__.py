@@ -1,0 +1,10 @@
+"""The car link of pushjax: UDP protocol, car-side receiver and watchdog, actuator adapters, and the
+onboard control loop.
+
+Layering: everything the car runs (``protocol``, ``keys``, ``limits``, ``receiver``, ``adapters``,
+``car``, ``simulator``, ``sender``, ``fault_proxy``) imports only the standard library and numpy
+(the MuJoCo adapter and simulator add ``mujoco``). None of it imports JAX or pushjax. The control loop
+(``control_loop``, ``controllers``, ``poses``, ``cyclelog``) sits above pushjax and is the only place a
+pushjax MPC controller is built. This package module imports nothing, so ``import hardware.car`` stays
+light.
+"""

@@ -1,0 +1,74 @@
+"""MuSHR motor-controller adapter: speed to VESC ERPM, steering to servo position.
+
+Mapping (MuSHR VESC config, REFERENCE section 1): ``erpm = gain * speed + offset`` with gain -3500
+ERPM per m/s and offset 0; ``servo = gain * steer + offset`` with gain 0.95 per rad and offset 0.55,
+clipped to [0.15, 0.85] (about -0.42..+0.32 rad). The VESC itself has no command timeout: the stop on
+link loss comes from the receiver. Note the motor controller bumps non-zero speeds below about
+0.26 m/s up; this adapter does not hide that.
+
+The values go to a bridge that owns the VESC (for example a ROS node publishing
+``/vesc/commands/motor/speed`` and ``/vesc/commands/servo/position``) as one JSON datagram per tick:
+``{"erpm": float, "servo": float, "stopped": bool, "t": wall s}``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from typing import Optional
+
+from hardware import udp
+from hardware.adapters.base import Adapter
+from hardware.limits import clamp
+
+
+@dataclasses.dataclass(frozen=True)
+class MushrMapping:
+    """Gains and offsets of the VESC mapping; ``servo_min``/``servo_max`` in servo units [0, 1]."""
+
+    speed_to_erpm_gain: float = -3500.0
+    speed_to_erpm_offset: float = 0.0
+    steer_to_servo_gain: float = 0.95
+    steer_to_servo_offset: float = 0.55
+    servo_min: float = 0.15
+    servo_max: float = 0.85
+
+    def erpm(self, speed: float) -> float:
+        """ERPM for ``speed`` m/s."""
+        return self.speed_to_erpm_gain * float(speed) + self.speed_to_erpm_offset
+
+    def servo(self, steer: float) -> float:
+        """Servo position for ``steer`` rad, clipped (raises on non-finite input)."""
+        return clamp(self.steer_to_servo_gain * float(steer) + self.steer_to_servo_offset,
+                     self.servo_min, self.servo_max)
+
+    def steer_range(self) -> tuple[float, float]:
+        """Steering angles (rad) at the servo clip limits."""
+        g, o = self.steer_to_servo_gain, self.steer_to_servo_offset
+        a, b = (self.servo_min - o) / g, (self.servo_max - o) / g
+        return (min(a, b), max(a, b))
+
+
+class MushrAdapter(Adapter):
+    """Sends the mapped values to the VESC bridge at ``bridge_host:bridge_port`` (UDP JSON), and keeps
+    the last values in ``last`` (``(erpm, servo)``) for inspection."""
+
+    name = "mushr"
+
+    def __init__(self, bridge_host: str = udp.LOOPBACK, bridge_port: int = 47020,
+                 mapping: Optional[dict] = None):
+        self.mapping = MushrMapping(**(mapping or {}))
+        self._addr = (bridge_host, int(bridge_port))
+        self._sock = udp.sender_socket()
+        self.last: Optional[tuple[float, float]] = None
+
+    def apply(self, speed: float, steer: float, stopped: bool) -> None:
+        erpm = self.mapping.erpm(0.0 if stopped else speed)
+        servo = self.mapping.servo(steer)
+        self.last = (erpm, servo)
+        msg = {"erpm": erpm, "servo": servo, "stopped": stopped, "t": time.time()}
+        udp.send(self._sock, json.dumps(msg).encode(), self._addr)
+
+    def close(self) -> None:
+        self._sock.close()

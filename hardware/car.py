@@ -1,0 +1,146 @@
+"""The car-side process: UDP command receiver, watchdog and actuator adapter.
+
+``python -m hardware.car --config FILE.json``. The config (all fields optional)::
+
+    {"bind": "127.0.0.1", "port": 47010, "key_file": null, "key_env": null,
+     "receiver": {"timeout": 0.2, "max_age": 0.1, "max_future": 0.05,
+                  "limits": {"max_speed": 0.93, "min_steer": -0.38, "max_steer": 0.38,
+                             "max_accel": 2.5, "max_steer_rate": 3.2}},
+     "tick_hz": 100, "duration_s": null, "adapter": {"kind": "log", "path": "car_commands.jsonl"}}
+
+It binds loopback unless told otherwise, and refuses a non-loopback address without a key unless
+``allow_unauthenticated`` is true. It prints JSON lines to stdout: ``listening`` (with the port),
+``state`` on every arm / trip / stop, and ``final`` (counts per reason) on exit; never the key.
+SIGTERM / SIGINT stop it (the adapter is left stopped); SIGUSR1 re-arms (the next accepted packet arms).
+Standard library and numpy only: this module never imports JAX or pushjax.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import select
+import signal
+import sys
+import threading
+import time
+from typing import Any, Callable, Optional
+
+from hardware import confio, udp
+from hardware.adapters import Adapter, guarded_apply, make_adapter
+from hardware.keys import load_key
+from hardware.receiver import Receiver, ReceiverConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class CarConfig:
+    """``bind``/``port``: UDP address of the command stream (port 0: any free port, reported on
+    stdout); ``key_file``/``key_env``: the shared HMAC key (unset: unauthenticated); ``tick_hz``: output
+    and watchdog rate, Hz; ``duration_s``: stop after this long (None: run until signalled);
+    ``adapter``: which actuators (see :mod:`hardware.adapters`)."""
+
+    bind: str = udp.LOOPBACK
+    port: int = 47010
+    key_file: Optional[str] = None
+    key_env: Optional[str] = None
+    allow_unauthenticated: bool = False
+    receiver: ReceiverConfig = dataclasses.field(default_factory=ReceiverConfig)
+    tick_hz: float = 100.0
+    duration_s: Optional[float] = None
+    adapter: dict = dataclasses.field(default_factory=lambda: {"kind": "log"})
+
+    def check(self, path: str = "") -> None:
+        confio.in_range(f"{path}port", self.port, 0, 65535)
+        confio.in_range(f"{path}tick_hz", self.tick_hz, 1.0, 2000.0)
+        if self.duration_s is not None:
+            confio.in_range(f"{path}duration_s", self.duration_s, 0.0, None, lo_open=True)
+        confio.require(isinstance(self.adapter.get("kind"), str), f"{path}adapter.kind", "is required")
+        authenticated = bool(self.key_file or self.key_env)
+        confio.require(udp.is_loopback(self.bind) or authenticated or self.allow_unauthenticated,
+                       f"{path}bind", f"'{self.bind}' is not loopback: set key_file or key_env "
+                       f"(or allow_unauthenticated: true)")
+
+
+class CarServer:
+    """Receives datagrams on ``sock``, feeds the :class:`Receiver`, and applies its output through
+    ``adapter`` every ``1 / tick_hz`` s. ``on_event`` gets dicts for state changes."""
+
+    def __init__(self, sock, receiver: Receiver, adapter: Adapter, tick_hz: float = 100.0,
+                 on_event: Optional[Callable[[dict], Any]] = None):
+        self.sock = sock
+        self.receiver = receiver
+        self.adapter = adapter
+        self.period = 1.0 / tick_hz
+        self.on_event = on_event or (lambda e: None)
+        self.stop_event = threading.Event()
+        self.replaced = 0  # non-finite outputs replaced by a stop (must stay 0)
+        self.ticks = 0
+
+    def run(self, duration: Optional[float] = None) -> None:
+        """Runs until ``stop_event`` is set or ``duration`` s passed; always leaves the adapter stopped."""
+        start = time.monotonic()
+        next_tick = start
+        state = self.receiver.state
+        try:
+            while not self.stop_event.is_set():
+                now = time.monotonic()
+                if duration is not None and now - start >= duration:
+                    break
+                readable, _, _ = select.select([self.sock], [], [], max(0.0, min(next_tick - now, self.period)))
+                if readable:
+                    for data in udp.drain(self.sock):
+                        self.receiver.handle(data, time.monotonic(), time.time())
+                now = time.monotonic()
+                if now >= next_tick:
+                    out = self.receiver.tick(now)
+                    if not guarded_apply(self.adapter, out.speed, out.steer, out.stopped):
+                        self.replaced += 1
+                    self.ticks += 1
+                    next_tick += self.period
+                    if next_tick < now:  # fell behind: do not burst-catch-up
+                        next_tick = now + self.period
+                if self.receiver.state != state:
+                    state = self.receiver.state
+                    self.on_event({"event": "state", "state": state, "wall": time.time()})
+        finally:
+            guarded_apply(self.adapter, 0.0, self.receiver.steer, True)
+            self.adapter.close()
+
+    def stats(self) -> dict:
+        return {"counts": dict(self.receiver.counts), "trips": self.receiver.trips, "ticks": self.ticks,
+                "replaced_non_finite": self.replaced, "state": self.receiver.state}
+
+
+def _emit(event: dict) -> None:
+    print(json.dumps(event), flush=True)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hardware.car", description=__doc__.splitlines()[0])
+    p.add_argument("--config", metavar="FILE.json", help="car config (defaults when omitted)")
+    args = p.parse_args(argv)
+    try:
+        cfg = confio.load_json(CarConfig, args.config)
+        key = load_key(cfg.key_file, cfg.key_env, "car")
+        adapter = make_adapter(cfg.adapter)
+    except (confio.ConfigError, ValueError, FileNotFoundError) as e:
+        print(f"car: error: {e}", file=sys.stderr)
+        return 2
+    sock = udp.bind_udp(cfg.bind, cfg.port)
+    server = CarServer(sock, Receiver(cfg.receiver, key), adapter, cfg.tick_hz, _emit)
+    signal.signal(signal.SIGTERM, lambda *_: server.stop_event.set())
+    signal.signal(signal.SIGINT, lambda *_: server.stop_event.set())
+    signal.signal(signal.SIGUSR1, lambda *_: server.receiver.rearm())
+    _emit({"event": "listening", "port": sock.getsockname()[1], "authenticated": key is not None,
+           "adapter": cfg.adapter["kind"]})
+    try:
+        server.run(cfg.duration_s)
+    finally:
+        sock.close()
+        _emit({"event": "final", **server.stats()})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,43 @@
+"""Loading the shared HMAC key from a file or an environment variable. The key is never printed:
+errors name the file or variable, never its content."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Optional
+
+MIN_KEY_BYTES = 16
+
+
+class KeyConfigError(ValueError):
+    """The configured key is missing, empty or too short."""
+
+
+def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
+             field: str = "key") -> Optional[bytes]:
+    """The key bytes, or ``None`` when neither source is configured (unauthenticated link).
+
+    ``key_file``: path of a file whose content (surrounding whitespace stripped) is the key.
+    ``key_env``: name of an environment variable holding the key. At most one may be given; the key
+    must hold at least ``MIN_KEY_BYTES`` bytes.
+    """
+    if key_file and key_env:
+        raise KeyConfigError(f"{field}: give key_file or key_env, not both")
+    if key_file:
+        path = Path(key_file)
+        if not path.is_file():
+            raise KeyConfigError(f"{field}.key_file: no such file '{key_file}'")
+        key = path.read_bytes().strip()
+        where = f"{field}.key_file '{key_file}'"
+    elif key_env:
+        value = os.environ.get(key_env)
+        if value is None:
+            raise KeyConfigError(f"{field}.key_env: environment variable '{key_env}' is not set")
+        key = value.strip().encode()
+        where = f"{field}.key_env '{key_env}'"
+    else:
+        return None
+    if len(key) < MIN_KEY_BYTES:
+        raise KeyConfigError(f"{where} holds {len(key)} bytes; a key needs at least {MIN_KEY_BYTES}")
+    return key

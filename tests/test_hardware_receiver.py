@@ -1,0 +1,231 @@
+"""The car-side receiver: check order, clamping, slew limits, the latching watchdog, and a 100000
+packet stress run with zero wrong commands applied (in-process, injected clocks)."""
+
+import math
+import random
+
+import pytest
+
+from hardware import protocol
+from hardware.limits import Limits, clamp, slew
+from hardware.protocol import FLAG_ARM, FLAG_STOP, Command, encode_command
+from hardware.receiver import ARMED, DISARMED, TRIPPED, Receiver, ReceiverConfig
+
+KEY = b"receiver-test-key-0123"
+WALL0 = 1_700_000_000.0
+
+
+def pkt(seq, t, speed=0.3, steer=0.1, flags=0, key=KEY):
+    return encode_command(Command(seq, WALL0 + t, speed, steer, flags), key)
+
+
+def feed(rx, seq, t, **kw):
+    """Sends a packet built at time t and received at time t (mono == wall - WALL0)."""
+    return rx.handle(pkt(seq, t, **kw), t, WALL0 + t)
+
+
+def test_check_order_auth_then_sequence_then_freshness_then_finite():
+    rx = Receiver(key=KEY)
+    assert feed(rx, 10, 0.0, flags=FLAG_ARM).accepted
+    # forged and old: authentication is judged first
+    assert rx.handle(pkt(5, 0.01, key=b"forger-key-0123456789"), 0.01, WALL0 + 0.01).reason == "auth_bad"
+    # old and stale: sequence first
+    assert rx.handle(pkt(9, -5.0), 0.01, WALL0 + 0.01).reason == "old_seq"
+    # stale and NaN: freshness first
+    assert rx.handle(pkt(11, -5.0, speed=math.nan), 0.01, WALL0 + 0.01).reason == "stale"
+    assert rx.handle(pkt(11, 0.01, speed=math.nan), 0.01, WALL0 + 0.01).reason == "non_finite"
+    assert rx.handle(pkt(11, 0.5), 0.01, WALL0 + 0.01).reason == "future"
+    assert rx.handle(pkt(11, 0.01, steer=-math.inf), 0.01, WALL0 + 0.01).reason == "non_finite"
+    assert rx.last_seq == 10  # rejected packets leave the sequence where it was
+    assert feed(rx, 11, 0.01).accepted
+
+
+def test_duplicate_and_replay_rejected():
+    rx = Receiver(key=KEY)
+    data = pkt(3, 0.0, flags=FLAG_ARM)
+    assert rx.handle(data, 0.0, WALL0).accepted
+    assert rx.handle(data, 0.001, WALL0 + 0.001).reason == "old_seq"
+    assert rx.handle(data, 5.0, WALL0 + 5.0).reason == "old_seq"
+
+
+def test_non_finite_send_time_is_stale():
+    rx = Receiver()
+    for t in (math.nan, math.inf, -math.inf):
+        data = encode_command(Command(1, t, 0.1, 0.1))
+        assert rx.handle(data, 0.0, WALL0).reason == "stale"
+
+
+def test_clamps_to_limits_and_slew_limits_output():
+    lim = Limits(max_speed=0.93, min_steer=-0.38, max_steer=0.38, max_accel=2.5, max_steer_rate=3.2)
+    rx = Receiver(ReceiverConfig(limits=lim), key=KEY)
+    assert feed(rx, 1, 0.0, speed=50.0, steer=-3.0, flags=FLAG_ARM).accepted
+    assert (rx.target_speed, rx.target_steer) == (0.93, -0.38)
+    out = rx.tick(0.0)
+    assert out.speed == 0.0 and out.steer == 0.0  # the first tick integrates no time
+    t, prev = 0.0, out
+    for k in range(1, 40):
+        t = k * 0.01
+        feed(rx, 1 + k, t, speed=50.0, steer=-3.0)
+        out = rx.tick(t)
+        assert abs(out.speed - prev.speed) <= 2.5 * 0.01 + 1e-12
+        assert abs(out.steer - prev.steer) <= 3.2 * 0.01 + 1e-12
+        prev = out
+    assert out.speed == pytest.approx(0.93) and out.steer == pytest.approx(-0.38)
+
+
+def test_slew_step_is_bounded_after_a_late_tick():
+    rx = Receiver(ReceiverConfig(timeout=5.0, max_age=5.0), key=KEY)
+    feed(rx, 1, 0.0, speed=0.9, flags=FLAG_ARM)
+    rx.tick(0.0)
+    out = rx.tick(1.0)  # a tick 1 s late may not jump to the target
+    assert out.speed == pytest.approx(2.5 * rx.config.limits.max_dt)
+
+
+def test_watchdog_trips_latches_and_needs_rearm():
+    rx = Receiver(ReceiverConfig(timeout=0.2), key=KEY)
+    feed(rx, 1, 0.0, speed=0.5, flags=FLAG_ARM)
+    assert rx.state == ARMED
+    assert not rx.tick(0.1).stopped
+    # garbage, forged, replayed and stale packets keep arriving: none may feed the watchdog
+    for i, t in enumerate([0.15, 0.18, 0.19, 0.21]):
+        rx.handle(b"garbage", t, WALL0 + t)
+        rx.handle(pkt(100 + i, t, key=b"forger-key-0123456789"), t, WALL0 + t)
+        rx.handle(pkt(1, 0.0), t, WALL0 + t)
+        rx.handle(pkt(50 + i, t - 1.0), t, WALL0 + t)
+    assert not rx.tick(0.199).stopped
+    out = rx.tick(0.201)
+    assert out.stopped and out.speed == 0.0 and rx.state == TRIPPED and rx.trips == 1
+    # fresh valid commands without FLAG_ARM do not restart the car
+    for k in range(20):
+        t = 0.25 + 0.01 * k
+        assert feed(rx, 200 + k, t, speed=0.5).accepted
+        assert rx.tick(t).stopped
+    # an accepted packet with FLAG_ARM does
+    feed(rx, 300, 0.5, speed=0.5, flags=FLAG_ARM)
+    assert rx.state == ARMED and not rx.tick(0.51).stopped
+
+
+def test_watchdog_judges_command_age_not_arrival():
+    rx = Receiver(ReceiverConfig(timeout=0.2, max_age=0.15), key=KEY)
+    # sent at t=0, arrives 0.1 s late: it expires 0.2 s after it was sent, i.e. at t=0.2
+    assert rx.handle(pkt(1, 0.0, flags=FLAG_ARM), 0.1, WALL0 + 0.1).accepted
+    assert not rx.tick(0.19).stopped
+    assert rx.tick(0.21).stopped
+
+
+def test_local_rearm_arms_on_next_accepted_packet_only():
+    rx = Receiver(ReceiverConfig(timeout=0.2), key=KEY)
+    feed(rx, 1, 0.0, flags=FLAG_ARM)
+    rx.tick(0.0)
+    assert rx.tick(0.3).stopped and rx.state == TRIPPED
+    rx.rearm()
+    assert rx.tick(0.31).stopped  # nothing new has arrived yet
+    assert rx.handle(b"junk", 0.32, WALL0 + 0.32).reason != "ok"
+    assert rx.tick(0.33).stopped
+    feed(rx, 2, 0.34)
+    assert rx.state == ARMED and not rx.tick(0.35).stopped
+
+
+def test_stop_flag_latches_a_stop():
+    rx = Receiver(key=KEY)
+    feed(rx, 1, 0.0, speed=0.5, flags=FLAG_ARM)
+    rx.tick(0.0)
+    rx.tick(0.05)
+    feed(rx, 2, 0.06, speed=0.5, flags=FLAG_STOP)
+    out = rx.tick(0.07)
+    assert out.stopped and out.speed == 0.0 and rx.state == DISARMED
+    feed(rx, 3, 0.08, speed=0.5)
+    assert rx.tick(0.09).stopped
+
+
+def test_starts_disarmed():
+    rx = Receiver(key=KEY)
+    feed(rx, 1, 0.0, speed=0.5)
+    assert rx.state == DISARMED and rx.tick(0.01).stopped
+
+
+def test_clamp_and_slew_refuse_nan():
+    for bad in (math.nan, math.inf, -math.inf):
+        with pytest.raises(ValueError):
+            clamp(bad, -1.0, 1.0)
+        with pytest.raises(ValueError):
+            slew(0.0, bad, 1.0, 0.1)
+    assert clamp(2.0, -1.0, 1.0) == 1.0 and slew(0.0, 1.0, 2.0, 0.1) == pytest.approx(0.2)
+
+
+def legit_command(seq):
+    """The legitimate sender's command for sequence ``seq`` (inside the limits)."""
+    return 0.8 * math.sin(seq * 0.01), 0.35 * math.cos(seq * 0.013)
+
+
+def test_stress_100000_packets_zero_wrong_commands():
+    """Legitimate packets mixed with replays, forgeries, corruption, garbage, stale, future, NaN and
+    inf packets, delivered out of order. Every accepted packet must be a legitimate, fresh, finite one
+    with a sequence number above all before it; every output finite, within limits and slew."""
+    rng = random.Random(1234)
+    lim = Limits()
+    cfg = ReceiverConfig(timeout=0.2, max_age=0.1, max_future=0.05, limits=lim)
+    rx = Receiver(cfg, key=KEY)
+    sent = {}  # seq -> (send time, speed, steer) of legitimate finite packets
+    history = []  # legitimate encoded packets, for replays
+    seq, t = 0, 0.0
+    wrong = accepted = 0
+    last_accepted_seq = -1
+    prev = None
+    n = 100_000
+    for i in range(n):
+        t += 0.001
+        r = rng.random()
+        if r < 0.55 or i < 5:
+            seq += 1
+            speed, steer = legit_command(seq)
+            flags = FLAG_ARM if rng.random() < 0.01 or i < 5 else 0
+            data = pkt(seq, t - rng.uniform(0.0, 0.02), speed, steer, flags)
+            sent[seq] = (t, speed, steer)
+            history.append(data)
+        elif r < 0.63 and history:
+            data = rng.choice(history[-200:])  # replay / duplicate / reordered
+        elif r < 0.70:
+            data = pkt(seq + rng.randint(1, 5), t, 0.77, 0.2, FLAG_ARM, key=b"forged-key-0123456789")
+        elif r < 0.76:
+            data = pkt(seq + 1, t, 0.77, 0.2, FLAG_ARM, key=None)  # unsigned
+        elif r < 0.82 and history:
+            buf = bytearray(history[-1])
+            buf[rng.randrange(len(buf))] ^= 1 << rng.randrange(8)
+            data = bytes(buf)
+        elif r < 0.86:
+            data = bytes(rng.randrange(256) for _ in range(rng.randint(0, 80)))
+        elif r < 0.90:
+            seq += 1
+            data = pkt(seq, t - rng.uniform(0.2, 10.0), 0.77, 0.2)  # stale (and skips a sequence)
+        elif r < 0.93:
+            seq += 1
+            data = pkt(seq, t + rng.uniform(0.1, 5.0), 0.77, 0.2)  # from the future
+        else:
+            seq += 1
+            bad = rng.choice([math.nan, math.inf, -math.inf])
+            data = pkt(seq, t, bad, 0.1) if rng.random() < 0.5 else pkt(seq, t, 0.1, bad)
+        v = rx.handle(data, t, WALL0 + t)
+        if v.accepted:
+            accepted += 1
+            s = v.command.seq
+            ok = (s in sent and s > last_accepted_seq and
+                  (rx.target_speed, rx.target_steer) == (sent[s][1], sent[s][2]))
+            wrong += not ok
+            last_accepted_seq = s
+        if i % 5 == 0:
+            out = rx.tick(t)
+            ok = (math.isfinite(out.speed) and math.isfinite(out.steer)
+                  and abs(out.speed) <= lim.max_speed and lim.min_steer <= out.steer <= lim.max_steer)
+            if prev is not None:
+                # a forced stop drops the speed at once by design; otherwise both are slew limited
+                ok = ok and (out.stopped or abs(out.speed - prev.speed) <= lim.max_accel * 0.005 + 1e-9)
+                ok = ok and abs(out.steer - prev.steer) <= lim.max_steer_rate * 0.005 + 1e-9
+            if out.stopped:
+                ok = ok and out.speed == 0.0
+            wrong += not ok
+            prev = out
+    assert wrong == 0
+    assert accepted > 0.3 * n
+    for reason in ("old_seq", "auth_bad", "auth_missing", "stale", "future", "non_finite"):
+        assert rx.counts[reason] > 0, reason
