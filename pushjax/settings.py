@@ -11,6 +11,7 @@ from pushjax.config import Validated, param
 from pushjax.sim.env import SimConfig
 from pushjax.sim.scene import SceneConfig
 from pushjax.sim.policies import DataConfig
+from pushjax.planning.config import PlannerConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,3 +21,4 @@ class Settings(Validated):
     scene: SceneConfig = param(SceneConfig())
     sim: SimConfig = param(SimConfig())
     data: DataConfig = param(DataConfig())
+    planner: PlannerConfig = param(PlannerConfig())
