@@ -40,8 +40,10 @@ def _quat_z(theta: float) -> list[float]:
 
 
 class MujocoSim:
-    """One CPU MuJoCo scene. ``car_pose`` / ``block_pose``: optional start poses ``(x, y, theta)``
-    (m, rad); by default the scene's own (car at the origin, block ahead of the bumper)."""
+    """One CPU MuJoCo scene. ``car_pose`` / ``block_pose``: start poses ``(x, y, theta)`` (m, rad);
+    by default :meth:`default_poses` (block at the origin, car 4 cm behind it). Works with the block
+    on a free joint or on planar joints (block_x, block_y, block_z, block_yaw), and with the wheeled
+    or the planar car."""
 
     def __init__(self, mjcf: str | Path, car_pose: Optional[Sequence[float]] = None,
                  block_pose: Optional[Sequence[float]] = None, wheelbase: float = WHEELBASE,
@@ -68,25 +70,66 @@ class MujocoSim:
         self._block = self.model.body("block").id
         self.speed = 0.0
         self.steer = 0.0
+        mujoco.mj_forward(self.model, self.data)  # at qpos0, for the geometry below
+        if car_pose is None or block_pose is None:
+            default_car, default_block = self.default_poses()
+            car_pose = default_car if car_pose is None else car_pose
+            block_pose = default_block if block_pose is None else block_pose
         self._place(car_pose, block_pose)
         mujoco.mj_forward(self.model, self.data)
 
+    def _adr(self, name: str) -> Optional[int]:
+        try:
+            return int(self.model.joint(name).qposadr[0])
+        except KeyError:
+            return None
+
+    def _block_rest_z(self) -> float:
+        """Height (m) of the block body when its lowest geom touches the floor."""
+        m = self._mj
+        bottoms = []
+        for g in range(self.model.ngeom):
+            if self.model.geom_bodyid[g] != self._block:
+                continue
+            size, z = self.model.geom_size[g], self.model.geom_pos[g][2]
+            kind = self.model.geom_type[g]
+            if kind == m.mjtGeom.mjGEOM_BOX:
+                bottoms.append(z - size[2])
+            elif kind in (m.mjtGeom.mjGEOM_SPHERE, m.mjtGeom.mjGEOM_CAPSULE):
+                bottoms.append(z - size[0] - (size[1] if kind == m.mjtGeom.mjGEOM_CAPSULE else 0.0))
+        return -min(bottoms) if bottoms else 0.0
+
+    def default_poses(self, gap: float = 0.04):
+        """The thesis' start: block at the origin, heading 0, the bumper face ``gap`` m behind the
+        block's rear face, both on the x axis. Returns (car pose, block pose)."""
+        try:
+            face = float(self.data.site("bumper_face").xpos[0] - self.data.xpos[self._car][0])
+        except KeyError:
+            face = 0.22
+        half = float(self.model.geom("block").size[0])
+        return (-(face + gap + half), 0.0, 0.0), (0.0, 0.0, 0.0)
+
     def _place(self, car_pose, block_pose) -> None:
         qpos = self.data.qpos
-        if car_pose is not None:
-            x, y, th = (float(v) for v in car_pose)
-            if self.kind == "wheeled":
-                a = self.model.joint("car").qposadr[0]
-                qpos[a:a + 2] = (x, y)
-                qpos[a + 3:a + 7] = _quat_z(th)
-            else:
-                for name, v in (("car_x", x), ("car_y", y), ("car_yaw", th)):
-                    qpos[self.model.joint(name).qposadr[0]] = v
-        if block_pose is not None:
-            x, y, th = (float(v) for v in block_pose)
-            a = self.model.joint("block").qposadr[0]
-            qpos[a:a + 2] = (x, y)
-            qpos[a + 3:a + 7] = _quat_z(th)
+        x, y, th = (float(v) for v in car_pose)
+        free = self._adr("car")
+        if free is not None:
+            qpos[free:free + 2] = (x, y)
+            qpos[free + 3:free + 7] = _quat_z(th)
+        else:
+            for name, v in (("car_x", x), ("car_y", y), ("car_yaw", th)):
+                qpos[self._adr(name)] = v
+        x, y, th = (float(v) for v in block_pose)
+        z = self._block_rest_z()
+        free = self._adr("block")
+        if free is not None:
+            qpos[free:free + 3] = (x, y, z)
+            qpos[free + 3:free + 7] = _quat_z(th)
+        else:
+            for name, v in (("block_x", x), ("block_y", y), ("block_z", z), ("block_yaw", th)):
+                adr = self._adr(name)
+                if adr is not None:
+                    qpos[adr] = v
 
     @property
     def time(self) -> float:

@@ -1,0 +1,270 @@
+"""The onboard control loop: poses in, controller at a fixed rate, commands out, every cycle logged.
+
+``python -m hardware.control_loop --config FILE.json``. The config (all fields optional)::
+
+    {"rate_hz": 50, "duration_s": 60, "max_cycles": null,
+     "goal": [1.5, 0.0], "stop_at_goal": true, "pose_wait_s": 5.0,
+     "source": {"kind": "mocap", "bind": "127.0.0.1", "port": 47040, "key_env": null, "max_age": 0.1},
+     "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10},
+     "controller": {"name": "pure_pursuit", "params": {}},
+     "log": {"path": "results/control_loop.jsonl", "format": null}}
+
+``source.kind``: ``mocap`` (UDP pose packets) or ``sim`` (in-process MuJoCo from ``source.mjcf``,
+stepped in lockstep; then ``sink.kind`` must be ``sim``). ``sink.kind``: ``udp`` (the car process),
+``sim`` or ``none``.
+
+Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends after the next slot.
+An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
+catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
+On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
+latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import signal
+import sys
+import time
+import traceback
+from typing import Any, Optional
+
+from hardware import confio, udp
+from hardware.controllers import Observation, make_controller
+from hardware.cyclelog import CycleLog
+from hardware.keys import load_key
+from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
+
+
+@dataclasses.dataclass(frozen=True)
+class ControlLoopConfig:
+    """``rate_hz``: control rate, Hz; ``duration_s``: run bound, s; ``max_cycles``: cycle bound;
+    ``goal``: block goal (x m, y m); ``stop_at_goal``: end when the controller reports ``goal``;
+    ``pose_wait_s``: how long to wait for the first pose, s."""
+
+    rate_hz: float = 50.0
+    duration_s: float = 60.0
+    max_cycles: Optional[int] = None
+    goal: tuple[float, float] = (1.5, 0.0)
+    stop_at_goal: bool = True
+    pose_wait_s: float = 5.0
+    source: dict = dataclasses.field(default_factory=lambda: {"kind": "mocap"})
+    sink: dict = dataclasses.field(default_factory=lambda: {"kind": "udp"})
+    controller: dict = dataclasses.field(default_factory=lambda: {"name": "pure_pursuit"})
+    log: dict = dataclasses.field(default_factory=lambda: {"path": "results/control_loop.jsonl"})
+
+    def check(self, path: str = "") -> None:
+        confio.in_range(f"{path}rate_hz", self.rate_hz, 0.0, 1000.0, lo_open=True)
+        confio.in_range(f"{path}duration_s", self.duration_s, 0.0, 86400.0, lo_open=True)
+        if self.max_cycles is not None:
+            confio.in_range(f"{path}max_cycles", self.max_cycles, 1, None)
+        confio.in_range(f"{path}pose_wait_s", self.pose_wait_s, 0.0, 600.0)
+        for i, g in enumerate(self.goal):
+            confio.in_range(f"{path}goal[{i}]", g, -1e4, 1e4)
+        kinds = {"source": ("mocap", "sim"), "sink": ("udp", "sim", "none")}
+        for name, allowed in kinds.items():
+            kind = getattr(self, name).get("kind")
+            confio.require(kind in allowed, f"{path}{name}.kind", f"{kind!r} is not one of {', '.join(allowed)}")
+        confio.require((self.source["kind"] == "sim") == (self.sink["kind"] == "sim"), f"{path}sink.kind",
+                       "'sim' sink and 'sim' source go together")
+        confio.require(isinstance(self.controller.get("name"), str), f"{path}controller.name", "is required")
+        confio.require(isinstance(self.log.get("path"), str), f"{path}log.path", "is required")
+
+
+class UdpSink:
+    """Sends commands to the car process (see :class:`hardware.sender.CommandSender`)."""
+
+    def __init__(self, host: str = udp.LOOPBACK, port: int = 47010, key_file: Optional[str] = None,
+                 key_env: Optional[str] = None, arm_packets: int = 10):
+        from hardware.sender import CommandSender
+
+        self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets)
+
+    def send(self, speed: float, steer: float) -> None:
+        self.sender.send(speed, steer)
+
+    def stop(self) -> None:
+        self.sender.stop()
+
+    def close(self) -> None:
+        self.sender.close()
+
+
+class NullSink:
+    def send(self, speed: float, steer: float) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def _pick(spec: dict, path: str, allowed: tuple[str, ...]) -> dict:
+    extra = set(spec) - set(allowed) - {"kind"}
+    if extra:
+        raise confio.ConfigError(f"{path}.{sorted(extra)[0]}: unknown field; expected one of {', '.join(allowed)}")
+    return {k: v for k, v in spec.items() if k != "kind"}
+
+
+def build_source(spec: dict):
+    if spec["kind"] == "sim":
+        kw = _pick(spec, "source", ("mjcf", "car_pose", "block_pose"))
+        confio.require("mjcf" in kw, "source.mjcf", "is required for the sim source")
+        return SimSource(**kw)
+    kw = _pick(spec, "source", ("bind", "port", "fd", "key_file", "key_env", "max_age"))
+    key = load_key(kw.pop("key_file", None), kw.pop("key_env", None), "source")
+    return MocapSource(key=key, **kw)
+
+
+def build_sink(spec: dict, source):
+    if spec["kind"] == "sim":
+        return SimSink(source)
+    if spec["kind"] == "none":
+        return NullSink()
+    return UdpSink(**_pick(spec, "sink", ("host", "port", "key_file", "key_env", "arm_packets")))
+
+
+class ControlLoop:
+    """Runs ``controller`` on poses from ``source`` at ``rate_hz`` and sends through ``sink``."""
+
+    def __init__(self, source, sink, controller, log: Optional[CycleLog], rate_hz: float = 50.0,
+                 goal: tuple[float, float] = (1.5, 0.0), stop_at_goal: bool = True):
+        self.source, self.sink, self.controller, self.log = source, sink, controller, log
+        self.period = 1.0 / rate_hz
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.stop_at_goal = stop_at_goal
+        self.running = True
+        self.cycles = self.overruns = self.skipped = self.no_pose = self.non_finite = 0
+        self.cycle_times: list[float] = []
+        self.lateness: list[float] = []
+        self.reached_goal = False
+        self.last_obs: Optional[Observation] = None
+        self._reset_done = False
+        self._prev = (0.0, 0.0)
+
+    def _cycle(self, k: int, slot: float) -> dict:
+        start_mono, start_wall = time.monotonic(), time.time()
+        pose = self.source.read(start_wall)
+        status = "no_pose"
+        speed, steer = 0.0, self._prev[1]
+        row: dict[str, Any] = {"t": start_wall, "cycle": k, "goal_x": self.goal[0], "goal_y": self.goal[1]}
+        if pose is not None:
+            obs = Observation(pose.t, pose.car, pose.block, self.goal, start_wall - pose.t, self._prev)
+            self.last_obs = obs
+            if not self._reset_done:
+                self.controller.reset(obs)
+                self._reset_done = True
+            speed, steer = self.controller(obs)
+            status = getattr(self.controller, "status", "ok")
+            if not (math.isfinite(speed) and math.isfinite(steer)):
+                self.non_finite += 1
+                speed, steer, status = 0.0, 0.0, "controller_non_finite"
+            row.update(car_x=pose.car[0], car_y=pose.car[1], car_theta=pose.car[2], block_x=pose.block[0],
+                       block_y=pose.block[1], block_theta=pose.block[2], pose_age=obs.pose_age)
+        else:
+            self.no_pose += 1
+        self.sink.send(speed, steer)
+        self._prev = (speed, steer)
+        end = time.monotonic()
+        cycle_time = end - start_mono
+        overrun = end > slot + self.period
+        row.update(speed=speed, steer=steer, cycle_time=cycle_time, lateness=start_mono - slot,
+                   overrun=overrun, status=status)
+        self.cycle_times.append(cycle_time)
+        self.lateness.append(start_mono - slot)
+        if overrun:
+            self.overruns += 1
+        if status == "goal":
+            self.reached_goal = True
+        return row
+
+    def run(self, duration_s: float, max_cycles: Optional[int] = None) -> dict:
+        """Runs the loop; always sends a stop at the end (also on exceptions, which propagate)."""
+        t0 = time.monotonic()
+        k = 0
+        try:
+            while self.running and time.monotonic() - t0 < duration_s and (max_cycles is None or k < max_cycles):
+                slot = t0 + k * self.period
+                wait = slot - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                row = self._cycle(self.cycles, slot)
+                self.cycles += 1
+                if self.log is not None:
+                    self.log.write(row)
+                if isinstance(self.source, SimSource):
+                    self.source.advance(self.period)
+                if self.reached_goal and self.stop_at_goal:
+                    break
+                k += 1
+                now = time.monotonic()
+                if t0 + k * self.period < now:  # overran: skip to the next future slot
+                    nxt = math.ceil((now - t0) / self.period)
+                    self.skipped += nxt - k
+                    k = nxt
+        finally:
+            self.sink.stop()
+        return self.stats()
+
+    def stats(self) -> dict:
+        obs = self.last_obs
+        return {"cycles": self.cycles, "overruns": self.overruns, "skipped_slots": self.skipped,
+                "no_pose_cycles": self.no_pose, "controller_non_finite": self.non_finite,
+                "reached_goal": self.reached_goal,
+                "block": list(obs.block) if obs else None, "car": list(obs.car) if obs else None}
+
+
+def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush=True)) -> dict:
+    """Builds everything from ``cfg``, runs, and always leaves the car commanded to stop."""
+    controller = make_controller(cfg.controller["name"], cfg.controller.get("params"))
+    source = build_source(cfg.source)
+    sink = None
+    log = None
+    try:
+        sink = build_sink(cfg.sink, source)
+        log = CycleLog(cfg.log["path"], cfg.log.get("format"))
+        loop = ControlLoop(source, sink, controller, log, cfg.rate_hz, cfg.goal, cfg.stop_at_goal)
+
+        def on_signal(*_):
+            loop.running = False
+
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+        emit({"event": "ready", "mocap_port": getattr(source, "port", None)})
+        if wait_for_pose(source, cfg.pose_wait_s) is None and cfg.pose_wait_s > 0:
+            emit({"event": "warning", "message": f"no pose within pose_wait_s={cfg.pose_wait_s} s"})
+        stats = loop.run(cfg.duration_s, cfg.max_cycles)
+        emit({"event": "final", **stats, "log": cfg.log["path"]})
+        return stats
+    finally:
+        if sink is not None:
+            sink.stop()  # again: harmless, and covers failures before the loop started
+            sink.close()
+        if log is not None:
+            log.close()
+        source.close()
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m hardware.control_loop", description=__doc__.splitlines()[0])
+    p.add_argument("--config", metavar="FILE.json", help="loop config (defaults when omitted)")
+    args = p.parse_args(argv)
+    try:
+        cfg = confio.load_json(ControlLoopConfig, args.config)
+        run_config(cfg)
+    except (confio.ConfigError, ValueError, FileNotFoundError, RuntimeError) as e:
+        print(f"control_loop: error: {e}", file=sys.stderr)
+        return 2
+    except Exception:  # noqa: BLE001 - the stop was sent in run_config's finally
+        traceback.print_exc()
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

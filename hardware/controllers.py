@@ -1,0 +1,182 @@
+"""Controllers of the onboard loop: the interface, a geometric baseline, and the factory by name.
+
+A controller is any object with ``reset(obs)`` (called once with the first observation) and
+``__call__(obs) -> (speed m/s, steer rad)``. The pushjax MPC controllers plug in through the factory
+(:func:`make_controller`), which asks ``pushjax.mpc.hardware_controller(name, params)`` for them once
+that module exists.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import math
+from typing import Any, Mapping, Optional, Protocol
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """What a controller sees each cycle. ``t``: pose time, s (wall clock); ``car`` / ``block``: SE(2)
+    poses ``(x m, y m, theta rad)`` in the world frame; ``goal``: block goal ``(x m, y m)``;
+    ``pose_age``: s between the pose's capture and this cycle; ``prev_command``: last command sent
+    ``(speed m/s, steer rad)``."""
+
+    t: float
+    car: tuple[float, float, float]
+    block: tuple[float, float, float]
+    goal: tuple[float, float]
+    pose_age: float = 0.0
+    prev_command: tuple[float, float] = (0.0, 0.0)
+
+
+class Controller(Protocol):
+    def reset(self, obs: Observation) -> None: ...
+
+    def __call__(self, obs: Observation) -> tuple[float, float]: ...
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def block_in_car_frame(car, block) -> tuple[float, float]:
+    """Block position in the car's body frame (m): x forward, y left."""
+    dx, dy = block[0] - car[0], block[1] - car[1]
+    c, s = math.cos(car[2]), math.sin(car[2])
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+class PurePursuitPush:
+    """Geometric baseline: push the block along the straight line from its start to the goal.
+
+    Each cycle the block's position is projected on the reference line; the lookahead point lies
+    ``lookahead`` m further along it (the line continues past the goal, so the aim stays steady near
+    the end). The block rides on the bumper, a distance ``D`` ahead of the rear axle; on an arc of
+    curvature ``kappa`` it moves at ``atan(D kappa)`` from the car's heading, so the steer
+    ``atan(L tan(e) / D)`` sends it toward the lookahead point, ``e`` being the bearing of that point
+    from the block relative to the heading (pure pursuit with the block as the tracked point).
+    ``k_center`` rad/rad adds a turn toward the block's bearing in the car frame, which keeps it near
+    the bumper's centre. Speed is ``speed`` m/s, tapering within ``slow_radius`` m of the
+    goal but not below ``min_speed`` (the VESC bumps smaller speeds up); 0 once the block is within
+    ``goal_tolerance`` m (status ``goal``), once it is abreast of the goal (``passed``), or when it is lost (more than ``lost_distance`` m from the bumper
+    face, or beside / behind it).
+    """
+
+    def __init__(self, speed: float = 0.4, lookahead: float = 0.3, k_center: float = 0.2,
+                 wheelbase: float = 0.2965, rear_to_origin: float = 0.158, bumper_offset: float = 0.22,
+                 max_steer: float = 0.38, slow_radius: float = 0.3, min_speed: float = 0.27,
+                 goal_tolerance: float = 0.05, lost_distance: float = 0.5, lost_lateral: float = 0.2):
+        for name, v in (("speed", speed), ("lookahead", lookahead), ("wheelbase", wheelbase),
+                        ("max_steer", max_steer), ("slow_radius", slow_radius),
+                        ("goal_tolerance", goal_tolerance), ("lost_distance", lost_distance),
+                        ("lost_lateral", lost_lateral)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"pure_pursuit.{name}={v!r} must be a positive finite number")
+        if not 0 <= min_speed <= speed:
+            raise ValueError(f"pure_pursuit.min_speed={min_speed!r} must lie in [0, speed={speed}]")
+        self.speed, self.lookahead, self.k_center = speed, lookahead, k_center
+        self.wheelbase, self.rear_to_origin, self.bumper_offset = wheelbase, rear_to_origin, bumper_offset
+        self.max_steer, self.slow_radius, self.min_speed = max_steer, slow_radius, min_speed
+        self.goal_tolerance, self.lost_distance, self.lost_lateral = goal_tolerance, lost_distance, lost_lateral
+        self.start: Optional[tuple[float, float]] = None
+        self.status = "idle"
+
+    def reset(self, obs: Observation) -> None:
+        self.start = (obs.block[0], obs.block[1])
+        self.status = "reset"
+
+    def _lookahead_point(self, block, goal) -> tuple[float, float]:
+        sx, sy = self.start
+        ux, uy = goal[0] - sx, goal[1] - sy
+        length = math.hypot(ux, uy)
+        if length < 1e-9:
+            return goal
+        ux, uy = ux / length, uy / length
+        s = (block[0] - sx) * ux + (block[1] - sy) * uy
+        return sx + ux * (s + self.lookahead), sy + uy * (s + self.lookahead)
+
+    def __call__(self, obs: Observation) -> tuple[float, float]:
+        if self.start is None:
+            self.reset(obs)
+        car, block, goal = obs.car, obs.block, obs.goal
+        dist = math.hypot(goal[0] - block[0], goal[1] - block[1])
+        if dist <= self.goal_tolerance:
+            self.status = "goal"
+            return 0.0, 0.0
+        if self._progress(block, goal) >= 1.0:
+            self.status = "passed"  # the block went by the goal: stop rather than push on
+            return 0.0, 0.0
+        bx, by = block_in_car_frame(car, block)
+        if bx < 0 or bx - self.bumper_offset > self.lost_distance or abs(by) > self.lost_lateral:
+            self.status = "lost"
+            return 0.0, 0.0
+        px, py = self._lookahead_point(block, goal)
+        # The block rides a point D ahead of the rear axle; on a path of curvature kappa that point
+        # moves at atan(D kappa) from the heading. Choose kappa so it moves toward the lookahead point.
+        e = _wrap(math.atan2(py - block[1], px - block[0]) - car[2])
+        e = max(-1.2, min(1.2, e))
+        d_axle = max(self.rear_to_origin + bx, 1e-3)
+        steer = math.atan(self.wheelbase * math.tan(e) / d_axle)
+        steer += self.k_center * math.atan2(by, bx)
+        steer = max(-self.max_steer, min(self.max_steer, steer))
+        speed = self.speed * min(1.0, dist / self.slow_radius)
+        self.status = "push"
+        return max(speed, self.min_speed), steer
+
+    def _progress(self, block, goal) -> float:
+        """Fraction of the reference line the block has covered (1: abreast of the goal)."""
+        sx, sy = self.start
+        ux, uy = goal[0] - sx, goal[1] - sy
+        length2 = ux * ux + uy * uy
+        if length2 < 1e-12:
+            return 1.0
+        return ((block[0] - sx) * ux + (block[1] - sy) * uy) / length2
+
+
+class StopController:
+    """Always (0, 0): for dry runs of the link."""
+
+    def reset(self, obs: Observation) -> None:
+        pass
+
+    def __call__(self, obs: Observation) -> tuple[float, float]:
+        return 0.0, 0.0
+
+
+BASELINES = {"pure_pursuit": PurePursuitPush, "stop": StopController}
+# Built by pushjax.mpc once it exists (the MPC issue): one per dynamics model of the thesis.
+MPC_NAMES = ("mpc_stable", "mpc_lstm", "mpc_gp", "mpc_transformer", "mpc_mjx")
+
+
+class ControllerUnavailable(RuntimeError):
+    """The controller is known by name but its implementation is not available yet."""
+
+
+def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Controller:
+    """Builds controller ``name`` with keyword ``params``.
+
+    Baselines: ``pure_pursuit``, ``stop``. MPC names (:data:`MPC_NAMES`) are delegated to
+    ``pushjax.mpc.hardware_controller(name, params)``, which must return an object with ``reset`` and
+    ``__call__`` as above; until pushjax.mpc provides it, they raise :class:`ControllerUnavailable`.
+    """
+    params = dict(params or {})
+    if name in BASELINES:
+        try:
+            return BASELINES[name](**params)
+        except TypeError as e:
+            raise ValueError(f"controller.params for '{name}': {e}") from None
+    if name in MPC_NAMES:
+        try:
+            mpc = importlib.import_module("pushjax.mpc")
+        except ModuleNotFoundError as e:
+            if e.name not in ("pushjax.mpc", "pushjax"):
+                raise
+            mpc = None
+        factory = getattr(mpc, "hardware_controller", None)
+        if factory is None:
+            raise ControllerUnavailable(
+                f"controller.name='{name}' needs pushjax.mpc.hardware_controller(name, params), which does "
+                f"not exist yet (the MPC issue); available now: {', '.join(BASELINES)}")
+        return factory(name, params)
+    raise ValueError(f"controller.name='{name}' is unknown; expected one of "
+                     f"{', '.join(list(BASELINES) + list(MPC_NAMES))}")

@@ -1,0 +1,78 @@
+"""Per-cycle log of the control loop, one flat record per cycle, as JSON lines or CSV.
+
+Columns: ``t`` (cycle start, wall s), ``cycle``, ``car_x car_y car_theta block_x block_y
+block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m), ``pose_age`` (s),
+``speed`` (m/s), ``steer`` (rad), ``cycle_time`` (s from cycle start to command sent),
+``lateness`` (s the cycle started after its slot), ``overrun`` (the cycle ended after its deadline),
+``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...). Flat columns so a metrics module can score
+either format the same way.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+COLUMNS = ("t", "cycle", "car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta",
+           "goal_x", "goal_y", "pose_age", "speed", "steer", "cycle_time", "lateness", "overrun", "status")
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+class CycleLog:
+    """Writes rows to ``path``; the format comes from ``fmt`` (``jsonl`` or ``csv``) or the suffix."""
+
+    def __init__(self, path: str | Path, fmt: str | None = None):
+        path = Path(path)
+        fmt = fmt or ("csv" if path.suffix == ".csv" else "jsonl")
+        if fmt not in ("jsonl", "csv"):
+            raise ValueError(f"log.format='{fmt}' must be 'jsonl' or 'csv'")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.fmt = path, fmt
+        self._file = open(path, "w", newline="", buffering=1)
+        self._csv = None
+        if fmt == "csv":
+            self._csv = csv.DictWriter(self._file, fieldnames=COLUMNS)
+            self._csv.writeheader()
+        self.rows = 0
+
+    def write(self, row: dict) -> None:
+        row = {k: _clean(row.get(k)) for k in COLUMNS}
+        if self._csv is not None:
+            self._csv.writerow({k: ("" if v is None else v) for k, v in row.items()})
+        else:
+            self._file.write(json.dumps(row) + "\n")
+        self.rows += 1
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self._file.flush()
+            self._file.close()
+
+
+def read_log(path: str | Path) -> list[dict]:
+    """Reads a cycle log back (either format) as a list of dicts with numbers parsed."""
+    path = Path(path)
+    if path.suffix == ".csv":
+        out = []
+        with open(path, newline="") as f:
+            for r in csv.DictReader(f):
+                row = {}
+                for k, v in r.items():
+                    if v == "":
+                        row[k] = None
+                    elif k == "status":
+                        row[k] = v
+                    elif k == "overrun":
+                        row[k] = v == "True"
+                    else:
+                        row[k] = float(v) if k != "cycle" else int(v)
+                out.append(row)
+        return out
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

@@ -1,0 +1,116 @@
+"""Pose sources of the control loop: the UDP motion-capture stream, or an in-process simulator.
+
+``read(wall_now)`` returns the newest :class:`PoseSample` or ``None`` when none is fresh.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections import Counter
+from typing import Optional, Sequence
+
+from hardware import protocol, udp
+from hardware.limits import finite
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseSample:
+    """``t``: capture time, s (wall clock); ``car`` / ``block``: (x m, y m, theta rad)."""
+
+    t: float
+    car: tuple[float, float, float]
+    block: tuple[float, float, float]
+
+
+class MocapSource:
+    """Listens for pose packets on a UDP socket (``bind:port`` or inherited ``fd``). A packet is kept
+    when it authenticates (with ``key``), its sequence number is newer than the last kept, and its
+    values are finite; ``read`` returns it while its age is at most ``max_age`` s."""
+
+    def __init__(self, bind: str = udp.LOOPBACK, port: int = 47040, fd: Optional[int] = None,
+                 key: Optional[bytes] = None, max_age: float = 0.1):
+        self.sock = udp.bind_udp(bind, port, fd)
+        self.port = self.sock.getsockname()[1]
+        self._key = key
+        self.max_age = max_age
+        self._last_seq = -1
+        self.latest: Optional[PoseSample] = None
+        self.counts: Counter = Counter()
+
+    def read(self, wall_now: float) -> Optional[PoseSample]:
+        for data in udp.drain(self.sock):
+            d = protocol.decode_pose(data, self._key)
+            if not d.ok:
+                self.counts[d.reason] += 1
+                continue
+            p = d.packet
+            if p.seq <= self._last_seq:
+                self.counts["old_seq"] += 1
+                continue
+            if not finite(p.time, *p.car, *p.block):
+                self.counts["non_finite"] += 1
+                continue
+            self._last_seq = p.seq
+            self.latest = PoseSample(p.time, p.car, p.block)
+            self.counts["ok"] += 1
+        if self.latest is None:
+            return None
+        age = wall_now - self.latest.t
+        return self.latest if -self.max_age <= age <= self.max_age else None
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class SimSource:
+    """An in-process CPU MuJoCo scene stepped in lockstep with the loop (a dry run without the car
+    process): commands go straight to the simulator, which advances ``period`` s per cycle."""
+
+    def __init__(self, mjcf: str, car_pose: Optional[Sequence[float]] = None,
+                 block_pose: Optional[Sequence[float]] = None):
+        from hardware.mujoco_sim import MujocoSim
+
+        self.sim = MujocoSim(mjcf, car_pose, block_pose)
+
+    def read(self, wall_now: float) -> Optional[PoseSample]:
+        car, block = self.sim.poses()
+        return PoseSample(wall_now, car, block)
+
+    def advance(self, period: float) -> None:
+        self.sim.step(max(1, int(round(period / self.sim.timestep))))
+
+    def close(self) -> None:
+        pass
+
+
+class SimSink:
+    """Command sink of :class:`SimSource`: applies (speed, steer) to the in-process simulator."""
+
+    def __init__(self, source: SimSource):
+        self.source = source
+
+    def send(self, speed: float, steer: float) -> None:
+        self.source.sim.set_command(speed, steer)
+
+    def stop(self) -> None:
+        self.source.sim.set_command(0.0, self.source.sim.steer)
+
+    def close(self) -> None:
+        pass
+
+
+def wait_for_pose(source, timeout: float, poll: float = 0.005) -> Optional[PoseSample]:
+    """Polls ``source`` until a fresh pose arrives or ``timeout`` s pass."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        p = source.read(time.time())
+        if p is not None:
+            return p
+        time.sleep(poll)
+    return None
+
+
+def finite_pose(p: PoseSample) -> bool:
+    return all(math.isfinite(v) for v in (*p.car, *p.block))
