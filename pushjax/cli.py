@@ -17,6 +17,7 @@ from pushjax import config as config_lib
 # Modules that add subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
     "pushjax.sim.commands",
+    "pushjax.planning.commands",
 )
 
 

@@ -124,7 +124,8 @@ def _push_primitive(start_angle, end_angle, res, n, geom, target, spacing, mult)
     if best is None:
         return None
     _, dx, dy, word = best
-    rear = dubins.sample(rear0, word, spacing)
+    # on an arc the block centre moves sqrt(1 + (f kappa)^2) times faster than the rear axle
+    rear = dubins.sample(rear0, word, spacing / math.hypot(1.0, f * geom.kappa_max))
     block = np.stack([_pose_compose(p, (f, 0.0, 0.0)) for p in rear])
     block[-1, :2] = (dx * res, dy * res)  # remove rounding drift: the end lies on the cell centre
     block[:, 2] = np.mod(block[:, 2] + math.pi, 2.0 * math.pi) - math.pi

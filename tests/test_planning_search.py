@@ -1,0 +1,138 @@
+"""The jit lattice search is optimal: its cost equals networkx's shortest path on the same lattice."""
+
+import json
+import math
+
+import networkx as nx
+import numpy as np
+import pytest
+
+from pushjax.cli import main
+from pushjax.planning import occupancy
+from pushjax.planning.config import PlannerConfig
+from pushjax.planning.lattice import COST_UNIT, INF
+from pushjax.planning.planner import Planner, resample
+from pushjax.planning.primitives import PushGeometry, generate
+
+RES, N, H, W = 0.1, 8, 18, 22
+CFG = PlannerConfig(resolution=RES, num_headings=N, primitive_length=0.4, reconfiguration=True,
+                    goal_tolerance=0.03)
+
+
+@pytest.fixture(scope="module")
+def prims():
+    return generate(CFG, PushGeometry(axle_to_centre=0.428, kappa_max=math.tan(0.3) / 0.2965))
+
+
+def _graph(planner):
+    """networkx lattice with the planner's primitives; edges checked cell by cell (independent of
+    the vectorised edge-cost code)."""
+    lat, blocked = planner.lattice, planner.blocked
+    g = nx.DiGraph()
+    for k, p in enumerate(planner.prims.primitives):
+        for j in range(H):
+            for i in range(W):
+                ok = all(0 <= j + dj < H and 0 <= i + di < W and not blocked[b, j + dj, i + di]
+                         for b, di, dj in lat.swept[k])
+                if ok:
+                    g.add_edge((p.start_angle, j, i), (p.end_angle, j + p.dy, i + p.dx), weight=int(lat.cost[k]))
+    return g
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_cost_equals_networkx_on_random_maps(prims, seed):
+    rng = np.random.default_rng(seed)
+    occ = rng.random((H, W)) < 0.12
+    grid = occupancy.from_array(occ, RES)
+    planner = Planner(prims, grid, CFG, footprint=None)
+    graph = _graph(planner)
+    free = np.argwhere(~planner.blocked)
+    for _ in range(3):
+        b, j, i = free[rng.integers(len(free))]
+        gx, gy = (rng.integers(W) + 0.5) * RES, (rng.integers(H) + 0.5) * RES
+        start = ((i + 0.5) * RES, (j + 0.5) * RES, b * 2 * math.pi / N)
+        result = planner.plan(start, (gx, gy))
+        mask, _ = planner.goal_cells((gx, gy))
+        for jj, ii in np.argwhere(mask):
+            for bb in range(N):
+                graph.add_edge((bb, jj, ii), "goal", weight=0)
+        try:
+            expect = nx.dijkstra_path_length(graph, (b, j, i), "goal") * COST_UNIT
+        except (nx.NetworkXNoPath, nx.NodeNotFound):
+            expect = None
+        graph.remove_node("goal")
+        if expect is None:
+            assert not result.found and result.message.startswith("no path")
+        else:
+            assert result.found
+            assert result.cost == pytest.approx(expect, abs=1e-6)
+            # the path read back is consistent with the cost
+            total = sum(planner.lattice.cost[k] for k, _ in result.moves) * COST_UNIT
+            assert total == pytest.approx(result.cost, abs=1e-9)
+            assert np.hypot(result.block_path[-1, 0] - gx, result.block_path[-1, 1] - gy) <= 0.03 + 1e-9
+
+
+def test_unreachable_goal_is_a_clear_no_path(prims):
+    occ = np.zeros((H, W), bool)
+    occ[:, 10] = True  # a wall across the map
+    planner = Planner(prims, occupancy.from_array(occ, RES), CFG, footprint=None)
+    result = planner.plan((0.35, 0.85, 0.0), (1.85, 0.85))
+    assert not result.found and "no path" in result.message
+
+
+def test_errors_for_bad_queries(prims):
+    occ = np.zeros((H, W), bool)
+    occ[5, 5] = True
+    planner = Planner(prims, occupancy.from_array(occ, RES), CFG, footprint=None)
+    with pytest.raises(ValueError, match="in collision"):
+        planner.plan((0.55, 0.55, 0.0), (1.0, 1.0))
+    with pytest.raises(ValueError, match="goal .* outside the map"):
+        planner.plan((0.25, 0.25, 0.0), (9.0, 1.0))
+    with pytest.raises(ValueError, match="start .* outside the map"):
+        planner.plan((-1.0, 0.25, 0.0), (1.0, 1.0))
+
+
+def test_resample_spacing():
+    poses = np.array([[0, 0, 0], [1.0, 0, 0], [1.0, 0, 1.5], [1.0, 0.5, 1.5]])
+    out = resample(poses, 0.1)
+    gaps = np.hypot(*np.diff(out[:, :2], axis=0).T)
+    assert gaps.max() <= 0.1 + 1e-12
+    assert np.isclose(out[-1], poses[-1]).all() and np.isclose(out[0], poses[0]).all()
+    assert np.any(np.isclose(out[:, 2], 1.5)) and np.any(np.isclose(out[:, 2], 0.0))
+
+
+def test_plan_cli_json_and_plot(tmp_path, capsys):
+    occ = np.zeros((80, 100), bool)
+    occ[30:50, 45:50] = True  # a wall between start and goal
+    yaml_path = occupancy.save_yaml(tmp_path / "map.yaml", occupancy.from_array(occ, 0.05))
+    png = tmp_path / "plan.png"
+    code = main(["plan", "--start", "0.525", "2.025", "0", "--goal", "4.5", "2.01", "--map", str(yaml_path),
+                 "--json", "--plot", str(png), "--set", "planner.num_headings=8",
+                 "--set", "planner.primitive_length=0.6", "--set", "planner.steer_source=stable"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0 and out["found"] and png.stat().st_size > 0
+    path = np.array(out["block_path"])
+    assert np.hypot(*(path[-1, :2] - [4.5, 2.01])) <= 0.03 + 1e-9
+    assert path[:, 1].min() < 1.45 or path[:, 1].max() > 2.55  # it went round the wall
+    assert np.hypot(*np.diff(path[:, :2], axis=0).T).max() <= 0.05 + 1e-4
+    assert len(out["car_path"]) == len(path)
+
+
+def test_plan_cli_errors(tmp_path, capsys):
+    bad = tmp_path / "bad.mprim"
+    bad.write_text("resolution_m: 0.05\nnumberofangles: x\n")
+    assert main(["plan", "--start", "0", "0", "0", "--goal", "1", "0", "--mprim", str(bad)]) == 2
+    assert "numberofangles" in capsys.readouterr().err
+    assert main(["plan", "--start", "0", "0", "0", "--goal", "1", "0", "--map", str(tmp_path / "none.yaml")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_stable_cli(capsys):
+    assert main(["stable", "--mu-pusher", "0.142", "--side", "0.1", "--axle-to-face", "0.36",
+                 "--wheelbase", "0.29", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["c_m"] == pytest.approx(0.0382598, abs=1e-6)
+    assert out["ellipsoid"]["r_min_m"] == pytest.approx(2.887, abs=1e-3)
+    assert out["stable"]["delta_max_rad"] == pytest.approx(0.0879, abs=1e-4)
+    assert main(["stable", "--mu-pusher", "-1"]) == 2
+    assert "mu_pusher" in capsys.readouterr().err
