@@ -51,9 +51,9 @@ def body_twist(control, params: CarParams = CarParams()):
 def step_exact(pose, control, dt, params: CarParams = CarParams()):
     """Exact arc (thesis eq. 3.1): pose after holding ``control`` for ``dt`` s; NaN-free at zero steer.
 
-    pose: (..., 3); control: (..., 2); returns (..., 3).
+    pose: (..., 3); control: (..., 2); dt: scalar or (...,) s; returns (..., 3).
     """
-    return se2.compose(pose, se2.exp(body_twist(control, params) * dt))
+    return se2.compose(pose, se2.exp(body_twist(control, params) * jnp.asarray(dt)[..., None]))
 
 
 def step_euler(pose, control, dt, params: CarParams = CarParams()):

@@ -20,7 +20,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from mujoco import mjx
+from pushjax._mjx import mjx
 
 from pushjax import car as car_lib
 from pushjax import se2
@@ -106,9 +106,8 @@ class PushEnv:
         self.mjx_model = mjx.put_model(self.mj_model)
         self.wheeled = scene.car_model == "wheeled"
         m = self.mj_model
-        block_jnt = m.joint("block")
-        self._block_qadr = int(block_jnt.qposadr[0])
-        self._block_vadr = int(block_jnt.dofadr[0])
+        self.block_free = scene.block_joints == "free"
+        self._block_qadr = int(m.joint("block" if self.block_free else "block_x").qposadr[0])
         if self.wheeled:
             self._car_qadr = int(m.joint("car").qposadr[0])
         else:
@@ -132,8 +131,10 @@ class PushEnv:
         return jnp.stack([q[a], q[a + 1], se2.wrap_angle(q[a + 2])])
 
     def block_pose(self, data) -> jax.Array:
+        """Block centre pose (3,) from MJX or MuJoCo data."""
         q, a = data.qpos, self._block_qadr
-        return jnp.stack([q[a], q[a + 1], yaw_from_quat(q[a + 3:a + 7])])
+        yaw = yaw_from_quat(q[a + 3:a + 7]) if self.block_free else se2.wrap_angle(q[a + 3])
+        return jnp.stack([q[a], q[a + 1], yaw])
 
     def observe(self, data) -> Observation:
         car = self.car_pose(data)
@@ -150,24 +151,28 @@ class PushEnv:
 
     # ----- reset ------------------------------------------------------------------------------
     def initial_qpos(self, heading, offset, yaw_offset):
-        """qpos (nq,) for a car at the origin heading ``heading`` rad and the block ahead of it.
+        """qpos (nq,) with the block at the origin and the car behind it, both heading ``heading`` rad.
 
-        The block's centre sits ``gap`` m beyond the bumper face plus half its side, shifted by
-        ``offset`` m along the bumper (+ = car's left) and turned by ``yaw_offset`` rad.
+        As in the thesis, the block sits at the origin and the bumper face ``gap`` m behind its rear
+        face; ``offset`` m shifts the block along the bumper (+ = car's left) and ``yaw_offset`` rad
+        turns it relative to the car.
         """
         q = jnp.asarray(self.mj_model.qpos0, dtype=jnp.float32)
+        ahead = self.scene.bumper_offset + self.sim.gap + 0.5 * self.scene.block_side
+        nominal = jnp.stack([0.0, 0.0, heading])
+        car = se2.compose(nominal, jnp.stack([-ahead, -offset, 0.0]))
         a = self._car_qadr
         if self.wheeled:
-            q = q.at[a:a + 3].set(jnp.array([0.0, 0.0, self._car_z]))
-            q = q.at[a + 3:a + 7].set(yaw_quat(heading))
+            q = q.at[a:a + 3].set(jnp.stack([car[0], car[1], self._car_z]))
+            q = q.at[a + 3:a + 7].set(yaw_quat(car[2]))
         else:
-            q = q.at[a:a + 3].set(jnp.stack([0.0, 0.0, heading]))
-        ahead = self.scene.bumper_offset + self.sim.gap + 0.5 * self.scene.block_side
-        rel = jnp.stack([ahead, offset, yaw_offset])
-        block = se2.compose(jnp.stack([0.0, 0.0, heading]), rel)
+            q = q.at[a:a + 3].set(car)
         b = self._block_qadr
-        q = q.at[b:b + 3].set(jnp.stack([block[0], block[1], self._block_z]))
-        q = q.at[b + 3:b + 7].set(yaw_quat(block[2]))
+        q = q.at[b:b + 3].set(jnp.stack([0.0, 0.0, self._block_z]))
+        if self.block_free:
+            q = q.at[b + 3:b + 7].set(yaw_quat(heading + yaw_offset))
+        else:
+            q = q.at[b + 3].set(heading + yaw_offset)
         return q
 
     def _reset(self, model, heading, offset, yaw_offset) -> State:
@@ -183,7 +188,7 @@ class PushEnv:
                      done=jnp.zeros((), bool), lost=jnp.zeros((), jnp.int32), action=jnp.zeros(2))
 
     def reset(self, heading=0.0, offset=0.0, yaw_offset=0.0) -> State:
-        """One environment: car at the origin heading ``heading`` rad, block ``gap`` m ahead."""
+        """One environment: block at the origin, car ``gap`` m behind it, heading ``heading`` rad."""
         return self._reset_jit(self.mjx_model, jnp.float32(heading), jnp.float32(offset), jnp.float32(yaw_offset))
 
     def reset_batch(self, heading, offset, yaw_offset) -> State:

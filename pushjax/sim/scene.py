@@ -44,12 +44,15 @@ class SceneConfig(Validated):
     wheel_mass: float = param(0.08, lo=0.001, hi=10.0, doc="kg per wheel")
     wheel_friction: float = param(1.0, lo=0.0, hi=5.0, lo_open=True, doc="wheel-floor sliding friction")
     steer_kp: float = param(30.0, lo=0.0, lo_open=True, doc="steering servo stiffness, N m / rad")
-    throttle_kv: float = param(40.0, lo=0.0, lo_open=True, doc="throttle gain on ground speed, N / (m/s)")
-    throttle_force: float = param(30.0, lo=0.0, lo_open=True, doc="throttle force limit, N")
+    throttle_kv: float = param(150.0, lo=0.0, lo_open=True, doc="throttle gain on ground speed, N / (m/s)")
+    throttle_force: float = param(12.0, lo=0.0, lo_open=True, doc="throttle force limit, N (about 2.5 m/s^2 of acceleration plus a block)")
     planar_tau: float = param(0.02, lo=1e-4, hi=1.0, doc="planar car: velocity tracking time constant, s")
     bumper_length: float = param(0.225, lo=0.01, hi=2.0, doc="bumper length across the car, m")
     bumper_thickness: float = param(0.01, lo=0.001, hi=0.2, doc="m")
     bumper_height: float = param(0.07, lo=0.005, hi=0.5, doc="m")
+    bumper_mass: float = param(0.05, lo=1e-3, hi=10.0, doc="kg")
+    bumper_spring: float = param(20.0, lo=0.0, lo_open=True,
+                                 doc="vertical spring of the floating bumper, N/m (see build_mjcf)")
     bumper_offset: float = param(0.22, lo=0.0, hi=2.0, doc="front face of the bumper ahead of the car origin, m")
     block_side: float = param(0.1, lo=0.01, hi=1.0, doc="side of the cube, m")
     block_mass: float = param(0.5, lo=0.001, hi=100.0, doc="kg")
@@ -57,6 +60,8 @@ class SceneConfig(Validated):
     friction_block_bumper: float = param(0.5, lo=0.0, hi=5.0, lo_open=True, doc="effective pair value")
     block_support: str = param("feet", choices=("box", "feet"),
                                doc="box: the cube's own 4 corners; feet: spheres on a circle matching uniform pressure")
+    block_joints: str = param("planar", choices=("planar", "free"),
+                              doc="planar: x, y, z slides + yaw hinge (no tipping, thesis' planar pushing); free: 6-DOF")
     feet_count: int = param(8, lo=3, hi=64)
     feet_radius: float = param(0.004, lo=1e-4, hi=0.05, doc="m")
     feet_circle_radius: Optional[float] = param(None, lo=0.0, lo_open=True,
@@ -110,7 +115,7 @@ def _wheel_bodies(cfg: SceneConfig) -> tuple[str, list[str], list[str]]:
     x_rear = -car.rear_to_origin
     x_front = car.wheelbase - car.rear_to_origin
     half = 0.5 * car.track
-    spin = (f'<joint name="{{n}}_spin" type="hinge" axis="0 1 0" damping="0.005" armature="0.0005"/>'
+    spin = (f'<joint name="{{n}}_spin" type="hinge" axis="0 1 0" damping="0.0002" armature="0.0005"/>'
             f'<geom name="{{n}}" type="sphere" size="{_f(r)}" mass="{_f(cfg.wheel_mass)}" '
             f'contype="0" conaffinity="0" rgba="0.1 0.1 0.1 1"/>')
     # The inner wheel of an Ackermann pair turns more than the bicycle angle; leave room for it.
@@ -138,8 +143,10 @@ def _block_body(cfg: SceneConfig) -> tuple[str, list[str]]:
     """The block body (placed by the environment's reset) and its floor-contact geoms."""
     h = 0.5 * cfg.block_side
     inertia = cfg.block_mass * cfg.block_side ** 2 / 6.0
-    parts = [f'<body name="block" pos="{_v(0.5, 0, h)}">'
-             f'<freejoint name="block"/>'
+    joints = ('<freejoint name="block"/>' if cfg.block_joints == "free" else
+              '<joint name="block_x" type="slide" axis="1 0 0"/><joint name="block_y" type="slide" axis="0 1 0"/>'
+              '<joint name="block_z" type="slide" axis="0 0 1"/><joint name="block_yaw" type="hinge" axis="0 0 1"/>')
+    parts = [f'<body name="block" pos="0 0 0">{joints}'
              f'<inertial pos="0 0 0" mass="{_f(cfg.block_mass)}" diaginertia="{_v(inertia, inertia, inertia)}"/>'
              f'<geom name="block" type="box" size="{_v(h, h, h)}" contype="0" conaffinity="0" mass="0" '
              f'rgba="0.75 0.55 0.3 1"/>']
@@ -186,9 +193,16 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
     chassis = (f'<geom name="chassis" type="box" size="{_v(0.5 * length, 0.5 * width, 0.5 * height)}" '
                f'pos="{_v(0, 0, 0.5 * height)}" mass="{_f(cfg.chassis_mass)}" contype="0" conaffinity="0" '
                f'rgba="0.2 0.3 0.8 1"/>'
-               f'<geom name="bumper" type="box" size="{_v(0.5 * cfg.bumper_thickness, 0.5 * cfg.bumper_length, 0.5 * cfg.bumper_height)}" '
-               f'pos="{_v(bumper_x, 0, bumper_z)}" mass="0.05" contype="0" conaffinity="0" rgba="0.9 0.9 0.9 1"/>'
                f'<site name="bumper_face" pos="{_v(cfg.bumper_offset, 0, bumper_z)}" size="0.005"/>')
+    # The bumper floats on a soft vertical slide. A rigid one lets the solver press the block into
+    # the floor through vertical friction (a statically indeterminate loop), which uses up the
+    # bumper's friction cone and makes blocks slide off at steering angles that are stable in theory.
+    sag = cfg.bumper_mass * 9.81 / cfg.bumper_spring
+    bumper = (f'<body name="bumper" pos="{_v(bumper_x, 0, bumper_z)}">'
+              f'<joint name="bumper_z" type="slide" axis="0 0 1" stiffness="{_f(cfg.bumper_spring)}" '
+              f'springref="{_f(sag)}" damping="1" range="-0.02 0.02"/>'
+              f'<geom name="bumper" type="box" size="{_v(0.5 * cfg.bumper_thickness, 0.5 * cfg.bumper_length, 0.5 * cfg.bumper_height)}" '
+              f'mass="{_f(cfg.bumper_mass)}" contype="0" conaffinity="0" rgba="0.9 0.9 0.9 1"/></body>')
     pairs = [f'<pair geom1="block" geom2="bumper" condim="3" friction="{_v(cfg.friction_block_bumper, cfg.friction_block_bumper, 0.005, 0.0001, 0.0001)}"/>']
     pairs += [f'<pair geom1="floor" geom2="{g}" condim="3" friction="{_v(cfg.friction_block_ground, cfg.friction_block_ground, 0.005, 0.0001, 0.0001)}"/>'
               for g in block_floor_geoms]
@@ -214,7 +228,7 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
     else:
         wheels = ""
         tendon = ""
-        total = cfg.chassis_mass + 0.05
+        total = cfg.chassis_mass + cfg.bumper_mass
         izz = total * (length ** 2 + width ** 2) / 12.0
         kv_lin, kv_yaw = total / cfg.planar_tau, izz / cfg.planar_tau
         car_joint = ('<joint name="car_x" type="slide" axis="1 0 0"/>'
@@ -234,7 +248,7 @@ def build_mjcf(cfg: SceneConfig = SceneConfig()) -> str:
         f'<worldbody>'
         f'<light pos="0 0 3" dir="0 0 -1"/>'
         f'<geom name="floor" type="plane" size="0 0 0.05" contype="0" conaffinity="0" rgba="0.85 0.85 0.85 1"/>'
-        f'<body name="car" pos="{_v(0, 0, car_z)}">{car_joint}{chassis}{wheels}</body>'
+        f'<body name="car" pos="{_v(0, 0, car_z)}">{car_joint}{chassis}{bumper}{wheels}</body>'
         f'{block_body}'
         f'</worldbody>'
         f'<contact>{"".join(pairs)}</contact>'

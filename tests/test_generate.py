@@ -1,0 +1,188 @@
+"""Dataset generation: policies, schema, atomic and resumable writes, refusal of bad output dirs,
+and the same data on one device and on four."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from pushjax import config as config_lib
+from pushjax import data as data_lib
+from pushjax.cli import main
+from pushjax.settings import Settings
+from pushjax.sim import generate as gen
+from pushjax.sim.policies import DataConfig, episode_specs, halton
+
+# Planar car, 0.8 s episodes (40 controls), 5 trajectories in shards of 2: small enough for a 2-core CPU.
+OVERRIDES = ["scene.car_model=planar", "sim.max_steps=400", "data.trajectories=5", "data.shard_size=2",
+             "data.chunk_steps=20"]
+SETTINGS = config_lib.override(Settings(), OVERRIDES)
+
+
+def arrays(ds):
+    return [np.concatenate([t.car_pose.ravel(), t.block_pose.ravel(), t.control.ravel()]) for t in ds.trajectories]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ds") / "data"
+    summary = gen.generate(out, SETTINGS, progress=False)
+    return out, summary, data_lib.load(out)
+
+
+def test_halton_matches_radical_inverse():
+    np.testing.assert_allclose(halton(np.arange(1, 9)), [0.5, 0.25, 0.75, 0.125, 0.625, 0.375, 0.875, 0.0625])
+    np.testing.assert_allclose(halton(np.arange(1, 5), 3), [1 / 3, 2 / 3, 1 / 9, 4 / 9])
+
+
+def test_episode_specs_follow_the_thesis_policies():
+    cfg = DataConfig(trajectories=300)
+    spec = episode_specs(cfg, np.arange(300), max_steps=10000)
+    assert spec.segments.shape == (300, 50, 2)  # redrawn every 200 of 10000 physics steps
+    straight, curved, rnd = (spec.policy == k for k in range(3))
+    assert straight.sum() > 60 and curved.sum() > 60 and rnd.sum() > 60
+    assert np.all(spec.segments[straight][..., 1] == 0)
+    assert np.all(np.ptp(spec.segments[curved], axis=1) == 0)  # constant speed and steer
+    assert np.all(np.ptp(spec.segments[rnd][..., 0], axis=1) > 0)
+    assert spec.segments[..., 0].min() >= 0.3 and spec.segments[..., 0].max() <= 1.0
+    assert spec.segments[..., 1].min() >= -0.3 and spec.segments[..., 1].max() <= 0.3
+    # A trajectory depends only on the seed and its index, not on the batch it is drawn in.
+    again = episode_specs(cfg, np.array([17, 3]), max_steps=10000)
+    np.testing.assert_array_equal(again.segments, spec.segments[[17, 3]])
+    # Halton headings cover the circle evenly.
+    hist, _ = np.histogram(spec.heading, bins=8, range=(-np.pi, np.pi))
+    assert hist.min() >= 300 // 8 - 2
+
+
+def test_dataset_schema_and_contents(dataset):
+    out, summary, ds = dataset
+    assert summary["complete"] and summary["trajectories"] == 5 and summary["shards"] == 3
+    assert summary["train"] == 4 and summary["test"] == 1
+    assert sorted(ds.manifest["split"]["train"] + ds.manifest["split"]["test"]) == list(range(5))
+    assert ds.manifest["schema_version"] == data_lib.SCHEMA_VERSION and ds.manifest["dt"] == 0.02
+    assert ds.manifest["config"]["scene"]["car_model"] == "planar"
+    assert "mujoco" in ds.manifest["packages"]
+    spec = episode_specs(SETTINGS.data, np.arange(5), 400)
+    for t in ds.trajectories:
+        assert t.car_pose.shape == (len(t.control) + 1, 3) and t.block_pose.shape == t.car_pose.shape
+        assert 1 <= len(t.control) <= 40  # 400 physics steps = 40 controls
+        np.testing.assert_allclose(t.block_pose[0, :2], 0.0, atol=1e-6)  # the block starts at the origin
+        assert t.policy == spec.policy[t.index]
+        # The applied controls are the policy's (speed redrawn every 200 physics steps = 10 controls).
+        seg = spec.segments[t.index][np.arange(len(t.control)) * 10 // 200]
+        np.testing.assert_allclose(t.control, seg, atol=1e-6)
+        if t.lost == 0:
+            assert len(t.control) == 40
+        # The car drives the block forward: it ends ahead of where it started, in the car's frame.
+        assert t.block_rel[-1, 0] > 0.2 and t.path_length > 0.05
+    assert len(ds.split("train")) == 4 and len(ds.split("test")) == 1
+
+
+def test_killed_run_leaves_whole_shards_and_resumes(tmp_path, dataset, monkeypatch):
+    out = tmp_path / "data"
+    real = data_lib.atomic_write_bytes
+    calls = {"n": 0}
+
+    def dying(path, payload):
+        if path.name.startswith("shard-") and calls["n"] == 1:  # die while writing the 2nd shard
+            with open(path.parent / f".{path.name}.partial.tmp", "wb") as f:
+                f.write(payload[: len(payload) // 2])
+            raise KeyboardInterrupt
+        if path.name.startswith("shard-"):
+            calls["n"] += 1
+        real(path, payload)
+
+    monkeypatch.setattr(data_lib, "atomic_write_bytes", dying)
+    with pytest.raises(KeyboardInterrupt):
+        gen.generate(out, SETTINGS, progress=False)
+    monkeypatch.setattr(data_lib, "atomic_write_bytes", real)
+    partial = data_lib.load(out)  # what is on disk is a valid, incomplete dataset
+    assert not partial.manifest["complete"] and len(partial.trajectories) == 2
+    assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.npz"]
+
+    summary = gen.generate(out, SETTINGS, progress=False)
+    assert summary["shards_written"] == 2 and summary["complete"]
+    assert not list(out.glob(".*.tmp"))
+    resumed = data_lib.load(out)
+    for a, b in zip(arrays(resumed), arrays(dataset[2])):
+        np.testing.assert_array_equal(a, b)
+    # Running again on a complete dataset writes nothing.
+    assert gen.generate(out, SETTINGS, progress=False)["shards_written"] == 0
+
+
+def test_refuses_other_config_schema_and_foreign_dirs(dataset, tmp_path):
+    out = dataset[0]
+    before = {p.name: data_lib.sha256(p) for p in out.iterdir()}
+    other = config_lib.override(SETTINGS, ["data.seed=1"])
+    with pytest.raises(data_lib.DatasetError, match="data.seed"):
+        gen.generate(out, other, progress=False)
+    assert {p.name: data_lib.sha256(p) for p in out.iterdir()} == before
+
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "manifest.json").write_text(json.dumps({"schema_version": 99}))
+    with pytest.raises(data_lib.DatasetError, match="schema_version 99"):
+        gen.generate(old, SETTINGS, progress=False)
+
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    with pytest.raises(data_lib.DatasetError, match="not a pushjax dataset"):
+        gen.generate(foreign, SETTINGS, progress=False)
+    assert (foreign / "notes.txt").read_text() == "mine"
+
+
+def test_damaged_shard_is_detected(dataset, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(dataset[0], copy)
+    shard = copy / "shard-00001.npz"
+    shard.write_bytes(shard.read_bytes()[:100])
+    with pytest.raises(data_lib.DatasetError, match="shard-00001"):
+        data_lib.load(copy)
+    with pytest.raises(data_lib.DatasetError, match="cannot be read"):
+        data_lib.unpack_shard(shard, 0.02)
+
+
+def test_generate_command_json_summary(tmp_path, capsys, dataset):
+    out = tmp_path / "cli"
+    args = ["generate", "--trajectories", "5", "--out", str(out), "--seed", "0", "--json", "--quiet",
+            "--plot", str(tmp_path / "p.png")]
+    for o in OVERRIDES[:2] + OVERRIDES[3:]:
+        args += ["--set", o]
+    assert main(args) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["trajectories"] == 5 and summary["complete"]
+    assert (tmp_path / "p.png").stat().st_size > 1000
+    for a, b in zip(arrays(data_lib.load(out)), arrays(dataset[2])):
+        np.testing.assert_array_equal(a, b)
+    assert main(["generate", "--out", str(out), "--set", "scene.friction_block_ground=-1"]) == 2
+    assert "friction_block_ground" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_four_devices_give_the_same_data(dataset, tmp_path):
+    script = textwrap.dedent(f"""
+        import os, sys
+        from pushjax import config as config_lib
+        from pushjax.settings import Settings
+        from pushjax.sim import generate as gen
+        import jax
+        assert jax.local_device_count() == 4, jax.devices()
+        gen.generate(sys.argv[1], config_lib.override(Settings(), {OVERRIDES!r}), progress=False)
+    """)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    out = tmp_path / "four"
+    res = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True, text=True,
+                         timeout=600)
+    assert res.returncode == 0, res.stderr[-3000:]
+    four = data_lib.load(out)
+    assert [t.index for t in four.trajectories] == [t.index for t in dataset[2].trajectories]
+    for a, b in zip(arrays(four), arrays(dataset[2])):
+        np.testing.assert_allclose(a, b, atol=2e-4)  # float32 rounding of differently fused programs
