@@ -50,7 +50,7 @@ def _coerce(path: str, value: Any, hint: Any) -> Any:
         return _coerce(path, value, inner[0])
     if dataclasses.is_dataclass(hint):
         require(isinstance(value, Mapping), path, f"expected an object, got {type(value).__name__}")
-        return from_dict(hint, value, path)
+        return from_dict(hint, value, f"{path}.")
     if hint is bool:
         require(isinstance(value, bool), path, f"expected true/false, got {value!r}")
         return value

@@ -1,0 +1,215 @@
+"""Car-side pieces: import isolation (no JAX), keys, config errors, MuSHR mapping, log adapter, the
+finite guard, Ackermann steering and the CPU MuJoCo adapters."""
+
+import json
+import math
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from hardware import udp
+from hardware.adapters import guarded_apply, make_adapter
+from hardware.adapters.log import LogAdapter
+from hardware.adapters.mushr import MushrAdapter, MushrMapping
+from hardware.car import CarConfig
+from hardware.confio import ConfigError, from_dict
+from hardware.keys import KeyConfigError, load_key
+from hardware.mujoco_sim import MujocoSim, ackermann
+from hardware.testing import RecordingAdapter
+
+CAR_SIDE = ["hardware", "hardware.protocol", "hardware.keys", "hardware.limits", "hardware.receiver",
+            "hardware.car", "hardware.sender", "hardware.fault_proxy", "hardware.simulator",
+            "hardware.mujoco_sim", "hardware.adapters", "hardware.adapters.log", "hardware.adapters.mushr",
+            "hardware.adapters.sim", "hardware.testing"]
+
+
+def test_car_side_imports_no_jax_and_no_pushjax():
+    code = ("import sys\n" + "".join(f"import {m}\n" for m in CAR_SIDE) +
+            "bad = sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'pushjax', 'flax')))\n"
+            "assert 'jax' not in sys.modules, bad\nassert not bad, bad\nprint('clean')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "clean" in out.stdout, out.stderr
+
+
+def test_control_loop_with_baseline_imports_no_jax():
+    code = ("import sys\nimport hardware.control_loop, hardware.controllers\n"
+            "hardware.controllers.make_controller('pure_pursuit')\n"
+            "assert 'jax' not in sys.modules\nprint('clean')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "clean" in out.stdout, out.stderr
+
+
+def test_keys_from_file_and_env_never_echo_the_key(tmp_path, monkeypatch):
+    secret = "s3cret-value-that-must-not-leak"
+    f = tmp_path / "key"
+    f.write_text(secret + "\n")
+    assert load_key(key_file=str(f)) == secret.encode()
+    monkeypatch.setenv("PJ_KEY", secret)
+    assert load_key(key_env="PJ_KEY") == secret.encode()
+    assert load_key() is None
+    monkeypatch.setenv("PJ_SHORT", "short")
+    with pytest.raises(KeyConfigError) as e:
+        load_key(key_env="PJ_SHORT", field="car")
+    assert "short" not in str(e.value).replace("PJ_SHORT", "") and "car.key_env" in str(e.value)
+    with pytest.raises(KeyConfigError, match="not set"):
+        load_key(key_env="PJ_NOT_THERE_AT_ALL")
+    with pytest.raises(KeyConfigError, match="not both"):
+        load_key(str(f), "PJ_KEY")
+    with pytest.raises(KeyConfigError, match="no such file"):
+        load_key(str(tmp_path / "missing"))
+
+
+def test_car_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="receiver.timeout"):
+        from_dict(CarConfig, {"receiver": {"timeout": -1.0}})
+    with pytest.raises(ConfigError, match="receiver.limits.max_speed"):
+        from_dict(CarConfig, {"receiver": {"limits": {"max_speed": "fast"}}})
+    with pytest.raises(ConfigError, match="bogus"):
+        from_dict(CarConfig, {"bogus": 1})
+    with pytest.raises(ConfigError, match="bind"):
+        from_dict(CarConfig, {"bind": "0.0.0.0"})
+    assert from_dict(CarConfig, {"bind": "0.0.0.0", "key_env": "X"}).bind == "0.0.0.0"
+    with pytest.raises(ConfigError, match="adapter.kind"):
+        make_adapter({"kind": "rocket"})
+    with pytest.raises(ConfigError, match="adapter.colour"):
+        make_adapter({"kind": "log", "colour": "red"})
+    with pytest.raises(ConfigError, match="adapter.mjcf"):
+        make_adapter({"kind": "mujoco"})
+
+
+def test_car_cli_reports_config_errors(tmp_path):
+    cfg = tmp_path / "car.json"
+    cfg.write_text(json.dumps({"tick_hz": 0}))
+    out = subprocess.run([sys.executable, "-m", "hardware.car", "--config", str(cfg)],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "tick_hz" in out.stderr
+
+
+def test_mushr_mapping_matches_the_vesc_config():
+    m = MushrMapping()
+    assert m.erpm(1.0) == -3500.0 and m.erpm(0.0) == 0.0 and m.erpm(-0.5) == 1750.0
+    assert m.servo(0.0) == pytest.approx(0.55)
+    assert m.servo(0.2) == pytest.approx(0.74)
+    assert m.servo(0.38) == 0.85 and m.servo(-0.5) == 0.15  # clipped
+    lo, hi = m.steer_range()
+    assert lo == pytest.approx(-0.4 / 0.95) and hi == pytest.approx(0.3 / 0.95)
+    with pytest.raises(ValueError):
+        m.servo(math.nan)
+
+
+def test_mushr_adapter_sends_mapped_values_to_the_bridge():
+    bridge = udp.bind_udp(udp.LOOPBACK, 0)
+    try:
+        a = MushrAdapter(bridge_port=bridge.getsockname()[1])
+        a.apply(0.5, 0.1, False)
+        a.apply(0.5, 0.1, True)
+        msgs = []
+        end = time.monotonic() + 5
+        while len(msgs) < 2 and time.monotonic() < end:
+            msgs += [json.loads(d) for d in udp.drain(bridge)]
+            time.sleep(0.01)
+        a.close()
+    finally:
+        bridge.close()
+    assert msgs[0]["erpm"] == -1750.0 and msgs[0]["servo"] == pytest.approx(0.645)
+    assert msgs[1]["erpm"] == 0.0 and msgs[1]["stopped"]
+
+
+def test_guard_replaces_non_finite_with_a_stop():
+    rec = RecordingAdapter()
+    assert guarded_apply(rec, 0.3, 0.1, False)
+    for bad in (math.nan, math.inf, -math.inf):
+        assert not guarded_apply(rec, bad, 0.1, False)
+        assert not guarded_apply(rec, 0.1, bad, False)
+    assert rec.non_finite == 0
+    assert all(c[1:] == (0.0, 0.0, True) for c in rec.calls[1:])
+
+
+def test_log_adapter_writes_json_lines(tmp_path):
+    path = tmp_path / "sub" / "log.jsonl"
+    a = LogAdapter(str(path), every_tick=False)
+    a.apply(0.1, 0.0, False)
+    a.apply(0.1, 0.0, False)
+    a.apply(0.0, 0.0, True)
+    a.close()
+    rows = [json.loads(x) for x in path.read_text().splitlines()]
+    assert [(r["speed"], r["stopped"]) for r in rows] == [(0.1, False), (0.0, True)]
+    assert {"wall", "mono", "steer"} <= set(rows[0])
+
+
+def test_ackermann_geometry():
+    L, w = 0.2965, 0.23
+    assert ackermann(0.0) == (0.0, 0.0)
+    for steer in (0.1, 0.3, -0.2):
+        t = math.tan(steer)
+        left, right = ackermann(steer)
+        assert left == pytest.approx(math.atan(L * t / (L - 0.5 * w * t)))
+        assert right == pytest.approx(math.atan(L * t / (L + 0.5 * w * t)))
+        # both wheels turn about one centre on the rear axle line: the inner wheel turns more
+        assert abs(left) > abs(steer) > abs(right) if steer > 0 else abs(right) > abs(steer) > abs(left)
+        assert 1 / math.tan(right) - 1 / math.tan(left) == pytest.approx(w / L)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+
+    d = tmp_path_factory.mktemp("scenes")
+    out = {}
+    for kind in ("wheeled", "planar"):
+        out[kind] = d / f"{kind}.xml"
+        out[kind].write_text(build_mjcf(SceneConfig(car_model=kind)))
+    return out
+
+
+@pytest.mark.parametrize("kind", ["wheeled", "planar"])
+def test_mujoco_sim_drives_and_turns(scenes, kind):
+    sim = MujocoSim(scenes[kind], car_pose=(0.0, 2.0, 0.0), block_pose=(0.0, 0.0, 0.0))
+    assert sim.kind == kind
+    car0, block0 = sim.poses()
+    assert car0 == pytest.approx((0.0, 2.0, 0.0), abs=1e-6) and block0[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    sim.set_command(0.5, 0.0)
+    if kind == "wheeled":
+        assert list(sim.data.ctrl) == [0.0, 0.0, 0.5]
+    sim.step(500)  # 1 s
+    car1, _ = sim.poses()
+    assert 0.25 < car1[0] < 0.6 and abs(car1[1] - 2.0) < 0.02
+    sim.set_command(0.5, 0.3)
+    if kind == "wheeled":
+        assert tuple(sim.data.ctrl[:2]) == pytest.approx(ackermann(0.3))
+    sim.step(500)
+    car2, _ = sim.poses()
+    assert car2[2] > 0.2  # positive steer turns left
+    with pytest.raises(ValueError, match="non-finite"):
+        sim.set_command(math.nan, 0.0)
+
+
+def test_mujoco_sim_default_start_puts_block_ahead_of_bumper(scenes):
+    sim = MujocoSim(scenes["wheeled"])
+    car, block = sim.poses()
+    assert block == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+    assert car[0] == pytest.approx(-(0.22 + 0.04 + 0.05), abs=1e-6)
+
+
+def test_mujoco_adapter_publishes_poses_and_follows_commands(scenes):
+    from hardware import protocol
+
+    mocap = udp.bind_udp(udp.LOOPBACK, 0)
+    adapter = make_adapter({"kind": "mujoco", "mjcf": str(scenes["wheeled"]),
+                            "mocap_port": mocap.getsockname()[1], "car_pose": [0.0, 1.0, 0.0]})
+    try:
+        poses = []
+        end = time.monotonic() + 10
+        while time.monotonic() < end and (not poses or poses[-1].car[0] < 0.1):
+            adapter.apply(0.5, 0.0, False)
+            poses += [protocol.decode_pose(d).packet for d in udp.drain(mocap)]
+            time.sleep(0.01)
+        adapter.apply(0.0, 0.0, True)
+    finally:
+        adapter.close()
+        mocap.close()
+    assert len(poses) > 5 and all(p is not None for p in poses)
+    assert poses[-1].car[0] >= 0.1 and poses[-1].seq > poses[0].seq

@@ -1,0 +1,247 @@
+"""The car link over real loopback sockets: a fault-injecting proxy (20% loss, duplicates,
+reordering, delay, corruption), forged and replayed packets, NaN/inf commands, and a sender killed
+with SIGKILL. Every loop is bounded in count and time; only 127.0.0.1 is used."""
+
+import json
+import math
+import threading
+import time
+
+import pytest
+
+from hardware import protocol, udp
+from hardware.car import CarServer
+from hardware.fault_proxy import Faults, FaultProxy
+from hardware.protocol import FLAG_ARM, Command, encode_command
+from hardware.receiver import Receiver, ReceiverConfig
+from hardware.sender import CommandSender
+from hardware.testing import Proc, RecordingAdapter
+
+KEY = b"link-test-key-0123456789"
+TIMEOUT = 0.2
+# Allowance on top of the watchdog timeout for a stop to show up on a loaded 2-core machine: one
+# car tick (10 ms), process scheduling and log flushing. Generous on purpose; the timeout is the spec.
+STOP_MARGIN = 0.3
+
+
+class RecordingReceiver(Receiver):
+    """Also keeps every accepted command with the target it produced."""
+
+    def __init__(self, *a, **kw):
+        super().__init__(*a, **kw)
+        self.accepted = []
+
+    def handle(self, data, mono, wall):
+        v = super().handle(data, mono, wall)
+        if v.accepted:
+            self.accepted.append((v.command.seq, self.target_speed, self.target_steer))
+        return v
+
+
+class CarThread:
+    """A CarServer on 127.0.0.1:0 in a thread, always stopped by ``close``."""
+
+    def __init__(self, key=KEY, timeout=TIMEOUT, max_age=0.1):
+        self.sock = udp.bind_udp(udp.LOOPBACK, 0)
+        self.port = self.sock.getsockname()[1]
+        self.receiver = RecordingReceiver(ReceiverConfig(timeout=timeout, max_age=max_age), key)
+        self.adapter = RecordingAdapter()
+        self.server = CarServer(self.sock, self.receiver, self.adapter, tick_hz=100.0)
+        self.thread = threading.Thread(target=self.server.run, kwargs={"duration": 60.0}, daemon=True)
+        self.thread.start()
+
+    def close(self):
+        self.server.stop_event.set()
+        self.thread.join(timeout=5.0)
+        self.sock.close()
+
+
+@pytest.fixture
+def car():
+    c = CarThread()
+    try:
+        yield c
+    finally:
+        c.close()
+
+
+def legit(seq):
+    return 0.6 * math.sin(seq * 0.02), 0.3 * math.cos(seq * 0.017)
+
+
+def wait_until(cond, timeout, poll=0.01):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(poll)
+    return cond()
+
+
+def check_outputs(adapter, limits):
+    for _, speed, steer, stopped in adapter.snapshot():
+        assert math.isfinite(speed) and math.isfinite(steer)
+        assert abs(speed) <= limits.max_speed and limits.min_steer <= steer <= limits.max_steer
+        if stopped:
+            assert speed == 0.0
+
+
+def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
+    """3000 legitimate packets plus attacks through 20% loss, duplicates, reordering, delay and
+    corruption: every accepted packet is legitimate and in order; no wrong command is applied."""
+    faults = Faults(loss=0.2, duplicate=0.1, reorder=0.1, corrupt=0.05, delay=(0.005, 0.005), reorder_delay=0.03)
+    sent = {}
+    with FaultProxy((udp.LOOPBACK, car.port), faults, seed=7) as proxy:
+        sender = CommandSender(*proxy.address, key=KEY, arm_packets=50, seq_start=1000)
+        attacker = udp.sender_socket()
+        captured = []
+        start = time.monotonic()
+        try:
+            for i in range(3000):
+                speed, steer = legit(sender.seq + 1)
+                data = sender.packet(speed, steer)
+                sent[sender.seq] = (speed, steer)
+                captured.append(data)
+                udp.send(sender._sock, data, proxy.address)
+                if i % 10 == 5:  # attacks: forged, unsigned, replayed, authentic-but-NaN/inf
+                    forged = encode_command(Command(sender.seq + 1, time.time(), 0.9, 0.3, FLAG_ARM),
+                                            b"attacker-key-0123456789")
+                    unsigned = encode_command(Command(sender.seq + 1, time.time(), 0.9, 0.3, FLAG_ARM))
+                    replay = captured[max(0, len(captured) - 40)]
+                    sender.seq += 1
+                    bad = [math.nan, math.inf, -math.inf][i % 3]
+                    nan = encode_command(Command(sender.seq, time.time(), bad, 0.1), KEY)
+                    for d in (forged, unsigned, replay, nan):
+                        udp.send(attacker, d, proxy.address)
+                if i % 5 == 0:  # about 1000 packets/s; bounded by the count and this deadline
+                    time.sleep(max(0.0, start + i / 1000.0 - time.monotonic()))
+                assert time.monotonic() - start < 30.0
+            last_send = time.monotonic()
+            wait_until(lambda: car.receiver.state == "tripped", 5.0)
+        finally:
+            attacker.close()
+            sender.close()
+        counts = dict(proxy.counts)
+    rx = car.receiver
+    seqs = [s for s, _, _ in rx.accepted]
+    assert seqs == sorted(set(seqs)), "accepted sequence numbers must rise strictly"
+    wrong = [s for s, v, st in rx.accepted if s not in sent or (v, st) != sent[s]]
+    assert wrong == []
+    assert len(seqs) > 0.4 * len(sent), (dict(rx.counts), dict(proxy.counts))  # loss, corruption, reordering and jitter cost the rest
+    assert car.adapter.non_finite == 0
+    check_outputs(car.adapter, rx.config.limits)
+    for reason in ("old_seq", "auth_bad", "auth_missing", "non_finite"):
+        assert rx.counts[reason] > 0, (reason, dict(rx.counts))
+    assert 0.15 < counts["dropped"] / counts["received"] < 0.25
+    assert counts["duplicated"] > 0 and counts["reordered"] > 0 and counts["corrupted"] > 0
+    # once the stream ends, the watchdog stops the car within the timeout (plus margin) and latches
+    assert rx.state == "tripped"
+    stops = [t for t, _, _, stopped in car.adapter.snapshot() if stopped and t > last_send - 0.05]
+    assert stops and stops[0] - last_send <= TIMEOUT + STOP_MARGIN
+
+
+def test_replayed_packets_rejected_after_acceptance_and_when_stale():
+    car = CarThread()
+    sock = udp.sender_socket()
+    try:
+        sender = CommandSender(udp.LOOPBACK, car.port, key=KEY)
+        packets = []
+        for _ in range(20):
+            packets.append(sender.packet(0.3, 0.0))
+            udp.send(sock, packets[-1], (udp.LOOPBACK, car.port))
+            time.sleep(0.005)
+        assert wait_until(lambda: len(car.receiver.accepted) >= 15, 5.0)
+        n = len(car.receiver.accepted)
+        for data in packets:  # immediate replay: old sequence numbers
+            udp.send(sock, data, (udp.LOOPBACK, car.port))
+        assert wait_until(lambda: car.receiver.counts["old_seq"] >= 15, 5.0)
+        assert len(car.receiver.accepted) == n
+    finally:
+        car.close()
+    # a receiver that restarted has no sequence state, but the replays are stale by now
+    time.sleep(0.15)
+    fresh = CarThread()
+    try:
+        for data in packets:
+            udp.send(sock, data, (udp.LOOPBACK, fresh.port))
+        assert wait_until(lambda: fresh.receiver.counts["stale"] >= 15, 5.0)
+        assert fresh.receiver.accepted == [] and fresh.receiver.state == "disarmed"
+    finally:
+        fresh.close()
+        sock.close()
+
+
+def test_nan_and_inf_commands_never_reach_the_adapter(car):
+    sock = udp.sender_socket()
+    try:
+        sender = CommandSender(udp.LOOPBACK, car.port, key=KEY, arm_packets=5)
+        bad_values = [math.nan, math.inf, -math.inf, -math.nan]
+        n_bad = 0
+        for i in range(200):
+            if i % 2:
+                bad = bad_values[i % 4]
+                pair = (bad, 0.1) if i % 3 else (0.2, bad)
+                udp.send(sock, sender.packet(*pair), (udp.LOOPBACK, car.port))
+                n_bad += 1
+            else:
+                sender.send(0.4, 0.1)
+            time.sleep(0.002)
+        assert wait_until(lambda: car.receiver.counts["non_finite"] == n_bad, 5.0)
+        assert wait_until(lambda: car.receiver.state == "tripped", 5.0)
+    finally:
+        sock.close()
+    assert car.adapter.non_finite == 0
+    assert any(not stopped and speed > 0 for _, speed, _, stopped in car.adapter.snapshot())
+    check_outputs(car.adapter, car.receiver.config.limits)
+
+
+def _read_jsonl(path):
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        return []
+    rows = []
+    for line in lines:
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:  # a line being written
+            pass
+    return rows
+
+
+def test_sender_killed_with_sigkill_car_stops_within_timeout(tmp_path):
+    """The car process (log adapter) follows a sender process; after SIGKILL of the sender, the car
+    applies a stop within the 0.2 s watchdog timeout plus STOP_MARGIN, and stays stopped."""
+    log = tmp_path / "car.jsonl"
+    cfg = tmp_path / "car.json"
+    cfg.write_text(json.dumps({"port": 0, "key_env": "PUSHJAX_TEST_KEY", "duration_s": 30,
+                               "receiver": {"timeout": TIMEOUT},
+                               "adapter": {"kind": "log", "path": str(log)}}))
+    env = {"PUSHJAX_TEST_KEY": "sigkill-test-key-0123456789"}
+    car_proc = Proc(["-m", "hardware.car", "--config", str(cfg)], env=env)
+    sender = None
+    try:
+        port = car_proc.wait_event("listening", 20)["port"]
+        sender = Proc(["-m", "hardware.sender", "--port", str(port), "--speed", "0.5", "--rate", "50",
+                       "--duration", "30", "--key-env", "PUSHJAX_TEST_KEY"], env=env)
+        moving = lambda: any(r["speed"] > 0.4 and not r["stopped"] for r in _read_jsonl(log))  # noqa: E731
+        assert wait_until(moving, 20.0), car_proc.stderr()
+        time.sleep(0.3)
+        sender.popen.kill()  # SIGKILL: no stop packet can be sent
+        t_kill = time.monotonic()
+        sender.popen.wait(5)
+        time.sleep(TIMEOUT + STOP_MARGIN + 0.7)
+        rows = _read_jsonl(log)
+        car_proc.terminate()
+        final = car_proc.wait_event("final", 10)
+    finally:
+        if sender is not None:
+            sender.kill()
+        car_proc.kill()
+    after = [r for r in rows if r["mono"] > t_kill]
+    first_stop = next(r for r in after if r["stopped"])
+    assert first_stop["speed"] == 0.0
+    assert first_stop["mono"] - t_kill <= TIMEOUT + STOP_MARGIN
+    assert all(r["stopped"] and r["speed"] == 0.0 for r in after if r["mono"] >= first_stop["mono"])
+    assert final["trips"] == 1 and final["state"] == "tripped"
+    assert "sigkill-test-key" not in "".join(car_proc.lines)  # the key is never printed
