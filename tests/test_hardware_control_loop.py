@@ -1,0 +1,249 @@
+"""The onboard control loop: controller factory, the pure-pursuit baseline, deadline monitoring,
+stops on shutdown and on exceptions, and the cycle log formats."""
+
+import json
+import math
+import time
+
+import pytest
+
+from hardware import protocol, udp
+from hardware.control_loop import ControlLoop, ControlLoopConfig
+from hardware.controllers import (MPC_NAMES, ControllerUnavailable, Observation, PurePursuitPush,
+                                  block_in_car_frame, make_controller)
+from hardware.confio import ConfigError, from_dict
+from hardware.cyclelog import COLUMNS, CycleLog, read_log
+from hardware.poses import MocapSource, PoseSample
+from hardware.sender import PoseSender
+from hardware.testing import Proc
+
+
+class FakeSource:
+    def __init__(self, pose=PoseSample(0.0, (-0.31, 0.0, 0.0), (0.0, 0.0, 0.0)), missing=()):
+        self.pose, self.missing, self.reads = pose, set(missing), 0
+
+    def read(self, wall):
+        self.reads += 1
+        if self.reads - 1 in self.missing:
+            return None
+        return PoseSample(wall, self.pose.car, self.pose.block)
+
+    def close(self):
+        pass
+
+
+class FakeSink:
+    def __init__(self):
+        self.sent, self.stops = [], 0
+
+    def send(self, speed, steer):
+        self.sent.append((speed, steer))
+
+    def stop(self):
+        self.stops += 1
+
+    def close(self):
+        pass
+
+
+class Scripted:
+    """A controller that sleeps ``slow_s`` on the listed cycles, or raises on ``fail_at``."""
+
+    def __init__(self, slow=(), slow_s=0.0, fail_at=None, value=(0.3, 0.05)):
+        self.slow, self.slow_s, self.fail_at, self.value = set(slow), slow_s, fail_at, value
+        self.n = 0
+        self.was_reset = False
+
+    def reset(self, obs):
+        self.was_reset = True
+
+    def __call__(self, obs):
+        k, self.n = self.n, self.n + 1
+        if k == self.fail_at:
+            raise RuntimeError("controller blew up")
+        if k in self.slow:
+            time.sleep(self.slow_s)
+        return self.value
+
+
+def test_factory_builds_baselines_and_explains_missing_mpc():
+    assert isinstance(make_controller("pure_pursuit", {"speed": 0.3}), PurePursuitPush)
+    make_controller("stop")
+    with pytest.raises(ValueError, match="unknown; expected one of .*pure_pursuit.*mpc_lstm"):
+        make_controller("warp_drive")
+    with pytest.raises(ValueError, match="pure_pursuit"):
+        make_controller("pure_pursuit", {"no_such_param": 1})
+    with pytest.raises(ValueError, match="pure_pursuit.speed"):
+        make_controller("pure_pursuit", {"speed": -1.0})
+    try:
+        import pushjax.mpc as mpc  # noqa: F401
+        has_hook = hasattr(mpc, "hardware_controller")
+    except ModuleNotFoundError:
+        has_hook = False
+    if has_hook:
+        pytest.skip("pushjax.mpc.hardware_controller exists now; the MPC binding is live")
+    for name in MPC_NAMES:
+        with pytest.raises(ControllerUnavailable, match=f"'{name}' needs pushjax.mpc.hardware_controller"):
+            make_controller(name)
+
+
+def obs(car, block, goal=(1.0, 0.0)):
+    return Observation(0.0, car, block, goal)
+
+
+def test_pure_pursuit_geometry():
+    c = PurePursuitPush()
+    start = obs((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0))
+    c.reset(start)
+    speed, steer = c(start)
+    assert speed == pytest.approx(0.4) and steer == pytest.approx(0.0, abs=1e-12)
+    # the goal lies to the left of the car's heading: steer left (positive), within the limit
+    c.reset(obs((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.5)))
+    speed, steer = c(obs((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, 0.5)))
+    assert 0 < steer <= 0.38
+    # mirrored situation steers right by the same amount
+    c2 = PurePursuitPush()
+    c2.reset(obs((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, -0.5)))
+    assert c2(obs((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, -0.5)))[1] == pytest.approx(-steer)
+    # at the goal: stop
+    assert c(obs((0.69, 0.0, 0.0), (1.0, 0.49, 0.0), (1.0, 0.5))) == (0.0, 0.0) and c.status == "goal"
+    # block beside the car: lost, stop
+    c.reset(start)
+    assert c(obs((0.0, 0.0, 0.0), (0.0, 1.0, 0.0))) == (0.0, 0.0) and c.status == "lost"
+    # block rode past the goal: stop
+    c.reset(start)
+    assert c(obs((0.9, 0.0, 0.0), (1.2, 0.0, 0.0))) == (0.0, 0.0) and c.status == "passed"
+    assert block_in_car_frame((1.0, 1.0, math.pi / 2), (1.0, 2.0, 0.0)) == pytest.approx((1.0, 0.0))
+
+
+def test_overruns_are_counted_logged_and_skip_slots(tmp_path):
+    log = CycleLog(tmp_path / "log.jsonl")
+    ctrl = Scripted(slow=(3, 7, 11), slow_s=0.05)  # 50 ms work in a 20 ms period always overruns
+    sink = FakeSink()
+    loop = ControlLoop(FakeSource(), sink, ctrl, log, rate_hz=50.0)
+    stats = loop.run(duration_s=10.0, max_cycles=20)
+    log.close()
+    rows = read_log(tmp_path / "log.jsonl")
+    assert stats["overruns"] >= 3 and [r["cycle"] for r in rows if r["overrun"]][:3] == [3, 7, 11]
+    assert stats["skipped_slots"] >= 3
+    assert len(rows) == stats["cycles"] and set(rows[0]) == set(COLUMNS)
+    assert ctrl.was_reset and sink.stops == 1 and sink.sent[0] == (0.3, 0.05)
+
+
+def test_exception_sends_stop_and_propagates(tmp_path):
+    sink = FakeSink()
+    loop = ControlLoop(FakeSource(), sink, Scripted(fail_at=4), None, rate_hz=100.0)
+    with pytest.raises(RuntimeError, match="blew up"):
+        loop.run(duration_s=5.0)
+    assert sink.stops == 1 and len(sink.sent) == 4
+
+
+def test_missing_pose_commands_zero_speed_and_non_finite_output_is_refused():
+    sink = FakeSink()
+    loop = ControlLoop(FakeSource(missing=(1, 2)), sink, Scripted(value=(math.nan, 0.1)), None, rate_hz=200.0)
+    stats = loop.run(duration_s=5.0, max_cycles=5)
+    assert stats["no_pose_cycles"] == 2 and stats["controller_non_finite"] == 3
+    assert all(s == (0.0, 0.0) or s[0] == 0.0 for s in sink.sent)
+    assert all(math.isfinite(v) for s in sink.sent for v in s)
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".csv"])
+def test_cycle_log_round_trip(tmp_path, suffix):
+    path = tmp_path / f"log{suffix}"
+    log = CycleLog(path)
+    log.write({"t": 1.5, "cycle": 0, "car_x": 0.1, "speed": 0.2, "overrun": False, "status": "push",
+               "pose_age": math.nan})
+    log.write({"t": 1.6, "cycle": 1, "overrun": True, "status": "no_pose"})
+    log.close()
+    rows = read_log(path)
+    assert rows[0]["car_x"] == 0.1 and rows[0]["pose_age"] is None and rows[0]["status"] == "push"
+    assert rows[1]["overrun"] is True and rows[1]["car_x"] is None and rows[1]["cycle"] == 1
+    with pytest.raises(ValueError, match="log.format"):
+        CycleLog(tmp_path / "x.txt", "xml")
+
+
+def test_config_errors_name_the_field():
+    with pytest.raises(ConfigError, match="rate_hz"):
+        from_dict(ControlLoopConfig, {"rate_hz": 0})
+    with pytest.raises(ConfigError, match="source.kind"):
+        from_dict(ControlLoopConfig, {"source": {"kind": "radar"}})
+    with pytest.raises(ConfigError, match="sink.kind"):
+        from_dict(ControlLoopConfig, {"source": {"kind": "sim", "mjcf": "x"}, "sink": {"kind": "udp"}})
+    with pytest.raises(ConfigError, match=r"goal\[1\]"):
+        from_dict(ControlLoopConfig, {"goal": [0.0, math.inf]})
+
+
+def test_mocap_source_keeps_newest_authentic_fresh_pose():
+    key = b"mocap-key-0123456789"
+    src = MocapSource(port=0, key=key, max_age=0.5)
+    tx = udp.sender_socket()
+    try:
+        addr = (udp.LOOPBACK, src.port)
+        now = time.time()
+        good = protocol.Pose(10, now, (1.0, 2.0, 0.1), (1.3, 2.0, 0.1))
+        for data in (protocol.encode_pose(good, key),
+                     protocol.encode_pose(protocol.Pose(9, now, (9, 9, 9), (9, 9, 9)), key),   # older
+                     protocol.encode_pose(protocol.Pose(11, now, (8, 8, 8), (8, 8, 8))),        # unsigned
+                     protocol.encode_pose(protocol.Pose(12, now, (math.nan, 0, 0), (0, 0, 0)), key),
+                     b"junk"):
+            tx.sendto(data, addr)
+        end = time.monotonic() + 5
+        while sum(src.counts.values()) < 5 and time.monotonic() < end:
+            src.read(time.time())
+            time.sleep(0.005)
+        p = src.read(time.time())
+        assert p is not None and p.car == (1.0, 2.0, 0.1)
+        assert src.counts["old_seq"] == 1 and src.counts["auth_missing"] == 1 and src.counts["non_finite"] == 1
+        assert src.read(now + 5.0) is None  # stale
+    finally:
+        tx.close()
+        src.close()
+
+
+def test_sim_source_lockstep_pushes_the_block(tmp_path):
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+    from hardware.control_loop import run_config
+
+    scene = tmp_path / "scene.xml"
+    scene.write_text(build_mjcf(SceneConfig()))
+    cfg = from_dict(ControlLoopConfig, {
+        "rate_hz": 100, "max_cycles": 100, "duration_s": 10, "goal": [1.0, 0.0],
+        "source": {"kind": "sim", "mjcf": str(scene)}, "sink": {"kind": "sim"},
+        "log": {"path": str(tmp_path / "loop.jsonl")}})
+    stats = run_config(cfg, emit=lambda e: None)
+    assert stats["cycles"] == 100 and stats["block"][0] > 0.05
+    rows = read_log(tmp_path / "loop.jsonl")
+    assert rows[-1]["block_x"] > rows[0]["block_x"]
+
+
+def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path):
+    """A real control-loop process fed by a pose stream: on SIGTERM its last packets are stops."""
+    car = udp.bind_udp(udp.LOOPBACK, 0)
+    cfg = tmp_path / "loop.json"
+    cfg.write_text(json.dumps({
+        "rate_hz": 50, "duration_s": 20, "goal": [1.0, 0.0], "pose_wait_s": 5,
+        "source": {"kind": "mocap", "port": 0}, "sink": {"kind": "udp", "port": car.getsockname()[1]},
+        "log": {"path": str(tmp_path / "loop.jsonl")}}))
+    proc = Proc(["-m", "hardware.control_loop", "--config", str(cfg)])
+    got = []
+    try:
+        mocap_port = proc.wait_event("ready", 20)["mocap_port"]
+        poses = PoseSender(udp.LOOPBACK, mocap_port)
+        end = time.monotonic() + 10
+        while time.monotonic() < end and sum(1 for c in got if c.speed > 0) < 10:
+            poses.send((-0.31, 0.0, 0.0), (0.0, 0.0, 0.0))
+            got += [protocol.decode_command(d).packet for d in udp.drain(car)]
+            time.sleep(0.01)
+        poses.close()
+        assert proc.terminate() == 0
+        end = time.monotonic() + 2
+        while time.monotonic() < end:
+            got += [protocol.decode_command(d).packet for d in udp.drain(car)]
+            time.sleep(0.01)
+        final = proc.wait_event("final", 5)
+    finally:
+        proc.kill()
+        car.close()
+    assert any(c.arm for c in got[:10]) and sum(1 for c in got if c.speed > 0) >= 10
+    assert got[-1].stop and got[-1].speed == 0.0
+    assert final["cycles"] >= 10
