@@ -14,6 +14,8 @@ from typing import Optional
 
 from hardware.adapters.base import Adapter
 
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
 
 class RecordingAdapter(Adapter):
     """Keeps every applied ``(mono s, speed m/s, steer rad, stopped)``; ``non_finite`` counts NaN/inf
@@ -46,8 +48,11 @@ class Proc:
     reader thread. Always ended by :meth:`kill` (use it in ``finally``)."""
 
     def __init__(self, args: list[str], env: Optional[dict] = None, pass_fds=()):
+        env = {**os.environ, **(env or {})}
+        # the child finds this checkout's hardware package even when it is not installed
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (_ROOT, env.get("PYTHONPATH")) if p)
         self.popen = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True, env={**os.environ, **(env or {})}, pass_fds=pass_fds)
+                                      text=True, env=env, pass_fds=pass_fds)
         self.events: list[dict] = []
         self.lines: list[str] = []
         self._cv = threading.Condition()
