@@ -188,7 +188,8 @@ class ControlLoop:
         t0 = time.monotonic()
         k = 0
         try:
-            while self.running and time.monotonic() - t0 < duration_s and (max_cycles is None or k < max_cycles):
+            while (self.running and time.monotonic() - t0 < duration_s
+                   and (max_cycles is None or self.cycles < max_cycles)):
                 slot = t0 + k * self.period
                 wait = slot - time.monotonic()
                 if wait > 0:

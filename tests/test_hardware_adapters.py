@@ -213,3 +213,18 @@ def test_mujoco_adapter_publishes_poses_and_follows_commands(scenes):
         mocap.close()
     assert len(poses) > 5 and all(p is not None for p in poses)
     assert poses[-1].car[0] >= 0.1 and poses[-1].seq > poses[0].seq
+
+
+def test_example_configs_load():
+    from pathlib import Path
+
+    from hardware.confio import load_json
+    from hardware.control_loop import ControlLoopConfig
+    from hardware.simulator import SimulatorConfig
+
+    examples = Path(__file__).resolve().parents[1] / "hardware" / "examples"
+    kinds = {"car": CarConfig, "loop": ControlLoopConfig, "sim": SimulatorConfig}
+    files = sorted(examples.glob("*.json"))
+    assert len(files) >= 5
+    for f in files:
+        load_json(kinds[f.stem.split("_")[0]], f)
