@@ -1,0 +1,110 @@
+"""One interface for every pushing dynamics model.
+
+A model predicts the block pose *relative to the car* (thesis eqs. 4.2-4.5) and moves the car by its
+bicycle kinematics, so the block's world pose is ``compose(car, block_rel)``. Every model offers
+
+    carry              = model.init(params, history)
+    carry, block_rel   = model.step(params, carry, car_pose, control)       # block_rel: (3,)
+    block_rel          = model.rollout(params, carry, car_pose, controls)   # controls: (H, 2) -> (H, 3)
+
+``params`` is a pytree (network weights, GP training data, the MJX model, ...), passed as a jit
+argument. ``carry`` is a pytree whose ``car`` field is the car pose (3,) after the last step. All of
+it is pure and vmaps over K candidate control sequences: ``jax.vmap(model.rollout, (None, None, None, 0))``
+shares one encoded history among all K (the MPC does exactly that).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from pushjax import car as car_lib
+from pushjax import se2
+
+MAX_HISTORY = 500  # thesis: LSTM sequence length
+
+
+class History(struct.PyTreeNode):
+    """What a model may condition on, right-aligned in fixed-size arrays so shapes never change.
+
+    Row ``N - 1`` is the current state. Rows before ``N - length`` are padding (ignored).
+    """
+
+    block_rel: jax.Array   # (N, 3) block pose in the car frame, oldest first; last row = now
+    control: jax.Array     # (N, 2) control applied after each row's pose; the last row is unused
+    length: jax.Array      # () int, number of valid rows (>= 1)
+    car: jax.Array         # (3,) current car pose in the world
+    sim_state: Any = None  # the MJX environment State, for the MJX model only
+
+    @classmethod
+    def from_arrays(cls, block_rel, control, car, size: int = 1, sim_state=None) -> "History":
+        """Right-aligns the last ``size`` poses of ``block_rel (T+1, 3)`` and the ``T`` controls
+        between them (``control (T, 2)``) into a History of ``size`` rows."""
+        block_rel = jnp.asarray(block_rel, jnp.float32)
+        control = jnp.asarray(control, jnp.float32).reshape(-1, 2)
+        n = min(size, block_rel.shape[0])
+        rel = jnp.zeros((size, 3), jnp.float32).at[size - n:].set(block_rel[-n:])
+        ctl = jnp.zeros((size, 2), jnp.float32)
+        if n > 1:
+            ctl = ctl.at[size - n:size - 1].set(control[-(n - 1):])
+        return cls(block_rel=rel, control=ctl, length=jnp.asarray(n, jnp.int32),
+                   car=jnp.asarray(car, jnp.float32), sim_state=sim_state)
+
+    @property
+    def current(self) -> jax.Array:
+        """The current block pose relative to the car (3,)."""
+        return self.block_rel[-1]
+
+
+@dataclasses.dataclass(frozen=True)
+class PushModel:
+    """Base class: subclasses implement ``init`` and ``step``; ``rollout`` scans ``step``.
+
+    ``dt`` is the control period (s) the model was built for; ``car`` the kinematics that move the car.
+    """
+
+    dt: float = 0.02
+    car_params: car_lib.CarParams = car_lib.CarParams()
+    history_size: int = 1  # rows of History the model reads (1 for Markov models)
+    name: str = "model"
+
+    def init(self, params, history: History):
+        raise NotImplementedError
+
+    def step(self, params, carry, car_pose, control):
+        raise NotImplementedError
+
+    def move_car(self, car_pose, control):
+        """The car's pose after one control period (exact bicycle arc, thesis eq. 3.1)."""
+        return car_lib.step_exact(car_pose, control, self.dt, self.car_params)
+
+    def rollout(self, params, carry, car_pose, controls):
+        """Block poses relative to the car after each of ``controls (H, 2)``: (H, 3)."""
+        return self.rollout_world(params, carry, car_pose, controls)[1]
+
+    def rollout_world(self, params, carry, car_pose, controls):
+        """(car poses (H, 3), block poses relative to the car (H, 3)) after each control."""
+
+        def body(c, u):
+            c, rel = self.step(params, c, c.car, u)
+            return c, (c.car, rel)
+
+        carry = carry.replace(car=jnp.asarray(car_pose, jnp.float32))
+        _, (cars, rels) = jax.lax.scan(body, carry, controls)
+        return cars, rels
+
+
+def block_world(car_poses, block_rel):
+    """World block poses (..., 3) from car poses and block poses relative to the car."""
+    return se2.compose(car_poses, block_rel)
+
+
+class MarkovCarry(struct.PyTreeNode):
+    """Carry of first-order models: the current relative block pose and the car pose."""
+
+    block_rel: jax.Array  # (3,)
+    car: jax.Array        # (3,)

@@ -1,0 +1,26 @@
+"""The stable-push model: the block stays glued to the bumper (thesis section 5, stable-push MPC).
+
+Under a stable push the block does not move relative to the car, so its relative pose is constant
+and its world pose follows the car's bicycle arc. It is exact whenever the steering stays inside
+the stable set of :mod:`pushjax.mechanics`, which the MPC enforces through its steering bounds.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax.numpy as jnp
+
+from pushjax.models.base import History, MarkovCarry, PushModel
+
+
+@dataclasses.dataclass(frozen=True)
+class StableModel(PushModel):
+    name: str = "stable"
+
+    def init(self, params, history: History) -> MarkovCarry:
+        return MarkovCarry(block_rel=history.current, car=history.car)
+
+    def step(self, params, carry: MarkovCarry, car_pose, control):
+        car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)
+        return carry.replace(car=car), carry.block_rel
