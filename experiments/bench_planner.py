@@ -1,0 +1,206 @@
+"""Planning time of the jit lattice search against networkx A* and a plain heapq A* on the same lattice.
+
+Map: ``--size`` m square at ``--resolution`` m with random rectangular obstacles, ``--headings`` bins,
+the default stable primitives and the car-plus-block footprint. Every planner sees the same states,
+moves and integer costs, and all must return the same optimal cost. JAX times are after compilation
+(median of ``--repeats``) on ``jax.devices()[0]`` (CPU here; run the same script where JAX sees a GPU
+to time that). Map preparation (inflation, move costs, graph building) is timed separately.
+
+    python experiments/bench_planner.py --out results/bench_planner
+"""
+
+from __future__ import annotations
+
+import argparse
+import heapq
+import json
+import math
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def random_map(rng, size, res, count):
+    from pushjax.planning import occupancy
+
+    n = int(round(size / res))
+    occ = np.zeros((n, n), bool)
+    for _ in range(count):
+        w, h = rng.uniform(0.2, 0.7, 2)
+        x, y = rng.uniform(0, size, 2)
+        occ[int(y / res): int((y + h) / res), int(x / res): int((x + w) / res)] = True
+    occ[:, :1] = occ[:, -1:] = occ[:1] = occ[-1:] = True
+    return occupancy.from_array(occ, res)
+
+
+def heapq_astar(lat, costs, start, goal_mask, heur):
+    """Textbook A* with a binary heap over the implicit lattice; returns the optimal cost units."""
+    n = lat.prims.num_headings
+    h, w = lat.shape
+    by_start = [np.flatnonzero(lat.start == b) for b in range(n)]
+    moves = [[(int(k), int(lat.end[k]), int(lat.dy[k]), int(lat.dx[k])) for k in ks] for ks in by_start]
+    g = {start: 0}
+    heap = [(int(heur[start[1], start[2]]), 0, start)]
+    closed = set()
+    while heap:
+        f, gs, s = heapq.heappop(heap)
+        if s in closed:
+            continue
+        b, j, i = s
+        if goal_mask[j, i]:
+            return gs
+        closed.add(s)
+        for k, e, dy, dx in moves[b]:
+            jj, ii = j + dy, i + dx
+            if not (0 <= jj < h and 0 <= ii < w):
+                continue
+            c = costs[k, jj, ii]
+            if c >= (1 << 30) - 1:
+                continue
+            t = (e, jj, ii)
+            ng = gs + int(c)
+            if ng < g.get(t, 1 << 62):
+                g[t] = ng
+                heapq.heappush(heap, (ng + int(heur[jj, ii]), ng, t))
+    return None
+
+
+def build_graph(lat, costs):
+    import networkx as nx
+
+    graph = nx.DiGraph()
+    h, w = lat.shape
+    for k in range(len(lat.cost)):
+        jj, ii = np.nonzero(costs[k] < (1 << 30) - 1)
+        sb, e, dy, dx, c = int(lat.start[k]), int(lat.end[k]), int(lat.dy[k]), int(lat.dx[k]), int(lat.cost[k])
+        graph.add_weighted_edges_from(((sb, j - dy, i - dx), (e, j, i), c) for j, i in zip(jj.tolist(), ii.tolist()))
+    return graph
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/bench_planner")
+    p.add_argument("--size", type=float, default=10.0)
+    p.add_argument("--resolution", type=float, default=0.05)
+    p.add_argument("--headings", type=int, default=16)
+    p.add_argument("--obstacles", type=int, default=40)
+    p.add_argument("--queries", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--skip-networkx", action="store_true", help="networkx needs ~2 GB and a minute to build")
+    args = p.parse_args(argv)
+
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+    import networkx as nx
+
+    from pushjax.planning.lattice import COST_UNIT, INF
+    from pushjax.planning.planner import planner_from_settings
+    from pushjax.settings import Settings
+
+    settings = Settings()
+    settings = dataclasses.replace(settings, planner=dataclasses.replace(
+        settings.planner, resolution=args.resolution, num_headings=args.headings))
+    rng = np.random.default_rng(args.seed)
+    grid = random_map(rng, args.size, args.resolution, args.obstacles)
+    t0 = time.perf_counter()
+    planner = planner_from_settings(settings, grid=grid)
+    prep_s = time.perf_counter() - t0
+    lat = planner.lattice
+    print(f"device {jax.devices()[0]}; map {grid.shape[1]}x{grid.shape[0]} cells x {args.headings} headings "
+          f"= {lat.cost.size and grid.shape[0] * grid.shape[1] * args.headings} states, {len(lat.cost)} primitives; "
+          f"prep (inflate + move costs) {prep_s * 1e3:.0f} ms")
+
+    free = np.argwhere(~planner.blocked)
+    queries = []
+    tries = 0
+    while len(queries) < args.queries and tries < 200:
+        tries += 1
+        b, j, i = free[rng.integers(len(free))]
+        gj, gi = free[rng.integers(len(free))][1:]
+        start = ((i + 0.5) * args.resolution, (j + 0.5) * args.resolution, b * 2 * math.pi / args.headings)
+        goal = ((gi + 0.5) * args.resolution, (gj + 0.5) * args.resolution)
+        if math.dist(start[:2], goal) < 0.5 * args.size:
+            continue
+        t = time.perf_counter()
+        res = planner.plan(start, goal)
+        if res.found:
+            queries.append((start, goal, (int(b), int(j), int(i)), time.perf_counter() - t))
+    compile_s = queries[0][3] if queries else float("nan")
+
+    graph = None
+    graph_s = None
+    if not args.skip_networkx:
+        t = time.perf_counter()
+        graph = build_graph(lat, planner.costs)
+        graph_s = time.perf_counter() - t
+        print(f"networkx graph: {graph.number_of_nodes()} nodes, {graph.number_of_edges()} edges, built in {graph_s:.1f} s")
+
+    rows = []
+    for q, (start, goal, s_state, _) in enumerate(queries):
+        times = []
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            res = planner.plan(start, goal)
+            times.append(time.perf_counter() - t)
+        mask, goal_c = planner.goal_cells(goal)
+        heur = lat.heuristic(goal_c, settings.planner.goal_tolerance / args.resolution)
+        # the search alone, without path read-back
+        search = []
+        args_dev = (planner._costs_dev, jnp.asarray(s_state, jnp.int32), jnp.asarray(mask), jnp.asarray(heur))
+        for _ in range(args.repeats):
+            t = time.perf_counter()
+            out = lat.search(*args_dev)
+            jax.block_until_ready(out)
+            search.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        hq = heapq_astar(lat, planner.costs, s_state, mask, heur)
+        hq_s = time.perf_counter() - t
+        row = {"query": q, "start": list(start), "goal": list(goal), "cost_m": res.cost, "iterations": res.iterations,
+               "jax_plan_ms": 1e3 * statistics.median(times), "jax_search_ms": 1e3 * statistics.median(search),
+               "heapq_ms": 1e3 * hq_s, "heapq_cost_m": None if hq is None else hq * COST_UNIT}
+        if graph is not None:
+            goal_nodes = [(b, j, i) for j, i in np.argwhere(mask) for b in range(args.headings)]
+            graph.add_weighted_edges_from((n_, "goal", 0) for n_ in goal_nodes if n_ in graph)
+
+            def h_fn(u, v):
+                return 0 if u == "goal" else int(heur[u[1], u[2]])
+
+            t = time.perf_counter()
+            c = nx.astar_path_length(graph, s_state, "goal", heuristic=h_fn, weight="weight")
+            row["networkx_ms"] = 1e3 * (time.perf_counter() - t)
+            row["networkx_cost_m"] = c * COST_UNIT
+            graph.remove_node("goal")
+        for key in ("heapq_cost_m", "networkx_cost_m"):
+            if key in row and row[key] is not None and abs(row[key] - res.cost) > 1e-6:
+                raise SystemExit(f"cost mismatch on query {q}: jax {res.cost} vs {key} {row[key]}")
+        rows.append(row)
+
+    header = f"{'query':>5} {'cost m':>8} {'iters':>5} {'jax plan ms':>11} {'jax search ms':>13} {'heapq ms':>9} {'networkx ms':>11}"
+    print(header)
+    for r in rows:
+        print(f"{r['query']:>5} {r['cost_m']:>8.3f} {r['iterations']:>5} {r['jax_plan_ms']:>11.1f} "
+              f"{r['jax_search_ms']:>13.1f} {r['heapq_ms']:>9.1f} {r.get('networkx_ms', float('nan')):>11.1f}")
+    med = {k: statistics.median(r[k] for r in rows) for k in ("jax_plan_ms", "jax_search_ms", "heapq_ms")}
+    if graph is not None:
+        med["networkx_ms"] = statistics.median(r["networkx_ms"] for r in rows)
+    print("median: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items()))
+    summary = {"device": str(jax.devices()[0]), "platform": platform.platform(), "processor": platform.processor(),
+               "map_cells": list(grid.shape), "headings": args.headings, "resolution_m": args.resolution,
+               "primitives": len(lat.cost), "obstacles": args.obstacles, "seed": args.seed,
+               "prep_ms": 1e3 * prep_s, "first_plan_with_compile_s": compile_s,
+               "networkx_graph_build_s": graph_s, "median": med, "queries": rows}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_planner.json").write_text(json.dumps(summary, indent=2))
+    print(f"wrote {out / 'bench_planner.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
