@@ -229,3 +229,32 @@ def test_stress_100000_packets_zero_wrong_commands():
     assert accepted > 0.3 * n
     for reason in ("old_seq", "auth_bad", "auth_missing", "stale", "future", "non_finite"):
         assert rx.counts[reason] > 0, reason
+
+
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+_values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-2.0, 2.0))
+_event = st.tuples(st.sampled_from(["pkt", "pkt", "tick", "garbage", "rearm"]), _values, _values,
+                   st.integers(0, 7), st.floats(0.0, 0.3), st.booleans())
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_event, max_size=60))
+def test_any_event_sequence_keeps_outputs_finite_and_within_limits(events):
+    lim = Limits()
+    rx = Receiver(ReceiverConfig(), key=KEY)
+    t, seq = 0.0, 0
+    for kind, speed, steer, flags, dt, signed in events:
+        t += dt
+        if kind == "pkt":
+            seq += 1
+            rx.handle(pkt(seq, t, speed, steer, flags & (FLAG_ARM | FLAG_STOP), KEY if signed else None),
+                      t, WALL0 + t)
+        elif kind == "garbage":
+            rx.handle(bytes([flags]) * int(speed) if math.isfinite(speed) and 0 <= speed < 2 else b"", t, WALL0 + t)
+        elif kind == "rearm":
+            rx.rearm()
+        out = rx.tick(t)
+        assert math.isfinite(out.speed) and math.isfinite(out.steer)
+        assert abs(out.speed) <= lim.max_speed and lim.min_steer <= out.steer <= lim.max_steer
+        assert not out.stopped or out.speed == 0.0
