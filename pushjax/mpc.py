@@ -1,0 +1,289 @@
+"""Sampling model predictive control for pushing: thousands of (speed, steer) sequences per jitted call.
+
+    mpc = MPC(MPCConfig(scheme="mppi"), model, params, scene)
+    state = mpc.init()
+    command, state, info = mpc.step(state, history, reference)   # one jitted call, never recompiles
+
+Candidates ``(K, H, 2)`` come from the original work's fixed lattice library (steering levels x
+constant-steer blocks, optionally pruned by dispersion), from Gaussian samples around the warm-started
+plan weighted by MPPI, or from CEM iterations. Every candidate is rolled out through the model with
+``vmap``; the model's history is encoded once (``model.init``) and shared by all K.
+
+Cost (thesis eq. 4.6), summed over the horizon: ``|p_block - p_ref|`` weighted by ``Q = diag(q_x, q_y,
+q_theta)`` (default diag(1, 1, 0)) plus ``w_slide * |slide|``, the block's offset along the bumper;
+optional terminal, smoothness and obstacle terms. ``p_ref`` is the lookahead waypoint ``lookahead``
+m ahead of the block's progress along the reference (``reference_mode="lookahead"``, the thesis), or
+one waypoint per horizon step, where the block would be at the nominal speed (``"timed"``, default:
+it tracks a semicircle of 3 m with a third of the thesis' error in the kinematic model).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Optional
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from pushjax import se2
+from pushjax.config import ConfigError, Validated, param
+from pushjax.models.base import History, PushModel
+from pushjax.paths import Reference
+
+
+@dataclasses.dataclass(frozen=True)
+class MPCConfig(Validated):
+    """Controller settings; defaults follow the original work (REFERENCE section 6) where it had one."""
+
+    scheme: str = param("mppi", choices=("lattice", "mppi", "cem"))
+    samples: int = param(1024, lo=1, hi=1 << 20, doc="K for mppi and cem (lattice: the library size)")
+    horizon: int = param(12, lo=1, hi=1000, doc="H, horizon steps")
+    step_dt: float = param(0.125, lo=1e-3, hi=2.0, doc="s per horizon step (a whole number of model steps)")
+    control_dt: float = param(0.02, lo=1e-3, hi=2.0, doc="s between calls (warm starts shift by this)")
+    speed: float = param(0.5, lo=0.0, hi=10.0, doc="nominal speed, m/s (lattice: the speed of every sequence)")
+    speed_min: float = param(0.0, lo=-10.0, hi=10.0, doc="m/s")
+    speed_max: float = param(1.0, lo=0.0, hi=10.0, doc="m/s")
+    speed_std: float = param(0.0, lo=0.0, hi=5.0, doc="mppi/cem speed noise, m/s (0 = fixed speed)")
+    steer_set: str = param("car", choices=("car", "ellipsoid", "stable"),
+                           doc="steering bounds: the car's limit, or the stable push set of the mechanics")
+    max_steer: float = param(0.38, lo=0.0, hi=1.2, lo_open=True, doc="rad, for steer_set='car'")
+    steer_std: float = param(0.12, lo=0.0, hi=2.0, doc="mppi/cem steering noise, rad")
+    temperature: float = param(0.05, lo=0.0, lo_open=True, doc="mppi: lambda, in units of the cost's spread")
+    cem_iterations: int = param(3, lo=1, hi=50)
+    cem_elites: int = param(64, lo=1)
+    steer_levels: int = param(9, lo=1, hi=101, doc="lattice: steering values in [-max, max]")
+    lattice_blocks: int = param(3, lo=1, hi=100, doc="lattice: constant-steer blocks per sequence")
+    lattice_keep: int = param(0, lo=0, doc="lattice: keep this many by dispersion (0 = all)")
+    lookahead: float = param(0.6, lo=0.0, hi=10.0, doc="m")
+    reference_mode: str = param("timed", choices=("lookahead", "timed"), doc="lookahead: the thesis' single waypoint")
+    q_x: float = param(1.0, lo=0.0)
+    q_y: float = param(1.0, lo=0.0)
+    q_theta: float = param(0.0, lo=0.0)
+    w_slide: float = param(1.0, lo=0.0, doc="weight of |slide| (m) along the bumper")
+    w_terminal: float = param(0.0, lo=0.0, doc="extra weight on the last step's tracking error")
+    w_smooth: float = param(0.0, lo=0.0, doc="weight of |steer change| between horizon steps")
+    seed: int = param(0, lo=0)
+
+    def _check(self):
+        if self.speed_min > self.speed_max:
+            raise ConfigError(f"speed_min={self.speed_min} exceeds speed_max={self.speed_max}")
+        if not self.speed_min <= self.speed <= self.speed_max:
+            raise ConfigError(f"speed={self.speed} must lie in [speed_min, speed_max] = "
+                              f"[{self.speed_min}, {self.speed_max}]")
+        if self.scheme == "lattice" and self.horizon % self.lattice_blocks:
+            raise ConfigError(f"horizon={self.horizon} must be a multiple of lattice_blocks={self.lattice_blocks}")
+        if self.scheme == "cem" and self.cem_elites > self.samples:
+            raise ConfigError(f"cem_elites={self.cem_elites} exceeds samples={self.samples}")
+
+
+class MPCState(struct.PyTreeNode):
+    """What the controller carries between calls."""
+
+    nominal: jax.Array   # (H, 2) warm-start plan
+    key: jax.Array       # PRNG key
+    progress: jax.Array  # () m along the reference reached so far (never decreases)
+
+
+class MPCInfo(struct.PyTreeNode):
+    best_cost: jax.Array       # ()
+    num_valid: jax.Array       # () candidates with finite cost
+    stopped: jax.Array         # () bool: no finite rollout, so the command is a stop
+    waypoint: jax.Array        # (3,) lookahead waypoint (first horizon step's reference)
+    predicted_block: jax.Array  # (H, 3) best candidate's block poses in the world
+    predicted_car: jax.Array   # (H, 3) best candidate's car poses
+    plan: jax.Array            # (H, 2) best (lattice) or weighted (mppi/cem) control sequence
+    progress: jax.Array        # () m along the reference
+
+
+def steer_bounds(config: MPCConfig, scene=None) -> tuple[float, float]:
+    """(min, max) steering in rad: the car's limit, or the stable push set for ``scene``."""
+    if config.steer_set == "car":
+        return -config.max_steer, config.max_steer
+    from pushjax import mechanics
+    from pushjax.sim.scene import SceneConfig
+
+    scene = scene or SceneConfig()
+    out = mechanics.stable_push_set(scene.friction_block_bumper, scene.block_side,
+                                    scene.car.rear_to_origin + scene.bumper_offset, scene.car.wheelbase,
+                                    bumper_length=scene.bumper_length)[config.steer_set]
+    lo, hi = float(out["delta_min"]), float(out["delta_max"])
+    lim = scene.car.max_steer
+    return max(lo, -lim), min(hi, lim)
+
+
+def lattice_library(config: MPCConfig, bounds, dt_speed=None) -> np.ndarray:
+    """The original work's library: ``steer_levels ** lattice_blocks`` constant-steer-block sequences
+    at ``config.speed``, plus a stop sequence; pruned to ``lattice_keep`` by dispersion. (K, H, 2)."""
+    import itertools
+
+    levels = np.linspace(bounds[0], bounds[1], config.steer_levels)
+    block = config.horizon // config.lattice_blocks
+    seqs = [np.repeat(np.array(c), block) for c in itertools.product(levels, repeat=config.lattice_blocks)]
+    steer = np.array(seqs)
+    lib = np.stack([np.full_like(steer, config.speed), steer], axis=-1)
+    if config.lattice_keep and config.lattice_keep < len(lib):
+        lib = lib[_disperse(lib, config, config.lattice_keep)]
+    stop = np.zeros((1, config.horizon, 2))
+    return np.concatenate([lib, stop]).astype(np.float32)
+
+
+def _disperse(lib: np.ndarray, config: MPCConfig, keep: int) -> np.ndarray:
+    """Greedy farthest-point selection on the sequences' car paths (bicycle model)."""
+    from pushjax import car as car_lib
+
+    paths = np.asarray(car_lib.rollout(jnp.zeros(3), jnp.asarray(lib), config.step_dt))[..., :2].reshape(len(lib), -1)
+    chosen = [int(np.argmin(np.abs(lib[:, :, 1]).sum(1)))]  # start from the straightest
+    d = np.linalg.norm(paths - paths[chosen[0]], axis=1)
+    while len(chosen) < keep:
+        i = int(np.argmax(d))
+        chosen.append(i)
+        d = np.minimum(d, np.linalg.norm(paths - paths[i], axis=1))
+    return np.array(sorted(chosen))
+
+
+def check_history(history: History) -> None:
+    """Raises ValueError before any device work if a concrete history is malformed."""
+    for name in ("block_rel", "control", "car"):
+        value = getattr(history, name)
+        if isinstance(value, jax.core.Tracer):
+            return
+        a = np.asarray(value)
+        want = {"block_rel": 3, "control": 2, "car": 3}[name]
+        if a.shape[-1] != want or (name == "car" and a.ndim != 1) or (name != "car" and a.ndim != 2):
+            raise ValueError(f"observation field {name} has shape {a.shape}; expected "
+                             f"{'(3,)' if name == 'car' else f'(N, {want})'}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"observation field {name} holds NaN or inf")
+
+
+class MPC:
+    """Sampling MPC over any :class:`~pushjax.models.base.PushModel`."""
+
+    def __init__(self, config: MPCConfig, model: PushModel, params: Any = None, scene=None):
+        ratio = config.step_dt / model.dt
+        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
+                              f"dt={model.dt} s")
+        self.config, self.model, self.params = config, model, params
+        self.repeat = int(round(ratio))
+        self.bounds = steer_bounds(config, scene)
+        self.library = (jnp.asarray(lattice_library(config, self.bounds))
+                        if config.scheme == "lattice" else None)
+        self._step = jax.jit(self._step_impl)
+
+    @property
+    def num_candidates(self) -> int:
+        return int(self.library.shape[0] + 1) if self.library is not None else self.config.samples
+
+    def init(self, key: Optional[jax.Array] = None) -> MPCState:
+        c = self.config
+        nominal = jnp.tile(jnp.array([c.speed, 0.0], jnp.float32), (c.horizon, 1))
+        key = jax.random.PRNGKey(c.seed) if key is None else key
+        return MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32))
+
+    # ----- pieces ----------------------------------------------------------------------------
+    def clip(self, u):
+        c = self.config
+        return jnp.stack([jnp.clip(u[..., 0], c.speed_min, c.speed_max),
+                          jnp.clip(u[..., 1], self.bounds[0], self.bounds[1])], axis=-1)
+
+    def rollouts(self, params, carry, car_pose, controls):
+        """World (car (K, H, 3), block (K, H, 3), block_rel (K, H, 3)) at the end of each horizon step."""
+        fine = jnp.repeat(controls, self.repeat, axis=1)
+        cars, rels = jax.vmap(self.model.rollout_world, (None, None, None, 0))(params, carry, car_pose, fine)
+        cars, rels = cars[:, self.repeat - 1::self.repeat], rels[:, self.repeat - 1::self.repeat]
+        return cars, se2.compose(cars, rels), rels
+
+    def waypoints(self, reference: Reference, progress):
+        """(H, 3) reference poses for the horizon steps."""
+        c = self.config
+        if c.reference_mode == "lookahead":
+            return jnp.tile(reference.at(progress + c.lookahead), (c.horizon, 1))
+        # One waypoint per step, where the block should be at the nominal speed (beyond the thesis).
+        t = jnp.arange(1, c.horizon + 1) * c.step_dt
+        return jax.vmap(reference.at)(progress + c.speed * t)
+
+    def cost(self, block, rel, controls, ref):
+        """Per-candidate cost (K,) of world block poses (K, H, 3) against reference poses (H, 3)."""
+        c = self.config
+        err = jnp.abs(block - ref)
+        err = err.at[..., 2].set(jnp.abs(se2.angle_diff(block[..., 2], ref[..., 2])))
+        track = c.q_x * err[..., 0] + c.q_y * err[..., 1] + c.q_theta * err[..., 2]
+        total = jnp.sum(track + c.w_slide * jnp.abs(rel[..., 1]), axis=-1)
+        total = total + c.w_terminal * track[..., -1]
+        total = total + c.w_smooth * jnp.sum(jnp.abs(jnp.diff(controls[..., 1], axis=-1)), axis=-1)
+        return jnp.where(jnp.isfinite(total), total, jnp.inf)
+
+    def shift(self, plan):
+        """The plan advanced by ``control_dt`` (linear interpolation, last value held)."""
+        c = self.config
+        t = jnp.arange(c.horizon) * c.step_dt + c.control_dt
+        grid = jnp.arange(c.horizon) * c.step_dt
+        return jnp.stack([jnp.interp(t, grid, plan[:, k]) for k in range(2)], axis=-1)
+
+    def noise(self, key, shape):
+        c = self.config
+        k1, k2 = jax.random.split(key)
+        return jnp.stack([c.speed_std * jax.random.normal(k1, shape), c.steer_std * jax.random.normal(k2, shape)], -1)
+
+    # ----- one call --------------------------------------------------------------------------
+    def _step_impl(self, params, state: MPCState, history: History, reference: Reference):
+        c = self.config
+        car_pose = history.car
+        block_now = se2.compose(car_pose, history.current)
+        s_near = reference.nearest(block_now[:2], state.progress - 0.25, state.progress + 1.0)
+        progress = jnp.maximum(state.progress, s_near)
+        ref = self.waypoints(reference, progress)
+        carry = self.model.init(params, history)
+        key, sub = jax.random.split(state.key)
+
+        def evaluate(controls):
+            cars, block, rel = self.rollouts(params, carry, car_pose, controls)
+            return self.cost(block, rel, controls, ref), cars, block
+
+        if c.scheme == "lattice":
+            cands = jnp.concatenate([self.library, state.nominal[None]], axis=0)
+            costs, cars, blocks = evaluate(cands)
+            best = jnp.argmin(costs)
+            plan = cands[best]
+        elif c.scheme == "mppi":
+            cands = self.clip(state.nominal[None] + self.noise(sub, (c.samples - 1, c.horizon)))
+            cands = jnp.concatenate([state.nominal[None], cands], axis=0)
+            costs, cars, blocks = evaluate(cands)
+            best = jnp.argmin(costs)
+            finite = jnp.isfinite(costs)
+            spread = jnp.maximum(jnp.std(jnp.where(finite, costs, costs[best])), 1e-6)
+            w = jnp.where(finite, jnp.exp(-(costs - costs[best]) / (c.temperature * spread)), 0.0)
+            plan = jnp.sum(w[:, None, None] * jnp.where(finite[:, None, None], cands, 0.0), 0) / jnp.maximum(w.sum(), 1e-12)
+        else:  # cem
+            def iteration(carry_, k):
+                mean, std = carry_
+                cands = self.clip(mean[None] + std[None] * jax.random.normal(k, (c.samples, c.horizon, 2)))
+                cands = cands.at[0].set(mean)
+                costs, _, _ = evaluate(cands)
+                elite = cands[jnp.argsort(costs)[: c.cem_elites]]
+                return (elite.mean(0), jnp.maximum(elite.std(0), 1e-3)), None
+
+            std0 = jnp.tile(jnp.array([max(c.speed_std, 1e-3), c.steer_std], jnp.float32), (c.horizon, 1))
+            (mean, _), _ = jax.lax.scan(iteration, (state.nominal, std0), jax.random.split(sub, c.cem_iterations))
+            cands = jnp.concatenate([mean[None], state.nominal[None]], axis=0)
+            costs, cars, blocks = evaluate(cands)
+            best = jnp.argmin(costs)
+            plan = cands[0]
+        num_valid = jnp.sum(jnp.isfinite(costs))
+        stopped = num_valid == 0
+        plan = jnp.where(stopped, jnp.zeros_like(plan), self.clip(plan))
+        command = plan[0]
+        nominal = jnp.where(stopped, jnp.tile(jnp.array([c.speed, 0.0]), (c.horizon, 1)), self.shift(plan))
+        info = MPCInfo(best_cost=costs[best], num_valid=num_valid, stopped=stopped, waypoint=ref[0],
+                       predicted_block=blocks[best], predicted_car=cars[best], plan=plan, progress=progress)
+        return command, MPCState(nominal=nominal.astype(jnp.float32), key=key, progress=progress), info
+
+    def step(self, state: MPCState, history: History, reference: Reference, params=None):
+        """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``."""
+        check_history(history)
+        if not isinstance(reference, Reference):
+            reference = Reference.from_points(reference)
+        return self._step(self.params if params is None else params, state, history, reference)

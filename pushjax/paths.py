@@ -1,0 +1,152 @@
+"""Reference paths for the block: analytic shapes and a fixed-size, arc-length parametrised form.
+
+Analytic paths start at the origin heading +x (where :class:`~pushjax.sim.env.PushEnv` puts the
+block); ``Reference.from_points`` resamples any polyline to ``size`` points so a new path never
+changes array shapes (and so never recompiles the controller).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+DEFAULT_SIZE = 1024
+
+
+def straight(length: float = 3.0, spacing: float = 0.01) -> np.ndarray:
+    n = max(2, int(math.ceil(length / spacing)) + 1)
+    x = np.linspace(0.0, length, n)
+    return np.column_stack([x, np.zeros(n), np.zeros(n)])
+
+
+def arc(radius: float, angle: float, spacing: float = 0.01, start=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Circular arc of ``radius`` m turning ``angle`` rad (+ = left) from pose ``start``."""
+    n = max(2, int(math.ceil(abs(angle) * radius / spacing)) + 1)
+    phi = np.linspace(0.0, angle, n)
+    sign = 1.0 if angle >= 0 else -1.0
+    local = np.column_stack([radius * np.sin(np.abs(phi)), sign * radius * (1 - np.cos(phi)), phi])
+    return _place(local, start)
+
+
+def _place(local: np.ndarray, start) -> np.ndarray:
+    x0, y0, t0 = start
+    c, s = math.cos(t0), math.sin(t0)
+    out = local.copy()
+    out[:, 0] = x0 + c * local[:, 0] - s * local[:, 1]
+    out[:, 1] = y0 + s * local[:, 0] + c * local[:, 1]
+    out[:, 2] = t0 + local[:, 2]
+    return out
+
+
+def chain(*pieces: np.ndarray) -> np.ndarray:
+    return np.concatenate([pieces[0]] + [p[1:] for p in pieces[1:]])
+
+
+def semicircle(radius: float) -> np.ndarray:
+    """Thesis experiment 1: a half circle of ``radius`` m to the left."""
+    return arc(radius, math.pi)
+
+
+def s_turn(radius: float = 3.0, angle: float = math.pi / 4, lead: float = 0.5) -> np.ndarray:
+    """A straight lead, a left arc, a right arc of the same angle, a straight exit."""
+    a = straight(lead)
+    b = arc(radius, angle, start=a[-1])
+    c = arc(radius, -angle, start=b[-1])
+    d = _place(straight(lead), c[-1])
+    return chain(a, b, c, d)
+
+
+def left_turn(radius: float = 3.0, lead: float = 1.0) -> np.ndarray:
+    """A straight lead, a quarter circle to the left, a straight exit."""
+    a = straight(lead)
+    b = arc(radius, math.pi / 2, start=a[-1])
+    return chain(a, b, _place(straight(lead), b[-1]))
+
+
+SHAPES = {"straight": straight, "semicircle": semicircle, "s-turn": s_turn, "left-turn": left_turn}
+
+
+def parse(spec: str) -> np.ndarray:
+    """Path from a spec ``NAME[:ARG]``: ``straight:3``, ``semicircle:5``, ``s-turn:3``, ``left-turn:3``,
+    or ``file:PATH.json`` holding a list of [x, y] or [x, y, theta] points."""
+    name, _, arg = spec.partition(":")
+    if name == "file":
+        import json
+        from pathlib import Path
+
+        pts = np.asarray(json.loads(Path(arg).read_text()), dtype=float)
+        return pts
+    if name not in SHAPES:
+        raise ValueError(f"path {spec!r}: unknown shape {name!r}; expected one of "
+                         f"{', '.join(SHAPES)} or file:PATH.json")
+    if not arg:
+        return SHAPES[name]()
+    try:
+        value = float(arg)
+    except ValueError:
+        raise ValueError(f"path {spec!r}: argument {arg!r} must be a number (m)") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise ValueError(f"path {spec!r}: argument must be a positive length in m")
+    return SHAPES[name](value)
+
+
+class Reference(struct.PyTreeNode):
+    """A path resampled to fixed size: ``points (M, 3)`` (x m, y m, heading rad), ``s (M,)`` arc length."""
+
+    points: jnp.ndarray
+    s: jnp.ndarray
+    length: jnp.ndarray  # () total arc length, m
+
+    @classmethod
+    def from_points(cls, points, size: int = DEFAULT_SIZE) -> "Reference":
+        """Resamples ``points (N, 2 or 3)`` uniformly in arc length. Raises ValueError on bad input."""
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] not in (2, 3):
+            raise ValueError(f"reference points must have shape (N, 2) or (N, 3), got {pts.shape}")
+        if len(pts) < 2:
+            raise ValueError(f"reference needs at least two points, got {len(pts)}")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError("reference points hold NaN or inf")
+        seg = np.hypot(*np.diff(pts[:, :2], axis=0).T)
+        keep = np.concatenate([[True], seg > 1e-9])
+        pts, seg = pts[keep], seg[seg > 1e-9]
+        if len(pts) < 2:
+            raise ValueError("reference points are all at one place: the path has zero length")
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        grid = np.linspace(0.0, s[-1], size)
+        x, y = np.interp(grid, s, pts[:, 0]), np.interp(grid, s, pts[:, 1])
+        heading = np.arctan2(np.gradient(y), np.gradient(x))
+        out = np.column_stack([x, y, heading])
+        return cls(points=jnp.asarray(out, jnp.float32), s=jnp.asarray(grid, jnp.float32),
+                   length=jnp.asarray(s[-1], jnp.float32))
+
+    @property
+    def goal(self):
+        return self.points[-1]
+
+    def at(self, s):
+        """Pose (3,) at arc length ``s`` (clipped to the path)."""
+        s = jnp.clip(s, 0.0, self.length)
+        x = jnp.interp(s, self.s, self.points[:, 0])
+        y = jnp.interp(s, self.s, self.points[:, 1])
+        i = jnp.clip(jnp.searchsorted(self.s, s), 0, self.s.shape[0] - 1)
+        return jnp.stack([x, y, self.points[i, 2]])
+
+    def nearest(self, xy, s_lo=None, s_hi=None):
+        """Arc length of the path point nearest to ``xy (2,)``, optionally within [s_lo, s_hi]."""
+        d = jnp.sum((self.points[:, :2] - xy) ** 2, axis=-1)
+        if s_lo is not None:
+            d = jnp.where((self.s >= s_lo) & (self.s <= s_hi), d, jnp.inf)
+        return self.s[jnp.argmin(d)]
+
+    def distance(self, xy):
+        """Distance (m) from points ``xy (..., 2)`` to the resampled polyline."""
+        a, b = self.points[:-1, :2], self.points[1:, :2]
+        ab = b - a
+        p = jnp.asarray(xy)[..., None, :]
+        t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        closest = a + t[..., None] * ab
+        return jnp.min(jnp.linalg.norm(p - closest, axis=-1), axis=-1)
