@@ -2,7 +2,7 @@
 
 A controller is any object with ``reset(obs)`` (called once with the first observation) and
 ``__call__(obs) -> (speed m/s, steer rad)``. The pushjax MPC controllers plug in through the factory
-(:func:`make_controller`), which asks ``pushjax.mpc.hardware_controller(name, params)`` for them once
+(:func:`make_controller`), which asks ``pushjax.controllers.hardware_controller(name, params)`` for them once
 that module exists.
 """
 
@@ -144,7 +144,7 @@ class StopController:
 
 
 BASELINES = {"pure_pursuit": PurePursuitPush, "stop": StopController}
-# Built by pushjax.mpc once it exists (the MPC issue): one per dynamics model of the thesis.
+# Built by pushjax.controllers (on the control computer, not the car): one per dynamics model.
 MPC_NAMES = ("mpc_stable", "mpc_lstm", "mpc_gp", "mpc_transformer", "mpc_mjx")
 
 
@@ -156,8 +156,8 @@ def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Co
     """Builds controller ``name`` with keyword ``params``.
 
     Baselines: ``pure_pursuit``, ``stop``. MPC names (:data:`MPC_NAMES`) are delegated to
-    ``pushjax.mpc.hardware_controller(name, params)``, which must return an object with ``reset`` and
-    ``__call__`` as above; until pushjax.mpc provides it, they raise :class:`ControllerUnavailable`.
+    ``pushjax.controllers.hardware_controller(name, params)``, which must return an object with ``reset`` and
+    ``__call__`` as above; if pushjax is not installed, they raise :class:`ControllerUnavailable`.
     """
     params = dict(params or {})
     if name in BASELINES:
@@ -167,16 +167,16 @@ def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Co
             raise ValueError(f"controller.params for '{name}': {e}") from None
     if name in MPC_NAMES:
         try:
-            mpc = importlib.import_module("pushjax.mpc")
+            mpc = importlib.import_module("pushjax.controllers")
         except ModuleNotFoundError as e:
-            if e.name not in ("pushjax.mpc", "pushjax"):
+            if e.name not in ("pushjax.controllers", "pushjax"):
                 raise
             mpc = None
         factory = getattr(mpc, "hardware_controller", None)
         if factory is None:
             raise ControllerUnavailable(
-                f"controller.name='{name}' needs pushjax.mpc.hardware_controller(name, params), which does "
-                f"not exist yet (the MPC issue); available now: {', '.join(BASELINES)}")
+                f"controller.name='{name}' needs pushjax.controllers.hardware_controller(name, params), which is "
+                f"not installed; available now: {', '.join(BASELINES)}")
         return factory(name, params)
     raise ValueError(f"controller.name='{name}' is unknown; expected one of "
                      f"{', '.join(list(BASELINES) + list(MPC_NAMES))}")

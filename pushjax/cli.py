@@ -18,6 +18,8 @@ from pushjax import config as config_lib
 COMMAND_MODULES = (
     "pushjax.sim.commands",
     "pushjax.planning.commands",
+    "pushjax.models.commands",
+    "pushjax.commands",
 )
 
 

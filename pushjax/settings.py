@@ -12,6 +12,10 @@ from pushjax.sim.env import SimConfig
 from pushjax.sim.scene import SceneConfig
 from pushjax.sim.policies import DataConfig
 from pushjax.planning.config import PlannerConfig
+from pushjax.mpc import MPCConfig
+from pushjax.closed_loop import RunConfig
+from pushjax.models.registry import ModelConfig
+from pushjax.train import TrainConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -22,3 +26,7 @@ class Settings(Validated):
     sim: SimConfig = param(SimConfig())
     data: DataConfig = param(DataConfig())
     planner: PlannerConfig = param(PlannerConfig())
+    mpc: MPCConfig = param(MPCConfig())
+    run: RunConfig = param(RunConfig())
+    model: ModelConfig = param(ModelConfig())
+    train: TrainConfig = param(TrainConfig())

@@ -9,7 +9,7 @@ import pytest
 
 from hardware import protocol, udp
 from hardware.control_loop import ControlLoop, ControlLoopConfig
-from hardware.controllers import (MPC_NAMES, ControllerUnavailable, Observation, PurePursuitPush,
+from hardware.controllers import (MPC_NAMES, Observation, PurePursuitPush,
                                   block_in_car_frame, make_controller)
 from hardware.confio import ConfigError, from_dict
 from hardware.cyclelog import COLUMNS, CycleLog, read_log
@@ -66,7 +66,7 @@ class Scripted:
         return self.value
 
 
-def test_factory_builds_baselines_and_explains_missing_mpc():
+def test_factory_builds_baselines_and_rejects_bad_names():
     assert isinstance(make_controller("pure_pursuit", {"speed": 0.3}), PurePursuitPush)
     make_controller("stop")
     with pytest.raises(ValueError, match="unknown; expected one of .*pure_pursuit.*mpc_lstm"):
@@ -75,16 +75,6 @@ def test_factory_builds_baselines_and_explains_missing_mpc():
         make_controller("pure_pursuit", {"no_such_param": 1})
     with pytest.raises(ValueError, match="pure_pursuit.speed"):
         make_controller("pure_pursuit", {"speed": -1.0})
-    try:
-        import pushjax.mpc as mpc  # noqa: F401
-        has_hook = hasattr(mpc, "hardware_controller")
-    except ModuleNotFoundError:
-        has_hook = False
-    if has_hook:
-        pytest.skip("pushjax.mpc.hardware_controller exists now; the MPC binding is live")
-    for name in MPC_NAMES:
-        with pytest.raises(ControllerUnavailable, match=f"'{name}' needs pushjax.mpc.hardware_controller"):
-            make_controller(name)
 
 
 def obs(car, block, goal=(1.0, 0.0)):

@@ -1,4 +1,4 @@
-"""Subcommands of the simulator layer: ``scene``, ``generate``, ``plot-data`` and the interim ``demo``."""
+"""Subcommands of the simulator layer: ``scene``, ``generate`` and ``plot-data``."""
 
 from __future__ import annotations
 
@@ -75,28 +75,6 @@ def _plot_data(args) -> int:
     return 0
 
 
-def _demo(args) -> int:
-    """Interim demo until the closed-loop demo exists: a small dataset and a plot of it."""
-    import dataclasses
-
-    from pushjax.cli import load_settings
-    from pushjax import data as data_lib
-    from pushjax.plots import plot_trajectories
-    from pushjax.sim.generate import generate
-
-    settings = load_settings(args)
-    settings = dataclasses.replace(
-        settings, data=dataclasses.replace(settings.data, trajectories=args.trajectories, shard_size=args.trajectories),
-        sim=dataclasses.replace(settings.sim, max_steps=args.max_steps))
-    out = Path(args.out)
-    summary = generate(out / "dataset", settings, progress=True)
-    plot = plot_trajectories(data_lib.load(out / "dataset").trajectories, out / "trajectories.png")
-    summary["plot"] = str(plot)
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps(summary, indent=2))
-    return 0
-
-
 def register(sub, common) -> None:
     p = sub.add_parser("scene", parents=[common], help="write the MJCF of the pushing scene")
     p.add_argument("--preset", choices=("thesis", "original"), default=None)
@@ -117,9 +95,3 @@ def register(sub, common) -> None:
     p.add_argument("--out", required=True, metavar="FILE.png")
     p.add_argument("--count", type=int, default=12)
     p.set_defaults(handler=_plot_data)
-
-    p = sub.add_parser("demo", parents=[common], help="the main job on its default settings")
-    p.add_argument("--out", default="results/demo", metavar="DIR")
-    p.add_argument("--trajectories", type=int, default=6)
-    p.add_argument("--max-steps", type=int, default=2000, help="physics steps per episode")
-    p.set_defaults(handler=_demo)

@@ -1,0 +1,118 @@
+"""Builds a ready MPC for each controller of the thesis: lstm, gp, transformer, stable, mjx.
+
+``build_mpc(settings, name)`` returns an :class:`~pushjax.mpc.MPC` whose model and parameters match
+the scene: the stable-push MPC uses the stable steering set of the mechanics (as in the thesis),
+the MJX oracle rolls out the simulator itself, and the learned models load a checkpoint
+(``run.model_dir``, or the small LSTM shipped with the package).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Optional
+
+import jax.numpy as jnp
+import numpy as np
+
+from pushjax import se2
+from pushjax.config import ConfigError
+from pushjax.models.base import History
+from pushjax.mpc import MPC
+
+ASSETS = Path(__file__).resolve().parent / "assets"
+SHIPPED = {"lstm": ASSETS / "lstm_small"}
+
+
+def load_learned(name: str, model_dir: Optional[str]):
+    """(model, params) of a learned model from ``model_dir`` or the shipped checkpoint."""
+    from pushjax.models import checkpoint
+
+    directory = Path(model_dir) if model_dir else SHIPPED.get(name)
+    if directory is None or not Path(directory).exists():
+        raise ConfigError(f"controller '{name}' needs a trained model: run `pushjax train {name} --data DIR "
+                          f"--out MODEL_DIR` and pass --set run.model_dir=MODEL_DIR")
+    model, params, _ = checkpoint.load(directory)
+    if model.name != name:
+        raise ConfigError(f"run.model_dir={directory} holds a '{model.name}' model, not '{name}'")
+    return model, params
+
+
+def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = None) -> MPC:
+    """The MPC for controller ``name`` (default ``settings.run.controller``) on ``settings.scene``."""
+    from pushjax.models.stable import StableModel
+
+    name = name or settings.run.controller
+    cfg = settings.mpc
+    scene = settings.scene
+    if name == "stable":
+        if cfg.steer_set == "car":  # the thesis' stable-push MPC keeps to the stable steering set
+            cfg = dataclasses.replace(cfg, steer_set="ellipsoid")
+        model = StableModel(dt=cfg.step_dt, car_params=scene.car)
+        return MPC(cfg, model, None, scene)
+    if name == "mjx":
+        from pushjax.models.mjx_model import MjxModel
+        from pushjax.sim.env import PushEnv
+
+        env = PushEnv(scene, settings.sim)
+        model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)
+        return MPC(cfg, model, env.mjx_model, scene)
+    if name in ("lstm", "gp", "transformer"):
+        model, params = load_learned(name, model_dir or settings.run.model_dir)
+        return MPC(cfg, model, params, scene)
+    raise ConfigError(f"unknown controller '{name}'; expected lstm, gp, transformer, stable or mjx")
+
+
+class HardwareMPC:
+    """The MPC behind the onboard control loop's controller interface (``reset`` / ``__call__``).
+
+    Observations carry world poses of car and block and the block's goal; the reference is the
+    straight segment from the block's pose at ``reset`` to the goal, or ``path`` when given.
+    """
+
+    def __init__(self, mpc: MPC, path: Optional[np.ndarray] = None):
+        from pushjax.paths import Reference
+
+        self.mpc, self.path, self._reference_cls = mpc, path, Reference
+        self.n = max(1, mpc.model.history_size)
+        self.reference = None
+        self.state = None
+
+    def reset(self, obs) -> None:
+        block = np.asarray(obs.block, dtype=float)
+        goal = np.asarray(obs.goal, dtype=float)[:2]
+        pts = self.path if self.path is not None else np.stack([block[:2], goal])
+        self.reference = self._reference_cls.from_points(pts)
+        self.state = self.mpc.init()
+        rel = np.asarray(se2.relative(jnp.asarray(obs.car, jnp.float32), jnp.asarray(block, jnp.float32)))
+        self.rel = np.repeat(rel[None], 1, axis=0)
+        self.ctl = np.zeros((0, 2))
+
+    def __call__(self, obs) -> tuple[float, float]:
+        if self.state is None:
+            self.reset(obs)
+        car = jnp.asarray(obs.car, jnp.float32)
+        rel = np.asarray(se2.relative(car, jnp.asarray(obs.block, jnp.float32)))
+        prev = np.asarray(getattr(obs, "prev_command", (0.0, 0.0)) or (0.0, 0.0), dtype=float)
+        self.rel = np.concatenate([self.rel, rel[None]])[-self.n:]
+        self.ctl = np.concatenate([self.ctl, prev[None]])[-(self.n - 1):] if self.n > 1 else np.zeros((0, 2))
+        history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
+        command, self.state, info = self.mpc.step(self.state, history, self.reference)
+        command = np.asarray(command, dtype=float)
+        return float(command[0]), float(command[1])
+
+
+def hardware_controller(name: str, params: dict):
+    """Factory used by :mod:`hardware.controllers` for ``mpc_<model>`` names."""
+    from pushjax import config as config_lib
+    from pushjax.settings import Settings
+
+    params = dict(params or {})
+    overrides = [f"{k}={v}" for k, v in params.pop("set", {}).items()]
+    settings = config_lib.override(Settings(), overrides)
+    model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
+    mpc = build_mpc(settings, model_name, params.pop("model_dir", None))
+    path = params.pop("path", None)
+    if params:
+        raise ConfigError(f"unknown controller params {sorted(params)}; known: set, model_dir, path")
+    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None)
