@@ -76,7 +76,8 @@ def rollout(pose, controls, dt, params: CarParams = CarParams(), exact: bool = T
         p = step(p, u, dt, params)
         return p, p
 
-    _, poses = jax.lax.scan(body, pose, jnp.moveaxis(controls, -2, 0))
+    pose = jnp.broadcast_to(jnp.asarray(pose, jnp.float32), controls.shape[:-2] + (3,))
+    _, poses = jax.lax.scan(body, pose, jnp.moveaxis(jnp.asarray(controls, jnp.float32), -2, 0))
     return jnp.moveaxis(poses, 0, -2)
 
 

@@ -113,9 +113,11 @@ class ClosedLoop:
         else:
             b = len(batch_offsets)
             envs = self.env.reset_batch(np.full(b, heading), np.asarray(batch_offsets), np.zeros(b))
-            keys = jax.random.split(jax.random.PRNGKey(self.mpc.config.seed), b)
+            # Every loop samples with the MPC's own seed, so a batched loop equals the single one.
+            keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (b, 1))
             state = jax.vmap(self.init)(envs, keys)
-            run_chunk = lambda s: self._chunk_batch(self.env.mjx_model, params, s, reference)
+            # vmap puts the loop axis first; records are (time, loop, ...) like the single case.
+            run_chunk = lambda s: _time_major(self._chunk_batch(self.env.mjx_model, params, s, reference))
         limit = int(np.ceil(max_time / self.env.sim.control_dt))
         records, taken = [], 0
         while taken < limit:
@@ -130,6 +132,11 @@ class ClosedLoop:
         rec = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *records)
         final = jax.tree_util.tree_map(np.asarray, state)
         return _split_logs(rec, final, batch_offsets is not None)
+
+
+def _time_major(out):
+    state, rec = out
+    return state, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
 
 
 def _split_logs(rec: Record, final: LoopState, batched: bool) -> list[dict]:

@@ -88,7 +88,7 @@ class MPCState(struct.PyTreeNode):
 
 class MPCInfo(struct.PyTreeNode):
     best_cost: jax.Array       # ()
-    num_valid: jax.Array       # () candidates with finite cost
+    num_valid: jax.Array       # () candidates with finite cost (cem: of the final mean and warm start)
     stopped: jax.Array         # () bool: no finite rollout, so the command is a stop
     waypoint: jax.Array        # (3,) lookahead waypoint (first horizon step's reference)
     predicted_block: jax.Array  # (H, 3) best candidate's block poses in the world

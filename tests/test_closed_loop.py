@@ -1,0 +1,91 @@
+"""Closed loop in MJX: the stable-push MPC pushes the block to the goal; batched runs; commands."""
+
+import json
+
+import numpy as np
+import pytest
+
+from pushjax import config as config_lib
+from pushjax import metrics
+from pushjax.cli import main
+from pushjax.closed_loop import ClosedLoop, score
+from pushjax.config import ConfigError
+from pushjax.controllers import build_mpc
+from pushjax.paths import Reference, parse
+from pushjax.settings import Settings
+from pushjax.sim.env import PushEnv
+
+OVERRIDES = ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"]
+SETTINGS = config_lib.override(Settings(), OVERRIDES)
+PATH = parse("left-turn:2")
+
+
+@pytest.fixture(scope="module")
+def loop():
+    env = PushEnv(SETTINGS.scene, SETTINGS.sim)
+    return ClosedLoop(env, build_mpc(SETTINGS, "stable"), chunk=SETTINGS.run.chunk)
+
+
+@pytest.mark.slow
+def test_stable_mpc_pushes_the_block_to_the_goal(loop):
+    log = loop.run(Reference.from_points(PATH), max_time=20.0)[0]
+    m = score(log, PATH)
+    assert m["success"] and m["goal_error_m"] <= 0.03 and not m["lost_contact"]
+    assert m["pte_m"] < 0.03 and m["dfc_m"] < 0.03
+    assert np.all(np.abs(log["command"][:, 1]) <= max(abs(b) for b in loop.mpc.bounds) + 1e-6)
+    assert log["steps"] < 1000
+
+
+@pytest.mark.slow
+def test_batched_loops_match_single_ones(loop):
+    ref = Reference.from_points(PATH)
+    offsets = np.array([-0.02, 0.02])
+    batch = loop.run(ref, batch_offsets=offsets, max_time=4.0)
+    assert len(batch) == 2
+    single = loop.run(ref, offset=0.02, max_time=4.0)[0]
+    n = min(len(single["block"]), len(batch[1]["block"]))
+    np.testing.assert_allclose(batch[1]["block"][:n], single["block"][:n], atol=2e-3)
+    assert batch[0]["slide"][0] < 0 < batch[1]["slide"][0]  # the offsets took effect
+
+
+def test_metrics_against_direct_computation():
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    pts = np.array([[0.5, 0.2], [1.3, 0.5], [2.0, 2.0], [-1.0, 0.0]])
+    np.testing.assert_allclose(metrics.distance_to_path(pts, path), [0.2, 0.3, np.hypot(1, 1), 1.0])
+    m = metrics.episode_metrics(np.array([[0, 0], [1.0, 0.98]]), np.array([0.01, -0.03]), path, lost=False)
+    assert m["success"] and np.isclose(m["dfc_m"], 0.02) and np.isclose(m["goal_error_m"], 0.02)
+    assert not metrics.episode_metrics(np.array([[1.0, 1.0]]), np.zeros(1), path, lost=True)["success"]
+    agg = metrics.aggregate([m, {**m, "success": False, "pte_m": 0.0}])
+    assert agg["successes"] == 1 and agg["success_rate"] == 0.5
+
+
+@pytest.mark.slow
+def test_run_command_writes_metrics_and_plot(tmp_path, capsys):
+    args = ["run", "--controller", "stable", "--path", "straight:1", "--out", str(tmp_path), "--json"]
+    for o in OVERRIDES:
+        args += ["--set", o]
+    assert main(args) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["success"] and out["controller"] == "stable"
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["pte_m"] == out["pte_m"]
+    assert (tmp_path / "push.png").stat().st_size > 5000
+    assert main(["run", "--path", "spiral:3", "--out", str(tmp_path)]) == 2
+    assert "spiral" in capsys.readouterr().err
+
+
+def test_learned_controller_without_checkpoint_says_how_to_train(tmp_path):
+    with pytest.raises(ConfigError, match="pushjax train gp"):
+        build_mpc(SETTINGS, "gp")
+    with pytest.raises(ConfigError, match="pushjax train lstm"):
+        build_mpc(SETTINGS, "lstm", model_dir=str(tmp_path / "missing"))
+
+
+def test_hardware_binding_returns_finite_commands():
+    from hardware.controllers import Observation, make_controller
+
+    ctrl = make_controller("mpc_stable", {"set": {"mpc.samples": 32}})
+    obs = Observation(0.0, (-0.27, 0.05, 0.0), (0.0, 0.05, 0.0), (2.0, 0.5))
+    ctrl.reset(obs)
+    speed, steer = ctrl(obs)
+    assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left

@@ -1,0 +1,150 @@
+"""The MPC: candidates, cost against a NumPy reference, NaN handling, no recompiles, bad input."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pushjax.config import ConfigError
+from pushjax.models import History, StableModel
+from pushjax.models.base import MarkovCarry
+from pushjax.mpc import MPC, MPCConfig, lattice_library, steer_bounds
+from pushjax.paths import Reference, semicircle, straight
+
+REL = np.array([0.27, 0.0, 0.0])
+CAR = np.array([-0.27, 0.0, 0.0])
+
+
+def history(rel=REL, car=CAR):
+    return History.from_arrays(np.asarray(rel)[None], np.zeros((0, 2)), car)
+
+
+def test_lattice_library_is_the_original_one():
+    cfg = MPCConfig(scheme="lattice")
+    lib = lattice_library(cfg, (-0.38, 0.38))
+    assert lib.shape == (9 ** 3 + 1, 12, 2)  # 729 sequences plus a stop
+    assert np.allclose(lib[:-1, :, 0], 0.5) and np.allclose(lib[-1], 0)
+    blocks = lib[:-1, :, 1].reshape(729, 3, 4)
+    assert np.all(np.ptp(blocks, axis=2) == 0)  # constant steering within each block of 4 steps
+    np.testing.assert_allclose(np.unique(lib[:-1, :, 1]), np.linspace(-0.38, 0.38, 9), atol=1e-6)
+    pruned = lattice_library(dataclasses.replace(cfg, lattice_keep=30), (-0.38, 0.38))
+    assert pruned.shape == (31, 12, 2)
+    assert len({tuple(r.ravel()) for r in pruned.round(5)}) == 31  # dispersion keeps distinct ones
+
+
+def test_stable_steering_set_comes_from_the_mechanics():
+    lo, hi = steer_bounds(MPCConfig(steer_set="ellipsoid"))
+    assert -0.38 <= lo < 0 < hi <= 0.38 and abs(lo + hi) < 1e-6
+    lo2, hi2 = steer_bounds(MPCConfig(steer_set="stable"))
+    assert hi2 < hi  # STABLE is the more conservative bound
+
+
+def numpy_cost(block, rel, ref, cfg):
+    err = np.abs(block - ref)
+    err[..., 2] = np.abs((block[..., 2] - ref[..., 2] + np.pi) % (2 * np.pi) - np.pi)
+    track = cfg.q_x * err[..., 0] + cfg.q_y * err[..., 1] + cfg.q_theta * err[..., 2]
+    return (track + cfg.w_slide * np.abs(rel[..., 1])).sum(-1) + cfg.w_terminal * track[..., -1]
+
+
+def test_cost_matches_numpy_reference():
+    cfg = MPCConfig(q_theta=0.3, w_terminal=2.0, w_slide=1.5)
+    mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    rng = np.random.default_rng(0)
+    block = rng.normal(size=(64, 12, 3)).astype(np.float32)
+    rel = rng.normal(size=(64, 12, 3)).astype(np.float32)
+    ref = rng.normal(size=(12, 3)).astype(np.float32)
+    controls = np.zeros((64, 12, 2), np.float32)
+    got = np.asarray(mpc.cost(jnp.asarray(block), jnp.asarray(rel), jnp.asarray(controls), jnp.asarray(ref)))
+    np.testing.assert_allclose(got, numpy_cost(block, rel, ref, cfg), rtol=1e-5, atol=1e-5)
+
+
+def test_rollouts_follow_the_bicycle_model_with_the_block_glued():
+    from pushjax import car as car_lib
+
+    cfg = MPCConfig(scheme="lattice", steer_levels=3)
+    mpc = MPC(cfg, StableModel(dt=0.04))  # 3 model steps per horizon step
+    carry = MarkovCarry(block_rel=jnp.asarray(REL, jnp.float32), car=jnp.asarray(CAR, jnp.float32))
+    cars, blocks, rels = mpc.rollouts(None, carry, jnp.asarray(CAR, jnp.float32), mpc.library)
+    ref_cars = np.asarray(car_lib.rollout(jnp.asarray(CAR), jnp.asarray(mpc.library), 0.12))
+    np.testing.assert_allclose(np.asarray(cars), ref_cars, atol=1e-4)
+    np.testing.assert_allclose(np.asarray(rels), np.broadcast_to(REL, rels.shape), atol=1e-6)
+
+
+@pytest.mark.parametrize("scheme", ["lattice", "mppi", "cem"])
+def test_each_scheme_steers_towards_the_path_without_recompiling(scheme):
+    cfg = MPCConfig(scheme=scheme, samples=128, cem_elites=16)
+    mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    state = mpc.init()
+    line = Reference.from_points(straight(4.0))
+    below, above = CAR + [0, -0.3, 0], CAR + [0, 0.3, 0]   # the path lies to the car's left / right
+    u, state, info = mpc.step(state, history(car=below), line)
+    assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.2
+    assert float(u[1]) > 0.02, "a path on the left needs left steering"
+    assert int(info.num_valid) == (2 if scheme == "cem" else mpc.num_candidates) and not bool(info.stopped)
+    assert info.predicted_block.shape == (12, 3)
+    u, _, _ = mpc.step(mpc.init(), history(car=above), line)
+    assert float(u[1]) < -0.02
+    other = Reference.from_points(semicircle(2.0))
+    for k in range(3):  # new observations and a new path of the same size: no new compilation
+        u, state, info = mpc.step(state, history(REL + [0, 0.01 * k, 0]), other)
+    assert mpc._step._cache_size() == 1
+
+
+class NaNModel(StableModel):
+    """A model whose rollouts blow up when steering left (or everywhere)."""
+
+    def step(self, params, carry, car_pose, control):
+        carry, rel = super().step(params, carry, car_pose, control)
+        bad = (control[1] > 0.0) | params
+        return carry, jnp.where(bad, jnp.nan, rel)
+
+
+def test_nan_rollouts_are_discarded_and_all_nan_means_stop():
+    cfg = MPCConfig(scheme="lattice")
+    mpc = MPC(cfg, NaNModel(dt=cfg.step_dt), params=jnp.asarray(False))
+    u, _, info = mpc.step(mpc.init(), history(), Reference.from_points(semicircle(2.0)))
+    assert float(u[1]) <= 0.0 and np.isfinite(float(info.best_cost))
+    assert 0 < int(info.num_valid) < mpc.num_candidates
+    u, _, info = mpc.step(mpc.init(), history(), Reference.from_points(semicircle(2.0)), params=jnp.asarray(True))
+    assert bool(info.stopped) and int(info.num_valid) == 0
+    np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
+
+
+def test_bad_input_is_refused_before_device_work():
+    cfg = MPCConfig()
+    mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    ref = Reference.from_points(straight(2.0))
+    with pytest.raises(ValueError, match="NaN"):
+        mpc.step(mpc.init(), history(rel=[np.nan, 0, 0]), ref)
+    with pytest.raises(ValueError, match="car"):
+        mpc.step(mpc.init(), History.from_arrays(REL[None], np.zeros((0, 2)), np.zeros(2)), ref)
+    with pytest.raises(ValueError, match="at least two"):
+        mpc.step(mpc.init(), history(), np.array([[0.0, 0.0]]))
+    with pytest.raises(ValueError, match="shape"):
+        Reference.from_points(np.zeros((5, 4)))
+    with pytest.raises(ConfigError, match="step_dt"):
+        MPC(MPCConfig(step_dt=0.13), StableModel(dt=0.02))
+    with pytest.raises(ConfigError, match="lattice_blocks"):
+        MPCConfig(scheme="lattice", horizon=10)
+    with pytest.raises(ConfigError, match="speed"):
+        MPCConfig(speed=2.0)
+
+
+def test_reference_resampling_and_distance():
+    pts = semicircle(3.0)
+    ref = Reference.from_points(pts, size=512)
+    assert ref.points.shape == (512, 3)
+    np.testing.assert_allclose(float(ref.length), np.pi * 3.0, rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(ref.at(np.pi * 1.5)), [3.0, 3.0, np.pi / 2], atol=2e-2)
+    from pushjax.metrics import distance_to_path
+
+    q = np.random.default_rng(1).uniform(-1, 4, (50, 2))
+    np.testing.assert_allclose(np.asarray(ref.distance(jnp.asarray(q))), distance_to_path(q, np.asarray(ref.points)),
+                               atol=1e-5)
+    # Exact check against the circle itself (the polyline sags by at most r (1 - cos(dphi/2))).
+    circle = np.abs(np.hypot(q[:, 0], q[:, 1] - 3.0) - 3.0)
+    upper = q[:, 1] >= 0  # points whose nearest circle point lies on the drawn half
+    near = upper & (q[:, 0] > 0.5)
+    np.testing.assert_allclose(distance_to_path(q[near], pts), circle[near], atol=1e-3)
