@@ -1,0 +1,104 @@
+"""Saving and loading models: an orbax checkpoint of ``params`` plus ``model.json``.
+
+Layout of a model directory::
+
+    model.json     checkpoint_version, name, config (architecture), dt, car_params, meta (free-form)
+    params/        orbax StandardCheckpointer tree of the model's params (absent for param-free models)
+
+A directory written by another ``CHECKPOINT_VERSION`` is refused with :class:`CheckpointError`.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from pushjax import car as car_lib
+from pushjax import config as config_lib
+from pushjax.data import atomic_write_bytes
+from pushjax.models import registry
+from pushjax.models.base import PushModel
+
+CHECKPOINT_VERSION = 1
+SPEC = "model.json"
+
+
+class CheckpointError(ValueError):
+    """A model directory that is missing, damaged, or of another checkpoint version."""
+
+
+def model_spec(model: PushModel) -> dict:
+    """JSON-ready description from which :func:`model_from_spec` rebuilds ``model``."""
+    cfg = getattr(model, "config", None)
+    return {"checkpoint_version": CHECKPOINT_VERSION, "name": model.name,
+            "config": config_lib.to_dict(cfg) if cfg is not None else None,
+            "dt": model.dt, "car_params": config_lib.to_dict(model.car_params)}
+
+
+def model_from_spec(spec: dict) -> PushModel:
+    version = spec.get("checkpoint_version")
+    if version != CHECKPOINT_VERSION:
+        raise CheckpointError(f"model checkpoint_version is {version!r}; this pushjax reads {CHECKPOINT_VERSION}. "
+                              "Retrain the model or use the pushjax version that wrote it.")
+    name = spec.get("name")
+    if name not in registry.NAMES:
+        raise CheckpointError(f"model name {name!r} in the checkpoint is unknown; expected one of {registry.NAMES}")
+    cfg = spec.get("config")
+    if cfg is not None:
+        cfg = config_lib.from_dict(registry.CONFIGS[name], cfg)
+    car = config_lib.from_dict(car_lib.CarParams, spec.get("car_params") or {})
+    return registry.build(name, cfg, dt=float(spec["dt"]), car_params=car)
+
+
+def save(directory, model: PushModel, params: Any, meta: dict | None = None) -> Path:
+    """Writes ``model`` and ``params`` to ``directory`` (replacing an earlier save there)."""
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).resolve()
+    directory.mkdir(parents=True, exist_ok=True)
+    target = directory / "params"
+    if target.exists():
+        shutil.rmtree(target)
+    if params is not None:
+        ckpt = ocp.StandardCheckpointer()
+        ckpt.save(target, jax.tree.map(np.asarray, params))
+        ckpt.wait_until_finished()
+    spec = model_spec(model) | {"meta": meta or {}, "has_params": params is not None}
+    atomic_write_bytes(directory / SPEC, json.dumps(spec, indent=2, default=_json_default).encode())
+    return directory
+
+
+def _json_default(v):
+    if isinstance(v, (np.generic, np.ndarray)):
+        return v.tolist()
+    raise TypeError(f"cannot write {type(v).__name__} to JSON")
+
+
+def read_spec(directory) -> dict:
+    path = Path(directory) / SPEC
+    if not path.exists():
+        raise CheckpointError(f"{directory} has no {SPEC}: not a pushjax model directory")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{path} is not valid JSON: {e}") from None
+
+
+def load(directory) -> tuple[PushModel, Any, dict]:
+    """``(model, params, meta)`` from a directory written by :func:`save`."""
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).resolve()
+    spec = read_spec(directory)
+    model = model_from_spec(spec)
+    params = None
+    if spec.get("has_params", True):
+        if not (directory / "params").exists():
+            raise CheckpointError(f"{directory} lacks its params/ checkpoint")
+        params = ocp.StandardCheckpointer().restore(directory / "params")
+    return model, params, spec.get("meta", {})

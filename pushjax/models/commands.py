@@ -1,0 +1,100 @@
+"""Subcommands of the model layer: ``train`` and ``evaluate``."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _train(args) -> int:
+    from pushjax import config as config_lib
+    from pushjax import train as train_lib
+    from pushjax.settings import Settings
+
+    overrides = (train_lib.small_overrides(args.model) if args.small else []) + list(args.set or [])
+    if args.steps is not None:
+        overrides.append(f"train.steps={args.steps}")
+    settings = config_lib.load(Settings, args.config, overrides)
+    summary = train_lib.train(args.model, args.data, args.out, settings, resume=not args.fresh,
+                              progress=not args.quiet)
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        sps = summary["samples_per_s"]
+        print(f"trained {summary['model']} in {summary['wall_s']:.1f} s"
+              f"{f' ({sps:,.0f} samples/s)' if sps else ''}; final loss {summary['final_loss']:.4g}; "
+              f"model in {summary['out']}, loss curve {summary['loss_curve']}")
+    return 0
+
+
+def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts=8, seed=0,
+                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6) -> dict:
+    """Evaluates the model saved in ``model_dir`` and the baselines on the test split of ``data_dir``.
+
+    Returns ``{"models": {name: metrics}, "plot": path or None, ...}`` (see
+    :mod:`pushjax.models.evaluate` for the definitions).
+    """
+    from pushjax import data as data_lib
+    from pushjax.models import checkpoint, evaluate, registry
+
+    model, params, meta = checkpoint.load(model_dir)
+    dataset = data_lib.load(data_dir)
+    test = dataset.split("test")
+    plan = evaluate.make_plan(test, distances, samples, starts, seed)
+    results = {model.name: evaluate.evaluate(model, params, test, plan, keep_paths)}
+    for name in baselines:
+        base = registry.build(name, dt=model.dt, car_params=model.car_params)
+        results[name] = evaluate.evaluate(base, None, test, plan, keep_paths)
+    path = evaluate.plot_rollouts(results, plot) if plot else None
+    return {"model_dir": str(model_dir), "data": str(data_dir), "test_trajectories": len(test),
+            "distances_m": list(distances), "definitions": evaluate.__doc__.split("\n\n", 1)[1].strip(),
+            "models": evaluate.strip_paths(results), "plot": str(path) if path else None}
+
+
+def _evaluate(args) -> int:
+    from pushjax.models import evaluate
+
+    plot = args.plot if args.plot is not None else str(Path(args.model) / "rollouts.png")
+    report = evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
+                          plot=plot)
+    out = Path(args.out) if args.out else Path(args.model) / "evaluation.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        rows = evaluate.summary_rows(report["models"])
+        cols = list(rows[0])
+        print("  ".join(f"{c:>14}" for c in cols))
+        for r in rows:
+            print("  ".join(f"{r[c]:>14.4g}" if isinstance(r[c], float) else f"{str(r[c]):>14}" for c in cols))
+        print(f"wrote {out}" + (f" and {report['plot']}" if report["plot"] else ""), file=sys.stderr)
+    return 0
+
+
+def register(sub, common) -> None:
+    from pushjax.models.registry import LEARNED
+
+    p = sub.add_parser("train", parents=[common], help="train a pushing dynamics model on a dataset")
+    p.add_argument("model", choices=LEARNED)
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset from `pushjax generate`")
+    p.add_argument("--out", required=True, metavar="DIR", help="model directory (resumes if it holds a run)")
+    p.add_argument("--small", action="store_true", help="a small model and few steps (CPU, tests)")
+    p.add_argument("--steps", type=int, default=None, help="shorthand for --set train.steps=N")
+    p.add_argument("--fresh", action="store_true", help="ignore an earlier run in --out")
+    p.add_argument("--json", action="store_true", help="print a machine-readable summary")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(handler=_train)
+
+    p = sub.add_parser("evaluate", parents=[common], help="single- and multi-step errors of a trained model")
+    p.add_argument("--model", required=True, metavar="DIR", help="model directory from `pushjax train`")
+    p.add_argument("--data", required=True, metavar="DIR", help="dataset (its test split is used)")
+    p.add_argument("--distances", type=float, nargs="+", default=[0.5, 4.0], help="rollout lengths, m of block travel")
+    p.add_argument("--samples", type=int, default=2000, help="single-step samples")
+    p.add_argument("--starts", type=int, default=8, help="rollout starts per test trajectory and distance")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--plot", metavar="FILE.png", default=None, help="default: MODEL/rollouts.png")
+    p.add_argument("--out", metavar="FILE.json", default=None, help="default: MODEL/evaluation.json")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(handler=_evaluate)

@@ -1,0 +1,353 @@
+"""Training of the learned pushing models: dataset windows, losses, optax loops, checkpoints.
+
+Networks (LSTM, Transformer) learn from windows of ``W = model.history_size`` rows:
+
+* **teacher forcing** (thesis): the true relative poses ``p_s .. p_{s+W-1}`` and controls go in, and
+  the normalised change ``p_{t+1} - p_t`` of every row is scored with the smooth L1 loss;
+* **rollout loss** (``train.rollout_weight > 0``): the model's own ``init`` on the recorded history
+  up to a random row ``t0``, then ``rollout`` over ``rollout_steps`` recorded controls; the smooth L1
+  of ``(p_pred - p_true) / delta_std`` over the rollout. It trains what the MPC uses.
+
+The loss is ``tf + rollout_weight * rollout``, optimised by AdamW with warm-up and cosine decay and
+gradient clipping. Batches come from ``numpy.random.default_rng((seed, step))``, so an interrupted run
+resumed from its last checkpoint (``out/train_state``, orbax) continues exactly. The GP instead fits
+its hyperparameters (:meth:`pushjax.models.gp.GPModel.fit`).
+
+An output directory holds the model (``model.json`` + ``params/``, see
+:mod:`pushjax.models.checkpoint`), ``train_log.json``, ``loss_curve.png`` and ``train_state/``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from pushjax import car as car_lib
+from pushjax import config as config_lib
+from pushjax import data as data_lib
+from pushjax.config import Validated, param
+from pushjax.data import Trajectory
+from pushjax.models import checkpoint, common, registry
+from pushjax.models.base import History, PushModel
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig(Validated):
+    """Optimisation of the networks (defaults: minutes on one GPU with the full dataset)."""
+
+    steps: int = param(4000, lo=1, doc="optimiser steps")
+    batch: int = param(128, lo=1, doc="windows per step")
+    lr: float = param(1e-3, lo=0.0, lo_open=True, doc="peak learning rate (the original: Adam 1e-4)")
+    warmup: int = param(100, lo=0, doc="linear warm-up steps")
+    weight_decay: float = param(0.0, lo=0.0)
+    clip_norm: float = param(1.0, lo=0.0, lo_open=True, doc="global gradient norm clip")
+    rollout_weight: float = param(0.5, lo=0.0, doc="weight of the multi-step rollout loss (0: teacher forcing only)")
+    rollout_steps: int = param(25, lo=1, doc="control steps of each training rollout")
+    rollout_batch: int = param(64, lo=1, doc="rollouts per step")
+    log_every: int = param(50, lo=1, doc="steps between loss records")
+    checkpoint_every: int = param(500, lo=1, doc="steps between resumable checkpoints")
+    seed: int = param(0, lo=0)
+
+
+# ``--small``: settings that train in seconds on a CPU (applied before the user's --set).
+SMALL_OVERRIDES = {
+    "common": ["train.steps=150", "train.batch=16", "train.rollout_batch=8", "train.rollout_steps=8",
+               "train.log_every=25", "train.checkpoint_every=100", "train.warmup=10", "train.lr=3e-3"],
+    "lstm": ["model.lstm.hidden=32", "model.lstm.pose_features=[16,16,32]", "model.lstm.control_features=[16,16,32]",
+             "model.lstm.head_features=[32]", "model.lstm.history=16"],
+    "transformer": ["model.transformer.d_model=32", "model.transformer.heads=2", "model.transformer.layers=1",
+                    "model.transformer.mlp=64", "model.transformer.head_features=[32]", "model.transformer.history=16"],
+    "gp": ["model.gp.points=400", "model.gp.fit_points=300", "model.gp.restarts=3", "model.gp.fit_steps=150"],
+}
+
+
+def small_overrides(name: str) -> list[str]:
+    return SMALL_OVERRIDES["common"] + SMALL_OVERRIDES.get(name, [])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Windows
+
+
+class FlatData:
+    """Trajectories concatenated along time, for fast window sampling.
+
+    ``rel (R, 3)``, ``ctl (R, 2)`` (zero control on each trajectory's last row), ``offset (n,)`` first row
+    of each trajectory, ``steps (n,)`` controls per trajectory (``T_i``; rows ``T_i + 1``).
+    """
+
+    def __init__(self, trajs: Sequence[Trajectory]):
+        trajs = [t for t in trajs if len(t.control) > 0]
+        if not trajs:
+            raise ValueError("training needs at least one trajectory with a control step")
+        self.rel = np.concatenate([t.block_rel for t in trajs]).astype(np.float32)
+        self.ctl = np.concatenate([np.concatenate([t.control, np.zeros((1, 2))]) for t in trajs]).astype(np.float32)
+        self.steps = np.asarray([len(t.control) for t in trajs], np.int64)
+        self.offset = np.concatenate([[0], np.cumsum(self.steps + 1)[:-1]])
+        self.weights = self.steps / self.steps.sum()
+
+    @property
+    def rows(self) -> int:
+        return int(self.steps.sum())
+
+    def teacher_batch(self, rng, batch: int, window: int):
+        """``(poses (B, W+1, 3), controls (B, W, 2), mask (B, W))``: windows from random rows; ``mask``
+        marks rows whose control (and next pose) lie inside the trajectory."""
+        traj = rng.choice(len(self.steps), size=batch, p=self.weights)
+        start = (rng.random(batch) * (np.maximum(self.steps[traj] - window, 0) + 1)).astype(np.int64)
+        j = np.arange(window + 1)
+        local = start[:, None] + j[None, :]
+        mask = local[:, :-1] < self.steps[traj][:, None]
+        idx = self.offset[traj][:, None] + np.minimum(local, self.steps[traj][:, None])
+        return self.rel[idx], self.ctl[idx[:, :-1]], mask
+
+    def rollout_batch(self, rng, batch: int, history: int, horizon: int):
+        """History up to a random row ``t0`` plus the next ``horizon`` controls and poses:
+        ``(hist_rel (B, N, 3), hist_ctl (B, N, 2), length (B,), controls (B, H, 2), target (B, H, 3),
+        mask (B, H))``."""
+        traj = rng.choice(len(self.steps), size=batch, p=self.weights)
+        t0 = (rng.random(batch) * self.steps[traj]).astype(np.int64)
+        back = np.arange(-history + 1, 1)
+        hrow = t0[:, None] + back[None, :]
+        hvalid = hrow >= 0
+        off, steps = self.offset[traj][:, None], self.steps[traj][:, None]
+        hidx = off + np.maximum(hrow, 0)
+        hist_rel = np.where(hvalid[..., None], self.rel[hidx], 0.0)
+        hist_ctl = np.where((hvalid & (hrow < t0[:, None]))[..., None], self.ctl[hidx], 0.0)
+        frow = t0[:, None] + np.arange(horizon)[None, :]
+        mask = frow < steps
+        fidx = off + np.minimum(frow, steps - 1)
+        controls = np.where(mask[..., None], self.ctl[fidx], 0.0)
+        target = self.rel[off + np.minimum(frow + 1, steps)]
+        length = np.minimum(t0 + 1, history)
+        return (hist_rel.astype(np.float32), hist_ctl.astype(np.float32), length.astype(np.int32),
+                controls.astype(np.float32), target.astype(np.float32), mask)
+
+
+def transitions(trajs: Sequence[Trajectory]):
+    """All one-step samples: ``(block_rel (N, 3), control (N, 2), next_rel (N, 3))``."""
+    rel = [t.block_rel for t in trajs if len(t.control)]
+    return (np.concatenate([r[:-1] for r in rel]), np.concatenate([t.control for t in trajs if len(t.control)]),
+            np.concatenate([r[1:] for r in rel]))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Losses
+
+
+def teacher_forcing_loss(model: PushModel, params, poses, controls, mask):
+    """Mean smooth L1 of normalised one-step deltas over valid rows. poses (B, W+1, 3), controls (B, W, 2)."""
+    stats = params["norm"]
+    pred = jax.vmap(lambda p, u: model.sequence_deltas(params, p, u))(poses[:, :-1], controls)
+    target = common.norm_delta(stats, common.pose_delta(poses[:, :-1], poses[:, 1:]))
+    per_row = common.smooth_l1(pred - target).sum(-1)
+    return jnp.sum(per_row * mask) / jnp.maximum(mask.sum(), 1)
+
+
+def rollout_loss(model: PushModel, params, hist_rel, hist_ctl, length, controls, target, mask):
+    """Mean smooth L1 of ``(p_pred - p_true) / delta_std`` over open-loop rollouts (shapes: rollout_batch)."""
+    stats = params["norm"]
+
+    def one(hr, hc, n, u):
+        hist = History(block_rel=hr, control=hc, length=n, car=jnp.zeros(3, jnp.float32))
+        return model.rollout(params, model.init(params, hist), hist.car, u)
+
+    pred = jax.vmap(one)(hist_rel, hist_ctl, length, controls)
+    err = common.pose_delta(target, pred) / stats["delta_std"]
+    per_row = common.smooth_l1(err).sum(-1)
+    return jnp.sum(per_row * mask) / jnp.maximum(mask.sum(), 1)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Loops
+
+
+def _optimizer(cfg: TrainConfig):
+    import optax
+
+    sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
+                                               end_value=cfg.lr * 0.05)
+    return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(sched, weight_decay=cfg.weight_decay))
+
+
+def _state_manager(out: Path):
+    import orbax.checkpoint as ocp
+
+    return ocp.CheckpointManager(out.resolve() / "train_state",
+                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
+
+
+def model_for(name: str, settings, dataset: data_lib.Dataset) -> PushModel:
+    """Model ``name`` with the architecture of ``settings.model`` and the dataset's dt and car."""
+    car = config_lib.from_dict(car_lib.CarParams, dataset.manifest.get("config", {}).get("scene", {}).get("car", {}))
+    return registry.build(name, settings.model, dt=dataset.dt, car_params=car)
+
+
+def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[Trajectory], cfg: TrainConfig,
+                  out: Path, resume: bool = True, progress: bool = True):
+    """Trains an LSTM or Transformer; returns ``(params, log)`` and writes ``out/train_state``."""
+    import optax
+    import orbax.checkpoint as ocp
+    from tqdm.auto import tqdm
+
+    flat = FlatData(train)
+    flat_val = FlatData(val) if val else None
+    window = model.history_size
+    stats = common.dataset_stats(data_lib.iter_windows(train))
+    params = model.init_params(jax.random.key(cfg.seed), stats)
+    opt = _optimizer(cfg)
+    opt_state = opt.init(params["net"])
+    log = {"steps": [], "train_loss": [], "val_loss": [], "wall_s": 0.0}
+    start = 0
+    manager = _state_manager(out)
+    if resume and manager.latest_step() is not None:
+        step = manager.latest_step()
+        target = {"net": params["net"], "opt_state": opt_state}
+        restored = manager.restore(step, args=ocp.args.StandardRestore(jax.tree.map(np.asarray, target)))
+        params, opt_state = {"norm": stats, "net": restored["net"]}, restored["opt_state"]
+        prev = out / "train_log.json"
+        if prev.exists():
+            old = json.loads(prev.read_text())
+            keep = [i for i, s in enumerate(old["steps"]) if s <= step]
+            log = {"steps": [old["steps"][i] for i in keep], "train_loss": [old["train_loss"][i] for i in keep],
+                   "val_loss": [old["val_loss"][i] for i in keep], "wall_s": old.get("wall_s", 0.0)}
+        start = step
+
+    use_rollout = cfg.rollout_weight > 0
+
+    def loss_fn(net, tf_batch, ro_batch):
+        p = {"norm": stats, "net": net}  # statistics are data, not weights: only "net" is optimised
+        loss = teacher_forcing_loss(model, p, *tf_batch)
+        if use_rollout:
+            loss = loss + cfg.rollout_weight * rollout_loss(model, p, *ro_batch)
+        return loss
+
+    @jax.jit
+    def update(net, s, tf_batch, ro_batch):
+        loss, grad = jax.value_and_grad(loss_fn)(net, tf_batch, ro_batch)
+        upd, s = opt.update(grad, s, net)
+        return optax.apply_updates(net, upd), s, loss
+
+    val_loss_fn = jax.jit(lambda p, b: teacher_forcing_loss(model, p, *b))
+    val_batch = flat_val.teacher_batch(np.random.default_rng((cfg.seed, 1 << 30)), 4 * cfg.batch, window) \
+        if flat_val else None
+
+    def batches(step):
+        rng = np.random.default_rng((cfg.seed, step))
+        tf = flat.teacher_batch(rng, cfg.batch, window)
+        ro = flat.rollout_batch(rng, cfg.rollout_batch, window, cfg.rollout_steps) if use_rollout else ()
+        return tf, ro
+
+    t_begin = time.perf_counter()
+    running, count = 0.0, 0
+    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"train {model.name}",
+               disable=not progress, dynamic_ncols=True)
+    for step in bar:
+        tf, ro = batches(step)
+        net, opt_state, loss = update(params["net"], opt_state, tf, ro)
+        params = {"norm": stats, "net": net}
+        running += float(loss)
+        count += 1
+        done = step + 1
+        if done % cfg.log_every == 0 or done == cfg.steps:
+            log["steps"].append(done)
+            log["train_loss"].append(running / count)
+            log["val_loss"].append(float(val_loss_fn(params, val_batch)) if val_batch is not None else None)
+            running, count = 0.0, 0
+            bar.set_postfix(loss=f"{log['train_loss'][-1]:.4f}",
+                            val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-")
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+            log["wall_s"] += time.perf_counter() - t_begin
+            t_begin = time.perf_counter()
+            manager.save(done, args=ocp.args.StandardSave(jax.tree.map(np.asarray, {"net": params["net"],
+                                                                                    "opt_state": opt_state})))
+            manager.wait_until_finished()
+            data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
+    bar.close()
+    log["wall_s"] += time.perf_counter() - t_begin
+    log["samples_per_s"] = (cfg.steps - start) * cfg.batch * window / max(log["wall_s"], 1e-9) if start < cfg.steps else None
+    manager.close()
+    return params, log
+
+
+def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool = True):
+    """Fits the GP; returns ``(params, log)``."""
+    from tqdm.auto import tqdm
+
+    rel, ctl, nxt = transitions(train)
+    stats = common.dataset_stats(data_lib.iter_windows(train))
+    t = time.perf_counter()
+    with tqdm(total=model.config.fit_steps, desc="fit gp", disable=not progress, dynamic_ncols=True) as bar:
+        params, info = model.fit(rel, ctl, nxt, stats, jax.random.key(seed), progress=bar.update)
+    wall = time.perf_counter() - t
+    curve = info["curve"]
+    steps = list(range(1, len(curve) + 1))
+    return params, {"steps": steps, "train_loss": [float(c) for c in curve], "val_loss": [None] * len(curve),
+                    "wall_s": wall, "lml": info["lml"], "points": int(params["x"].shape[0]),
+                    "samples_per_s": model.config.fit_steps * model.config.fit_points * model.config.restarts / wall}
+
+
+def plot_loss(log: dict, path: Path, title: str) -> Path:
+    from pushjax.plots import _pyplot
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(log["steps"], log["train_loss"], label="train")
+    if any(v is not None for v in log["val_loss"]):
+        ax.plot(log["steps"], [np.nan if v is None else v for v in log["val_loss"]], label="held-out (teacher forcing)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    if min(log["train_loss"], default=1.0) > 0:
+        ax.set_yscale("log")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    path = Path(path)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def train(name: str, data_dir, out, settings, resume: bool = True, progress: bool = True) -> dict:
+    """Trains model ``name`` on the train split of ``data_dir``; writes the model to ``out``.
+
+    Returns a summary (wall time s, samples/s, final loss, paths).
+    """
+    if name not in registry.LEARNED:
+        raise ValueError(f"model name {name!r} cannot be trained; expected one of {', '.join(registry.LEARNED)}")
+    dataset = data_lib.load(data_dir)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = model_for(name, settings, dataset)
+    spec_path = out / checkpoint.SPEC
+    if resume and spec_path.exists():
+        old = checkpoint.read_spec(out)
+        if old.get("name") != name or old.get("config") != checkpoint.model_spec(model)["config"]:
+            raise ValueError(f"--out {out} holds a different model ({old.get('name')}); use another directory "
+                             "or --fresh")
+    if not resume:
+        import shutil
+
+        for p in (out / "train_state", out / "params"):
+            if p.exists():
+                shutil.rmtree(p)
+    trn, tst = dataset.split("train"), dataset.split("test")
+    if name == "gp":
+        params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
+    else:
+        params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress)
+    meta = {"dataset": str(data_dir), "dataset_seed": dataset.manifest.get("seed"),
+            "train": config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
+            "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None}
+    checkpoint.save(out, model, params, meta)
+    data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
+    plot = plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
+    return {"model": name, "out": str(out), "loss_curve": str(plot), **{k: meta[k] for k in ("wall_s", "samples_per_s",
+                                                                                          "final_loss")}}
