@@ -9,7 +9,7 @@ import pytest
 
 from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
-from pushjax.models.base import MarkovCarry
+from pushjax.models.base import MarkovCarry, PushModel
 from pushjax.mpc import MPC, MPCConfig, lattice_library, steer_bounds
 from pushjax.paths import Reference, semicircle, straight
 
@@ -95,6 +95,8 @@ def test_each_scheme_steers_towards_the_path_without_recompiling(scheme):
 class NaNModel(StableModel):
     """A model whose rollouts blow up when steering left (or everywhere)."""
 
+    rollout_world = PushModel.rollout_world  # step by step, through the step below
+
     def step(self, params, carry, car_pose, control):
         carry, rel = super().step(params, carry, car_pose, control)
         bad = (control[1] > 0.0) | params
@@ -148,3 +150,16 @@ def test_reference_resampling_and_distance():
     upper = q[:, 1] >= 0  # points whose nearest circle point lies on the drawn half
     near = upper & (q[:, 0] > 0.5)
     np.testing.assert_allclose(distance_to_path(q[near], pts), circle[near], atol=1e-3)
+
+
+def test_stable_parallel_prefix_equals_the_sequential_scan():
+    rng = np.random.default_rng(5)
+    model = StableModel(dt=0.12)
+    carry = MarkovCarry(block_rel=jnp.asarray([0.27, 0.01, 0.02]), car=jnp.zeros(3))
+    for h in (1, 7, 100):
+        u = jnp.asarray(rng.uniform([-1, -0.38], [1, 0.38], (h, 2)), jnp.float32)
+        pose = jnp.asarray(rng.normal(size=3), jnp.float32)
+        fast = model.rollout_world(None, carry, pose, u)
+        slow = PushModel.rollout_world(model, None, carry, pose, u)
+        np.testing.assert_allclose(np.asarray(fast[0][:, :2]), np.asarray(slow[0][:, :2]), atol=1e-4)
+        np.testing.assert_allclose(np.cos(np.asarray(fast[0][:, 2] - slow[0][:, 2])), 1.0, atol=1e-7)

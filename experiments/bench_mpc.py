@@ -1,0 +1,162 @@
+"""Latency of one controller step: pushjax's MPC (stable and LSTM models) against jax-mppi and
+pytorch-mppi on the same kinematic car model and the same tracking cost, in the same run.
+
+    python experiments/bench_mpc.py --out results/bench      # sizes chosen by backend
+
+Every timed call includes sampling, K rollouts of H steps, the cost and the update, and ends with the
+command on the host (block_until_ready / torch.cuda.synchronize). Prints a table, writes bench_mpc.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from _common import device_info, print_table, time_call, write_json
+from pushjax.models import History, StableModel
+from pushjax.mpc import MPC, MPCConfig
+from pushjax.paths import Reference, semicircle
+
+L, DT, SPEED = 0.2965, 0.12, 0.5
+WAYPOINT = np.array([1.0, 0.3])
+
+
+def ours(model_name: str, k: int, h: int, repeats: int) -> dict:
+    cfg = MPCConfig(scheme="mppi", samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
+                    control_dt=0.02)
+    if model_name == "stable":
+        model, params, n = StableModel(dt=cfg.step_dt), None, 1
+    else:
+        from pushjax.models.lstm import LSTMConfig
+        from pushjax.models.registry import build
+
+        model = build("lstm", LSTMConfig(hidden=128, history=50), dt=0.02)
+        params = model.init_params(jax.random.PRNGKey(0))
+        n = model.history_size
+    mpc = MPC(cfg, model, params)
+    ref = Reference.from_points(semicircle(3.0))
+    # Observations arrive from the host as NumPy arrays, as from a simulator or motion capture.
+    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
+                               np.array([-0.27, 0.0, 0.0]), size=n)
+    hist = jax.tree_util.tree_map(np.asarray, hist)
+    state = mpc.init()
+    t = time.perf_counter()
+    jax.block_until_ready(mpc.step(state, hist, ref)[0])
+    compile_s = time.perf_counter() - t
+    holder = {"s": state}
+
+    def call():
+        u, holder["s"], _ = mpc.step(holder["s"], hist, ref)
+        jax.block_until_ready(u)
+
+    med, best = time_call(call, repeats=repeats, warmup=2)
+    return {"impl": f"pushjax-{model_name}", "K": k, "H": h, "compile_s": round(compile_s, 2),
+            "ms": med * 1e3, "best_ms": best * 1e3}
+
+
+def jax_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
+    try:
+        from jax_mppi import mppi
+    except ImportError:
+        return None
+    wp = jnp.asarray(WAYPOINT)
+
+    def dynamics(x, u):
+        v, d = u[0], u[1]
+        return jnp.stack([x[0] + v * jnp.cos(x[2]) * DT, x[1] + v * jnp.sin(x[2]) * DT, x[2] + v / L * jnp.tan(d) * DT])
+
+    def running_cost(x, u):
+        return jnp.abs(x[0] - wp[0]) + jnp.abs(x[1] - wp[1])
+
+    config, state = mppi.create(nx=3, nu=2, noise_sigma=jnp.diag(jnp.array([1e-4, 0.12 ** 2])), num_samples=k,
+                                horizon=h, lambda_=0.05, u_min=jnp.array([0.0, -0.38]), u_max=jnp.array([1.0, 0.38]))
+    command = jax.jit(lambda s, x: mppi.command(config, s, x, dynamics=dynamics, running_cost=running_cost))
+    x0 = jnp.zeros(3)
+    t = time.perf_counter()
+    jax.block_until_ready(command(state, x0)[0])
+    compile_s = time.perf_counter() - t
+    holder = {"s": state}
+
+    def call():
+        u, holder["s"] = command(holder["s"], x0)
+        jax.block_until_ready(u)
+
+    med, best = time_call(call, repeats=repeats, warmup=2)
+    return {"impl": "jax-mppi", "K": k, "H": h, "compile_s": round(compile_s, 2), "ms": med * 1e3, "best_ms": best * 1e3}
+
+
+def torch_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
+    try:
+        import torch
+        from pytorch_mppi import MPPI
+    except ImportError:
+        return None
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    wp = torch.tensor(WAYPOINT, device=dev, dtype=torch.float32)
+
+    def dynamics(x, u):
+        v, d = u[:, 0], u[:, 1]
+        return torch.stack([x[:, 0] + v * torch.cos(x[:, 2]) * DT, x[:, 1] + v * torch.sin(x[:, 2]) * DT,
+                            x[:, 2] + v / L * torch.tan(d) * DT], dim=1)
+
+    def running_cost(x, u):
+        return (x[:, 0] - wp[0]).abs() + (x[:, 1] - wp[1]).abs()
+
+    ctrl = MPPI(dynamics, running_cost, 3, torch.diag(torch.tensor([1e-4, 0.12 ** 2])), num_samples=k, horizon=h,
+                lambda_=0.05, device=dev, u_min=torch.tensor([0.0, -0.38]), u_max=torch.tensor([1.0, 0.38]))
+    x0 = torch.zeros(3, device=dev)
+
+    def call():
+        ctrl.command(x0)
+        if dev == "cuda":
+            torch.cuda.synchronize()
+
+    med, best = time_call(call, repeats=repeats, warmup=2)
+    return {"impl": f"pytorch-mppi ({dev})", "K": k, "H": h, "compile_s": 0.0, "ms": med * 1e3, "best_ms": best * 1e3}
+
+
+def main(argv=None) -> int:
+    gpu = jax.default_backend() != "cpu"
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/bench")
+    p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
+    p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
+    p.add_argument("--models", default="stable,lstm")
+    p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
+    p.add_argument("--repeats", type=int, default=20)
+    args = p.parse_args(argv)
+    info = device_info()
+    print(f"device: {info}")
+    rows = []
+    for h in (int(x) for x in args.hs.split(",")):
+        for k in (int(x) for x in args.ks.split(",")):
+            for m in args.models.split(","):
+                if m == "lstm" and k * h > 4096 * 100:
+                    continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
+                rows.append(ours(m, k, h, args.repeats))
+                print_table([rows[-1]], list(rows[-1]))
+            for peer in args.peers.split(","):
+                try:
+                    r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats)
+                except Exception as e:  # a peer's failure must not hide the other numbers
+                    print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
+                    r = None
+                if r is not None:
+                    rows.append(r)
+                    print_table([r], list(r))
+    print("\nController step latency (ms, median)")
+    print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
+    write_json(args.out, "bench_mpc", {"device": info, "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
