@@ -64,6 +64,7 @@ class MPCConfig(Validated):
     w_slide: float = param(1.0, lo=0.0, doc="weight of |slide| (m) along the bumper")
     w_terminal: float = param(0.0, lo=0.0, doc="extra weight on the last step's tracking error")
     w_smooth: float = param(0.0, lo=0.0, doc="weight of |steer change| between horizon steps")
+    w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
 
     def _check(self):
@@ -84,6 +85,29 @@ class MPCState(struct.PyTreeNode):
     nominal: jax.Array   # (H, 2) warm-start plan
     key: jax.Array       # PRNG key
     progress: jax.Array  # () m along the reference reached so far (never decreases)
+
+
+class ObstacleMap(struct.PyTreeNode):
+    """Occupied cells for the obstacle cost: ``occupied (rows, cols)`` float (1 = occupied), row 0 at
+    the bottom; ``origin (2,)`` m of the lower-left corner; ``resolution`` m per cell. Outside = free."""
+
+    occupied: jax.Array
+    origin: jax.Array
+    resolution: jax.Array
+
+    @classmethod
+    def from_grid(cls, grid) -> "ObstacleMap":
+        """From a :class:`pushjax.planning.occupancy.OccupancyMap`."""
+        return cls(occupied=jnp.asarray(grid.occupied, jnp.float32), origin=jnp.asarray(grid.origin, jnp.float32),
+                   resolution=jnp.asarray(grid.resolution, jnp.float32))
+
+    def lookup(self, xy):
+        """1.0 where points ``xy (..., 2)`` fall in an occupied cell, else 0.0."""
+        ij = jnp.floor((xy - self.origin) / self.resolution).astype(jnp.int32)
+        rows, cols = self.occupied.shape
+        inside = (ij[..., 0] >= 0) & (ij[..., 0] < cols) & (ij[..., 1] >= 0) & (ij[..., 1] < rows)
+        value = self.occupied[jnp.clip(ij[..., 1], 0, rows - 1), jnp.clip(ij[..., 0], 0, cols - 1)]
+        return jnp.where(inside, value, 0.0)
 
 
 class MPCInfo(struct.PyTreeNode):
@@ -161,12 +185,14 @@ def check_history(history: History) -> None:
 class MPC:
     """Sampling MPC over any :class:`~pushjax.models.base.PushModel`."""
 
-    def __init__(self, config: MPCConfig, model: PushModel, params: Any = None, scene=None):
+    def __init__(self, config: MPCConfig, model: PushModel, params: Any = None, scene=None,
+                 obstacles: Optional[ObstacleMap] = None):
         ratio = config.step_dt / model.dt
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
                               f"dt={model.dt} s")
         self.config, self.model, self.params = config, model, params
+        self.obstacles = obstacles
         self.repeat = int(round(ratio))
         self.bounds = steer_bounds(config, scene)
         self.library = (jnp.asarray(lattice_library(config, self.bounds))
@@ -241,7 +267,11 @@ class MPC:
 
         def evaluate(controls):
             cars, block, rel = self.rollouts(params, carry, car_pose, controls)
-            return self.cost(block, rel, controls, ref), cars, block
+            cost = self.cost(block, rel, controls, ref)
+            if self.obstacles is not None and c.w_obstacle > 0:
+                hits = self.obstacles.lookup(block[..., :2]) + self.obstacles.lookup(cars[..., :2])
+                cost = cost + c.w_obstacle * jnp.sum(hits, axis=-1)
+            return cost, cars, block
 
         if c.scheme == "lattice":
             cands = jnp.concatenate([self.library, state.nominal[None]], axis=0)

@@ -163,3 +163,23 @@ def test_stable_parallel_prefix_equals_the_sequential_scan():
         slow = PushModel.rollout_world(model, None, carry, pose, u)
         np.testing.assert_allclose(np.asarray(fast[0][:, :2]), np.asarray(slow[0][:, :2]), atol=1e-4)
         np.testing.assert_allclose(np.cos(np.asarray(fast[0][:, 2] - slow[0][:, 2])), 1.0, atol=1e-7)
+
+
+def test_obstacle_cost_steers_around_an_occupied_cell():
+    from pushjax.mpc import ObstacleMap
+
+    occupied = np.zeros((40, 60))
+    occupied[18:22, 8:14] = 1.0  # a wall ahead of the block, 0.4-0.7 m along x, |y| < 0.1 m
+    obstacles = ObstacleMap(occupied=jnp.asarray(occupied), origin=jnp.asarray([0.0, -1.0]),
+                            resolution=jnp.asarray(0.05))
+    np.testing.assert_array_equal(np.asarray(obstacles.lookup(jnp.array([[0.5, 0.0], [0.5, 0.5], [-1.0, 0.0]]))),
+                                  [1.0, 0.0, 0.0])
+    cfg = MPCConfig(scheme="lattice", w_obstacle=50.0, q_x=0.1, q_y=0.1)
+    ref = Reference.from_points(straight(3.0))
+    free = MPC(cfg, StableModel(dt=cfg.step_dt))
+    blocked = MPC(cfg, StableModel(dt=cfg.step_dt), obstacles=obstacles)
+    _, _, info_free = free.step(free.init(), history(), ref)
+    _, _, info = blocked.step(blocked.init(), history(), ref)
+    assert float(np.abs(info_free.predicted_block[:, 1]).max()) < 0.05
+    hits = np.asarray(obstacles.lookup(jnp.asarray(info.predicted_block[:, :2])))
+    assert hits.sum() < np.asarray(obstacles.lookup(jnp.asarray(info_free.predicted_block[:, :2]))).sum()
