@@ -66,6 +66,7 @@ class MPCConfig(Validated):
     w_smooth: float = param(0.0, lo=0.0, doc="weight of |steer change| between horizon steps")
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
+    shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
 
     def _check(self):
         if self.speed_min > self.speed_max:
@@ -197,6 +198,15 @@ class MPC:
         self.bounds = steer_bounds(config, scene)
         self.library = (jnp.asarray(lattice_library(config, self.bounds))
                         if config.scheme == "lattice" else None)
+        self._candidate_sharding = None
+        if config.shard_candidates and jax.local_device_count() > 1:
+            from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+            n = jax.local_device_count()
+            if self.num_candidates % n:
+                raise ConfigError(f"mpc.samples={self.num_candidates} candidates do not split evenly over {n} devices")
+            mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
+            self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
         self._step = jax.jit(self._step_impl)
 
     @property
@@ -266,6 +276,9 @@ class MPC:
         key, sub = jax.random.split(state.key)
 
         def evaluate(controls):
+            if self._candidate_sharding is not None:
+                # Each device rolls out its slice of K; XLA reduces argmin / weights across devices.
+                controls = jax.lax.with_sharding_constraint(controls, self._candidate_sharding)
             cars, block, rel = self.rollouts(params, carry, car_pose, controls)
             cost = self.cost(block, rel, controls, ref)
             if self.obstacles is not None and c.w_obstacle > 0:

@@ -183,3 +183,32 @@ def test_obstacle_cost_steers_around_an_occupied_cell():
     assert float(np.abs(info_free.predicted_block[:, 1]).max()) < 0.05
     hits = np.asarray(obstacles.lookup(jnp.asarray(info.predicted_block[:, :2])))
     assert hits.sum() < np.asarray(obstacles.lookup(jnp.asarray(info_free.predicted_block[:, :2]))).sum()
+
+
+@pytest.mark.slow
+def test_candidates_split_over_four_devices_give_the_same_command():
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import jax, numpy as np
+        from pushjax.models import History, StableModel
+        from pushjax.mpc import MPC, MPCConfig
+        from pushjax.paths import Reference, semicircle
+        assert jax.local_device_count() == 4
+        out = []
+        for shard in (False, True):
+            mpc = MPC(MPCConfig(samples=256, shard_candidates=shard), StableModel(dt=0.12))
+            h = History.from_arrays(np.array([[0.27, 0.01, 0.0]]), np.zeros((0, 2)), np.array([-0.27, 0.0, 0.0]))
+            u, s, info = mpc.step(mpc.init(), h, Reference.from_points(semicircle(3.0)))
+            out.append(np.asarray(u))
+        np.testing.assert_allclose(out[0], out[1], atol=1e-5)
+        print("same", out[1])
+    """)
+    import os
+
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "same" in res.stdout
