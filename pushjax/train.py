@@ -64,7 +64,7 @@ SMALL_OVERRIDES = {
              "model.lstm.head_features=[32]", "model.lstm.history=16"],
     "transformer": ["model.transformer.d_model=32", "model.transformer.heads=2", "model.transformer.layers=1",
                     "model.transformer.mlp=64", "model.transformer.head_features=[32]", "model.transformer.history=16"],
-    "gp": ["model.gp.points=400", "model.gp.fit_points=300", "model.gp.restarts=3", "model.gp.fit_steps=150"],
+    "gp": ["model.gp.points=300", "model.gp.fit_points=150", "model.gp.restarts=2", "model.gp.fit_steps=100"],
 }
 
 
@@ -132,10 +132,13 @@ class FlatData:
 
 
 def transitions(trajs: Sequence[Trajectory]):
-    """All one-step samples: ``(block_rel (N, 3), control (N, 2), next_rel (N, 3))``."""
-    rel = [t.block_rel for t in trajs if len(t.control)]
-    return (np.concatenate([r[:-1] for r in rel]), np.concatenate([t.control for t in trajs if len(t.control)]),
-            np.concatenate([r[1:] for r in rel]))
+    """All one-step samples: ``(block_rel (N, 3), control (N, 2), next_rel (N, 3), last_delta (N, 3))``,
+    ``last_delta = p_t - p_{t-1}`` (zero on each trajectory's first row)."""
+    trajs = [t for t in trajs if len(t.control)]
+    rel = [t.block_rel for t in trajs]
+    last = [np.concatenate([np.zeros((1, 3)), common._np_delta(r[:-2], r[1:-1])]) for r in rel]
+    return (np.concatenate([r[:-1] for r in rel]), np.concatenate([t.control for t in trajs]),
+            np.concatenate([r[1:] for r in rel]), np.concatenate(last).astype(np.float32))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -281,11 +284,11 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
     """Fits the GP; returns ``(params, log)``."""
     from tqdm.auto import tqdm
 
-    rel, ctl, nxt = transitions(train)
+    rel, ctl, nxt, last = transitions(train)
     stats = common.dataset_stats(data_lib.iter_windows(train))
     t = time.perf_counter()
     with tqdm(total=model.config.fit_steps, desc="fit gp", disable=not progress, dynamic_ncols=True) as bar:
-        params, info = model.fit(rel, ctl, nxt, stats, jax.random.key(seed), progress=bar.update)
+        params, info = model.fit(rel, ctl, nxt, stats, jax.random.key(seed), progress=bar.update, last_delta=last)
     wall = time.perf_counter() - t
     curve = info["curve"]
     steps = list(range(1, len(curve) + 1))

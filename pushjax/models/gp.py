@@ -1,7 +1,9 @@
 """Exact Gaussian-process pushing model (thesis section 5, REFERENCE section 3): first-order Markov.
 
-Inputs ``x = (p_t, u_t)`` (relative pose (3,) + control (2,)), standardised with the dataset
-statistics; outputs the standardised change ``p_{t+1} - p_t`` (3,), one independent GP per output
+Inputs ``x = (p_t, u_t)`` (relative pose (3,) + control (2,)), plus the last change ``p_t - p_{t-1}``
+(3,) when ``velocity_input`` (the default: the block's velocity relative to the car is not a function
+of the pose, and the first-order GP of the thesis cannot beat a constant-velocity guess one step
+ahead), standardised with the dataset statistics; outputs the standardised change ``p_{t+1} - p_t`` (3,), one independent GP per output
 dimension with the kernel
 
     k(x, x') = sf2 * exp(-0.5 * sum_i ((x_i - x'_i) / l_i)^2) + (sn2 + jitter) * [x == x']
@@ -11,7 +13,7 @@ subset). Hyperparameters maximise the log marginal likelihood (optax Adam over l
 several random restarts, the best kept per output). Fitting runs in float64 (``jax.enable_x64``);
 the stored ``alpha = K^-1 y`` and training inputs are float32 for fast MPC rollouts.
 
-``params = {"norm", "x" (M, 5), "alpha" (3, M), "log_ls" (3, 5), "log_sf2" (3,), "log_sn2" (3,)}``.
+``params = {"norm", "x" (M, D), "alpha" (3, M), "log_ls" (3, D), "log_sf2" (3,), "log_sn2" (3,)}``, D = 5 or 8.
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ import optax
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax.models import common
-from pushjax.models.base import History, MarkovCarry, PushModel
+from flax import struct
 
-IN_DIM, OUT_DIM = 5, 3
+from pushjax.models.base import History, PushModel
+
+OUT_DIM = 3
 LOG_BOUNDS = (math.log(1e-5), math.log(1e5))  # scikit-learn's default hyperparameter bounds
 
 
@@ -39,9 +43,11 @@ class GPConfig(Validated):
     fit_points: int = param(1000, lo=2, hi=3000, doc="points used to fit hyperparameters (a subset of points)")
     restarts: int = param(8, lo=1, hi=64, doc="random restarts of the likelihood fit (original: 15)")
     fit_steps: int = param(300, lo=1, hi=100000, doc="Adam steps per restart")
-    lr: float = param(0.05, lo=0.0, lo_open=True, doc="Adam learning rate on log-hyperparameters")
+    lr: float = param(0.25, lo=0.0, lo_open=True, doc="Adam learning rate on log-hyperparameters")
     noise_min: float = param(1e-4, lo=1e-8, hi=1.0, doc="lower bound of the white-noise variance (standardised units)")
     jitter: float = param(1e-8, lo=0.0, hi=1.0, doc="added to the kernel diagonal besides the noise")
+    velocity_input: bool = param(True, doc="also condition on the last change p_t - p_{t-1} (second order); "
+                                           "false: the thesis' first-order GP")
 
     def _check(self):
         if self.fit_points > self.points:
@@ -141,7 +147,8 @@ def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[i
 
     # vmap over restarts and outputs: h leaves (R, O, ...), y columns (O, N).
     batched = jax.vmap(jax.vmap(nll_and_grad, (0, 0)), (0, None))
-    opt = optax.adam(cfg.lr)
+    # Cosine decay to 1% lets the final steps settle on the optimum instead of hovering around it.
+    opt = optax.adam(optax.cosine_decay_schedule(cfg.lr, cfg.fit_steps, alpha=0.01))
 
     @jax.jit
     def update(h, state):
@@ -168,19 +175,30 @@ def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[i
     return pick["log_ls"], pick["log_sf2"], pick["log_sn2"], lml, curve
 
 
+class GPCarry(struct.PyTreeNode):
+    block_rel: jax.Array  # (3,) current relative pose
+    delta: jax.Array      # (3,) last change of it (p_t - p_{t-1}; zero without history)
+    car: jax.Array        # (3,)
+
+
 @dataclasses.dataclass(frozen=True)
 class GPModel(PushModel):
     config: GPConfig = GPConfig()
     name: str = "gp"
-    history_size: int = 1
 
-    @staticmethod
-    def inputs(stats, block_rel, control):
-        """Standardised GP inputs ``(..., 5)``."""
-        return jnp.concatenate([common.norm_pose(stats, block_rel), common.norm_ctrl(stats, control)], -1)
+    def __post_init__(self):
+        object.__setattr__(self, "history_size", 2 if self.config.velocity_input else 1)
 
-    def fit(self, block_rel, control, next_rel, stats, key, progress=None):
-        """Fits the GP to samples ``block_rel (N, 3)``, ``control (N, 2)`` -> ``next_rel (N, 3)``.
+    def inputs(self, stats, block_rel, control, last_delta):
+        """Standardised GP inputs ``(..., D)``."""
+        parts = [common.norm_pose(stats, block_rel), common.norm_ctrl(stats, control)]
+        if self.config.velocity_input:
+            parts.append(common.norm_delta(stats, last_delta))
+        return jnp.concatenate(parts, -1)
+
+    def fit(self, block_rel, control, next_rel, stats, key, progress=None, last_delta=None):
+        """Fits the GP to samples ``block_rel (N, 3)``, ``control (N, 2)`` -> ``next_rel (N, 3)``;
+        ``last_delta (N, 3)`` = ``p_t - p_{t-1}`` (needed when ``velocity_input``).
 
         Uses a random subset of ``config.points`` samples (hyperparameters on ``config.fit_points`` of
         them). Returns ``(params, info)`` with ``info = {"lml": (3,), "curve": (fit_steps,)}``.
@@ -191,9 +209,14 @@ class GPModel(PushModel):
         k_sub, k_fit = jax.random.split(key)
         m = min(self.config.points, n)
         idx = np.asarray(jax.random.permutation(k_sub, n))[:m]
+        if last_delta is None:
+            if self.config.velocity_input:
+                raise ValueError("GP fit with velocity_input needs last_delta (N, 3)")
+            last_delta = np.zeros_like(block_rel)
         with jax.enable_x64(True):
             s64 = {k: jnp.asarray(v, jnp.float64) for k, v in stats.items()}
-            x = self.inputs(s64, jnp.asarray(block_rel[idx], jnp.float64), jnp.asarray(control[idx], jnp.float64))
+            x = self.inputs(s64, jnp.asarray(block_rel[idx], jnp.float64), jnp.asarray(control[idx], jnp.float64),
+                            jnp.asarray(last_delta[idx], jnp.float64))
             y = common.norm_delta(s64, common.pose_delta(jnp.asarray(block_rel[idx], jnp.float64),
                                                           jnp.asarray(next_rel[idx], jnp.float64)))
             f = min(self.config.fit_points, m)
@@ -206,9 +229,10 @@ class GPModel(PushModel):
             info = {"lml": np.asarray(lml).tolist(), "curve": np.asarray(curve)}
         return params, info
 
-    def predict_delta(self, params, block_rel, control):
-        """Predicted change of the relative pose ``(3,)`` for one ``block_rel (3,)``, ``control (2,)``."""
-        mean = self._mean(params, self.inputs(params["norm"], block_rel, control))
+    def predict_delta(self, params, block_rel, control, last_delta):
+        """Predicted change of the relative pose ``(3,)`` for one ``block_rel (3,)``, ``control (2,)``,
+        ``last_delta (3,)``."""
+        mean = self._mean(params, self.inputs(params["norm"], block_rel, control, last_delta))
         return common.denorm_delta(params["norm"], mean)
 
     @staticmethod
@@ -219,10 +243,15 @@ class GPModel(PushModel):
         k = jnp.exp(params["log_sf2"])[:, None] * _gauss(jnp.sum(diff * diff, -1))
         return jnp.sum(k * params["alpha"], -1)
 
-    def init(self, params, history: History) -> MarkovCarry:
-        return MarkovCarry(block_rel=history.current, car=jnp.asarray(history.car, jnp.float32))
+    def init(self, params, history: History) -> GPCarry:
+        if history.block_rel.shape[0] > 1:
+            delta = jnp.where(history.length > 1, common.pose_delta(history.block_rel[-2], history.block_rel[-1]), 0.0)
+        else:
+            delta = jnp.zeros(3, jnp.float32)
+        return GPCarry(block_rel=history.current, delta=delta, car=jnp.asarray(history.car, jnp.float32))
 
-    def step(self, params, carry: MarkovCarry, car_pose, control):
-        rel = common.apply_delta(carry.block_rel, self.predict_delta(params, carry.block_rel, control))
+    def step(self, params, carry: GPCarry, car_pose, control):
+        delta = self.predict_delta(params, carry.block_rel, control, carry.delta)
+        rel = common.apply_delta(carry.block_rel, delta)
         car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)
-        return MarkovCarry(block_rel=rel, car=car), rel
+        return GPCarry(block_rel=rel, delta=delta, car=car), rel
