@@ -1,0 +1,97 @@
+"""Registry, checkpoints (round trips, wrong version), baselines and the evaluation definitions."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pushjax.models import checkpoint, registry
+from pushjax.models.base import History
+from pushjax.models.gp import GPConfig
+from pushjax.models.lstm import LSTMConfig
+from pushjax.models.transformer import TransformerConfig
+
+SMALL = {"lstm": LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,), history=6),
+         "transformer": TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,), history=6)}
+
+
+def test_build_every_name_and_reject_unknown():
+    for name in ("lstm", "gp", "transformer", "stable", "constant_velocity"):
+        m = registry.build(name, dt=0.05)
+        assert m.name == name and m.dt == 0.05
+    assert registry.build("lstm", registry.ModelConfig()).config == LSTMConfig()
+    with pytest.raises(ValueError, match="unknown"):
+        registry.build("rnn")
+    with pytest.raises(ValueError, match="env"):
+        registry.build("mjx")
+    with pytest.raises(ValueError, match="LSTMConfig"):
+        registry.build("lstm", GPConfig())
+
+
+@pytest.mark.parametrize("name", ["lstm", "transformer"])
+def test_network_checkpoint_round_trip(tmp_path, name):
+    model = registry.build(name, SMALL[name], dt=0.04)
+    params = model.init_params(jax.random.key(0))
+    checkpoint.save(tmp_path / name, model, params, {"note": "x"})
+    loaded, p2, meta = checkpoint.load(tmp_path / name)
+    assert loaded == model and meta == {"note": "x"}
+    rng = np.random.default_rng(0)
+    h = History.from_arrays(rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)), np.zeros(3), size=6)
+    u = jnp.asarray(rng.normal(size=(5, 2)), jnp.float32)
+    np.testing.assert_allclose(loaded.rollout(p2, loaded.init(p2, h), h.car, u),
+                               model.rollout(params, model.init(params, h), h.car, u), atol=1e-7)
+
+
+def test_param_free_and_gp_checkpoints(tmp_path):
+    stable = registry.build("stable")
+    checkpoint.save(tmp_path / "s", stable, None)
+    m, p, _ = checkpoint.load(tmp_path / "s")
+    assert m == stable and p is None
+    model = registry.build("gp", GPConfig(points=20, fit_points=20, restarts=1, fit_steps=5))
+    rng = np.random.default_rng(1)
+    rel = rng.normal(size=(40, 3)) * 0.01
+    params, _ = model.fit(rel, rng.normal(size=(40, 2)), rel + 0.001, {
+        "pose_mean": jnp.zeros(3), "pose_std": jnp.ones(3), "ctrl_mean": jnp.zeros(2), "ctrl_std": jnp.ones(2),
+        "delta_mean": jnp.zeros(3), "delta_std": jnp.full(3, 0.01)}, jax.random.key(0), last_delta=rel * 0)
+    checkpoint.save(tmp_path / "g", model, params)
+    _, p2, _ = checkpoint.load(tmp_path / "g")
+    for k in ("x", "alpha", "log_ls"):
+        np.testing.assert_array_equal(p2[k], params[k])
+
+
+def test_wrong_checkpoint_version_and_missing_dir(tmp_path):
+    model = registry.build("stable")
+    checkpoint.save(tmp_path / "m", model, None)
+    spec = json.loads((tmp_path / "m" / "model.json").read_text())
+    spec["checkpoint_version"] = 0
+    (tmp_path / "m" / "model.json").write_text(json.dumps(spec))
+    with pytest.raises(checkpoint.CheckpointError, match="checkpoint_version is 0"):
+        checkpoint.load(tmp_path / "m")
+    with pytest.raises(checkpoint.CheckpointError, match="not a pushjax model"):
+        checkpoint.load(tmp_path / "nothing")
+
+
+def test_baselines_and_error_definitions(tmp_path_factory):
+    from test_models_data import shared_dataset
+
+    from pushjax import data as data_lib
+    from pushjax.models import evaluate
+
+    test = data_lib.load(shared_dataset(tmp_path_factory)).split("test")
+    plan = evaluate.make_plan(test, (0.5,), samples=200, starts_per_traj=3, seed=1)
+    stable = registry.build("stable")
+    r = evaluate.evaluate(stable, None, test, plan)
+    # Stable model's single-step error is exactly |p_{t+1} - p_t| in xy.
+    expect = np.mean([np.linalg.norm(test[i].block_rel[t + 1, :2] - test[i].block_rel[t, :2]) for i, t in plan.single])
+    np.testing.assert_allclose(r["single_step_cm"], 100 * expect, rtol=1e-4)
+    # Each 0.5 m rollout ends where the recorded block has first travelled 0.5 m.
+    for i, t0, t1 in plan.rollouts[0.5]:
+        s = np.cumsum(np.linalg.norm(np.diff(test[i].block_pose[t0:t1 + 1, :2], axis=0), axis=-1))
+        assert s[-1] >= 0.5 and (len(s) == 1 or s[-2] < 0.5)
+    picks = plan.rollouts[0.5]
+    expect = np.mean([np.linalg.norm(test[i].block_rel[t1, :2] - test[i].block_rel[t0, :2]) for i, t0, t1 in picks])
+    np.testing.assert_allclose(r["multi_step"]["0.5"]["final_cm"], 100 * expect, rtol=1e-4)
+    with pytest.raises(ValueError, match="dt"):
+        evaluate.evaluate(registry.build("stable", dt=0.1), None, test, plan)

@@ -1,0 +1,60 @@
+"""Training: the CLI trains and evaluates a small model, runs resume exactly, bad names are refused."""
+
+import json
+
+import numpy as np
+import pytest
+from test_models_data import shared_dataset
+
+from pushjax import config as config_lib
+from pushjax import train as train_lib
+from pushjax.cli import main
+from pushjax.models import checkpoint
+from pushjax.settings import Settings
+
+
+def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
+    data = shared_dataset(tmp_path_factory)
+    out = tmp_path / "m"
+    assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--small", "--steps", "40", "--quiet",
+                 "--json", "--set", "model.lstm.hidden=16"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["model"] == "lstm" and (out / "loss_curve.png").exists() and (out / "train_state").is_dir()
+    model, _, meta = checkpoint.load(out)
+    assert model.config.hidden == 16 and meta["train"]["steps"] == 40
+    assert main(["evaluate", "--model", str(out), "--data", str(data), "--json", "--distances", "0.5", "1.0",
+                 "--samples", "200", "--starts", "2"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert set(report["models"]) == {"lstm", "stable", "constant_velocity"}
+    for r in report["models"].values():
+        assert r["single_step_cm"] > 0 and set(r["multi_step"]) == {"0.5", "1"}
+    assert (out / "rollouts.png").exists() and (out / "evaluation.json").exists()
+    # A different model into the same directory is refused; bad names get a clear error.
+    assert main(["train", "transformer", "--data", str(data), "--out", str(out), "--small", "--quiet"]) == 2
+    assert "different model" in capsys.readouterr().err
+    assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--set", "train.steps=0"]) == 2
+
+
+def test_resume_continues_exactly(tmp_path, tmp_path_factory):
+    data = shared_dataset(tmp_path_factory)
+    base = train_lib.small_overrides("transformer") + ["train.checkpoint_every=10", "train.log_every=5"]
+    full = config_lib.override(Settings(), base + ["train.steps=20"])
+    half = config_lib.override(Settings(), base + ["train.steps=20"])
+    train_lib.train("transformer", data, tmp_path / "a", full, progress=False)
+    # Run b: stop after 10 steps, then resume to 20. Both schedules agree on steps 0-9 (all warm-up: the
+    # small settings warm up for 10 steps), so b equals an interrupted a.
+    train_lib.train("transformer", data, tmp_path / "b", config_lib.override(half, ["train.steps=10"]), progress=False)
+    train_lib.train("transformer", data, tmp_path / "b", half, progress=False)
+    _, pa, _ = checkpoint.load(tmp_path / "a")
+    _, pb, _ = checkpoint.load(tmp_path / "b")
+    import jax
+
+    for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    log = json.loads((tmp_path / "b" / "train_log.json").read_text())
+    assert log["steps"] == [5, 10, 15, 20]
+
+
+def test_untrainable_name_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="cannot be trained"):
+        train_lib.train("stable", tmp_path, tmp_path / "o", Settings(), progress=False)
