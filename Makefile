@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/.jax_cache
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS := 0.5
 
-.PHONY: install install-test demo test bench experiments clean
+.PHONY: install install-test demo test bench experiments assets clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,18 @@ test: install-test
 
 bench: install
 	$(BIN)/python experiments/bench_sim.py --out results/bench
+
+# The shipped LSTM checkpoint: the default 536-trajectory dataset and 2000 training steps, seed 0.
+# About 3 minutes on one H100 (data 50 s, training 90 s); hours on a 2-core CPU.
+assets: install
+	$(BIN)/pushjax generate --trajectories 536 --seed 0 --out results/assets/data --set data.shard_size=536 --quiet
+	$(BIN)/pushjax train lstm --data results/assets/data --out results/assets/lstm --steps 2000 --fresh --quiet
+	rm -rf pushjax/assets/lstm_small && mkdir -p pushjax/assets/lstm_small
+	cp -r results/assets/lstm/model.json results/assets/lstm/params results/assets/lstm/train_log.json pushjax/assets/lstm_small/
+
+# The thesis' experiments: every controller on a GPU; the --small variant finishes on a 2-core CPU.
+experiments: install
+	$(BIN)/python experiments/thesis.py --out results/thesis $(if $(SMALL),--small,) $(if $(MODELS),--models $(MODELS),)
 
 clean:
 	rm -rf $(VENV) .jax_cache results

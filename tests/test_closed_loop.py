@@ -89,3 +89,17 @@ def test_hardware_binding_returns_finite_commands():
     ctrl.reset(obs)
     speed, steer = ctrl(obs)
     assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left
+
+
+def test_shipped_lstm_checkpoint_drives_the_mpc():
+    from pushjax.controllers import SHIPPED
+    from pushjax.models import History
+
+    assert (SHIPPED["lstm"] / "model.json").exists()
+    mpc = build_mpc(config_lib.override(SETTINGS, ["mpc.samples=16"]), "lstm")
+    n = mpc.model.history_size
+    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
+                               np.array([-0.27, 0.0, 0.0]), size=n)
+    u, _, info = mpc.step(mpc.init(), hist, Reference.from_points(parse("straight:2")))
+    assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.1 and not bool(info.stopped)
+    assert np.isfinite(np.asarray(info.predicted_block)).all()
