@@ -1,0 +1,57 @@
+"""The MPC works with every dynamics model of the one interface (learned ones with random weights)."""
+
+import jax
+import numpy as np
+import pytest
+
+from pushjax.models import History
+from pushjax.models.lstm import LSTMConfig
+from pushjax.models.registry import build
+from pushjax.models.transformer import TransformerConfig
+from pushjax.mpc import MPC, MPCConfig
+from pushjax.paths import Reference, straight
+
+REF = Reference.from_points(straight(2.0))
+
+
+def history(n):
+    return History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
+                               np.array([-0.27, 0.0, 0.0]), size=n)
+
+
+@pytest.mark.parametrize("name, config", [("lstm", LSTMConfig(hidden=16, history=8, pose_features=(8,),
+                                                                control_features=(8,), head_features=(8,))),
+                                          ("transformer", TransformerConfig(d_model=16, heads=2, layers=1, mlp=16,
+                                                                            history=8, head_features=(8,)))])
+def test_learned_models_plug_into_the_mpc(name, config):
+    model = build(name, config, dt=0.02)
+    params = model.init_params(jax.random.PRNGKey(0))
+    mpc = MPC(MPCConfig(samples=32, horizon=4, step_dt=0.04), model, params)
+    state = mpc.init()
+    for _ in range(2):
+        u, state, info = mpc.step(state, history(model.history_size), REF)
+    assert np.isfinite(np.asarray(u)).all()
+    assert info.predicted_block.shape == (4, 3) and mpc._step._cache_size() == 1
+
+
+@pytest.mark.slow
+def test_mjx_oracle_model_plugs_into_the_mpc():
+    from pushjax.models.mjx_model import MjxModel
+    from pushjax.sim.env import PushEnv
+    from pushjax.sim.scene import SceneConfig
+
+    env = PushEnv(SceneConfig(car_model="planar"))
+    model = MjxModel(env=env, dt=env.sim.control_dt)
+    mpc = MPC(MPCConfig(samples=8, horizon=3, step_dt=0.02), model, env.mjx_model)
+    sim = env.reset(0.0)
+    h = History.from_arrays(np.asarray(sim.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(sim.obs.car),
+                            sim_state=sim)
+    u, _, info = mpc.step(mpc.init(), h, REF)
+    assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.0
+    # The oracle's prediction is the simulator itself: replaying the plan reproduces it.
+    s = sim
+    for a in np.asarray(info.plan):
+        s = env.step(s, a)
+    np.testing.assert_allclose(np.asarray(s.obs.block), np.asarray(info.predicted_block[-1]), atol=2e-3)
+    with pytest.raises(ValueError, match="sim_state"):
+        model.init(env.mjx_model, History.from_arrays(np.zeros((1, 3)), np.zeros((0, 2)), np.zeros(3)))
