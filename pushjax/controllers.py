@@ -12,10 +12,8 @@ import dataclasses
 from pathlib import Path
 from typing import Optional
 
-import jax.numpy as jnp
 import numpy as np
 
-from pushjax import se2
 from pushjax.config import ConfigError
 from pushjax.models.base import History
 from pushjax.mpc import MPC
@@ -84,15 +82,14 @@ class HardwareMPC:
         pts = self.path if self.path is not None else np.stack([block[:2], goal])
         self.reference = self._reference_cls.from_points(pts)
         self.state = self.mpc.init()
-        rel = np.asarray(se2.relative(jnp.asarray(obs.car, jnp.float32), jnp.asarray(block, jnp.float32)))
-        self.rel = np.repeat(rel[None], 1, axis=0)
+        self.rel = _relative(np.asarray(obs.car, float), block)[None]
         self.ctl = np.zeros((0, 2))
 
     def __call__(self, obs) -> tuple[float, float]:
         if self.state is None:
             self.reset(obs)
-        car = jnp.asarray(obs.car, jnp.float32)
-        rel = np.asarray(se2.relative(car, jnp.asarray(obs.block, jnp.float32)))
+        car = np.asarray(obs.car, float)
+        rel = _relative(car, np.asarray(obs.block, float))
         prev = np.asarray(getattr(obs, "prev_command", (0.0, 0.0)) or (0.0, 0.0), dtype=float)
         self.rel = np.concatenate([self.rel, rel[None]])[-self.n:]
         self.ctl = np.concatenate([self.ctl, prev[None]])[-(self.n - 1):] if self.n > 1 else np.zeros((0, 2))
@@ -100,6 +97,14 @@ class HardwareMPC:
         command, self.state, info = self.mpc.step(self.state, history, self.reference)
         command = np.asarray(command, dtype=float)
         return float(command[0]), float(command[1])
+
+
+def _relative(car: np.ndarray, block: np.ndarray) -> np.ndarray:
+    """Block pose in the car frame, in NumPy (host side of the control loop)."""
+    c, s = np.cos(car[2]), np.sin(car[2])
+    d = block[:2] - car[:2]
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1],
+                     (block[2] - car[2] + np.pi) % (2 * np.pi) - np.pi])
 
 
 def hardware_controller(name: str, params: dict):

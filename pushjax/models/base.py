@@ -20,6 +20,7 @@ from typing import Any, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from pushjax import car as car_lib
@@ -43,16 +44,21 @@ class History(struct.PyTreeNode):
     @classmethod
     def from_arrays(cls, block_rel, control, car, size: int = 1, sim_state=None) -> "History":
         """Right-aligns the last ``size`` poses of ``block_rel (T+1, 3)`` and the ``T`` controls
-        between them (``control (T, 2)``) into a History of ``size`` rows."""
-        block_rel = jnp.asarray(block_rel, jnp.float32)
-        control = jnp.asarray(control, jnp.float32).reshape(-1, 2)
+        between them (``control (T, 2)``) into a History of ``size`` rows.
+
+        Built with NumPy on the host, so a control loop pays no device dispatch (and no compile for
+        each new history length) before its one jitted MPC call.
+        """
+        block_rel = np.asarray(block_rel, np.float32).reshape(-1, 3)
+        control = np.asarray(control, np.float32).reshape(-1, 2)
         n = min(size, block_rel.shape[0])
-        rel = jnp.zeros((size, 3), jnp.float32).at[size - n:].set(block_rel[-n:])
-        ctl = jnp.zeros((size, 2), jnp.float32)
+        rel = np.zeros((size, 3), np.float32)
+        rel[size - n:] = block_rel[-n:]
+        ctl = np.zeros((size, 2), np.float32)
         if n > 1:
-            ctl = ctl.at[size - n:size - 1].set(control[-(n - 1):])
-        return cls(block_rel=rel, control=ctl, length=jnp.asarray(n, jnp.int32),
-                   car=jnp.asarray(car, jnp.float32), sim_state=sim_state)
+            ctl[size - n:size - 1] = control[-(n - 1):]
+        return cls(block_rel=rel, control=ctl, length=np.asarray(n, np.int32),
+                   car=np.asarray(car, np.float32), sim_state=sim_state)
 
     @property
     def current(self) -> jax.Array:

@@ -22,7 +22,8 @@ class StableModel(PushModel):
     name: str = "stable"
 
     def init(self, params, history: History) -> MarkovCarry:
-        return MarkovCarry(block_rel=history.current, car=history.car)
+        return MarkovCarry(block_rel=jnp.asarray(history.current, jnp.float32),
+                           car=jnp.asarray(history.car, jnp.float32))
 
     def step(self, params, carry: MarkovCarry, car_pose, control):
         car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)

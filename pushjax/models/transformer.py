@@ -110,7 +110,8 @@ class TransformerModel(PushModel):
         n, m = self.config.history, history.block_rel.shape[0]
         length = jnp.minimum(history.length, n)
         if m >= n:
-            rel, ctl = history.block_rel[m - n:], history.control[m - n:]
+            rel = jnp.asarray(history.block_rel[m - n:], jnp.float32)
+            ctl = jnp.asarray(history.control[m - n:], jnp.float32)
         else:
             rel = jnp.zeros((n, 3), jnp.float32).at[n - m:].set(history.block_rel)
             ctl = jnp.zeros((n, 2), jnp.float32).at[n - m:].set(history.control)
