@@ -37,3 +37,34 @@ def aggregate(runs: list[dict]) -> dict:
         v = np.array([r[k] for r in runs], dtype=float)
         out[k] = {"mean": float(v.mean()) if len(v) else None, "std": float(v.std()) if len(v) else None}
     return out
+
+
+def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float = 0.03) -> dict:
+    """Thesis metrics of an onboard control-loop log (``hardware.cyclelog``, JSON lines or CSV).
+
+    Rows without a fresh pose are skipped. ``reference (M, 2+)`` defaults to the straight segment from
+    the block's first logged position to the logged goal. Adds ``cycles``, ``overruns`` and the
+    cycle-time percentiles (ms) to :func:`episode_metrics`.
+    """
+    from hardware.cyclelog import read_log
+
+    rows = read_log(path)
+    keys = ("car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta")
+    posed = [r for r in rows if all(r.get(k) not in (None, "") for k in keys)]
+    if not posed:
+        raise ValueError(f"cycle log {path} holds no rows with car and block poses")
+    car = np.array([[float(r[k]) for k in keys[:3]] for r in posed])
+    block = np.array([[float(r[k]) for k in keys[3:]] for r in posed])
+    c, s = np.cos(car[:, 2]), np.sin(car[:, 2])
+    d = block[:, :2] - car[:, :2]
+    slide = -s * d[:, 0] + c * d[:, 1]
+    if reference is None:
+        goal = np.array([float(posed[-1]["goal_x"]), float(posed[-1]["goal_y"])])
+        reference = np.stack([block[0, :2], goal])
+    lost = any(str(r.get("status")) == "lost" for r in rows)
+    out = episode_metrics(block[:, :2], slide, np.asarray(reference, float), lost, tolerance)
+    times = np.array([float(r["cycle_time"]) for r in rows if r.get("cycle_time") not in (None, "")]) * 1e3
+    out.update(cycles=len(rows), overruns=int(sum(str(r.get("overrun")).lower() in ("true", "1") for r in rows)),
+               cycle_ms_p50=float(np.percentile(times, 50)) if len(times) else None,
+               cycle_ms_p99=float(np.percentile(times, 99)) if len(times) else None)
+    return out

@@ -103,3 +103,22 @@ def test_shipped_lstm_checkpoint_drives_the_mpc():
     u, _, info = mpc.step(mpc.init(), hist, Reference.from_points(parse("straight:2")))
     assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.1 and not bool(info.stopped)
     assert np.isfinite(np.asarray(info.predicted_block)).all()
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".csv"])
+def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
+    from hardware.cyclelog import CycleLog
+
+    path = tmp_path / f"loop{suffix}"
+    log = CycleLog(path)
+    for k in range(11):  # the car pushes the block 1 m along x with the block 1 cm left of centre
+        x = 0.1 * k
+        log.write({"t": 0.02 * k, "cycle": k, "car_x": x - 0.27, "car_y": 0.0, "car_theta": 0.0,
+                   "block_x": x, "block_y": 0.01, "block_theta": 0.0, "goal_x": 1.0, "goal_y": 0.0,
+                   "pose_age": 0.001, "speed": 0.5, "steer": 0.0, "cycle_time": 0.004, "lateness": 0.0,
+                   "overrun": k == 3, "status": "goal" if k == 10 else "push"})
+    log.write({"t": 0.3, "cycle": 11, "status": "no_pose"})
+    log.close()
+    m = metrics.score_cycle_log(path, reference=np.array([[0.0, 0.0], [1.0, 0.0]]))
+    assert m["success"] and np.isclose(m["dfc_m"], 0.01) and np.isclose(m["pte_m"], 0.01)
+    assert m["cycles"] == 12 and m["overruns"] == 1 and np.isclose(m["cycle_ms_p50"], 4.0)
