@@ -85,13 +85,14 @@ class ClosedLoop:
         history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car,
                           sim_state=s.env if self.uses_sim else None)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
-        env_state = self.env._step(env_model, s.env, command)
+        # The loop's own time limit governs, not the simulator's episode step limit.
+        env_state = self.env._step(env_model, s.env.replace(done=jnp.zeros((), bool)), command)
         ctl = jnp.roll(s.ctl.at[-1].set(command), -1, axis=0).at[-1].set(0.0)
         rel = jnp.roll(s.rel, -1, axis=0).at[-1].set(env_state.obs.block_rel)
         at_goal = jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol
         lost = env_state.lost != 0
         new = LoopState(env=env_state, mpc=mpc_state, rel=rel, ctl=ctl,
-                        length=jnp.minimum(s.length + 1, self.n_hist), done=at_goal | lost | env_state.done,
+                        length=jnp.minimum(s.length + 1, self.n_hist), done=at_goal | lost,
                         success=at_goal & ~lost, steps=s.steps + 1)
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
         rec = Record(car=new.env.obs.car, block=new.env.obs.block, slide=new.env.obs.slide,

@@ -122,3 +122,11 @@ def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
     m = metrics.score_cycle_log(path, reference=np.array([[0.0, 0.0], [1.0, 0.0]]))
     assert m["success"] and np.isclose(m["dfc_m"], 0.01) and np.isclose(m["pte_m"], 0.01)
     assert m["cycles"] == 12 and m["overruns"] == 1 and np.isclose(m["cycle_ms_p50"], 4.0)
+
+
+@pytest.mark.slow
+def test_loops_outlast_the_simulators_episode_limit(loop):
+    short = config_lib.override(SETTINGS, ["sim.max_steps=100"])  # 0.2 s episodes in the simulator
+    env = PushEnv(short.scene, short.sim)
+    log = ClosedLoop(env, loop.mpc, chunk=SETTINGS.run.chunk).run(Reference.from_points(PATH), max_time=1.0)[0]
+    assert log["steps"] == 50 and log["lost"] == 0  # ran the full second; no contact loss
