@@ -10,7 +10,6 @@ Prints a table per part and writes ``bench_sim.json`` under ``--out``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import tempfile
 import time

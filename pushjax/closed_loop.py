@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from pushjax import metrics, se2
+from pushjax import metrics
 from pushjax.config import Validated, param
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState

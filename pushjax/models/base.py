@@ -16,7 +16,7 @@ shares one encoded history among all K (the MPC does exactly that).
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp

@@ -12,7 +12,6 @@ closing over it makes XLA fold the model into the program and compiles run for m
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
 from typing import Optional
 
 import jax
@@ -80,7 +79,7 @@ def yaw_quat(theta):
                       jnp.sin(0.5 * theta)], axis=-1)
 
 
-def check_action(action, max_abs: float = 1e3) -> None:
+def check_action(action) -> None:
     """Raises ValueError if a concrete action array holds NaN, inf, or has the wrong trailing shape."""
     if isinstance(action, jax.core.Tracer):
         return

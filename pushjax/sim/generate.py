@@ -7,7 +7,6 @@ the same code runs on one CPU, one GPU or many; a trajectory depends only on the
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -20,9 +19,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from pushjax import config as config_lib
 from pushjax import data as data_lib
 from pushjax.sim.env import LOST_REASONS, PushEnv
-from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs
-
-DataConfig = DataConfig  # re-exported: the settings' ``data`` section
+from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs  # noqa: F401 (DataConfig re-exported)
 
 
 def batch_mesh(devices=None) -> Mesh:
