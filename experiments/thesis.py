@@ -1,16 +1,27 @@
-"""The thesis' closed-loop experiments (chapter 5) with its metrics, in tables laid out like Tables
-5.3 and 5.4, plus trajectory plots.
+"""The thesis' experiments (chapter 5): Tables 5.1-5.4 with the thesis' numbers beside ours, the
+best-controller goals of issue 6, and the thesis' plots.
 
 * Experiment 1: semicircles of radius 3, 5 and 7 m at 0.5 m/s.
 * Experiment 2: planner references: straight, S-turn, left turn.
 * Experiment 3: the experiment-2 references with initial lateral displacements of -3, -1, 1, 3 cm
-  (one batched closed loop per reference).
+  (one batched closed loop per reference), plus ``--extra-offsets`` (default -5, 5 cm) for the goal
+  "success up to +-5 cm" (reported apart from Table 5.4).
+* Model errors (Tables 5.1 and 5.2): read from ``--model-eval FILE.json`` (``pushjax evaluate --json``
+  or ``experiments/models_gpu.py``), else computed with :mod:`pushjax.models.evaluate` on ``--data DIR``
+  for the checkpoints in ``--models DIR`` (``DIR/lstm``, ``DIR/gp``, ``DIR/transformer``), else read
+  from ``DIR/*/evaluation.json``, else skipped with a note.
+* Plots: trajectories per experiment and controller, slide along the bumper against steering with the
+  stable-push limits (Figs. 5.4/5.5), multi-step block predictions of GP against LSTM over held-out
+  trajectories (Fig. 5.2, needs ``--models`` and ``--data``).
 
-    python experiments/thesis.py --out results/thesis                       # GPU: every controller
-    python experiments/thesis.py --small --out results/thesis_small         # 2-core CPU: stable only
+Modes (the device picks the default):
 
-Learned controllers need checkpoints: ``--models DIR`` with ``DIR/lstm``, ``DIR/gp``, ``DIR/transformer``.
-Results are deterministic for a seed (``--set mpc.seed=S``).
+    python experiments/thesis.py --out results/thesis --models DIR --data DIR   # GPU: every controller, wheeled car
+    python experiments/thesis.py --small --out results/thesis_small             # 2-core CPU: planar car, stable only
+    python experiments/thesis.py --quick --out /tmp/q                           # seconds: one short path each (tests)
+
+Without a GPU and without ``--full`` the script runs ``--small``. ``--preset best`` adds the settings
+found to lower DFC (see PRESETS). Results are deterministic for a seed (``--seed S``, the MPC's seed).
 """
 
 from __future__ import annotations
@@ -25,17 +36,51 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np
 
+import thesis_report as report
 from _common import device_info, write_json
 from pushjax import config as config_lib
 from pushjax import metrics
 from pushjax.closed_loop import ClosedLoop, score
-from pushjax.controllers import build_mpc
-from pushjax.paths import Reference, semicircle
+from pushjax.controllers import SHIPPED, build_mpc
+from pushjax.paths import Reference, arc, semicircle, straight
 from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
 
 PLANNED_GOALS = {"straight": (4.0, 0.0), "s-turn": (4.0, 1.0), "left turn": (3.0, 3.0)}
 OFFSETS_CM = (-3.0, -1.0, 1.0, 3.0)
+EXTRA_OFFSETS_CM = (-5.0, 5.0)
+SMALL_OVERRIDES = ("scene.car_model=planar", "mpc.samples=256")
+# The same shapes as tests/test_closed_loop.py, so the test suite compiles these programs once (cache).
+QUICK_OVERRIDES = ("scene.car_model=planar", "mpc.samples=64", "run.chunk=25")
+LEARNED = ("lstm", "gp", "transformer")
+# Order of the full run: the cheap and the thesis' controllers first, the MJX oracle last.
+FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
+# Per-controller overrides on top of the mode's: the MJX oracle simulates K x H x (step_dt / physics dt)
+# physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes.
+CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6")}
+# Named settings presets (``--preset``); see the module docstring of experiments/tune_stable.py.
+PRESETS: dict[str, tuple[str, ...]] = {
+    "thesis": ("mpc.reference_mode=lookahead",),
+    "best": (),
+}
+
+
+class BudgetExceeded(Exception):
+    pass
+
+
+class Budget:
+    """Wall-clock budget of the whole script; a closed loop past it is cut at its next chunk."""
+
+    def __init__(self, minutes):
+        self.deadline = None if not minutes else time.monotonic() + 60.0 * float(minutes)
+
+    def left(self) -> float:
+        return float("inf") if self.deadline is None else self.deadline - time.monotonic()
+
+    def check(self, *_):
+        if self.left() <= 0:
+            raise BudgetExceeded()
 
 
 def planned_paths(settings) -> dict[str, np.ndarray]:
@@ -52,11 +97,136 @@ def planned_paths(settings) -> dict[str, np.ndarray]:
     return out
 
 
+def experiment_paths(settings, quick: bool) -> tuple[dict, dict]:
+    """(experiments 1-2 {name: {label: path}}, the experiment-3 references {label: path})."""
+    if quick:  # one short path each: the whole pipeline in seconds (tests)
+        exps = {"1: semicircles": {"arc R=3 m, 1 m (quick)": arc(3.0, 1.0 / 3.0)},
+                "2: planner references": {"straight 1 m (quick)": straight(1.0)}}
+        return exps, exps["2: planner references"]
+    planned = planned_paths(settings)
+    exps = {"1: semicircles": {f"semicircle R={r} m": semicircle(float(r)) for r in (3, 5, 7)},
+            "2: planner references": planned}
+    return exps, planned
+
+
+def choose_mode(args, backend: str) -> tuple[str, list[str]]:
+    """(mode, notes): quick | small | full. Without a GPU the default is small."""
+    if args.quick:
+        return "quick", []
+    if args.small:
+        return "small", []
+    if backend == "cpu" and not args.full:
+        return "small", ["no GPU found: running the --small configuration (pass --full to force the full run)"]
+    return "full", []
+
+
+def available_controllers(args, mode: str) -> tuple[list[str], list[str]]:
+    if args.controllers:
+        return [c for c in args.controllers.split(",") if c], []
+    if mode in ("quick", "small"):
+        return ["stable"], []
+    names, notes = [], []
+    for c in FULL_ORDER:
+        if c in LEARNED:
+            d = Path(args.models) / c if args.models else None
+            if d is not None and d.exists():
+                names.append(c)
+            elif c in SHIPPED:
+                names.append(c)
+                notes.append(f"{c}: no {c}/ under --models, using the shipped checkpoint {SHIPPED[c]}")
+            else:
+                notes.append(f"{c}: skipped, no checkpoint (pass --models DIR with DIR/{c})")
+        else:
+            names.append(c)
+    return names, notes
+
+
+def model_dir_for(args, name: str):
+    if name in LEARNED and args.models and (Path(args.models) / name).exists():
+        return str(Path(args.models) / name)
+    return None
+
+
+def stable_limits(settings, points: int = 41) -> dict:
+    """Offset-dependent stable-push steering limits of the scene: {name: (slides m, delta_min, delta_max)}."""
+    import jax
+    import jax.numpy as jnp
+
+    from pushjax import mechanics
+
+    s = settings.scene
+    half = 0.5 * s.bumper_length if settings.sim.slide_limit is None else settings.sim.slide_limit
+    slides = np.linspace(-half, half, points)
+    fn = jax.vmap(lambda o: mechanics.stable_push_set(s.friction_block_bumper, s.block_side,
+                                                       s.car.rear_to_origin + s.bumper_offset, s.car.wheelbase,
+                                                       offset=o, bumper_length=s.bumper_length))
+    out = fn(jnp.asarray(slides))
+    lim = s.car.max_steer
+    return {name: (slides, np.maximum(np.asarray(out[name]["delta_min"]), -lim),
+                   np.minimum(np.asarray(out[name]["delta_max"]), lim)) for name in ("ellipsoid", "stable")}
+
+
+def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, progress=True):
+    """Rows (one per experiment) and logs {experiment: {label: [(run label, log)]}} of one controller."""
+    rows, logs = [], {}
+    mpc = build_mpc(settings, name)
+    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
+    tol = settings.run.goal_tolerance
+
+    def limit(ref):
+        return 2.0 * float(ref.length) / settings.mpc.speed + 5.0
+
+    for exp, paths in exps.items():
+        runs, per_path, skipped = [], {}, 0
+        t0 = time.perf_counter()
+        for label, path in paths.items():
+            ref = Reference.from_points(path)
+            try:
+                log = loop.run(ref, max_time=limit(ref), progress=budget.check)[0]
+            except BudgetExceeded:
+                skipped += 1
+                continue
+            runs.append({"path": label, "offset_cm": 0.0, **score(log, path, tol)})
+            per_path[label] = (path, [(name, log)])
+            if progress:
+                print(f"  {name:>11} | exp {exp[0]} | {label:<24} success={runs[-1]['success']!s:5} "
+                      f"PTE {100 * runs[-1]['pte_m']:.2f} cm DFC {100 * runs[-1]['dfc_m']:.2f} cm", flush=True)
+        rows.append({"controller": name, "experiment": exp, "runs": runs, "skipped": skipped,
+                     "aggregate": metrics.aggregate(runs), "wall_s": time.perf_counter() - t0})
+        logs[exp] = per_path
+    # Experiment 3 (and the extra displacements): one batched loop per planner reference.
+    offsets = list(offsets_thesis) + [o for o in offsets_extra if o not in offsets_thesis]
+    runs3, extra, per_path, skipped = [], [], {}, 0
+    t0 = time.perf_counter()
+    for label, path in exp3_paths.items():
+        ref = Reference.from_points(path)
+        try:
+            batch = loop.run(ref, max_time=limit(ref), batch_offsets=np.array(offsets) / 100.0, progress=budget.check)
+        except BudgetExceeded:
+            skipped += len(offsets_thesis)
+            continue
+        for off, log in zip(offsets, batch):
+            r = {"path": label, "offset_cm": float(off), **score(log, path, tol)}
+            (runs3 if off in offsets_thesis else extra).append(r)
+        per_path[label] = (path, [(f"{off:+.0f} cm", log) for off, log in zip(offsets, batch)])
+        if progress:
+            ok = [f"{o:+.0f}:{'ok' if lg['success'] else lg['lost_reason']}" for o, lg in zip(offsets, batch)]
+            print(f"  {name:>11} | exp 3 | {label:<24} {' '.join(ok)}", flush=True)
+    wall = time.perf_counter() - t0
+    rows.append({"controller": name, "experiment": "3: initial displacement", "runs": runs3, "skipped": skipped,
+                 "aggregate": metrics.aggregate(runs3), "wall_s": wall})
+    if offsets_extra:
+        rows.append({"controller": name, "experiment": "3+: extra displacements", "runs": extra,
+                     "skipped": skipped and len(offsets_extra), "aggregate": metrics.aggregate(extra), "wall_s": 0.0})
+    logs["3: initial displacement"] = per_path
+    return rows, logs
+
+
 def plot_experiment(path_runs: dict, out: Path, title: str) -> Path:
     from pushjax.plots import _pyplot
 
     plt = _pyplot()
-    n = len(path_runs)
+    n = max(1, len(path_runs))
     fig, axes = plt.subplots(1, n, figsize=(5 * n, 4.5), squeeze=False)
     for ax, (name, (path, runs)) in zip(axes[0], path_runs.items()):
         ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
@@ -73,77 +243,233 @@ def plot_experiment(path_runs: dict, out: Path, title: str) -> Path:
     return out
 
 
-def table(rows: list[dict], title: str) -> str:
-    lines = [f"### {title}", "", "| controller | experiment | success | PTE (cm) | DFC (cm) |", "|---|---|---|---|---|"]
-    for r in rows:
-        a = r["aggregate"]
-        lines.append(f"| {r['controller']} | {r['experiment']} | {a['successes']}/{a['runs']} | "
-                     f"{100 * a['pte_m']['mean']:.2f} ± {100 * a['pte_m']['std']:.2f} | "
-                     f"{100 * a['dfc_m']['mean']:.2f} ± {100 * a['dfc_m']['std']:.2f} |")
-    return "\n".join(lines) + "\n"
+def plot_slide_steer(name, logs, settings, out: Path) -> Path:
+    from pushjax.plots import plot_slide_vs_steer
+
+    panels = {}
+    for exp in ("2: planner references", "1: semicircles"):
+        for label, (_, runs) in logs.get(exp, {}).items():
+            panels[f"exp {exp[0]}: {label}"] = [(n, lg["command"][:, 1], lg["slide"]) for n, lg in runs]
+    half = 0.5 * settings.scene.bumper_length if settings.sim.slide_limit is None else settings.sim.slide_limit
+    return plot_slide_vs_steer(panels, out, stable_limits(settings), half,
+                               title=f"{name} MPC: slide along the bumper against steering, with the "
+                                     "stable-push steering limits (thesis Figs. 5.4/5.5)")
+
+
+# ----- model evaluation (Tables 5.1/5.2, Fig. 5.2) ------------------------------------------------------
+
+def model_checkpoints(models_dir) -> dict:
+    if not models_dir:
+        return {}
+    return {m: Path(models_dir) / m for m in LEARNED if (Path(models_dir) / m / "model.json").exists()}
+
+
+def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, longest: int = 2):
+    """Evaluates every checkpoint of ``models_dir`` and the baselines on the test split of ``data_dir``,
+    and plots the models' rollouts over the ``longest`` held-out trajectories (thesis Fig. 5.2)."""
+    import jax.numpy as jnp
+
+    from pushjax import data as data_lib
+    from pushjax import se2
+    from pushjax.models import checkpoint, evaluate, registry
+    from pushjax.plots import plot_block_predictions
+
+    test = data_lib.load(data_dir).split("test")
+    plan = evaluate.make_plan(test, (0.5, 4.0), samples, starts, seed)
+    results, loaded = {}, {}
+    for name, d in model_checkpoints(models_dir).items():
+        model, params, _ = checkpoint.load(d)
+        loaded[name] = (model, params)
+        results[name] = evaluate.evaluate(model, params, test, plan)
+    if not loaded:
+        return {}, None, f"no checkpoints (lstm/, gp/, transformer/ with model.json) under {models_dir}"
+    ref_model = next(iter(loaded.values()))[0]
+    for name in ("stable", "constant_velocity"):
+        base = registry.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
+        results[name] = evaluate.evaluate(base, None, test, plan)
+        loaded.setdefault(name, (base, None))
+    # Fig. 5.2: whole held-out trajectories rolled out open loop from their first row (block poses placed
+    # with the recorded car poses, so only the block model's error shows).
+    order = np.argsort([-len(t.control) for t in test])[:longest]
+    panels = {}
+    for i in order:
+        t = test[int(i)]
+        h = min(len(t.control), 3000)
+        paths = {"recorded": t.block_pose[:h + 1, :2]}
+        for name in [m for m in ("gp", "lstm", "transformer") if m in loaded] + ["stable"]:
+            model, params = loaded[name]
+            _, rel = evaluate.predict_rollouts(model, params, test, np.array([[int(i), 0]]), h, chunk=1)
+            world = np.asarray(se2.compose(jnp.asarray(t.car_pose[1:h + 1]), jnp.asarray(rel[0])))
+            paths[name] = np.concatenate([t.block_pose[:1, :2], world[:, :2]])
+        panels[f"test trajectory {t.index}: {h} steps, {t.path_length:.1f} m"] = paths
+    plot = plot_block_predictions(panels, out / "multistep_gp_vs_lstm.png",
+                                  "open-loop block predictions fed the recorded controls (thesis Fig. 5.2)")
+    meta = {"data": str(data_dir), "test_trajectories": len(test), "samples": samples, "starts": starts, "seed": seed}
+    return {"models": evaluate.strip_paths(results), "meta": meta}, plot, None
+
+
+def model_evaluation(args, out: Path):
+    """(model metrics {name: ...} or {}, json section, plots, notes)."""
+    notes, plots = [], []
+    section = {"source": None}
+    if args.model_eval:
+        evals, file_notes = report.load_model_evals(args.model_eval)
+        section.update(source="files", files=file_notes)
+        notes += [f"model errors read from {n}" for n in file_notes]
+    elif args.models and args.data:
+        t0 = time.perf_counter()
+        res, plot, why = compute_model_eval(args.models, args.data, args.eval_samples, args.eval_starts,
+                                            args.seed, out)
+        evals = res.get("models", {})
+        section.update(source="computed", meta=res.get("meta"), wall_s=time.perf_counter() - t0)
+        if why:
+            notes.append(f"model errors not computed: {why}")
+        else:
+            notes.append(f"model errors computed on the test split of {args.data} in {time.perf_counter() - t0:.0f} s")
+        if plot:
+            plots.append(str(plot))
+    else:
+        files = sorted(str(p) for p in (Path(args.models).glob("*/evaluation.json") if args.models else []))
+        if files:
+            evals, file_notes = report.load_model_evals(files)
+            section.update(source="checkpoint evaluation.json", files=file_notes)
+            notes += [f"model errors read from {n} (no --data: Fig. 5.2 not drawn)" for n in file_notes]
+        else:
+            evals = {}
+            notes.append("model errors skipped: pass --model-eval FILE.json, or --models DIR with --data DIR")
+    if args.models and not args.data:
+        notes.append("multi-step prediction plot (Fig. 5.2) skipped: needs --models and --data")
+    section["models"] = evals
+    return evals, section, plots, notes
+
+
+# ----- main -------------------------------------------------------------------------------------------
+
+def build_parser():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/thesis")
+    p.add_argument("--controllers", default=None, help="comma list (default: every available; small/quick: stable)")
+    p.add_argument("--models", default=None, help="directory with lstm/, gp/, transformer/ checkpoints")
+    p.add_argument("--data", default=None, help="dataset directory: model errors on its test split (with --models)")
+    p.add_argument("--model-eval", action="append", default=[], metavar="FILE.json",
+                   help="model evaluation results (pushjax evaluate --json, experiments/models_gpu.py); repeatable")
+    mode = p.add_mutually_exclusive_group()
+    mode.add_argument("--small", action="store_true", help="planar car, 256 samples, stable only: a 2-core CPU run")
+    mode.add_argument("--quick", action="store_true", help="one short path per experiment, few samples (tests)")
+    mode.add_argument("--full", action="store_true", help="the full run even without a GPU")
+    p.add_argument("--preset", default=None, choices=sorted(PRESETS), help="named settings overrides")
+    p.add_argument("--seed", type=int, default=0, help="the MPC's seed (mpc.seed)")
+    p.add_argument("--extra-offsets", default=None,
+                   help="comma list of extra lateral displacements (cm) for the +-5 cm goal; default -5,5 "
+                        "(quick: none); 'none' to skip")
+    p.add_argument("--budget-min", type=float, default=None,
+                   help="wall-clock budget of the closed loops, minutes; runs past it are skipped and "
+                        "counted as such (default: 7 in the full run, none otherwise)")
+    p.add_argument("--eval-samples", type=int, default=2000, help="single-step samples of the model errors")
+    p.add_argument("--eval-starts", type=int, default=8, help="rollout starts per test trajectory and distance")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--set", action="append", default=[])
+    return p
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--out", default="results/thesis")
-    p.add_argument("--controllers", default=None, help="comma list (default: all with a model; --small: stable)")
-    p.add_argument("--models", default=None, help="directory with lstm/, gp/, transformer/ checkpoints")
-    p.add_argument("--small", action="store_true", help="planar car, 256 samples, stable only: a 2-core CPU run")
-    p.add_argument("--set", action="append", default=[])
-    args = p.parse_args(argv)
-    overrides = (["scene.car_model=planar", "mpc.samples=256"] if args.small else []) + args.set
+    import jax
+
+    args = build_parser().parse_args(argv)
+    t_start = time.perf_counter()
+    backend = jax.default_backend()
+    mode, notes = choose_mode(args, backend)
+    base = {"quick": QUICK_OVERRIDES, "small": SMALL_OVERRIDES, "full": ()}[mode]
+    preset = PRESETS[args.preset] if args.preset else ()
+    overrides = list(base) + list(preset) + [f"mpc.seed={args.seed}"] + list(args.set)
     settings = config_lib.override(Settings(), overrides)
-    names = (args.controllers.split(",") if args.controllers else
-             ["stable"] if args.small else
-             ["stable", "mjx"] + [m for m in ("lstm", "gp", "transformer") if args.models and (Path(args.models) / m).exists()])
+    names, cnotes = available_controllers(args, mode)
+    notes += cnotes
+    if args.extra_offsets is None:
+        extra = () if mode == "quick" else EXTRA_OFFSETS_CM
+    elif args.extra_offsets.strip().lower() in ("none", ""):
+        extra = ()
+    else:
+        extra = tuple(float(v) for v in args.extra_offsets.split(","))
+    offsets = (-1.0, 1.0) if mode == "quick" else OFFSETS_CM
+    budget = Budget(args.budget_min if args.budget_min is not None else (7.0 if mode == "full" else None))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    print(f"thesis experiments: mode={mode}, backend={backend}, car={settings.scene.car_model}, "
+          f"controllers={names}, overrides={overrides}", flush=True)
+    for n in notes:
+        print(f"note: {n}", flush=True)
+
+    evals, eval_section, plots, enotes = model_evaluation(args, out)
+    notes += enotes
     env = PushEnv(settings.scene, settings.sim)
-    experiments = {"1: semicircles": {f"semicircle R={r} m": semicircle(float(r)) for r in (3, 5, 7)}}
-    planned = planned_paths(settings)
-    experiments["2: planner references"] = planned
-    results = {"device": device_info(), "overrides": overrides, "rows": []}
-    md = ["# Thesis experiments (pushjax)", "", f"settings overrides: {overrides}", ""]
+    exps, exp3_paths = experiment_paths(settings, mode == "quick")
+    results = {"device": device_info(), "mode": mode, "backend": backend, "car_model": settings.scene.car_model,
+               "controllers": names, "overrides": overrides, "preset": args.preset, "seed": args.seed,
+               "offsets_cm": list(offsets), "extra_offsets_cm": list(extra), "rows": [], "controller_overrides": {}}
+    all_logs = {}
     for name in names:
-        run_settings = dataclasses.replace(settings, run=dataclasses.replace(
-            settings.run, controller=name, model_dir=str(Path(args.models) / name) if args.models else None))
-        mpc = build_mpc(run_settings)
-        loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
-        for exp, paths in experiments.items():
-            runs, per_path = [], {}
-            t0 = time.perf_counter()
-            for label, path in paths.items():
-                ref = Reference.from_points(path)
-                max_time = 2.0 * float(ref.length) / settings.mpc.speed + 5.0
-                log = loop.run(ref, max_time=max_time)[0]
-                m = score(log, path, settings.run.goal_tolerance)
-                runs.append({"path": label, **m})
-                per_path[label] = (path, [(name, log)])
-            results["rows"].append({"controller": name, "experiment": exp, "runs": runs,
-                                    "aggregate": metrics.aggregate(runs), "wall_s": time.perf_counter() - t0})
-            plot_experiment(per_path, out / f"exp{exp[0]}_{name}.png", f"experiment {exp} - {name} MPC")
-        # Experiment 3: initial lateral displacements, one batched loop per planner reference.
-        runs, per_path = [], {}
+        extra_over = list(CONTROLLER_OVERRIDES.get(name, ())) if mode == "full" else []
+        cs = config_lib.override(settings, extra_over) if extra_over else settings
+        cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
+        results["controller_overrides"][name] = extra_over
+        if budget.left() <= 0:
+            notes.append(f"{name}: not run, time budget spent")
+            continue
         t0 = time.perf_counter()
-        for label, path in planned.items():
-            ref = Reference.from_points(path)
-            max_time = 2.0 * float(ref.length) / settings.mpc.speed + 5.0
-            logs = loop.run(ref, max_time=max_time, batch_offsets=np.array(OFFSETS_CM) / 100.0)
-            for off, log in zip(OFFSETS_CM, logs):
-                runs.append({"path": label, "offset_cm": off, **score(log, path, settings.run.goal_tolerance)})
-            per_path[label] = (path, [(f"{off:+.0f} cm", log) for off, log in zip(OFFSETS_CM, logs)])
-        results["rows"].append({"controller": name, "experiment": "3: initial displacement", "runs": runs,
-                                "aggregate": metrics.aggregate(runs), "wall_s": time.perf_counter() - t0})
-        plot_experiment(per_path, out / f"exp3_{name}.png", f"experiment 3 - {name} MPC, lateral offsets")
-        print(table([r for r in results["rows"] if r["controller"] == name], f"{name} MPC"))
-    md.append(table(results["rows"], "All experiments (success = within 3 cm of the goal without losing contact)"))
-    md.append("\nPer run:\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | end |\n|---|---|---|---|---|---|---|---|")
+        rows, logs = run_controller(name, cs, env, exps, exp3_paths, offsets, extra, budget)
+        results["rows"] += rows
+        all_logs[name] = logs
+        skipped = sum(r["skipped"] for r in rows)
+        if skipped:
+            notes.append(f"{name}: {skipped} runs skipped, time budget spent")
+        print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        if not args.no_plots:
+            for exp, per_path in logs.items():
+                if per_path:
+                    tag = exp.split(":")[0]
+                    plots.append(str(plot_experiment(per_path, out / f"exp{tag}_{name}.png",
+                                                     f"experiment {exp} - {name} MPC")))
+            plots.append(str(plot_slide_steer(name, logs, cs, out / f"slide_steer_{name}.png")))
+
+    ran = [n for n in names if n in all_logs]
+    tables, md_tables = {}, []
+    for tid in ("5.1", "5.2", "5.3", "5.4"):
+        if tid == "5.2":
+            md, js = report.table_5_2(evals, "" if evals else "; ".join(n for n in enotes if "skipped" in n))
+        else:
+            md, js = report.closed_loop_table(tid, results["rows"], ran, evals)
+        tables[tid] = js
+        md_tables.append(md)
+    goals_md, goals_js = report.goals(results["rows"], ran)
+    limits = {k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
+              for k, (sl, lo, hi) in stable_limits(settings).items()}
+    results.update(tables=tables, goals=goals_js, model_eval=eval_section, plots=plots, notes=notes,
+                   stable_steer_limits_rad=limits, wall_s=time.perf_counter() - t_start)
+
+    md = ["# Thesis experiments (pushjax)", "",
+          f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
+          f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
+          f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}.", "",
+          f"settings overrides: `{overrides}`"
+          + "".join(f"; {n}: `{o}`" for n, o in results["controller_overrides"].items() if o), "",
+          "Success = block within 3 cm of the goal without losing contact; PTE = mean distance of the block to "
+          "the reference; DFC = mean |slide of the block along the bumper|. Thesis values beside ours "
+          "(thesis chapter 5; its sim used CPU MuJoCo and its own MPC).", ""]
+    if notes:
+        md += ["Notes:", ""] + [f"* {n}" for n in notes] + [""]
+    md += md_tables + [goals_md]
+    md.append("\n## Per run\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | "
+              "goal error (cm) | end |\n|---|---|---|---|---|---|---|---|---|")
     for r in results["rows"]:
         for run in r["runs"]:
             md.append(f"| {r['controller']} | {r['experiment']} | {run['path']} | {run.get('offset_cm', 0):+.0f} | "
-                      f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | {run['lost_reason']} |")
+                      f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | "
+                      f"{100 * run['goal_error_m']:.2f} | {run['lost_reason']} |")
+    md += ["", f"Wall time {results['wall_s']:.0f} s. Plots: " + ", ".join(Path(p).name for p in plots)]
     (out / "tables.md").write_text("\n".join(md) + "\n")
     write_json(out, "thesis", results)
+    print("\n".join(md_tables) + "\n" + goals_md)
     return 0
 
 

@@ -40,3 +40,103 @@ def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectorie
     fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, slide_limit: float | None = None,
+                        title: str = "sliding along the bumper against steering") -> Path:
+    """Thesis Figs. 5.4/5.5: the block's slide along the bumper (cm) against the steering angle (rad).
+
+    ``panels``: ``{title: [(label, steer (T,), slide (T,) m), ...]}``, one subplot each; points are
+    coloured by the sign and size of the steering (right turns pink, left turns violet, as in the
+    thesis) and the first run of a panel is drawn as points, later runs as thin lines. ``limits``:
+    ``{name: (delta_min, delta_max)}`` stable-push steering limits (rad, vertical lines), or
+    ``{name: (slides (M,) m, delta_min (M,), delta_max (M,))}`` for limits that depend on the block's
+    offset (curves). ``slide_limit`` m: where the block leaves the bumper (horizontal lines).
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    n = max(1, len(panels))
+    cols = min(n, 3)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.4 * rows), squeeze=False)
+    styles = ["--", ":", "-.", (0, (5, 1))]
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    flat = [a for row in axes for a in row]
+    for k in range(len(panels), len(flat)):
+        flat[k].axis("off")
+    sc = None
+    for ax, (name, runs) in zip(flat, panels.items()):
+        for j, (label, steer, slide) in enumerate(runs):
+            steer, slide = np.asarray(steer, float), 100.0 * np.asarray(slide, float)
+            if j == 0:
+                sc = ax.scatter(steer, slide, c=steer, cmap="cool", s=6,
+                                vmin=-0.4, vmax=0.4, label=label, zorder=3)
+            else:
+                ax.plot(steer, slide, "-", lw=0.7, alpha=0.8, color=colors[j % len(colors)], label=label)
+        for k, (lname, lim) in enumerate((limits or {}).items()):
+            st = styles[k % len(styles)]
+            if len(lim) == 2:
+                for v in lim:
+                    ax.axvline(float(v), color="k", ls=st, lw=1, label=f"{lname} limit" if v == lim[0] else None)
+            else:
+                s, lo, hi = (np.asarray(x, float) for x in lim)
+                ax.plot(lo, 100 * s, color="k", ls=st, lw=1, label=f"{lname} limit")
+                ax.plot(hi, 100 * s, color="k", ls=st, lw=1)
+        if slide_limit is not None:
+            for v in (-slide_limit, slide_limit):
+                ax.axhline(100 * v, color="r", ls=":", lw=1, label="bumper end" if v > 0 else None)
+        ax.set_title(name, fontsize=9)
+        ax.set_xlabel("steering (rad, + = left)")
+        ax.set_ylabel("slide along the bumper (cm, + = car's left)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6, loc="best")
+    if sc is not None:
+        fig.colorbar(sc, ax=flat, shrink=0.8, label="steering (rad)")
+    fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def plot_block_predictions(panels, path: str | Path, title: str = "multi-step block predictions") -> Path:
+    """Thesis Fig. 5.2: predicted against recorded block paths over held-out trajectories.
+
+    ``panels``: ``{title: {"recorded": (T, 2), model name: (T, 2), ...}}`` world xy in m, one subplot
+    per trajectory; the recorded path is black, each model a coloured dashed line.
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    n = max(1, len(panels))
+    cols = min(n, 2)
+    rows = -(-n // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.5 * cols, 5 * rows), squeeze=False)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for k, (name, paths) in enumerate(panels.items()):
+        ax = axes[k // cols][k % cols]
+        j = 0
+        for label, xy in paths.items():
+            xy = np.asarray(xy, float)
+            if label == "recorded":
+                ax.plot(xy[:, 0], xy[:, 1], "k-", lw=2, label="recorded")
+                ax.plot(*xy[0], "ko", ms=4)
+            else:
+                ax.plot(xy[:, 0], xy[:, 1], "--", lw=1.3, color=colors[j % len(colors)], label=label)
+                j += 1
+        ax.set_title(name, fontsize=9)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for k in range(n, rows * cols):
+        axes[k // cols][k % cols].axis("off")
+    fig.suptitle(title)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
