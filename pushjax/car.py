@@ -67,18 +67,35 @@ def step_euler(pose, control, dt, params: CarParams = CarParams()):
 
 
 def rollout(pose, controls, dt, params: CarParams = CarParams(), exact: bool = True):
-    """Poses after each control of ``controls (..., H, 2)`` from ``pose (..., 3)``; returns (..., H, 3)."""
+    """Poses after each control of ``controls (..., H, 2)`` from ``pose (..., 3)``; returns (..., H, 3).
+
+    The exact form has no sequential loop: step ``t`` moves the car by the arc ``exp(xi_t dt)`` in its
+    frame, whose heading before that step is ``theta_0 + sum_{j<t} dtheta_j``, so two cumulative sums
+    (headings, then world displacements) give every pose at once. On a GPU this is two kernels
+    instead of ``H`` loop iterations (a ``lax.scan`` step costs ~15 us of launch and sync there).
+    """
+    controls = jnp.asarray(controls, jnp.float32)
+    pose = jnp.broadcast_to(jnp.asarray(pose, jnp.float32), controls.shape[:-2] + (3,))
+    if exact:
+        return arc_rollout(pose, se2.exp(body_twist(controls, params) * jnp.asarray(dt, jnp.float32)))
     import jax
 
-    step = step_exact if exact else step_euler
-
     def body(p, u):
-        p = step(p, u, dt, params)
+        p = step_euler(p, u, dt, params)
         return p, p
 
-    pose = jnp.broadcast_to(jnp.asarray(pose, jnp.float32), controls.shape[:-2] + (3,))
-    _, poses = jax.lax.scan(body, pose, jnp.moveaxis(jnp.asarray(controls, jnp.float32), -2, 0))
+    _, poses = jax.lax.scan(body, pose, jnp.moveaxis(controls, -2, 0))
     return jnp.moveaxis(poses, 0, -2)
+
+
+def arc_rollout(pose, steps):
+    """World poses ``(..., H, 3)`` after composing ``pose (..., 3)`` with the body-frame motions
+    ``steps (..., H, 3)`` in turn: ``pose * steps_1 * ... * steps_t`` for each ``t``."""
+    dtheta = steps[..., 2]
+    heading_after = pose[..., None, 2] + jnp.cumsum(dtheta, axis=-1)
+    moved = se2.rotate(heading_after - dtheta, steps[..., :2])
+    xy = pose[..., None, :2] + jnp.cumsum(moved, axis=-2)
+    return jnp.concatenate([xy, se2.wrap_angle(heading_after)[..., None]], axis=-1)
 
 
 def ackermann_angles(steer, params: CarParams = CarParams()):

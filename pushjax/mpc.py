@@ -239,7 +239,7 @@ class MPC:
             return jnp.tile(reference.at(progress + c.lookahead), (c.horizon, 1))
         # One waypoint per step, where the block should be at the nominal speed (beyond the thesis).
         t = jnp.arange(1, c.horizon + 1) * c.step_dt
-        return jax.vmap(reference.at)(progress + c.speed * t)
+        return reference.at(progress + c.speed * t)
 
     def cost(self, block, rel, controls, ref):
         """Per-candidate cost (K,) of world block poses (K, H, 3) against reference poses (H, 3)."""
@@ -253,11 +253,14 @@ class MPC:
         return jnp.where(jnp.isfinite(total), total, jnp.inf)
 
     def shift(self, plan):
-        """The plan advanced by ``control_dt`` (linear interpolation, last value held)."""
+        """The plan advanced by ``control_dt`` (linear interpolation, last value held). The sample
+        times are static, so this is a gather and a blend (no search on the device)."""
         c = self.config
-        t = jnp.arange(c.horizon) * c.step_dt + c.control_dt
-        grid = jnp.arange(c.horizon) * c.step_dt
-        return jnp.stack([jnp.interp(t, grid, plan[:, k]) for k in range(2)], axis=-1)
+        u = np.arange(c.horizon) + c.control_dt / c.step_dt
+        lo = np.minimum(np.floor(u), c.horizon - 1).astype(np.int32)
+        hi = np.minimum(lo + 1, c.horizon - 1)
+        f = jnp.asarray(np.clip(u - lo, 0.0, 1.0)[:, None], jnp.float32)
+        return plan[lo] * (1.0 - f) + plan[hi] * f
 
     def noise(self, key, shape):
         c = self.config

@@ -13,6 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pushjax import se2
+
 DEFAULT_SIZE = 1024
 
 
@@ -94,7 +96,8 @@ def parse(spec: str) -> np.ndarray:
 
 
 class Reference(struct.PyTreeNode):
-    """A path resampled to fixed size: ``points (M, 3)`` (x m, y m, heading rad), ``s (M,)`` arc length."""
+    """A path resampled to fixed size: ``points (M, 3)`` (x m, y m, heading rad), ``s (M,)`` arc length,
+    evenly spaced (build it with :meth:`from_points`; :meth:`at` relies on the even spacing)."""
 
     points: jnp.ndarray
     s: jnp.ndarray
@@ -128,12 +131,19 @@ class Reference(struct.PyTreeNode):
         return self.points[-1]
 
     def at(self, s):
-        """Pose (3,) at arc length ``s`` (clipped to the path)."""
-        s = jnp.clip(s, 0.0, self.length)
-        x = jnp.interp(s, self.s, self.points[:, 0])
-        y = jnp.interp(s, self.s, self.points[:, 1])
-        i = jnp.clip(jnp.searchsorted(self.s, s), 0, self.s.shape[0] - 1)
-        return jnp.stack([x, y, self.points[i, 2]])
+        """Pose ``(..., 3)`` at arc lengths ``s (...)`` m (clipped to the path), linearly interpolated.
+
+        ``from_points`` spaces the points evenly in arc length, so the segment is found by division
+        rather than a search: on a GPU a search is a loop with a host round trip per iteration.
+        """
+        m = self.s.shape[0]
+        u = jnp.clip(s, 0.0, self.length) * ((m - 1) / jnp.maximum(self.length, 1e-12))
+        i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, m - 2)
+        f = (u - i)[..., None]
+        p0, p1 = self.points[i], self.points[i + 1]
+        xy = p0[..., :2] + f * (p1[..., :2] - p0[..., :2])
+        heading = p0[..., 2:] + f * se2.angle_diff(p1[..., 2:], p0[..., 2:])
+        return jnp.concatenate([xy, heading], axis=-1)
 
     def nearest(self, xy, s_lo=None, s_hi=None):
         """Arc length of the path point nearest to ``xy (2,)``, optionally within [s_lo, s_hi]."""

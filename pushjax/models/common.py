@@ -121,6 +121,36 @@ class ChainedHeads(nn.Module):
         return jnp.concatenate([x, y, t], -1)
 
 
+def mlp_apply(p, x, activate_last: bool = True):
+    """:class:`MLP` from its parameter dict ``p`` (``dense0``, ``dense1``, ...), as plain jnp."""
+    n = len(p)
+    for i in range(n):
+        x = x @ p[f"dense{i}"]["kernel"] + p[f"dense{i}"]["bias"]
+        if activate_last or i < n - 1:
+            x = jax.nn.relu(x)
+    return x
+
+
+def chained_heads_apply(p, h):
+    """:class:`ChainedHeads` from its parameters, with the three heads' products on ``h`` fused
+    into one: ``[h, x, y] W = h W_h + x w_x + y w_y``, so one matrix product serves all heads and
+    the chained inputs enter as rank-one terms. ``h (..., F) -> (..., 3)``."""
+    names = ("head_x", "head_y", "head_theta")
+    f = h.shape[-1]
+    first = [p[k]["dense0"] for k in names]
+    both = h @ jnp.concatenate([d["kernel"][:f] for d in first], -1)
+    parts = jnp.split(both, 3, axis=-1)
+    outs = []
+    for k, d, part in zip(names, first, parts):
+        z = part + d["bias"]
+        for j, prev in enumerate(outs):  # the chained inputs: x for y; x and y for theta
+            z = z + prev * d["kernel"][f + j]
+        rest = {f"dense{i - 1}": p[k][f"dense{i}"] for i in range(1, len(p[k]))}
+        z = jax.nn.relu(z) if rest else z
+        outs.append(mlp_apply(rest, z, activate_last=False) if rest else z)
+    return jnp.concatenate(outs, -1)
+
+
 def check_positive(name: str, value: int) -> None:
     if int(value) < 1:
         raise ValueError(f"{name}={value} must be >= 1")

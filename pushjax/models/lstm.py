@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from pushjax.config import ConfigError, Validated, param
+from pushjax import car as car_lib
 from pushjax.models import common
 from pushjax.models.base import MAX_HISTORY, History, PushModel
 
@@ -65,16 +66,72 @@ class LSTMCell(nn.Module):
 
 
 class LSTMNet(nn.Module):
-    """One step: ``(state, pose_n (..., 3), control_n (..., 2)) -> (state, delta_n (..., 3))``."""
+    """One step: ``(state, pose_n (..., 3), control_n (..., 2)) -> (state, delta_n (..., 3))``.
+
+    The reference form of the network (training uses it); :class:`LSTMModel` rolls out the same
+    equations with hoisted and fused matrix products (:func:`_fast_cell`), tested equal to this.
+    """
 
     cfg: LSTMConfig
 
-    @nn.compact
+    def setup(self):
+        self.pose_enc = common.MLP(self.cfg.pose_features)
+        self.ctrl_enc = common.MLP(self.cfg.control_features)
+        self.cell = LSTMCell(self.cfg.hidden)
+        self.heads = common.ChainedHeads(self.cfg.head_features)
+
     def __call__(self, state, pose_n, ctrl_n):
-        x = jnp.concatenate([common.MLP(self.cfg.pose_features, name="pose_enc")(pose_n),
-                             common.MLP(self.cfg.control_features, name="ctrl_enc")(ctrl_n)], -1)
-        state = LSTMCell(self.cfg.hidden, name="cell")(state, x)
-        return state, common.ChainedHeads(self.cfg.head_features, name="heads")(state[1])
+        x = jnp.concatenate([self.pose_enc(pose_n), self.ctrl_enc(ctrl_n)], -1)
+        state = self.cell(state, x)
+        return state, self.heads(state[1])
+
+
+def _gates(z, c):
+    """LSTM state update from the gate pre-activations ``z (..., 4 H)`` (order i, f, g, o)."""
+    i, f, g, o = jnp.split(z, 4, axis=-1)
+    c = jax.nn.sigmoid(f + 1.0) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+    return c, jax.nn.sigmoid(o) * jnp.tanh(c)
+
+
+def _unroll(steps: int) -> int:
+    """Loop unrolling for ``steps`` sequential cells. On accelerators every loop iteration costs a
+    host round trip, so short loops unroll fully and long ones in blocks of 16 (bounded compile
+    time); on the CPU an iteration is cheap and unrolling only lengthens compiles."""
+    if jax.default_backend() == "cpu":
+        return 1
+    return max(1, steps) if steps <= 128 else 16
+
+
+class _FastWeights(struct.PyTreeNode):
+    """The LSTM's parameters rearranged for rollouts: the gate matrix split by input rows."""
+
+    norm: dict
+    pose_enc: dict
+    ctrl_enc: dict
+    heads: dict
+    w_pose: jax.Array       # (P, 4 H) gate rows of the pose features
+    w_ctrl: jax.Array       # (C, 4 H) gate rows of the control features
+    hidden: jax.Array       # (H, 4 H) gate rows of the hidden state
+    pose_hidden: jax.Array  # (P + H, 4 H) pose and hidden rows together (one product per step)
+    bias: jax.Array         # (4 H,)
+
+    @classmethod
+    def of(cls, params, cfg: LSTMConfig) -> "_FastWeights":
+        net = params["net"]
+        kernel, bias = net["cell"]["gates"]["kernel"], net["cell"]["gates"]["bias"]
+        p, c = cfg.pose_features[-1], cfg.control_features[-1]
+        return cls(norm=params["norm"], pose_enc=net["pose_enc"], ctrl_enc=net["ctrl_enc"], heads=net["heads"],
+                   w_pose=kernel[:p], w_ctrl=kernel[p:p + c], hidden=kernel[p + c:],
+                   pose_hidden=jnp.concatenate([kernel[:p], kernel[p + c:]], 0), bias=bias)
+
+    def control_gates(self, control):
+        """``ctrl_features(control) @ W_ctrl + b``: (..., 2) -> (..., 4 H)."""
+        return common.mlp_apply(self.ctrl_enc, common.norm_ctrl(self.norm, control)) @ self.w_ctrl + self.bias
+
+    def input_gates(self, pose, control):
+        """Gate pre-activations of true inputs, without the hidden-state part: (..., 4 H)."""
+        return (common.mlp_apply(self.pose_enc, common.norm_pose(self.norm, pose)) @ self.w_pose
+                + self.control_gates(control))
 
 
 class LSTMCarry(struct.PyTreeNode):
@@ -110,22 +167,47 @@ class LSTMModel(PushModel):
         return self.net.apply({"params": params["net"]}, state, common.norm_pose(s, pose), common.norm_ctrl(s, control))
 
     def init(self, params, history: History) -> LSTMCarry:
+        """Encodes the valid history rows before the current one. The encoders and the input half
+        of the gate product see true poses and controls, so they run on all rows at once; only
+        ``h @ W_h`` is sequential (unrolled: each loop iteration costs a host round trip on a GPU)."""
         n = history.block_rel.shape[0]
         valid = jnp.arange(n - 1) >= n - history.length
+        w = _FastWeights.of(params, self.config)
+        pre = w.input_gates(history.block_rel[:-1], history.control[:-1])
 
         def body(state, row):
-            pose, control, ok = row
-            new, _ = self._cell(params, state, pose, control)
+            z, ok = row
+            new = _gates(z + state[1] @ w.hidden, state[0])
             return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state), None
 
-        (c, h), _ = jax.lax.scan(body, self.zero_state(), (history.block_rel[:-1], history.control[:-1], valid))
-        return LSTMCarry(c=c, h=h, block_rel=history.current, car=jnp.asarray(history.car, jnp.float32))
+        (c, h), _ = jax.lax.scan(body, self.zero_state(), (pre, valid), unroll=_unroll(n - 1))
+        return LSTMCarry(c=c, h=h, block_rel=jnp.asarray(history.current, jnp.float32),
+                         car=jnp.asarray(history.car, jnp.float32))
 
     def step(self, params, carry: LSTMCarry, car_pose, control):
         (c, h), delta_n = self._cell(params, (carry.c, carry.h), carry.block_rel, control)
         rel = common.apply_delta(carry.block_rel, common.denorm_delta(params["norm"], delta_n))
         car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)
         return LSTMCarry(c=c, h=h, block_rel=rel, car=car), rel
+
+    def rollout_world(self, params, carry: LSTMCarry, car_pose, controls):
+        """(car (H, 3), block_rel (H, 3)), equal to scanning :meth:`step`. The car's arcs need no
+        loop; the control encoder and its gate product run on all H steps at once; per step only
+        the pose encoder, one fused gate product and one fused head product remain."""
+        w = _FastWeights.of(params, self.config)
+        cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
+        ctrl_pre = w.control_gates(controls)
+
+        def body(state, pre):
+            c, h, rel = state
+            feat = common.mlp_apply(w.pose_enc, common.norm_pose(w.norm, rel))
+            c, h = _gates(pre + jnp.concatenate([feat, h], -1) @ w.pose_hidden, c)
+            rel = common.apply_delta(rel, common.denorm_delta(w.norm, common.chained_heads_apply(w.heads, h)))
+            return (c, h, rel), rel
+
+        start = (carry.c, carry.h, jnp.asarray(carry.block_rel, jnp.float32))
+        _, rels = jax.lax.scan(body, start, ctrl_pre, unroll=_unroll(controls.shape[-2]))
+        return cars, rels
 
     def sequence_deltas(self, params, block_rel, control):
         """Teacher forcing: normalised predicted deltas ``(W, 3)`` from true ``block_rel (W, 3)`` and

@@ -9,11 +9,9 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 
 from pushjax import car as car_lib
-from pushjax import se2
 from pushjax.models.base import History, MarkovCarry, PushModel
 
 
@@ -30,12 +28,7 @@ class StableModel(PushModel):
         return carry.replace(car=car), carry.block_rel
 
     def rollout_world(self, params, carry: MarkovCarry, car_pose, controls):
-        """(car (H, 3), block_rel (H, 3)) in O(log H) depth: the car's pose after step t is
-        ``car_pose * exp(xi_1) * ... * exp(xi_t)`` and SE(2) composition is associative, so a parallel
-        prefix (``associative_scan``) replaces the sequential scan; this matters on GPUs, where each
-        step of a scan costs a kernel launch."""
-        twists = car_lib.body_twist(controls, self.car_params) * self.dt
-        steps = se2.exp(twists)
-        prefix = jax.lax.associative_scan(se2.compose, steps, axis=-2)
-        cars = se2.compose(jnp.asarray(car_pose, jnp.float32)[..., None, :], prefix)
+        """(car (H, 3), block_rel (H, 3)) without a sequential loop (see :func:`pushjax.car.rollout`):
+        the block rides along, so only the car moves."""
+        cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
         return cars, jnp.broadcast_to(carry.block_rel, cars.shape)
