@@ -1,8 +1,9 @@
 """Optimal x-y-theta lattice search, compiled with ``jax.jit``.
 
-The search is a dense wavefront: every iteration relaxes all primitives from all states at once
-(``g[end] = min(g[end], g[start] + cost)``, one shifted slice per primitive), inside a
-``lax.while_loop``. An admissible Euclidean heuristic ``h`` bounds what can still matter: the loop
+:meth:`Lattice.search` is a dense wavefront: every iteration relaxes all primitives from all states
+at once (``g[end] = min(g[end], g[start] + cost)``, one shifted slice per primitive), inside a
+``lax.while_loop``. (:mod:`pushjax.planning.frontier` has the planner's queries: an A* over
+fixed-capacity arrays and this wavefront, both with the path read back on the device.) An admissible Euclidean heuristic ``h`` bounds what can still matter: the loop
 stops as soon as no state improved with ``g + h`` below the best goal cost found. Then every state on
 an optimal path is exact (its predecessor would otherwise have improved with ``g + h <= f* < best``),
 so the result is optimal. Costs are integers in micrometres, as SBPL keeps integer costs: sums are
@@ -19,9 +20,9 @@ import math
 from functools import partial
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
+from pushjax.planning.frontier import wavefront
 from pushjax.planning.primitives import PrimitiveSet
 
 INF = (1 << 30) - 1  # INF + INF still fits in int32
@@ -123,42 +124,9 @@ class Lattice:
         number of wavefront iterations.
 
         costs: (P, H, W) int32 from :meth:`edge_costs`; start: (3,) int32 (heading bin, row j,
-        column i); goal_mask: (H, W) bool; heuristic: (H, W) int32.
+        column i); goal_mask: (H, W) bool; heuristic: (H, W) or (n, H, W) int32.
         """
-        n = self.prims.num_headings
-        h, w = self.shape
-        m = int(max(np.abs(self.dx).max(), np.abs(self.dy).max()))
-        groups = [np.flatnonzero(self.end == b) for b in range(n)]
-        g0 = jnp.full((n, h, w), INF, dtype=jnp.int32).at[start[0], start[1], start[2]].set(0)
-
-        def goal_best(g):
-            return jnp.min(jnp.where(goal_mask[None], g, INF))
-
-        def relax(g):
-            gp = jnp.pad(g, ((0, 0), (m, m), (m, m)), constant_values=INF)
-            rows = []
-            for b in range(n):
-                best = g[b]
-                for k in groups[b]:
-                    sj, si = m - int(self.dy[k]), m - int(self.dx[k])
-                    cand = gp[int(self.start[k]), sj: sj + h, si: si + w] + costs[k]
-                    best = jnp.minimum(best, cand)
-                rows.append(best)
-            return jnp.stack(rows)
-
-        def cond(state):
-            return state[2]
-
-        def body(state):
-            g, best, _, it = state
-            new = relax(g)
-            best = jnp.minimum(best, goal_best(new))
-            promising = (new < g) & (new + heuristic[None] < best)
-            return new, best, jnp.any(promising), it + 1
-
-        state = (g0, goal_best(g0), jnp.asarray(True), jnp.asarray(0, jnp.int32))
-        g, best, _, iters = jax.lax.while_loop(cond, body, state)
-        return g, best, iters
+        return wavefront(self, costs, (start[0], start[1], start[2]), goal_mask, heuristic)
 
     def extract(self, g: np.ndarray, costs: np.ndarray, goal_mask: np.ndarray):
         """Primitive indices and start states ``[(k, (b, j, i)), ...]`` of an optimal path, start

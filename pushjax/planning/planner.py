@@ -12,10 +12,11 @@ import dataclasses
 import math
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pushjax.planning import occupancy
+from pushjax.planning import frontier, occupancy
 from pushjax.planning.config import PlannerConfig
 from pushjax.planning.lattice import COST_UNIT, INF, Lattice
 from pushjax.planning.primitives import PrimitiveSet
@@ -73,22 +74,50 @@ def resample(poses: np.ndarray, spacing: float) -> np.ndarray:
 
 
 class Planner:
-    """Plans on one map with one primitive set; construction does the per-map work (inflation and
-    move costs), :meth:`plan` the per-query work (a compiled search)."""
+    """Plans on one map with one primitive set; construction does the per-map work (inflation, move
+    costs, the heuristic table and compiling), :meth:`plan` the per-query work (one compiled call).
+
+    ``search``: 'frontier' (A* over fixed-capacity arrays; the default on the CPU), 'wavefront' (dense
+    sweeps; the default on accelerators) or 'auto'. ``heuristic_sweeps`` bounds the Bellman-Ford
+    sweeps of the heuristic table (any number keeps it admissible; more make it tighter).
+    """
 
     def __init__(self, prims: PrimitiveSet, grid: occupancy.OccupancyMap, config: PlannerConfig,
-                 footprint=None, car_offset: float = 0.27):
+                 footprint=None, car_offset: float = 0.27, search: str = "auto", heuristic_sweeps: int = 40):
         if abs(prims.resolution - grid.resolution) > 1e-9:
             raise ValueError(f"primitive resolution {prims.resolution} m does not match the map's "
                              f"{grid.resolution} m")
+        if search not in ("auto", "frontier", "wavefront"):
+            raise ValueError(f"search={search!r} must be 'auto', 'frontier' or 'wavefront'")
+        if search == "auto":
+            search = "frontier" if jax.default_backend() == "cpu" else "wavefront"
         self.prims, self.grid, self.config = prims, grid, config
         self.car_offset = car_offset
+        self.search = search
         n = prims.num_headings
         self.kernels = occupancy.footprint_kernels(footprint, grid.resolution, n)
         self.blocked = occupancy.inflate(grid, self.kernels)
         self.lattice = Lattice.build(prims, grid.shape, config.rotate_cost_m_per_rad)
         self.costs = self.lattice.edge_costs(self.blocked)
-        self._costs_dev = jnp.asarray(self.costs)
+        self._costs_dev_cache = None
+        tol_cells = config.goal_tolerance / grid.resolution
+        self._goal_r = int(math.floor(frontier.goal_radius_cells(tol_cells)))
+        self.tables = frontier.Tables(self.lattice)
+        self.table = frontier.cost_to_go_table(self.lattice, frontier.goal_radius_cells(tol_cells),
+                                               heuristic_sweeps)
+        if search == "frontier":
+            self._query_costs = jnp.asarray(self.tables.start_costs(self.lattice, self.costs))
+            self._query = frontier.make_frontier_query(self.lattice, self.tables, self._goal_r)
+        else:
+            self._query_costs = self._costs_dev
+            self._query = frontier.make_wavefront_query(self.lattice, self.tables, self._goal_r)
+
+    @property
+    def _costs_dev(self):
+        """Move costs ``(P, H, W)`` on the device (for the dense wavefront)."""
+        if self._costs_dev_cache is None:
+            self._costs_dev_cache = jnp.asarray(self.costs)
+        return self._costs_dev_cache
 
     def snap(self, pose):
         """(heading bin, row, column) of the lattice state nearest ``pose`` (x, y, theta)."""
@@ -108,6 +137,21 @@ class Planner:
         if not mask.any():
             mask = dist <= dist.min() + 1e-12
         return mask, (gi, gj)
+
+    def goal_window(self, goal_xy):
+        """The goal's cell (row, column) and the goal cells of :meth:`goal_cells` in the
+        ``(2r+1, 2r+1)`` window round it (every goal cell lies inside it), without a full-map pass."""
+        h, w = self.grid.shape
+        res, r = self.grid.resolution, self._goal_r
+        gi = (goal_xy[0] - self.grid.origin[0]) / res - 0.5
+        gj = (goal_xy[1] - self.grid.origin[1]) / res - 0.5
+        ci, cj = int(math.floor(gi + 0.5)), int(math.floor(gj + 0.5))
+        jj, ii = np.mgrid[cj - r: cj + r + 1, ci - r: ci + r + 1]
+        dist = np.where((jj >= 0) & (jj < h) & (ii >= 0) & (ii < w), np.hypot(ii - gi, jj - gj) * res, np.inf)
+        mask = dist <= self.config.goal_tolerance + 1e-12
+        if not mask.any():
+            mask = dist <= dist.min() + 1e-12
+        return (cj, ci), mask
 
     def check_query(self, start, goal_xy):
         """Raises ValueError for a start outside the map or in collision, or a goal outside the map."""
@@ -136,19 +180,36 @@ class Planner:
             raise ValueError(f"spacing={spacing} must be > 0 m")
         t0 = time.perf_counter()
         b, j, i = self.snap(start)
-        mask, goal_c = self.goal_cells(goal_xy)
-        heur = self.lattice.heuristic(goal_c, self.config.goal_tolerance / self.grid.resolution)
-        g, best, iters = self.lattice.search(self._costs_dev, jnp.asarray([b, j, i], jnp.int32),
-                                             jnp.asarray(mask), jnp.asarray(heur))
-        best = int(best)
-        g = np.asarray(g)
-        steps = self.lattice.extract(g, self.costs, mask) if best < INF else []
+        (cj, ci), win = self.goal_window(goal_xy)
+        q = np.concatenate([[b, j, i, cj, ci], win.ravel()]).astype(np.int32)
+        out = np.asarray(self._query(self._query_costs, self.table, q))
+        best, iters, flags, nsteps = (int(v) for v in out[:4])
+        if flags:  # frontier capacity or path length exceeded: the dense search, read back on the host
+            mask, goal_c = self.goal_cells(goal_xy)
+            heur = self.lattice.heuristic(goal_c, self.config.goal_tolerance / self.grid.resolution)
+            g, best, iters = self.lattice.search(self._costs_dev, jnp.asarray([b, j, i], jnp.int32),
+                                                 jnp.asarray(mask), jnp.asarray(heur))
+            best, iters = int(best), int(iters)
+            steps = self.lattice.extract(np.asarray(g), self.costs, mask) if best < INF else []
+        else:
+            steps = self._steps((b, j, i), out[frontier.HEADER: frontier.HEADER + nsteps][::-1])
         elapsed = time.perf_counter() - t0
         if best >= INF:
+            mask, _ = self.goal_cells(goal_xy)
             why = ("the goal is in collision at every heading" if self.blocked[:, mask].all()
                    else "the goal cannot be reached from the start with these primitives")
-            return PlanResult(False, f"no path: {why}", plan_time_s=elapsed, iterations=int(iters))
-        return self._result(steps, (b, j, i), best, goal_xy, spacing, elapsed, int(iters))
+            return PlanResult(False, f"no path: {why}", plan_time_s=elapsed, iterations=iters)
+        return self._result(steps, (b, j, i), best, goal_xy, spacing, elapsed, iters)
+
+    def _steps(self, start, prims):
+        """``[(k, (b, j, i)), ...]``: the primitives from ``start`` with the state each starts from."""
+        lat = self.lattice
+        b, j, i = start
+        steps = []
+        for k in prims.tolist():
+            steps.append((k, (b, j, i)))
+            b, j, i = int(lat.end[k]), j + int(lat.dy[k]), i + int(lat.dx[k])
+        return steps
 
     def _result(self, steps, start, best, goal_xy, spacing, elapsed, iters) -> PlanResult:
         chunks, moves = [], []
