@@ -3,26 +3,39 @@
 Each control period: build the model's :class:`~pushjax.models.base.History` from ring buffers,
 call the MPC (one jitted step), apply the command in the simulator for ``sim.control_dt`` s, record.
 A loop ends at the goal (block within ``goal_tolerance`` of the path's end), when the simulator
-reports lost contact, or at the time limit. Loops run in jitted chunks of ``chunk`` periods; a batch
-of loops (different start offsets or headings) is one ``vmap`` of the same program.
+reports lost contact, or at the time limit. Loops run in jitted chunks of ``chunk`` periods.
+
+A batch of loops is one ``vmap`` of the same program. Per loop it may vary (see :class:`Variations`)
+the start (lateral offset, heading), the block's physics (block-floor and block-bumper friction,
+block mass) and Gaussian noise on the block pose the controller observes. Physics variations are a
+batch of MJX models: only the model leaves that differ between loops carry a batch axis, the rest
+is shared, and new values never recompile. The batch axis is split over every local device with
+``jax.sharding`` (a 1-D mesh named ``batch``). A batch is padded by repeating its last loop to a
+multiple of ``PAD_PER_DEVICE`` loops per device, so it always splits evenly and nearby batch sizes
+share one compiled program; the padding is dropped from the results.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
+import math
+from typing import Optional, Sequence
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pushjax import metrics
+from pushjax import metrics, se2
+from pushjax._mjx import mjx
 from pushjax.config import Validated, param
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
-from pushjax.sim.env import LOST_REASONS, PushEnv, State
+from pushjax.sim.env import LOST_REASONS, PushEnv, State, yaw_quat
+from pushjax.sim.scene import build_mjcf
 
 CONTROLLERS = ("lstm", "gp", "transformer", "stable", "mjx")
 
@@ -41,20 +54,135 @@ class RunConfig(Validated):
     model_dir: Optional[str] = param(None, doc="checkpoint of a learned model (default: the shipped one)")
 
 
+# name: (lower bound, lower bound open, upper bound, what it is)
+_FIELDS = {
+    "offset": (-0.2, False, 0.2, "initial lateral displacement of the block along the bumper, m"),
+    "heading": (-10.0, False, 10.0, "initial heading of car and block, rad"),
+    "friction_block_ground": (0.0, True, 5.0, "block-floor friction"),
+    "friction_block_bumper": (0.0, True, 5.0, "block-bumper friction"),
+    "mass_scale": (0.0, True, 100.0, "block mass (and inertia) multiplier"),
+    "noise_xy": (0.0, False, 1.0, "std of the observed block x and y, m"),
+    "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
+    "seed": (0, False, 2 ** 31 - 1, "seed of the observation noise"),
+}
+PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
+PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
+
+
+@dataclasses.dataclass(frozen=True)
+class Variations:
+    """Per-loop conditions of one batched run. Each field is ``None`` (every loop keeps the scene's
+    value, resp. no offset, heading 0, no noise, seed 0) or a sequence of B values, one per loop.
+
+    ``offset`` m (+ = car's left) and ``heading`` rad place the start; ``friction_block_ground``,
+    ``friction_block_bumper`` (effective pair values) and ``mass_scale`` (block mass and inertia
+    multiplier) change the simulated block only, never the controller's model; ``noise_xy`` (m) and
+    ``noise_yaw`` (rad) are the standard deviations of Gaussian noise added to the block pose the
+    controller observes each period, drawn from ``seed`` (per loop: a loop's noise depends on its
+    seed and the period only, not on its place in the batch).
+    """
+
+    offset: Optional[Sequence[float]] = None
+    heading: Optional[Sequence[float]] = None
+    friction_block_ground: Optional[Sequence[float]] = None
+    friction_block_bumper: Optional[Sequence[float]] = None
+    mass_scale: Optional[Sequence[float]] = None
+    noise_xy: Optional[Sequence[float]] = None
+    noise_yaw: Optional[Sequence[float]] = None
+    seed: Optional[Sequence[int]] = None
+
+    def __post_init__(self):
+        sizes = {}
+        for name, (lo, lo_open, hi, what) in _FIELDS.items():
+            raw = getattr(self, name)
+            if raw is None:
+                continue
+            a = np.asarray(raw)
+            if a.ndim != 1 or a.size == 0:
+                raise ValueError(f"Variations.{name} must be a non-empty 1-D sequence (one value per loop), "
+                                 f"got shape {a.shape}")
+            if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+                raise ValueError(f"Variations.{name} must hold numbers ({what}), got dtype {a.dtype}")
+            if name == "seed" and not (np.issubdtype(a.dtype, np.integer) or np.all(a == np.round(a))):
+                raise ValueError(f"Variations.seed must hold integers, got {a.tolist()}")
+            bad = ~np.isfinite(a) | (a < lo) | (a > hi) | ((a == lo) & lo_open)
+            if bad.any():
+                i = int(np.argmax(bad))
+                rng = f"{'(' if lo_open else '['}{lo}, {hi}]"
+                raise ValueError(f"Variations.{name}[{i}]={a[i].item()!r} is outside {rng} ({what})")
+            sizes[name] = a.size
+            conv = (lambda x: tuple(int(v) for v in x)) if name == "seed" else (lambda x: tuple(float(v) for v in x))
+            object.__setattr__(self, name, conv(a))
+        if not sizes:
+            raise ValueError(f"Variations needs at least one of {', '.join(_FIELDS)}")
+        if len(set(sizes.values())) > 1:
+            raise ValueError(f"Variations fields differ in length (one value per loop): {sizes}")
+
+    @property
+    def size(self) -> int:
+        """B, the number of loops."""
+        return next(len(getattr(self, f)) for f in _FIELDS if getattr(self, f) is not None)
+
+    @property
+    def has_physics(self) -> bool:
+        return any(getattr(self, f) is not None for f in PHYSICS)
+
+    def column(self, name: str, default) -> np.ndarray:
+        """Field ``name`` as an array (B,), ``default`` where it is None."""
+        v = getattr(self, name)
+        return np.asarray(v) if v is not None else np.full(self.size, default)
+
+    def rows(self) -> list[dict]:
+        """One dict per loop with the fields that were given."""
+        given = [f for f in _FIELDS if getattr(self, f) is not None]
+        return [{f: getattr(self, f)[i] for f in given} for i in range(self.size)]
+
+    @classmethod
+    def from_rows(cls, rows: Sequence[dict]) -> "Variations":
+        """From one dict per loop; a field missing from some rows takes its neutral value there."""
+        if not rows:
+            raise ValueError("Variations.from_rows needs at least one row")
+        unknown = sorted({k for r in rows for k in r} - set(_FIELDS))
+        if unknown:
+            raise ValueError(f"unknown Variations fields {unknown}; known: {', '.join(_FIELDS)}")
+        neutral = {"offset": 0.0, "heading": 0.0, "mass_scale": 1.0, "noise_xy": 0.0, "noise_yaw": 0.0, "seed": 0}
+        out = {}
+        for f in _FIELDS:
+            if any(f in r for r in rows):
+                missing = [i for i, r in enumerate(rows) if f not in r]
+                if missing and f not in neutral:
+                    raise ValueError(f"Variations field {f} is given for some rows but not for rows {missing[:5]}")
+                out[f] = [r.get(f, neutral.get(f)) for r in rows]
+        return cls(**out)
+
+    @classmethod
+    def grid(cls, **levels: Sequence) -> "Variations":
+        """The full factorial of the given levels, e.g. ``grid(offset=[-0.03, 0.03], mass_scale=[0.5, 2])``
+        (4 loops; the first field varies slowest)."""
+        import itertools
+
+        names = list(levels)
+        combos = list(itertools.product(*(list(levels[n]) for n in names)))
+        return cls(**{n: [c[k] for c in combos] for k, n in enumerate(names)})
+
+
 class LoopState(struct.PyTreeNode):
     env: State
     mpc: MPCState
-    rel: jax.Array      # (N, 3) history of block poses relative to the car
-    ctl: jax.Array      # (N, 2) controls after each of them (last row unused)
-    length: jax.Array   # () valid history rows
-    done: jax.Array     # ()
-    success: jax.Array  # ()
-    steps: jax.Array    # () control periods taken
+    rel: jax.Array        # (N, 3) history of observed block poses relative to the car
+    ctl: jax.Array        # (N, 2) controls after each of them (last row unused)
+    length: jax.Array     # () valid history rows
+    done: jax.Array       # ()
+    success: jax.Array    # ()
+    steps: jax.Array      # () control periods taken
+    noise_key: jax.Array  # (2,) PRNG key of the observation noise
+    noise_std: jax.Array  # (3,) std of the observed block (x m, y m, yaw rad)
 
 
 class Record(struct.PyTreeNode):
     car: jax.Array
     block: jax.Array
+    observed: jax.Array   # (3,) block pose the controller saw (block + observation noise)
     slide: jax.Array
     contact: jax.Array
     command: jax.Array
@@ -63,39 +191,94 @@ class Record(struct.PyTreeNode):
     done: jax.Array
 
 
-class ClosedLoop:
-    """Runs ``mpc`` on ``env`` along references. ``mpc_params`` default to ``mpc.params``."""
+def observation_noise(key, period, std):
+    """Noise (3,) on the block pose observed after ``period`` control periods: N(0, diag(std)^2)."""
+    return std * jax.random.normal(jax.random.fold_in(key, period), (3,))
 
-    def __init__(self, env: PushEnv, mpc: MPC, goal_tolerance: float = 0.03, chunk: int = 50):
+
+def _observe(obs, delta, std):
+    """(observed world block pose (3,), observed block pose in the car frame (3,))."""
+    # Without noise the observation is the true one bit for bit, not a recomputed frame change.
+    exact = jnp.all(std == 0)
+    block = jnp.where(exact, obs.block, obs.block + delta)
+    rel = jnp.where(exact, obs.block_rel, se2.relative(obs.car, block))
+    return block, rel
+
+
+def _quat_mul(a, b):
+    aw, ax, ay, az = a[0], a[1], a[2], a[3]
+    bw, bx, by, bz = b[0], b[1], b[2], b[3]
+    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+
+
+class ClosedLoop:
+    """Runs ``mpc`` on ``env`` along references. ``mpc_params`` default to ``mpc.params``.
+
+    ``mesh``: a 1-D device mesh with axis ``batch`` for batched runs (default: every local device).
+    """
+
+    def __init__(self, env: PushEnv, mpc: MPC, goal_tolerance: float = 0.03, chunk: int = 50,
+                 mesh: Optional[Mesh] = None):
         self.env, self.mpc = env, mpc
         self.tol, self.chunk = goal_tolerance, chunk
         self.n_hist = max(1, mpc.model.history_size)
         self.uses_sim = getattr(mpc.model, "name", "") == "mjx"
+        self.mesh = mesh
         self._chunk = jax.jit(self._chunk_impl)
-        self._chunk_batch = jax.jit(jax.vmap(self._chunk_impl, in_axes=(None, None, 0, None)))
+        self._chunk_batch = jax.jit(self._chunk_vmapped, static_argnums=(5,))
+        self._models = {}  # physics variation (mu_ground, mu_bumper, mass scale) -> MJX model leaves
+        self._varied = None
 
-    def init(self, env_state: State, key=None) -> LoopState:
+    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0) -> LoopState:
+        """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none)."""
         n = self.n_hist
-        rel = jnp.zeros((n, 3), jnp.float32).at[-1].set(env_state.obs.block_rel)
+        std = jnp.zeros(3, jnp.float32) if noise_std is None else jnp.asarray(noise_std, jnp.float32)
+        noise_key = jax.random.PRNGKey(noise_seed)
+        _, rel0 = _observe(env_state.obs, observation_noise(noise_key, 0, std), std)
+        rel = jnp.zeros((n, 3), jnp.float32).at[-1].set(rel0)
         return LoopState(env=env_state, mpc=self.mpc.init(key), rel=rel, ctl=jnp.zeros((n, 2), jnp.float32),
                          length=jnp.ones((), jnp.int32), done=jnp.zeros((), bool),
-                         success=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32))
+                         success=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
+                         noise_key=noise_key, noise_std=std)
+
+    def _shift_block(self, state: State, delta) -> State:
+        """The environment state with the block moved by ``delta`` (world x, y, yaw): what an MJX
+        oracle controller sees when the observation is noisy."""
+        q, a = state.data.qpos, self.env._block_qadr
+        q = q.at[a:a + 2].add(delta[:2])
+        if self.env.block_free:
+            q = q.at[a + 3:a + 7].set(_quat_mul(yaw_quat(delta[2]), q[a + 3:a + 7]))
+        else:
+            q = q.at[a + 3].add(delta[2])
+        return state.replace(data=state.data.replace(qpos=q))
 
     def _period(self, env_model, mpc_params, s: LoopState, reference: Reference):
+        sim_state = None
+        if self.uses_sim:
+            now = observation_noise(s.noise_key, s.steps, s.noise_std)
+            sim_state = jax.lax.cond(jnp.all(s.noise_std == 0), lambda: s.env,
+                                     lambda: self._shift_block(s.env, now))
         history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car,
-                          sim_state=s.env if self.uses_sim else None)
+                          sim_state=sim_state)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
         # The loop's own time limit governs, not the simulator's episode step limit.
         env_state = self.env._step(env_model, s.env.replace(done=jnp.zeros((), bool)), command)
+        observed, obs_rel = _observe(env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std),
+                                     s.noise_std)
         ctl = jnp.roll(s.ctl.at[-1].set(command), -1, axis=0).at[-1].set(0.0)
-        rel = jnp.roll(s.rel, -1, axis=0).at[-1].set(env_state.obs.block_rel)
+        rel = jnp.roll(s.rel, -1, axis=0).at[-1].set(obs_rel)
+        # Goal and loss are judged on the true pose, never on the noisy observation.
         at_goal = jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol
         lost = env_state.lost != 0
         new = LoopState(env=env_state, mpc=mpc_state, rel=rel, ctl=ctl,
                         length=jnp.minimum(s.length + 1, self.n_hist), done=at_goal | lost,
-                        success=at_goal & ~lost, steps=s.steps + 1)
+                        success=at_goal & ~lost, steps=s.steps + 1, noise_key=s.noise_key,
+                        noise_std=s.noise_std)
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
-        rec = Record(car=new.env.obs.car, block=new.env.obs.block, slide=new.env.obs.slide,
+        observed = jnp.where(s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std),
+                                              s.noise_std)[0], observed)
+        rec = Record(car=new.env.obs.car, block=new.env.obs.block, observed=observed, slide=new.env.obs.slide,
                      contact=new.env.obs.contact, command=command, best_cost=info.best_cost,
                      stopped=info.stopped, done=new.done)
         return new, rec
@@ -104,22 +287,127 @@ class ClosedLoop:
         return jax.lax.scan(lambda c, _: self._period(env_model, mpc_params, c, reference), s, None,
                             length=self.chunk)
 
+    def _chunk_vmapped(self, env_model, varied, mpc_params, s: LoopState, reference: Reference, idx):
+        """vmap of :meth:`_chunk_impl` over loops; ``varied`` holds the model leaves ``idx`` with a
+        leading loop axis (B, ...), every other leaf of ``env_model`` is shared."""
+        def one(leaves, state):
+            return self._chunk_impl(_with_leaves(env_model, idx, leaves), mpc_params, state, reference)
+
+        return jax.vmap(one)(varied, s)
+
+    # ----- physics variations ------------------------------------------------------------------
+    def _model_leaves(self, mu_ground: float, mu_bumper: float, mass_scale: float) -> list:
+        """Leaves of the MJX model of the scene with these block values (cached; compiled by MuJoCo,
+        so derived quantities such as inverse weights follow the new mass)."""
+        key = (mu_ground, mu_bumper, mass_scale)
+        if key not in self._models:
+            scene = dataclasses.replace(self.env.scene, friction_block_ground=mu_ground,
+                                        friction_block_bumper=mu_bumper,
+                                        block_mass=self.env.scene.block_mass * mass_scale)
+            model = mjx.put_model(mujoco.MjModel.from_xml_string(build_mjcf(scene)))
+            leaves, treedef = jax.tree_util.tree_flatten(model)
+            if treedef != jax.tree_util.tree_structure(self.env.mjx_model):
+                raise RuntimeError("a physics variation changed the structure of the MJX model")
+            self._models[key] = [np.asarray(x) for x in leaves]
+        return self._models[key]
+
+    def _varied_leaves(self) -> tuple[int, ...]:
+        """Indices of the MJX model leaves that block friction and mass change: found once by probing
+        a scene with all three changed. Every batched run passes exactly these leaves with a loop axis
+        (copies of the scene's values where nothing varies), so one compiled program serves them all."""
+        if self._varied is None:
+            sc = self.env.scene
+            probe = self._model_leaves(sc.friction_block_ground * 0.731 + 0.01,
+                                       sc.friction_block_bumper * 0.617 + 0.02, 1.37)
+            base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
+            self._varied = tuple(i for i, b in enumerate(base) if not np.array_equal(probe[i], b))
+        return self._varied
+
+    def physics_batch(self, variations: "Variations") -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
+        """(indices of the MJX model leaves that vary with the block's physics, those leaves per loop,
+        stacked (B, ...)). Each distinct (friction, friction, mass) triple is one MuJoCo compile."""
+        sc = self.env.scene
+        keys = np.stack([variations.column("friction_block_ground", sc.friction_block_ground),
+                         variations.column("friction_block_bumper", sc.friction_block_bumper),
+                         variations.column("mass_scale", 1.0)], axis=1).astype(np.float64)
+        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
+        idx = self._varied_leaves()
+        base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
+        per = []
+        for row in uniq:
+            leaves = self._model_leaves(*(float(v) for v in row))
+            if any(not np.array_equal(leaves[i], b) for i, b in enumerate(base) if i not in idx):
+                raise RuntimeError(f"the physics variation {tuple(row)} changed MJX model leaves outside "
+                                   f"the probed set {idx}")
+            per.append(leaves)
+        inverse = np.asarray(inverse).reshape(-1)
+        return idx, tuple(np.stack([per[u][i] for u in inverse]) for i in idx)
+
+    # ----- running -----------------------------------------------------------------------------
     def run(self, reference: Reference, offset: float = 0.0, heading: float = 0.0, max_time: float = 60.0,
-            mpc_params=None, batch_offsets: Optional[np.ndarray] = None, progress=None) -> list[dict]:
-        """Runs one loop (or one per entry of ``batch_offsets``) and returns per-loop logs (numpy)."""
+            mpc_params=None, batch_offsets: Optional[np.ndarray] = None, progress=None,
+            variations: Optional[Variations] = None, noise_xy: float = 0.0, noise_yaw: float = 0.0,
+            noise_seed: int = 0, env_state: Optional[State] = None, env_model=None) -> list[dict]:
+        """Runs one loop, or one per loop of ``variations`` (or per entry of ``batch_offsets``, all at
+        ``heading``), and returns per-loop logs (numpy): ``car, block, observed (T, 3)``, ``slide,
+        contact (T,)``, ``command (T, 2)``, ... and ``success``, ``lost``, ``lost_reason``, ``steps``.
+
+        A single loop starts from ``env.reset(heading, offset)`` or from ``env_state``, simulates
+        ``env_model`` (default ``env.mjx_model``) and may see observation noise of std ``noise_xy``
+        m / ``noise_yaw`` rad drawn from ``noise_seed``.
+        """
         params = self.mpc.params if mpc_params is None else mpc_params
-        if batch_offsets is None:
-            state = self.init(self.env.reset(heading, offset))
-            run_chunk = lambda s: self._chunk(self.env.mjx_model, params, s, reference)
-        else:
-            b = len(batch_offsets)
-            envs = self.env.reset_batch(np.full(b, heading), np.asarray(batch_offsets), np.zeros(b))
-            # Every loop samples with the MPC's own seed, so a batched loop equals the single one.
-            keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (b, 1))
-            state = jax.vmap(self.init)(envs, keys)
-            # vmap puts the loop axis first; records are (time, loop, ...) like the single case.
-            run_chunk = lambda s: _time_major(self._chunk_batch(self.env.mjx_model, params, s, reference))
+        if not isinstance(reference, Reference):
+            reference = Reference.from_points(reference)
+        if not (np.isfinite(max_time) and max_time > 0):
+            raise ValueError(f"max_time={max_time} must be a positive number of seconds")
+        if batch_offsets is not None:
+            if variations is not None:
+                raise ValueError("give batch_offsets or variations, not both")
+            b = len(np.atleast_1d(batch_offsets))
+            variations = Variations(offset=np.atleast_1d(batch_offsets), heading=np.full(b, heading))
         limit = int(np.ceil(max_time / self.env.sim.control_dt))
+        if variations is None:
+            if noise_xy < 0 or noise_yaw < 0 or not np.isfinite([noise_xy, noise_yaw]).all():
+                raise ValueError(f"noise_xy={noise_xy} m and noise_yaw={noise_yaw} rad must be >= 0")
+            if env_state is None:
+                env_state = self.env.reset(heading, offset)
+            state = self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed)
+            model = self.env.mjx_model if env_model is None else env_model
+            state, rec = self._loop(lambda s: self._chunk(model, params, s, reference), state, limit, progress)
+            return _split_logs(rec, state, None)
+        if not isinstance(variations, Variations):
+            raise ValueError(f"variations must be a pushjax.closed_loop.Variations, got {type(variations).__name__}")
+        if env_state is not None or env_model is not None:
+            raise ValueError("env_state and env_model apply to a single loop; batched loops start from resets "
+                             "and take their physics from variations")
+        return self._run_batch(reference, variations, params, limit, progress)
+
+    def _run_batch(self, reference, v: Variations, params, limit, progress) -> list[dict]:
+        mesh = self.mesh if self.mesh is not None else Mesh(np.asarray(jax.local_devices()), ("batch",))
+        b = v.size
+        # Pad to a multiple of PAD_PER_DEVICE loops per device: nearby batch sizes share one program.
+        quantum = PAD_PER_DEVICE * mesh.devices.size
+        padded = -(-b // quantum) * quantum
+        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], padded - b, axis=0)]) if padded > b else x
+        shard, shared = NamedSharding(mesh, PartitionSpec("batch")), NamedSharding(mesh, PartitionSpec())
+        idx, varied = self.physics_batch(v)
+        varied = jax.device_put(tuple(jnp.asarray(pad(x)) for x in varied), shard)
+        envs = self.env.reset_batch(pad(v.column("heading", 0.0)), pad(v.column("offset", 0.0)), np.zeros(padded))
+        # Every loop samples with the MPC's own seed, so a batched loop equals the single one.
+        keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (padded, 1))
+        std = np.stack([v.column("noise_xy", 0.0), v.column("noise_xy", 0.0), v.column("noise_yaw", 0.0)], 1)
+        seeds = pad(v.column("seed", 0).astype(np.int64))
+        state = jax.vmap(self.init)(envs, keys, jnp.asarray(pad(std), jnp.float32),
+                                    jnp.asarray(seeds, jnp.uint32))
+        state = jax.device_put(state, shard)
+        model, params, reference = jax.device_put((self.env.mjx_model, params, reference), shared)
+        # vmap puts the loop axis first; records are (time, loop, ...) like the single case.
+        run_chunk = lambda s: _time_major(self._chunk_batch(model, varied, params, s, reference, idx))
+        state, rec = self._loop(run_chunk, state, limit, progress)
+        return _split_logs(rec, state, b)
+
+    def _loop(self, run_chunk, state, limit, progress):
         records, taken = [], 0
         while taken < limit:
             state, rec = run_chunk(state)
@@ -131,8 +419,17 @@ class ClosedLoop:
             if np.all(rec.done[-1]):
                 break
         rec = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *records)
-        final = jax.tree_util.tree_map(np.asarray, state)
-        return _split_logs(rec, final, batch_offsets is not None)
+        return jax.tree_util.tree_map(np.asarray, state), rec
+
+
+def _with_leaves(model, idx, leaves):
+    """``model`` with its flattened leaves at positions ``idx`` replaced by ``leaves``."""
+    if not idx:
+        return model
+    flat, treedef = jax.tree_util.tree_flatten(model)
+    for i, x in zip(idx, leaves):
+        flat[i] = x
+    return jax.tree_util.tree_unflatten(treedef, flat)
 
 
 def _time_major(out):
@@ -140,20 +437,23 @@ def _time_major(out):
     return state, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
 
 
-def _split_logs(rec: Record, final: LoopState, batched: bool) -> list[dict]:
+def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dict]:
+    """Per-loop logs, each cut after its last period; ``count`` loops of a batch (None: one loop)."""
     logs = []
-    count = rec.car.shape[1] if batched else 1
-    for i in range(count):
+    batched = count is not None
+    for i in range(count if batched else 1):
         pick = (lambda x: x[:, i]) if batched else (lambda x: x)
         done = pick(rec.done)
         end = int(np.argmax(done)) + 1 if done.any() else len(done)
         lost = int(final.env.lost[i] if batched else final.env.lost)
         logs.append({
-            "car": pick(rec.car)[:end], "block": pick(rec.block)[:end], "slide": pick(rec.slide)[:end],
-            "contact": pick(rec.contact)[:end], "command": pick(rec.command)[:end],
-            "best_cost": pick(rec.best_cost)[:end], "stopped": pick(rec.stopped)[:end],
+            "car": pick(rec.car)[:end], "block": pick(rec.block)[:end], "observed": pick(rec.observed)[:end],
+            "slide": pick(rec.slide)[:end], "contact": pick(rec.contact)[:end],
+            "command": pick(rec.command)[:end], "best_cost": pick(rec.best_cost)[:end],
+            "stopped": pick(rec.stopped)[:end],
             "success": bool(final.success[i] if batched else final.success), "lost": lost,
             "lost_reason": LOST_REASONS[lost], "steps": end,
+            "final_state": jax.tree_util.tree_map(lambda x: x[i], final.env) if batched else final.env,
         })
     return logs
 

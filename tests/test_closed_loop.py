@@ -1,5 +1,6 @@
 """Closed loop in MJX: the stable-push MPC pushes the block to the goal; batched runs; commands."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 from pushjax import config as config_lib
 from pushjax import metrics
 from pushjax.cli import main
-from pushjax.closed_loop import ClosedLoop, score
+from pushjax.closed_loop import ClosedLoop, Variations, score
 from pushjax.config import ConfigError
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
@@ -36,16 +37,85 @@ def test_stable_mpc_pushes_the_block_to_the_goal(loop):
     assert log["steps"] < 1000
 
 
+# One batched run varies, per loop, the start offset, both block frictions, the block mass and the
+# observation noise; loops 0 and 2 see no noise.
+VARIED = Variations(offset=[0.02, -0.01, 0.0], friction_block_ground=[0.3, 0.8, 0.5],
+                    friction_block_bumper=[0.8, 0.3, 0.5], mass_scale=[2.0, 0.5, 1.0],
+                    noise_xy=[0.0, 0.004, 0.0], noise_yaw=[0.0, 0.02, 0.0], seed=[0, 7, 0])
+VARIED_TIME = 3.0  # s
+
+
+@pytest.fixture(scope="module")
+def varied_batch(loop):
+    return loop.run(Reference.from_points(PATH), variations=VARIED, max_time=VARIED_TIME)
+
+
 @pytest.mark.slow
-def test_batched_loops_match_single_ones(loop):
+def test_batched_variations_match_single_loops(loop, varied_batch):
     ref = Reference.from_points(PATH)
-    offsets = np.array([-0.02, 0.02])
-    batch = loop.run(ref, batch_offsets=offsets, max_time=4.0)
-    assert len(batch) == 2
-    single = loop.run(ref, offset=0.02, max_time=4.0)[0]
-    n = min(len(single["block"]), len(batch[1]["block"]))
-    np.testing.assert_allclose(batch[1]["block"][:n], single["block"][:n], atol=2e-3)
-    assert batch[0]["slide"][0] < 0 < batch[1]["slide"][0]  # the offsets took effect
+    assert len(varied_batch) == VARIED.size == 3
+    for i, row in enumerate(VARIED.rows()):
+        # The reference: MuJoCo compiles the changed scene from scratch; one loop at a time.
+        scene = dataclasses.replace(SETTINGS.scene, friction_block_ground=row["friction_block_ground"],
+                                    friction_block_bumper=row["friction_block_bumper"],
+                                    block_mass=SETTINGS.scene.block_mass * row["mass_scale"])
+        model = PushEnv(scene, SETTINGS.sim).mjx_model
+        single = loop.run(ref, offset=row["offset"], max_time=VARIED_TIME, env_model=model, noise_xy=row["noise_xy"],
+                          noise_yaw=row["noise_yaw"], noise_seed=row["seed"])[0]
+        got = varied_batch[i]
+        assert got["steps"] == single["steps"] == 150
+        # float32 programs fused differently under vmap; MPPI's argmin amplifies the rounding a little.
+        np.testing.assert_allclose(got["block"], single["block"], atol=2e-3 if row["noise_xy"] == 0 else 5e-3)
+        # The noise depends on the loop's seed and the period only: identical draws in both runs.
+        np.testing.assert_allclose(got["observed"] - got["block"], single["observed"] - single["block"], atol=1e-5)
+    assert varied_batch[1]["slide"][0] < 0 < varied_batch[0]["slide"][0]  # the offsets took effect
+
+
+@pytest.mark.slow
+def test_observation_noise_has_the_given_spread_and_zero_noise_is_exact(varied_batch):
+    for i in (0, 2):  # noise 0: the controller observes the true pose bit for bit
+        np.testing.assert_array_equal(varied_batch[i]["observed"], varied_batch[i]["block"])
+    err = varied_batch[1]["observed"] - varied_batch[1]["block"]
+    err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    std = np.array([0.004, 0.004, 0.02])
+    np.testing.assert_allclose(err.std(axis=0), std, rtol=0.2)   # 150 draws: sampling error ~6 %
+    assert np.all(np.abs(err.mean(axis=0)) < 0.3 * std)
+
+
+@pytest.mark.slow
+def test_zero_noise_batch_equals_the_noiseless_single_loop(loop, varied_batch):
+    nominal = loop.run(Reference.from_points(PATH), max_time=VARIED_TIME)[0]  # offset 0, scene's physics
+    np.testing.assert_allclose(varied_batch[2]["block"], nominal["block"], atol=2e-3)
+
+
+def test_variations_are_validated():
+    with pytest.raises(ValueError, match="differ in length"):
+        Variations(offset=[0.0, 0.01], mass_scale=[1.0])
+    with pytest.raises(ValueError, match=r"friction_block_ground\[1\]=-0.2"):
+        Variations(friction_block_ground=[0.5, -0.2])
+    with pytest.raises(ValueError, match="mass_scale"):
+        Variations(mass_scale=[float("nan")])
+    with pytest.raises(ValueError, match="noise_xy"):
+        Variations(noise_xy=[-0.01])
+    with pytest.raises(ValueError, match="seed must hold integers"):
+        Variations(seed=[0.5])
+    with pytest.raises(ValueError, match="at least one"):
+        Variations()
+    with pytest.raises(ValueError, match="unknown Variations fields"):
+        Variations.from_rows([{"offset": 0.0, "mu": 0.3}])
+    grid = Variations.grid(offset=[-0.03, 0.03], mass_scale=[0.5, 1.0, 2.0])
+    assert grid.size == 6 and grid.offset == (-0.03, -0.03, -0.03, 0.03, 0.03, 0.03)
+    assert Variations.from_rows([{"offset": 0.01}, {"offset": 0.02, "noise_xy": 0.01}]).noise_xy == (0.0, 0.01)
+
+
+def test_run_rejects_mixed_batch_arguments(loop):
+    ref = Reference.from_points(PATH)
+    with pytest.raises(ValueError, match="not both"):
+        loop.run(ref, batch_offsets=np.zeros(2), variations=Variations(offset=[0.0]))
+    with pytest.raises(ValueError, match="single loop"):
+        loop.run(ref, variations=Variations(offset=[0.0]), env_model=loop.env.mjx_model)
+    with pytest.raises(ValueError, match="noise_xy"):
+        loop.run(ref, noise_xy=-1.0)
 
 
 def test_metrics_against_direct_computation():
