@@ -276,13 +276,17 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
 
     test = data_lib.load(data_dir).split("test")
     plan = evaluate.make_plan(test, (0.5, 4.0), samples, starts, seed)
-    results, loaded = {}, {}
+    results, loaded, failed = {}, {}, []
     for name, d in model_checkpoints(models_dir).items():
-        model, params, _ = checkpoint.load(d)
-        loaded[name] = (model, params)
-        results[name] = evaluate.evaluate(model, params, test, plan)
+        try:
+            model, params, _ = checkpoint.load(d)
+            results[name] = evaluate.evaluate(model, params, test, plan)
+            loaded[name] = (model, params)
+        except Exception as e:  # a stale or foreign checkpoint must not sink the closed-loop experiments
+            failed.append(f"{name} ({d}): {type(e).__name__}: {str(e).splitlines()[0][:200]}")
     if not loaded:
-        return {}, None, f"no checkpoints (lstm/, gp/, transformer/ with model.json) under {models_dir}"
+        why = "; ".join(failed) or f"no checkpoints (lstm/, gp/, transformer/ with model.json) under {models_dir}"
+        return {}, None, why
     ref_model = next(iter(loaded.values()))[0]
     for name in ("stable", "constant_velocity"):
         base = registry.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
@@ -304,8 +308,9 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
         panels[f"test trajectory {t.index}: {h} steps, {t.path_length:.1f} m"] = paths
     plot = plot_block_predictions(panels, out / "multistep_gp_vs_lstm.png",
                                   "open-loop block predictions fed the recorded controls (thesis Fig. 5.2)")
-    meta = {"data": str(data_dir), "test_trajectories": len(test), "samples": samples, "starts": starts, "seed": seed}
-    return {"models": evaluate.strip_paths(results), "meta": meta}, plot, None
+    meta = {"data": str(data_dir), "test_trajectories": len(test), "samples": samples, "starts": starts, "seed": seed,
+            "failed": failed}
+    return {"models": evaluate.strip_paths(results), "meta": meta}, plot, "; ".join(failed) or None
 
 
 def model_evaluation(args, out: Path):
@@ -322,10 +327,11 @@ def model_evaluation(args, out: Path):
                                             args.seed, out)
         evals = res.get("models", {})
         section.update(source="computed", meta=res.get("meta"), wall_s=time.perf_counter() - t0)
+        if evals:
+            notes.append(f"model errors of {', '.join(evals)} computed on the test split of {args.data} in "
+                         f"{time.perf_counter() - t0:.0f} s")
         if why:
-            notes.append(f"model errors not computed: {why}")
-        else:
-            notes.append(f"model errors computed on the test split of {args.data} in {time.perf_counter() - t0:.0f} s")
+            notes.append(f"model errors not computed for: {why}")
         if plot:
             plots.append(str(plot))
     else:
@@ -436,7 +442,9 @@ def main(argv=None) -> int:
     tables, md_tables = {}, []
     for tid in ("5.1", "5.2", "5.3", "5.4"):
         if tid == "5.2":
-            md, js = report.table_5_2(evals, "" if evals else "; ".join(n for n in enotes if "skipped" in n))
+            note = (report.model_table_note(evals, eval_section.get("source") or "")
+                    if evals else "; ".join(n for n in enotes if "skipped" in n or "not computed" in n))
+            md, js = report.table_5_2(evals, note)
         else:
             md, js = report.closed_loop_table(tid, results["rows"], ran, evals)
         tables[tid] = js

@@ -9,9 +9,10 @@ controller gets an "ours" column and, where the thesis has one, a "thesis" colum
 * Table 5.3: experiment 2 (planner references) closed loop.
 * Table 5.4: experiment 3 (planner references, initial displacements -3, -1, 1, 3 cm) closed loop.
 
-Model errors are those of :mod:`pushjax.models.evaluate` (block position error in cm): the
-multi-step value is the mean error at the end of the rollout (``final_cm``), with the error averaged
-along the rollout (``along_cm``) in brackets.
+Model errors are those of :mod:`pushjax.models.evaluate` (block position error in cm): a multi-step
+value is ``(mean, sd)`` over rollouts of the error averaged along each rollout, then the mean error at
+the rollout's last row (``final``) and the number of rollouts. Table 5.2 uses the whole-trajectory
+group ``"4+"`` (trajectories of 4 m or more, as the thesis) when present, else the 4 m windows.
 """
 
 from __future__ import annotations
@@ -105,22 +106,25 @@ def load_model_evals(files) -> tuple[dict, list[str]]:
     return merged, notes
 
 
-def _multi(ev: dict, distance: float):
-    """(final_cm, along_cm, n) of the multi-step entry nearest ``distance`` (keys are metres as text)."""
+def _multi(ev: dict, keys) -> tuple:
+    """(mean_cm, sd_cm, final_cm, n, key) of the first multi-step group of ``keys`` present in ``ev``.
+
+    ``mean_cm`` is the error averaged along each rollout and then over rollouts (the thesis' number;
+    older result files call it ``along_cm`` and have no ``sd_cm``)."""
     ms = ev.get("multi_step") or {}
-    best = None
-    for k, v in ms.items():
-        try:
-            d = float(k)
-        except ValueError:
-            continue
-        if (distance < 1.0 and abs(d - distance) < 1e-6) or (distance >= 1.0 and d >= distance):
-            if best is None or d < best[0]:
-                best = (d, v)
-    if best is None:
-        return None, None, 0
-    v = best[1]
-    return v.get("final_cm"), v.get("along_cm"), v.get("n", 0)
+    for k in keys:
+        v = ms.get(k)
+        if v and v.get("n", 0):
+            mean = v.get("mean_cm", v.get("along_cm"))
+            return mean, v.get("sd_cm"), v.get("final_cm"), v.get("n", 0), k
+    return None, None, None, 0, None
+
+
+def _fmt_multi(mean, sd, final, n) -> str:
+    if mean is None:
+        return "-"
+    txt = f"({mean:.3f}, {sd:.3f})" if sd is not None else f"{mean:.3f}"
+    return txt + (f"; final {final:.3f}" if final is not None else "") + f"; n={n}"
 
 
 # ----- tables -------------------------------------------------------------------------------------------
@@ -146,7 +150,7 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
             cols.append((f"{extra} (thesis)", extra, "thesis"))
     metrics = [("Success", "success"), ("PTE (cm): (mean, sd)", "pte"), ("DFC (cm): (mean, sd)", "dfc")]
     if table_id == "5.1":
-        metrics += [("Average multi-step error, 0.5 m (cm): final (along)", "multi_0.5"),
+        metrics += [("Average multi-step error, 0.5 m (cm): (mean, sd)", "multi_0.5"),
                     ("Average single-step error (cm): (mean)", "single")]
     js = {"table": table_id, "title": TITLES[table_id], "columns": {}}
     for header, key, kind in cols:
@@ -165,8 +169,9 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
                 entry = {"success": [a["successes"], a["runs"]], "pte_cm": list(_agg_cm(a, "pte_m")),
                          "dfc_cm": list(_agg_cm(a, "dfc_m")), "skipped": r.get("skipped", 0)}
             if table_id == "5.1" and model_evals and key in model_evals:
-                f, al, n = _multi(model_evals[key], 0.5)
-                entry["multi_0.5_cm"] = [f, al]
+                mean, sd, final, n, _ = _multi(model_evals[key], ("0.5",))
+                entry["multi_0.5_cm"] = [mean, sd]
+                entry["multi_0.5_final_cm"] = final
                 entry["multi_0.5_n"] = n
                 entry["single_cm"] = model_evals[key].get("single_step_cm")
         js["columns"][header] = entry
@@ -189,7 +194,7 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
                 elif "(thesis)" in header:
                     cells.append(_ms(*v, digits=3))
                 else:
-                    cells.append(f"{v[0]:.3f} ({v[1]:.3f})" if v[1] is not None else f"{v[0]:.3f}")
+                    cells.append(_fmt_multi(v[0], v[1], e.get("multi_0.5_final_cm"), e.get("multi_0.5_n", 0)))
             else:
                 v = e.get("single_cm")
                 cells.append("-" if v is None else f"{v:.3f}")
@@ -207,16 +212,17 @@ def table_5_2(model_evals: dict | None, note: str = ""):
     js = {"table": "5.2", "title": TITLES["5.2"], "columns": {}}
     cols = []
     for m in order:
-        f, al, n = _multi(model_evals[m], 4.0)
-        cols.append((f"{CONTROLLER_LABELS.get(m, m)} (ours)", f"{f:.3f} ({al:.3f}), n={n}" if f is not None else "-"))
-        js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (ours)"] = {"multi_4_final_cm": f, "multi_4_along_cm": al, "n": n}
+        mean, sd, final, n, key = _multi(model_evals[m], ("4+", "4"))
+        cols.append((f"{CONTROLLER_LABELS.get(m, m)} (ours)", _fmt_multi(mean, sd, final, n)))
+        js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (ours)"] = {"multi_4_mean_cm": mean, "multi_4_sd_cm": sd,
+                                                                  "multi_4_final_cm": final, "n": n, "group": key}
         if m in THESIS["5.2"]:
             t = THESIS["5.2"][m]["multi_4"]
             cols.append((f"{CONTROLLER_LABELS.get(m, m)} (thesis)", f"{t:.3f}"))
             js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (thesis)"] = {"multi_4_cm": t}
     lines = [f"### {TITLES['5.2']}", "", "| Metrics | " + " | ".join(h for h, _ in cols) + " |",
              "|---|" + "---|" * len(cols),
-             "| Average multi-step error for trajectory length >= 4 m (cm): final (along) | "
+             "| Average multi-step error for trajectory length >= 4 m (cm): (mean, sd) | "
              + " | ".join(v for _, v in cols) + " |"]
     if note:
         lines += ["", note]
@@ -226,8 +232,8 @@ def table_5_2(model_evals: dict | None, note: str = ""):
 def model_table_note(model_evals, source: str) -> str:
     if not model_evals:
         return ""
-    return (f"Model errors from {source}: block position error (cm) of :mod:`pushjax.models.evaluate` on the "
-            "held-out trajectories; multi-step = mean error at the end of the rollout (mean along it in brackets).")
+    return (f"Model errors from {source}: block position error (cm) of pushjax.models.evaluate on the held-out "
+            "trajectories; multi-step = (mean, sd) of the error along each rollout; final = at its last row.")
 
 
 # ----- best-controller goals --------------------------------------------------------------------------

@@ -1,0 +1,68 @@
+"""experiments/thesis.py end to end on a tiny configuration: tables, JSON, plots, goals, determinism."""
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "experiments"))
+
+import thesis  # noqa: E402
+import thesis_report  # noqa: E402
+
+
+def _eval(single, m05, m4):
+    group = lambda m, n: {"n": n, "mean_cm": m, "sd_cm": m / 4, "final_cm": 2 * m, "median_cm": m}  # noqa: E731
+    return {"single_step_cm": single, "single_step_median_cm": single, "single_step_n": 10,
+            "multi_step": {"0.5": group(m05, 4), "4": group(9.0, 3), "4+": group(m4, 2)}}
+
+
+def _metrics(payload):
+    """Every closed-loop number of a thesis.json, without wall times."""
+    keep = ("path", "offset_cm", "success", "pte_m", "dfc_m", "goal_error_m", "steps", "lost_reason")
+    return [(r["controller"], r["experiment"], [{k: run[k] for k in keep} for run in r["runs"]])
+            for r in payload["rows"]]
+
+
+def test_find_evals_reads_nested_reports():
+    report = {"model_dir": "m/lstm", "models": {"lstm": _eval(0.2, 0.4, 0.5), "stable": _eval(1.0, 2.0, 9.0)}}
+    nested = {"results": [report, {"models": {"gp": _eval(0.03, 0.3, 17.0), "lstm": _eval(9, 9, 9)}}]}
+    found = thesis_report.find_evals(nested)
+    assert sorted(found) == ["gp", "lstm", "stable"]
+    assert found["lstm"]["single_step_cm"] == 0.2  # the first occurrence wins
+
+
+@pytest.mark.slow
+def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
+    evals = tmp_path / "eval.json"
+    evals.write_text(json.dumps({"models": {"lstm": _eval(0.2, 0.4, 0.5), "gp": _eval(0.03, 0.3, 17.0)}}))
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert thesis.main(["--quick", "--out", str(a), "--model-eval", str(evals)]) == 0
+    assert thesis.main(["--quick", "--out", str(b), "--no-plots"]) == 0
+
+    md = (a / "tables.md").read_text()
+    for title in ("Table 5.1", "Table 5.2", "Table 5.3", "Table 5.4", "Best-controller goals", "Per run"):
+        assert title in md
+    assert "12.18" in md and "17.603" in md  # the thesis' stable PTE (5.1) and GP long-horizon error (5.2)
+    assert "(0.500, 0.125); final 1.000; n=2" in md  # our LSTM's error over whole 4 m+ trajectories
+    payload = json.loads((a / "thesis.json").read_text())
+    assert payload["mode"] == "quick" and payload["controllers"] == ["stable"]
+    assert set(payload["tables"]) == {"5.1", "5.2", "5.3", "5.4"}
+    t51 = payload["tables"]["5.1"]["columns"]
+    assert t51["Stable pushing (ours)"]["success"] == [1, 1]
+    assert t51["Stable pushing (thesis)"]["pte_cm"] == [12.184, 3.995]
+    assert payload["tables"]["5.2"]["columns"]["GP (ours)"]["multi_4_mean_cm"] == 17.0
+    assert payload["tables"]["5.4"]["columns"]["Stable pushing (ours)"]["success"][1] == 2
+    goals = payload["goals"]["stable"]
+    assert set(goals) == {"all_succeed", "pte", "dfc", "offsets", "verdict"}
+    assert goals["verdict"] == "FAIL" and not goals["offsets"]["pass"]  # quick tries +-1 cm only
+    assert 0 < goals["pte"]["mean_cm"] < 3.0 and goals["dfc"]["worst_cm"] >= goals["dfc"]["mean_cm"]
+    lim = payload["stable_steer_limits_rad"]
+    assert lim["stable"]["delta_max_at_centre"] <= lim["ellipsoid"]["delta_max_at_centre"]
+    for png in ("exp1_stable.png", "exp2_stable.png", "exp3_stable.png", "slide_steer_stable.png"):
+        assert (a / png).stat().st_size > 5000, png
+    assert not list(b.glob("*.png"))
+
+    assert _metrics(payload) == _metrics(json.loads((b / "thesis.json").read_text()))
