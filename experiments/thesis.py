@@ -58,10 +58,16 @@ FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # Per-controller overrides on top of the mode's: the MJX oracle simulates K x H x (step_dt / physics dt)
 # physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes.
 CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6")}
-# Named settings presets (``--preset``); see the module docstring of experiments/tune_stable.py.
+# Named settings presets (``--preset``), from sweeps with experiments/tune_stable.py of the stable MPC on
+# the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.20; mpc.steer_set=stable 3.08;
+# mpc.steer_std=0.05 2.93; mpc.horizon=24 3.79; mpc.w_smooth=2 lost the block; mpc.scheme=lattice lost
+# it; mpc.reference_mode=lookahead (the thesis' single waypoint) lost it. None reaches DFC < 1 cm: the
+# block creeps along the bumper at a steady rate in every turn (MuJoCo's soft friction; with
+# scene.physics.impratio=5, the original work's value, DFC 2.28), and the glued-block model cannot
+# predict it, so no setting of the stable MPC acts against it.
 PRESETS: dict[str, tuple[str, ...]] = {
-    "thesis": ("mpc.reference_mode=lookahead",),
-    "best": (),
+    "thesis": ("mpc.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
+    "best": ("mpc.steer_set=stable", "mpc.steer_std=0.05"),  # lowest DFC of the sweep (still above 1 cm)
 }
 
 
