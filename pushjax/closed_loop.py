@@ -229,6 +229,7 @@ class ClosedLoop:
         self._chunk_batch = jax.jit(self._chunk_vmapped, static_argnums=(5,))
         self._models = {}  # physics variation (mu_ground, mu_bumper, mass scale) -> MJX model leaves
         self._varied = None
+        self.last_batch = None  # loops, padded loops and devices of the last batched run
 
     def init(self, env_state: State, key=None, noise_std=None, noise_seed=0) -> LoopState:
         """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none)."""
@@ -403,8 +404,15 @@ class ClosedLoop:
         state = jax.device_put(state, shard)
         model, params, reference = jax.device_put((self.env.mjx_model, params, reference), shared)
         # vmap puts the loop axis first; records are (time, loop, ...) like the single case.
-        run_chunk = lambda s: _time_major(self._chunk_batch(model, varied, params, s, reference, idx))
+        used = set()  # devices that held the loop state the program returned
+
+        def run_chunk(s):
+            s, rec = _time_major(self._chunk_batch(model, varied, params, s, reference, idx))
+            used.update(jax.tree_util.tree_leaves(s.env.time)[0].sharding.device_set)
+            return s, rec
+
         state, rec = self._loop(run_chunk, state, limit, progress)
+        self.last_batch = {"loops": b, "padded": padded, "devices": len(used)}
         return _split_logs(rec, state, b)
 
     def _loop(self, run_chunk, state, limit, progress):
