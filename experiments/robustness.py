@@ -1,0 +1,231 @@
+"""Robustness suite beyond the thesis: initial displacements up to +-6 cm, block friction 0.3 to 0.8,
+block mass x0.5 to x2 and noise on the observed block pose, in ONE batched closed loop per reference.
+
+Each loop is one condition (a :class:`pushjax.closed_loop.Variations` row); the simulated block
+changes, the controller's model does not. Reports success rate, PTE and DFC per condition and per
+factor level (Markdown + JSON under ``--out``) and a plot.
+
+    python experiments/robustness.py --out results/robustness           # GPU: full factorial, 3 planner paths
+    python experiments/robustness.py --small --out results/robustness_small   # 2-core CPU, a few minutes
+
+The full grid is 7 offsets x 3 x 3 frictions x 3 masses x 2 noise levels = 378 loops per path.
+``--small``: the planar car, 256 MPPI samples, one path and 8 one-factor-at-a-time conditions.
+Deterministic for a seed (``--seed`` for the observation noise, ``--set mpc.seed=S`` for the MPC).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import itertools
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import numpy as np
+
+from _common import device_info, write_json
+from pushjax import config as config_lib
+from pushjax import metrics
+from pushjax.closed_loop import ClosedLoop, Variations, score
+from pushjax.controllers import build_mpc
+from pushjax.paths import Reference, parse
+from pushjax.settings import Settings
+from pushjax.sim.env import PushEnv
+
+# Planner references as in thesis experiment 2: block goals from the origin, heading 0.
+PLANNED_GOALS = {"straight": (4.0, 0.0), "s-turn": (4.0, 1.0), "left turn": (3.0, 3.0)}
+NOISE = (0.005, 0.02)  # the noisy level: 5 mm on x and y, 0.02 rad (1.1 deg) on yaw
+NOMINAL = {"offset_cm": 0.0, "mu_ground": None, "mu_bumper": None, "mass_scale": 1.0, "noise": False}
+FULL_LEVELS = {"offset_cm": (-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0), "mu_ground": (0.3, 0.5, 0.8),
+               "mu_bumper": (0.3, 0.5, 0.8), "mass_scale": (0.5, 1.0, 2.0), "noise": (False, True)}
+SMALL_CONDITIONS = [{}, {"offset_cm": -6.0}, {"offset_cm": 6.0}, {"mu_ground": 0.3}, {"mu_bumper": 0.3},
+                    {"mu_ground": 0.8, "mu_bumper": 0.8}, {"mass_scale": 2.0}, {"noise": True}]
+
+
+def condition_name(c: dict, nominal: dict) -> str:
+    """'nominal' or the factors that depart from it, e.g. 'offset=+6cm mu_b=0.3'."""
+    parts = []
+    if c["offset_cm"] != 0:
+        parts.append(f"offset={c['offset_cm']:+.0f}cm")
+    if c["mu_ground"] != nominal["mu_ground"]:
+        parts.append(f"mu_g={c['mu_ground']:g}")
+    if c["mu_bumper"] != nominal["mu_bumper"]:
+        parts.append(f"mu_b={c['mu_bumper']:g}")
+    if c["mass_scale"] != 1.0:
+        parts.append(f"mass=x{c['mass_scale']:g}")
+    if c["noise"]:
+        parts.append(f"noise={100 * NOISE[0]:g}cm/{NOISE[1]:g}rad")
+    return " ".join(parts) or "nominal"
+
+
+def conditions(settings, small: bool) -> list[dict]:
+    """Every condition as a dict of the five factors (friction None resolved to the scene's)."""
+    nominal = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
+                   mu_bumper=settings.scene.friction_block_bumper)
+    if small:
+        out = [dict(nominal, **c) for c in SMALL_CONDITIONS]
+    else:
+        names = list(FULL_LEVELS)
+        out = [dict(zip(names, combo)) for combo in itertools.product(*FULL_LEVELS.values())]
+    for c in out:
+        c["name"] = condition_name(c, nominal)
+    return out
+
+
+def variations(conds: list[dict], seed: int) -> Variations:
+    """One loop per condition; loop i draws its observation noise from seed ``seed * 100003 + i``."""
+    return Variations(offset=[c["offset_cm"] / 100.0 for c in conds],
+                      friction_block_ground=[c["mu_ground"] for c in conds],
+                      friction_block_bumper=[c["mu_bumper"] for c in conds],
+                      mass_scale=[c["mass_scale"] for c in conds],
+                      noise_xy=[NOISE[0] if c["noise"] else 0.0 for c in conds],
+                      noise_yaw=[NOISE[1] if c["noise"] else 0.0 for c in conds],
+                      seed=[seed * 100003 + i for i in range(len(conds))])
+
+
+def planned_paths(settings) -> dict[str, np.ndarray]:
+    from pushjax.planning.planner import planner_from_settings
+
+    out = {}
+    for name, goal in PLANNED_GOALS.items():
+        res = settings.planner.resolution
+        extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
+        plan = planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), goal)
+        if not plan.found:
+            raise RuntimeError(f"planner found no path for {name} to {goal}: {plan.message}")
+        out[name] = plan.block_path
+    return out
+
+
+def summarize(runs: list[dict], key) -> list[dict]:
+    """Aggregates (success rate, PTE, DFC) of ``runs`` grouped by ``key(run)``, in first-seen order."""
+    groups: dict = {}
+    for r in runs:
+        groups.setdefault(key(r), []).append(r)
+    return [{"group": g, **metrics.aggregate(rs)} for g, rs in groups.items()]
+
+
+def markdown(results: dict) -> str:
+    lines = ["# Robustness suite (pushjax)", "", f"controller: {results['controller']}, settings overrides: "
+             f"{results['overrides']}, noise seed {results['seed']}, device {results['device']['device']}", "",
+             f"{len(results['conditions'])} conditions x {len(results['paths'])} paths "
+             f"({', '.join(results['paths'])}), one batched closed loop per path. Success = block within "
+             f"{100 * results['goal_tolerance']:.0f} cm of the goal without losing contact.", "",
+             "## Per condition (over paths)", "",
+             "| condition | success | PTE (cm) | DFC (cm) |", "|---|---|---|---|"]
+    for row in results["per_condition"]:
+        lines.append(f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
+                     f"{100 * row['dfc_m']['mean']:.2f} |")
+    if results["per_level"]:
+        lines += ["", "## Per factor level (over every other factor and path)", "",
+                  "| factor | level | success rate | PTE (cm) | DFC (cm) |", "|---|---|---|---|---|"]
+        for factor, rows in results["per_level"].items():
+            for row in rows:
+                lines.append(f"| {factor} | {row['group']} | {100 * row['success_rate']:.0f}% ({row['successes']}/"
+                             f"{row['runs']}) | {100 * row['pte_m']['mean']:.2f} | {100 * row['dfc_m']['mean']:.2f} |")
+    lines += ["", f"Wall time {results['wall_s']:.0f} s."]
+    return "\n".join(lines) + "\n"
+
+
+def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
+    """Left: success rate and PTE per condition. Right: block trajectories of every loop, by path."""
+    from pushjax.plots import _pyplot
+
+    plt = _pyplot()
+    rows = results["per_condition"]
+    shown = rows if len(rows) <= 40 else [r for r in rows if r["group"] in results["one_factor"]]
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 5), gridspec_kw={"width_ratios": [1.3, 1]})
+    x = np.arange(len(shown))
+    ax.bar(x, [100 * r["success_rate"] for r in shown], color="tab:green", alpha=0.6, label="success (%)")
+    ax.set_xticks(x, [r["group"] for r in shown], rotation=60, ha="right", fontsize=7)
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    twin = ax.twinx()
+    twin.plot(x, [100 * r["pte_m"]["mean"] for r in shown], "o-", color="tab:blue", label="PTE (cm)")
+    twin.plot(x, [100 * r["dfc_m"]["mean"] for r in shown], "s--", color="tab:orange", label="DFC (cm)")
+    twin.set_ylabel("cm")
+    twin.legend(loc="upper right", fontsize=7)
+    ax.set_title("per condition" + (" (one factor at a time)" if shown is not rows else ""), fontsize=9)
+    for name, pts in path_points.items():
+        ax2.plot(pts[:, 0], pts[:, 1], "k--", lw=1)
+    for r in runs:
+        ax2.plot(r["block_xy"][:, 0], r["block_xy"][:, 1], lw=0.6,
+                 color="tab:green" if r["success"] else "tab:red", alpha=0.5)
+    ax2.set_aspect("equal")
+    ax2.grid(alpha=0.3)
+    ax2.set_title("block paths (green: success, red: failure)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/robustness")
+    p.add_argument("--small", action="store_true", help="planar car, 256 samples, one path, 8 conditions (CPU)")
+    p.add_argument("--controller", default="stable")
+    p.add_argument("--paths", default=None, help="comma list of path specs (default: the planner's 3; "
+                   "--small: left-turn:2)")
+    p.add_argument("--conditions", default=None, help="comma list of condition indices to keep (default: all)")
+    p.add_argument("--max-time", type=float, default=None, help="s per loop (default 2 L / v + 5)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the observation noise")
+    p.add_argument("--set", action="append", default=[])
+    args = p.parse_args(argv)
+    overrides = (["scene.car_model=planar", "mpc.samples=256"] if args.small else []) + args.set
+    settings = config_lib.override(Settings(), overrides)
+    if args.paths:
+        paths = {spec: parse(spec) for spec in args.paths.split(",")}
+    elif args.small:
+        paths = {"left-turn:2": parse("left-turn:2")}
+    else:
+        paths = planned_paths(settings)
+    conds = conditions(settings, args.small)
+    if args.conditions:
+        picks = [int(i) for i in args.conditions.split(",")]
+        if not all(0 <= i < len(conds) for i in picks):
+            raise SystemExit(f"--conditions {args.conditions}: indices must lie in [0, {len(conds) - 1}]")
+        conds = [conds[i] for i in picks]
+    v = variations(conds, args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    env = PushEnv(settings.scene, settings.sim)
+    mpc = build_mpc(dataclasses.replace(settings, run=dataclasses.replace(settings.run, controller=args.controller)))
+    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
+    t0 = time.perf_counter()
+    runs, records = [], []
+    for label, pts in paths.items():
+        ref = Reference.from_points(pts)
+        max_time = args.max_time or 2.0 * float(ref.length) / settings.mpc.speed + 5.0
+        t = time.perf_counter()
+        logs = loop.run(ref, max_time=max_time, variations=v)
+        print(f"{label}: {len(logs)} loops in {time.perf_counter() - t:.1f} s "
+              f"({loop.last_batch['devices']} device(s))", flush=True)
+        for c, log in zip(conds, logs):
+            m = score(log, pts, settings.run.goal_tolerance)
+            runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in FULL_LEVELS}, **m})
+            records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
+    nominal_keys = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
+                        mu_bumper=settings.scene.friction_block_bumper)
+    departs = lambda r: sum(r[k] != nominal_keys[k] for k in FULL_LEVELS)
+    results = {
+        "device": device_info(), "controller": args.controller, "overrides": overrides, "seed": args.seed,
+        "goal_tolerance": settings.run.goal_tolerance, "paths": list(paths), "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
+        "conditions": [c["name"] for c in conds],
+        "one_factor": sorted({r["condition"] for r in runs if departs(r) <= 1}),
+        "per_condition": summarize(runs, lambda r: r["condition"]),
+        "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in FULL_LEVELS} if not args.small else {}),
+        "overall": metrics.aggregate(runs), "runs": runs, "wall_s": time.perf_counter() - t0,
+    }
+    (out / "robustness.md").write_text(markdown(results))
+    write_json(out, "robustness", results)
+    plot(results, records, paths, out / "robustness.png")
+    print(markdown(results))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""The robustness suite: one batched closed loop per path over conditions; its metrics against single loops."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pushjax import config as config_lib
+from pushjax.closed_loop import ClosedLoop, score
+from pushjax.controllers import build_mpc
+from pushjax.paths import Reference, parse
+from pushjax.settings import Settings
+from pushjax.sim.env import PushEnv
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import robustness  # noqa: E402
+
+# The settings, path and batch size (4) of tests/test_closed_loop.py, so the compiled programs are shared.
+OVERRIDES = ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"]
+ARGS = ["--small", "--paths", "left-turn:2", "--conditions", "0,2,4,7", "--max-time", "3"]
+for o in OVERRIDES[1:]:
+    ARGS += ["--set", o]
+
+
+def test_conditions_cover_the_issue_ranges():
+    settings = config_lib.override(Settings(), OVERRIDES)
+    full = robustness.conditions(settings, small=False)
+    assert len(full) == 7 * 3 * 3 * 3 * 2
+    assert {c["offset_cm"] for c in full} >= {-6.0, 6.0} and {c["mass_scale"] for c in full} == {0.5, 1.0, 2.0}
+    assert min(c["mu_ground"] for c in full) == 0.3 and max(c["mu_bumper"] for c in full) == 0.8
+    v = robustness.variations(full, seed=3)
+    assert v.size == len(full) and len(set(v.seed)) == len(full)
+    assert [c["name"] for c in robustness.conditions(settings, small=True)][:3] == ["nominal", "offset=-6cm", "offset=+6cm"]
+
+
+@pytest.mark.slow
+def test_small_suite_writes_tables_and_matches_single_loops(tmp_path):
+    assert robustness.main(ARGS + ["--out", str(tmp_path / "a")]) == 0
+    res = json.loads((tmp_path / "a" / "robustness.json").read_text())
+    assert (tmp_path / "a" / "robustness.png").stat().st_size > 5000
+    md = (tmp_path / "a" / "robustness.md").read_text()
+    assert "| offset=+6cm |" in md and "| noise=0.5cm/0.02rad |" in md
+    runs = {r["condition"]: r for r in res["runs"]}
+    assert list(runs) == ["nominal", "offset=+6cm", "mu_b=0.3", "noise=0.5cm/0.02rad"]
+    # Independent reference: the same conditions run as single loops.
+    settings = config_lib.override(Settings(), ["scene.car_model=planar"] + OVERRIDES[1:])
+    loop = ClosedLoop(PushEnv(settings.scene, settings.sim), build_mpc(settings, "stable"), chunk=25)
+    path = parse("left-turn:2")
+    for name, kwargs in (("nominal", {}), ("offset=+6cm", {"offset": 0.06}),
+                         ("noise=0.5cm/0.02rad", {"noise_xy": 0.005, "noise_yaw": 0.02, "noise_seed": 3})):
+        m = score(loop.run(Reference.from_points(path), max_time=3.0, **kwargs)[0], path)
+        for k in ("pte_m", "dfc_m", "goal_error_m"):
+            assert abs(runs[name][k] - m[k]) < 2e-3, (name, k, runs[name][k], m[k])
+    assert runs["offset=+6cm"]["dfc_m"] > 0.05 > 0.01 > runs["nominal"]["dfc_m"]
+    # Deterministic for a seed.
+    assert robustness.main(ARGS + ["--out", str(tmp_path / "b")]) == 0
+    again = json.loads((tmp_path / "b" / "robustness.json").read_text())
+    assert again["runs"] == res["runs"]
+    agg = res["per_condition"]
+    assert [a["group"] for a in agg] == list(runs) and all(a["runs"] == 1 for a in agg)
+    assert np.isclose(res["overall"]["pte_m"]["mean"], np.mean([r["pte_m"] for r in res["runs"]]))
