@@ -183,6 +183,21 @@ def check_history(history: History) -> None:
             raise ValueError(f"observation field {name} holds NaN or inf")
 
 
+def pack_history(history: History) -> np.ndarray:
+    """A host-side History of N rows as one float32 vector ``(5 N + 4,)``: rows, controls, car, length."""
+    return np.concatenate([np.asarray(history.block_rel, np.float32).ravel(),
+                           np.asarray(history.control, np.float32).ravel(),
+                           np.asarray(history.car, np.float32).ravel(),
+                           np.asarray(history.length, np.float32).reshape(1)])
+
+
+def unpack_history(packed) -> History:
+    """Inverse of :func:`pack_history` (traceable: N follows from the static size)."""
+    n = (packed.shape[0] - 4) // 5
+    return History(block_rel=packed[:3 * n].reshape(n, 3), control=packed[3 * n:5 * n].reshape(n, 2),
+                   car=packed[5 * n:5 * n + 3], length=packed[-1].astype(jnp.int32))
+
+
 class MPC:
     """Sampling MPC over any :class:`~pushjax.models.base.PushModel`."""
 
@@ -208,6 +223,7 @@ class MPC:
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
         self._step = jax.jit(self._step_impl)
+        self._step_packed = jax.jit(self._step_packed_impl)
 
     @property
     def num_candidates(self) -> int:
@@ -264,8 +280,7 @@ class MPC:
 
     def noise(self, key, shape):
         c = self.config
-        k1, k2 = jax.random.split(key)
-        return jnp.stack([c.speed_std * jax.random.normal(k1, shape), c.steer_std * jax.random.normal(k2, shape)], -1)
+        return jax.random.normal(key, shape + (2,)) * jnp.array([c.speed_std, c.steer_std], jnp.float32)
 
     # ----- one call --------------------------------------------------------------------------
     def _step_impl(self, params, state: MPCState, history: History, reference: Reference):
@@ -332,4 +347,12 @@ class MPC:
         check_history(history)
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
-        return self._step(self.params if params is None else params, state, history, reference)
+        params = self.params if params is None else params
+        if history.sim_state is None and all(isinstance(getattr(history, f), np.ndarray)
+                                             for f in ("block_rel", "control", "length", "car")):
+            # A history from the host travels as one buffer: one transfer instead of four.
+            return self._step_packed(params, state, pack_history(history), reference)
+        return self._step(params, state, history, reference)
+
+    def _step_packed_impl(self, params, state, packed, reference):
+        return self._step_impl(params, state, unpack_history(packed), reference)

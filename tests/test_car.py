@@ -95,3 +95,32 @@ def test_bad_params_name_the_field():
         car.CarParams(wheelbase=-1.0)
     with pytest.raises(ConfigError, match="rear_to_origin"):
         car.CarParams(wheelbase=0.2, rear_to_origin=0.5)
+
+
+def _np_arc(pose, control, dt):
+    """One exact bicycle arc in float64 NumPy, from the circle geometry (independent of se2.exp)."""
+    v, phi = control
+    w = v * np.tan(phi) / P.wheelbase
+    vx, vy = v, P.rear_to_origin * w
+    a = w * dt
+    if abs(a) < 1e-12:
+        dx, dy = vx * dt, vy * dt
+    else:
+        dx = (np.sin(a) * vx - (1 - np.cos(a)) * vy) / w
+        dy = ((1 - np.cos(a)) * vx + np.sin(a) * vy) / w
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.array([pose[0] + c * dx - s * dy, pose[1] + s * dx + c * dy, pose[2] + a])
+
+
+def test_closed_form_rollout_equals_sequential_arcs_from_any_pose():
+    rng = np.random.default_rng(3)
+    u = rng.uniform([-1.0, -0.38], [1.0, 0.38], (3, 60, 2))
+    u[0, :, 1] = 0.0  # straight lines too
+    start = rng.uniform([-5, -5, -np.pi], [5, 5, np.pi], (3, 3))
+    poses = np.asarray(car.rollout(jnp.asarray(start, jnp.float32), jnp.asarray(u, jnp.float32), 0.12))
+    for b in range(3):
+        p = start[b]
+        for t in range(60):
+            p = _np_arc(p, u[b, t], 0.12)
+            np.testing.assert_allclose(poses[b, t, :2], p[:2], atol=2e-5)
+            assert abs((poses[b, t, 2] - p[2] + np.pi) % (2 * np.pi) - np.pi) < 2e-5

@@ -11,7 +11,7 @@ from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
 from pushjax.models.base import MarkovCarry, PushModel
 from pushjax.mpc import MPC, MPCConfig, lattice_library, steer_bounds
-from pushjax.paths import Reference, semicircle, straight
+from pushjax.paths import Reference, s_turn, semicircle, straight
 
 REL = np.array([0.27, 0.0, 0.0])
 CAR = np.array([-0.27, 0.0, 0.0])
@@ -89,7 +89,7 @@ def test_each_scheme_steers_towards_the_path_without_recompiling(scheme):
     other = Reference.from_points(semicircle(2.0))
     for k in range(3):  # new observations and a new path of the same size: no new compilation
         u, state, info = mpc.step(state, history(REL + [0, 0.01 * k, 0]), other)
-    assert mpc._step._cache_size() == 1
+    assert mpc._step_packed._cache_size() == 1 and mpc._step._cache_size() == 0
 
 
 class NaNModel(StableModel):
@@ -150,6 +150,30 @@ def test_reference_resampling_and_distance():
     upper = q[:, 1] >= 0  # points whose nearest circle point lies on the drawn half
     near = upper & (q[:, 0] > 0.5)
     np.testing.assert_allclose(distance_to_path(q[near], pts), circle[near], atol=1e-3)
+
+
+def test_reference_lookup_interpolates_like_numpy():
+    pts = s_turn(2.0)
+    ref = Reference.from_points(pts, size=300)
+    grid, p = np.asarray(ref.s, np.float64), np.asarray(ref.points, np.float64)
+    s = np.random.default_rng(2).uniform(-0.5, float(ref.length) + 0.5, (4, 9))
+    got = np.asarray(ref.at(jnp.asarray(s, jnp.float32)))
+    assert got.shape == (4, 9, 3)
+    for k in range(2):
+        np.testing.assert_allclose(got[..., k], np.interp(s, grid, p[:, k]), atol=1e-4)
+    heading = np.interp(s, grid, np.unwrap(p[:, 2]))
+    np.testing.assert_allclose(np.cos(got[..., 2] - heading), 1.0, atol=1e-6)
+
+
+def test_packed_host_history_gives_the_same_step():
+    mpc = MPC(MPCConfig(samples=64, horizon=6), StableModel(dt=0.12))
+    hist = History.from_arrays(np.array([[0.27, 0.01, 0.02]]), np.zeros((0, 2)), np.array([0.1, -0.2, 0.3]))
+    ref = Reference.from_points(semicircle(3.0))
+    state = mpc.init()
+    a = mpc.step(state, hist, ref)
+    b = mpc.step(state, jax.device_put(hist), ref)
+    np.testing.assert_allclose(np.asarray(a[0]), np.asarray(b[0]), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(a[2].predicted_block), np.asarray(b[2].predicted_block), atol=1e-6)
 
 
 def test_stable_parallel_prefix_equals_the_sequential_scan():

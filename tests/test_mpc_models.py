@@ -31,7 +31,7 @@ def test_learned_models_plug_into_the_mpc(name, config):
     for _ in range(2):
         u, state, info = mpc.step(state, history(model.history_size), REF)
     assert np.isfinite(np.asarray(u)).all()
-    assert info.predicted_block.shape == (4, 3) and mpc._step._cache_size() == 1
+    assert info.predicted_block.shape == (4, 3) and mpc._step._cache_size() + mpc._step_packed._cache_size() == 1
 
 
 @pytest.mark.slow

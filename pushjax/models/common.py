@@ -125,10 +125,21 @@ def mlp_apply(p, x, activate_last: bool = True):
     """:class:`MLP` from its parameter dict ``p`` (``dense0``, ``dense1``, ...), as plain jnp."""
     n = len(p)
     for i in range(n):
-        x = x @ p[f"dense{i}"]["kernel"] + p[f"dense{i}"]["bias"]
+        x = dense_apply(p[f"dense{i}"], x)
         if activate_last or i < n - 1:
             x = jax.nn.relu(x)
     return x
+
+
+def dense_apply(p, x):
+    """``x @ kernel + bias``. A product with a tiny inner (<= 4) or outer (1) size is written as
+    multiply-and-sum: XLA then fuses it with its neighbours instead of launching a GEMM for it."""
+    k, b = p["kernel"], p["bias"]
+    if k.shape[0] <= 4:
+        return sum(x[..., i:i + 1] * k[i] for i in range(k.shape[0])) + b
+    if k.shape[1] == 1:
+        return jnp.sum(x * k[:, 0], -1, keepdims=True) + b
+    return x @ k + b
 
 
 def chained_heads_apply(p, h):

@@ -1,0 +1,127 @@
+"""Where one MPC step's time goes: the call floor, the history encoding, the rollouts, the rest.
+
+    python experiments/mpc_breakdown.py --out results/bench
+
+For each case (model, K, H) it times, as separate jitted calls with the same arguments: an empty
+call (dispatch and argument transfer only), the model's history encoding, the K rollouts, the full
+step with the history arriving as NumPy arrays (as from a simulator), and the full step with the
+history already on the device. Prints a table (ms, medians) and writes mpc_breakdown.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from _common import device_info, print_table, time_call, write_json
+from pushjax.models import History, StableModel
+from pushjax.mpc import MPC, MPCConfig
+from pushjax.paths import Reference, semicircle
+
+CASES = {  # name: (model, K, H, LSTM hidden, LSTM history)
+    "stable-16384x100": ("stable", 16384, 100, 0, 1),
+    "stable-1024x12": ("stable", 1024, 12, 0, 1),
+    "lstm128-4096x30": ("lstm", 4096, 30, 128, 50),
+    "lstm200-4096x30": ("lstm", 4096, 30, 200, 100),
+}
+
+
+def build(kind: str, k: int, h: int, hidden: int, history: int):
+    cfg = MPCConfig(scheme="mppi", samples=k, horizon=h, step_dt=0.12 if kind == "stable" else 0.02,
+                    control_dt=0.02)
+    if kind == "stable":
+        model, params = StableModel(dt=cfg.step_dt), None
+    else:
+        from pushjax.models.lstm import LSTMConfig
+        from pushjax.models.registry import build as build_model
+
+        model = build_model("lstm", LSTMConfig(hidden=hidden, history=history), dt=0.02)
+        params = model.init_params(jax.random.PRNGKey(0))
+    n = max(1, model.history_size)
+    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
+                               np.array([-0.27, 0.0, 0.0]), size=n)
+    return MPC(cfg, model, params), params, jax.tree_util.tree_map(np.asarray, hist)
+
+
+def measure(name: str, repeats: int, hlo_dir=None) -> dict:
+    kind, k, h, hidden, history = CASES[name]
+    mpc, params, hist = build(kind, k, h, hidden, history)
+    ref = Reference.from_points(semicircle(3.0))
+    state = mpc.init()
+    dev_hist = jax.device_put(hist)
+    controls = jnp.tile(state.nominal[None], (k, 1, 1))
+    row = {"case": name}
+
+    empty = jax.jit(lambda p, s, hh, r: s.nominal[0] + hh.car[:2])
+    encode = jax.jit(mpc.model.init)
+    rollouts = jax.jit(lambda p, carry, u: mpc.rollouts(p, carry, dev_hist.car, u)[1][:, -1].sum(0))
+    carry = encode(params, dev_hist)
+
+    def timed(label, fn):
+        jax.block_until_ready(fn())  # compile
+        row[label] = time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+
+    timed("empty_call", lambda: empty(params, state, hist, ref))
+    timed("encode", lambda: encode(params, dev_hist))
+    timed("rollouts", lambda: rollouts(params, carry, controls))
+    holder = {"s": state}
+
+    def step(hh):
+        u, holder["s"], _ = mpc.step(holder["s"], hh, ref)
+        return u
+
+    timed("step_host_history", lambda: step(hist))
+    timed("step_device_history", lambda: step(dev_hist))
+    timed("step_and_fetch", lambda: np.asarray(step(hist)))
+    timed("step_and_device_get", lambda: jax.device_get(step(hist)))
+    # What XLA made of the step: kernel-producing ops of the optimised program.
+    from pushjax.mpc import pack_history
+
+    text = mpc._step_packed.lower(params, holder["s"], pack_history(hist), ref).compile().as_text()
+    row.update(_op_counts(text))
+    if hlo_dir is not None:
+        (hlo_dir / f"{name}.hlo.txt").write_text(text)
+    return row
+
+
+def _op_counts(text: str) -> dict:
+    import re
+
+    entry = text[text.rfind("ENTRY"):]
+    return {"fusions": len(re.findall(r"= \S+ fusion\(", entry)),
+            "custom_calls": len(re.findall(r"custom-call\(", entry)),
+            "while_loops": len(re.findall(r"\bwhile\(", text))}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/bench")
+    p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--repeats", type=int, default=50)
+    p.add_argument("--hlo", default=None, help="directory for the optimised HLO text of each step")
+    args = p.parse_args(argv)
+    hlo_dir = Path(args.hlo) if args.hlo else None
+    if hlo_dir is not None:
+        hlo_dir.mkdir(parents=True, exist_ok=True)
+    info = device_info()
+    print(f"device: {info}")
+    rows = []
+    for name in args.cases.split(","):
+        rows.append(measure(name, args.repeats, hlo_dir))
+        print_table(rows[-1:], list(rows[-1]))
+    print("\nMPC step breakdown (ms, median)")
+    print_table(rows, list(rows[0]))
+    write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
