@@ -20,6 +20,7 @@ An output directory holds the model (``model.json`` + ``params/``, see
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import time
 from pathlib import Path
@@ -194,8 +195,12 @@ def model_for(name: str, settings, dataset: data_lib.Dataset) -> PushModel:
 
 
 def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[Trajectory], cfg: TrainConfig,
-                  out: Path, resume: bool = True, progress: bool = True):
-    """Trains an LSTM or Transformer; returns ``(params, log)`` and writes ``out/train_state``."""
+                  out: Path, resume: bool = True, progress: bool = True, time_limit_s: float | None = None):
+    """Trains an LSTM or Transformer; returns ``(params, log)`` and writes ``out/train_state``.
+
+    ``time_limit_s``: stop (and checkpoint) after the first step that ends past this many seconds of
+    this call; ``log["stopped_at"]`` then records the step (a later call resumes from there).
+    """
     import optax
     import orbax.checkpoint as ocp
     from tqdm.auto import tqdm
@@ -232,11 +237,14 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
             loss = loss + cfg.rollout_weight * rollout_loss(model, p, *ro_batch)
         return loss
 
-    @jax.jit
-    def update(net, s, tf_batch, ro_batch):
+    # One jitted step; the weights and optimiser state are donated (updated in place on a GPU), and the
+    # running loss stays on the device, so the loop never waits for the device between log points:
+    # the next batch is built on the host while the device works on this one.
+    @functools.partial(jax.jit, donate_argnums=(0, 1))
+    def update(net, s, total, tf_batch, ro_batch):
         loss, grad = jax.value_and_grad(loss_fn)(net, tf_batch, ro_batch)
         upd, s = opt.update(grad, s, net)
-        return optax.apply_updates(net, upd), s, loss
+        return optax.apply_updates(net, upd), s, total + loss
 
     val_loss_fn = jax.jit(lambda p, b: teacher_forcing_loss(model, p, *b))
     val_batch = flat_val.teacher_batch(np.random.default_rng((cfg.seed, 1 << 30)), 4 * cfg.batch, window) \
@@ -248,34 +256,49 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
         ro = flat.rollout_batch(rng, cfg.rollout_batch, window, cfg.rollout_steps) if use_rollout else ()
         return tf, ro
 
-    t_begin = time.perf_counter()
-    running, count = 0.0, 0
+    net, opt_state = jax.device_put((params["net"], opt_state))
+    params = {"norm": stats, "net": net}
+    running, count = jnp.zeros((), jnp.float32), 0
+    t_begin = t_run = time.perf_counter()
+    compile_s, done = 0.0, start
     bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"train {model.name}",
                disable=not progress, dynamic_ncols=True)
     for step in bar:
         tf, ro = batches(step)
-        net, opt_state, loss = update(params["net"], opt_state, tf, ro)
+        net, opt_state, running = update(params["net"], opt_state, running, tf, ro)
         params = {"norm": stats, "net": net}
-        running += float(loss)
         count += 1
         done = step + 1
-        if done % cfg.log_every == 0 or done == cfg.steps:
+        if step == start:  # the first call compiles: timed on its own
+            jax.block_until_ready(running)
+            compile_s = time.perf_counter() - t_run
+        stop = time_limit_s is not None and time.perf_counter() - t_run > time_limit_s
+        if stop:
+            log["stopped_at"] = done
+        if done % cfg.log_every == 0 or done == cfg.steps or (stop and count):
             log["steps"].append(done)
-            log["train_loss"].append(running / count)
+            log["train_loss"].append(float(running) / count)
             log["val_loss"].append(float(val_loss_fn(params, val_batch)) if val_batch is not None else None)
-            running, count = 0.0, 0
+            running, count = jnp.zeros((), jnp.float32), 0
             bar.set_postfix(loss=f"{log['train_loss'][-1]:.4f}",
                             val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-")
-        if done % cfg.checkpoint_every == 0 or done == cfg.steps:
+        if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
             log["wall_s"] += time.perf_counter() - t_begin
             t_begin = time.perf_counter()
             manager.save(done, args=ocp.args.StandardSave(jax.tree.map(np.asarray, {"net": params["net"],
                                                                                     "opt_state": opt_state})))
             manager.wait_until_finished()
             data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
+        if stop:
+            break
     bar.close()
     log["wall_s"] += time.perf_counter() - t_begin
-    log["samples_per_s"] = (cfg.steps - start) * cfg.batch * window / max(log["wall_s"], 1e-9) if start < cfg.steps else None
+    run_s = time.perf_counter() - t_run
+    log["steps_done"] = done
+    log["compile_s"] = compile_s
+    log["samples_per_s"] = (done - start) * cfg.batch * window / max(run_s, 1e-9) if done > start else None
+    if done - start > 1:  # steady state: the steps after the compiling first one
+        log["step_ms"] = 1e3 * (run_s - compile_s) / (done - start - 1)
     manager.close()
     return params, log
 
@@ -318,10 +341,13 @@ def plot_loss(log: dict, path: Path, title: str) -> Path:
     return path
 
 
-def train(name: str, data_dir, out, settings, resume: bool = True, progress: bool = True) -> dict:
+def train(name: str, data_dir, out, settings, resume: bool = True, progress: bool = True,
+          time_limit_s: float | None = None) -> dict:
     """Trains model ``name`` on the train split of ``data_dir``; writes the model to ``out``.
 
-    Returns a summary (wall time s, samples/s, final loss, paths).
+    ``time_limit_s`` (networks only): stop early, keeping the weights reached, after that many
+    seconds of training. Returns a summary (wall time s, samples/s, compile s, steady-state ms per
+    step, steps done, final loss, paths).
     """
     if name not in registry.LEARNED:
         raise ValueError(f"model name {name!r} cannot be trained; expected one of {', '.join(registry.LEARNED)}")
@@ -345,12 +371,15 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
     if name == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
     else:
-        params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress)
+        params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress,
+                                    time_limit_s=time_limit_s)
     meta = {"dataset": str(data_dir), "dataset_seed": dataset.manifest.get("seed"),
             "train": config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
-            "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None}
+            "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None,
+            "compile_s": log.get("compile_s"), "step_ms": log.get("step_ms"), "steps_done": log.get("steps_done"),
+            "stopped_at": log.get("stopped_at")}
     checkpoint.save(out, model, params, meta)
     data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
     plot = plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
-    return {"model": name, "out": str(out), "loss_curve": str(plot), **{k: meta[k] for k in ("wall_s", "samples_per_s",
-                                                                                          "final_loss")}}
+    keys = ("wall_s", "samples_per_s", "final_loss", "compile_s", "step_ms", "steps_done", "stopped_at")
+    return {"model": name, "out": str(out), "loss_curve": str(plot), **{k: meta[k] for k in keys}}

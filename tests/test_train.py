@@ -27,7 +27,8 @@ def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
     report = json.loads(capsys.readouterr().out)
     assert set(report["models"]) == {"lstm", "stable", "constant_velocity"}
     for r in report["models"].values():
-        assert r["single_step_cm"] > 0 and set(r["multi_step"]) == {"0.5", "1"}
+        assert r["single_step_cm"] > 0 and set(r["multi_step"]) == {"0.5", "1", "4+"}
+        assert r["multi_step"]["0.5"]["mean_cm"] <= r["multi_step"]["0.5"]["final_cm"] * 10
     assert (out / "rollouts.png").exists() and (out / "evaluation.json").exists()
     # A different model into the same directory is refused; bad names get a clear error.
     assert main(["train", "transformer", "--data", str(data), "--out", str(out), "--small", "--quiet"]) == 2

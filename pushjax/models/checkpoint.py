@@ -5,7 +5,10 @@ Layout of a model directory::
     model.json     checkpoint_version, name, config (architecture), dt, car_params, meta (free-form)
     params/        orbax StandardCheckpointer tree of the model's params (absent for param-free models)
 
-A directory written by another ``CHECKPOINT_VERSION`` is refused with :class:`CheckpointError`.
+Versions: 2 (written now) and 1 (read). Version 1 predates ``TransformerConfig.attention``: its
+Transformers were the recomputed-window network, so a version-1 Transformer spec loads with
+``attention="recompute"`` (and a default ``window``); other models are unchanged. Any other version
+is refused with :class:`CheckpointError`.
 """
 
 from __future__ import annotations
@@ -24,7 +27,8 @@ from pushjax.data import atomic_write_bytes
 from pushjax.models import registry
 from pushjax.models.base import PushModel
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 SPEC = "model.json"
 
 
@@ -40,11 +44,22 @@ def model_spec(model: PushModel) -> dict:
             "dt": model.dt, "car_params": config_lib.to_dict(model.car_params)}
 
 
-def model_from_spec(spec: dict) -> PushModel:
+def _upgrade(spec: dict) -> dict:
+    """A spec of any readable version, as version :data:`CHECKPOINT_VERSION` would write it."""
     version = spec.get("checkpoint_version")
-    if version != CHECKPOINT_VERSION:
-        raise CheckpointError(f"model checkpoint_version is {version!r}; this pushjax reads {CHECKPOINT_VERSION}. "
+    if version not in READABLE_VERSIONS:
+        readable = " or ".join(str(v) for v in READABLE_VERSIONS)
+        raise CheckpointError(f"model checkpoint_version is {version!r}; this pushjax reads {readable}. "
                               "Retrain the model or use the pushjax version that wrote it.")
+    spec = dict(spec)
+    if version == 1 and spec.get("name") == "transformer" and spec.get("config") is not None:
+        spec["config"] = {"attention": "recompute", **spec["config"]}
+    spec["checkpoint_version"] = CHECKPOINT_VERSION
+    return spec
+
+
+def model_from_spec(spec: dict) -> PushModel:
+    spec = _upgrade(spec)
     name = spec.get("name")
     if name not in registry.NAMES:
         raise CheckpointError(f"model name {name!r} in the checkpoint is unknown; expected one of {registry.NAMES}")

@@ -29,7 +29,7 @@ def _train(args) -> int:
 
 
 def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts=8, seed=0,
-                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6) -> dict:
+                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6, full_min=(4.0,)) -> dict:
     """Evaluates the model saved in ``model_dir`` and the baselines on the test split of ``data_dir``.
 
     Returns ``{"models": {name: metrics}, "plot": path or None, ...}`` (see
@@ -41,14 +41,14 @@ def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts
     model, params, meta = checkpoint.load(model_dir)
     dataset = data_lib.load(data_dir)
     test = dataset.split("test")
-    plan = evaluate.make_plan(test, distances, samples, starts, seed)
+    plan = evaluate.make_plan(test, distances, samples, starts, seed, full_min=full_min)
     results = {model.name: evaluate.evaluate(model, params, test, plan, keep_paths)}
     for name in baselines:
         base = registry.build(name, dt=model.dt, car_params=model.car_params)
         results[name] = evaluate.evaluate(base, None, test, plan, keep_paths)
     path = evaluate.plot_rollouts(results, plot) if plot else None
     return {"model_dir": str(model_dir), "data": str(data_dir), "test_trajectories": len(test),
-            "distances_m": list(distances), "definitions": evaluate.__doc__.split("\n\n", 1)[1].strip(),
+            "distances_m": list(distances), "full_min_m": list(full_min), "definitions": evaluate.__doc__.split("\n\n", 1)[1].strip(),
             "models": evaluate.strip_paths(results), "plot": str(path) if path else None}
 
 
@@ -57,7 +57,7 @@ def _evaluate(args) -> int:
 
     plot = args.plot if args.plot is not None else str(Path(args.model) / "rollouts.png")
     report = evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
-                          plot=plot)
+                          plot=plot, full_min=tuple(args.full_min))
     out = Path(args.out) if args.out else Path(args.model) / "evaluation.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
@@ -91,6 +91,8 @@ def register(sub, common) -> None:
     p.add_argument("--model", required=True, metavar="DIR", help="model directory from `pushjax train`")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset (its test split is used)")
     p.add_argument("--distances", type=float, nargs="+", default=[0.5, 4.0], help="rollout lengths, m of block travel")
+    p.add_argument("--full-min", type=float, nargs="*", default=[4.0], metavar="M",
+                   help="also roll out every whole test trajectory at least M m long (key 'M+'; thesis Table 5.2)")
     p.add_argument("--samples", type=int, default=2000, help="single-step samples")
     p.add_argument("--starts", type=int, default=8, help="rollout starts per test trajectory and distance")
     p.add_argument("--seed", type=int, default=0)

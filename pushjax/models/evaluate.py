@@ -1,23 +1,36 @@
 """Prediction errors of pushing models on held-out trajectories (thesis section 5.1, Tables 5.1/5.2).
 
-Definitions (every error is a Euclidean distance of block *positions* in the xy plane, reported in cm):
+Every error is the Euclidean distance, in cm, between the predicted and the recorded block
+*position* (x, y). Models predict the block pose relative to the car; the error is taken in the car
+frame, ``|xy(p_rel_pred(t)) - xy(p_rel_true(t))|``. A rotation keeps lengths, so this equals the
+world-frame block position error when the predicted block is placed with the *recorded* car pose
+(thesis eq. 4.4 with the car's own motion known): it scores the learned part of the model alone.
 
-* **single-step error**: at ``samples`` random rows ``t`` of the test trajectories, the model gets
-  the recorded history up to row ``t`` (``model.history_size`` rows) and the recorded control
-  ``u_t``; error = ``|xy(p_rel_pred(t+1)) - xy(p_rel_true(t+1))|``. Because a rotation keeps lengths,
-  this equals the world-frame block position error when the block is placed with the recorded car
-  pose (the learned part of thesis eq. 4.4 alone).
-* **multi-step error over D m** (``distances``, default 0.5 m and 4 m): open-loop rollouts start at
-  random rows ``t0`` of test trajectories that still have at least ``D`` m of block travel ahead; the
-  model gets the recorded history up to ``t0`` and is fed the recorded controls until row ``t1``,
-  the first row where the recorded block has travelled ``D`` m (path length) since ``t0``.
-  ``final_cm`` = mean over rollouts of the relative-frame position error at ``t1`` (as above);
-  ``along_cm`` = the same error averaged over every row of the rollout; ``world_final_cm`` = the
-  world-frame error at ``t1`` when the car too is moved by the model's bicycle kinematics (it adds
-  the car model's own error, identical for every block model).
+* **single-step error** (Table 5.1, "average single-step error"): at ``samples`` random rows ``t``
+  of the test trajectories the model gets the recorded history up to row ``t``
+  (``model.history_size`` rows) and the recorded control ``u_t``; the error of its prediction of row
+  ``t + 1``, averaged over the rows (``single_step_cm``; median ``single_step_median_cm``).
+* **multi-step error over D m** (Table 5.1, "average multi-step error", 0.5 m rollouts; key
+  ``"0.5"``; also ``"4"`` by default): open-loop rollouts start at up to ``starts_per_traj`` random
+  rows ``t0`` of each test trajectory that still has at least ``D`` m of block travel ahead. The
+  model gets the recorded history up to ``t0`` and is fed the recorded controls, with no further
+  correction, until row ``t1``, the first row where the recorded block has travelled ``D`` m (path
+  length) since ``t0``. The multi-step error of one rollout is the error averaged over its
+  predicted rows ``t0 + 1 .. t1``; ``mean_cm`` / ``sd_cm`` are the mean / standard deviation of it
+  over the rollouts (the thesis' "(mean, sd)"). ``final_cm`` / ``median_cm`` = mean / median error
+  at the last row ``t1`` alone.
+* **multi-step error over trajectories of D m or more** (Table 5.2, key ``"4+"`` for D = 4 m): one
+  rollout per whole test trajectory whose recorded block path is at least ``D`` m long, from its
+  first row (history: that row only) to its last row, fed all its recorded controls (thesis Fig. 5.2
+  shows such whole-trajectory rollouts). ``mean_cm`` (the Table 5.2 number, and the target "< 0.4 cm
+  over 4 m or more"), ``sd_cm`` and ``final_cm`` as above.
+* ``world_mean_cm`` / ``world_final_cm``: the same rollouts scored in the world frame when the car
+  too is moved by the model's bicycle kinematics from the recorded start pose (it adds the car
+  model's own error, the same for every block model). ``steps`` = mean rows per rollout,
+  ``metres`` = mean recorded block travel per rollout.
 
 All models are scored on the same sampled rows (``EvalPlan``), so baselines and learned models
-compare row by row.
+compare rollout by rollout.
 """
 
 from __future__ import annotations
@@ -38,28 +51,45 @@ from pushjax.models.base import History, PushModel
 
 @dataclasses.dataclass
 class EvalPlan:
-    """Rows to evaluate: ``single (n, 2)`` (trajectory, row) and per distance ``(n, 3)`` (traj, t0, t1)."""
+    """Rows to evaluate: ``single (n, 2)`` (trajectory, row); per distance ``rollouts[D] (n, 3)``
+    (traj, t0, t1) of D-metre windows and ``full[D] (n, 3)`` of whole trajectories of D m or more."""
 
     single: np.ndarray
     rollouts: dict[float, np.ndarray]
+    full: dict[float, np.ndarray] = dataclasses.field(default_factory=dict)
+
+    def groups(self) -> dict[str, np.ndarray]:
+        """Rollout groups keyed as in the results: ``"0.5"``, ``"4"`` (windows), ``"4+"`` (whole trajectories)."""
+        out = {f"{d:g}": picks for d, picks in self.rollouts.items()}
+        out.update({f"{d:g}+": picks for d, picks in self.full.items()})
+        return out
+
+
+def _travel(t: Trajectory) -> np.ndarray:
+    """Cumulative block path length (m) at each row ``(T+1,)``."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(t.block_pose[:, :2], axis=0), axis=-1))])
 
 
 def make_plan(trajs: Sequence[Trajectory], distances=(0.5, 4.0), samples: int = 2000,
-              starts_per_traj: int = 8, seed: int = 0) -> EvalPlan:
-    """Random evaluation rows (reproducible from ``seed``); see the module docstring."""
+              starts_per_traj: int = 8, seed: int = 0, full_min=(4.0,)) -> EvalPlan:
+    """Random evaluation rows (reproducible from ``seed``); see the module docstring.
+
+    ``distances``: window rollouts of exactly D m of block travel; ``full_min``: whole-trajectory
+    rollouts of the trajectories at least D m long (empty: none).
+    """
     if not trajs:
         raise ValueError("evaluation needs at least one test trajectory")
     rng = np.random.default_rng(seed)
     rows = np.concatenate([np.stack([np.full(len(t.control), i), np.arange(len(t.control))], 1)
                            for i, t in enumerate(trajs)])
     single = rows[rng.choice(len(rows), size=min(samples, len(rows)), replace=False)]
+    travel = [_travel(t) for t in trajs]
     rollouts = {}
     for d in distances:
         if not d > 0:
             raise ValueError(f"distances must be positive (m), got {d}")
         picks = []
-        for i, t in enumerate(trajs):
-            s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(t.block_pose[:, :2], axis=0), axis=-1))])
+        for i, s in enumerate(travel):
             ok = np.nonzero(s[-1] - s >= d)[0]
             if len(ok) == 0:
                 continue
@@ -67,7 +97,14 @@ def make_plan(trajs: Sequence[Trajectory], distances=(0.5, 4.0), samples: int = 
                 t1 = int(np.searchsorted(s, s[t0] + d))
                 picks.append((i, int(t0), max(t1, int(t0) + 1)))
         rollouts[float(d)] = np.asarray(picks, np.int64).reshape(-1, 3)
-    return EvalPlan(single=single, rollouts=rollouts)
+    full = {}
+    for d in full_min:
+        if not d > 0:
+            raise ValueError(f"full_min distances must be positive (m), got {d}")
+        picks = [(i, 0, len(t.control)) for i, (t, s) in enumerate(zip(trajs, travel))
+                 if s[-1] >= d and len(t.control) > 0]
+        full[float(d)] = np.asarray(picks, np.int64).reshape(-1, 3)
+    return EvalPlan(single=single, rollouts=rollouts, full=full)
 
 
 def batch_history(trajs: Sequence[Trajectory], points: np.ndarray, size: int) -> History:
@@ -136,52 +173,66 @@ def single_step_errors(model, params, trajs, points) -> np.ndarray:
 def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) -> dict:
     """Errors of rollouts ``picks (n, 3)`` (traj, t0, t1); see the module docstring. ``keep`` = number of
     rollouts whose predicted world block paths are returned under ``"paths"`` (for plots)."""
+    keys = ("mean_cm", "sd_cm", "final_cm", "median_cm", "world_mean_cm", "world_final_cm")
     if len(picks) == 0:
-        return {"n": 0, "final_cm": None, "median_cm": None, "along_cm": None, "world_final_cm": None, "steps": 0}
+        return {"n": 0, **{k: None for k in keys}, "steps": 0, "metres": 0.0}
     horizon = int((picks[:, 2] - picks[:, 1]).max())
     cars, rels = predict_rollouts(model, params, trajs, picks[:, :2], horizon)
-    final, along, world, paths = [], [], [], []
+    mean, final, wmean, wfinal, metres, paths = [], [], [], [], [], []
     for k, (i, t0, t1) in enumerate(picks):
         h = t1 - t0
         true_rel = trajs[i].block_rel[t0 + 1:t1 + 1]
         err = np.linalg.norm(rels[k, :h, :2] - true_rel[:, :2], axis=-1)
+        mean.append(err.mean())
         final.append(err[-1])
-        along.append(err.mean())
-        wb = np.asarray(se2.compose(jnp.asarray(cars[k, h - 1]), jnp.asarray(rels[k, h - 1])))
-        world.append(np.linalg.norm(wb[:2] - trajs[i].block_pose[t1, :2]))
+        wb = np.asarray(se2.compose(jnp.asarray(cars[k, :h]), jnp.asarray(rels[k, :h])))
+        werr = np.linalg.norm(wb[:, :2] - trajs[i].block_pose[t0 + 1:t1 + 1, :2], axis=-1)
+        wmean.append(werr.mean())
+        wfinal.append(werr[-1])
+        s = _travel(trajs[i])
+        metres.append(s[t1] - s[t0])
         if k < keep:
             pred = np.asarray(se2.compose(jnp.asarray(trajs[i].car_pose[t0 + 1:t1 + 1]), jnp.asarray(rels[k, :h])))
             paths.append({"traj": int(i), "t0": int(t0), "true": trajs[i].block_pose[t0:t1 + 1, :2],
                           "pred": np.concatenate([trajs[i].block_pose[t0:t0 + 1, :2], pred[:, :2]])})
     cm = 100.0
-    out = {"n": len(picks), "final_cm": float(np.mean(final) * cm), "median_cm": float(np.median(final) * cm),
-           "along_cm": float(np.mean(along) * cm), "world_final_cm": float(np.mean(world) * cm),
-           "steps": float(np.mean(picks[:, 2] - picks[:, 1]))}
+    out = {"n": len(picks), "mean_cm": float(np.mean(mean) * cm), "sd_cm": float(np.std(mean) * cm),
+           "final_cm": float(np.mean(final) * cm), "median_cm": float(np.median(final) * cm),
+           "world_mean_cm": float(np.mean(wmean) * cm), "world_final_cm": float(np.mean(wfinal) * cm),
+           "steps": float(np.mean(picks[:, 2] - picks[:, 1])), "metres": float(np.mean(metres))}
     if keep:
         out["paths"] = paths
     return out
 
 
 def evaluate(model: PushModel, params, trajs: Sequence[Trajectory], plan: EvalPlan, keep_paths: int = 0) -> dict:
-    """Single-step and multi-step errors (cm) of one model on ``plan``'s rows of ``trajs``."""
+    """Single-step and multi-step errors (cm) of one model on ``plan``'s rows of ``trajs``.
+
+    ``multi_step`` is keyed ``"0.5"``, ``"4"`` (D-metre windows) and ``"4+"`` (whole trajectories of
+    4 m or more); ``keep_paths`` rollouts of the longest group are kept for :func:`plot_rollouts`.
+    """
     for t in trajs[:1]:
         if abs(t.dt - model.dt) > 1e-9:
             raise ValueError(f"dataset dt={t.dt} s differs from the model's dt={model.dt} s (control period)")
     e = single_step_errors(model, params, trajs, plan.single) * 100.0
     out = {"single_step_cm": float(e.mean()), "single_step_median_cm": float(np.median(e)), "single_step_n": len(e),
            "multi_step": {}}
-    longest = max(plan.rollouts) if plan.rollouts else None
-    for d, picks in plan.rollouts.items():
-        out["multi_step"][f"{d:g}"] = multi_step_errors(model, params, trajs, picks, keep_paths if d == longest else 0)
+    groups = plan.groups()
+    nonempty = [k for k, v in groups.items() if len(v)]
+    plotted = max(nonempty, key=lambda k: float(np.mean(groups[k][:, 2] - groups[k][:, 1]))) if nonempty else None
+    for key, picks in groups.items():
+        out["multi_step"][key] = multi_step_errors(model, params, trajs, picks, keep_paths if key == plotted else 0)
     return out
 
 
 def summary_rows(results: dict[str, dict]) -> list[dict]:
-    """Table rows (one per model) of :func:`evaluate` results keyed by model name."""
+    """Table rows (one per model) of :func:`evaluate` results keyed by model name: the single-step
+    error and each group's multi-step ``mean_cm`` (the thesis' number) and ``final_cm``."""
     rows = []
     for name, r in results.items():
         row = {"model": name, "single_cm": r["single_step_cm"]}
         for d, m in r["multi_step"].items():
+            row[f"{d}m_mean_cm"] = m["mean_cm"]
             row[f"{d}m_final_cm"] = m["final_cm"]
             row[f"{d}m_n"] = m["n"]
         rows.append(row)
