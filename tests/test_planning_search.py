@@ -10,7 +10,7 @@ import pytest
 from pushjax.cli import main
 from pushjax.planning import occupancy
 from pushjax.planning.config import PlannerConfig
-from pushjax.planning.lattice import COST_UNIT, INF
+from pushjax.planning.lattice import COST_UNIT
 from pushjax.planning.planner import Planner, resample
 from pushjax.planning.primitives import PushGeometry, generate
 
@@ -136,3 +136,56 @@ def test_stable_cli(capsys):
     assert out["stable"]["delta_max_rad"] == pytest.approx(0.0879, abs=1e-4)
     assert main(["stable", "--mu-pusher", "-1"]) == 2
     assert "mu_pusher" in capsys.readouterr().err
+
+
+def test_heuristic_table_is_a_lower_bound_on_the_map_cost(prims):
+    """The free-space cost-to-go table never exceeds the true cost to the goal cells on a map with
+    obstacles (networkx Dijkstra on the reversed lattice), for every state; it is exact somewhere."""
+    rng = np.random.default_rng(11)
+    grid = occupancy.from_array(rng.random((H, W)) < 0.12, RES)
+    planner = Planner(prims, grid, CFG, footprint=None)
+    graph = _graph(planner).reverse(copy=True)
+    goal = ((7 + 0.5) * RES, (9 + 0.5) * RES)
+    mask, _ = planner.goal_cells(goal)
+    (cj, ci), _ = planner.goal_window(goal)
+    for jj, ii in np.argwhere(mask):
+        for bb in range(N):
+            graph.add_edge("goal", (bb, jj, ii), weight=0)
+    dist = nx.single_source_dijkstra_path_length(graph, "goal")
+    table = np.asarray(planner.table)
+    h = {s: int(table[s[0], s[1] - cj + H - 1, s[2] - ci + W - 1]) for s in dist if s != "goal"}
+    assert len(h) > 100
+    assert all(h[s] <= dist[s] for s in h)
+    # and much tighter than the straight-line bound, which ignores turns
+    _, goal_c = planner.goal_cells(goal)
+    euclid = planner.lattice.heuristic(goal_c, CFG.goal_tolerance / RES)
+    far = [s for s in h if dist[s] > 0]
+    ratio_table = np.mean([h[s] / dist[s] for s in far])
+    ratio_euclid = np.mean([euclid[s[1], s[2]] / dist[s] for s in far])
+    assert ratio_table > ratio_euclid + 0.1
+
+
+def test_wavefront_and_capacity_fallback_match_the_frontier(prims):
+    from pushjax.planning import frontier
+
+    rng = np.random.default_rng(3)
+    grid = occupancy.from_array(rng.random((H, W)) < 0.1, RES)
+    fast = Planner(prims, grid, CFG, footprint=None, search="frontier")
+    wave = Planner(prims, grid, CFG, footprint=None, search="wavefront")
+    tiny = Planner(prims, grid, CFG, footprint=None, search="frontier")
+    # a frontier too small for any real search: every query falls back to the dense search
+    tiny._query = frontier.make_frontier_query(tiny.lattice, tiny.tables, tiny._goal_r, batch=2, capacity=16)
+    free = np.argwhere(~fast.blocked)
+    found = 0
+    for _ in range(4):
+        b, j, i = free[rng.integers(len(free))]
+        start = ((i + 0.5) * RES, (j + 0.5) * RES, b * 2 * math.pi / N)
+        goal = ((rng.integers(W) + 0.5) * RES, (rng.integers(H) + 0.5) * RES)
+        a, w, t = fast.plan(start, goal), wave.plan(start, goal), tiny.plan(start, goal)
+        assert a.found == w.found == t.found
+        if a.found:
+            found += 1
+            assert a.cost == pytest.approx(w.cost, abs=1e-9) and a.cost == pytest.approx(t.cost, abs=1e-9)
+            for r in (w, t):
+                assert sum(fast.lattice.cost[k] for k, _ in r.moves) * COST_UNIT == pytest.approx(r.cost, abs=1e-9)
+    assert found >= 2

@@ -49,12 +49,41 @@ def goal_radius_cells(tolerance_cells: float) -> float:
     return max(tolerance_cells, 0.5 * math.sqrt(2.0)) + 0.5 * math.sqrt(2.0) + 1e-6
 
 
+_CACHE: dict = {}
+
+
+def lattice_key(lat) -> tuple:
+    """Everything the compiled queries and the heuristic table depend on: planners with equal keys
+    share them (compiled once per process, not once per planner)."""
+    swept = tuple(tuple(map(tuple, c.tolist())) for c in lat.swept)
+    return (lat.prims.num_headings, lat.prims.resolution, lat.shape, tuple(lat.start.tolist()),
+            tuple(lat.end.tolist()), tuple(lat.dx.tolist()), tuple(lat.dy.tolist()), tuple(lat.cost.tolist()),
+            swept, lat.min_cost_per_m)
+
+
+def cached(kind, lat, *params, build):
+    """``build()`` once per (kind, lattice key, params) in this process."""
+    key = (kind, lattice_key(lat)) + params
+    if key not in _CACHE:
+        _CACHE[key] = build()
+    return _CACHE[key]
+
+
 def _cumsum(x):
-    """Inclusive prefix sum along the last axis (log-depth; XLA's CPU cumsum is much slower)."""
+    """Inclusive prefix sum along the last axis: XLA's cumsum for short rows (fewer kernels to
+    compile), a log-depth scan for long ones (XLA's CPU cumsum is slow there)."""
+    if x.shape[-1] <= 2048:
+        return jnp.cumsum(x.astype(jnp.int32), axis=-1)
     return lax.associative_scan(jnp.add, x.astype(jnp.int32), axis=-1)
 
 
 def cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Array:
+    """The table of :func:`build_cost_to_go_table`, computed once per lattice and goal radius."""
+    return cached("table", lat, float(radius_cells), int(max_sweeps),
+                  build=lambda: build_cost_to_go_table(lat, radius_cells, max_sweeps))
+
+
+def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Array:
     """Admissible heuristic table ``(n, 2H-1, 2W-1)`` int32 by offset to the goal cell.
 
     ``T[b, dj + H-1, di + W-1]`` is a lower bound on the lattice cost from heading ``b`` at offset
@@ -74,27 +103,37 @@ def cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Arra
     euclid = np.floor(np.maximum(dist - radius_cells, 0.0) * lat.prims.resolution * lat.min_cost_per_m
                       * (1 - 1e-9)).astype(np.int32)
     euclid[goal] = 0
-    # start cells of each primitive whose swept cells stay inside the box
-    rects = []
-    for k, cells in enumerate(lat.swept):
-        rects.append((max(0, -cells[:, 2].min()), bh - max(0, cells[:, 2].max()),
-                      max(0, -cells[:, 1].min()), bw - max(0, cells[:, 1].max())))
-    groups = [np.flatnonzero(lat.start == b) for b in range(n)]
+    # start cells of each primitive whose swept cells stay inside the box, per (heading, slot)
+    tab = Tables(lat)
+    rows = np.zeros((n, tab.S, 8), np.int32)  # end, dy, dx, cost, j0, j1, i0, i1 (j0 = j1: no move)
+    for b in range(n):
+        for slot, k in enumerate(tab.out_k[b]):
+            if k < 0:
+                continue
+            cells = lat.swept[k]
+            rows[b, slot] = (lat.end[k], lat.dy[k], lat.dx[k], lat.cost[k],
+                             max(0, -cells[:, 2].min()), bh - max(0, cells[:, 2].max()),
+                             max(0, -cells[:, 1].min()), bw - max(0, cells[:, 1].max()))
+    rows_dev = jnp.asarray(rows)
+    goal_dev = jnp.asarray(goal)
+    jj = lax.broadcasted_iota(jnp.int32, (bh, bw), 0)
+    ii = lax.broadcasted_iota(jnp.int32, (bh, bw), 1)
 
     def sweep(t):
         tp = jnp.pad(t, ((0, 0), (m, m), (m, m)), constant_values=INF)
-        layers = []
-        for b in range(n):
-            best = jnp.full((bh, bw), INF, jnp.int32)
-            for k in groups[b]:
-                e, dx, dy, c = int(lat.end[k]), int(lat.dx[k]), int(lat.dy[k]), int(lat.cost[k])
-                j0, j1, i0, i1 = rects[k]
-                if j0 >= j1 or i0 >= i1:
-                    continue
-                cand = tp[e, m + dy + j0: m + dy + j1, m + dx + i0: m + dx + i1] + c
-                best = best.at[j0:j1, i0:i1].min(cand)
-            layers.append(best)
-        return jnp.where(jnp.asarray(goal)[None], 0, jnp.maximum(t, jnp.minimum(jnp.stack(layers), INF)))
+
+        def layer(b, new):
+            def move(slot, best):
+                e, dy, dx, c, j0, j1, i0, i1 = (rows_dev[b, slot, x] for x in range(8))
+                cand = lax.dynamic_slice(tp, (e, m + dy, m + dx), (1, bh, bw))[0] + c
+                ok = (jj >= j0) & (jj < j1) & (ii >= i0) & (ii < i1)
+                return jnp.minimum(best, jnp.where(ok, cand, INF))
+
+            best = lax.fori_loop(0, tab.S, move, jnp.full((bh, bw), INF, jnp.int32))
+            return lax.dynamic_update_index_in_dim(new, best, b, 0)
+
+        new = lax.fori_loop(0, n, layer, jnp.zeros_like(t))
+        return jnp.where(goal_dev[None], 0, jnp.maximum(t, new))
 
     @jax.jit
     def build(t0):
@@ -155,7 +194,13 @@ def _unpack(q, n, h, w, r):
 
 def make_frontier_query(lat, tables: Tables, r: int, batch: int = 128, capacity: int = 65536,
                         window: int | None = None, max_steps: int = 4096):
-    """``query(start_costs (N, S), table, q) -> answer``, jitted (see the module docstring)."""
+    """``query(start_costs (N, S), table, q) -> answer``, jitted (see the module docstring); one per
+    lattice and parameters in this process."""
+    return cached("frontier", lat, r, batch, capacity, window, max_steps,
+                  build=lambda: _frontier_query(lat, tables, r, batch, capacity, window, max_steps))
+
+
+def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
     n = lat.prims.num_headings
     h, w = lat.shape
     hw, N = h * w, n * h * w
@@ -213,7 +258,7 @@ def make_frontier_query(lat, tables: Tables, r: int, batch: int = 128, capacity:
                 return A, rk[0, -1] + 1, Pq, rk[1, -1] + 1, thr, jnp.min(jnp.where(stay, f, INF)), best, G
             return refill
 
-        sizes = [s for s in (256, 1024, 4096, 16384) if s < C] + [C]
+        sizes = [s for s in (1024, 8192) if s < C] + [C]
         refills = [make_refill(s) for s in sizes]
         bounds = jnp.asarray(sizes[:-1], jnp.int32)
 
@@ -338,7 +383,11 @@ def wavefront(lat, costs, s0, goal_mask, heur):
 
 def make_wavefront_query(lat, tables: Tables, r: int, max_steps: int = 4096):
     """``query(costs (P, H, W), table, q) -> answer``, jitted: the dense wavefront with the table
-    heuristic and the path read back on the device."""
+    heuristic and the path read back on the device; one per lattice in this process."""
+    return cached("wavefront", lat, r, max_steps, build=lambda: _wavefront_query(lat, tables, r, max_steps))
+
+
+def _wavefront_query(lat, tables, r, max_steps):
     n = lat.prims.num_headings
     h, w = lat.shape
     L = max_steps

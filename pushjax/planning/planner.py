@@ -236,11 +236,12 @@ class Planner:
 
 
 def planner_from_settings(settings, grid=None, prims=None, footprint: str | None = None,
-                          extent=None) -> Planner:
+                          extent=None, search: str = "auto") -> Planner:
     """A :class:`Planner` for ``settings`` (``settings.planner`` and the scene's car and block).
 
     ``grid`` defaults to an empty map over ``extent``; ``prims`` to primitives generated from the
-    stable steering set; ``footprint`` ('car+block' or 'point') to ``settings.planner.footprint``.
+    stable steering set; ``footprint`` ('car+block' or 'point') to ``settings.planner.footprint``;
+    ``search`` is :class:`Planner`'s.
     """
     from pushjax.planning.primitives import PushGeometry, generate
 
@@ -254,4 +255,5 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
         raise ValueError(f"footprint={footprint!r} must be 'car+block' or 'point'")
     rects = occupancy.footprint_rectangles(settings.scene) if footprint == "car+block" else None
     scene = settings.scene
-    return Planner(prims, grid, cfg, rects, car_offset=scene.bumper_offset + 0.5 * scene.block_side)
+    return Planner(prims, grid, cfg, rects, car_offset=scene.bumper_offset + 0.5 * scene.block_side,
+                   search=search)
