@@ -58,7 +58,11 @@ class RecoveryConfig:
 
 # ----- Dubins paths (rear axle, forward only) ---------------------------------------------------
 def _mod2pi(a: float) -> float:
-    return a % TWO_PI
+    r = a % TWO_PI
+    return 0.0 if r > TWO_PI - 1e-9 else r  # rounding below 0 is no full turn
+
+
+_EPS = 1e-9  # tangency cases (p = 0) must survive rounding
 
 
 def dubins_words(start, goal, radius: float) -> list[tuple[str, tuple[float, float, float]]]:
@@ -72,31 +76,31 @@ def dubins_words(start, goal, radius: float) -> list[tuple[str, tuple[float, flo
     sa, sb, ca, cb, cab = math.sin(a), math.sin(b), math.cos(a), math.cos(b), math.cos(a - b)
     out = []
     p2 = 2 + d * d - 2 * cab + 2 * d * (sa - sb)
-    if p2 >= 0:
+    if p2 >= -_EPS:
         tmp = math.atan2(cb - ca, d + sa - sb)
-        out.append(("LSL", (_mod2pi(-a + tmp), math.sqrt(p2), _mod2pi(b - tmp))))
+        out.append(("LSL", (_mod2pi(-a + tmp), math.sqrt(max(p2, 0.0)), _mod2pi(b - tmp))))
     p2 = 2 + d * d - 2 * cab + 2 * d * (sb - sa)
-    if p2 >= 0:
+    if p2 >= -_EPS:
         tmp = math.atan2(ca - cb, d - sa + sb)
-        out.append(("RSR", (_mod2pi(a - tmp), math.sqrt(p2), _mod2pi(-b + tmp))))
+        out.append(("RSR", (_mod2pi(a - tmp), math.sqrt(max(p2, 0.0)), _mod2pi(-b + tmp))))
     p2 = -2 + d * d + 2 * cab + 2 * d * (sa + sb)
-    if p2 >= 0:
-        p = math.sqrt(p2)
+    if p2 >= -_EPS:
+        p = math.sqrt(max(p2, 0.0))
         tmp = math.atan2(-ca - cb, d + sa + sb) - math.atan2(-2.0, p)
         out.append(("LSR", (_mod2pi(-a + tmp), p, _mod2pi(-b + tmp))))
     p2 = -2 + d * d + 2 * cab - 2 * d * (sa + sb)
-    if p2 >= 0:
-        p = math.sqrt(p2)
+    if p2 >= -_EPS:
+        p = math.sqrt(max(p2, 0.0))
         tmp = math.atan2(ca + cb, d - sa - sb) - math.atan2(2.0, p)
         out.append(("RSL", (_mod2pi(a - tmp), p, _mod2pi(b - tmp))))
     c = (6 - d * d + 2 * cab + 2 * d * (sa - sb)) / 8
-    if abs(c) <= 1:
-        p = _mod2pi(TWO_PI - math.acos(c))
+    if abs(c) <= 1 + _EPS:
+        p = _mod2pi(TWO_PI - math.acos(max(-1.0, min(1.0, c))))
         t = _mod2pi(a - math.atan2(ca - cb, d - sa + sb) + p / 2)
         out.append(("RLR", (t, p, _mod2pi(a - b - t + p))))
     c = (6 - d * d + 2 * cab + 2 * d * (sb - sa)) / 8
-    if abs(c) <= 1:
-        p = _mod2pi(TWO_PI - math.acos(c))
+    if abs(c) <= 1 + _EPS:
+        p = _mod2pi(TWO_PI - math.acos(max(-1.0, min(1.0, c))))
         t = _mod2pi(-a - math.atan2(ca - cb, d + sa - sb) + p / 2)
         out.append(("LRL", (t, p, _mod2pi(b - a - t + p))))
     return out

@@ -1,0 +1,78 @@
+"""Recovery: a push that loses the block without recovery reaches the goal with it (planar car, CPU)."""
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pushjax import config as config_lib
+from pushjax.recovery import RecoveryConfig, dubins_poses, dubins_words, push_heading
+from pushjax.settings import Settings
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+import recovery_demo  # noqa: E402
+
+# The closed-loop settings of tests/test_closed_loop.py, so its compiled loop program is reused.
+SETTINGS = config_lib.override(Settings(), ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"])
+
+
+def test_dubins_paths_reach_their_goal_and_the_shortest_matches_closed_forms():
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        start, goal = rng.uniform(-2, 2, 3), rng.uniform(-2, 2, 3)
+        words = dubins_words(start, goal, 0.8)
+        assert len(words) >= 4  # LSL, RSR and at least two more exist for any pair of poses
+        for word, lengths in words:
+            end = dubins_poses(start, word, lengths, 0.8)[-1]
+            assert np.hypot(*(end[:2] - goal[:2])) < 1e-6
+            assert abs((end[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi) < 1e-6
+            assert sum(lengths) * 0.8 >= np.hypot(*(goal[:2] - start[:2])) - 1e-9
+    shortest = lambda s, g: min(sum(lv) for _, lv in dubins_words(s, g, 1.0))
+    assert np.isclose(shortest((0, 0, 0), (3, 0, 0)), 3.0)               # straight ahead
+    assert np.isclose(shortest((0, 0, 0), (1, 1, math.pi / 2)), math.pi / 2)  # a quarter circle left
+    assert np.isclose(shortest((0, 0, 0), (0, -2, math.pi)), math.pi)     # a half circle right
+
+
+def test_push_heading_picks_the_face_towards_the_goal():
+    assert np.isclose(push_heading((0.0, 0.0, 0.3), (0.0, 5.0)), 0.3 + math.pi / 2)
+    assert np.isclose(push_heading((1.0, 1.0, -3.0), (5.0, 1.0)), -3.0 + math.pi)
+    with pytest.raises(ValueError, match="max_attempts"):
+        RecoveryConfig(max_attempts=-1)
+
+
+@pytest.mark.slow
+def test_lost_block_is_recovered_and_reaches_the_goal(tmp_path):
+    out = recovery_demo.run_demo(SETTINGS, "left-turn:2", -0.06, tmp_path, attempts=2)
+    res, phases = out["result"], out["result"]["phases"]
+    goal = recovery_demo.parse("left-turn:2")[-1, :2]
+    # Without recovery (the first push alone) the block slides off the bumper in the turn.
+    first = phases[0]["log"]
+    assert not out["without_recovery"]["success"] and first["lost"] != 0
+    assert np.hypot(*(first["block"][-1, :2] - goal)) > 1.0
+    # With recovery: an approach, a replanned push, and the block within 3 cm of the goal.
+    m = res["metrics"]
+    assert m["success"] and 1 <= m["attempts"] <= 2
+    kinds = [p["kind"] for p in phases]
+    assert kinds[:3] == ["push", "approach", "push"] and phases[1]["reached"]
+    log = res["log"]
+    assert np.hypot(*(log["block"][-1, :2] - goal)) <= 0.03 and phases[-1]["log"]["lost"] == 0
+    assert len(log["car"]) == sum(len(p["log"]["car"]) for p in phases if p.get("log") is not None)
+    assert np.all(np.diff(log["phase"]) >= 0)
+    # The approach ends at the pre-push pose: block centred ahead of the bumper, a face square to it.
+    push2 = phases[2]["log"]
+    car0 = phases[1]["log"]["car"][-1]
+    block0 = phases[1]["log"]["block"][-1]
+    c, s = math.cos(car0[2]), math.sin(car0[2])
+    rel = np.array([c * (block0[0] - car0[0]) + s * (block0[1] - car0[1]),
+                    -s * (block0[0] - car0[0]) + c * (block0[1] - car0[1])])
+    standback = SETTINGS.scene.bumper_offset + SETTINGS.sim.gap + 0.5 * SETTINGS.scene.block_side
+    assert abs(rel[0] - standback) < 0.04 and abs(rel[1]) < 0.03
+    face = (block0[2] - car0[2] + math.pi / 4) % (math.pi / 2) - math.pi / 4
+    assert abs(face) < 0.1
+    assert push2["contact"].any()  # the bumper met the block again
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert saved["with_recovery"]["success"] and not saved["without_recovery"]["success"]
+    assert (tmp_path / "recovery.png").stat().st_size > 5000
