@@ -70,11 +70,9 @@ def cached(kind, lat, *params, build):
 
 
 def _cumsum(x):
-    """Inclusive prefix sum along the last axis: XLA's cumsum for short rows (fewer kernels to
-    compile), a log-depth scan for long ones (XLA's CPU cumsum is slow there)."""
-    if x.shape[-1] <= 2048:
-        return jnp.cumsum(x.astype(jnp.int32), axis=-1)
-    return lax.associative_scan(jnp.add, x.astype(jnp.int32), axis=-1)
+    """Inclusive prefix sum along the last axis. (A log-depth ``lax.associative_scan`` runs faster on
+    long rows on the CPU but compiles seconds slower; the long ones here are rare.)"""
+    return jnp.cumsum(x.astype(jnp.int32), axis=-1)
 
 
 def cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Array:
