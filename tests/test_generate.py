@@ -186,3 +186,20 @@ def test_four_devices_give_the_same_data(dataset, tmp_path):
     assert [t.index for t in four.trajectories] == [t.index for t in dataset[2].trajectories]
     for a, b in zip(arrays(four), arrays(dataset[2])):
         np.testing.assert_allclose(a, b, atol=2e-4)  # float32 rounding of differently fused programs
+
+
+def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset, tmp_path):
+    """Two processes of a multi-host run (here one after the other, without a real barrier)."""
+    out = tmp_path / "two"
+    part = gen.generate(out, SETTINGS, progress=False, process_index=1, process_count=2, barrier=lambda name: None)
+    assert part["shards_written"] == 1 and not part["complete"]  # shard 1 of shards 0, 1, 2
+    assert sorted(p.name for p in out.iterdir()) == ["shard-00001.json", "shard-00001.npz"]
+    summary = gen.generate(out, SETTINGS, progress=False, process_index=0, process_count=2, barrier=lambda name: None)
+    assert summary["complete"] and summary["shards_written"] == 2
+    assert not list(out.glob("shard-*.json")), "sidecars are folded into the manifest"
+    ds = data_lib.load(out)
+    assert [t.index for t in ds.trajectories] == [t.index for t in dataset[2].trajectories]
+    for a, b in zip(arrays(ds), arrays(dataset[2])):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="process_index"):
+        gen.generate(out, SETTINGS, progress=False, process_index=2, process_count=2)

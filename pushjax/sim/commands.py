@@ -48,6 +48,12 @@ def _generate(args) -> int:
     if args.seed is not None:
         data = dataclasses.replace(data, seed=args.seed)
     settings = dataclasses.replace(settings, data=data)
+    if args.distributed:
+        import jax
+
+        # Explicit flags, or what the cluster (SLURM, Open MPI, ...) tells jax when they are omitted.
+        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
     summary = generate(args.out, settings, progress=not args.quiet)
     if args.plot:
         from pushjax import data as data_lib
@@ -88,6 +94,11 @@ def register(sub, common) -> None:
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the first trajectories")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--distributed", action="store_true",
+                   help="one of several processes (hosts) writing one dataset: jax.distributed.initialize")
+    p.add_argument("--coordinator", metavar="HOST:PORT", default=None, help="with --distributed: process 0's address")
+    p.add_argument("--num-processes", type=int, default=None, help="with --distributed")
+    p.add_argument("--process-id", type=int, default=None, help="with --distributed")
     p.set_defaults(handler=_generate)
 
     p = sub.add_parser("plot-data", parents=[common], help="plot trajectories of a dataset")

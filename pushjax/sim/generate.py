@@ -3,10 +3,17 @@
 One dataset shard is one batch of episodes simulated in lockstep (finished episodes freeze). The
 batch axis is split over every local device with ``jax.sharding`` (a 1-D mesh named ``batch``), so
 the same code runs on one CPU, one GPU or many; a trajectory depends only on the seed and its index.
+
+Several hosts (``jax.distributed``) share one output directory on a shared file system: process
+``i`` of ``n`` simulates the shards ``k`` with ``k % n == i`` on its own devices and records each in
+a sidecar ``shard-k.json``; after a barrier, process 0 writes the complete manifest. The data equal
+a one-process run's, since each trajectory depends only on the seed and its index.
 """
 
 from __future__ import annotations
 
+import json
+import re
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -123,7 +130,8 @@ def prepare_output(out: Path, settings) -> dict:
     manifest = data_lib.read_manifest(out)
     record = _config_record(settings)
     if manifest is None:
-        others = [p.name for p in out.iterdir() if not p.name.startswith(".")]
+        # Shards and sidecars of other processes of the same run may already be there.
+        others = [p.name for p in out.iterdir() if not p.name.startswith(".") and not _SHARD_FILE.match(p.name)]
         if others:
             raise data_lib.DatasetError(f"--out {out} holds files that are not a pushjax dataset "
                                         f"({', '.join(sorted(others)[:3])}...); use an empty or new directory")
@@ -141,25 +149,61 @@ def prepare_output(out: Path, settings) -> dict:
     return manifest
 
 
-def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Mesh] = None) -> dict:
+_SHARD_FILE = re.compile(r"^shard-\d{5}\.(npz|json)$")
+
+
+def _sidecar(out: Path, k: int) -> Path:
+    return out / f"shard-{k:05d}.json"
+
+
+def _finished_shards(out: Path, manifest: dict) -> dict[int, dict]:
+    """Records of shards whose file is present and intact: from the manifest and from sidecars."""
+    records = {s["shard"]: s for s in manifest["shards"]}
+    for side in out.glob("shard-*.json"):
+        try:
+            rec = json.loads(side.read_text())
+        except (json.JSONDecodeError, OSError):
+            continue  # a sidecar being written right now; its shard is redone or picked up later
+        records.setdefault(rec["shard"], rec)
+    return {k: r for k, r in records.items()
+            if (out / r["file"]).exists() and data_lib.sha256(out / r["file"]) == r["sha256"]}
+
+
+def _global_barrier(name: str) -> None:
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Mesh] = None,
+             process_index: Optional[int] = None, process_count: Optional[int] = None,
+             barrier: Optional[Callable[[str], None]] = None) -> dict:
     """Writes (or resumes) a dataset in ``out``; returns a summary dict.
 
     Shards are written atomically and the manifest is updated after each one, so a killed run
     leaves only whole shards and the next run continues from the first missing one.
+
+    ``process_index`` / ``process_count`` (default: ``jax.process_index()`` / ``jax.process_count()``,
+    which ``jax.distributed.initialize`` sets) split the shards over processes; ``barrier(name)``
+    waits for all of them (default: a ``jax.distributed`` barrier when there are several).
     """
     from tqdm.auto import tqdm
 
     out = Path(out)
     cfg: DataConfig = settings.data
+    index = jax.process_index() if process_index is None else int(process_index)
+    count = jax.process_count() if process_count is None else int(process_count)
+    if not 0 <= index < count:
+        raise ValueError(f"process_index={index} must lie in [0, process_count={count})")
+    barrier = _global_barrier if barrier is None else barrier
     manifest = prepare_output(out, settings)
-    for stale in out.glob(".*.tmp"):
-        stale.unlink()
-    done = {}
-    for s in manifest["shards"]:
-        if (out / s["file"]).exists() and data_lib.sha256(out / s["file"]) == s["sha256"]:
-            done[s["shard"]] = s
+    if index == 0:
+        for stale in out.glob(".*.tmp"):
+            stale.unlink()
+    done = _finished_shards(out, manifest)
     n_shards = -(-cfg.trajectories // cfg.shard_size)
-    todo = [k for k in range(n_shards) if k not in done]
+    todo = [k for k in range(n_shards) if k not in done and k % count == index]
     env = PushEnv(settings.scene, settings.sim)
     runner = BatchRunner(env, cfg.redraw_every, cfg.chunk_steps, mesh)
     limit = -(-settings.sim.max_steps // env.substeps)
@@ -167,6 +211,12 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
     physics_steps = 0
     bar = tqdm(total=len(todo) * limit, unit="step", desc="generate", disable=not progress,
                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} control steps [{elapsed}<{remaining}]")
+
+    def publish():
+        manifest["shards"] = [done[i] for i in sorted(done)]
+        manifest["complete"] = len(done) == n_shards
+        data_lib.write_manifest(out, manifest)
+
     for k in todo:
         lo, hi = k * cfg.shard_size, min((k + 1) * cfg.shard_size, cfg.trajectories)
         spec = episode_specs(cfg, np.arange(lo, hi), settings.sim.max_steps)
@@ -178,13 +228,26 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
         data_lib.atomic_write_bytes(out / name, data_lib.pack_shard(trajs))
         done[k] = {"shard": k, "file": name, "first": lo, "count": hi - lo,
                    "sha256": data_lib.sha256(out / name), "steps": int(sum(t["length"] for t in trajs))}
-        manifest["shards"] = [done[i] for i in sorted(done)]
-        manifest["complete"] = len(done) == n_shards
-        data_lib.write_manifest(out, manifest)
+        if count > 1:
+            data_lib.atomic_write_bytes(_sidecar(out, k), json.dumps(done[k]).encode())
+        if index == 0:
+            publish()
     bar.close()
     wall = time.perf_counter() - t0
-    manifest["complete"] = len(done) == n_shards
-    data_lib.write_manifest(out, manifest)
+    if count > 1:
+        barrier("pushjax-generate")
+        done = _finished_shards(out, manifest)
+    if index == 0:
+        publish()
+        if manifest["complete"]:
+            for k in range(n_shards):  # the manifest now holds every record
+                _sidecar(out, k).unlink(missing_ok=True)
+    if count > 1:
+        barrier("pushjax-generate-manifest")
+    if index != 0 and data_lib.read_manifest(out) is None:
+        # Only without a real barrier (process 0 has not run yet): report this process's part.
+        return {"out": str(out), "process_index": index, "complete": False, "shards_written": len(todo),
+                "wall_s": round(wall, 3), "devices": [str(d) for d in jax.local_devices()]}
     return summarize(out, shards_written=len(todo), wall_s=wall, physics_steps=physics_steps)
 
 
