@@ -114,9 +114,13 @@ def markdown(results: dict) -> str:
              f"{len(results['conditions'])} conditions x {len(results['paths'])} paths "
              f"({', '.join(results['paths'])}), one batched closed loop per path. Success = block within "
              f"{100 * results['goal_tolerance']:.0f} cm of the goal without losing contact.", "",
-             "## Per condition (over paths)", "",
+             "## Per condition (over paths)" + (" - one factor at a time; every condition is in the JSON"
+                                                 if len(results["conditions"]) > 40 else ""), "",
              "| condition | success | PTE (cm) | DFC (cm) |", "|---|---|---|---|"]
-    for row in results["per_condition"]:
+    rows = results["per_condition"]
+    if len(rows) > 40:
+        rows = [r for r in rows if r["group"] in results["one_factor"]]
+    for row in rows:
         lines.append(f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
                      f"{100 * row['dfc_m']['mean']:.2f} |")
     if results["per_level"]:
