@@ -92,6 +92,26 @@ def measure(name: str, repeats: int, hlo_dir=None) -> dict:
     return row
 
 
+def fetch_floor(repeats: int) -> dict:
+    """The cost of bringing a (2,) result to the host: plain device output, and an output placed in
+    pinned host memory by the compiled program itself (no separate copy call)."""
+    x = jax.device_put(np.zeros(2, np.float32))
+    plain = jax.jit(lambda a: a + 1.0)
+    row = {"case": "fetch (2,)"}
+    jax.block_until_ready(plain(x))
+    row["device_out_ms"] = time_call(lambda: np.asarray(plain(x)), repeats=repeats, warmup=3)[0] * 1e3
+    try:
+        from jax.sharding import SingleDeviceSharding
+
+        pinned = jax.jit(lambda a: a + 1.0,
+                         out_shardings=SingleDeviceSharding(jax.devices()[0], memory_kind="pinned_host"))
+        np.asarray(pinned(x))
+        row["pinned_host_out_ms"] = time_call(lambda: np.asarray(pinned(x)), repeats=repeats, warmup=3)[0] * 1e3
+    except Exception as e:  # not every backend offers host memory kinds
+        row["pinned_host_out_ms"] = f"unavailable: {type(e).__name__}"
+    return row
+
+
 def _op_counts(text: str) -> dict:
     import re
 
@@ -117,9 +137,12 @@ def main(argv=None) -> int:
     for name in args.cases.split(","):
         rows.append(measure(name, args.repeats, hlo_dir))
         print_table(rows[-1:], list(rows[-1]))
+    fetch = fetch_floor(args.repeats)
+    print_table([fetch], list(fetch))
     print("\nMPC step breakdown (ms, median)")
     print_table(rows, list(rows[0]))
-    write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows})
+    write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
+                                                 "fetch": fetch})
     return 0
 
 
