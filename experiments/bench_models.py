@@ -1,7 +1,8 @@
 """Benchmark of the learned pushing models: training wall time, throughput, prediction errors.
 
 For each model (LSTM, GP, Transformer) it trains on the train split of ``--data``, evaluates on the
-test split (single-step, 0.5 m and >= 4 m rollouts; definitions in ``pushjax.models.evaluate``)
+test split (single-step, 0.5 m and 4 m windows, whole trajectories of >= 4 m; the table shows the
+thesis' multi-step error, averaged along each rollout; definitions in ``pushjax.models.evaluate``)
 together with the stable and constant-velocity baselines, and times a batched MPC-style rollout
 (K candidates x H steps). Prints a table and writes ``bench_models.json`` (+ loss curves and rollout
 plots) under ``--out``.
@@ -70,6 +71,7 @@ def main(argv=None) -> int:
     from pushjax.settings import Settings
 
     distances = tuple(args.distances or ((0.5, 2.0) if args.small else (0.5, 4.0)))
+    full_min = (max(distances),)  # whole test trajectories at least that long (thesis Table 5.2)
     samples = args.samples or (1000 if args.small else 5000)
     starts = args.starts or (6 if args.small else 10)
     k = args.rollout_k or (64 if args.small else 1024)
@@ -84,7 +86,7 @@ def main(argv=None) -> int:
         summary = train_lib.train(name, args.data, mdir, settings, resume=not args.fresh, progress=True)
         report = evaluate_dir(mdir, args.data, distances, samples, starts,
                               baselines=() if baselines_done else ("stable", "constant_velocity"),
-                              plot=mdir / "rollouts.png")
+                              plot=mdir / "rollouts.png", full_min=full_min)
         model, params, _ = checkpoint.load(mdir)
         timing = rollout_timing(model, params, k, args.rollout_h)
         payload["models"][name] = {"train": summary, "errors": report["models"][name], "rollout": timing,
@@ -95,7 +97,8 @@ def main(argv=None) -> int:
                 base_rows.append(_row(base, r, None, None))
         baselines_done = True
         rows.append(_row(name, report["models"][name], summary, timing))
-    cols = ["model", "train_s", "samples_per_s", "single_cm"] + [f"{d:g}m_cm" for d in distances] + ["rollout_ms"]
+    cols = (["model", "train_s", "step_ms", "samples_per_s", "single_cm"] + [f"{d:g}m_cm" for d in distances]
+            + [f"{full_min[0]:g}+m_cm", "rollout_ms"])
     _common.print_table(rows + base_rows, cols)
     _common.write_json(out, "bench_models", payload)
     return 0
@@ -104,9 +107,10 @@ def main(argv=None) -> int:
 def _row(name, r, summary, timing) -> dict:
     row = {"model": name, "single_cm": r["single_step_cm"]}
     for d, m in r["multi_step"].items():
-        row[f"{d}m_cm"] = m["final_cm"]
+        row[f"{d}m_cm"] = m["mean_cm"]  # thesis: error averaged along the rollout
     if summary is not None:
         row["train_s"] = summary["wall_s"]
+        row["step_ms"] = summary.get("step_ms")
         row["samples_per_s"] = summary["samples_per_s"]
     if timing is not None:
         row["rollout_ms"] = timing["median_ms"]
