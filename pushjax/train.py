@@ -50,7 +50,8 @@ class TrainConfig(Validated):
     weight_decay: float = param(0.0, lo=0.0)
     clip_norm: float = param(1.0, lo=0.0, lo_open=True, doc="global gradient norm clip")
     rollout_weight: float = param(0.5, lo=0.0, doc="weight of the multi-step rollout loss (0: teacher forcing only)")
-    rollout_steps: int = param(25, lo=1, doc="control steps of each training rollout")
+    rollout_steps: int = param(50, lo=1, doc="control steps of each training rollout (1 s at 50 Hz; longer "
+                                              "rollouts train long-horizon stability)")
     rollout_batch: int = param(64, lo=1, doc="rollouts per step")
     log_every: int = param(50, lo=1, doc="steps between loss records")
     checkpoint_every: int = param(500, lo=1, doc="steps between resumable checkpoints")
