@@ -29,9 +29,12 @@ L, DT, SPEED = 0.2965, 0.12, 0.5
 WAYPOINT = np.array([1.0, 0.3])
 
 
-def ours(model_name: str, k: int, h: int, repeats: int) -> dict:
-    cfg = MPCConfig(scheme="mppi", samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
-                    control_dt=0.02)
+def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") -> dict:
+    """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
+    + stop), whatever ``k``."""
+    blocks = 3 if h % 3 == 0 else 1
+    cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
+                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 729)
     if model_name == "stable":
         model, params, n = StableModel(dt=cfg.step_dt), None, 1
     else:
@@ -58,7 +61,8 @@ def ours(model_name: str, k: int, h: int, repeats: int) -> dict:
         jax.block_until_ready(u)
 
     med, best = time_call(call, repeats=repeats, warmup=2)
-    return {"impl": f"pushjax-{model_name}", "K": k, "H": h, "compile_s": round(compile_s, 2),
+    return {"impl": f"pushjax-{model_name}" + ("-lattice" if scheme == "lattice" else ""),
+            "K": mpc.num_candidates, "H": h, "compile_s": round(compile_s, 2),
             "ms": med * 1e3, "best_ms": best * 1e3}
 
 
@@ -132,14 +136,19 @@ def main(argv=None) -> int:
     p.add_argument("--models", default="stable,lstm")
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")
+    p.add_argument("--lstm-max", type=int, default=4096 * 100, help="largest K x H timed for the LSTM")
     args = p.parse_args(argv)
     info = device_info()
     print(f"device: {info}")
     rows = []
     for h in (int(x) for x in args.hs.split(",")):
+        if args.lattice:
+            rows.append(ours("stable", 729, h, args.repeats, scheme="lattice"))
+            print_table([rows[-1]], list(rows[-1]))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
-                if m == "lstm" and k * h > 4096 * 100:
+                if m == "lstm" and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
                 rows.append(ours(m, k, h, args.repeats))
                 print_table([rows[-1]], list(rows[-1]))
