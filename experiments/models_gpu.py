@@ -38,9 +38,12 @@ sys.path.insert(0, str(ROOT))
 STAGES = ("data", "baselines", "gp", "lstm", "transformer")
 MODELS = ("gp", "lstm", "transformer")
 # Seconds per stage (process start, compiles and evaluation included) and for the whole run.
-BUDGETS = {"data": 130, "baselines": 50, "gp": 50, "lstm": 140, "transformer": 140}
+BUDGETS = {"data": 120, "baselines": 40, "gp": 75, "lstm": 140, "transformer": 140}
 SMALL_BUDGETS = {"data": 240, "baselines": 90, "gp": 90, "lstm": 150, "transformer": 150}
-EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}  # of a training stage's budget, kept for evaluation
+EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}
+# Extra models trained in a stage after its main one: (name, overrides). The first-order GP (the
+# thesis' GP) drifts less over long rollouts than the default GP with the velocity input (CPU).
+VARIANTS = {"gp": [("gp_first_order", ["model.gp.velocity_input=false"])]}  # of a training stage's budget, kept for evaluation
 STEPS = {"lstm": 2000, "transformer": 2000}
 SMALL_STEPS = {"lstm": 150, "transformer": 150}
 # --small: planar car, 16 short episodes (about a minute of MJX on a 2-core CPU).
@@ -141,10 +144,28 @@ def stage_model(args, work: Path, data_dir: Path, name: str, budget: float, t_st
     t = time.perf_counter()
     errors, paths = _evaluate(model, params, data_dir, _eval_settings(args))
     log(f"{name}: {_brief(errors)}")
-    return {"models": {name: {"train": summary, "errors": errors, "eval_s": time.perf_counter() - t,
-                              "config": config_lib.to_dict(getattr(settings.model, name)),
-                              "train_config": config_lib.to_dict(settings.train)}},
-            "paths": {name: paths}}
+    record = {"models": {name: {"train": summary, "errors": errors, "eval_s": time.perf_counter() - t,
+                                "config": config_lib.to_dict(getattr(settings.model, name)),
+                                "train_config": config_lib.to_dict(settings.train)}},
+              "paths": {name: paths}}
+    # Written now, so that a variant that runs out of time does not lose the main model's result.
+    (work / "results" / f"{name}.json").write_text(json.dumps({"stage": name, "status": "ok", **record},
+                                                               default=_json_default))
+    for vname, extra in VARIANTS.get(name, []):
+        try:
+            vs = config_lib.override(settings, extra)
+            vdir = work / "models" / vname
+            t = time.perf_counter()
+            vsum = train_lib.train(name, data_dir, vdir, vs, resume=False, progress=False)
+            model, params, _ = checkpoint.load(vdir)
+            errors, paths = _evaluate(model, params, data_dir, _eval_settings(args))
+            log(f"{vname}: trained in {vsum['wall_s']:.1f} s; {_brief(errors)}")
+            record["models"][vname] = {"train": vsum, "errors": errors, "eval_s": time.perf_counter() - t,
+                                       "config": config_lib.to_dict(getattr(vs.model, name)), "overrides": extra}
+            record["paths"][vname] = paths
+        except Exception as e:
+            log(f"variant {vname} failed: {type(e).__name__}: {e}")
+    return record
 
 
 def _brief(errors: dict) -> str:
@@ -226,8 +247,10 @@ def run_child(args, stage: str, budget: float, work: Path) -> dict:
             proc.kill()
             proc.wait()
             th.join(timeout=5)
-            return {"stage": stage, "status": "timeout", "stage_s": time.time() - t,
-                    "error": f"killed after {budget + 15:.0f} s (budget {budget:.0f} s)"}
+            partial = json.loads(result_file.read_text()) if result_file.exists() else {}
+            return {**partial, "stage": stage, "status": "timeout", "stage_s": time.time() - t,
+                    "error": f"killed after {budget + 15:.0f} s (budget {budget:.0f} s)"
+                             + ("; the stage's first results were kept" if partial else "")}
         th.join(timeout=5)
     if result_file.exists():
         return json.loads(result_file.read_text())
@@ -397,7 +420,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, metavar="DIR", help="use this dataset; skips the data stage")
     p.add_argument("--small", action="store_true", help="tiny data, models and steps (CPU, a few minutes)")
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
-    p.add_argument("--total-budget", type=float, default=None, help="seconds for everything (default 510; --small 900)")
+    p.add_argument("--total-budget", type=float, default=None, help="seconds for everything (default 520; --small 900)")
     for s in STAGES:
         p.add_argument(f"--budget-{s}", type=float, default=None, help=f"seconds for stage {s} "
                        f"(default {BUDGETS[s]}; --small {SMALL_BUDGETS[s]})")
@@ -415,7 +438,7 @@ def main(argv=None) -> int:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="pushjax_models_gpu_"))
     work.mkdir(parents=True, exist_ok=True)
     data_dir = Path(args.data) if args.data else work / "data"
-    total = args.total_budget or (900.0 if args.small else 510.0)
+    total = args.total_budget or (900.0 if args.small else 520.0)
     budgets = dict(SMALL_BUDGETS if args.small else BUDGETS)
     for s in STAGES:
         if getattr(args, f"budget_{s}") is not None:
