@@ -15,7 +15,7 @@ rollouts of every model), ``loss_curves.png`` and ``models_gpu.tar.gz`` (checkpo
 state, training logs, per-stage results and logs, the dataset manifest). Working files (the dataset)
 go to ``--work`` (default: a temporary directory outside ``--out``).
 
-    python3 experiments/models_gpu.py --out $OUT/models                 # one H100: about 8 minutes
+    python3 experiments/models_gpu.py --out $OUT/models                 # one H100: at most ~9 minutes
     python3 experiments/models_gpu.py --out results/models_cpu --small  # CPU: tiny data and models
 """
 
@@ -38,8 +38,8 @@ sys.path.insert(0, str(ROOT))
 STAGES = ("data", "baselines", "gp", "lstm", "transformer")
 MODELS = ("gp", "lstm", "transformer")
 # Seconds per stage (process start, compiles and evaluation included) and for the whole run.
-BUDGETS = {"data": 120, "baselines": 40, "gp": 75, "lstm": 140, "transformer": 140}
-SMALL_BUDGETS = {"data": 240, "baselines": 90, "gp": 90, "lstm": 150, "transformer": 150}
+BUDGETS = {"data": 110, "baselines": 35, "gp": 70, "lstm": 165, "transformer": 140}
+SMALL_BUDGETS = {"data": 240, "baselines": 90, "gp": 150, "lstm": 150, "transformer": 150}
 EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}
 # Extra models trained in a stage after its main one: (name, overrides). The first-order GP (the
 # thesis' GP) drifts less over long rollouts than the default GP with the velocity input (CPU).
@@ -420,7 +420,7 @@ def main(argv=None) -> int:
     p.add_argument("--data", default=None, metavar="DIR", help="use this dataset; skips the data stage")
     p.add_argument("--small", action="store_true", help="tiny data, models and steps (CPU, a few minutes)")
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
-    p.add_argument("--total-budget", type=float, default=None, help="seconds for everything (default 520; --small 900)")
+    p.add_argument("--total-budget", type=float, default=None, help="seconds for everything (default 530; --small 900)")
     for s in STAGES:
         p.add_argument(f"--budget-{s}", type=float, default=None, help=f"seconds for stage {s} "
                        f"(default {BUDGETS[s]}; --small {SMALL_BUDGETS[s]})")
@@ -438,7 +438,7 @@ def main(argv=None) -> int:
     work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="pushjax_models_gpu_"))
     work.mkdir(parents=True, exist_ok=True)
     data_dir = Path(args.data) if args.data else work / "data"
-    total = args.total_budget or (900.0 if args.small else 520.0)
+    total = args.total_budget or (900.0 if args.small else 530.0)
     budgets = dict(SMALL_BUDGETS if args.small else BUDGETS)
     for s in STAGES:
         if getattr(args, f"budget_{s}") is not None:
