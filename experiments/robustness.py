@@ -61,6 +61,14 @@ def condition_name(c: dict, nominal: dict) -> str:
     return " ".join(parts) or "nominal"
 
 
+def one_factor_names(nominal: dict) -> list[str]:
+    """Names of the nominal condition and of every full-grid level with the other factors nominal."""
+    names = [condition_name(nominal, nominal)]
+    for factor, levels in FULL_LEVELS.items():
+        names += [condition_name(dict(nominal, **{factor: v}), nominal) for v in levels if v != nominal[factor]]
+    return names
+
+
 def conditions(settings, small: bool) -> list[dict]:
     """Every condition as a dict of the five factors (friction None resolved to the scene's)."""
     nominal = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
@@ -119,7 +127,8 @@ def markdown(results: dict) -> str:
              "| condition | success | PTE (cm) | DFC (cm) |", "|---|---|---|---|"]
     rows = results["per_condition"]
     if len(rows) > 40:
-        rows = [r for r in rows if r["group"] in results["one_factor"]]
+        by_name = {r["group"]: r for r in rows}
+        rows = [by_name[n] for n in results["one_factor"]]
     for row in rows:
         lines.append(f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
                      f"{100 * row['dfc_m']['mean']:.2f} |")
@@ -140,7 +149,7 @@ def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
 
     plt = _pyplot()
     rows = results["per_condition"]
-    shown = rows if len(rows) <= 40 else [r for r in rows if r["group"] in results["one_factor"]]
+    shown = rows if len(rows) <= 40 else [{r["group"]: r for r in rows}[n] for n in results["one_factor"]]
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 5), gridspec_kw={"width_ratios": [1.3, 1]})
     x = np.arange(len(shown))
     ax.bar(x, [100 * r["success_rate"] for r in shown], color="tab:green", alpha=0.6, label="success (%)")
@@ -219,7 +228,7 @@ def main(argv=None) -> int:
         "device": device_info(), "controller": args.controller, "overrides": overrides, "seed": args.seed,
         "goal_tolerance": settings.run.goal_tolerance, "paths": list(paths), "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
         "conditions": [c["name"] for c in conds],
-        "one_factor": sorted({r["condition"] for r in runs if departs(r) <= 1}),
+        "one_factor": [n for n in one_factor_names(nominal_keys) if n in {r["condition"] for r in runs if departs(r) <= 1}],
         "per_condition": summarize(runs, lambda r: r["condition"]),
         "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in FULL_LEVELS} if not args.small else {}),
         "overall": metrics.aggregate(runs), "runs": runs, "wall_s": time.perf_counter() - t0,

@@ -200,7 +200,8 @@ def _observe(obs, delta, std):
     """(observed world block pose (3,), observed block pose in the car frame (3,))."""
     # Without noise the observation is the true one bit for bit, not a recomputed frame change.
     exact = jnp.all(std == 0)
-    block = jnp.where(exact, obs.block, obs.block + delta)
+    noisy = obs.block + delta
+    block = jnp.where(exact, obs.block, noisy.at[2].set(se2.wrap_angle(noisy[2])))
     rel = jnp.where(exact, obs.block_rel, se2.relative(obs.car, block))
     return block, rel
 
