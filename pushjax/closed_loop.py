@@ -52,6 +52,8 @@ class RunConfig(Validated):
                                       doc="s; None: twice the path length at the MPC speed plus 5 s")
     chunk: int = param(50, lo=1, doc="control periods per device call")
     model_dir: Optional[str] = param(None, doc="checkpoint of a learned model (default: the shipped one)")
+    recover: int = param(0, lo=0, hi=10, doc="when the block is lost: re-approach, replan and push again, "
+                                           "at most this many times (pushjax.recovery)")
 
 
 # name: (lower bound, lower bound open, upper bound, what it is)

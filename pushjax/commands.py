@@ -70,12 +70,24 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=f"run {run.controller}",
                unit="step", disable=not progress)
     t0 = time.perf_counter()
-    log = loop.run(reference, offset=run.offset, max_time=max_time, progress=bar.update)[0]
+    if run.recover:
+        from pushjax.recovery import Recovery, RecoveryConfig
+
+        recovered = Recovery(loop, settings, RecoveryConfig(max_attempts=run.recover)).run(
+            np.asarray(path_points), offset=run.offset, max_time=max_time)
+        log = recovered["log"]
+        bar.update(log["steps"] if "steps" in log else len(log["block"]))
+    else:
+        log = loop.run(reference, offset=run.offset, max_time=max_time, progress=bar.update)[0]
     bar.close()
     wall = time.perf_counter() - t0
-    result = score(log, np.asarray(path_points), run.goal_tolerance)
+    if run.recover:
+        result = dict(recovered["metrics"])
+        result.setdefault("lost_reason", "recovered" if result.get("success") else "not recovered")
+    else:
+        result = score(log, np.asarray(path_points), run.goal_tolerance)
     result.update(controller=run.controller, path=label, offset_m=run.offset, wall_s=round(wall, 2),
-                  sim_time_s=round(log["steps"] * settings.sim.control_dt, 2), mpc_candidates=mpc.num_candidates,
+                  sim_time_s=round(len(log["block"]) * settings.sim.control_dt, 2), mpc_candidates=mpc.num_candidates,
                   horizon=settings.mpc.horizon, scheme=settings.mpc.scheme)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
