@@ -52,8 +52,10 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     return out
 
 
-def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True) -> dict:
-    """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png."""
+def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
+                   animate: bool = False) -> dict:
+    """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
+    (and push.gif, a top-down animation, with ``animate``)."""
     from tqdm.auto import tqdm
 
     from pushjax.closed_loop import ClosedLoop, score
@@ -96,6 +98,11 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
                     f"PTE {100 * result['pte_m']:.1f} cm, DFC {100 * result['dfc_m']:.1f} cm",
                     0.5 * settings.scene.bumper_length, mpc.bounds)
     result["plot"] = str(plot)
+    if animate:
+        from pushjax.plots import animate_push
+
+        result["animation"] = str(animate_push(log, np.asarray(path_points), out / "push.gif", settings.scene,
+                                               settings.sim.control_dt))
     np.savez(out / "log.npz", **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
@@ -122,7 +129,8 @@ def _run(args) -> int:
     if args.path:
         run = dataclasses.replace(run, path=args.path)
     settings = dataclasses.replace(settings, run=run)
-    result = run_experiment(settings, parse(run.path), Path(args.out), run.path, progress=not args.json)
+    result = run_experiment(settings, parse(run.path), Path(args.out), run.path, progress=not args.json,
+                            animate=args.animate)
     _print(result, args.json)
     return 0
 
@@ -142,7 +150,8 @@ def _demo(args) -> int:
         print(f"pushjax demo: the planner found no path to {goal}: {plan.message}")
         return 1
     out = Path(args.out)
-    result = run_experiment(settings, plan.block_path, out, f"planned path to ({goal[0]}, {goal[1]})")
+    result = run_experiment(settings, plan.block_path, out, f"planned path to ({goal[0]}, {goal[1]})",
+                            animate=not args.no_animation)
     result.update(plan_cost_m=plan.cost, plan_time_s=plan.plan_time_s, goal=list(goal))
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     _print(result, args.json)
@@ -156,10 +165,12 @@ def register(sub, common) -> None:
     p.add_argument("--path", default=None, help="straight:L | semicircle:R | s-turn:R | left-turn:R | file:PATH.json")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--animate", action="store_true", help="also write push.gif, a top-down animation")
     p.set_defaults(handler=_run)
 
     p = sub.add_parser("demo", parents=[common], help="plan a push and execute it with the MPC in MJX")
     p.add_argument("--out", default="results/demo", metavar="DIR")
     p.add_argument("--goal", type=float, nargs=2, default=(4.0, 1.5), metavar=("X", "Y"))
     p.add_argument("--json", action="store_true")
+    p.add_argument("--no-animation", action="store_true", help="skip push.gif")
     p.set_defaults(handler=_demo)

@@ -140,3 +140,72 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def _box(center_pose, forward: float, back: float, half_width: float):
+    """Corners (5, 2) of a rectangle reaching ``forward`` m ahead and ``back`` m behind the pose."""
+    import numpy as np
+
+    x, y, th = center_pose
+    local = np.array([[forward, -half_width], [forward, half_width], [-back, half_width],
+                      [-back, -half_width], [forward, -half_width]])
+    c, s = np.cos(th), np.sin(th)
+    return local @ np.array([[c, s], [-s, c]]) + [x, y]
+
+
+def animate_push(log: dict, path, out: str | Path, scene=None, dt: float = 0.02, frames: int = 120,
+                 fps: int = 20) -> Path:
+    """Top-down animation (GIF) of a closed-loop log: the car with its bumper, the block, their traces
+    and the reference. Needs only matplotlib and Pillow (no OpenGL), so it works on headless machines.
+
+    log: ``car (T, 3)``, ``block (T, 3)`` world poses; path: ``(N, 2|3)`` m; ``frames`` evenly spaced
+    snapshots, played at ``fps``.
+    """
+    import numpy as np
+    from matplotlib import animation
+
+    from pushjax.sim.scene import SceneConfig
+
+    scene = scene or SceneConfig()
+    plt = _pyplot()
+    car, block, path = np.asarray(log["car"]), np.asarray(log["block"]), np.asarray(path)
+    idx = np.unique(np.linspace(0, len(car) - 1, min(frames, len(car))).astype(int))
+    fig, ax = plt.subplots(figsize=(6, 6))
+    pts = np.concatenate([path[:, :2], car[:, :2], block[:, :2]])
+    lo, hi = pts.min(0) - 0.5, pts.max(0) + 0.5
+    span = max(hi - lo) / 2
+    mid = (lo + hi) / 2
+    ax.set_xlim(mid[0] - span, mid[0] + span)
+    ax.set_ylim(mid[1] - span, mid[1] + span)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
+    block_trace, = ax.plot([], [], color="tab:orange", lw=1.5, label="block")
+    car_trace, = ax.plot([], [], color="tab:blue", lw=1, label="car")
+    body, = ax.plot([], [], color="tab:blue", lw=2)
+    bumper, = ax.plot([], [], color="k", lw=3)
+    cube, = ax.plot([], [], color="tab:orange", lw=2)
+    stamp = ax.text(0.02, 0.96, "", transform=ax.transAxes, fontsize=9, va="top")
+    ax.legend(loc="lower right", fontsize=8)
+    length_back = scene.car.rear_to_origin + 0.05
+    half_w = 0.5 * scene.car.track + 0.03
+    b_half = 0.5 * scene.bumper_length
+
+    def draw(k):
+        i = idx[k]
+        block_trace.set_data(block[: i + 1, 0], block[: i + 1, 1])
+        car_trace.set_data(car[: i + 1, 0], car[: i + 1, 1])
+        body.set_data(*_box(car[i], scene.bumper_offset - 0.02, length_back, half_w).T)
+        face = _box(car[i], scene.bumper_offset, 0.0, b_half)[:2]
+        bumper.set_data(face[:, 0], face[:, 1])
+        h = 0.5 * scene.block_side
+        cube.set_data(*_box(block[i], h, h, h).T)
+        stamp.set_text(f"t = {i * dt:.1f} s")
+        return block_trace, car_trace, body, bumper, cube, stamp
+
+    anim = animation.FuncAnimation(fig, draw, frames=len(idx), blit=True)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(out, writer=animation.PillowWriter(fps=fps))
+    plt.close(fig)
+    return out

@@ -185,6 +185,14 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys):
     rec = json.loads(capsys.readouterr().out)
     assert rec["success"] and rec["attempts"] == 0 and rec["pushes"] == 1
     assert (tmp_path / "recover" / "push.png").exists()
+    from pushjax.plots import animate_push
+
+    gif = animate_push(np.load(tmp_path / "log.npz"), np.array([[0.0, 0.0], [1.0, 0.0]]), tmp_path / "push.gif",
+                       frames=8)
+    from PIL import Image
+
+    with Image.open(gif) as im:
+        assert im.n_frames == 8 and im.size[0] > 100
 
 
 def test_learned_controller_without_checkpoint_says_how_to_train(tmp_path):
