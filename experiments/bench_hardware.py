@@ -171,7 +171,7 @@ def main(argv=None) -> int:
     result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0]},
               "control_loop": loops, "receiver": receivers, "socket": sockets}
     (out / "bench_hardware.json").write_text(json.dumps(result, indent=2))
-    print(f"control loop (ms; cycle = pose read + controller + send; late = wake-up lateness; total = both)")
+    print("control loop (ms; cycle = pose read + controller + send; late = wake-up lateness; total = both)")
     print(f"{'controller':14s} {'Hz':>5s} {'cycles':>7s} {'overrun':>7s}  "
           f"{'cycle p50':>9s} {'p99':>7s} {'max':>7s}  {'late p50':>8s} {'p99':>7s} {'max':>7s}  "
           f"{'total p50':>9s} {'p99':>7s} {'max':>7s}")

@@ -1,7 +1,6 @@
 """Dataset generation: policies, schema, atomic and resumable writes, refusal of bad output dirs,
 and the same data on one device and on four."""
 
-import dataclasses
 import json
 import os
 import subprocess

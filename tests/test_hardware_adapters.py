@@ -3,7 +3,6 @@ finite guard, Ackermann steering and the CPU MuJoCo adapters."""
 
 import json
 import math
-import socket
 import subprocess
 import sys
 import time

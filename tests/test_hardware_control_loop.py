@@ -9,7 +9,7 @@ import pytest
 
 from hardware import protocol, udp
 from hardware.control_loop import ControlLoop, ControlLoopConfig
-from hardware.controllers import (MPC_NAMES, Observation, PurePursuitPush,
+from hardware.controllers import (Observation, PurePursuitPush,
                                   block_in_car_frame, make_controller)
 from hardware.confio import ConfigError, from_dict
 from hardware.cyclelog import COLUMNS, CycleLog, read_log

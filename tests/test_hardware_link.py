@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from hardware import protocol, udp
+from hardware import udp
 from hardware.car import CarServer
 from hardware.fault_proxy import Faults, FaultProxy
 from hardware.protocol import FLAG_ARM, Command, encode_command

@@ -6,7 +6,6 @@ import random
 
 import pytest
 
-from hardware import protocol
 from hardware.limits import Limits, clamp, slew
 from hardware.protocol import FLAG_ARM, FLAG_STOP, Command, encode_command
 from hardware.receiver import ARMED, DISARMED, TRIPPED, Receiver, ReceiverConfig

@@ -1,7 +1,6 @@
 """LSTM model: NumPy reference of the cell, encoders and chained heads; masking of padded history;
 teacher forcing equals init + step; vmap over candidates; brief training beats the baselines."""
 
-import dataclasses
 
 import jax
 import jax.numpy as jnp
