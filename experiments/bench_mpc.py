@@ -32,9 +32,9 @@ WAYPOINT = np.array([1.0, 0.3])
 def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") -> dict:
     """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
     + stop), whatever ``k``."""
-    blocks = 3 if h % 3 == 0 else 1
+    blocks = 3 if h % 3 == 0 else 2  # 9 levels ** 3 blocks, or 27 ** 2 (both 729 sequences)
     cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
-                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 729)
+                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27)
     if model_name == "stable":
         model, params, n = StableModel(dt=cfg.step_dt), None, 1
     else:
