@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np
 
 from _common import device_info, write_json
+from thesis import planned_paths  # the same references as experiment 2
 from pushjax import config as config_lib
 from pushjax import metrics
 from pushjax.closed_loop import ClosedLoop, Variations, score
@@ -36,7 +37,6 @@ from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
 
 # Planner references as in thesis experiment 2: block goals from the origin, heading 0.
-PLANNED_GOALS = {"straight": (4.0, 0.0), "s-turn": (4.0, 1.0), "left turn": (3.0, 3.0)}
 NOISE = (0.005, 0.02)  # the noisy level: 5 mm on x and y, 0.02 rad (1.1 deg) on yaw
 NOMINAL = {"offset_cm": 0.0, "mu_ground": None, "mu_bumper": None, "mass_scale": 1.0, "noise": False}
 FULL_LEVELS = {"offset_cm": (-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0), "mu_ground": (0.3, 0.5, 0.8),
@@ -92,20 +92,6 @@ def variations(conds: list[dict], seed: int) -> Variations:
                       noise_xy=[NOISE[0] if c["noise"] else 0.0 for c in conds],
                       noise_yaw=[NOISE[1] if c["noise"] else 0.0 for c in conds],
                       seed=[seed * 100003 + i for i in range(len(conds))])
-
-
-def planned_paths(settings) -> dict[str, np.ndarray]:
-    from pushjax.planning.planner import planner_from_settings
-
-    out = {}
-    for name, goal in PLANNED_GOALS.items():
-        res = settings.planner.resolution
-        extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
-        plan = planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), goal)
-        if not plan.found:
-            raise RuntimeError(f"planner found no path for {name} to {goal}: {plan.message}")
-        out[name] = plan.block_path
-    return out
 
 
 def summarize(runs: list[dict], key) -> list[dict]:

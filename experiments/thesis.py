@@ -90,13 +90,12 @@ class Budget:
 
 
 def planned_paths(settings) -> dict[str, np.ndarray]:
-    from pushjax.planning.planner import planner_from_settings
+    """Experiment 2's references: the planner's block paths to ``PLANNED_GOALS``."""
+    from pushjax.planning.planner import plan_from_origin
 
     out = {}
     for name, goal in PLANNED_GOALS.items():
-        res = settings.planner.resolution
-        extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
-        plan = planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), goal)
+        plan = plan_from_origin(settings, goal)
         if not plan.found:
             raise RuntimeError(f"planner found no path for {name} to {goal}: {plan.message}")
         out[name] = plan.block_path

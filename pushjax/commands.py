@@ -138,14 +138,11 @@ def _run(args) -> int:
 def _demo(args) -> int:
     """Plans a push to a goal with the lattice planner, then tracks it with the MPC in MJX."""
     from pushjax.cli import load_settings
-    from pushjax.planning.planner import planner_from_settings
+    from pushjax.planning.planner import plan_from_origin
 
     settings = load_settings(args)
     goal = tuple(args.goal)
-    res = settings.planner.resolution
-    extent = (-2.0 - 0.5 * res, goal[0] + 2.0, -2.0 - 0.5 * res, goal[1] + 2.0)
-    planner = planner_from_settings(settings, extent=extent)
-    plan = planner.plan((0.0, 0.0, 0.0), goal)
+    plan = plan_from_origin(settings, goal)
     if not plan.found:
         print(f"pushjax demo: the planner found no path to {goal}: {plan.message}")
         return 1

@@ -15,6 +15,15 @@ def _pyplot():
     return plt
 
 
+def _save(plt, fig, path, dpi: int = 110) -> Path:
+    """Writes ``fig`` to ``path`` (creating its folder), closes it and returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
 def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectories", max_count: int = 12) -> Path:
     """Block (solid) and car (dashed) paths of up to ``max_count`` trajectories, to a PNG."""
     from pushjax.sim.policies import POLICIES
@@ -94,11 +103,7 @@ def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, sl
     if sc is not None:
         fig.colorbar(sc, ax=flat, shrink=0.8, label="steering (rad)")
     fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_block_predictions(panels, path: str | Path, title: str = "multi-step block predictions") -> Path:
@@ -135,11 +140,7 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
     for k in range(n, rows * cols):
         axes[k // cols][k % cols].axis("off")
     fig.suptitle(title)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def _box(center_pose, forward: float, back: float, half_width: float):

@@ -257,3 +257,11 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
     scene = settings.scene
     return Planner(prims, grid, cfg, rects, car_offset=scene.bumper_offset + 0.5 * scene.block_side,
                    search=search)
+
+
+def plan_from_origin(settings, goal):
+    """Plans a push from the origin (heading +x, where the simulator resets the block) to ``goal``
+    (x, y) m on an empty map reaching 2 m beyond both; returns the planner's result."""
+    res = settings.planner.resolution
+    extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
+    return planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), tuple(goal))
