@@ -6,6 +6,10 @@ For each case (model, K, H) it times, as separate jitted calls with the same arg
 call (dispatch and argument transfer only), the model's history encoding, the K rollouts, the full
 step with the history arriving as NumPy arrays (as from a simulator), and the full step with the
 history already on the device. Prints a table (ms, medians) and writes mpc_breakdown.json.
+
+``--profile DIR`` also traces a few steps of each case with ``jax.profiler`` and prints, per step,
+the device's busy time, the gaps between its kernels, and the kernels that take longest
+(``kernel_profile`` in the JSON): what a fused kernel or fewer launches could still win.
 """
 
 from __future__ import annotations
@@ -51,7 +55,7 @@ def build(kind: str, k: int, h: int, hidden: int, history: int):
     return MPC(cfg, model, params), params, jax.tree_util.tree_map(np.asarray, hist)
 
 
-def measure(name: str, repeats: int, hlo_dir=None) -> dict:
+def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None) -> dict:
     kind, k, h, hidden, history = CASES[name]
     mpc, params, hist = build(kind, k, h, hidden, history)
     ref = Reference.from_points(semicircle(3.0))
@@ -89,7 +93,51 @@ def measure(name: str, repeats: int, hlo_dir=None) -> dict:
     row.update(_op_counts(text))
     if hlo_dir is not None:
         (hlo_dir / f"{name}.hlo.txt").write_text(text)
+    if profile_dir is not None:
+        prof = kernel_profile(lambda: step(dev_hist), profile_dir / name)
+        row["device_busy_ms"] = prof.get("busy_us_per_step", float("nan")) / 1e3
+        row["kernels"] = prof.get("kernels_per_step")
+        row["kernel_profile"] = prof
+        for k in prof.get("top", []):
+            print(f"  {k['us_per_step']:8.1f} us  x{k['calls_per_step']:<5.3g} {k['kernel']}")
     return row
+
+
+def kernel_profile(step, trace_dir: Path, steps: int = 20, top: int = 12) -> dict:
+    """Device-side time of ``steps`` calls of ``step()`` from a profiler trace: per-step busy time
+    (sum of kernel durations), span (first kernel start to last kernel end) and the top kernels."""
+    from jax.profiler import ProfileData
+
+    jax.block_until_ready(step())
+    trace_dir.mkdir(parents=True, exist_ok=True)
+    with jax.profiler.trace(str(trace_dir)):
+        for _ in range(steps):
+            jax.block_until_ready(step())
+    files = sorted(trace_dir.rglob("*.xplane.pb"), key=lambda f: f.stat().st_mtime)
+    if not files:
+        return {"error": "no trace written"}
+    data = ProfileData.from_file(str(files[-1]))
+    kernels = []
+    for plane in data.planes:
+        if not plane.name.startswith("/device:GPU"):
+            continue
+        for line in plane.lines:
+            if line.name.startswith("Stream") or "Kernel" in line.name:  # per-stream kernel timelines
+                kernels += [(e.name, e.start_ns, e.duration_ns) for e in line.events]
+    if not kernels:
+        return {"error": "no device kernels in the trace",
+                "planes": {p.name: [ln.name for ln in p.lines] for p in data.planes}}
+    start = min(k[1] for k in kernels)
+    end = max(k[1] + k[2] for k in kernels)
+    by_name: dict[str, list[float]] = {}
+    for name, _, dur in kernels:
+        by_name.setdefault(name, []).append(dur)
+    ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
+    return {"steps": steps, "kernels_per_step": len(kernels) / steps,
+            "busy_us_per_step": sum(k[2] for k in kernels) / steps / 1e3,
+            "span_us_per_step": (end - start) / steps / 1e3,
+            "top": [{"kernel": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
+                    for n, d in ranked]}
 
 
 def fetch_floor(repeats: int) -> dict:
@@ -127,6 +175,7 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default=",".join(CASES))
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--hlo", default=None, help="directory for the optimised HLO text of each step")
+    p.add_argument("--profile", default=None, help="directory for profiler traces (adds device busy time)")
     args = p.parse_args(argv)
     hlo_dir = Path(args.hlo) if args.hlo else None
     if hlo_dir is not None:
@@ -135,12 +184,12 @@ def main(argv=None) -> int:
     print(f"device: {info}")
     rows = []
     for name in args.cases.split(","):
-        rows.append(measure(name, args.repeats, hlo_dir))
-        print_table(rows[-1:], list(rows[-1]))
+        rows.append(measure(name, args.repeats, hlo_dir, Path(args.profile) if args.profile else None))
+        print_table(rows[-1:], [c for c in rows[-1] if c != "kernel_profile"])
     fetch = fetch_floor(args.repeats)
     print_table([fetch], list(fetch))
     print("\nMPC step breakdown (ms, median)")
-    print_table(rows, list(rows[0]))
+    print_table(rows, [c for c in rows[0] if c != "kernel_profile"])
     write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
                                                  "fetch": fetch})
     return 0

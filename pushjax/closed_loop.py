@@ -241,8 +241,12 @@ class ClosedLoop:
         noise_key = jax.random.PRNGKey(noise_seed)
         _, rel0 = _observe(env_state.obs, observation_noise(noise_key, 0, std), std)
         rel = jnp.zeros((n, 3), jnp.float32).at[-1].set(rel0)
-        return LoopState(env=env_state, mpc=self.mpc.init(key), rel=rel, ctl=jnp.zeros((n, 2), jnp.float32),
-                         length=jnp.ones((), jnp.int32), done=jnp.zeros((), bool),
+        ctl = jnp.zeros((n, 2), jnp.float32)
+        length = jnp.ones((), jnp.int32)
+        # A streaming MPC gets its carry now, so every period of the scan runs the same program.
+        first = History(block_rel=rel, control=ctl, length=length, car=env_state.obs.car) if self.mpc.streaming else None
+        return LoopState(env=env_state, mpc=self.mpc.init(key, history=first), rel=rel, ctl=ctl,
+                         length=length, done=jnp.zeros((), bool),
                          success=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
                          noise_key=noise_key, noise_std=std)
 

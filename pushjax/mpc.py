@@ -67,6 +67,9 @@ class MPCConfig(Validated):
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
+    stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
+                                             "newest row (LSTM: one cell per call, not the window; each call "
+                                             "must see the history one control period after the last)")
 
     def _check(self):
         if self.speed_min > self.speed_max:
@@ -86,6 +89,7 @@ class MPCState(struct.PyTreeNode):
     nominal: jax.Array   # (H, 2) warm-start plan
     key: jax.Array       # PRNG key
     progress: jax.Array  # () m along the reference reached so far (never decreases)
+    model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
 
 
 class ObstacleMap(struct.PyTreeNode):
@@ -229,11 +233,25 @@ class MPC:
     def num_candidates(self) -> int:
         return int(self.library.shape[0] + 1) if self.library is not None else self.config.samples
 
-    def init(self, key: Optional[jax.Array] = None) -> MPCState:
+    @property
+    def streaming(self) -> bool:
+        """Whether calls carry the model's encoded history (``stream_history`` and a model that streams)."""
+        return self.config.stream_history and self.model.streams
+
+    def init(self, key: Optional[jax.Array] = None, history: Optional[History] = None, params=None) -> MPCState:
+        """A fresh state. When streaming, ``history`` (the first call's) encodes the carry now, so
+        every call, the first included, runs the same program (as in a scan); without it the
+        first call encodes its whole window and later calls compile once more."""
         c = self.config
         nominal = jnp.tile(jnp.array([c.speed, 0.0], jnp.float32), (c.horizon, 1))
         key = jax.random.PRNGKey(c.seed) if key is None else key
-        return MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32))
+        carry = None
+        if self.streaming and history is not None:
+            prev = history.replace(block_rel=jnp.roll(jnp.asarray(history.block_rel), 1, axis=0),
+                                   control=jnp.roll(jnp.asarray(history.control), 1, axis=0),
+                                   length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
+            carry = self.model.init(self.params if params is None else params, prev)
+        return MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
 
     # ----- pieces ----------------------------------------------------------------------------
     def clip(self, u):
@@ -290,7 +308,10 @@ class MPC:
         s_near = reference.nearest(block_now[:2], state.progress - 0.25, state.progress + 1.0)
         progress = jnp.maximum(state.progress, s_near)
         ref = self.waypoints(reference, progress)
-        carry = self.model.init(params, history)
+        if self.streaming and state.model_carry is not None:
+            carry = self.model.advance(params, state.model_carry, history)
+        else:
+            carry = self.model.init(params, history)
         key, sub = jax.random.split(state.key)
 
         def evaluate(controls):
@@ -340,7 +361,8 @@ class MPC:
         nominal = jnp.where(stopped, jnp.tile(jnp.array([c.speed, 0.0]), (c.horizon, 1)), self.shift(plan))
         info = MPCInfo(best_cost=costs[best], num_valid=num_valid, stopped=stopped, waypoint=ref[0],
                        predicted_block=blocks[best], predicted_car=cars[best], plan=plan, progress=progress)
-        return command, MPCState(nominal=nominal.astype(jnp.float32), key=key, progress=progress), info
+        return command, MPCState(nominal=nominal.astype(jnp.float32), key=key, progress=progress,
+                                 model_carry=carry if self.streaming else None), info
 
     def step(self, state: MPCState, history: History, reference: Reference, params=None):
         """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``."""

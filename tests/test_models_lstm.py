@@ -108,6 +108,34 @@ def test_vmap_over_candidates_equals_loop():
         np.testing.assert_allclose(cars[k], c1, atol=1e-6)
 
 
+def test_streaming_advance_equals_the_window_until_it_fills():
+    model = LSTMModel(config=CFG)
+    params = random_params(model, 6)
+    rng = np.random.default_rng(7)
+    rel = rng.normal(size=(CFG.history + 4, 3)) * 0.05
+    ctl = rng.normal(size=(CFG.history + 3, 2)) * 0.3
+
+    def window(t):  # the history at period t: rows 0..t
+        return History.from_arrays(rel[:t + 1], ctl[:t], rng.normal(size=3), size=CFG.history)
+
+    advance = jax.jit(model.advance)
+    carry = model.init(params, window(0))
+    for t in range(1, len(rel)):
+        h = window(t)
+        carry = advance(params, carry, h)
+        exact = model.init(params, h)
+        np.testing.assert_allclose(carry.block_rel, h.current, atol=0)
+        np.testing.assert_allclose(carry.car, h.car, atol=0)
+        if t < CFG.history:  # every row seen is still in the window
+            np.testing.assert_allclose(carry.h, exact.h, rtol=1e-5, atol=1e-6)
+            np.testing.assert_allclose(carry.c, exact.c, rtol=1e-5, atol=1e-6)
+    # Past the window the streamed state still remembers dropped rows: it differs, stays finite.
+    assert np.isfinite(np.asarray(carry.h)).all() and not np.allclose(carry.h, exact.h, atol=1e-6)
+    # A one-row history restarts from the zero state, whatever the carry.
+    fresh = model.advance(params, carry, window(0))
+    np.testing.assert_array_equal(np.asarray(fresh.h), 0.0)
+
+
 def test_config_is_validated():
     from pushjax.config import ConfigError
 

@@ -1,5 +1,7 @@
 """The MPC works with every dynamics model of the one interface (learned ones with random weights)."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -32,6 +34,35 @@ def test_learned_models_plug_into_the_mpc(name, config):
         u, state, info = mpc.step(state, history(model.history_size), REF)
     assert np.isfinite(np.asarray(u)).all()
     assert info.predicted_block.shape == (4, 3) and mpc._step._cache_size() + mpc._step_packed._cache_size() == 1
+
+
+def test_streamed_history_gives_the_windowed_commands_until_the_window_fills():
+    cfg = LSTMConfig(hidden=16, history=6, pose_features=(8,), control_features=(8,), head_features=(8,))
+    model = build("lstm", cfg, dt=0.02)
+    params = model.init_params(jax.random.PRNGKey(1))
+    rng = np.random.default_rng(2)
+    rel = np.array([0.27, 0.0, 0.0]) + rng.normal(size=(cfg.history, 3)) * [0.002, 0.01, 0.02]
+    ctl = np.stack([np.full(cfg.history, 0.5), rng.normal(size=cfg.history) * 0.1], -1)
+    car = np.array([-0.27, 0.0, 0.0])
+    mpc_cfg = MPCConfig(samples=32, horizon=4, step_dt=0.04)
+    window, stream = MPC(mpc_cfg, model, params), MPC(dataclasses.replace(mpc_cfg, stream_history=True), model, params)
+    assert stream.streaming and not window.streaming
+    first = History.from_arrays(rel[:1], ctl[:0], car, size=cfg.history)
+    sw, ss = window.init(), stream.init(history=first)
+    for t in range(cfg.history):
+        h = History.from_arrays(rel[:t + 1], ctl[:t], car, size=cfg.history)
+        uw, sw, iw = window.step(sw, h, REF)
+        us, ss, is_ = stream.step(ss, h, REF)
+        np.testing.assert_allclose(us, uw, rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(is_.best_cost, iw.best_cost, rtol=1e-4, atol=1e-6)
+    # Primed by init(history=...), every call runs one program.
+    assert stream._step_packed._cache_size() + stream._step._cache_size() == 1
+    # Without a first history the first call encodes the window and the next compiles once more.
+    fresh = MPC(dataclasses.replace(mpc_cfg, stream_history=True), model, params)
+    s = fresh.init()
+    for t in range(3):
+        _, s, _ = fresh.step(s, History.from_arrays(rel[:t + 1], ctl[:t], car, size=cfg.history), REF)
+    assert fresh._step_packed._cache_size() == 2
 
 
 @pytest.mark.slow

@@ -4,6 +4,7 @@ A model predicts the block pose *relative to the car* (thesis eqs. 4.2-4.5) and 
 bicycle kinematics, so the block's world pose is ``compose(car, block_rel)``. Every model offers
 
     carry              = model.init(params, history)
+    carry              = model.advance(params, carry, history)              # streaming (see below)
     carry, block_rel   = model.step(params, carry, car_pose, control)       # block_rel: (3,)
     block_rel          = model.rollout(params, carry, car_pose, controls)   # controls: (H, 2) -> (H, 3)
 
@@ -11,12 +12,17 @@ bicycle kinematics, so the block's world pose is ``compose(car, block_rel)``. Ev
 argument. ``carry`` is a pytree whose ``car`` field is the car pose (3,) after the last step. All of
 it is pure and vmaps over K candidate control sequences: ``jax.vmap(model.rollout, (None, None, None, 0))``
 shares one encoded history among all K (the MPC does exactly that).
+
+``advance`` updates the carry of the previous control period by the history's newest row instead of
+encoding the whole window again. Models with ``streams = True`` (the LSTM) do that in one cell; their
+carry then remembers every row seen since the start, not only the window. Every other model encodes
+the window (``advance = init``), which is exact.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -77,9 +83,16 @@ class PushModel:
     car_params: car_lib.CarParams = car_lib.CarParams()
     history_size: int = 1  # rows of History the model reads (1 for Markov models)
     name: str = "model"
+    streams: ClassVar[bool] = False  # True where ``advance`` is cheaper than ``init``
 
     def init(self, params, history: History):
         raise NotImplementedError
+
+    def advance(self, params, carry, history: History):
+        """The carry for ``history`` given ``carry``, the one returned for the history one control
+        period earlier. Default: encode ``history`` afresh (exact for every model)."""
+        del carry
+        return self.init(params, history)
 
     def step(self, params, carry, car_pose, control):
         raise NotImplementedError

@@ -145,6 +145,7 @@ class LSTMCarry(struct.PyTreeNode):
 class LSTMModel(PushModel):
     config: LSTMConfig = LSTMConfig()
     name: str = "lstm"
+    streams = True  # one cell per control period in place of the whole window (see ``advance``)
 
     def __post_init__(self):
         object.__setattr__(self, "history_size", self.config.history)
@@ -182,6 +183,20 @@ class LSTMModel(PushModel):
 
         (c, h), _ = jax.lax.scan(body, self.zero_state(), (pre, valid), unroll=_unroll(n - 1))
         return LSTMCarry(c=c, h=h, block_rel=jnp.asarray(history.current, jnp.float32),
+                         car=jnp.asarray(history.car, jnp.float32))
+
+    def advance(self, params, carry: LSTMCarry, history: History) -> LSTMCarry:
+        """Streaming update: one cell on the row before the current one, ``(block_rel[-2],
+        control[-2])``, from ``carry``'s LSTM state (the carry of the previous period), instead of the
+        whole window. A history of one row restarts from the zero state, as :meth:`init` does. Equal to
+        :meth:`init` while fewer rows than the window have been seen; past that the state remembers
+        rows that the window has dropped."""
+        w = _FastWeights.of(params, self.config)
+        pre = w.input_gates(history.block_rel[-2], history.control[-2])
+        c, h = _gates(pre + carry.h @ w.hidden, carry.c)
+        fresh = history.length < 2
+        return LSTMCarry(c=jnp.where(fresh, 0.0, c), h=jnp.where(fresh, 0.0, h),
+                         block_rel=jnp.asarray(history.current, jnp.float32),
                          car=jnp.asarray(history.car, jnp.float32))
 
     def step(self, params, carry: LSTMCarry, car_pose, control):
