@@ -29,12 +29,19 @@ L, DT, SPEED = 0.2965, 0.12, 0.5
 WAYPOINT = np.array([1.0, 0.3])
 
 
+# Model variants: the LSTM with its history carried between calls, and without the fused kernel.
+VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-xla": {"fused_kernel": "off"},
+            "lstm-stream-xla": {"stream_history": True, "fused_kernel": "off"},
+            "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"}}
+
+
 def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") -> dict:
     """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
-    + stop), whatever ``k``."""
+    + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS."""
     blocks = 3 if h % 3 == 0 else 2  # 9 levels ** 3 blocks, or 27 ** 2 (both 729 sequences)
     cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
-                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27)
+                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27,
+                    **VARIANTS.get(model_name, {}))
     if model_name == "stable":
         model, params, n = StableModel(dt=cfg.step_dt), None, 1
     else:
@@ -50,7 +57,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") ->
     hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
                                np.array([-0.27, 0.0, 0.0]), size=n)
     hist = jax.tree_util.tree_map(np.asarray, hist)
-    state = mpc.init()
+    state = mpc.init(history=hist)
     t = time.perf_counter()
     jax.block_until_ready(mpc.step(state, hist, ref)[0])
     compile_s = time.perf_counter() - t
@@ -133,7 +140,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/bench")
     p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
     p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
-    p.add_argument("--models", default="stable,lstm")
+    p.add_argument("--models", default="stable,lstm,lstm-stream", help=f"stable, lstm, {', '.join(VARIANTS)}")
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")
@@ -148,7 +155,7 @@ def main(argv=None) -> int:
             print_table([rows[-1]], list(rows[-1]))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
-                if m == "lstm" and k * h > args.lstm_max:
+                if m.startswith("lstm") and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
                 rows.append(ours(m, k, h, args.repeats))
                 print_table([rows[-1]], list(rows[-1]))

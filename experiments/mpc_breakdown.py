@@ -30,17 +30,23 @@ from pushjax.models import History, StableModel
 from pushjax.mpc import MPC, MPCConfig
 from pushjax.paths import Reference, semicircle
 
-CASES = {  # name: (model, K, H, LSTM hidden, LSTM history)
-    "stable-16384x100": ("stable", 16384, 100, 0, 1),
-    "stable-1024x12": ("stable", 1024, 12, 0, 1),
-    "lstm128-4096x30": ("lstm", 4096, 30, 128, 50),
-    "lstm200-4096x30": ("lstm", 4096, 30, 200, 100),
+CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
+    "stable-16384x100": ("stable", 16384, 100, 0, 1, {}),
+    "stable-1024x12": ("stable", 1024, 12, 0, 1, {}),
+    "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),                       # fused kernel on a GPU
+    "lstm128-4096x30-stream": ("lstm", 4096, 30, 128, 50, {"stream_history": True}),
+    "lstm128-4096x30-stream-bf16": ("lstm", 4096, 30, 128, 50, {"stream_history": True, "fused_kernel": "bf16"}),
+    "lstm128-4096x30-xla": ("lstm", 4096, 30, 128, 50, {"fused_kernel": "off"}),
+    "lstm200-4096x30": ("lstm", 4096, 30, 200, 100, {}),
+    "lstm200-4096x30-stream": ("lstm", 4096, 30, 200, 100, {"stream_history": True}),
 }
+DEFAULT_CASES = ("stable-16384x100", "stable-1024x12", "lstm128-4096x30", "lstm128-4096x30-stream",
+                 "lstm128-4096x30-xla", "lstm200-4096x30-stream")
 
 
-def build(kind: str, k: int, h: int, hidden: int, history: int):
+def build(kind: str, k: int, h: int, hidden: int, history: int, extra: dict):
     cfg = MPCConfig(scheme="mppi", samples=k, horizon=h, step_dt=0.12 if kind == "stable" else 0.02,
-                    control_dt=0.02)
+                    control_dt=0.02, **extra)
     if kind == "stable":
         model, params = StableModel(dt=cfg.step_dt), None
     else:
@@ -56,10 +62,11 @@ def build(kind: str, k: int, h: int, hidden: int, history: int):
 
 
 def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None) -> dict:
-    kind, k, h, hidden, history = CASES[name]
-    mpc, params, hist = build(kind, k, h, hidden, history)
+    kind, k, h, hidden, history, extra = CASES[name]
+    mpc, params, hist = build(kind, k, h, hidden, history, extra)
+    params = mpc.params  # with the fused kernel's weights where the MPC set them up
     ref = Reference.from_points(semicircle(3.0))
-    state = mpc.init()
+    state = mpc.init(history=hist)
     dev_hist = jax.device_put(hist)
     controls = jnp.tile(state.nominal[None], (k, 1, 1))
     row = {"case": name}
@@ -172,7 +179,7 @@ def _op_counts(text: str) -> dict:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/bench")
-    p.add_argument("--cases", default=",".join(CASES))
+    p.add_argument("--cases", default=",".join(DEFAULT_CASES), help=f"comma list of {', '.join(CASES)}")
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--hlo", default=None, help="directory for the optimised HLO text of each step")
     p.add_argument("--profile", default=None, help="directory for profiler traces (adds device busy time)")

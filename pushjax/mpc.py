@@ -67,6 +67,9 @@ class MPCConfig(Validated):
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
+    fused_kernel: str = param("auto", choices=("auto", "off", "tf32", "ieee", "bf16"),
+                              doc="models with a fused rollout kernel (LSTM): its precision; auto = tf32 on "
+                                  "a GPU, off elsewhere")
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
                                              "newest row (LSTM: one cell per call, not the window; each call "
                                              "must see the history one control period after the last)")
@@ -211,7 +214,8 @@ class MPC:
         if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
             raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
                               f"dt={model.dt} s")
-        self.config, self.model, self.params = config, model, params
+        self.config, self.model = config, model
+        self.params = self.prepare_params(params)
         self.obstacles = obstacles
         self.repeat = int(round(ratio))
         self.bounds = steer_bounds(config, scene)
@@ -228,6 +232,15 @@ class MPC:
             self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
         self._step = jax.jit(self._step_impl)
         self._step_packed = jax.jit(self._step_packed_impl)
+
+    def prepare_params(self, params):
+        """``params`` with the model's fused rollout kernel set up, as ``fused_kernel`` asks."""
+        mode = self.config.fused_kernel
+        if mode == "auto":
+            mode = "tf32" if jax.default_backend() == "gpu" else "off"
+        if mode == "off" or params is None:
+            return params
+        return self.model.fused_params(params, mode)
 
     @property
     def num_candidates(self) -> int:
@@ -262,7 +275,7 @@ class MPC:
     def rollouts(self, params, carry, car_pose, controls):
         """World (car (K, H, 3), block (K, H, 3), block_rel (K, H, 3)) at the end of each horizon step."""
         fine = jnp.repeat(controls, self.repeat, axis=1)
-        cars, rels = jax.vmap(self.model.rollout_world, (None, None, None, 0))(params, carry, car_pose, fine)
+        cars, rels = self.model.rollout_batch(params, carry, car_pose, fine)
         cars, rels = cars[:, self.repeat - 1::self.repeat], rels[:, self.repeat - 1::self.repeat]
         return cars, se2.compose(cars, rels), rels
 
@@ -369,7 +382,7 @@ class MPC:
         check_history(history)
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
-        params = self.params if params is None else params
+        params = self.params if params is None else self.prepare_params(params)
         if history.sim_state is None and all(isinstance(getattr(history, f), np.ndarray)
                                              for f in ("block_rel", "control", "length", "car")):
             # A history from the host travels as one buffer: one transfer instead of four.

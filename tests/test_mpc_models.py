@@ -36,6 +36,22 @@ def test_learned_models_plug_into_the_mpc(name, config):
     assert info.predicted_block.shape == (4, 3) and mpc._step._cache_size() + mpc._step_packed._cache_size() == 1
 
 
+def test_fused_kernel_gives_the_same_step():
+    cfg = LSTMConfig(hidden=16, history=8, pose_features=(8,), control_features=(8,), head_features=(8,))
+    model = build("lstm", cfg, dt=0.02)
+    params = model.init_params(jax.random.PRNGKey(3))
+    out = {}
+    for mode in ("off", "ieee"):
+        mpc = MPC(MPCConfig(samples=48, horizon=4, step_dt=0.04, fused_kernel=mode), model, params)
+        assert ("fused" in mpc.params) == (mode != "off")
+        u, _, info = mpc.step(mpc.init(), history(cfg.history), REF)
+        out[mode] = (np.asarray(u), np.asarray(info.predicted_block))
+    np.testing.assert_allclose(out["ieee"][0], out["off"][0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(out["ieee"][1], out["off"][1], atol=1e-5)
+    # auto on a CPU: the XLA rollout
+    assert "fused" not in MPC(MPCConfig(samples=8, horizon=2, step_dt=0.04), model, params).params
+
+
 def test_streamed_history_gives_the_windowed_commands_until_the_window_fills():
     cfg = LSTMConfig(hidden=16, history=6, pose_features=(8,), control_features=(8,), head_features=(8,))
     model = build("lstm", cfg, dt=0.02)

@@ -97,6 +97,17 @@ class PushModel:
     def step(self, params, carry, car_pose, control):
         raise NotImplementedError
 
+    def fused_params(self, params, precision: str = "tf32", **launch):
+        """``params`` prepared for a fused GPU rollout kernel, where the model has one (the LSTM);
+        unchanged otherwise."""
+        del precision, launch
+        return params
+
+    def rollout_batch(self, params, carry, car_pose, controls):
+        """(cars (K, H, 3), block_rel (K, H, 3)) of K control sequences ``controls (K, H, 2)`` from
+        one carry: :meth:`rollout_world` vmapped (models with a fused kernel override it)."""
+        return jax.vmap(self.rollout_world, (None, None, None, 0))(params, carry, car_pose, controls)
+
     def move_car(self, car_pose, control):
         """The car's pose after one control period (exact bicycle arc, thesis eq. 3.1)."""
         return car_lib.step_exact(car_pose, control, self.dt, self.car_params)

@@ -199,6 +199,26 @@ class LSTMModel(PushModel):
                          block_rel=jnp.asarray(history.current, jnp.float32),
                          car=jnp.asarray(history.car, jnp.float32))
 
+    def fused_params(self, params, precision: str = "tf32", **launch):
+        """``params`` plus the weights of the fused rollout kernel (:mod:`pushjax.models.lstm_kernel`):
+        :meth:`rollout_batch` then runs the K rollouts as one kernel."""
+        from pushjax.models import lstm_kernel
+
+        base = {k: v for k, v in params.items() if k != "fused"}
+        return {**base, "fused": lstm_kernel.prepare(base, self.config, precision, **launch)}
+
+    def rollout_batch(self, params, carry: LSTMCarry, car_pose, controls):
+        """(cars (K, H, 3), block_rel (K, H, 3)) of ``controls (K, H, 2)``; one fused kernel when
+        ``params`` holds one (:meth:`fused_params`), else the vmapped :meth:`rollout_world`."""
+        if "fused" not in params:
+            return super().rollout_batch(params, carry, car_pose, controls)
+        from pushjax.models import lstm_kernel
+
+        cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
+        rels = lstm_kernel.rollout(params["fused"], carry.c, carry.h, jnp.asarray(carry.block_rel, jnp.float32),
+                                   controls)
+        return cars, rels
+
     def step(self, params, carry: LSTMCarry, car_pose, control):
         (c, h), delta_n = self._cell(params, (carry.c, carry.h), carry.block_rel, control)
         rel = common.apply_delta(carry.block_rel, common.denorm_delta(params["norm"], delta_n))

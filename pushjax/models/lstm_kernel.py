@@ -1,0 +1,213 @@
+"""The LSTM's K open-loop rollouts as one fused GPU kernel (Pallas on Triton).
+
+An XLA program of the rollout launches ~5 dependent kernels per horizon step (encoder, gate product,
+gates, heads), so on a GPU it is bound by launches, not arithmetic. Here one kernel does it all: each
+program takes ``block`` candidates and runs the whole horizon in registers (pose and control encoders,
+the gate products, the cell, the chained heads, the pose update), reading the weights from L2.
+
+    fused = prepare(params, config)                        # once per set of weights (host side)
+    rels = rollout(fused, c0, h0, rel0, controls)          # (K, T, 3), inside jit
+
+:meth:`LSTMModel.fused_params` puts ``fused`` into the params, and the MPC does that on a GPU
+(``mpc.fused_kernel``), so its rollouts take this path. On other backends the kernel runs in
+Pallas' interpreter (slow, for tests).
+
+Every width is zero-padded to a power of two (Triton's blocks need it); padded hidden units start at
+zero and stay there, so the result equals :meth:`LSTMModel.rollout_world` (tested in interpreter mode
+against it). Products run in TF32 (``precision="tf32"``, default), full float32 (``"ieee"``) or
+bfloat16 weights (``"bf16"``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+POSE_IN = 16  # pose (3) and control (2) inputs are padded to Triton's smallest product width
+
+
+def _pow2(n: int, least: int = 16) -> int:
+    return max(least, 1 << math.ceil(math.log2(max(1, n))))
+
+
+def _pad(a, rows: int, cols: int):
+    a = np.asarray(a, np.float32).reshape(-1, np.shape(a)[-1]) if np.ndim(a) > 1 else np.asarray(a, np.float32)[None]
+    out = np.zeros((rows, cols), np.float32)
+    out[:a.shape[0], :a.shape[1]] = a
+    return out
+
+
+def _mlp_layers(p: dict, in_width: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Padded (kernel, bias) of each Dense layer of an MLP parameter dict, input padded to ``in_width``."""
+    out, width = [], in_width
+    for i in range(len(p)):
+        k, b = np.asarray(p[f"dense{i}"]["kernel"]), np.asarray(p[f"dense{i}"]["bias"])
+        cols = _pow2(k.shape[1])
+        out.append((_pad(k, width, cols), _pad(b, 1, cols)))
+        width = cols
+    return out
+
+
+class FusedLSTM(struct.PyTreeNode):
+    """The LSTM's weights padded and split for :func:`rollout`; the rest is static launch setup."""
+
+    weights: dict[str, Any]
+    hidden: int = struct.field(pytree_node=False)
+    hp: int = struct.field(pytree_node=False)         # hidden padded to a power of two
+    precision: str = struct.field(pytree_node=False)  # tf32 | ieee | bf16
+    block: int = struct.field(pytree_node=False, default=32)     # candidates per program
+    num_warps: int = struct.field(pytree_node=False, default=4)
+    interpret: bool = struct.field(pytree_node=False, default=False)
+
+
+def prepare(params: dict, config, precision: str = "tf32", block: int = 32, num_warps: int = 4,
+            interpret: bool | None = None) -> FusedLSTM:
+    """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs."""
+    if precision not in ("tf32", "ieee", "bf16"):
+        raise ValueError(f"precision={precision!r}; expected 'tf32', 'ieee' or 'bf16'")
+    net, norm = params["net"], params["norm"]
+    pose = _mlp_layers(net["pose_enc"], POSE_IN)
+    ctrl = _mlp_layers(net["ctrl_enc"], POSE_IN)
+    hid = config.hidden
+    hp = _pow2(hid)
+    kernel = np.asarray(net["cell"]["gates"]["kernel"])
+    bias = np.asarray(net["cell"]["gates"]["bias"])
+    p, c = config.pose_features[-1], config.control_features[-1]
+    rows = {"pose": kernel[:p], "ctrl": kernel[p:p + c], "hidden": kernel[p + c:]}
+    widths = {"pose": pose[-1][0].shape[1], "ctrl": ctrl[-1][0].shape[1], "hidden": hp}
+    gates = {}
+    for name, w in rows.items():  # (in, 4, hp): gate g's columns padded to hp
+        g = np.zeros((widths[name], 4, hp), np.float32)
+        g[:w.shape[0], :, :hid] = w.reshape(w.shape[0], 4, hid)
+        gates[name] = g.reshape(widths[name], 4 * hp)
+    gb = np.zeros((1, 4, hp), np.float32)
+    gb[0, :, :hid] = bias.reshape(4, hid)
+    gb[0, 1, :hid] += 1.0  # the forget gate's constant +1
+    heads = []
+    for j, name in enumerate(("head_x", "head_y", "head_theta")):
+        d0 = net["heads"][name]["dense0"]
+        k0 = np.asarray(d0["kernel"])
+        f = _pow2(k0.shape[1])
+        chained = _pad(k0[hid:], 2, f)  # rows for x (and y) of the chained inputs; unused rows zero
+        layers = [(_pad(k0[:hid], hp, f), _pad(d0["bias"], 1, f), chained)]
+        rest = {f"dense{i - 1}": net["heads"][name][f"dense{i}"] for i in range(1, len(net["heads"][name]))}
+        width = f
+        for i in range(len(rest)):
+            k, b = np.asarray(rest[f"dense{i}"]["kernel"]), np.asarray(rest[f"dense{i}"]["bias"])
+            if i == len(rest) - 1:  # the last layer (-> 1) as a row vector: multiply and sum
+                layers.append((_pad(k.T, 1, width), _pad(b, 1, 1)))
+            else:
+                cols = _pow2(k.shape[1])
+                layers.append((_pad(k, width, cols), _pad(b, 1, cols)))
+                width = cols
+        heads.append(layers)
+    wdt = jnp.bfloat16 if precision == "bf16" else jnp.float32
+    as_w = lambda a: jnp.asarray(a, wdt)  # noqa: E731  (matrices in the product dtype, vectors in f32)
+    as_v = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    # Pose statistics padded to POSE_IN columns (means 0, deviations 1 beyond the pose's three).
+    stats = {k: as_v(_pad(norm[k], 1, POSE_IN)) for k in ("pose_mean", "delta_mean")}
+    stats.update({k: as_v(_pad(np.concatenate([np.asarray(norm[k], np.float32), np.ones(POSE_IN - 3, np.float32)]),
+                               1, POSE_IN)) for k in ("pose_std", "delta_std")})
+    stats["ctrl_mean"], stats["ctrl_std"] = as_v(norm["ctrl_mean"]), as_v(norm["ctrl_std"])
+    weights = {"pose": [(as_w(k), as_v(b)) for k, b in pose], "ctrl": [(as_w(k), as_v(b)) for k, b in ctrl],
+               "gates": {k: as_w(v) for k, v in gates.items()}, "gate_bias": as_v(gb.reshape(1, 4 * hp)),
+               "heads": [[tuple(as_w(a) if a.shape[0] > 2 else as_v(a) for a in layer) for layer in head]
+                         for head in heads],
+               "stats": stats}
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    return FusedLSTM(weights=weights, hidden=hid, hp=hp, precision=precision, block=block, num_warps=num_warps,
+                     interpret=interpret)
+
+
+def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
+    """Relative block poses ``(K, T, 3)`` of K rollouts from one LSTM state.
+
+    ``c0, h0 (hidden,)``, ``rel0 (3,)``: the shared carry; ``controls (K, T, 2)`` raw (m/s, rad).
+    K is padded to a multiple of ``fused.block``.
+    """
+    from jax.experimental import pallas as pl
+
+    hid, hp, precision, block = fused.hidden, fused.hp, fused.precision, fused.block
+    k, t = controls.shape[0], controls.shape[1]
+    kp = -(-k // block) * block
+    s = fused.weights["stats"]
+    u = (controls - s["ctrl_mean"]) / s["ctrl_std"]
+    u = jnp.pad(jnp.swapaxes(u, 0, 1), ((0, 0), (0, kp - k), (0, POSE_IN - 2)))  # (T, Kp, 16)
+    start = jnp.zeros((3, max(hp, POSE_IN)), jnp.float32)
+    start = start.at[0, :hid].set(c0).at[1, :hid].set(h0).at[2, :3].set(rel0)
+    leaves, treedef = jax.tree_util.tree_flatten(fused.weights)
+    dot_dtype = jnp.bfloat16 if precision == "bf16" else jnp.float32
+    dot_precision = jax.lax.Precision.HIGHEST if precision == "ieee" else jax.lax.Precision.DEFAULT
+
+    def dot(a, w):
+        return jax.lax.dot(a.astype(dot_dtype), w, precision=dot_precision, preferred_element_type=jnp.float32)
+
+    def kernel(u_ref, start_ref, *refs):
+        w_refs, out_ref = refs[:-1], refs[-1]
+        w = jax.tree_util.tree_unflatten(treedef, list(w_refs))
+        st = {k_: r[...] for k_, r in w["stats"].items()}
+        col = jax.lax.broadcasted_iota(jnp.int32, (block, POSE_IN), 1)
+        c = jnp.broadcast_to(start_ref[pl.ds(0, 1), :], (block, hp))
+        h = jnp.broadcast_to(start_ref[pl.ds(1, 1), :], (block, hp))
+        rel = jnp.broadcast_to(start_ref[pl.ds(2, 1), pl.ds(0, POSE_IN)], (block, POSE_IN))
+
+        def mlp(x, layers):
+            for kr, br in layers:
+                x = jnp.maximum(dot(x, kr[...]) + br[...], 0.0)
+            return x
+
+        def head(hh, layers, chained):
+            k0, b0, rows = layers[0]
+            z = dot(hh, k0[...]) + b0[...]
+            for j, prev in enumerate(chained):
+                z = z + prev * rows[pl.ds(j, 1), :]
+            z = jnp.maximum(z, 0.0) if len(layers) > 1 else z
+            for i, (kr, br) in enumerate(layers[1:]):
+                if i == len(layers) - 2:
+                    return jnp.sum(z * kr[...].astype(jnp.float32), axis=1, keepdims=True) + br[...]
+                z = jnp.maximum(dot(z, kr[...]) + br[...], 0.0)
+            return jnp.sum(z, axis=1, keepdims=True)  # a single-layer head (width 1)
+
+        def step(i, carry):
+            c, h, rel = carry
+            pf = mlp(jnp.where(col < 3, (rel - st["pose_mean"]) / st["pose_std"], 0.0), w["pose"])
+            cf = mlp(u_ref[i], w["ctrl"])
+            gw, gb = w["gates"], w["gate_bias"]
+
+            def gate(g):
+                sl = pl.ds(g * hp, hp)
+                return (dot(pf, gw["pose"][:, sl]) + dot(cf, gw["ctrl"][:, sl]) + dot(h, gw["hidden"][:, sl])
+                        + gb[:, sl])
+
+            sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))  # noqa: E731
+            c = sig(gate(1)) * c + sig(gate(0)) * jnp.tanh(gate(2))
+            h = sig(gate(3)) * jnp.tanh(c)
+            x = head(h, w["heads"][0], [])
+            y = head(h, w["heads"][1], [x])
+            th = head(h, w["heads"][2], [x, y])
+            delta_n = jnp.where(col == 0, x, jnp.where(col == 1, y, jnp.where(col == 2, th, 0.0)))
+            new = rel + delta_n * st["delta_std"] + st["delta_mean"]
+            wrapped = new - 2.0 * jnp.pi * jnp.floor((new + jnp.pi) / (2.0 * jnp.pi))
+            rel = jnp.where(col == 2, wrapped, jnp.where(col < 3, new, 0.0))
+            out_ref[i] = rel
+            return c, h, rel
+
+        jax.lax.fori_loop(0, t, step, (c, h, rel))
+
+    full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)  # noqa: E731
+    in_specs = [pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
+    kwargs = {}
+    if not fused.interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=fused.num_warps, num_stages=1)
+    out = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32), grid=(kp // block,),
+                         in_specs=in_specs, out_specs=pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
+                         interpret=fused.interpret, **kwargs)(u, start, *leaves)
+    return jnp.swapaxes(out[:, :k, :3], 0, 1)
