@@ -61,6 +61,14 @@ def test_param_free_and_gp_checkpoints(tmp_path):
         np.testing.assert_array_equal(p2[k], params[k])
 
 
+def test_version_one_gp_without_velocity_input_loads_first_order():
+    old = {"checkpoint_version": 1, "name": "gp", "config": {"points": 50, "fit_points": 40}, "dt": 0.02, "car_params": {}}
+    model = checkpoint.model_from_spec(old)
+    assert model.config.velocity_input is False and model.history_size == 1
+    new = {**old, "config": {**old["config"], "velocity_input": True}}
+    assert checkpoint.model_from_spec(new).config.velocity_input is True
+
+
 def test_wrong_checkpoint_version_and_missing_dir(tmp_path):
     model = registry.build("stable")
     checkpoint.save(tmp_path / "m", model, None)

@@ -7,8 +7,9 @@ Layout of a model directory::
 
 Versions: 2 (written now) and 1 (read). Version 1 predates ``TransformerConfig.attention``: its
 Transformers were the recomputed-window network, so a version-1 Transformer spec loads with
-``attention="recompute"`` (and a default ``window``); other models are unchanged. Any other version
-is refused with :class:`CheckpointError`.
+``attention="recompute"`` (and a default ``window``). A version-1 GP spec without
+``velocity_input`` predates that option and was first-order: it loads with ``velocity_input=False``.
+Other models are unchanged. Any other version is refused with :class:`CheckpointError`.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def _upgrade(spec: dict) -> dict:
     spec = dict(spec)
     if version == 1 and spec.get("name") == "transformer" and spec.get("config") is not None:
         spec["config"] = {"attention": "recompute", **spec["config"]}
+    if version == 1 and spec.get("name") == "gp" and spec.get("config") is not None:
+        spec["config"] = {"velocity_input": False, **spec["config"]}
     spec["checkpoint_version"] = CHECKPOINT_VERSION
     return spec
 
