@@ -22,7 +22,7 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 SHIPPED = {"lstm": ASSETS / "lstm_small"}
 
 
-def load_learned(name: str, model_dir: Optional[str]):
+def load_learned(name: str, model_dir: Optional[str] = None):
     """(model, params) of a learned model from ``model_dir`` or the shipped checkpoint."""
     from pushjax.models import checkpoint
 
