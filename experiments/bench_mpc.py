@@ -30,8 +30,7 @@ WAYPOINT = np.array([1.0, 0.3])
 
 
 # Model variants: the LSTM with its history carried between calls, and without the fused kernel.
-VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-xla": {"fused_kernel": "off"},
-            "lstm-stream-xla": {"stream_history": True, "fused_kernel": "off"},
+VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel": "bf16"},
             "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"}}
 
 
@@ -140,7 +139,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/bench")
     p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
     p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
-    p.add_argument("--models", default="stable,lstm,lstm-stream", help=f"stable, lstm, {', '.join(VARIANTS)}")
+    p.add_argument("--models", default="stable,lstm,lstm-stream,lstm-stream-bf16", help=f"stable, lstm, {', '.join(VARIANTS)}")
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")

@@ -33,15 +33,14 @@ from pushjax.paths import Reference, semicircle
 CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
     "stable-16384x100": ("stable", 16384, 100, 0, 1, {}),
     "stable-1024x12": ("stable", 1024, 12, 0, 1, {}),
-    "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),                       # fused kernel on a GPU
+    "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),
     "lstm128-4096x30-stream": ("lstm", 4096, 30, 128, 50, {"stream_history": True}),
     "lstm128-4096x30-stream-bf16": ("lstm", 4096, 30, 128, 50, {"stream_history": True, "fused_kernel": "bf16"}),
-    "lstm128-4096x30-xla": ("lstm", 4096, 30, 128, 50, {"fused_kernel": "off"}),
     "lstm200-4096x30": ("lstm", 4096, 30, 200, 100, {}),
     "lstm200-4096x30-stream": ("lstm", 4096, 30, 200, 100, {"stream_history": True}),
 }
 DEFAULT_CASES = ("stable-16384x100", "stable-1024x12", "lstm128-4096x30", "lstm128-4096x30-stream",
-                 "lstm128-4096x30-xla", "lstm200-4096x30-stream")
+                 "lstm128-4096x30-stream-bf16", "lstm200-4096x30-stream")
 
 
 def build(kind: str, k: int, h: int, hidden: int, history: int, extra: dict):

@@ -67,9 +67,9 @@ class MPCConfig(Validated):
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
-    fused_kernel: str = param("auto", choices=("auto", "off", "tf32", "ieee", "bf16"),
-                              doc="models with a fused rollout kernel (LSTM): its precision; auto = tf32 on "
-                                  "a GPU, off elsewhere")
+    fused_kernel: str = param("off", choices=("off", "bf16", "tf32", "ieee"),
+                              doc="models with a fused rollout kernel (LSTM, GPU): its precision, or off (XLA). "
+                                  "On an H100 bf16 halves the rollout time; tf32 and ieee are slower than XLA")
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
                                              "newest row (LSTM: one cell per call, not the window; each call "
                                              "must see the history one control period after the last)")
@@ -236,8 +236,6 @@ class MPC:
     def prepare_params(self, params):
         """``params`` with the model's fused rollout kernel set up, as ``fused_kernel`` asks."""
         mode = self.config.fused_kernel
-        if mode == "auto":
-            mode = "tf32" if jax.default_backend() == "gpu" else "off"
         if mode == "off" or params is None:
             return params
         return self.model.fused_params(params, mode)

@@ -48,7 +48,7 @@ def test_fused_kernel_gives_the_same_step():
         out[mode] = (np.asarray(u), np.asarray(info.predicted_block))
     np.testing.assert_allclose(out["ieee"][0], out["off"][0], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(out["ieee"][1], out["off"][1], atol=1e-5)
-    # auto on a CPU: the XLA rollout
+    # the default: XLA's rollout
     assert "fused" not in MPC(MPCConfig(samples=8, horizon=2, step_dt=0.04), model, params).params
 
 

@@ -97,7 +97,7 @@ class PushModel:
     def step(self, params, carry, car_pose, control):
         raise NotImplementedError
 
-    def fused_params(self, params, precision: str = "tf32", **launch):
+    def fused_params(self, params, precision: str = "bf16", **launch):
         """``params`` prepared for a fused GPU rollout kernel, where the model has one (the LSTM);
         unchanged otherwise."""
         del precision, launch

@@ -199,7 +199,7 @@ class LSTMModel(PushModel):
                          block_rel=jnp.asarray(history.current, jnp.float32),
                          car=jnp.asarray(history.car, jnp.float32))
 
-    def fused_params(self, params, precision: str = "tf32", **launch):
+    def fused_params(self, params, precision: str = "bf16", **launch):
         """``params`` plus the weights of the fused rollout kernel (:mod:`pushjax.models.lstm_kernel`):
         :meth:`rollout_batch` then runs the K rollouts as one kernel."""
         from pushjax.models import lstm_kernel

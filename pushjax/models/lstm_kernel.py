@@ -9,13 +9,14 @@ the gate products, the cell, the chained heads, the pose update), reading the we
     rels = rollout(fused, c0, h0, rel0, controls)          # (K, T, 3), inside jit
 
 :meth:`LSTMModel.fused_params` puts ``fused`` into the params, and the MPC does that on a GPU
-(``mpc.fused_kernel``), so its rollouts take this path. On other backends the kernel runs in
+when ``mpc.fused_kernel`` asks, so its rollouts take this path. On other backends the kernel runs in
 Pallas' interpreter (slow, for tests).
 
 Every width is zero-padded to a power of two (Triton's blocks need it); padded hidden units start at
 zero and stay there, so the result equals :meth:`LSTMModel.rollout_world` (tested in interpreter mode
 against it). Products run in TF32 (``precision="tf32"``, default), full float32 (``"ieee"``) or
-bfloat16 weights (``"bf16"``).
+bfloat16 weights (``"bf16"``, the fastest). The weights are read from L2 at every step, which bounds
+the kernel: only bf16 beats XLA's rollout.
 """
 
 from __future__ import annotations
@@ -60,12 +61,12 @@ class FusedLSTM(struct.PyTreeNode):
     hidden: int = struct.field(pytree_node=False)
     hp: int = struct.field(pytree_node=False)         # hidden padded to a power of two
     precision: str = struct.field(pytree_node=False)  # tf32 | ieee | bf16
-    block: int = struct.field(pytree_node=False, default=32)     # candidates per program
+    block: int = struct.field(pytree_node=False, default=16)     # candidates per program
     num_warps: int = struct.field(pytree_node=False, default=4)
     interpret: bool = struct.field(pytree_node=False, default=False)
 
 
-def prepare(params: dict, config, precision: str = "tf32", block: int = 32, num_warps: int = 4,
+def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_warps: int = 4,
             interpret: bool | None = None) -> FusedLSTM:
     """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs."""
     if precision not in ("tf32", "ieee", "bf16"):
@@ -126,6 +127,8 @@ def prepare(params: dict, config, precision: str = "tf32", block: int = 32, num_
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
+    # Measured on an H100 (experiments/bench_lstm_kernel.py, hidden 128, K=4096, H=30): XLA 2.03 ms;
+    # bf16 with 16 candidates and 4 warps per program 1.07 ms; TF32 2.4-26 ms (larger blocks spill).
     """Relative block poses ``(K, T, 3)`` of K rollouts from one LSTM state.
 
     ``c0, h0 (hidden,)``, ``rel0 (3,)``: the shared carry; ``controls (K, T, 2)`` raw (m/s, rad).
