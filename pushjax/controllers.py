@@ -113,7 +113,8 @@ def hardware_controller(name: str, params: dict):
     from pushjax.settings import Settings
 
     params = dict(params or {})
-    overrides = [f"{k}={v}" for k, v in params.pop("set", {}).items()]
+    # The onboard loop sends every command off the device: read it from pinned host memory.
+    overrides = ["mpc.command_on_host=true"] + [f"{k}={v}" for k, v in params.pop("set", {}).items()]
     settings = config_lib.override(Settings(), overrides)
     model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
     mpc = build_mpc(settings, model_name, params.pop("model_dir", None))

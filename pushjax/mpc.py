@@ -70,6 +70,8 @@ class MPCConfig(Validated):
     fused_kernel: str = param("off", choices=("off", "bf16", "tf32", "ieee"),
                               doc="models with a fused rollout kernel (LSTM, GPU): its precision, or off (XLA). "
                                   "On an H100 bf16 halves the rollout time; tf32 and ieee are slower than XLA")
+    command_on_host: bool = param(False, doc="the step writes the command (2,) into pinned host memory, so reading it "
+                                              "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)")
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
                                              "newest row (LSTM: one cell per call, not the window; each call "
                                              "must see the history one control period after the last)")
@@ -231,7 +233,21 @@ class MPC:
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
         self._step = jax.jit(self._step_impl)
-        self._step_packed = jax.jit(self._step_packed_impl)
+        self._step_packed = self._jit_packed_step()
+        self._host_output_unproven = config.command_on_host
+
+    def _jit_packed_step(self):
+        """The jitted step for host histories; with ``command_on_host`` its command output lives in
+        pinned host memory (where the device offers it), the state and info on the device."""
+        if self.config.command_on_host and self._candidate_sharding is None:
+            from jax.sharding import SingleDeviceSharding
+
+            dev = jax.local_devices()[0]
+            if "pinned_host" in {m.kind for m in dev.addressable_memories()}:
+                on_dev = SingleDeviceSharding(dev)
+                return jax.jit(self._step_packed_impl,
+                               out_shardings=(SingleDeviceSharding(dev, memory_kind="pinned_host"), on_dev, on_dev))
+        return jax.jit(self._step_packed_impl)
 
     def prepare_params(self, params):
         """``params`` with the model's fused rollout kernel set up, as ``fused_kernel`` asks."""
@@ -262,7 +278,11 @@ class MPC:
                                    control=jnp.roll(jnp.asarray(history.control), 1, axis=0),
                                    length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
             carry = self.model.init(self.params if params is None else params, prev)
-        return MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
+        state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
+        if self.config.command_on_host and self._candidate_sharding is None:
+            # Committed like the step's outputs, so the first and later calls share one program.
+            state = jax.device_put(state, jax.local_devices()[0])
+        return state
 
     # ----- pieces ----------------------------------------------------------------------------
     def clip(self, u):
@@ -384,8 +404,26 @@ class MPC:
         if history.sim_state is None and all(isinstance(getattr(history, f), np.ndarray)
                                              for f in ("block_rel", "control", "length", "car")):
             # A history from the host travels as one buffer: one transfer instead of four.
-            return self._step_packed(params, state, pack_history(history), reference)
+            packed = pack_history(history)
+            if self._host_output_unproven:
+                return self._first_host_output_step(params, state, packed, reference)
+            return self._step_packed(params, state, packed, reference)
         return self._step(params, state, history, reference)
+
+    def _first_host_output_step(self, params, state, packed, reference):
+        """The first ``command_on_host`` call: a backend that refuses host-memory outputs gets the
+        plain step (with a warning) instead of an error; later calls skip this check."""
+        import warnings
+
+        try:
+            out = self._step_packed(params, state, packed, reference)
+        except Exception as e:  # noqa: BLE001  (any compile refusal of the memory kind)
+            warnings.warn(f"mpc.command_on_host: this backend refused a pinned-host output "
+                          f"({type(e).__name__}: {str(e)[:200]}); the command stays in device memory")
+            self._step_packed = jax.jit(self._step_packed_impl)
+            out = self._step_packed(params, state, packed, reference)
+        self._host_output_unproven = False
+        return out
 
     def _step_packed_impl(self, params, state, packed, reference):
         return self._step_impl(params, state, unpack_history(packed), reference)

@@ -176,6 +176,22 @@ def test_packed_host_history_gives_the_same_step():
     np.testing.assert_allclose(np.asarray(a[2].predicted_block), np.asarray(b[2].predicted_block), atol=1e-6)
 
 
+def test_command_on_host_gives_the_same_step_in_host_memory():
+    ref = Reference.from_points(semicircle(2.0))
+    cfg = MPCConfig(samples=64)
+    plain, host = MPC(cfg, StableModel(dt=cfg.step_dt)), MPC(dataclasses.replace(cfg, command_on_host=True),
+                                                               StableModel(dt=cfg.step_dt))
+    sp, sh = plain.init(), host.init()
+    for k in range(3):
+        h = history(REL + [0, 0.005 * k, 0])
+        up, sp, ip = plain.step(sp, h, ref)
+        uh, sh, ih = host.step(sh, h, ref)
+        np.testing.assert_allclose(np.asarray(uh), np.asarray(up), atol=1e-6)
+        np.testing.assert_allclose(ih.predicted_block, ip.predicted_block, atol=1e-6)
+    assert uh.sharding.memory_kind == "pinned_host" and sh.nominal.sharding.memory_kind != "pinned_host"
+    assert host._step_packed._cache_size() == 1
+
+
 def test_stable_parallel_prefix_equals_the_sequential_scan():
     rng = np.random.default_rng(5)
     model = StableModel(dt=0.12)
