@@ -34,6 +34,34 @@ VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel
             "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"}}
 
 
+def bench_model(model_name: str, step_dt: float):
+    """(model, params) with random weights of the size the issue names: the stable model; the LSTM
+    (hidden 128, 50-row history); the GP (the default 2000 points, velocity input); the default
+    Transformer (cached keys and values)."""
+    if model_name == "stable":
+        return StableModel(dt=step_dt), None
+    from pushjax.models import common
+    from pushjax.models.registry import build
+
+    key = jax.random.PRNGKey(0)
+    if model_name.startswith("lstm"):
+        from pushjax.models.lstm import LSTMConfig
+
+        model = build("lstm", LSTMConfig(hidden=128, history=50), dt=0.02)
+        return model, model.init_params(key)
+    if model_name == "transformer":
+        model = build("transformer", dt=0.02)
+        return model, model.init_params(key)
+    if model_name == "gp":
+        model = build("gp", dt=0.02)
+        m, d = model.config.points, 8 if model.config.velocity_input else 5
+        k1, k2 = jax.random.split(key)
+        return model, {"norm": common.identity_stats(), "x": jax.random.normal(k1, (m, d)),
+                       "alpha": 1e-3 * jax.random.normal(k2, (3, m)), "log_ls": jnp.zeros((3, d)),
+                       "log_sf2": jnp.zeros(3), "log_sn2": jnp.full(3, -4.0)}
+    raise ValueError(f"unknown model {model_name!r}")
+
+
 def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") -> dict:
     """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
     + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS."""
@@ -41,15 +69,8 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") ->
     cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
                     control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27,
                     **VARIANTS.get(model_name, {}))
-    if model_name == "stable":
-        model, params, n = StableModel(dt=cfg.step_dt), None, 1
-    else:
-        from pushjax.models.lstm import LSTMConfig
-        from pushjax.models.registry import build
-
-        model = build("lstm", LSTMConfig(hidden=128, history=50), dt=0.02)
-        params = model.init_params(jax.random.PRNGKey(0))
-        n = model.history_size
+    model, params = bench_model(model_name, cfg.step_dt)
+    n = max(1, model.history_size)
     mpc = MPC(cfg, model, params)
     ref = Reference.from_points(semicircle(3.0))
     # Observations arrive from the host as NumPy arrays, as from a simulator or motion capture.
@@ -139,11 +160,12 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/bench")
     p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
     p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
-    p.add_argument("--models", default="stable,lstm,lstm-stream,lstm-stream-bf16", help=f"stable, lstm, {', '.join(VARIANTS)}")
+    p.add_argument("--models", default="stable,lstm,lstm-stream,lstm-stream-bf16,gp,transformer",
+                   help=f"stable, lstm, gp, transformer, {', '.join(VARIANTS)}")
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")
-    p.add_argument("--lstm-max", type=int, default=4096 * 100, help="largest K x H timed for the LSTM")
+    p.add_argument("--lstm-max", type=int, default=4096 * 100, help="largest K x H timed for the learned models")
     args = p.parse_args(argv)
     info = device_info()
     print(f"device: {info}")
@@ -154,7 +176,7 @@ def main(argv=None) -> int:
             print_table([rows[-1]], list(rows[-1]))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
-                if m.startswith("lstm") and k * h > args.lstm_max:
+                if m != "stable" and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
                 rows.append(ours(m, k, h, args.repeats))
                 print_table([rows[-1]], list(rows[-1]))
