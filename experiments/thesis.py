@@ -76,7 +76,8 @@ class BudgetExceeded(Exception):
 
 
 class Budget:
-    """Wall-clock budget of the whole script; a closed loop past it is cut at its next chunk."""
+    """Wall-clock budget of the whole script. No closed loop starts past it (a new loop may first
+    compile for minutes), and a running one is cut at its next chunk."""
 
     def __init__(self, minutes):
         self.deadline = None if not minutes else time.monotonic() + 60.0 * float(minutes)
@@ -187,6 +188,7 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
         for label, path in paths.items():
             ref = Reference.from_points(path)
             try:
+                budget.check()  # before the run: a new loop may start with minutes of compiling
                 log = loop.run(ref, max_time=limit(ref), progress=budget.check)[0]
             except BudgetExceeded:
                 skipped += 1
@@ -206,6 +208,7 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
     for label, path in exp3_paths.items():
         ref = Reference.from_points(path)
         try:
+            budget.check()
             batch = loop.run(ref, max_time=limit(ref), batch_offsets=np.array(offsets) / 100.0, progress=budget.check)
         except BudgetExceeded:
             skipped += len(offsets_thesis)
