@@ -251,3 +251,26 @@ def test_loops_outlast_the_simulators_episode_limit(loop):
     env = PushEnv(short.scene, short.sim)
     log = ClosedLoop(env, loop.mpc, chunk=SETTINGS.run.chunk).run(Reference.from_points(PATH), max_time=1.0)[0]
     assert log["steps"] == 50 and log["lost"] == 0  # ran the full second; no contact loss
+
+
+@pytest.mark.slow
+def test_streamed_lstm_history_gives_the_windowed_loop_until_the_window_fills(loop, tmp_path):
+    """A closed loop whose LSTM MPC carries its state between periods (its carry primed by
+    ClosedLoop.init, so the scan keeps one program) commands what the windowed MPC commands."""
+    import jax
+
+    from pushjax.models import checkpoint
+    from pushjax.models.lstm import LSTMConfig
+    from pushjax.models.registry import build
+
+    model = build("lstm", LSTMConfig(hidden=8, history=30, pose_features=(8,), control_features=(8,),
+                                     head_features=(8,)), dt=SETTINGS.sim.control_dt)
+    checkpoint.save(tmp_path / "lstm", model, model.init_params(jax.random.PRNGKey(5)))
+    logs = {}
+    for stream in ("false", "true"):
+        s = config_lib.override(SETTINGS, ["mpc.samples=16", "run.chunk=10", f"mpc.stream_history={stream}"])
+        mpc = build_mpc(s, "lstm", model_dir=str(tmp_path / "lstm"))
+        assert mpc.streaming == (stream == "true")
+        logs[stream] = ClosedLoop(loop.env, mpc, chunk=10).run(Reference.from_points(PATH), max_time=0.4)[0]
+    np.testing.assert_allclose(logs["true"]["command"], logs["false"]["command"], atol=1e-4)  # rad, m/s
+    np.testing.assert_allclose(logs["true"]["block"], logs["false"]["block"], atol=1e-5)
