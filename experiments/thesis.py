@@ -19,6 +19,10 @@ Modes (the device picks the default):
     python experiments/thesis.py --out results/thesis --models DIR --data DIR   # GPU: every controller, wheeled car
     python experiments/thesis.py --small --out results/thesis_small             # 2-core CPU: planar car, stable only
     python experiments/thesis.py --quick --out /tmp/q                           # seconds: one short path each (tests)
+    python experiments/thesis.py --merge A B --out results/thesis               # one report from runs A and B
+
+A device that limits each call to minutes can run one controller per call (``--controllers lstm
+--out A``, ``--controllers mjx --out B``) and ``--merge`` them afterwards.
 
 Without a GPU and without ``--full`` the script runs ``--small``. ``--preset best`` adds the settings
 found to lower DFC (see PRESETS). Results are deterministic for a seed (``--seed S``, the MPC's seed).
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import sys
 import time
 from pathlib import Path
@@ -357,6 +362,80 @@ def model_evaluation(args, out: Path):
     return evals, section, plots, notes
 
 
+# ----- report -----------------------------------------------------------------------------------------
+
+def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
+    """Tables 5.1-5.4, the goals and the per-run table of ``results`` (rows of the controllers in
+    ``results["ran"]``) into ``out/tables.md`` and ``out/thesis.json``."""
+    rows, ran, notes, plots = results["rows"], results["ran"], results["notes"], results["plots"]
+    tables, md_tables = {}, []
+    for tid in ("5.1", "5.2", "5.3", "5.4"):
+        if tid == "5.2":
+            note = (report.model_table_note(evals, results["model_eval"].get("source") or "")
+                    if evals else "; ".join(n for n in enotes if "skipped" in n or "not computed" in n))
+            md, js = report.table_5_2(evals, note)
+        else:
+            md, js = report.closed_loop_table(tid, rows, ran, evals)
+        tables[tid] = js
+        md_tables.append(md)
+    goals_md, goals_js = report.goals(rows, ran)
+    results.update(tables=tables, goals=goals_js)
+    md = ["# Thesis experiments (pushjax)", "", results["summary"], "",
+          f"settings overrides: `{results['overrides']}`"
+          + "".join(f"; {n}: `{o}`" for n, o in results["controller_overrides"].items() if o), "",
+          "Success = block within 3 cm of the goal without losing contact; PTE = mean distance of the block to "
+          "the reference; DFC = mean |slide of the block along the bumper|. Thesis values beside ours "
+          "(thesis chapter 5; its sim used CPU MuJoCo and its own MPC).", ""]
+    if notes:
+        md += ["Notes:", ""] + [f"* {n}" for n in notes] + [""]
+    md += md_tables + [goals_md]
+    md.append("\n## Per run\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | "
+              "goal error (cm) | end |\n|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        for run in r["runs"]:
+            md.append(f"| {r['controller']} | {r['experiment']} | {run['path']} | {run.get('offset_cm', 0):+.0f} | "
+                      f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | "
+                      f"{100 * run['goal_error_m']:.2f} | {run['lost_reason']} |")
+    md += ["", f"Wall time {results['wall_s']:.0f} s. Plots: " + ", ".join(Path(p).name for p in plots)]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "tables.md").write_text("\n".join(md) + "\n")
+    write_json(out, "thesis", results)
+    print("\n".join(md_tables) + "\n" + goals_md)
+
+
+def merge(dirs: list[str], out: Path) -> int:
+    """One report from several runs (e.g. one controller per GPU call): their rows side by side.
+    A controller run in more than one directory keeps the first directory's rows."""
+    parts = []
+    for d in dirs:
+        f = Path(d) / "thesis.json"
+        if not f.exists():
+            raise SystemExit(f"--merge: {f} does not exist (run experiments/thesis.py --out {d} first)")
+        parts.append(json.loads(f.read_text()))
+    first = parts[0]
+    merged = {k: first.get(k) for k in ("device", "mode", "backend", "car_model", "overrides", "preset", "seed",
+                                          "offsets_cm", "extra_offsets_cm", "stable_steer_limits_rad")}
+    merged.update(rows=[], ran=[], controllers=[], controller_overrides={}, plots=[], wall_s=0.0,
+                  model_eval={"source": None, "models": {}}, merged_from=[str(d) for d in dirs],
+                  summary=first.get("summary", "") + f" Merged from {len(dirs)} runs: {', '.join(map(str, dirs))}.",
+                  notes=[])
+    for d, part in zip(dirs, parts):
+        if part.get("mode") != first.get("mode") or part.get("car_model") != first.get("car_model"):
+            merged["notes"].append(f"{d}: mode {part.get('mode')}, car {part.get('car_model')} differ from the first run")
+        new = [c for c in part.get("ran", part.get("controllers", [])) if c not in merged["ran"]]
+        merged["ran"] += new
+        merged["controllers"] += new
+        merged["rows"] += [r for r in part["rows"] if r["controller"] in new]
+        merged["controller_overrides"].update({c: part["controller_overrides"].get(c, []) for c in new})
+        merged["plots"] += part.get("plots", [])
+        merged["notes"] += [f"{d}: {n}" for n in part.get("notes", [])]
+        merged["wall_s"] += float(part.get("wall_s", 0.0))
+        if not merged["model_eval"]["models"] and part.get("model_eval", {}).get("models"):
+            merged["model_eval"] = part["model_eval"]
+    write_report(out, merged, merged["model_eval"]["models"])
+    return 0
+
+
 # ----- main -------------------------------------------------------------------------------------------
 
 def build_parser():
@@ -383,6 +462,8 @@ def build_parser():
     p.add_argument("--eval-starts", type=int, default=8, help="rollout starts per test trajectory and distance")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--set", action="append", default=[])
+    p.add_argument("--merge", nargs="+", default=None, metavar="DIR",
+                   help="write one report into --out from earlier runs' DIR/thesis.json (no closed loops)")
     return p
 
 
@@ -390,6 +471,8 @@ def main(argv=None) -> int:
     import jax
 
     args = build_parser().parse_args(argv)
+    if args.merge:
+        return merge(args.merge, Path(args.out))
     t_start = time.perf_counter()
     backend = jax.default_backend()
     mode, notes = choose_mode(args, backend)
@@ -447,45 +530,14 @@ def main(argv=None) -> int:
             plots.append(str(plot_slide_steer(name, logs, cs, out / f"slide_steer_{name}.png")))
 
     ran = [n for n in names if n in all_logs]
-    tables, md_tables = {}, []
-    for tid in ("5.1", "5.2", "5.3", "5.4"):
-        if tid == "5.2":
-            note = (report.model_table_note(evals, eval_section.get("source") or "")
-                    if evals else "; ".join(n for n in enotes if "skipped" in n or "not computed" in n))
-            md, js = report.table_5_2(evals, note)
-        else:
-            md, js = report.closed_loop_table(tid, results["rows"], ran, evals)
-        tables[tid] = js
-        md_tables.append(md)
-    goals_md, goals_js = report.goals(results["rows"], ran)
     limits = {k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
               for k, (sl, lo, hi) in stable_limits(settings).items()}
-    results.update(tables=tables, goals=goals_js, model_eval=eval_section, plots=plots, notes=notes,
+    summary = (f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
+               f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
+               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}.")
+    results.update(ran=ran, summary=summary, model_eval=eval_section, plots=plots, notes=notes,
                    stable_steer_limits_rad=limits, wall_s=time.perf_counter() - t_start)
-
-    md = ["# Thesis experiments (pushjax)", "",
-          f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
-          f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
-          f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}.", "",
-          f"settings overrides: `{overrides}`"
-          + "".join(f"; {n}: `{o}`" for n, o in results["controller_overrides"].items() if o), "",
-          "Success = block within 3 cm of the goal without losing contact; PTE = mean distance of the block to "
-          "the reference; DFC = mean |slide of the block along the bumper|. Thesis values beside ours "
-          "(thesis chapter 5; its sim used CPU MuJoCo and its own MPC).", ""]
-    if notes:
-        md += ["Notes:", ""] + [f"* {n}" for n in notes] + [""]
-    md += md_tables + [goals_md]
-    md.append("\n## Per run\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | "
-              "goal error (cm) | end |\n|---|---|---|---|---|---|---|---|---|")
-    for r in results["rows"]:
-        for run in r["runs"]:
-            md.append(f"| {r['controller']} | {r['experiment']} | {run['path']} | {run.get('offset_cm', 0):+.0f} | "
-                      f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | "
-                      f"{100 * run['goal_error_m']:.2f} | {run['lost_reason']} |")
-    md += ["", f"Wall time {results['wall_s']:.0f} s. Plots: " + ", ".join(Path(p).name for p in plots)]
-    (out / "tables.md").write_text("\n".join(md) + "\n")
-    write_json(out, "thesis", results)
-    print("\n".join(md_tables) + "\n" + goals_md)
+    write_report(out, results, evals, enotes)
     return 0
 
 

@@ -66,3 +66,20 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
     assert not list(b.glob("*.png"))
 
     assert _metrics(payload) == _metrics(json.loads((b / "thesis.json").read_text()))
+
+    # --merge: one report from runs of different controllers (here b's rows relabelled as the LSTM's).
+    pb = json.loads((b / "thesis.json").read_text())
+    for r in pb["rows"]:
+        r["controller"] = "lstm"
+    pb["ran"] = pb["controllers"] = ["lstm"]
+    pb["controller_overrides"] = {"lstm": []}
+    (b / "thesis.json").write_text(json.dumps(pb))
+    m = tmp_path / "merged"
+    assert thesis.main(["--merge", str(a), str(b), str(a), "--out", str(m)]) == 0
+    merged = json.loads((m / "thesis.json").read_text())
+    assert merged["ran"] == ["stable", "lstm"] and len(merged["rows"]) == len(payload["rows"]) + len(pb["rows"])
+    cols = merged["tables"]["5.1"]["columns"]
+    assert cols["LSTM (ours)"]["success"] == t51["Stable pushing (ours)"]["success"]
+    assert set(merged["goals"]) == {"stable", "lstm"} and "Merged from 3 runs" in (m / "tables.md").read_text()
+    with pytest.raises(SystemExit, match="does not exist"):
+        thesis.main(["--merge", str(tmp_path / "nowhere"), "--out", str(m)])
