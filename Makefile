@@ -41,9 +41,12 @@ assets: install
 	rm -rf pushjax/assets/lstm_small && mkdir -p pushjax/assets/lstm_small
 	cp -r results/assets/lstm/model.json results/assets/lstm/params results/assets/lstm/train_log.json pushjax/assets/lstm_small/
 
-# The thesis' experiments: every controller on a GPU; the --small variant finishes on a 2-core CPU.
+# The thesis' experiments, the robustness grid and the recovery demo: every controller on a GPU;
+# SMALL=1 runs the variants that finish on a 2-core CPU.
 experiments: install
 	$(BIN)/python experiments/thesis.py --out results/thesis $(if $(SMALL),--small,) $(if $(MODELS),--models $(MODELS),)
+	$(BIN)/python experiments/robustness.py --out results/robustness $(if $(SMALL),--small,)
+	$(BIN)/python experiments/recovery_demo.py --out results/recovery
 
 clean:
 	rm -rf $(VENV) .jax_cache results

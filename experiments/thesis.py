@@ -63,6 +63,9 @@ FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # Per-controller overrides on top of the mode's: the MJX oracle simulates K x H x (step_dt / physics dt)
 # physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes.
 CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6")}
+# In every mode: the LSTM carries its state between periods (one cell per period, not its window); on
+# held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
+ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
 # Named settings presets (``--preset``), from sweeps with experiments/tune_stable.py of the stable MPC on
 # the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.20; mpc.steer_set=stable 3.08;
 # mpc.steer_std=0.05 2.93; mpc.horizon=24 3.79; mpc.w_smooth=2 lost the block; mpc.scheme=lattice lost
@@ -457,7 +460,7 @@ def build_parser():
                         "(quick: none); 'none' to skip")
     p.add_argument("--budget-min", type=float, default=None,
                    help="wall-clock budget of the closed loops, minutes; runs past it are skipped and "
-                        "counted as such (default: 7 in the full run, none otherwise)")
+                        "counted as such (default: none; pass one on machines that limit a job's time)")
     p.add_argument("--eval-samples", type=int, default=2000, help="single-step samples of the model errors")
     p.add_argument("--eval-starts", type=int, default=8, help="rollout starts per test trajectory and distance")
     p.add_argument("--no-plots", action="store_true")
@@ -489,7 +492,7 @@ def main(argv=None) -> int:
     else:
         extra = tuple(float(v) for v in args.extra_offsets.split(","))
     offsets = (-1.0, 1.0) if mode == "quick" else OFFSETS_CM
-    budget = Budget(args.budget_min if args.budget_min is not None else (7.0 if mode == "full" else None))
+    budget = Budget(args.budget_min)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"thesis experiments: mode={mode}, backend={backend}, car={settings.scene.car_model}, "
@@ -506,7 +509,8 @@ def main(argv=None) -> int:
                "offsets_cm": list(offsets), "extra_offsets_cm": list(extra), "rows": [], "controller_overrides": {}}
     all_logs = {}
     for name in names:
-        extra_over = list(CONTROLLER_OVERRIDES.get(name, ())) if mode == "full" else []
+        extra_over = (list(ALWAYS_OVERRIDES.get(name, ()))
+                      + (list(CONTROLLER_OVERRIDES.get(name, ())) if mode == "full" else []))
         cs = config_lib.override(settings, extra_over) if extra_over else settings
         cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
         results["controller_overrides"][name] = extra_over
