@@ -160,7 +160,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/bench")
     p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
     p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
-    p.add_argument("--models", default="stable,lstm,lstm-stream,lstm-stream-bf16,gp,transformer",
+    # The fused kernel runs in Pallas' (slow) interpreter off GPUs: bf16 variants only on a GPU by default.
+    p.add_argument("--models", default="stable,lstm,lstm-stream," + ("lstm-stream-bf16," if gpu else "") + "gp,transformer",
                    help=f"stable, lstm, gp, transformer, {', '.join(VARIANTS)}")
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
