@@ -68,9 +68,38 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def use_compilation_cache() -> str | None:
+    """Turns on JAX's persistent compilation cache for command-line runs, so a repeated ``pushjax``
+    command skips its compiles (a plan or a controller step compiles for seconds on a CPU).
+
+    An explicit ``JAX_COMPILATION_CACHE_DIR`` (the Makefile sets one) wins; ``PUSHJAX_NO_CACHE=1``
+    turns it off; otherwise ``$XDG_CACHE_HOME/pushjax/jax`` (default ``~/.cache/pushjax/jax``).
+    Returns the directory in use, or None.
+    """
+    import os
+    from pathlib import Path
+
+    if os.environ.get("PUSHJAX_NO_CACHE"):
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:  # set by the caller's own code
+        return jax.config.jax_compilation_cache_dir
+    root = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "pushjax" / "jax"
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except OSError:  # a read-only home: run without the cache
+        return None
+    jax.config.update("jax_compilation_cache_dir", str(root))
+    return str(root)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    use_compilation_cache()
     try:
         return int(args.handler(args) or 0)
     except config_lib.ConfigError as e:

@@ -92,3 +92,25 @@ def test_console_script_entry_point():
                          capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["sim"]["gap"] == 0.02
+
+
+def test_command_line_compilation_cache(tmp_path, monkeypatch):
+    import jax
+
+    from pushjax.cli import use_compilation_cache
+
+    before = jax.config.jax_compilation_cache_dir
+    monkeypatch.setenv("PUSHJAX_NO_CACHE", "1")
+    assert use_compilation_cache() is None
+    monkeypatch.delenv("PUSHJAX_NO_CACHE")
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(tmp_path / "explicit"))
+    assert use_compilation_cache() == str(tmp_path / "explicit")
+    monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    try:
+        jax.config.update("jax_compilation_cache_dir", None)
+        assert use_compilation_cache() == str(tmp_path / "xdg" / "pushjax" / "jax")
+        assert (tmp_path / "xdg" / "pushjax" / "jax").is_dir()
+        assert use_compilation_cache() == str(tmp_path / "xdg" / "pushjax" / "jax")  # already set: kept
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
