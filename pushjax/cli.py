@@ -93,6 +93,8 @@ def use_compilation_cache() -> str | None:
     except OSError:  # a read-only home: run without the cache
         return None
     jax.config.update("jax_compilation_cache_dir", str(root))
+    # A command compiles many programs of a fraction of a second each: keep those too (default: >= 1 s).
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
     return str(root)
 
 

@@ -100,6 +100,7 @@ def test_command_line_compilation_cache(tmp_path, monkeypatch):
     from pushjax.cli import use_compilation_cache
 
     before = jax.config.jax_compilation_cache_dir
+    min_time = jax.config.jax_persistent_cache_min_compile_time_secs
     monkeypatch.setenv("PUSHJAX_NO_CACHE", "1")
     assert use_compilation_cache() is None
     monkeypatch.delenv("PUSHJAX_NO_CACHE")
@@ -114,3 +115,4 @@ def test_command_line_compilation_cache(tmp_path, monkeypatch):
         assert use_compilation_cache() == str(tmp_path / "xdg" / "pushjax" / "jax")  # already set: kept
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
