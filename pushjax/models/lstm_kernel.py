@@ -1,9 +1,9 @@
 """The LSTM's K open-loop rollouts as one fused GPU kernel (Pallas on Triton).
 
-An XLA program of the rollout launches ~5 dependent kernels per horizon step (encoder, gate product,
-gates, heads), so on a GPU it is bound by launches, not arithmetic. Here one kernel does it all: each
-program takes ``block`` candidates and runs the whole horizon in registers (pose and control encoders,
-the gate products, the cell, the chained heads, the pose update), reading the weights from L2.
+An XLA program of the rollout launches ~15 kernels per horizon step (encoders, gate product, gates,
+heads), so on a GPU it is bound by launches, not arithmetic. Here one kernel does it all. Each program
+takes ``block`` candidates and runs the whole horizon in registers: pose and control encoders, gate
+products, cell, chained heads and pose update. It reads the weights from L2 at every step.
 
     fused = prepare(params, config)                        # once per set of weights (host side)
     rels = rollout(fused, c0, h0, rel0, controls)          # (K, T, 3), inside jit
@@ -12,11 +12,11 @@ the gate products, the cell, the chained heads, the pose update), reading the we
 when ``mpc.fused_kernel`` asks, so its rollouts take this path. On other backends the kernel runs in
 Pallas' interpreter (slow, for tests).
 
-Every width is zero-padded to a power of two (Triton's blocks need it); padded hidden units start at
-zero and stay there, so the result equals :meth:`LSTMModel.rollout_world` (tested in interpreter mode
-against it). Products run in TF32 (``precision="tf32"``, default), full float32 (``"ieee"``) or
-bfloat16 weights (``"bf16"``, the fastest). The weights are read from L2 at every step, which bounds
-the kernel: only bf16 beats XLA's rollout.
+Every width is zero-padded to a power of two, as Triton's blocks need. Padded hidden units start at
+zero and stay there, so the result equals :meth:`LSTMModel.rollout_world`; a test checks that in
+interpreter mode. Products run with bfloat16 weights (``precision="bf16"``, the default and the
+fastest), in TF32 (``"tf32"``) or in full float32 (``"ieee"``). The per-step weight reads bound the
+kernel. On an H100 only bf16 beats XLA's rollout, by 1.9x at K=4096, H=30 (BENCHMARKS.md).
 """
 
 from __future__ import annotations
