@@ -1,6 +1,6 @@
 """The LSTM's K open-loop rollouts as one fused GPU kernel (Pallas on Triton).
 
-An XLA program of the rollout launches ~15 kernels per horizon step (encoders, gate product, gates,
+An XLA program of the rollout launches several kernels per horizon step (encoders, gate product, gates,
 heads), so on a GPU it is bound by launches, not arithmetic. Here one kernel does it all. Each program
 takes ``block`` candidates and runs the whole horizon in registers: pose and control encoders, gate
 products, cell, chained heads and pose update. It reads the weights from L2 at every step.
