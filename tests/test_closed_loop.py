@@ -254,23 +254,30 @@ def test_loops_outlast_the_simulators_episode_limit(loop):
 
 
 @pytest.mark.slow
-def test_streamed_lstm_history_gives_the_windowed_loop_until_the_window_fills(loop, tmp_path):
-    """A closed loop whose LSTM MPC carries its state between periods (its carry primed by
-    ClosedLoop.init, so the scan keeps one program) commands what the windowed MPC commands."""
+def test_streamed_lstm_history_runs_in_the_scan_and_starts_like_the_windowed_mpc(loop, tmp_path):
+    """A closed loop whose LSTM MPC carries its state between periods: ClosedLoop.init primes the
+    carry, so the periods' scan keeps one carry structure (else it would refuse to trace), and the
+    first command is the windowed MPC's (later periods are compared in tests/test_mpc_models.py)."""
     import jax
 
-    from pushjax.models import checkpoint
+    from pushjax.models import History, checkpoint
     from pushjax.models.lstm import LSTMConfig
     from pushjax.models.registry import build
 
     model = build("lstm", LSTMConfig(hidden=8, history=30, pose_features=(8,), control_features=(8,),
                                      head_features=(8,)), dt=SETTINGS.sim.control_dt)
     checkpoint.save(tmp_path / "lstm", model, model.init_params(jax.random.PRNGKey(5)))
-    logs = {}
+    mpcs = {}
     for stream in ("false", "true"):
         s = config_lib.override(SETTINGS, ["mpc.samples=16", "run.chunk=10", f"mpc.stream_history={stream}"])
-        mpc = build_mpc(s, "lstm", model_dir=str(tmp_path / "lstm"))
-        assert mpc.streaming == (stream == "true")
-        logs[stream] = ClosedLoop(loop.env, mpc, chunk=10).run(Reference.from_points(PATH), max_time=0.4)[0]
-    np.testing.assert_allclose(logs["true"]["command"], logs["false"]["command"], atol=1e-4)  # rad, m/s
-    np.testing.assert_allclose(logs["true"]["block"], logs["false"]["block"], atol=1e-5)
+        mpcs[stream] = build_mpc(s, "lstm", model_dir=str(tmp_path / "lstm"))
+    assert mpcs["true"].streaming and not mpcs["false"].streaming
+    streamed = ClosedLoop(loop.env, mpcs["true"], chunk=10)
+    ref = Reference.from_points(PATH)
+    log = streamed.run(ref, max_time=0.4)[0]
+    assert log["steps"] == 20 and np.isfinite(log["command"]).all()
+    start = loop.env.reset(0.0)
+    first = History.from_arrays(np.asarray(start.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(start.obs.car),
+                                size=model.history_size)
+    u, _, _ = mpcs["false"].step(mpcs["false"].init(), first, ref)
+    np.testing.assert_allclose(log["command"][0], np.asarray(u), atol=1e-5)
