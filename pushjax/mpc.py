@@ -236,10 +236,15 @@ class MPC:
         self._step_packed = self._jit_packed_step()
         self._host_output_unproven = config.command_on_host
 
+    @property
+    def _single_device_host_output(self) -> bool:
+        """``command_on_host`` applies: one device holds the whole step (no split candidates)."""
+        return self.config.command_on_host and self._candidate_sharding is None
+
     def _jit_packed_step(self):
         """The jitted step for host histories; with ``command_on_host`` its command output lives in
         pinned host memory (where the device offers it), the state and info on the device."""
-        if self.config.command_on_host and self._candidate_sharding is None:
+        if self._single_device_host_output:
             from jax.sharding import SingleDeviceSharding
 
             dev = jax.local_devices()[0]
@@ -279,7 +284,7 @@ class MPC:
                                    length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
             carry = self.model.init(self.params if params is None else params, prev)
         state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
-        if self.config.command_on_host and self._candidate_sharding is None:
+        if self._single_device_host_output:
             # Committed like the step's outputs, so the first and later calls share one program.
             state = jax.device_put(state, jax.local_devices()[0])
         return state
