@@ -32,14 +32,17 @@ from pushjax.paths import Reference, semicircle
 
 CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
     "stable-16384x100": ("stable", 16384, 100, 0, 1, {}),
+    "stable-16384x100-xla": ("stable", 16384, 100, 0, 1, {"fused_kernel": "off"}),
+    "stable-4096x12": ("stable", 4096, 12, 0, 1, {}),
     "stable-1024x12": ("stable", 1024, 12, 0, 1, {}),
+    "stable-1024x12-xla": ("stable", 1024, 12, 0, 1, {"fused_kernel": "off"}),
     "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),
     "lstm128-4096x30-stream": ("lstm", 4096, 30, 128, 50, {"stream_history": True}),
     "lstm128-4096x30-stream-bf16": ("lstm", 4096, 30, 128, 50, {"stream_history": True, "fused_kernel": "bf16"}),
     "lstm200-4096x30": ("lstm", 4096, 30, 200, 100, {}),
     "lstm200-4096x30-stream": ("lstm", 4096, 30, 200, 100, {"stream_history": True}),
 }
-DEFAULT_CASES = ("stable-16384x100", "stable-1024x12", "lstm128-4096x30", "lstm128-4096x30-stream",
+DEFAULT_CASES = ("stable-16384x100", "stable-16384x100-xla", "stable-4096x12", "stable-1024x12", "stable-1024x12-xla", "lstm128-4096x30", "lstm128-4096x30-stream",
                  "lstm128-4096x30-stream-bf16", "lstm200-4096x30-stream")
 
 
@@ -60,7 +63,7 @@ def build(kind: str, k: int, h: int, hidden: int, history: int, extra: dict):
     return MPC(cfg, model, params), params, jax.tree_util.tree_map(np.asarray, hist)
 
 
-def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None) -> dict:
+def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 12) -> dict:
     kind, k, h, hidden, history, extra = CASES[name]
     mpc, params, hist = build(kind, k, h, hidden, history, extra)
     params = mpc.params  # with the fused kernel's weights where the MPC set them up
@@ -99,8 +102,10 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None) -> dict:
     row.update(_op_counts(text))
     if hlo_dir is not None:
         (hlo_dir / f"{name}.hlo.txt").write_text(text)
+        device_text = mpc._step.lower(params, holder["s"], dev_hist, ref).compile().as_text()
+        (hlo_dir / f"{name}.device-history.hlo.txt").write_text(device_text)  # the program --profile traces
     if profile_dir is not None:
-        prof = kernel_profile(lambda: step(dev_hist), profile_dir / name)
+        prof = kernel_profile(lambda: step(dev_hist), profile_dir / name, top=top)
         row["device_busy_ms"] = prof.get("busy_us_per_step", float("nan")) / 1e3
         row["kernels"] = prof.get("kernels_per_step")
         row["kernel_profile"] = prof
@@ -182,6 +187,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=50)
     p.add_argument("--hlo", default=None, help="directory for the optimised HLO text of each step")
     p.add_argument("--profile", default=None, help="directory for profiler traces (adds device busy time)")
+    p.add_argument("--top", type=int, default=12, help="with --profile: how many of the longest kernels to list")
     args = p.parse_args(argv)
     hlo_dir = Path(args.hlo) if args.hlo else None
     if hlo_dir is not None:
@@ -190,7 +196,7 @@ def main(argv=None) -> int:
     print(f"device: {info}")
     rows = []
     for name in args.cases.split(","):
-        rows.append(measure(name, args.repeats, hlo_dir, Path(args.profile) if args.profile else None))
+        rows.append(measure(name, args.repeats, hlo_dir, Path(args.profile) if args.profile else None, args.top))
         print_table(rows[-1:], [c for c in rows[-1] if c != "kernel_profile"])
     fetch = fetch_floor(args.repeats)
     print_table([fetch], list(fetch))

@@ -27,8 +27,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from pushjax import se2
+from pushjax import noise, se2
 from pushjax.config import ConfigError, Validated, param
+from pushjax.models import stable_kernel
 from pushjax.models.base import History, PushModel
 from pushjax.paths import Reference
 
@@ -67,9 +68,12 @@ class MPCConfig(Validated):
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
     seed: int = param(0, lo=0)
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
-    fused_kernel: str = param("off", choices=("off", "bf16", "tf32", "ieee"),
-                              doc="models with a fused rollout kernel (LSTM, GPU): its precision, or off (XLA). "
-                                  "On an H100 bf16 halves the rollout time; tf32 and ieee are slower than XLA")
+    fused_kernel: str = param("auto", choices=("auto", "off", "bf16", "tf32", "ieee"),
+                              doc="fused GPU kernels. auto: on a GPU the stable model's rollouts and cost run as "
+                                  "one exact float32 kernel, the LSTM stays on XLA. bf16, tf32, ieee: the LSTM's "
+                                  "rollout kernel in that precision too (H100: bf16 halves its time; tf32 and ieee "
+                                  "are slower than XLA). off: XLA only. Off GPUs only explicit modes run them, "
+                                  "in Pallas' interpreter (slow, for tests)")
     command_on_host: bool = param(False, doc="the step writes the command (2,) into pinned host memory, so reading it "
                                               "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)")
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
@@ -232,6 +236,9 @@ class MPC:
                 raise ConfigError(f"mpc.samples={self.num_candidates} candidates do not split evenly over {n} devices")
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
+        self._fused_cost = (model.fused_cost and config.fused_kernel != "off" and self._candidate_sharding is None
+                            and (obstacles is None or config.w_obstacle == 0)
+                            and (config.fused_kernel != "auto" or jax.default_backend() == "gpu"))
         self._step = jax.jit(self._step_impl)
         self._step_packed = self._jit_packed_step()
         self._host_output_unproven = config.command_on_host
@@ -257,7 +264,7 @@ class MPC:
     def prepare_params(self, params):
         """``params`` with the model's fused rollout kernel set up, as ``fused_kernel`` asks."""
         mode = self.config.fused_kernel
-        if mode == "off" or params is None:
+        if mode in ("off", "auto") or params is None:
             return params
         return self.model.fused_params(params, mode)
 
@@ -322,6 +329,11 @@ class MPC:
         total = total + c.w_smooth * jnp.sum(jnp.abs(jnp.diff(controls[..., 1], axis=-1)), axis=-1)
         return jnp.where(jnp.isfinite(total), total, jnp.inf)
 
+    def _cost_terms(self) -> stable_kernel.CostTerms:
+        c = self.config
+        return stable_kernel.CostTerms(q_x=c.q_x, q_y=c.q_y, q_theta=c.q_theta, w_slide=c.w_slide, w_terminal=c.w_terminal,
+                         w_smooth=c.w_smooth)
+
     def shift(self, plan):
         """The plan advanced by ``control_dt`` (linear interpolation, last value held). The sample
         times are static, so this is a gather and a blend (no search on the device)."""
@@ -332,9 +344,15 @@ class MPC:
         f = jnp.asarray(np.clip(u - lo, 0.0, 1.0)[:, None], jnp.float32)
         return plan[lo] * (1.0 - f) + plan[hi] * f
 
-    def noise(self, key, shape):
+    def _sampling(self) -> noise.Sampling:
         c = self.config
-        return jax.random.normal(key, shape + (2,)) * jnp.array([c.speed_std, c.steer_std], jnp.float32)
+        return noise.Sampling(speed_std=c.speed_std, steer_std=c.steer_std, speed_bounds=(c.speed_min, c.speed_max),
+                              steer_bounds=tuple(self.bounds))
+
+    def _best_poses(self, carry, car_pose, cands_t, i):
+        """(car (H, 3), block (H, 3)) of candidate ``i`` of ``cands_t (H, 2, K)``, by the fused kernel."""
+        return stable_kernel.best_rollout(car_pose, carry.block_rel, cands_t, i, self.config.step_dt,
+                                          self.model.car_params)
 
     # ----- one call --------------------------------------------------------------------------
     def _step_impl(self, params, state: MPCState, history: History, reference: Reference):
@@ -351,6 +369,11 @@ class MPC:
         key, sub = jax.random.split(state.key)
 
         def evaluate(controls):
+            """(costs (K,), pick) where ``pick(i)`` gives candidate i's (car (H, 3), block (H, 3))."""
+            if self._fused_cost:  # costs from one kernel; only the chosen candidate's poses are rebuilt
+                costs = stable_kernel.rollout_cost(car_pose, carry.block_rel, controls, ref, self._cost_terms(),
+                                                   c.step_dt, self.model.car_params)
+                return costs, lambda i: self._best_poses(carry, car_pose, controls[i][..., None], 0)
             if self._candidate_sharding is not None:
                 # Each device rolls out its slice of K; XLA reduces argmin / weights across devices.
                 controls = jax.lax.with_sharding_constraint(controls, self._candidate_sharding)
@@ -359,35 +382,43 @@ class MPC:
             if self.obstacles is not None and c.w_obstacle > 0:
                 hits = self.obstacles.lookup(block[..., :2]) + self.obstacles.lookup(cars[..., :2])
                 cost = cost + c.w_obstacle * jnp.sum(hits, axis=-1)
-            return cost, cars, block
+            return cost, lambda i: (cars[i], block[i])
 
         if c.scheme == "lattice":
             cands = jnp.concatenate([self.library, state.nominal[None]], axis=0)
-            costs, cars, blocks = evaluate(cands)
+            costs, pick = evaluate(cands)
             best = jnp.argmin(costs)
             plan = cands[best]
         elif c.scheme == "mppi":
-            cands = self.clip(state.nominal[None] + self.noise(sub, (c.samples - 1, c.horizon)))
-            cands = jnp.concatenate([state.nominal[None], cands], axis=0)
-            costs, cars, blocks = evaluate(cands)
+            seed = noise.seed_words(sub)
+            if self._fused_cost:  # candidates drawn, rolled out and scored in one kernel
+                costs, cands_t = stable_kernel.sample_rollout_cost(
+                    car_pose, carry.block_rel, state.nominal, seed, c.samples, self._sampling(), ref,
+                    self._cost_terms(), c.step_dt, self.model.car_params)
+                pick = lambda i: self._best_poses(carry, car_pose, cands_t, i)  # noqa: E731
+                weighted_sum = lambda w: jnp.tensordot(cands_t[:, :, :c.samples], w, axes=(2, 0))  # noqa: E731
+            else:
+                cands = noise.sample(state.nominal, seed, c.samples, self._sampling())
+                costs, pick = evaluate(cands)
+                weighted_sum = lambda w: jnp.tensordot(w, cands, axes=(0, 0))  # noqa: E731
             best = jnp.argmin(costs)
             finite = jnp.isfinite(costs)
             spread = jnp.maximum(jnp.std(jnp.where(finite, costs, costs[best])), 1e-6)
             w = jnp.where(finite, jnp.exp(-(costs - costs[best]) / (c.temperature * spread)), 0.0)
-            plan = jnp.sum(w[:, None, None] * jnp.where(finite[:, None, None], cands, 0.0), 0) / jnp.maximum(w.sum(), 1e-12)
+            plan = weighted_sum(w) / jnp.maximum(w.sum(), 1e-12)
         else:  # cem
             def iteration(carry_, k):
                 mean, std = carry_
                 cands = self.clip(mean[None] + std[None] * jax.random.normal(k, (c.samples, c.horizon, 2)))
                 cands = cands.at[0].set(mean)
-                costs, _, _ = evaluate(cands)
+                costs, _ = evaluate(cands)
                 elite = cands[jnp.argsort(costs)[: c.cem_elites]]
                 return (elite.mean(0), jnp.maximum(elite.std(0), 1e-3)), None
 
             std0 = jnp.tile(jnp.array([max(c.speed_std, 1e-3), c.steer_std], jnp.float32), (c.horizon, 1))
             (mean, _), _ = jax.lax.scan(iteration, (state.nominal, std0), jax.random.split(sub, c.cem_iterations))
             cands = jnp.concatenate([mean[None], state.nominal[None]], axis=0)
-            costs, cars, blocks = evaluate(cands)
+            costs, pick = evaluate(cands)
             best = jnp.argmin(costs)
             plan = cands[0]
         num_valid = jnp.sum(jnp.isfinite(costs))
@@ -395,8 +426,9 @@ class MPC:
         plan = jnp.where(stopped, jnp.zeros_like(plan), self.clip(plan))
         command = plan[0]
         nominal = jnp.where(stopped, jnp.tile(jnp.array([c.speed, 0.0]), (c.horizon, 1)), self.shift(plan))
+        car_best, block_best = pick(best)
         info = MPCInfo(best_cost=costs[best], num_valid=num_valid, stopped=stopped, waypoint=ref[0],
-                       predicted_block=blocks[best], predicted_car=cars[best], plan=plan, progress=progress)
+                       predicted_block=block_best, predicted_car=car_best, plan=plan, progress=progress)
         return command, MPCState(nominal=nominal.astype(jnp.float32), key=key, progress=progress,
                                  model_carry=carry if self.streaming else None), info
 

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
@@ -252,3 +253,78 @@ def test_candidates_split_over_four_devices_give_the_same_command():
     res = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "same" in res.stdout
+
+
+
+def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
+    """The stable model's cost by a plain per-step loop in float64: the car's body twist integrated
+    exactly over each step (sin/cos differences), the block glued to the bumper."""
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    out = np.zeros(len(controls))
+    for k, seq in enumerate(controls.astype(np.float64)):
+        x, y, th = car
+        cost = track = 0.0
+        for t, (v, phi) in enumerate(seq):
+            w = v * np.tan(phi) / car_params.wheelbase
+            vx, vy = v, car_params.rear_to_origin * w
+            if abs(w) > 1e-9:
+                th1 = th + w * dt
+                x += (vx * (np.sin(th1) - np.sin(th)) + vy * (np.cos(th1) - np.cos(th))) / w
+                y += (vy * (np.sin(th1) - np.sin(th)) - vx * (np.cos(th1) - np.cos(th))) / w
+                th = th1
+            else:
+                x, y = x + dt * (vx * np.cos(th) - vy * np.sin(th)), y + dt * (vx * np.sin(th) + vy * np.cos(th))
+            bx = x + np.cos(th) * rel[0] - np.sin(th) * rel[1]
+            by = y + np.sin(th) * rel[0] + np.cos(th) * rel[1]
+            track = (cfg.q_x * abs(bx - ref[t, 0]) + cfg.q_y * abs(by - ref[t, 1])
+                     + cfg.q_theta * abs(wrap(th + rel[2] - ref[t, 2])))
+            cost += track + cfg.w_slide * abs(rel[1])
+            if t:
+                cost += cfg.w_smooth * abs(phi - seq[t - 1, 1])
+        out[k] = cost + cfg.w_terminal * track
+    return out
+
+
+@settings(max_examples=6, deadline=None)
+@given(st.integers(1, 300), st.integers(1, 20), st.integers(0, 2 ** 31 - 1))
+def test_fused_stable_cost_kernel_matches_numpy(k, h, seed):
+    from pushjax.car import CarParams
+    from pushjax.models.stable_kernel import CostTerms, rollout_cost
+
+    rng = np.random.default_rng(seed)
+    cfg = MPCConfig(q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2),
+                    w_smooth=rng.uniform(0, 1))
+    car_params = CarParams(wheelbase=rng.uniform(0.2, 0.5), rear_to_origin=rng.uniform(0.0, 0.2))
+    car = np.array([*rng.normal(size=2), rng.uniform(-np.pi, np.pi)])
+    rel = np.array([0.27, rng.normal() * 0.03, rng.normal() * 0.1])
+    controls = np.stack([rng.uniform(-0.5, 1.0, (k, h)), rng.uniform(-0.4, 0.4, (k, h))], -1).astype(np.float32)
+    controls[0, :, 1] = 0.0  # straight
+    ref = np.stack([*rng.normal(size=(2, h)), rng.uniform(-np.pi, np.pi, h)], -1).astype(np.float32)
+    terms = CostTerms(**{f: getattr(cfg, f) for f in ("q_x", "q_y", "q_theta", "w_slide", "w_terminal", "w_smooth")})
+    got = rollout_cost(jnp.asarray(car, jnp.float32), jnp.asarray(rel, jnp.float32), jnp.asarray(controls),
+                       jnp.asarray(ref), terms, 0.12, car_params, block=64)
+    want = numpy_stable_cost(car, rel, controls, ref, 0.12, cfg, car_params)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=2e-5, atol=2e-4 * h)
+
+
+def test_fused_stable_cost_kernel_gives_the_same_step():
+    """The MPC through the kernel (interpreted off GPUs) returns the XLA path's command and prediction."""
+    ref = Reference.from_points(semicircle(2.0))
+    out = {}
+    for mode in ("off", "ieee"):
+        for scheme in ("mppi", "lattice"):
+            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice_blocks=2, steer_levels=4,
+                            fused_kernel=mode, w_smooth=0.3, step_dt=0.12)
+            mpc = MPC(cfg, StableModel(dt=0.04))
+            assert mpc._fused_cost == (mode != "off")
+            state = mpc.init()
+            for _ in range(2):
+                u, state, info = mpc.step(state, history(REL + [0, 0.01, 0.02]), ref)
+            out[mode, scheme] = (np.asarray(u), np.asarray(info.predicted_block), float(info.best_cost))
+    for scheme in ("mppi", "lattice"):
+        np.testing.assert_allclose(out["ieee", scheme][0], out["off", scheme][0], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(out["ieee", scheme][1], out["off", scheme][1], atol=1e-4)
+        np.testing.assert_allclose(out["ieee", scheme][2], out["off", scheme][2], rtol=1e-4)
+    # auto runs it on GPUs only; a subclass with its own motion never does.
+    assert MPC(MPCConfig(), StableModel())._fused_cost == (jax.default_backend() == "gpu")
+    assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost

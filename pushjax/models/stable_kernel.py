@@ -1,0 +1,218 @@
+"""The stable-push model's K rollouts and their MPC cost as fused GPU kernels (Pallas on Triton).
+
+Under a stable push the block rides on the bumper, so a rollout is the car's bicycle arc per step
+and the block's world pose follows from the constant relative pose (:mod:`pushjax.models.stable`).
+XLA runs that as cumulative sums, trigonometry and the cost: a dozen kernels and several passes
+over ``(K, H, 3)`` arrays for a few flops per element, so on a GPU the launches dominate. Here each
+thread walks one candidate's horizon in registers and writes only its cost:
+
+    costs = rollout_cost(car, rel, controls, ref, terms, dt)                 # given candidates
+    costs, cands_t = sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, terms, dt)
+    cars, blocks = best_rollout(car, rel, cands_t, best, dt)                 # one candidate's poses
+
+``sample_rollout_cost`` also draws the MPPI candidates in the kernel (:mod:`pushjax.noise`, the
+same numbers as :func:`pushjax.noise.sample` gives in XLA) and returns them as ``(H, 2, K)``. The cost is
+:meth:`pushjax.mpc.MPC.cost` on the stable model's rollouts (thesis eq. 4.6 plus the terminal and
+smoothness terms; obstacles are not handled here), in float32. Off GPUs the kernels run in Pallas'
+interpreter (slow, for tests); tests check them against NumPy and against the XLA path.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from pushjax import car as car_lib
+from pushjax.noise import Sampling, draw
+
+_SMALL_ANGLE = 1e-4  # as pushjax.se2: Taylor series of the arc below this |dtheta|
+
+
+@dataclasses.dataclass(frozen=True)
+class CostTerms:
+    """The cost's weights (static: compiled into the kernel). Units as in MPCConfig."""
+
+    q_x: float = 1.0
+    q_y: float = 1.0
+    q_theta: float = 0.0
+    w_slide: float = 1.0
+    w_terminal: float = 0.0
+    w_smooth: float = 0.0
+
+
+def _wrap(theta):
+    return theta - 2.0 * jnp.pi * jnp.floor((theta + jnp.pi) / (2.0 * jnp.pi))
+
+
+def _arc_step(x, y, c, s, th, v, phi, dt, car_params):
+    """The car origin after holding (v, phi) for dt from (x, y, heading th with cos c, sin s)."""
+    dth = v * jnp.sin(phi) / (jnp.cos(phi) * car_params.wheelbase) * dt  # omega dt, omega = v tan(phi) / L
+    vx, vy = v * dt, car_params.rear_to_origin * dth
+    sd, cd = jnp.sin(dth), jnp.cos(dth)
+    small = jnp.abs(dth) < _SMALL_ANGLE
+    safe = jnp.where(small, 1.0, dth)
+    a = jnp.where(small, 1.0 - dth * dth / 6.0, sd / safe)
+    b = jnp.where(small, dth / 2.0 - dth * dth * dth / 24.0, (1.0 - cd) / safe)
+    mx, my = a * vx - b * vy, b * vx + a * vy  # the arc in the car's frame before the step
+    # The heading's cos and sin advance by a rotation, so the sequential chain has no trigonometry.
+    return x + c * mx - s * my, y + s * mx + c * my, c * cd - s * sd, s * cd + c * sd, th + dth
+
+
+def _start(car_pose, block_rel):
+    return jnp.concatenate([jnp.asarray(car_pose, jnp.float32).reshape(3),
+                            jnp.asarray(block_rel, jnp.float32).reshape(3), jnp.zeros(2, jnp.float32)])
+
+
+def _launch(kernel, grid, in_specs, out_specs, out_shape, num_warps, interpret):
+    from jax.experimental import pallas as pl
+
+    if interpret is None:
+        interpret = jax.default_backend() != "gpu"
+    kwargs = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as plgpu
+
+        kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
+    return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
+                          interpret=interpret, **kwargs)
+
+
+def _check_block(block: int):
+    if block < 1 or block & (block - 1):
+        raise ValueError(f"block={block} must be a power of two")
+
+
+def _unroll(h: int, unroll: int | None) -> int:
+    # Unrolled, the loads and trigonometry of later steps overlap the sequential pose chain.
+    return max(1, min(h, unroll if unroll is not None else (h if h <= 32 else 4)))
+
+
+def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll):
+    """A kernel body: the cost of ``block`` candidates, whose step-t controls ``controls_at(refs, t)``
+    gives as two (block,) vectors; ``refs = (start, ref, *rest)``, the cost written to ``refs[-1]``."""
+    from jax.experimental import pallas as pl
+
+    def kernel(*refs):
+        start_ref, ref_ref, out_ref = refs[0], refs[1], refs[-1]
+        rx, ry, rth = start_ref[3], start_ref[4], start_ref[5]
+        zero = jnp.zeros((block,), jnp.float32)
+        k = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
+
+        def body(t, carry):
+            x, y, c, s, th, cost, prev_steer, _ = carry
+            v, phi = controls_at(refs, t, k)
+            x, y, c, s, th = _arc_step(x, y, c, s, th, v, phi, dt, car_params)
+            bx, by = x + c * rx - s * ry, y + s * rx + c * ry
+            track = terms.q_x * jnp.abs(bx - ref_ref[t, 0]) + terms.q_y * jnp.abs(by - ref_ref[t, 1])
+            if terms.q_theta:
+                track = track + terms.q_theta * jnp.abs(_wrap(th + rth - ref_ref[t, 2]))
+            cost = cost + track + terms.w_slide * jnp.abs(ry)
+            if terms.w_smooth:
+                cost = cost + jnp.where(t > 0, terms.w_smooth * jnp.abs(phi - prev_steer), 0.0)
+            return x, y, c, s, th, cost, phi, track
+
+        th0 = start_ref[2]
+        init = (zero + start_ref[0], zero + start_ref[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
+                zero, zero, zero)
+        cost, last = jax.lax.fori_loop(0, h, body, init, unroll=_unroll(h, unroll))[5::2]
+        cost = cost + terms.w_terminal * last
+        out_ref[...] = jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
+
+    return kernel
+
+
+def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float,
+                 car_params: car_lib.CarParams = car_lib.CarParams(), block: int = 128, num_warps: int = 4,
+                 unroll: int | None = None, interpret: bool | None = None):
+    """Cost ``(K,)`` of each of ``controls (K, H, 2)`` (speed m/s, steer rad, each held ``dt`` s)
+    for the car at ``car_pose (3,)`` pushing the block at ``block_rel (3,)`` (relative to the car),
+    against the reference poses ``ref (H, 3)``. Non-finite costs come back as ``inf``.
+
+    ``block`` candidates per program (a power of two); K is padded to a multiple of it. ``unroll``
+    horizon steps per loop iteration (default: all up to 32, else 4). ``interpret`` defaults to
+    True off GPUs. On an H100 128 candidates on 4 warps was the fastest setup at K = 16384, H = 100
+    (experiments/bench_stable_kernel.py).
+    """
+    from jax.experimental import pallas as pl
+
+    _check_block(block)
+    k, h = controls.shape[0], controls.shape[1]
+    kp = -(-k // block) * block
+    u = jnp.pad(jnp.transpose(jnp.asarray(controls, jnp.float32), (1, 2, 0)), ((0, 0), (0, 0), (0, kp - k)))
+    kernel = _cost_kernel(h, block, terms, dt, car_params, lambda refs, t, _: (refs[2][t, 0], refs[2][t, 1]), unroll)
+    call = _launch(kernel, (kp // block,),
+                   [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((h, 3), lambda j: (0, 0)),
+                    pl.BlockSpec((h, 2, block), lambda j: (0, 0, j))],
+                   pl.BlockSpec((block,), lambda j: (j,)), jax.ShapeDtypeStruct((kp,), jnp.float32), num_warps,
+                   interpret)
+    return call(_start(car_pose, block_rel), jnp.asarray(ref, jnp.float32).reshape(h, 3), u)[:k]
+
+
+def sample_rollout_cost(car_pose, block_rel, nominal, seed, k: int, sampling: Sampling, ref, terms: CostTerms,
+                        dt: float, car_params: car_lib.CarParams = car_lib.CarParams(), block: int = 128,
+                        num_warps: int = 4, unroll: int | None = None, interpret: bool | None = None):
+    """:func:`rollout_cost` of the K candidates :func:`pushjax.noise.sample` would draw around ``nominal (H, 2)``
+    with ``seed = (seed0, seed1)`` (uint32 scalars), drawn inside the kernel. Returns (costs (K,),
+    candidates ``(H, 2, Kp)``, K padded to a multiple of ``block``; columns past K are padding)."""
+    from jax.experimental import pallas as pl
+
+    _check_block(block)
+    h = nominal.shape[0]
+    kp = -(-k // block) * block
+
+    def controls_at(refs, t, ks):
+        nom_ref, seed_ref, cand_ref = refs[2], refs[3], refs[4]
+        nv, nphi = nom_ref[t, 0], nom_ref[t, 1]
+        counter = ks.astype(jnp.uint32) * jnp.uint32(h) + t.astype(jnp.uint32)
+        v, phi = draw(sampling, (seed_ref[0], seed_ref[1]), nv, nphi, counter)
+        v, phi = jnp.where(ks == 0, nv, v), jnp.where(ks == 0, nphi, phi)
+        cand_ref[t, 0] = v
+        cand_ref[t, 1] = phi
+        return v, phi
+
+    kernel = _cost_kernel(h, block, terms, dt, car_params, controls_at, unroll)
+    seeds = jnp.stack([jnp.asarray(seed[0], jnp.uint32), jnp.asarray(seed[1], jnp.uint32)])
+    call = _launch(lambda *refs: kernel(*refs[:4], refs[5], refs[4]), (kp // block,),
+                   [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((h, 3), lambda j: (0, 0)),
+                    pl.BlockSpec((h, 2), lambda j: (0, 0)), pl.BlockSpec((2,), lambda j: (0,))],
+                   [pl.BlockSpec((block,), lambda j: (j,)), pl.BlockSpec((h, 2, block), lambda j: (0, 0, j))],
+                   (jax.ShapeDtypeStruct((kp,), jnp.float32), jax.ShapeDtypeStruct((h, 2, kp), jnp.float32)),
+                   num_warps, interpret)
+    costs, cands = call(_start(car_pose, block_rel), jnp.asarray(ref, jnp.float32).reshape(h, 3),
+                        jnp.asarray(nominal, jnp.float32), seeds)
+    return costs[:k], cands
+
+
+def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_lib.CarParams = car_lib.CarParams(),
+                 unroll: int | None = None, interpret: bool | None = None):
+    """World (car (H, 3), block (H, 3)) poses of candidate ``best`` (int scalar) of ``cands_t
+    (H, 2, K)``, in one single-program kernel (XLA's version is several small kernels)."""
+    from jax.experimental import pallas as pl
+
+    h = cands_t.shape[0]
+
+    def kernel(start_ref, best_ref, u_ref, out_ref):
+        i = best_ref[0]
+        rx, ry, rth = start_ref[3], start_ref[4], start_ref[5]
+        col = jax.lax.broadcasted_iota(jnp.int32, (8,), 0)
+
+        def body(t, carry):
+            x, y, c, s, th = _arc_step(*carry, u_ref[t, 0, i], u_ref[t, 1, i], dt, car_params)
+            values = (x, y, _wrap(th), x + c * rx - s * ry, y + s * rx + c * ry, _wrap(th + rth))
+            row = jnp.zeros((8,), jnp.float32)
+            for j, val in enumerate(values):
+                row = jnp.where(col == j, val, row)
+            out_ref[t] = row
+            return x, y, c, s, th
+
+        th0 = start_ref[2]
+        jax.lax.fori_loop(0, h, body, (start_ref[0], start_ref[1], jnp.cos(th0), jnp.sin(th0), th0),
+                          unroll=_unroll(h, 128 if unroll is None else unroll))
+
+    call = _launch(kernel, (1,), [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((1,), lambda j: (0,)),
+                                  pl.BlockSpec(cands_t.shape, lambda j: (0, 0, 0))],
+                   pl.BlockSpec((h, 8), lambda j: (0, 0)), jax.ShapeDtypeStruct((h, 8), jnp.float32), 1, interpret)
+    out = call(_start(car_pose, block_rel), jnp.asarray(best, jnp.int32).reshape(1), cands_t)
+    return out[:, :3], out[:, 3:6]
