@@ -84,9 +84,21 @@ def _check_block(block: int):
         raise ValueError(f"block={block} must be a power of two")
 
 
-def _unroll(h: int, unroll: int | None) -> int:
-    # Unrolled, the loads and trigonometry of later steps overlap the sequential pose chain.
-    return max(1, min(h, unroll if unroll is not None else (h if h <= 32 else 4)))
+def _steps(body, h: int, init, unroll: int | None):
+    """``body(t, carry)`` for t = 0 .. h-1, ``unroll`` steps per loop iteration (default 1),
+    unrolled by hand (Pallas' Triton lowering refuses ``fori_loop(unroll=...)``). On an H100
+    unrolling gained at most ~10% and a 100-step unrolled kernel compiled for minutes."""
+    u = max(1, min(h, unroll or 1))
+
+    def chunk(i, carry):
+        for j in range(u):
+            carry = body(i * u + j, carry)
+        return carry
+
+    carry = jax.lax.fori_loop(0, h // u, chunk, init)
+    for t in range(h - h % u, h):
+        carry = body(jnp.int32(t), carry)
+    return carry
 
 
 def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll):
@@ -116,7 +128,7 @@ def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll
         th0 = start_ref[2]
         init = (zero + start_ref[0], zero + start_ref[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
                 zero, zero, zero)
-        cost, last = jax.lax.fori_loop(0, h, body, init, unroll=_unroll(h, unroll))[5::2]
+        cost, last = _steps(body, h, init, unroll)[5::2]
         cost = cost + terms.w_terminal * last
         out_ref[...] = jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
 
@@ -131,7 +143,7 @@ def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float
     against the reference poses ``ref (H, 3)``. Non-finite costs come back as ``inf``.
 
     ``block`` candidates per program (a power of two); K is padded to a multiple of it. ``unroll``
-    horizon steps per loop iteration (default: all up to 32, else 4). ``interpret`` defaults to
+    horizon steps per loop iteration (default 1). ``interpret`` defaults to
     True off GPUs. On an H100 128 candidates on 4 warps was the fastest setup at K = 16384, H = 100
     (experiments/bench_stable_kernel.py).
     """
@@ -208,8 +220,7 @@ def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_
             return x, y, c, s, th
 
         th0 = start_ref[2]
-        jax.lax.fori_loop(0, h, body, (start_ref[0], start_ref[1], jnp.cos(th0), jnp.sin(th0), th0),
-                          unroll=_unroll(h, 128 if unroll is None else unroll))
+        _steps(body, h, (start_ref[0], start_ref[1], jnp.cos(th0), jnp.sin(th0), th0), unroll)
 
     call = _launch(kernel, (1,), [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((1,), lambda j: (0,)),
                                   pl.BlockSpec(cands_t.shape, lambda j: (0, 0, 0))],
