@@ -328,3 +328,19 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     # auto runs it on GPUs only; a subclass with its own motion never does.
     assert MPC(MPCConfig(), StableModel())._fused_cost == (jax.default_backend() == "gpu")
     assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost
+
+
+def test_fused_stable_step_under_vmap_equals_the_xla_path():
+    """Batched closed loops vmap the step: the kernels' batching must give the per-loop results."""
+    ref = Reference.from_points(semicircle(2.0))
+    hists = [history(REL + [0, d, 0.01 * i]) for i, d in enumerate((-0.02, 0.0, 0.015))]
+    batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *hists)
+    out = {}
+    for mode in ("off", "ieee"):
+        mpc = MPC(MPCConfig(samples=40, horizon=5, fused_kernel=mode), StableModel(dt=0.12))
+        states = jax.vmap(lambda k: mpc.init(k))(jax.random.split(jax.random.PRNGKey(0), 3))
+        u, _, info = jax.jit(jax.vmap(mpc._step_impl, in_axes=(None, 0, 0, None)))(None, states, batch, ref)
+        out[mode] = (np.asarray(u), np.asarray(info.predicted_block))
+    np.testing.assert_allclose(out["ieee"][0], out["off"][0], rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(out["ieee"][1], out["off"][1], atol=1e-4)
+    assert len({tuple(r) for r in out["off"][0].round(6)}) == 3  # the loops really differ
