@@ -380,7 +380,7 @@ class ClosedLoop:
                 raise ValueError(f"noise_xy={noise_xy} m and noise_yaw={noise_yaw} rad must be >= 0")
             if env_state is None:
                 env_state = self.env.reset(heading, offset)
-            state = self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed)
+            state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed))
             model = self.env.mjx_model if env_model is None else env_model
             state, rec = self._loop(lambda s: self._chunk(model, params, s, reference), state, limit, progress)
             return _split_logs(rec, state, None)
@@ -435,6 +435,16 @@ class ClosedLoop:
                 break
         rec = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *records)
         return jax.tree_util.tree_map(np.asarray, state), rec
+
+
+def _committed(tree):
+    """``tree`` committed to one device, as a jitted chunk's outputs are: ``init`` mixes committed
+    and uncommitted arrays, and jit compiles a second program for a different mix (measured: the
+    first two chunks of a loop compiled twice)."""
+    for leaf in jax.tree_util.tree_leaves(tree):
+        if isinstance(leaf, jax.Array) and leaf.committed:
+            return jax.device_put(tree, leaf.sharding)
+    return jax.device_put(tree, jax.local_devices()[0])
 
 
 def _with_leaves(model, idx, leaves):

@@ -249,8 +249,10 @@ def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
 def test_loops_outlast_the_simulators_episode_limit(loop):
     short = config_lib.override(SETTINGS, ["sim.max_steps=100"])  # 0.2 s episodes in the simulator
     env = PushEnv(short.scene, short.sim)
-    log = ClosedLoop(env, loop.mpc, chunk=SETTINGS.run.chunk).run(Reference.from_points(PATH), max_time=1.0)[0]
+    runner = ClosedLoop(env, loop.mpc, chunk=SETTINGS.run.chunk)
+    log = runner.run(Reference.from_points(PATH), max_time=1.0)[0]
     assert log["steps"] == 50 and log["lost"] == 0  # ran the full second; no contact loss
+    assert runner._chunk._cache_size() == 1  # the first chunk and the next share one program
 
 
 @pytest.mark.slow
