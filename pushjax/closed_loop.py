@@ -416,7 +416,9 @@ class ClosedLoop:
         def run_chunk(s):
             s, rec = _time_major(self._chunk_batch(model, varied, params, s, reference, idx))
             used.update(jax.tree_util.tree_leaves(s.env.time)[0].sharding.device_set)
-            return s, rec
+            # XLA may return an equivalent sharding under another name (one device: P() for
+            # P('batch')); the same name again keeps later chunks on the first chunk's trace.
+            return jax.device_put(s, shard), rec
 
         state, rec = self._loop(run_chunk, state, limit, progress)
         self.last_batch = {"loops": b, "padded": padded, "devices": len(used)}

@@ -59,6 +59,7 @@ def varied_batch(loop):
 def test_batched_variations_match_single_loops(loop, varied_batch):
     ref = Reference.from_points(PATH)
     assert len(varied_batch) == VARIED.size == 3
+    assert loop._chunk_batch._cache_size() == 1  # six chunks, one trace
     for i, row in enumerate(VARIED.rows()):
         # The reference: MuJoCo compiles the changed scene from scratch; one loop at a time.
         scene = dataclasses.replace(SETTINGS.scene, friction_block_ground=row["friction_block_ground"],
