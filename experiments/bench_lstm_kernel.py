@@ -8,6 +8,11 @@ the XLA program and with the kernel at each precision, candidates per program an
 reports the largest block-position difference to the float32 XLA result. Prints a table (ms,
 medians) and writes bench_lstm_kernel.json. On a CPU the kernel runs in Pallas' interpreter: use
 ``--quick`` there (correctness only; the times mean nothing).
+
+``--trained DATA_DIR`` measures accuracy instead: the trained (default: shipped) LSTM's held-out
+open-loop rollouts through XLA and through the kernel at each precision, against the recorded block.
+The interpreter computes the kernel's products with the same bf16 inputs and float32 sums, so this
+runs on a CPU too.
 """
 
 from __future__ import annotations
@@ -61,6 +66,43 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
     return rows
 
 
+def trained_errors(model_dir, data_dir, precisions, starts: int, steps: int, seed: int = 0) -> list[dict]:
+    """Held-out error of a trained LSTM's open-loop rollouts through XLA and through the kernel at
+    each precision: ``starts`` random rows of the test split, ``steps`` recorded controls each.
+    Returns rows with the mean and final block-position error (cm) against the recorded block, and
+    the mean gap (cm) to the XLA rollout."""
+    from pushjax import data as data_lib
+    from pushjax.controllers import load_learned
+    from pushjax.models import evaluate
+
+    model, params = load_learned("lstm", model_dir)
+    trajs = [t for t in data_lib.load(data_dir).split("test") if len(t.control) > steps]
+    rng = np.random.default_rng(seed)
+    picks = [(i, int(rng.integers(0, len(trajs[i].control) - steps))) for i in rng.integers(0, len(trajs), starts)]
+    hist = evaluate.batch_history(trajs, np.asarray(picks), model.history_size)
+    controls = jnp.asarray(np.stack([trajs[i].control[t:t + steps] for i, t in picks]), jnp.float32)
+    true = np.stack([trajs[i].block_rel[t + 1:t + 1 + steps, :2] for i, t in picks])
+
+    def rollouts(p):
+        def one(history, u):
+            carry = model.init(p, history)
+            return model.rollout_batch(p, carry, history.car, u[None])[1][0]
+
+        return np.asarray(jax.jit(jax.vmap(one))(hist, controls))
+
+    ref = rollouts(params)
+    rows = []
+    for label, p in [("xla", params)] + [(f"fused {q}", model.fused_params(params, q)) for q in precisions]:
+        rel = ref if label == "xla" else rollouts(p)
+        err = np.linalg.norm(rel[..., :2] - true, axis=-1) * 100
+        gap = np.linalg.norm(rel[..., :2] - ref[..., :2], axis=-1) * 100
+        rows.append({"impl": label, "starts": starts, "steps": steps, "mean_err_cm": float(err.mean()),
+                     "final_err_cm": float(err[:, -1].mean()), "mean_gap_to_xla_cm": float(gap.mean()),
+                     "max_gap_to_xla_cm": float(gap.max())})
+        print_table(rows[-1:], list(rows[-1]))
+    return rows
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/bench")
@@ -71,7 +113,18 @@ def main(argv=None) -> int:
     p.add_argument("--warps", default="4,8")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="one small size and setup (CPU correctness check)")
+    p.add_argument("--trained", default=None, metavar="DATA_DIR",
+                   help="instead: held-out rollout errors of a trained LSTM on DATA_DIR's test split, per precision")
+    p.add_argument("--model-dir", default=None, help="with --trained: the LSTM checkpoint (default: the shipped one)")
+    p.add_argument("--starts", type=int, default=64, help="with --trained: rollouts")
+    p.add_argument("--steps", type=int, default=25, help="with --trained: controls per rollout")
     args = p.parse_args(argv)
+    if args.trained:
+        rows = trained_errors(args.model_dir, args.trained, args.precisions.split(","), args.starts, args.steps)
+        print(f"\nTrained LSTM, held-out {args.steps}-step rollouts (cm)")
+        print_table(rows, list(rows[0]))
+        write_json(args.out, "lstm_kernel_errors", {"device": device_info(), "rows": rows})
+        return 0
     if args.quick:
         args.sizes, args.precisions, args.blocks, args.warps, args.repeats = "16:64x5", "ieee", "16", "4", 2
     setups = list(itertools.product(args.precisions.split(","), (int(b) for b in args.blocks.split(",")),
