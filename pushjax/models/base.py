@@ -84,7 +84,7 @@ class PushModel:
     history_size: int = 1  # rows of History the model reads (1 for Markov models)
     name: str = "model"
     streams: ClassVar[bool] = False  # True where ``advance`` is cheaper than ``init``
-    fused_cost: ClassVar[bool] = False  # True where :meth:`rollout_cost` has a fused kernel
+    fused_cost: ClassVar[bool] = False  # True where the MPC's fused kernels model it (stable_kernel.py)
 
     def init(self, params, history: History):
         raise NotImplementedError
@@ -108,12 +108,6 @@ class PushModel:
         """(cars (K, H, 3), block_rel (K, H, 3)) of K control sequences ``controls (K, H, 2)`` from
         one carry: :meth:`rollout_world` vmapped (models with a fused kernel override it)."""
         return jax.vmap(self.rollout_world, (None, None, None, 0))(params, carry, car_pose, controls)
-
-    def rollout_cost(self, params, carry, car_pose, controls, ref, terms, step_dt: float):
-        """The MPC cost ``(K,)`` of ``controls (K, H, 2)`` (each held ``step_dt`` s) against ``ref
-        (H, 3)`` with weights ``terms`` (:class:`pushjax.models.stable_kernel.CostTerms`), from one
-        fused kernel; only models with ``fused_cost`` have one."""
-        raise NotImplementedError(f"{type(self).__name__} has no fused cost kernel")
 
     def move_car(self, car_pose, control):
         """The car's pose after one control period (exact bicycle arc, thesis eq. 3.1)."""

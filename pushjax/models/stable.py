@@ -21,7 +21,8 @@ class StableModel(PushModel):
 
     @property
     def fused_cost(self) -> bool:
-        """The kernel computes this class's closed-form motion; a subclass that changes it must not use it."""
+        """The MPC's fused kernels (:mod:`pushjax.models.stable_kernel`) compute this class's closed-form
+        motion; a subclass that changes it must not use them."""
         return type(self).rollout_world is StableModel.rollout_world
 
     def init(self, params, history: History) -> MarkovCarry:
@@ -37,10 +38,3 @@ class StableModel(PushModel):
         the block rides along, so only the car moves."""
         cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
         return cars, jnp.broadcast_to(carry.block_rel, cars.shape)
-
-    def rollout_cost(self, params, carry: MarkovCarry, car_pose, controls, ref, terms, step_dt: float):
-        """The MPC's cost of K rollouts as one GPU kernel (:mod:`pushjax.models.stable_kernel`).
-        Holding a control for ``step_dt`` is one exact arc, so the model's ``dt`` does not enter."""
-        from pushjax.models import stable_kernel
-
-        return stable_kernel.rollout_cost(car_pose, carry.block_rel, controls, ref, terms, step_dt, self.car_params)
