@@ -6,8 +6,10 @@
 
 Candidates ``(K, H, 2)`` come from the original work's fixed lattice library (steering levels x
 constant-steer blocks, optionally pruned by dispersion), from Gaussian samples around the warm-started
-plan weighted by MPPI, or from CEM iterations. Every candidate is rolled out through the model with
-``vmap``; the model's history is encoded once (``model.init``) and shared by all K.
+plan weighted by MPPI (counter-based, :mod:`pushjax.noise`), or from CEM iterations. Every candidate is
+rolled out through the model with ``vmap``; the model's history is encoded once (``model.init``) and
+shared by all K. On a GPU the stable model's candidates are drawn, rolled out and scored in one fused
+kernel instead (:mod:`pushjax.models.stable_kernel`, ``fused_kernel``).
 
 Cost (thesis eq. 4.6), summed over the horizon: ``|p_block - p_ref|`` weighted by ``Q = diag(q_x, q_y,
 q_theta)`` (default diag(1, 1, 0)) plus ``w_slide * |slide|``, the block's offset along the bumper;
