@@ -312,8 +312,8 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     ref = Reference.from_points(semicircle(2.0))
     out = {}
     for mode in ("off", "ieee"):
-        for scheme in ("mppi", "lattice"):
-            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice_blocks=2, steer_levels=4,
+        for scheme in ("mppi", "lattice", "cem"):
+            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice_blocks=2, steer_levels=4, cem_elites=8,
                             fused_kernel=mode, w_smooth=0.3, step_dt=0.12)
             mpc = MPC(cfg, StableModel(dt=0.04))
             assert mpc._fused_cost == (mode != "off")
@@ -321,7 +321,7 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
             for _ in range(2):
                 u, state, info = mpc.step(state, history(REL + [0, 0.01, 0.02]), ref)
             out[mode, scheme] = (np.asarray(u), np.asarray(info.predicted_block), float(info.best_cost))
-    for scheme in ("mppi", "lattice"):
+    for scheme in ("mppi", "lattice", "cem"):
         np.testing.assert_allclose(out["ieee", scheme][0], out["off", scheme][0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(out["ieee", scheme][1], out["off", scheme][1], atol=1e-4)
         np.testing.assert_allclose(out["ieee", scheme][2], out["off", scheme][2], rtol=1e-4)
