@@ -184,17 +184,22 @@ def _disperse(lib: np.ndarray, config: MPCConfig, keep: int) -> np.ndarray:
 
 
 def check_history(history: History) -> None:
-    """Raises ValueError before any device work if a concrete history is malformed."""
+    """Raises ValueError before any device work if a concrete history is malformed: wrong shapes,
+    or NaN / inf in host (NumPy) fields. Fields already on the device are checked for shape only:
+    checking their values would copy them to the host at every call. Non-finite device values make
+    every rollout non-finite, so the step stops the car (``info.stopped``)."""
     for name in ("block_rel", "control", "car"):
         value = getattr(history, name)
         if isinstance(value, jax.core.Tracer):
             return
-        a = np.asarray(value)
+        on_device = isinstance(value, jax.Array)
+        shape = tuple(value.shape) if on_device else np.shape(value)
         want = {"block_rel": 3, "control": 2, "car": 3}[name]
-        if a.shape[-1] != want or (name == "car" and a.ndim != 1) or (name != "car" and a.ndim != 2):
-            raise ValueError(f"observation field {name} has shape {a.shape}; expected "
+        ndim = 1 if name == "car" else 2
+        if len(shape) != ndim or shape[-1] != want:
+            raise ValueError(f"observation field {name} has shape {shape}; expected "
                              f"{'(3,)' if name == 'car' else f'(N, {want})'}")
-        if not np.all(np.isfinite(a)):
+        if not on_device and not np.all(np.isfinite(np.asarray(value, np.float64))):
             raise ValueError(f"observation field {name} holds NaN or inf")
 
 

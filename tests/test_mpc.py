@@ -1,6 +1,7 @@
 """The MPC: candidates, cost against a NumPy reference, NaN handling, no recompiles, bad input."""
 
 import dataclasses
+from unittest import mock
 
 import jax
 import jax.numpy as jnp
@@ -133,6 +134,34 @@ def test_bad_input_is_refused_before_device_work():
         MPCConfig(scheme="lattice", horizon=10)
     with pytest.raises(ConfigError, match="speed"):
         MPCConfig(speed=2.0)
+
+
+def test_device_history_is_not_copied_to_the_host_and_nan_on_device_stops():
+    cfg = MPCConfig(samples=32, horizon=4)
+    mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    ref = Reference.from_points(straight(2.0))
+    state = mpc.init()
+    good = jax.device_put(history())
+    mpc.step(state, good, ref)  # compile outside the guard
+    fresh = jax.device_put(history(rel=REL + [0, 0.01, 0]))
+
+    real = np.asarray
+
+    def no_copy(a, *args, **kwargs):
+        if isinstance(a, jax.Array):
+            raise AssertionError("a device history was copied to the host")
+        return real(a, *args, **kwargs)
+
+    # (jax's transfer guard does not fire on the CPU backend, so the copy itself is intercepted.)
+    with mock.patch.object(np, "asarray", no_copy):
+        u, state, info = mpc.step(state, fresh, ref)
+    assert not bool(info.stopped) and float(u[0]) > 0
+    with pytest.raises(ValueError, match="shape"):
+        mpc.step(state, good.replace(car=jnp.zeros(2)), ref)
+    u, state2, info = mpc.step(state, jax.device_put(history(rel=[np.nan, 0, 0])), ref)
+    assert bool(info.stopped) and int(info.num_valid) == 0
+    np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
+    assert float(state2.progress) == float(state.progress)  # the NaN did not move the progress
 
 
 def test_reference_resampling_and_distance():
