@@ -338,8 +338,8 @@ class MPC:
 
     def _cost_terms(self) -> stable_kernel.CostTerms:
         c = self.config
-        return stable_kernel.CostTerms(q_x=c.q_x, q_y=c.q_y, q_theta=c.q_theta, w_slide=c.w_slide, w_terminal=c.w_terminal,
-                         w_smooth=c.w_smooth)
+        return stable_kernel.CostTerms(q_x=c.q_x, q_y=c.q_y, q_theta=c.q_theta, w_slide=c.w_slide,
+                                       w_terminal=c.w_terminal, w_smooth=c.w_smooth)
 
     def shift(self, plan):
         """The plan advanced by ``control_dt`` (linear interpolation, last value held). The sample
