@@ -29,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from pushjax.models.pallas_util import default_interpret, launch, wrap_angle
+
 POSE_IN = 16  # pose (3) and control (2) inputs are padded to Triton's smallest product width
 
 
@@ -120,10 +122,8 @@ def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_
                "heads": [[tuple(as_w(a) if a.shape[0] > 2 else as_v(a) for a in layer) for layer in head]
                          for head in heads],
                "stats": stats}
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
     return FusedLSTM(weights=weights, hidden=hid, hp=hp, precision=precision, block=block, num_warps=num_warps,
-                     interpret=interpret)
+                     interpret=default_interpret(interpret))
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
@@ -196,7 +196,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
             th = head(h, w["heads"][2], [x, y])
             delta_n = jnp.where(col == 0, x, jnp.where(col == 1, y, jnp.where(col == 2, th, 0.0)))
             new = rel + delta_n * st["delta_std"] + st["delta_mean"]
-            wrapped = new - 2.0 * jnp.pi * jnp.floor((new + jnp.pi) / (2.0 * jnp.pi))
+            wrapped = wrap_angle(new)
             rel = jnp.where(col == 2, wrapped, jnp.where(col < 3, new, 0.0))
             out_ref[i] = rel
             return c, h, rel
@@ -205,12 +205,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
 
     full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)  # noqa: E731
     in_specs = [pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
-    kwargs = {}
-    if not fused.interpret:
-        from jax.experimental.pallas import triton as plgpu
-
-        kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=fused.num_warps, num_stages=1)
-    out = pl.pallas_call(kernel, out_shape=jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32), grid=(kp // block,),
-                         in_specs=in_specs, out_specs=pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
-                         interpret=fused.interpret, **kwargs)(u, start, *leaves)
+    call = launch(kernel, (kp // block,), in_specs, pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
+                  jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32), fused.num_warps, fused.interpret)
+    out = call(u, start, *leaves)
     return jnp.swapaxes(out[:, :k, :3], 0, 1)

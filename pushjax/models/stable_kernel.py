@@ -25,9 +25,10 @@ import jax
 import jax.numpy as jnp
 
 from pushjax import car as car_lib
+from pushjax.models.pallas_util import launch as _launch
+from pushjax.models.pallas_util import wrap_angle as _wrap
 from pushjax.noise import Sampling, draw
-
-_SMALL_ANGLE = 1e-4  # as pushjax.se2: Taylor series of the arc below this |dtheta|
+from pushjax.se2 import _SMALL_ANGLE  # Taylor series of the arc below this |dtheta|, as se2.exp
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,10 +41,6 @@ class CostTerms:
     w_slide: float = 1.0
     w_terminal: float = 0.0
     w_smooth: float = 0.0
-
-
-def _wrap(theta):
-    return theta - 2.0 * jnp.pi * jnp.floor((theta + jnp.pi) / (2.0 * jnp.pi))
 
 
 def _arc_step(x, y, c, s, th, v, phi, dt, car_params):
@@ -63,20 +60,6 @@ def _arc_step(x, y, c, s, th, v, phi, dt, car_params):
 def _start(car_pose, block_rel):
     return jnp.concatenate([jnp.asarray(car_pose, jnp.float32).reshape(3),
                             jnp.asarray(block_rel, jnp.float32).reshape(3), jnp.zeros(2, jnp.float32)])
-
-
-def _launch(kernel, grid, in_specs, out_specs, out_shape, num_warps, interpret):
-    from jax.experimental import pallas as pl
-
-    if interpret is None:
-        interpret = jax.default_backend() != "gpu"
-    kwargs = {}
-    if not interpret:
-        from jax.experimental.pallas import triton as plgpu
-
-        kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
-                          interpret=interpret, **kwargs)
 
 
 def _check_block(block: int):
