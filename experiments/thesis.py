@@ -22,7 +22,14 @@ Modes (the device picks the default):
     python experiments/thesis.py --merge A B --out results/thesis               # one report from runs A and B
 
 A device that limits each call to minutes can run one controller per call (``--controllers lstm
---out A``, ``--controllers mjx --out B``) and ``--merge`` them afterwards.
+--out A``, ``--controllers mjx --out B``) and ``--merge`` them afterwards; ``--merge`` with ``--models``
+and ``--data`` (or ``--model-eval``) adds the model errors and Fig. 5.2 then, e.g. on a CPU. The
+report is rewritten after every controller, so a run cut short keeps the controllers it finished.
+
+On a GPU all loops of a controller (3 + 3 + 3 x 6) run as one batch, one reference and time limit
+per loop (``--batch all``): a GPU step is latency-bound, so 24 loops cost about as much as one. On a
+CPU (``--batch path``) each experiment and path is its own batch, since a batch runs until its
+longest loop ends.
 
 Without a GPU and without ``--full`` the script runs ``--small``. ``--preset best`` adds the settings
 found to lower DFC (see PRESETS). Results are deterministic for a seed (``--seed S``, the MPC's seed).
@@ -79,13 +86,9 @@ PRESETS: dict[str, tuple[str, ...]] = {
 }
 
 
-class BudgetExceeded(Exception):
-    pass
-
-
 class Budget:
     """Wall-clock budget of the whole script. No closed loop starts past it (a new loop may first
-    compile for minutes), and a running one is cut at its next chunk."""
+    compile for minutes), and a running one is stopped at its next chunk (its runs count as skipped)."""
 
     def __init__(self, minutes):
         self.deadline = None if not minutes else time.monotonic() + 60.0 * float(minutes)
@@ -93,9 +96,8 @@ class Budget:
     def left(self) -> float:
         return float("inf") if self.deadline is None else self.deadline - time.monotonic()
 
-    def check(self, *_):
-        if self.left() <= 0:
-            raise BudgetExceeded()
+    def spent(self) -> bool:
+        return self.left() <= 0
 
 
 def planned_paths(settings) -> dict[str, np.ndarray]:
@@ -180,61 +182,76 @@ def stable_limits(settings, points: int = 41) -> dict:
                    np.minimum(np.asarray(out[name]["delta_max"]), lim)) for name in ("ellipsoid", "stable")}
 
 
-def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, progress=True):
-    """Rows (one per experiment) and logs {experiment: {label: [(run label, log)]}} of one controller."""
-    rows, logs = [], {}
+EXP3, EXP3_EXTRA = "3: initial displacement", "3+: extra displacements"
+
+
+def run_plan(exps: dict, exp3_paths: dict, offsets_thesis, offsets_extra) -> list[tuple]:
+    """Every closed loop of one controller: ``(experiment, path label, path, offset cm)``."""
+    plan = [(exp, label, path, 0.0) for exp, paths in exps.items() for label, path in paths.items()]
+    offsets = list(offsets_thesis) + [o for o in offsets_extra if o not in offsets_thesis]
+    plan += [(EXP3, label, path, float(off)) for label, path in exp3_paths.items() for off in offsets]
+    return plan
+
+
+def group_plan(plan: list[tuple], batch: str) -> list[list[tuple]]:
+    """Loops run together. ``all``: one batch (a GPU is latency-bound: 24 loops cost about one);
+    ``path``: one batch per experiment and path (a CPU pays per loop, and a batch runs until its
+    longest loop ends)."""
+    if batch == "all":
+        return [plan]
+    groups: dict = {}
+    for item in plan:
+        groups.setdefault(item[:2], []).append(item)
+    return list(groups.values())
+
+
+def run_group(loop, group, limit, stop) -> list[dict]:
+    """Logs of one group of loops, one batched run (a single loop runs unbatched)."""
+    if len(group) == 1:
+        _, _, path, off = group[0]
+        return loop.run(path, offset=off / 100.0, max_time=limit(path), stop=stop)
+    return loop.run([path for _, _, path, _ in group], batch_offsets=np.array([g[3] for g in group]) / 100.0,
+                    max_time=[limit(path) for _, _, path, _ in group], stop=stop)
+
+
+def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, batch="path",
+                   progress=True):
+    """Rows (one per experiment) and logs {experiment: {label: (path, [(run label, log)])}} of one
+    controller. Loops that the budget stopped, or that it kept from starting, count as skipped."""
     mpc = build_mpc(settings, name)
     loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
     tol = settings.run.goal_tolerance
 
-    def limit(ref):
-        return 2.0 * float(ref.length) / settings.mpc.speed + 5.0
+    def limit(path):
+        return 2.0 * float(Reference.from_points(path).length) / settings.mpc.speed + 5.0
 
-    for exp, paths in exps.items():
-        runs, per_path, skipped = [], {}, 0
+    runs = {exp: [] for exp in list(exps) + [EXP3, EXP3_EXTRA]}
+    skipped = dict.fromkeys(runs, 0)
+    walls = dict.fromkeys(runs, 0.0)
+    logs: dict = {}
+    for group in group_plan(run_plan(exps, exp3_paths, offsets_thesis, offsets_extra), batch):
         t0 = time.perf_counter()
-        for label, path in paths.items():
-            ref = Reference.from_points(path)
-            try:
-                budget.check()  # before the run: a new loop may start with minutes of compiling
-                log = loop.run(ref, max_time=limit(ref), progress=budget.check)[0]
-            except BudgetExceeded:
-                skipped += 1
+        # No group starts past the budget (a new loop may first compile for minutes).
+        group_logs = run_group(loop, group, limit, budget.spent) if budget.left() > 0 else [None] * len(group)
+        wall = time.perf_counter() - t0
+        for exp in {g[0] for g in group}:
+            walls[exp] += wall
+        for (exp, label, path, off), log in zip(group, group_logs):
+            key = exp if exp != EXP3 or off in offsets_thesis else EXP3_EXTRA
+            if log is None or not log["finished"]:
+                skipped[key] += 1
                 continue
-            runs.append({"path": label, "offset_cm": 0.0, **score(log, path, tol)})
-            per_path[label] = (path, [(name, log)])
+            runs[key].append({"path": label, "offset_cm": off, **score(log, path, tol)})
+            entry = logs.setdefault(exp, {}).setdefault(label, (path, []))
+            entry[1].append((name if exp != EXP3 else f"{off:+.0f} cm", log))
             if progress:
-                print(f"  {name:>11} | exp {exp[0]} | {label:<24} success={runs[-1]['success']!s:5} "
-                      f"PTE {100 * runs[-1]['pte_m']:.2f} cm DFC {100 * runs[-1]['dfc_m']:.2f} cm", flush=True)
-        rows.append({"controller": name, "experiment": exp, "runs": runs, "skipped": skipped,
-                     "aggregate": metrics.aggregate(runs), "wall_s": time.perf_counter() - t0})
-        logs[exp] = per_path
-    # Experiment 3 (and the extra displacements): one batched loop per planner reference.
-    offsets = list(offsets_thesis) + [o for o in offsets_extra if o not in offsets_thesis]
-    runs3, extra, per_path, skipped = [], [], {}, 0
-    t0 = time.perf_counter()
-    for label, path in exp3_paths.items():
-        ref = Reference.from_points(path)
-        try:
-            budget.check()
-            batch = loop.run(ref, max_time=limit(ref), batch_offsets=np.array(offsets) / 100.0, progress=budget.check)
-        except BudgetExceeded:
-            skipped += len(offsets_thesis)
-            continue
-        for off, log in zip(offsets, batch):
-            r = {"path": label, "offset_cm": float(off), **score(log, path, tol)}
-            (runs3 if off in offsets_thesis else extra).append(r)
-        per_path[label] = (path, [(f"{off:+.0f} cm", log) for off, log in zip(offsets, batch)])
-        if progress:
-            ok = [f"{o:+.0f}:{'ok' if lg['success'] else lg['lost_reason']}" for o, lg in zip(offsets, batch)]
-            print(f"  {name:>11} | exp 3 | {label:<24} {' '.join(ok)}", flush=True)
-    wall = time.perf_counter() - t0
-    rows.append({"controller": name, "experiment": "3: initial displacement", "runs": runs3, "skipped": skipped,
-                 "aggregate": metrics.aggregate(runs3), "wall_s": wall})
-    if offsets_extra:
-        rows.append({"controller": name, "experiment": "3+: extra displacements", "runs": extra,
-                     "skipped": skipped and len(offsets_extra), "aggregate": metrics.aggregate(extra), "wall_s": 0.0})
-    logs["3: initial displacement"] = per_path
+                r = runs[key][-1]
+                print(f"  {name:>11} | exp {exp[0]} | {label:<24} {off:+.0f} cm success={r['success']!s:5} "
+                      f"PTE {100 * r['pte_m']:.2f} cm DFC {100 * r['dfc_m']:.2f} cm "
+                      f"{'' if r['success'] else log['lost_reason']}", flush=True)
+    rows = [{"controller": name, "experiment": exp, "runs": runs[exp], "skipped": skipped[exp],
+             "aggregate": metrics.aggregate(runs[exp]), "wall_s": walls[exp]}
+            for exp in runs if exp != EXP3_EXTRA or offsets_extra]
     return rows, logs
 
 
@@ -406,9 +423,11 @@ def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     print("\n".join(md_tables) + "\n" + goals_md)
 
 
-def merge(dirs: list[str], out: Path) -> int:
+def merge(dirs: list[str], out: Path, args=None) -> int:
     """One report from several runs (e.g. one controller per GPU call): their rows side by side.
-    A controller run in more than one directory keeps the first directory's rows."""
+    A controller run in more than one directory keeps the first directory's rows. With
+    ``--model-eval`` or ``--models`` and ``--data`` in ``args``, the model errors (and Fig. 5.2) come
+    from those, as in a run, instead of from the runs' own."""
     parts = []
     for d in dirs:
         f = Path(d) / "thesis.json"
@@ -435,7 +454,12 @@ def merge(dirs: list[str], out: Path) -> int:
         merged["wall_s"] += float(part.get("wall_s", 0.0))
         if not merged["model_eval"]["models"] and part.get("model_eval", {}).get("models"):
             merged["model_eval"] = part["model_eval"]
-    write_report(out, merged, merged["model_eval"]["models"])
+    enotes = []
+    if args is not None and (args.model_eval or (args.models and args.data)):
+        _, merged["model_eval"], plots, enotes = model_evaluation(args, out)
+        merged["plots"] += plots
+        merged["notes"] += enotes
+    write_report(out, merged, merged["model_eval"]["models"], enotes)
     return 0
 
 
@@ -463,6 +487,9 @@ def build_parser():
                         "counted as such (default: none; pass one on machines that limit a job's time)")
     p.add_argument("--eval-samples", type=int, default=2000, help="single-step samples of the model errors")
     p.add_argument("--eval-starts", type=int, default=8, help="rollout starts per test trajectory and distance")
+    p.add_argument("--batch", default=None, choices=("all", "path"),
+                   help="loops per batched run: all of a controller's at once (GPU default), or one batch per "
+                        "experiment and path (CPU default)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--merge", nargs="+", default=None, metavar="DIR",
@@ -475,7 +502,7 @@ def main(argv=None) -> int:
 
     args = build_parser().parse_args(argv)
     if args.merge:
-        return merge(args.merge, Path(args.out))
+        return merge(args.merge, Path(args.out), args)
     t_start = time.perf_counter()
     backend = jax.default_backend()
     mode, notes = choose_mode(args, backend)
@@ -508,6 +535,21 @@ def main(argv=None) -> int:
                "controllers": names, "overrides": overrides, "preset": args.preset, "seed": args.seed,
                "offsets_cm": list(offsets), "extra_offsets_cm": list(extra), "rows": [], "controller_overrides": {}}
     all_logs = {}
+    batch = args.batch or ("all" if backend != "cpu" else "path")
+    limits = {k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
+              for k, (sl, lo, hi) in stable_limits(settings).items()}
+    summary = (f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
+               f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
+               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}, "
+               f"loops batched by `{batch}`.")
+    results.update(summary=summary, model_eval=eval_section, plots=plots, notes=notes, batch=batch,
+                   stable_steer_limits_rad=limits)
+
+    def report_now():
+        """The report so far: written after every controller, so a run cut short keeps what it did."""
+        results.update(ran=[n for n in names if n in all_logs], wall_s=time.perf_counter() - t_start)
+        write_report(out, results, evals, enotes)
+
     for name in names:
         extra_over = (list(ALWAYS_OVERRIDES.get(name, ()))
                       + (list(CONTROLLER_OVERRIDES.get(name, ())) if mode == "full" else []))
@@ -518,7 +560,7 @@ def main(argv=None) -> int:
             notes.append(f"{name}: not run, time budget spent")
             continue
         t0 = time.perf_counter()
-        rows, logs = run_controller(name, cs, env, exps, exp3_paths, offsets, extra, budget)
+        rows, logs = run_controller(name, cs, env, exps, exp3_paths, offsets, extra, budget, batch=batch)
         results["rows"] += rows
         all_logs[name] = logs
         skipped = sum(r["skipped"] for r in rows)
@@ -532,16 +574,8 @@ def main(argv=None) -> int:
                     plots.append(str(plot_experiment(per_path, out / f"exp{tag}_{name}.png",
                                                      f"experiment {exp} - {name} MPC")))
             plots.append(str(plot_slide_steer(name, logs, cs, out / f"slide_steer_{name}.png")))
-
-    ran = [n for n in names if n in all_logs]
-    limits = {k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
-              for k, (sl, lo, hi) in stable_limits(settings).items()}
-    summary = (f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
-               f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
-               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}.")
-    results.update(ran=ran, summary=summary, model_eval=eval_section, plots=plots, notes=notes,
-                   stable_steer_limits_rad=limits, wall_s=time.perf_counter() - t_start)
-    write_report(out, results, evals, enotes)
+        report_now()
+    report_now()
     return 0
 
 

@@ -177,6 +177,7 @@ class LoopState(struct.PyTreeNode):
     done: jax.Array       # ()
     success: jax.Array    # ()
     steps: jax.Array      # () control periods taken
+    limit: jax.Array      # () control periods allowed (the loop's time limit)
     noise_key: jax.Array  # (2,) PRNG key of the observation noise
     noise_std: jax.Array  # (3,) std of the observed block (x m, y m, yaw rad)
 
@@ -234,8 +235,9 @@ class ClosedLoop:
         self._varied = None
         self.last_batch = None  # loops, padded loops and devices of the last batched run
 
-    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0) -> LoopState:
-        """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none)."""
+    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0, limit=2 ** 30) -> LoopState:
+        """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none);
+        ``limit``: control periods after which the loop ends (its time limit)."""
         n = self.n_hist
         std = jnp.zeros(3, jnp.float32) if noise_std is None else jnp.asarray(noise_std, jnp.float32)
         noise_key = jax.random.PRNGKey(noise_seed)
@@ -248,7 +250,7 @@ class ClosedLoop:
         return LoopState(env=env_state, mpc=self.mpc.init(key, history=first), rel=rel, ctl=ctl,
                          length=length, done=jnp.zeros((), bool),
                          success=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
-                         noise_key=noise_key, noise_std=std)
+                         limit=jnp.asarray(limit, jnp.int32), noise_key=noise_key, noise_std=std)
 
     def _shift_block(self, state: State, delta) -> State:
         """The environment state with the block moved by ``delta`` (world x, y, yaw): what an MJX
@@ -280,9 +282,9 @@ class ClosedLoop:
         at_goal = jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol
         lost = env_state.lost != 0
         new = LoopState(env=env_state, mpc=mpc_state, rel=rel, ctl=ctl,
-                        length=jnp.minimum(s.length + 1, self.n_hist), done=at_goal | lost,
-                        success=at_goal & ~lost, steps=s.steps + 1, noise_key=s.noise_key,
-                        noise_std=s.noise_std)
+                        length=jnp.minimum(s.length + 1, self.n_hist),
+                        done=at_goal | lost | (s.steps + 1 >= s.limit), success=at_goal & ~lost,
+                        steps=s.steps + 1, limit=s.limit, noise_key=s.noise_key, noise_std=s.noise_std)
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
         observed = jnp.where(s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std),
                                               s.noise_std)[0], observed)
@@ -295,13 +297,14 @@ class ClosedLoop:
         return jax.lax.scan(lambda c, _: self._period(env_model, mpc_params, c, reference), s, None,
                             length=self.chunk)
 
-    def _chunk_vmapped(self, env_model, varied, mpc_params, s: LoopState, reference: Reference, idx):
-        """vmap of :meth:`_chunk_impl` over loops; ``varied`` holds the model leaves ``idx`` with a
-        leading loop axis (B, ...), every other leaf of ``env_model`` is shared."""
-        def one(leaves, state):
+    def _chunk_vmapped(self, env_model, varied, mpc_params, s: LoopState, references: Reference, idx):
+        """vmap of :meth:`_chunk_impl` over loops; ``varied`` holds the model leaves ``idx`` and
+        ``references`` every leaf with a leading loop axis (B, ...); every other leaf of ``env_model``
+        is shared."""
+        def one(leaves, state, reference):
             return self._chunk_impl(_with_leaves(env_model, idx, leaves), mpc_params, state, reference)
 
-        return jax.vmap(one)(varied, s)
+        return jax.vmap(one)(varied, s, references)
 
     # ----- physics variations ------------------------------------------------------------------
     def _model_leaves(self, mu_ground: float, mu_bumper: float, mass_scale: float) -> list:
@@ -352,46 +355,64 @@ class ClosedLoop:
         return idx, tuple(np.stack([per[u][i] for u in inverse]) for i in idx)
 
     # ----- running -----------------------------------------------------------------------------
-    def run(self, reference: Reference, offset: float = 0.0, heading: float = 0.0, max_time: float = 60.0,
+    def run(self, reference, offset: float = 0.0, heading: float = 0.0, max_time=60.0,
             mpc_params=None, batch_offsets: Optional[np.ndarray] = None, progress=None,
             variations: Optional[Variations] = None, noise_xy: float = 0.0, noise_yaw: float = 0.0,
-            noise_seed: int = 0, env_state: Optional[State] = None, env_model=None) -> list[dict]:
+            noise_seed: int = 0, env_state: Optional[State] = None, env_model=None, stop=None) -> list[dict]:
         """Runs one loop, or one per loop of ``variations`` (or per entry of ``batch_offsets``, all at
         ``heading``), and returns per-loop logs (numpy): ``car, block, observed (T, 3)``, ``slide,
-        contact (T,)``, ``command (T, 2)``, ... and ``success``, ``lost``, ``lost_reason``, ``steps``.
+        contact (T,)``, ``command (T, 2)``, ... and ``success``, ``lost``, ``lost_reason``, ``steps``,
+        ``finished``.
+
+        ``reference``: a :class:`Reference` or path points (N, 2|3) for every loop, or, for a batched
+        run, a sequence of them with one per loop. ``max_time`` (s): one time limit, or a sequence with
+        one per loop; a loop ends at it (``success`` False, ``lost`` 0).
 
         A single loop starts from ``env.reset(heading, offset)`` or from ``env_state``, simulates
         ``env_model`` (default ``env.mjx_model``) and may see observation noise of std ``noise_xy``
         m / ``noise_yaw`` rad drawn from ``noise_seed``.
+
+        ``progress(periods)`` is called after each chunk. ``stop()``, if given, too: when it returns
+        True the run ends there, and loops that were still going come back with ``finished`` False.
         """
         params = self.mpc.params if mpc_params is None else mpc_params
-        if not isinstance(reference, Reference):
-            reference = Reference.from_points(reference)
-        if not (np.isfinite(max_time) and max_time > 0):
-            raise ValueError(f"max_time={max_time} must be a positive number of seconds")
         if batch_offsets is not None:
             if variations is not None:
                 raise ValueError("give batch_offsets or variations, not both")
             b = len(np.atleast_1d(batch_offsets))
             variations = Variations(offset=np.atleast_1d(batch_offsets), heading=np.full(b, heading))
-        limit = int(np.ceil(max_time / self.env.sim.control_dt))
+        if variations is not None and not isinstance(variations, Variations):
+            raise ValueError(f"variations must be a pushjax.closed_loop.Variations, got {type(variations).__name__}")
+        loops = None if variations is None else variations.size
+        references = _references(reference, loops)
+        limits = self._limits(max_time, loops)
         if variations is None:
             if noise_xy < 0 or noise_yaw < 0 or not np.isfinite([noise_xy, noise_yaw]).all():
                 raise ValueError(f"noise_xy={noise_xy} m and noise_yaw={noise_yaw} rad must be >= 0")
             if env_state is None:
                 env_state = self.env.reset(heading, offset)
-            state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed))
+            state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed,
+                                         limit=int(limits[0])))
             model = self.env.mjx_model if env_model is None else env_model
-            state, rec = self._loop(lambda s: self._chunk(model, params, s, reference), state, limit, progress)
+            state, rec = self._loop(lambda s: self._chunk(model, params, s, references[0]), state, int(limits[0]),
+                                    progress, stop)
             return _split_logs(rec, state, None)
-        if not isinstance(variations, Variations):
-            raise ValueError(f"variations must be a pushjax.closed_loop.Variations, got {type(variations).__name__}")
         if env_state is not None or env_model is not None:
             raise ValueError("env_state and env_model apply to a single loop; batched loops start from resets "
                              "and take their physics from variations")
-        return self._run_batch(reference, variations, params, limit, progress)
+        return self._run_batch(references, variations, params, limits, progress, stop)
 
-    def _run_batch(self, reference, v: Variations, params, limit, progress) -> list[dict]:
+    def _limits(self, max_time, loops: Optional[int]) -> np.ndarray:
+        """Control periods allowed per loop (1 or B,) from ``max_time`` (s, one or one per loop)."""
+        t = np.atleast_1d(np.asarray(max_time, dtype=np.float64))
+        if t.ndim != 1 or t.size not in (1, loops or 1):
+            raise ValueError(f"max_time must be one number or one per loop ({loops or 1}), got shape {np.shape(max_time)}")
+        if not np.all(np.isfinite(t) & (t > 0)):
+            raise ValueError(f"max_time={max_time} must be positive numbers of seconds")
+        return np.ceil(t / self.env.sim.control_dt - 1e-9).astype(np.int64) if loops is None or t.size == loops \
+            else np.full(loops, int(np.ceil(t[0] / self.env.sim.control_dt - 1e-9)))
+
+    def _run_batch(self, references: list, v: Variations, params, limits: np.ndarray, progress, stop) -> list[dict]:
         mesh = self.mesh if self.mesh is not None else Mesh(np.asarray(jax.local_devices()), ("batch",))
         b = v.size
         # Pad to a multiple of PAD_PER_DEVICE loops per device: nearby batch sizes share one program.
@@ -407,24 +428,27 @@ class ClosedLoop:
         std = np.stack([v.column("noise_xy", 0.0), v.column("noise_xy", 0.0), v.column("noise_yaw", 0.0)], 1)
         seeds = pad(v.column("seed", 0).astype(np.int64))
         state = jax.vmap(self.init)(envs, keys, jnp.asarray(pad(std), jnp.float32),
-                                    jnp.asarray(seeds, jnp.uint32))
+                                    jnp.asarray(seeds, jnp.uint32), jnp.asarray(pad(limits), jnp.int32))
         state = jax.device_put(state, shard)
-        model, params, reference = jax.device_put((self.env.mjx_model, params, reference), shared)
+        # One reference per loop (a shared one is repeated: the same program serves both cases).
+        refs = jax.tree_util.tree_map(lambda *xs: pad(np.stack([np.asarray(x) for x in xs])), *references)
+        refs = jax.device_put(refs, shard)
+        model, params = jax.device_put((self.env.mjx_model, params), shared)
         # vmap puts the loop axis first; records are (time, loop, ...) like the single case.
         used = set()  # devices that held the loop state the program returned
 
         def run_chunk(s):
-            s, rec = _time_major(self._chunk_batch(model, varied, params, s, reference, idx))
+            s, rec = _time_major(self._chunk_batch(model, varied, params, s, refs, idx))
             used.update(jax.tree_util.tree_leaves(s.env.time)[0].sharding.device_set)
             # XLA may return an equivalent sharding under another name (one device: P() for
             # P('batch')); the same name again keeps later chunks on the first chunk's trace.
             return jax.device_put(s, shard), rec
 
-        state, rec = self._loop(run_chunk, state, limit, progress)
+        state, rec = self._loop(run_chunk, state, int(limits.max()), progress, stop)
         self.last_batch = {"loops": b, "padded": padded, "devices": len(used)}
         return _split_logs(rec, state, b)
 
-    def _loop(self, run_chunk, state, limit, progress):
+    def _loop(self, run_chunk, state, limit, progress, stop=None):
         records, taken = [], 0
         while taken < limit:
             state, rec = run_chunk(state)
@@ -433,10 +457,37 @@ class ClosedLoop:
             taken += self.chunk
             if progress is not None:
                 progress(self.chunk)
-            if np.all(rec.done[-1]):
+            if np.all(rec.done[-1]) or (stop is not None and stop()):
                 break
         rec = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *records)
         return jax.tree_util.tree_map(np.asarray, state), rec
+
+
+def _references(reference, loops: Optional[int]) -> list[Reference]:
+    """``reference`` as a list of :class:`Reference`: one for a single loop, ``loops`` for a batch (a
+    single reference or path is shared by every loop)."""
+    as_ref = lambda r: r if isinstance(r, Reference) else Reference.from_points(r)  # noqa: E731
+    if isinstance(reference, Reference) or _is_points(reference):
+        return [as_ref(reference)] * (loops or 1)
+    if not isinstance(reference, (list, tuple)):
+        raise ValueError(f"reference must be a Reference, path points (N, 2|3) or a sequence of them, "
+                         f"got {type(reference).__name__}")
+    refs = [as_ref(r) for r in reference]
+    if loops is None or len(refs) != loops:
+        raise ValueError(f"{len(refs)} references given; a sequence of references needs a batched run with "
+                         f"one loop per reference ({loops or 'a single loop'} here)")
+    sizes = {r.points.shape for r in refs}
+    if len(sizes) > 1:
+        raise ValueError(f"the references of one batch must have one size (Reference.from_points(size=...)), got {sizes}")
+    return refs
+
+
+def _is_points(x) -> bool:
+    """Whether ``x`` reads as one path's points (a 2-D numeric array), not as a sequence of paths."""
+    try:
+        return np.asarray(x, dtype=np.float64).ndim == 2
+    except (TypeError, ValueError):
+        return False
 
 
 def _committed(tree):
@@ -479,7 +530,7 @@ def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dic
             "command": pick(rec.command)[:end], "best_cost": pick(rec.best_cost)[:end],
             "stopped": pick(rec.stopped)[:end],
             "success": bool(final.success[i] if batched else final.success), "lost": lost,
-            "lost_reason": LOST_REASONS[lost], "steps": end,
+            "lost_reason": LOST_REASONS[lost], "steps": end, "finished": bool(done.any()),
             "final_state": jax.tree_util.tree_map(lambda x: x[i], final.env) if batched else final.env,
         })
     return logs

@@ -127,6 +127,44 @@ def test_two_devices_shard_the_batch_and_give_the_same_loops(loop, varied_batch,
         np.testing.assert_allclose(two[f"observed{i}"] - two[f"block{i}"], log["observed"] - log["block"], atol=1e-5)
 
 
+@pytest.mark.slow
+def test_a_batch_runs_one_reference_and_time_limit_per_loop(loop, varied_batch):
+    """Loops of one batch on different paths with their own time limits equal single loops on them
+    (a batch of 2 pads to the 4 loops of ``varied_batch``: the same compiled program)."""
+    other = parse("straight:1")
+    logs = loop.run([PATH, Reference.from_points(other)], batch_offsets=np.array([0.0, 0.01]), max_time=[1.0, 0.5])
+    assert loop._chunk_batch._cache_size() == 1
+    singles = [loop.run(PATH, max_time=1.0)[0], loop.run(other, offset=0.01, max_time=0.5)[0]]
+    for got, single, steps in zip(logs, singles, (50, 25)):
+        assert got["steps"] == single["steps"] == steps and got["finished"] and single["finished"]
+        assert not got["success"] and got["lost"] == 0  # ended by the time limit
+        np.testing.assert_allclose(got["block"], single["block"], atol=2e-3)
+    assert logs[1]["block"][-1, 1] == pytest.approx(0.0, abs=0.03)  # the straight loop went straight
+
+
+@pytest.mark.slow
+def test_stop_ends_a_run_early_and_marks_it_unfinished(loop):
+    calls = []
+    log = loop.run(PATH, max_time=3.0, progress=calls.append, stop=lambda: True)[0]
+    assert log["steps"] == SETTINGS.run.chunk and not log["finished"] and calls == [SETTINGS.run.chunk]
+
+
+def test_per_loop_references_and_limits_are_validated(loop):
+    ref = Reference.from_points(PATH)
+    with pytest.raises(ValueError, match="2 references given"):
+        loop.run([ref, ref])
+    with pytest.raises(ValueError, match="2 references given"):
+        loop.run([ref, ref], batch_offsets=np.zeros(3))
+    with pytest.raises(ValueError, match="one size"):
+        loop.run([ref, Reference.from_points(PATH, size=64)], batch_offsets=np.zeros(2))
+    with pytest.raises(ValueError, match="one per loop"):
+        loop.run(ref, batch_offsets=np.zeros(3), max_time=[1.0, 2.0])
+    with pytest.raises(ValueError, match="positive"):
+        loop.run(ref, batch_offsets=np.zeros(2), max_time=[1.0, 0.0])
+    with pytest.raises(ValueError, match="sequence of them"):
+        loop.run("left-turn:2")
+
+
 def test_variations_are_validated():
     with pytest.raises(ValueError, match="differ in length"):
         Variations(offset=[0.0, 0.01], mass_scale=[1.0])

@@ -67,6 +67,18 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
 
     assert _metrics(payload) == _metrics(json.loads((b / "thesis.json").read_text()))
 
+    # --batch all (the GPU default): every loop of the controller in one batch, one path per loop;
+    # the same runs as one batch per path, to the batch-vs-single tolerance of the closed loop.
+    c = tmp_path / "c"
+    assert thesis.main(["--quick", "--out", str(c), "--no-plots", "--batch", "all"]) == 0
+    pc = json.loads((c / "thesis.json").read_text())
+    assert pc["batch"] == "all" and payload["batch"] == "path"
+    for ra, rc in zip(payload["rows"], pc["rows"]):
+        assert [(r["path"], r["offset_cm"], r["success"]) for r in ra["runs"]] == \
+            [(r["path"], r["offset_cm"], r["success"]) for r in rc["runs"]]
+        for x, y in zip(ra["runs"], rc["runs"]):
+            assert abs(x["pte_m"] - y["pte_m"]) < 2e-3 and abs(x["dfc_m"] - y["dfc_m"]) < 2e-3
+
     # --merge: one report from runs of different controllers (here b's rows relabelled as the LSTM's).
     pb = json.loads((b / "thesis.json").read_text())
     for r in pb["rows"]:
@@ -81,5 +93,10 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
     cols = merged["tables"]["5.1"]["columns"]
     assert cols["LSTM (ours)"]["success"] == t51["Stable pushing (ours)"]["success"]
     assert set(merged["goals"]) == {"stable", "lstm"} and "Merged from 3 runs" in (m / "tables.md").read_text()
+    # --merge with --model-eval: the model errors come from the file, not from the runs.
+    assert thesis.main(["--merge", str(b), "--out", str(m), "--model-eval", str(evals)]) == 0
+    merged = json.loads((m / "thesis.json").read_text())
+    assert merged["model_eval"]["source"] == "files" and merged["tables"]["5.2"]["columns"]["GP (ours)"][
+        "multi_4_mean_cm"] == 17.0
     with pytest.raises(SystemExit, match="does not exist"):
         thesis.main(["--merge", str(tmp_path / "nowhere"), "--out", str(m)])
