@@ -68,8 +68,10 @@ LEARNED = ("lstm", "gp", "transformer")
 # Order of the full run: the cheap and the thesis' controllers first, the MJX oracle last.
 FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # Per-controller overrides on top of the mode's: the MJX oracle simulates K x H x (step_dt / physics dt)
-# physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes.
-CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6")}
+# physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes. With
+# 64 candidates, 6 steps and its own physics at 0.01 s (the plant keeps 0.002 s) a control step is 72
+# sequential physics steps of 64 worlds per loop.
+CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6", "mpc.oracle_timestep=0.01")}
 # In every mode: the LSTM carries its state between periods (one cell per period, not its window); on
 # held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
 ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}

@@ -52,6 +52,8 @@ def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = N
         from pushjax.models.mjx_model import MjxModel
         from pushjax.sim.env import PushEnv
 
+        if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
+            scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))
         env = PushEnv(scene, settings.sim)
         model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)
         return MPC(cfg, model, env.mjx_model, scene)

@@ -81,6 +81,10 @@ class MPCConfig(Validated):
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
                                              "newest row (LSTM: one cell per call, not the window; each call "
                                              "must see the history one control period after the last)")
+    oracle_timestep: Optional[float] = param(None, lo=1e-5, hi=0.05,
+                                             doc="physics step (s) of the MJX controller's own rollouts; None: the "
+                                                 "scene's. Coarser steps trade the oracle's accuracy for speed "
+                                                 "(sim.control_dt must be a whole multiple of it)")
 
     def _check(self):
         if self.speed_min > self.speed_max:

@@ -102,3 +102,17 @@ def test_mjx_oracle_model_plugs_into_the_mpc():
     np.testing.assert_allclose(np.asarray(s.obs.block), np.asarray(info.predicted_block[-1]), atol=2e-3)
     with pytest.raises(ValueError, match="sim_state"):
         model.init(env.mjx_model, History.from_arrays(np.zeros((1, 3)), np.zeros((0, 2)), np.zeros(3)))
+
+
+def test_mjx_oracle_may_step_its_own_physics_coarser_than_the_plant():
+    from pushjax import config as config_lib
+    from pushjax.config import ConfigError
+    from pushjax.controllers import build_mpc
+    from pushjax.settings import Settings
+
+    settings = config_lib.override(Settings(), ["scene.car_model=planar", "mpc.oracle_timestep=0.01"])
+    mpc = build_mpc(settings, "mjx")
+    assert mpc.model.env.substeps == 2 and float(mpc.params.opt.timestep) == pytest.approx(0.01)
+    assert settings.scene.physics.timestep == 0.002  # the plant keeps its own step
+    with pytest.raises(ConfigError, match="whole multiple"):
+        build_mpc(config_lib.override(settings, ["mpc.oracle_timestep=0.003"]), "mjx")
