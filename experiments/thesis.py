@@ -569,6 +569,7 @@ def main(argv=None) -> int:
         if skipped:
             notes.append(f"{name}: {skipped} runs skipped, time budget spent")
         print(f"{name}: {time.perf_counter() - t0:.0f} s", flush=True)
+        report_now()  # before the plots: a plot that fails must not lose the runs
         if not args.no_plots:
             for exp, per_path in logs.items():
                 if per_path:
