@@ -45,10 +45,11 @@ def _fmt(v) -> str:
     return "" if v is None else str(v)
 
 
-def write_json(out: str | Path, name: str, payload: dict) -> Path:
+def write_json(out: str | Path, name: str, payload: dict, quiet: bool = False) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"{name}.json"
     path.write_text(json.dumps(payload, indent=2))
-    print(f"wrote {path}")
+    if not quiet:
+        print(f"wrote {path}")
     return path

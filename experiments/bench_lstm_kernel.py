@@ -4,7 +4,8 @@
 
 For each LSTM size (hidden 128 with a 50-row history as in issue 5's probe, and the shipped model's
 200) and K x H, it times the K rollouts alone (``MPC.rollouts``: car arcs, model, world poses) with
-the XLA program and with the kernel at each precision, candidates per program and warp count, and
+the XLA program and with the kernel at each precision, candidates per program, warp count and
+placement of the control encoder (in the kernel, or hoisted before it), and
 reports the largest block-position difference to the float32 XLA result. Prints a table (ms,
 medians) and writes bench_lstm_kernel.json. On a CPU the kernel runs in Pallas' interpreter: use
 ``--quick`` there (correctness only; the times mean nothing).
@@ -57,12 +58,13 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
         print_table(rows[-1:], list(rows[-1]))
 
     timed("xla", params, precision="f32")
-    for precision, block, warps in setups:
+    for precision, block, warps, hoist in setups:
         try:
-            p = model.fused_params(params, precision, block=block, num_warps=warps)
-            timed("fused", p, precision=precision, block=block, warps=warps)
+            p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist)
+            timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist)
         except Exception as e:  # a launch setup Triton refuses must not hide the others
-            print(f"fused {precision} block={block} warps={warps} failed: {type(e).__name__}: {str(e)[:300]}")
+            print(f"fused {precision} block={block} warps={warps} hoist={hoist} failed: {type(e).__name__}: "
+                  f"{str(e)[:300]}")
     return rows
 
 
@@ -111,6 +113,7 @@ def main(argv=None) -> int:
     p.add_argument("--precisions", default="tf32,bf16,ieee")
     p.add_argument("--blocks", default="16,32,64")
     p.add_argument("--warps", default="4,8")
+    p.add_argument("--hoist", default="0,1", help="control encoder in the kernel (0) or hoisted before it (1)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="one small size and setup (CPU correctness check)")
     p.add_argument("--trained", default=None, metavar="DATA_DIR",
@@ -128,7 +131,8 @@ def main(argv=None) -> int:
     if args.quick:
         args.sizes, args.precisions, args.blocks, args.warps, args.repeats = "16:64x5", "ieee", "16", "4", 2
     setups = list(itertools.product(args.precisions.split(","), (int(b) for b in args.blocks.split(",")),
-                                    (int(w) for w in args.warps.split(","))))
+                                    (int(w) for w in args.warps.split(",")),
+                                    (bool(int(v)) for v in args.hoist.split(","))))
     info = device_info()
     print(f"device: {info}")
     rows = []

@@ -31,7 +31,10 @@ WAYPOINT = np.array([1.0, 0.3])
 
 # Model variants: the LSTM with its history carried between calls, and without the fused kernel.
 VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel": "bf16"},
-            "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"}}
+            "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
+            "lstm-stream-bf16-hoist": {"stream_history": True}}
+# Variants whose params carry a kernel set up here (launch options MPCConfig does not name).
+FUSED = {"lstm-stream-bf16-hoist": {"precision": "bf16", "hoist_controls": True}}
 
 
 def bench_model(model_name: str, step_dt: float):
@@ -70,6 +73,8 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") ->
                     control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27,
                     **VARIANTS.get(model_name, {}))
     model, params = bench_model(model_name, cfg.step_dt)
+    if model_name in FUSED:
+        params = model.fused_params(params, **FUSED[model_name])
     n = max(1, model.history_size)
     mpc = MPC(cfg, model, params)
     ref = Reference.from_points(semicircle(3.0))
@@ -171,25 +176,31 @@ def main(argv=None) -> int:
     info = device_info()
     print(f"device: {info}")
     rows = []
+
+    def record(r):
+        """Keeps, prints and writes a row at once: a run cut short keeps what it measured."""
+        rows.append(r)
+        print_table([r], list(r))
+        write_json(args.out, "bench_mpc", {"device": info, "rows": rows}, quiet=True)
+
     for h in (int(x) for x in args.hs.split(",")):
         if args.lattice:
-            rows.append(ours("stable", 729, h, args.repeats, scheme="lattice"))
-            print_table([rows[-1]], list(rows[-1]))
+            record(ours("stable", 729, h, args.repeats, scheme="lattice"))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
                 if m != "stable" and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
-                rows.append(ours(m, k, h, args.repeats))
-                print_table([rows[-1]], list(rows[-1]))
+                record(ours(m, k, h, args.repeats))
             for peer in args.peers.split(","):
+                if not peer:
+                    continue
                 try:
                     r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats)
                 except Exception as e:  # a peer's failure must not hide the other numbers
                     print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
                     r = None
                 if r is not None:
-                    rows.append(r)
-                    print_table([r], list(r))
+                    record(r)
     print("\nController step latency (ms, median)")
     print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
     write_json(args.out, "bench_mpc", {"device": info, "rows": rows})

@@ -139,9 +139,11 @@ def test_streaming_advance_equals_the_window_until_it_fills():
 @pytest.mark.parametrize("cfg", [CFG, LSTMConfig(hidden=20, head_features=(6, 5), history=4),
                                  LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(),
                                             history=4)])
-def test_fused_kernel_equals_the_xla_rollout(cfg):
+@pytest.mark.parametrize("hoist", [False, True])
+def test_fused_kernel_equals_the_xla_rollout(cfg, hoist):
     """The Pallas kernel (interpreted on the CPU) against the vmapped rollout: odd widths, deeper and
-    single-layer heads, K not a multiple of the block."""
+    single-layer heads, K not a multiple of the block; with the control encoder in the kernel or
+    hoisted before it."""
     model = LSTMModel(config=cfg)
     params = random_params(model, 8)
     rng = np.random.default_rng(9)
@@ -151,8 +153,8 @@ def test_fused_kernel_equals_the_xla_rollout(cfg):
     controls = jnp.asarray(rng.normal(size=(k, t, 2)) * 0.3, jnp.float32)
     car = jnp.asarray([0.4, -1.0, 2.0])
     want_cars, want = model.rollout_batch(params, carry, car, controls)
-    fused = model.fused_params(params, "ieee", block=16)
-    assert fused["fused"].interpret  # no GPU here: Pallas' interpreter
+    fused = model.fused_params(params, "ieee", block=16, hoist_controls=hoist)
+    assert fused["fused"].interpret and fused["fused"].hoist_controls == hoist  # no GPU here: Pallas' interpreter
     cars, rels = model.rollout_batch(fused, carry, car, controls)
     np.testing.assert_allclose(rels, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cars, want_cars, atol=1e-6)

@@ -66,11 +66,17 @@ class FusedLSTM(struct.PyTreeNode):
     block: int = struct.field(pytree_node=False, default=16)     # candidates per program
     num_warps: int = struct.field(pytree_node=False, default=4)
     interpret: bool = struct.field(pytree_node=False, default=False)
+    hoist_controls: bool = struct.field(pytree_node=False, default=False)
 
 
 def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_warps: int = 4,
-            interpret: bool | None = None) -> FusedLSTM:
-    """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs."""
+            interpret: bool | None = None, hoist_controls: bool = False) -> FusedLSTM:
+    """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs.
+
+    ``hoist_controls``: the control encoder and its gate rows, which do not depend on the recurrent
+    state, run before the kernel as a few large XLA products over all K x T controls; the kernel then
+    reads their gate pre-activations (stored in the product dtype) instead of 7 of its 21 products per
+    step."""
     if precision not in ("tf32", "ieee", "bf16"):
         raise ValueError(f"precision={precision!r}; expected 'tf32', 'ieee' or 'bf16'")
     net, norm = params["net"], params["norm"]
@@ -123,7 +129,7 @@ def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_
                          for head in heads],
                "stats": stats}
     return FusedLSTM(weights=weights, hidden=hid, hp=hp, precision=precision, block=block, num_warps=num_warps,
-                     interpret=default_interpret(interpret))
+                     interpret=default_interpret(interpret), hoist_controls=bool(hoist_controls))
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
@@ -147,9 +153,19 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
     leaves, treedef = jax.tree_util.tree_flatten(fused.weights)
     dot_dtype = jnp.bfloat16 if precision == "bf16" else jnp.float32
     dot_precision = jax.lax.Precision.HIGHEST if precision == "ieee" else jax.lax.Precision.DEFAULT
+    hoist = fused.hoist_controls
 
     def dot(a, w):
-        return jax.lax.dot(a.astype(dot_dtype), w, precision=dot_precision, preferred_element_type=jnp.float32)
+        return jnp.matmul(a.astype(dot_dtype), w, precision=dot_precision, preferred_element_type=jnp.float32)
+
+    def mlp(x, layers):
+        for kr, br in layers:
+            x = jnp.maximum(dot(x, kr[...]) + br[...], 0.0)
+        return x
+
+    if hoist:  # (T, Kp, 4 hp) control gate pre-activations with the gate bias, as the kernel would add them
+        w0 = fused.weights
+        u = (dot(mlp(u, w0["ctrl"]), w0["gates"]["ctrl"]) + w0["gate_bias"]).astype(dot_dtype)
 
     def kernel(u_ref, start_ref, *refs):
         w_refs, out_ref = refs[:-1], refs[-1]
@@ -159,11 +175,6 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         c = jnp.broadcast_to(start_ref[pl.ds(0, 1), :], (block, hp))
         h = jnp.broadcast_to(start_ref[pl.ds(1, 1), :], (block, hp))
         rel = jnp.broadcast_to(start_ref[pl.ds(2, 1), pl.ds(0, POSE_IN)], (block, POSE_IN))
-
-        def mlp(x, layers):
-            for kr, br in layers:
-                x = jnp.maximum(dot(x, kr[...]) + br[...], 0.0)
-            return x
 
         def head(hh, layers, chained):
             k0, b0, rows = layers[0]
@@ -180,13 +191,14 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         def step(i, carry):
             c, h, rel = carry
             pf = mlp(jnp.where(col < 3, (rel - st["pose_mean"]) / st["pose_std"], 0.0), w["pose"])
-            cf = mlp(u_ref[i], w["ctrl"])
+            cf = None if hoist else mlp(u_ref[i], w["ctrl"])
             gw, gb = w["gates"], w["gate_bias"]
 
             def gate(g):
                 sl = pl.ds(g * hp, hp)
-                return (dot(pf, gw["pose"][:, sl]) + dot(cf, gw["ctrl"][:, sl]) + dot(h, gw["hidden"][:, sl])
-                        + gb[:, sl])
+                inputs = (u_ref[i, :, sl].astype(jnp.float32) if hoist
+                          else dot(cf, gw["ctrl"][:, sl]) + gb[:, sl])
+                return dot(pf, gw["pose"][:, sl]) + dot(h, gw["hidden"][:, sl]) + inputs
 
             sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))  # noqa: E731
             c = sig(gate(1)) * c + sig(gate(0)) * jnp.tanh(gate(2))
@@ -204,7 +216,8 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         jax.lax.fori_loop(0, t, step, (c, h, rel))
 
     full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)  # noqa: E731
-    in_specs = [pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
+    width = u.shape[-1]  # 16 controls, or 4 hp hoisted pre-activations
+    in_specs = [pl.BlockSpec((t, block, width), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
     call = launch(kernel, (kp // block,), in_specs, pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
                   jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32), fused.num_warps, fused.interpret)
     out = call(u, start, *leaves)
