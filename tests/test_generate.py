@@ -202,3 +202,20 @@ def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="process_index"):
         gen.generate(out, SETTINGS, progress=False, process_index=2, process_count=2)
+
+
+@pytest.mark.parametrize("given", ["", "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_enable_fast_math=false"])
+def test_importing_pushjax_turns_off_the_cpu_scheduler_that_deadlocked_large_batches(given):
+    """The workaround is in XLA_FLAGS before any backend starts, and a user's own setting stands."""
+    import subprocess
+    import sys
+
+    env = dict(os.environ, XLA_FLAGS=given)
+    code = "import os, pushjax, jax; jax.devices(); print(os.environ['XLA_FLAGS'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    flags = out.stdout.strip()
+    if given:
+        assert flags == given
+    else:
+        assert flags == "--xla_cpu_enable_concurrency_optimized_scheduler=false"
