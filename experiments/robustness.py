@@ -1,5 +1,6 @@
 """Robustness suite beyond the thesis: initial displacements up to +-6 cm, block friction 0.3 to 0.8,
-block mass x0.5 to x2 and noise on the observed block pose, in ONE batched closed loop per reference.
+block mass x0.5 to x2 and noise on the observed block pose, in ONE batched closed loop (every
+reference and condition; each loop follows its own reference).
 
 Each loop is one condition (a :class:`pushjax.closed_loop.Variations` row); the simulated block
 changes, the controller's model does not. Reports success rate, PTE and DFC per condition and per
@@ -196,17 +197,18 @@ def main(argv=None) -> int:
     loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
     t0 = time.perf_counter()
     runs, records = [], []
-    for label, pts in paths.items():
-        ref = Reference.from_points(pts)
-        max_time = args.max_time or 2.0 * float(ref.length) / settings.mpc.speed + 5.0
-        t = time.perf_counter()
-        logs = loop.run(ref, max_time=max_time, variations=v)
-        print(f"{label}: {len(logs)} loops in {time.perf_counter() - t:.1f} s "
-              f"({loop.last_batch['devices']} device(s))", flush=True)
-        for c, log in zip(conds, logs):
-            m = score(log, pts, settings.run.goal_tolerance)
-            runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in FULL_LEVELS}, **m})
-            records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
+    # One batched run for every path and condition: one reference and time limit per loop.
+    limits = {label: args.max_time or 2.0 * float(Reference.from_points(pts).length) / settings.mpc.speed + 5.0
+              for label, pts in paths.items()}
+    labels = [label for label in paths for _ in conds]
+    logs = loop.run([paths[label] for label in labels], max_time=[limits[label] for label in labels],
+                    variations=Variations.from_rows(v.rows() * len(paths)))
+    print(f"{len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in {time.perf_counter() - t0:.1f} s "
+          f"({loop.last_batch['devices']} device(s))", flush=True)
+    for label, c, log in zip(labels, conds * len(paths), logs):
+        m = score(log, paths[label], settings.run.goal_tolerance)
+        runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in FULL_LEVELS}, **m})
+        records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
     nominal_keys = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
                         mu_bumper=settings.scene.friction_block_bumper)
     departs = lambda r: sum(r[k] != nominal_keys[k] for k in FULL_LEVELS)

@@ -1,4 +1,4 @@
-"""The robustness suite: one batched closed loop per path over conditions; its metrics against single loops."""
+"""The robustness suite: one batched closed loop over paths and conditions; its metrics against single loops."""
 
 import json
 import sys
@@ -61,3 +61,19 @@ def test_small_suite_writes_tables_and_matches_single_loops(tmp_path):
     agg = res["per_condition"]
     assert [a["group"] for a in agg] == list(runs) and all(a["runs"] == 1 for a in agg)
     assert np.isclose(res["overall"]["pte_m"]["mean"], np.mean([r["pte_m"] for r in res["runs"]]))
+
+
+@pytest.mark.slow
+def test_every_path_and_condition_run_in_one_batch(tmp_path):
+    """Two paths x two conditions are one batch of 4 loops (one reference each) and give the runs
+    that each path gives alone."""
+    base = ["--small", "--conditions", "0,2", "--max-time", "2"] + [a for o in OVERRIDES[1:] for a in ("--set", o)]
+    assert robustness.main(base + ["--paths", "left-turn:2,straight:1", "--out", str(tmp_path / "both")]) == 0
+    both = json.loads((tmp_path / "both" / "robustness.json").read_text())["runs"]
+    assert [(r["path"], r["condition"]) for r in both] == [
+        ("left-turn:2", "nominal"), ("left-turn:2", "offset=+6cm"), ("straight:1", "nominal"), ("straight:1", "offset=+6cm")]
+    assert robustness.main(base + ["--paths", "straight:1", "--out", str(tmp_path / "one")]) == 0
+    one = json.loads((tmp_path / "one" / "robustness.json").read_text())["runs"]
+    for a, b in zip(both[2:], one):
+        for k in ("pte_m", "dfc_m", "goal_error_m"):
+            assert abs(a[k] - b[k]) < 2e-3, (a["condition"], k)
