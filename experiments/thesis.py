@@ -67,8 +67,8 @@ QUICK_OVERRIDES = ("scene.car_model=planar", "mpc.samples=64", "run.chunk=25")
 LEARNED = ("lstm", "gp", "transformer")
 # Order of the full run: the cheap and the thesis' controllers first, the MJX oracle last.
 FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
-# Per-controller overrides on top of the mode's: the MJX oracle simulates K x H x (step_dt / physics dt)
-# physics steps per control step (1024 x 12 x 60 by default), far too many for a run of minutes. With
+# Per-controller overrides on top of the mode's (in every mode): the MJX oracle simulates K x H x
+# (step_dt / physics dt) physics steps per control step (1024 x 12 x 60 by default), too many. With
 # 64 candidates, 6 steps and its own physics at 0.01 s (the plant keeps 0.002 s) a control step is 72
 # sequential physics steps of 64 worlds per loop.
 CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6", "mpc.oracle_timestep=0.01")}
@@ -554,7 +554,7 @@ def main(argv=None) -> int:
 
     for name in names:
         extra_over = (list(ALWAYS_OVERRIDES.get(name, ()))
-                      + (list(CONTROLLER_OVERRIDES.get(name, ())) if mode == "full" else []))
+                      + list(CONTROLLER_OVERRIDES.get(name, ())))
         cs = config_lib.override(settings, extra_over) if extra_over else settings
         cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
         results["controller_overrides"][name] = extra_over
