@@ -7,7 +7,8 @@ reports lost contact, or at the time limit. Loops run in jitted chunks of ``chun
 
 A batch of loops is one ``vmap`` of the same program. Per loop it may vary (see :class:`Variations`)
 the start (lateral offset, heading), the block's physics (block-floor and block-bumper friction,
-block mass) and Gaussian noise on the block pose the controller observes. Physics variations are a
+block mass) and Gaussian noise on the block pose the controller observes, and it may follow its own
+reference with its own time limit. Physics variations are a
 batch of MJX models: only the model leaves that differ between loops carry a batch axis, the rest
 is shared, and new values never recompile. The batch axis is split over every local device with
 ``jax.sharding`` (a 1-D mesh named ``batch``). A batch is padded by repeating its last loop to a
@@ -403,14 +404,14 @@ class ClosedLoop:
         return self._run_batch(references, variations, params, limits, progress, stop)
 
     def _limits(self, max_time, loops: Optional[int]) -> np.ndarray:
-        """Control periods allowed per loop (1 or B,) from ``max_time`` (s, one or one per loop)."""
+        """Control periods allowed per loop, (1,) or (B,), from ``max_time`` (s, one or one per loop)."""
         t = np.atleast_1d(np.asarray(max_time, dtype=np.float64))
         if t.ndim != 1 or t.size not in (1, loops or 1):
             raise ValueError(f"max_time must be one number or one per loop ({loops or 1}), got shape {np.shape(max_time)}")
         if not np.all(np.isfinite(t) & (t > 0)):
             raise ValueError(f"max_time={max_time} must be positive numbers of seconds")
-        return np.ceil(t / self.env.sim.control_dt - 1e-9).astype(np.int64) if loops is None or t.size == loops \
-            else np.full(loops, int(np.ceil(t[0] / self.env.sim.control_dt - 1e-9)))
+        periods = np.minimum(np.ceil(t / self.env.sim.control_dt - 1e-9), 2 ** 30).astype(np.int64)  # int32 state
+        return periods if loops is None else np.broadcast_to(periods, (loops,)).copy()
 
     def _run_batch(self, references: list, v: Variations, params, limits: np.ndarray, progress, stop) -> list[dict]:
         mesh = self.mesh if self.mesh is not None else Mesh(np.asarray(jax.local_devices()), ("batch",))
