@@ -31,7 +31,7 @@ from _common import device_info, write_json
 from thesis import planned_paths  # the same references as experiment 2
 from pushjax import config as config_lib
 from pushjax import metrics
-from pushjax.closed_loop import ClosedLoop, Variations, score
+from pushjax.closed_loop import ClosedLoop, Variations, default_max_time, score
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
 from pushjax.settings import Settings
@@ -198,10 +198,10 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     runs, records = [], []
     # One batched run for every path and condition: one reference and time limit per loop.
-    limits = {label: args.max_time or 2.0 * float(Reference.from_points(pts).length) / settings.mpc.speed + 5.0
-              for label, pts in paths.items()}
+    refs = {label: Reference.from_points(pts) for label, pts in paths.items()}
+    limits = {label: args.max_time or default_max_time(ref, settings.mpc.speed) for label, ref in refs.items()}
     labels = [label for label in paths for _ in conds]
-    logs = loop.run([paths[label] for label in labels], max_time=[limits[label] for label in labels],
+    logs = loop.run([refs[label] for label in labels], max_time=[limits[label] for label in labels],
                     variations=Variations.from_rows(v.rows() * len(paths)))
     print(f"{len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in {time.perf_counter() - t0:.1f} s "
           f"({loop.last_batch['devices']} device(s))", flush=True)

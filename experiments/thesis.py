@@ -52,7 +52,7 @@ import thesis_report as report
 from _common import device_info, write_json
 from pushjax import config as config_lib
 from pushjax import metrics
-from pushjax.closed_loop import ClosedLoop, score
+from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.controllers import SHIPPED, build_mpc
 from pushjax.paths import Reference, arc, semicircle, straight
 from pushjax.settings import Settings
@@ -207,13 +207,14 @@ def group_plan(plan: list[tuple], batch: str) -> list[list[tuple]]:
     return list(groups.values())
 
 
-def run_group(loop, group, limit, stop) -> list[dict]:
-    """Logs of one group of loops, one batched run (a single loop runs unbatched)."""
+def run_group(loop, group, speed: float, stop) -> list[dict]:
+    """Logs of one group of loops, one batched run (a single loop runs unbatched), each with the
+    default time limit of its path at ``speed``."""
+    refs = [Reference.from_points(path) for _, _, path, _ in group]
+    limits = [default_max_time(ref, speed) for ref in refs]
     if len(group) == 1:
-        _, _, path, off = group[0]
-        return loop.run(path, offset=off / 100.0, max_time=limit(path), stop=stop)
-    return loop.run([path for _, _, path, _ in group], batch_offsets=np.array([g[3] for g in group]) / 100.0,
-                    max_time=[limit(path) for _, _, path, _ in group], stop=stop)
+        return loop.run(refs[0], offset=group[0][3] / 100.0, max_time=limits[0], stop=stop)
+    return loop.run(refs, batch_offsets=np.array([g[3] for g in group]) / 100.0, max_time=limits, stop=stop)
 
 
 def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, batch="path",
@@ -223,10 +224,6 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
     mpc = build_mpc(settings, name)
     loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
     tol = settings.run.goal_tolerance
-
-    def limit(path):
-        return 2.0 * float(Reference.from_points(path).length) / settings.mpc.speed + 5.0
-
     runs = {exp: [] for exp in list(exps) + [EXP3, EXP3_EXTRA]}
     skipped = dict.fromkeys(runs, 0)
     walls = dict.fromkeys(runs, 0.0)
@@ -234,7 +231,7 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
     for group in group_plan(run_plan(exps, exp3_paths, offsets_thesis, offsets_extra), batch):
         t0 = time.perf_counter()
         # No group starts past the budget (a new loop may first compile for minutes).
-        group_logs = run_group(loop, group, limit, budget.spent) if budget.left() > 0 else [None] * len(group)
+        group_logs = run_group(loop, group, settings.mpc.speed, budget.spent) if budget.left() > 0 else [None] * len(group)
         wall = time.perf_counter() - t0
         for exp in {g[0] for g in group}:
             walls[exp] += wall

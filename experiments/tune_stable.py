@@ -24,7 +24,7 @@ import numpy as np
 
 import thesis
 from pushjax import config as config_lib
-from pushjax.closed_loop import ClosedLoop, score
+from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
 from pushjax.settings import Settings
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
         loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
         for label, path in paths.items():
             ref = Reference.from_points(path)
-            max_time = 2.0 * float(ref.length) / settings.mpc.speed + 5.0
+            max_time = default_max_time(ref, settings.mpc.speed)
             t0 = time.perf_counter()
             if args.offsets:
                 offs = [float(o) for o in args.offsets.split(",")]

@@ -464,6 +464,12 @@ class ClosedLoop:
         return jax.tree_util.tree_map(np.asarray, state), rec
 
 
+def default_max_time(reference: Reference, speed: float) -> float:
+    """A loop's default time limit, s: twice the reference's length at ``speed`` (m/s, at least
+    0.05) plus 5 s."""
+    return 2.0 * float(reference.length) / max(float(speed), 0.05) + 5.0
+
+
 def _references(reference, loops: Optional[int]) -> list[Reference]:
     """``reference`` as a list of :class:`Reference`: one for a single loop, ``loops`` for a batch (a
     single reference or path is shared by every loop)."""

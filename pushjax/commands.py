@@ -58,7 +58,7 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     (and push.gif, a top-down animation, with ``animate``)."""
     from tqdm.auto import tqdm
 
-    from pushjax.closed_loop import ClosedLoop, score
+    from pushjax.closed_loop import ClosedLoop, default_max_time, score
     from pushjax.controllers import build_mpc
     from pushjax.paths import Reference
     from pushjax.sim.env import PushEnv
@@ -67,7 +67,7 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     env = PushEnv(settings.scene, settings.sim)
     mpc = build_mpc(settings)
     reference = Reference.from_points(path_points)
-    max_time = run.max_time or 2.0 * float(reference.length) / max(settings.mpc.speed, 0.05) + 5.0
+    max_time = run.max_time or default_max_time(reference, settings.mpc.speed)
     loop = ClosedLoop(env, mpc, run.goal_tolerance, run.chunk)
     bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=f"run {run.controller}",
                unit="step", disable=not progress)

@@ -27,7 +27,7 @@ from typing import Callable, Optional
 import numpy as np
 
 from pushjax import metrics
-from pushjax.closed_loop import ClosedLoop, score
+from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.paths import Reference
 
 TWO_PI = 2.0 * math.pi
@@ -284,7 +284,7 @@ class Recovery:
 
         def push(reference_points, **kw):
             ref = Reference.from_points(reference_points)
-            limit = max_time or 2.0 * float(ref.length) / max(self.loop.mpc.config.speed, 0.05) + 5.0
+            limit = max_time or default_max_time(ref, self.loop.mpc.config.speed)
             log = self.loop.run(ref, max_time=limit, **kw)[0]
             phases.append({"kind": "push", "log": log, "reference": np.asarray(reference_points),
                            "metrics": score(log, np.asarray(reference_points), tol)})
