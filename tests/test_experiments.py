@@ -1,6 +1,7 @@
 """experiments/thesis.py end to end on a tiny configuration: tables, JSON, plots, goals, determinism."""
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -100,3 +101,31 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
         "multi_4_mean_cm"] == 17.0
     with pytest.raises(SystemExit, match="does not exist"):
         thesis.main(["--merge", str(tmp_path / "nowhere"), "--out", str(m)])
+
+
+def test_creep_study_straight_push_holds_and_turns_slide_outward(tmp_path):
+    import creep_study
+
+    assert creep_study.main(["--out", str(tmp_path), "--variants", "default,noslip 10", "--distance", "0.6",
+                             "--semicircles", "2"]) == 0
+    payload = json.loads((tmp_path / "creep.json").read_text())
+    rows = {(r["contact"], r["steer_rad"], r["speed_m_s"], r["jitter_rad"]): r for r in payload["rows"]}
+    assert abs(rows[("default", 0.0, 0.5, 0.0)]["slide_cm"]) < 0.01  # straight: no slip
+    # Left turns push the block toward the car's right (negative slide), more at sharper steering.
+    assert rows[("default", 0.2, 0.5, 0.0)]["slide_cm"] < rows[("default", 0.05, 0.5, 0.0)]["slide_cm"] < 0
+    assert all(not r["lost"] and r["inside_stable_set"] for r in payload["rows"] if r["steer_rad"] <= 0.1)
+    (semi,) = payload["semicircles"]
+    assert semi["radius_m"] == 2.0 and semi["dfc_cm"] > 0
+    with pytest.raises(SystemExit):
+        creep_study.main(["--out", str(tmp_path), "--variants", "nonsense"])
+
+
+def test_semicircle_steer_puts_the_block_on_the_circle():
+    import creep_study
+    from pushjax.sim.scene import SceneConfig
+
+    scene = SceneConfig()
+    d = scene.car.rear_to_origin + scene.bumper_offset + 0.5 * scene.block_side
+    for radius in (1.0, 3.0, 7.0):
+        rear = scene.car.wheelbase / math.tan(creep_study.semicircle_steer(scene, radius))
+        assert math.hypot(rear, d) == pytest.approx(radius, rel=1e-9)
