@@ -76,15 +76,16 @@ CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6", "mpc.oracle_t
 # held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
 ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
 # Named settings presets (``--preset``), from sweeps with experiments/tune_stable.py of the stable MPC on
-# the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.20; mpc.steer_set=stable 3.08;
-# mpc.steer_std=0.05 2.93; mpc.horizon=24 3.79; mpc.w_smooth=2 lost the block; mpc.scheme=lattice lost
-# it; mpc.reference_mode=lookahead (the thesis' single waypoint) lost it. None reaches DFC < 1 cm: the
-# block creeps along the bumper at a steady rate in every turn (MuJoCo's soft friction; with
-# scene.physics.impratio=5, the original work's value, DFC 2.28), and the glued-block model cannot
-# predict it, so no setting of the stable MPC acts against it.
+# the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.38; steer_std=0.05 with
+# steer_set=stable 2.95; steer_std=0.03 with temperature=1.0 2.52 (left turn 3.19 -> 2.46, PTE ~0.4 ->
+# ~0.7 cm); horizon=24 3.79; w_smooth=2, scheme=lattice and reference_mode=lookahead (the thesis' single
+# waypoint) lost the block. None reaches DFC < 1 cm: in MuJoCo's soft contact the block slips along the
+# bumper by a fixed amount per metre that grows faster than the steering and with its jitter
+# (experiments/creep_study.py); an ideal constant-steering push along this semicircle already has
+# DFC 2.2 cm. Quieter sampling removes only the jitter's share.
 PRESETS: dict[str, tuple[str, ...]] = {
     "thesis": ("mpc.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
-    "best": ("mpc.steer_set=stable", "mpc.steer_std=0.05"),  # lowest DFC of the sweep (still above 1 cm)
+    "best": ("mpc.steer_std=0.03", "mpc.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
 }
 
 
