@@ -86,6 +86,9 @@ ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
 PRESETS: dict[str, tuple[str, ...]] = {
     "thesis": ("mpc.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
     "best": ("mpc.steer_std=0.03", "mpc.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
+    # The stable model with the slip law fitted to the default dataset (wheeled car, default scene) by
+    # `pushjax train stable --data DATA --out DIR`; refit it for another scene. Only the stable MPC reads it.
+    "slip": ("model.stable.slip=[0.0526,-0.1997,3.601]",),
 }
 
 

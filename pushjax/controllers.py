@@ -1,7 +1,8 @@
 """Builds a ready MPC for each controller of the thesis: lstm, gp, transformer, stable, mjx.
 
 ``build_mpc(settings, name)`` returns an :class:`~pushjax.mpc.MPC` whose model and parameters match
-the scene: the stable-push MPC uses the stable steering set of the mechanics (as in the thesis),
+the scene: the stable-push MPC uses the stable steering set of the mechanics (as in the thesis) and
+the glued block, or the slip law of ``model.stable`` or of a ``run.model_dir`` from ``pushjax train stable``,
 the MJX oracle rolls out the simulator itself, and the learned models load a checkpoint
 (``run.model_dir``, or the small LSTM shipped with the package).
 """
@@ -46,7 +47,11 @@ def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = N
     if name == "stable":
         if cfg.steer_set == "car":  # the thesis' stable-push MPC keeps to the stable steering set
             cfg = dataclasses.replace(cfg, steer_set="ellipsoid")
-        model = StableModel(dt=cfg.step_dt, car_params=scene.car)
+        stable_cfg = settings.model.stable
+        directory = model_dir or settings.run.model_dir
+        if directory:  # a slip law fitted by `pushjax train stable`
+            stable_cfg = load_learned(name, directory)[0].config
+        model = StableModel(dt=cfg.step_dt, car_params=scene.car, config=stable_cfg)
         return MPC(cfg, model, None, scene)
     if name == "mjx":
         from pushjax.models.mjx_model import MjxModel

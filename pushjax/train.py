@@ -321,6 +321,20 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
                     "samples_per_s": model.config.fit_steps * model.config.fit_points * model.config.restarts / wall}
 
 
+def train_stable(model, train: Sequence[Trajectory]):
+    """Fits the stable model's slip law (:func:`pushjax.models.stable.fit_slip`); returns ``(model, log)``
+    with ``log["slip"]`` the coefficients and ``log["rms_m"]`` the residual per control period in contact."""
+    from pushjax.models.stable import StableConfig, fit_slip, slip_regression
+
+    t = time.perf_counter()
+    slip = fit_slip(train)
+    x, y = slip_regression(train)
+    rms = float(np.sqrt(np.mean((x @ np.asarray(slip) - y) ** 2)))
+    return dataclasses.replace(model, config=StableConfig(slip=slip)), {
+        "steps": [1], "train_loss": [rms], "val_loss": [None], "wall_s": time.perf_counter() - t,
+        "slip": list(slip), "rms_m": rms, "transitions": int(len(y))}
+
+
 def plot_loss(log: dict, path: Path, title: str) -> Path:
     from pushjax.plots import _pyplot
 
@@ -350,8 +364,8 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
     seconds of training. Returns a summary (wall time s, samples/s, compile s, steady-state ms per
     step, steps done, final loss, paths).
     """
-    if name not in registry.LEARNED:
-        raise ValueError(f"model name {name!r} cannot be trained; expected one of {', '.join(registry.LEARNED)}")
+    if name not in registry.TRAINABLE:
+        raise ValueError(f"model name {name!r} cannot be trained; expected one of {', '.join(registry.TRAINABLE)}")
     dataset = data_lib.load(data_dir)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -359,7 +373,8 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
     spec_path = out / checkpoint.SPEC
     if resume and spec_path.exists():
         old = checkpoint.read_spec(out)
-        if old.get("name") != name or old.get("config") != checkpoint.model_spec(model)["config"]:
+        same_config = name == "stable" or old.get("config") == checkpoint.model_spec(model)["config"]  # refits replace
+        if old.get("name") != name or not same_config:
             raise ValueError(f"--out {out} holds a different model ({old.get('name')}); use another directory "
                              "or --fresh")
     if not resume:
@@ -371,16 +386,19 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
     trn, tst = dataset.split("train"), dataset.split("test")
     if name == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
+    elif name == "stable":
+        (model, log), params = train_stable(model, trn), None
     else:
         params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress,
                                     time_limit_s=time_limit_s)
     meta = {"dataset": str(data_dir), "dataset_seed": dataset.manifest.get("seed"),
-            "train": config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
+            "train": None if name == "stable" else config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
             "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None,
             "compile_s": log.get("compile_s"), "step_ms": log.get("step_ms"), "steps_done": log.get("steps_done"),
             "stopped_at": log.get("stopped_at")}
     checkpoint.save(out, model, params, meta)
     data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
-    plot = plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
+    plot = None if name == "stable" else plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
     keys = ("wall_s", "samples_per_s", "final_loss", "compile_s", "step_ms", "steps_done", "stopped_at")
-    return {"model": name, "out": str(out), "loss_curve": str(plot), **{k: meta[k] for k in keys}}
+    extra = {"slip": log["slip"], "rms_m": log["rms_m"]} if name == "stable" else {}
+    return {"model": name, "out": str(out), "loss_curve": str(plot) if plot else None, **{k: meta[k] for k in keys}, **extra}

@@ -58,4 +58,4 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory):
 
 def test_untrainable_name_is_refused(tmp_path):
     with pytest.raises(ValueError, match="cannot be trained"):
-        train_lib.train("stable", tmp_path, tmp_path / "o", Settings(), progress=False)
+        train_lib.train("mjx", tmp_path, tmp_path / "o", Settings(), progress=False)

@@ -20,6 +20,11 @@ def _train(args) -> int:
                               progress=not args.quiet)
     if args.json:
         print(json.dumps(summary, indent=2))
+    elif args.model == "stable":
+        slip = ",".join(f"{c:.6g}" for c in summary["slip"])
+        print(f"fitted the stable model's slip law in {summary['wall_s']:.1f} s: slip = [{slip}], residual "
+              f"{100 * summary['rms_m']:.4g} cm per period; model in {summary['out']}. Use it with "
+              f"--set run.model_dir={summary['out']} or --set model.stable.slip=[{slip}]")
     else:
         sps = summary["samples_per_s"]
         print(f"trained {summary['model']} in {summary['wall_s']:.1f} s"
@@ -42,7 +47,9 @@ def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts
     dataset = data_lib.load(data_dir)
     test = dataset.split("test")
     plan = evaluate.make_plan(test, distances, samples, starts, seed, full_min=full_min)
-    results = {model.name: evaluate.evaluate(model, params, test, plan, keep_paths)}
+    # A fitted stable model sits beside the glued baseline of the same name.
+    key = f"{model.name}-fitted" if model.name in baselines else model.name
+    results = {key: evaluate.evaluate(model, params, test, plan, keep_paths)}
     for name in baselines:
         base = registry.build(name, dt=model.dt, car_params=model.car_params)
         results[name] = evaluate.evaluate(base, None, test, plan, keep_paths)
@@ -74,10 +81,11 @@ def _evaluate(args) -> int:
 
 
 def register(sub, common) -> None:
-    from pushjax.models.registry import LEARNED
+    from pushjax.models.registry import TRAINABLE
 
-    p = sub.add_parser("train", parents=[common], help="train a pushing dynamics model on a dataset")
-    p.add_argument("model", choices=LEARNED)
+    p = sub.add_parser("train", parents=[common], help="train a pushing dynamics model on a dataset "
+                                                       "(stable: fit its slip law)")
+    p.add_argument("model", choices=TRAINABLE)
     p.add_argument("--data", required=True, metavar="DIR", help="dataset from `pushjax generate`")
     p.add_argument("--out", required=True, metavar="DIR", help="model directory (resumes if it holds a run)")
     p.add_argument("--small", action="store_true", help="a small model and few steps (CPU, tests)")

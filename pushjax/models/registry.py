@@ -1,7 +1,7 @@
 """Model names, their configs, and a factory: ``build(name, config) -> PushModel``.
 
-Learned models (``lstm``, ``gp``, ``transformer``) take their architecture config; ``stable`` and
-``constant_velocity`` take none; ``mjx`` needs ``env=PushEnv(...)``. ``ModelConfig`` is the
+Learned models (``lstm``, ``gp``, ``transformer``) take their architecture config, ``stable`` its slip
+law (:class:`~pushjax.models.stable.StableConfig`; default: the glued block), ``constant_velocity`` none; ``mjx`` needs ``env=PushEnv(...)``. ``ModelConfig`` is the
 ``model`` section of :class:`pushjax.settings.Settings`.
 """
 
@@ -15,20 +15,24 @@ from pushjax.config import Validated, param
 from pushjax.models.base import PushModel
 from pushjax.models.gp import GPConfig, GPModel
 from pushjax.models.lstm import LSTMConfig, LSTMModel
+from pushjax.models.stable import StableConfig, StableModel
 from pushjax.models.transformer import TransformerConfig, TransformerModel
 
 LEARNED = ("lstm", "gp", "transformer")
+TRAINABLE = LEARNED + ("stable",)  # `pushjax train`: the networks and GP learn, the stable model fits its slip
 NAMES = LEARNED + ("stable", "constant_velocity", "mjx")
-CONFIGS = {"lstm": LSTMConfig, "gp": GPConfig, "transformer": TransformerConfig}
+CONFIGS = {"lstm": LSTMConfig, "gp": GPConfig, "transformer": TransformerConfig, "stable": StableConfig}
 
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig(Validated):
-    """Architecture of each learned model (``--set model.lstm.hidden=128``)."""
+    """Architecture of each learned model (``--set model.lstm.hidden=128``) and the stable model's
+    slip law (``--set model.stable.slip=[c1,c2,c3]``)."""
 
     lstm: LSTMConfig = param(LSTMConfig())
     gp: GPConfig = param(GPConfig())
     transformer: TransformerConfig = param(TransformerConfig())
+    stable: StableConfig = param(StableConfig())
 
 
 def model_config(name: str, config: Any = None):
@@ -61,9 +65,7 @@ def build(name: str, config: Any = None, *, dt: float = 0.02,
     if name == "transformer":
         return TransformerModel(config=model_config(name, config), **common)
     if name == "stable":
-        from pushjax.models.stable import StableModel
-
-        return StableModel(**common)
+        return StableModel(config=model_config(name, config), **common)
     if name == "constant_velocity":
         from pushjax.models.baselines import ConstantVelocityModel
 
