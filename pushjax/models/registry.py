@@ -1,8 +1,9 @@
 """Model names, their configs, and a factory: ``build(name, config) -> PushModel``.
 
-Learned models (``lstm``, ``gp``, ``transformer``) take their architecture config, ``stable`` its slip
-law (:class:`~pushjax.models.stable.StableConfig`; default: the glued block), ``constant_velocity`` none; ``mjx`` needs ``env=PushEnv(...)``. ``ModelConfig`` is the
-``model`` section of :class:`pushjax.settings.Settings`.
+Learned models (``lstm``, ``gp``, ``transformer``) take their architecture config, ``stable`` its
+slip law (:class:`~pushjax.models.stable.StableConfig`; default: the glued block), ``constant_velocity``
+none; ``mjx`` needs ``env=PushEnv(...)``. ``ModelConfig`` is the ``model`` section of
+:class:`pushjax.settings.Settings`.
 """
 
 from __future__ import annotations
