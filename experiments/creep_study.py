@@ -48,6 +48,10 @@ CONTACT_VARIANTS = {  # name -> (scene changes, physics changes, noslip iteratio
     "ground mu 0.25": ({"friction_block_ground": 0.25}, {}, 0),
     "timestep 0.5 ms": ({}, {"timestep": 0.0005}, 0),
     "solver 50 iterations": ({}, {"iterations": 50, "ls_iterations": 50}, 0),
+    # The original work's impratio: with our 4 solver iterations CPU MuJoCo does not converge (the block
+    # slips even on a straight push); 50 iterations do.
+    "impratio 5": ({}, {"impratio": 5.0}, 0),
+    "impratio 5 + 50 iterations": ({}, {"impratio": 5.0, "iterations": 50, "ls_iterations": 50}, 0),
 }
 
 
