@@ -81,8 +81,8 @@ ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
 # ~0.7 cm); horizon=24 3.79; w_smooth=2, scheme=lattice and reference_mode=lookahead (the thesis' single
 # waypoint) lost the block. None reaches DFC < 1 cm: in MuJoCo's soft contact the block slips along the
 # bumper by a fixed amount per metre that grows faster than the steering and with its jitter
-# (experiments/creep_study.py); an ideal constant-steering push along this semicircle already has
-# DFC 2.2 cm. Quieter sampling removes only the jitter's share.
+# (experiments/creep_study.py); a constant-steering push along this semicircle has DFC 2.2 cm.
+# Quieter sampling removes only the jitter's share.
 PRESETS: dict[str, tuple[str, ...]] = {
     "thesis": ("mpc.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
     "best": ("mpc.steer_std=0.03", "mpc.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
