@@ -324,11 +324,11 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
 def train_stable(model, train: Sequence[Trajectory]):
     """Fits the stable model's slip law (:func:`pushjax.models.stable.fit_slip`); returns ``(model, log)``
     with ``log["slip"]`` the coefficients and ``log["rms_m"]`` the residual per control period in contact."""
-    from pushjax.models.stable import StableConfig, fit_slip, slip_regression
+    from pushjax.models.stable import StableConfig, slip_regression, solve_slip
 
     t = time.perf_counter()
-    slip = fit_slip(train)
-    x, y = slip_regression(train)
+    x, y = slip_regression(train)  # once: the fit and its residual share the rows
+    slip = solve_slip(x, y)
     rms = float(np.sqrt(np.mean((x @ np.asarray(slip) - y) ** 2)))
     return dataclasses.replace(model, config=StableConfig(slip=slip)), {
         "steps": [1], "train_loss": [rms], "val_loss": [None], "wall_s": time.perf_counter() - t,

@@ -103,7 +103,11 @@ def fit_slip(trajectories: Sequence, min_transitions: int = 10) -> tuple[float, 
 
     Raises ValueError with fewer than ``min_transitions`` control periods in contact.
     """
-    x, y = slip_regression(trajectories)
+    return solve_slip(*slip_regression(trajectories), min_transitions=min_transitions)
+
+
+def solve_slip(x: np.ndarray, y: np.ndarray, min_transitions: int = 10) -> tuple[float, float, float]:
+    """The least-squares (c1, c2, c3) for the rows ``x (N, 3)``, ``y (N,)`` of :func:`slip_regression`."""
     if len(y) < min_transitions:
         raise ValueError(f"fit_slip needs at least {min_transitions} control periods in contact, got {len(y)}")
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)
