@@ -3,7 +3,8 @@
 Each control period: build the model's :class:`~pushjax.models.base.History` from ring buffers,
 call the MPC (one jitted step), apply the command in the simulator for ``sim.control_dt`` s, record.
 A loop ends at the goal (block within ``goal_tolerance`` of the path's end), when the simulator
-reports lost contact, or at the time limit. Loops run in jitted chunks of ``chunk`` periods.
+reports lost contact, when the block has passed the goal without reaching it (``lost_reason``
+``OVERSHOT``), or at the time limit. Loops run in jitted chunks of ``chunk`` periods.
 
 A batch of loops is one ``vmap`` of the same program. Per loop it may vary (see :class:`Variations`)
 the start (lateral offset, heading), the block's physics (block-floor and block-bumper friction,
@@ -39,6 +40,7 @@ from pushjax.sim.env import LOST_REASONS, PushEnv, State, yaw_quat
 from pushjax.sim.scene import build_mjcf
 
 CONTROLLERS = ("lstm", "gp", "transformer", "stable", "mjx")
+OVERSHOT = "block passed the goal"  # the log's lost_reason of a loop that missed the goal and went on
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,6 +179,7 @@ class LoopState(struct.PyTreeNode):
     length: jax.Array     # () valid history rows
     done: jax.Array       # ()
     success: jax.Array    # ()
+    overshot: jax.Array   # () ended because the block passed the goal without reaching it
     steps: jax.Array      # () control periods taken
     limit: jax.Array      # () control periods allowed (the loop's time limit)
     noise_key: jax.Array  # (2,) PRNG key of the observation noise
@@ -250,7 +253,7 @@ class ClosedLoop:
         first = History(block_rel=rel, control=ctl, length=length, car=env_state.obs.car) if self.mpc.streaming else None
         return LoopState(env=env_state, mpc=self.mpc.init(key, history=first), rel=rel, ctl=ctl,
                          length=length, done=jnp.zeros((), bool),
-                         success=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
+                         success=jnp.zeros((), bool), overshot=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
                          limit=jnp.asarray(limit, jnp.int32), noise_key=noise_key, noise_std=std)
 
     def _shift_block(self, state: State, delta) -> State:
@@ -282,9 +285,11 @@ class ClosedLoop:
         # Goal and loss are judged on the true pose, never on the noisy observation.
         at_goal = jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol
         lost = env_state.lost != 0
+        overshot = _passed_goal(reference, mpc_state.progress, env_state.obs.block[:2], self.tol) & ~at_goal
         new = LoopState(env=env_state, mpc=mpc_state, rel=rel, ctl=ctl,
                         length=jnp.minimum(s.length + 1, self.n_hist),
-                        done=at_goal | lost | (s.steps + 1 >= s.limit), success=at_goal & ~lost,
+                        done=at_goal | lost | overshot | (s.steps + 1 >= s.limit), success=at_goal & ~lost,
+                        overshot=overshot & ~lost,
                         steps=s.steps + 1, limit=s.limit, noise_key=s.noise_key, noise_std=s.noise_std)
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
         observed = jnp.where(s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std),
@@ -507,6 +512,15 @@ def _committed(tree):
     return jax.device_put(tree, jax.local_devices()[0])
 
 
+def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):
+    """True once the block has gone more than ``tolerance`` past the goal along the path's final
+    heading while the MPC's progress is on the last segment: a pusher cannot back up to the goal, so
+    driving on to the time limit would only add distance to the path tracking error."""
+    goal = reference.goal
+    beyond = jnp.dot(block_xy - goal[:2], jnp.stack([jnp.cos(goal[2]), jnp.sin(goal[2])]))
+    return (progress >= reference.s[-2]) & (beyond > tolerance)
+
+
 def _with_leaves(model, idx, leaves):
     """``model`` with its flattened leaves at positions ``idx`` replaced by ``leaves``."""
     if not idx:
@@ -531,13 +545,14 @@ def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dic
         done = pick(rec.done)
         end = int(np.argmax(done)) + 1 if done.any() else len(done)
         lost = int(final.env.lost[i] if batched else final.env.lost)
+        overshot = bool(final.overshot[i] if batched else final.overshot)
         logs.append({
             "car": pick(rec.car)[:end], "block": pick(rec.block)[:end], "observed": pick(rec.observed)[:end],
             "slide": pick(rec.slide)[:end], "contact": pick(rec.contact)[:end],
             "command": pick(rec.command)[:end], "best_cost": pick(rec.best_cost)[:end],
             "stopped": pick(rec.stopped)[:end],
             "success": bool(final.success[i] if batched else final.success), "lost": lost,
-            "lost_reason": LOST_REASONS[lost], "steps": end, "finished": bool(done.any()),
+            "lost_reason": OVERSHOT if overshot else LOST_REASONS[lost], "steps": end, "finished": bool(done.any()),
             "final_state": jax.tree_util.tree_map(lambda x: x[i], final.env) if batched else final.env,
         })
     return logs

@@ -61,6 +61,8 @@ class MPCConfig(Validated):
     lattice_keep: int = param(0, lo=0, doc="lattice: keep this many by dispersion (0 = all)")
     lookahead: float = param(0.6, lo=0.0, hi=10.0, doc="m")
     reference_mode: str = param("timed", choices=("lookahead", "timed"), doc="lookahead: the thesis' single waypoint")
+    extend_reference: bool = param(True, doc="waypoints past the path's end continue along the goal's "
+                                   "heading (False: they stop at the goal, as in the thesis)")
     q_x: float = param(1.0, lo=0.0)
     q_y: float = param(1.0, lo=0.0)
     q_theta: float = param(0.0, lo=0.0)
@@ -324,10 +326,10 @@ class MPC:
         """(H, 3) reference poses for the horizon steps."""
         c = self.config
         if c.reference_mode == "lookahead":
-            return jnp.tile(reference.at(progress + c.lookahead), (c.horizon, 1))
+            return jnp.tile(reference.at(progress + c.lookahead, extend=c.extend_reference), (c.horizon, 1))
         # One waypoint per step, where the block should be at the nominal speed (beyond the thesis).
         t = jnp.arange(1, c.horizon + 1) * c.step_dt
-        return reference.at(progress + c.speed * t)
+        return reference.at(progress + c.speed * t, extend=c.extend_reference)
 
     def cost(self, block, rel, controls, ref):
         """Per-candidate cost (K,) of world block poses (K, H, 3) against reference poses (H, 3)."""

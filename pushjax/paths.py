@@ -130,19 +130,28 @@ class Reference(struct.PyTreeNode):
     def goal(self):
         return self.points[-1]
 
-    def at(self, s):
-        """Pose ``(..., 3)`` at arc lengths ``s (...)`` m (clipped to the path), linearly interpolated.
+    def at(self, s, extend: bool = False):
+        """Pose ``(..., 3)`` at arc lengths ``s (...)`` m, linearly interpolated.
+
+        Past the end, ``extend=False`` holds the goal pose; ``extend=True`` continues along the goal's
+        heading, so a tracker aims to pass through the goal on the path's tangent instead of turning
+        towards a point it is about to reach (the MPC's waypoints do this).
 
         ``from_points`` spaces the points evenly in arc length, so the segment is found by division
         rather than a search: on a GPU a search is a loop with a host round trip per iteration.
         """
         m = self.s.shape[0]
+        s = jnp.asarray(s, jnp.float32)
         u = jnp.clip(s, 0.0, self.length) * ((m - 1) / jnp.maximum(self.length, 1e-12))
         i = jnp.clip(jnp.floor(u).astype(jnp.int32), 0, m - 2)
         f = (u - i)[..., None]
         p0, p1 = self.points[i], self.points[i + 1]
         xy = p0[..., :2] + f * (p1[..., :2] - p0[..., :2])
         heading = p0[..., 2:] + f * se2.angle_diff(p1[..., 2:], p0[..., 2:])
+        if extend:
+            beyond = jnp.maximum(s - self.length, 0.0)[..., None]
+            g = self.points[-1]
+            xy = xy + beyond * jnp.stack([jnp.cos(g[2]), jnp.sin(g[2])])
         return jnp.concatenate([xy, heading], axis=-1)
 
     def nearest(self, xy, s_lo=None, s_hi=None):

@@ -143,6 +143,22 @@ def test_a_batch_runs_one_reference_and_time_limit_per_loop(loop, varied_batch):
 
 
 @pytest.mark.slow
+def test_a_loop_that_passes_the_goal_ends_there(loop):
+    """A goal 30 cm to the side of a 0.4 m push cannot be reached: the loop ends once the block is
+    past it along the path's final heading, not at the time limit."""
+    from pushjax.closed_loop import OVERSHOT
+
+    side = np.array([[0.0, 0.3], [0.4, 0.3]])
+    log = loop.run(side, max_time=6.0)[0]
+    assert log["finished"] and not log["success"] and log["lost"] == 0
+    assert log["lost_reason"] == OVERSHOT
+    tol = loop.tol
+    assert log["block"][-1, 0] > 0.4 + tol and log["steps"] < 300  # 6 s at 50 Hz
+    assert np.all(log["block"][:-1, 0] - 0.4 <= tol + 0.5 * 0.02 + 1e-3)  # it stopped at the first period past
+    assert score(log, side)["lost_reason"] == OVERSHOT
+
+
+@pytest.mark.slow
 def test_stop_ends_a_run_early_and_marks_it_unfinished(loop):
     calls = []
     log = loop.run(PATH, max_time=3.0, progress=calls.append, stop=lambda: True)[0]

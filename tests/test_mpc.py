@@ -193,6 +193,24 @@ def test_reference_lookup_interpolates_like_numpy():
         np.testing.assert_allclose(got[..., k], np.interp(s, grid, p[:, k]), atol=1e-4)
     heading = np.interp(s, grid, np.unwrap(p[:, 2]))
     np.testing.assert_allclose(np.cos(got[..., 2] - heading), 1.0, atol=1e-6)
+    # extend=True: the same inside the path, and past the end a straight line along the goal's heading.
+    ext = np.asarray(ref.at(jnp.asarray(s, jnp.float32), extend=True))
+    beyond = np.maximum(s - float(ref.length), 0.0)
+    goal = p[-1]
+    for k, trig in ((0, np.cos), (1, np.sin)):
+        np.testing.assert_allclose(ext[..., k], np.interp(s, grid, p[:, k]) + beyond * trig(goal[2]), atol=1e-4)
+    np.testing.assert_allclose(ext[..., 2], got[..., 2], atol=1e-6)
+    assert np.any(beyond > 0.1)  # the draw reaches past the end
+
+
+@pytest.mark.parametrize("extend", [False, True])
+def test_waypoints_past_the_end_follow_the_setting(extend):
+    ref = Reference.from_points(straight(1.0))
+    mpc = MPC(MPCConfig(samples=8, horizon=5, extend_reference=extend), StableModel(dt=0.12))
+    way = np.asarray(mpc.waypoints(ref, jnp.float32(0.9)))
+    expected_x = 0.9 + 0.5 * 0.12 * np.arange(1, 6)  # timed: speed x step_dt per horizon step
+    np.testing.assert_allclose(way[:, 0], expected_x if extend else np.minimum(expected_x, 1.0), atol=1e-5)
+    np.testing.assert_allclose(way[:, 1:], 0.0, atol=1e-6)
 
 
 def test_packed_host_history_gives_the_same_step():
