@@ -4,7 +4,9 @@ Each control period: build the model's :class:`~pushjax.models.base.History` fro
 call the MPC (one jitted step), apply the command in the simulator for ``sim.control_dt`` s, record.
 A loop ends at the goal (block within ``goal_tolerance`` of the path's end), when the simulator
 reports lost contact, when the block has passed the goal without reaching it (``lost_reason``
-``OVERSHOT``), or at the time limit. Loops run in jitted chunks of ``chunk`` periods.
+``OVERSHOT``), or at the time limit. Loops run in jitted chunks of ``chunk`` periods. The MPC runs
+every period, or, when ``mpc.control_dt`` is a multiple N of ``sim.control_dt``, every N periods with
+its command held in between (:func:`command_hold`).
 
 A batch of loops is one ``vmap`` of the same program. Per loop it may vary (see :class:`Variations`)
 the start (lateral offset, heading), the block's physics (block-floor and block-bumper friction,
@@ -32,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pushjax import metrics, se2
 from pushjax._mjx import mjx
-from pushjax.config import Validated, param
+from pushjax.config import ConfigError, Validated, param
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
@@ -230,6 +232,13 @@ class ClosedLoop:
                  mesh: Optional[Mesh] = None):
         self.env, self.mpc = env, mpc
         self.tol, self.chunk = goal_tolerance, chunk
+        self.hold = command_hold(mpc.config.control_dt, env.sim.control_dt)
+        if chunk % self.hold:
+            raise ValueError(f"chunk={chunk} control periods must be a whole number of MPC calls of "
+                             f"{self.hold} periods each (mpc.control_dt / sim.control_dt)")
+        if self.hold > 1 and mpc.streaming:
+            raise ValueError("mpc.stream_history feeds one history row per MPC call; with "
+                             f"mpc.control_dt = {self.hold} x sim.control_dt turn it off")
         self.n_hist = max(1, mpc.model.history_size)
         self.uses_sim = getattr(mpc.model, "name", "") == "mjx"
         self.mesh = mesh
@@ -268,6 +277,7 @@ class ClosedLoop:
         return state.replace(data=state.data.replace(qpos=q))
 
     def _period(self, env_model, mpc_params, s: LoopState, reference: Reference):
+        """One MPC call, then ``hold`` control periods under its command (records (hold, ...))."""
         sim_state = None
         if self.uses_sim:
             now = observation_noise(s.noise_key, s.steps, s.noise_std)
@@ -276,6 +286,14 @@ class ClosedLoop:
         history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car,
                           sim_state=sim_state)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
+        if self.hold == 1:
+            new, rec = self._apply(env_model, s, command, mpc_state, info, reference)
+            return new, jax.tree_util.tree_map(lambda x: x[None], rec)
+        return jax.lax.scan(lambda c, _: self._apply(env_model, c, command, mpc_state, info, reference), s, None,
+                            length=self.hold)
+
+    def _apply(self, env_model, s: LoopState, command, mpc_state, info, reference: Reference):
+        """One control period under ``command``: simulate, observe, judge goal and loss, record."""
         # The loop's own time limit governs, not the simulator's episode step limit.
         env_state = self.env._step(env_model, s.env.replace(done=jnp.zeros((), bool)), command)
         observed, obs_rel = _observe(env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std),
@@ -300,8 +318,9 @@ class ClosedLoop:
         return new, rec
 
     def _chunk_impl(self, env_model, mpc_params, s: LoopState, reference: Reference):
-        return jax.lax.scan(lambda c, _: self._period(env_model, mpc_params, c, reference), s, None,
-                            length=self.chunk)
+        s, rec = jax.lax.scan(lambda c, _: self._period(env_model, mpc_params, c, reference), s, None,
+                              length=self.chunk // self.hold)
+        return s, jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)
 
     def _chunk_vmapped(self, env_model, varied, mpc_params, s: LoopState, references: Reference, idx):
         """vmap of :meth:`_chunk_impl` over loops; ``varied`` holds the model leaves ``idx`` and
@@ -510,6 +529,18 @@ def _committed(tree):
         if isinstance(leaf, jax.Array) and leaf.committed:
             return jax.device_put(tree, leaf.sharding)
     return jax.device_put(tree, jax.local_devices()[0])
+
+
+def command_hold(mpc_dt: float, sim_dt: float) -> int:
+    """Control periods each MPC command is held for: ``mpc.control_dt / sim.control_dt``, a whole
+    number (an MPC slower than the loop, such as the MJX oracle on a CPU, replans less often). An MPC
+    period at or below the loop's gives 1 (a call every period)."""
+    ratio = mpc_dt / sim_dt
+    if ratio <= 1.0 + 1e-6:
+        return 1
+    if abs(ratio - round(ratio)) > 1e-6:
+        raise ConfigError(f"mpc.control_dt={mpc_dt} s must be a whole multiple of sim.control_dt={sim_dt} s")
+    return int(round(ratio))
 
 
 def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):

@@ -44,7 +44,8 @@ class MPCConfig(Validated):
     samples: int = param(1024, lo=1, hi=1 << 20, doc="K for mppi and cem (lattice: the library size)")
     horizon: int = param(12, lo=1, hi=1000, doc="H, horizon steps")
     step_dt: float = param(0.12, lo=1e-3, hi=2.0, doc="s per horizon step, a whole number of model steps (original: 0.125)")
-    control_dt: float = param(0.02, lo=1e-3, hi=2.0, doc="s between calls (warm starts shift by this)")
+    control_dt: float = param(0.02, lo=1e-3, hi=2.0, doc="s between calls (warm starts shift by this); in a closed "
+                              "loop a whole multiple of sim.control_dt holds each command that long")
     speed: float = param(0.5, lo=0.0, hi=10.0, doc="nominal speed, m/s (lattice: the speed of every sequence)")
     speed_min: float = param(0.0, lo=-10.0, hi=10.0, doc="m/s")
     speed_max: float = param(1.0, lo=0.0, hi=10.0, doc="m/s")

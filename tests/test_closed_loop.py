@@ -159,6 +159,27 @@ def test_a_loop_that_passes_the_goal_ends_there(loop):
 
 
 @pytest.mark.slow
+def test_a_slower_mpc_holds_each_command_for_its_period(loop):
+    """mpc.control_dt = 5 x sim.control_dt: one MPC call per 5 periods, its command held; the first
+    call sees the same state as the every-period loop's, so both start with the same command."""
+    slow = config_lib.override(SETTINGS, ["mpc.control_dt=0.1"])
+    held = ClosedLoop(loop.env, build_mpc(slow, "stable"), chunk=SETTINGS.run.chunk)
+    assert held.hold == 5
+    log = held.run(PATH, max_time=1.0)[0]
+    u = log["command"]
+    assert log["steps"] == 50 and u.shape == (50, 2)
+    blocks = u.reshape(10, 5, 2)
+    np.testing.assert_array_equal(blocks, np.repeat(blocks[:, :1], 5, axis=1))
+    assert np.any(np.abs(np.diff(blocks[:, 0, 1])) > 0)  # it did replan
+    first = loop.run(PATH, max_time=0.02)[0]["command"][0]
+    np.testing.assert_allclose(u[0], first, atol=1e-6)
+    with pytest.raises(ValueError, match="whole number of MPC calls"):
+        ClosedLoop(loop.env, build_mpc(slow, "stable"), chunk=12)
+    with pytest.raises(ConfigError, match="whole multiple"):
+        ClosedLoop(loop.env, build_mpc(config_lib.override(SETTINGS, ["mpc.control_dt=0.05"]), "stable"))
+
+
+@pytest.mark.slow
 def test_stop_ends_a_run_early_and_marks_it_unfinished(loop):
     calls = []
     log = loop.run(PATH, max_time=3.0, progress=calls.append, stop=lambda: True)[0]
