@@ -72,6 +72,9 @@ FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # 64 candidates, 6 steps and its own physics at 0.01 s (the plant keeps 0.002 s) a control step is 72
 # sequential physics steps of 64 worlds per loop.
 CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6", "mpc.oracle_timestep=0.01")}
+# On a CPU the oracle replans every 5 control periods (10 Hz) and holds its command in between: at 50 Hz
+# one loop takes an hour there. A --set of the same field wins.
+CPU_CONTROLLER_OVERRIDES = {"mjx": ("mpc.control_dt=0.1",)}
 # In every mode: the LSTM carries its state between periods (one cell per period, not its window); on
 # held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
 ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
@@ -556,6 +559,9 @@ def main(argv=None) -> int:
     for name in names:
         extra_over = (list(ALWAYS_OVERRIDES.get(name, ()))
                       + list(CONTROLLER_OVERRIDES.get(name, ())))
+        if backend == "cpu" and mode != "quick":
+            given = {item.partition("=")[0] for item in args.set}
+            extra_over += [o for o in CPU_CONTROLLER_OVERRIDES.get(name, ()) if o.partition("=")[0] not in given]
         cs = config_lib.override(settings, extra_over) if extra_over else settings
         cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
         results["controller_overrides"][name] = extra_over
