@@ -286,7 +286,7 @@ class ClosedLoop:
         history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car,
                           sim_state=sim_state)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
-        if self.hold == 1:
+        if self.hold == 1:  # no inner loop: on a GPU each loop iteration costs a launch round trip
             new, rec = self._apply(env_model, s, command, mpc_state, info, reference)
             return new, jax.tree_util.tree_map(lambda x: x[None], rec)
         return jax.lax.scan(lambda c, _: self._apply(env_model, c, command, mpc_state, info, reference), s, None,
@@ -547,8 +547,7 @@ def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):
     """True once the block has gone more than ``tolerance`` past the goal along the path's final
     heading while the MPC's progress is on the last segment: a pusher cannot back up to the goal, so
     driving on to the time limit would only add distance to the path tracking error."""
-    goal = reference.goal
-    beyond = jnp.dot(block_xy - goal[:2], jnp.stack([jnp.cos(goal[2]), jnp.sin(goal[2])]))
+    beyond = jnp.dot(block_xy - reference.goal[:2], reference.goal_direction)
     return (progress >= reference.s[-2]) & (beyond > tolerance)
 
 

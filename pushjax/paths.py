@@ -130,6 +130,11 @@ class Reference(struct.PyTreeNode):
     def goal(self):
         return self.points[-1]
 
+    @property
+    def goal_direction(self):
+        """(2,) unit vector of the path's heading at the goal."""
+        return jnp.stack([jnp.cos(self.goal[2]), jnp.sin(self.goal[2])])
+
     def at(self, s, extend: bool = False):
         """Pose ``(..., 3)`` at arc lengths ``s (...)`` m, linearly interpolated.
 
@@ -149,9 +154,7 @@ class Reference(struct.PyTreeNode):
         xy = p0[..., :2] + f * (p1[..., :2] - p0[..., :2])
         heading = p0[..., 2:] + f * se2.angle_diff(p1[..., 2:], p0[..., 2:])
         if extend:
-            beyond = jnp.maximum(s - self.length, 0.0)[..., None]
-            g = self.points[-1]
-            xy = xy + beyond * jnp.stack([jnp.cos(g[2]), jnp.sin(g[2])])
+            xy = xy + jnp.maximum(s - self.length, 0.0)[..., None] * self.goal_direction
         return jnp.concatenate([xy, heading], axis=-1)
 
     def nearest(self, xy, s_lo=None, s_hi=None):
