@@ -70,14 +70,24 @@ FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # Per-controller overrides on top of the mode's (in every mode): the MJX oracle simulates K x H x
 # (step_dt / physics dt) physics steps per control step (1024 x 12 x 60 by default), too many. With
 # 64 candidates, 6 steps and its own physics at 0.01 s (the plant keeps 0.002 s) a control step is 72
-# sequential physics steps of 64 worlds per loop.
+# sequential physics steps of 64 worlds per loop. In all of these a --set of the same field wins.
 CONTROLLER_OVERRIDES = {"mjx": ("mpc.samples=64", "mpc.horizon=6", "mpc.oracle_timestep=0.01")}
 # On a CPU the oracle replans every 5 control periods (10 Hz) and holds its command in between: at 50 Hz
-# one loop takes an hour there. A --set of the same field wins.
+# one loop takes an hour there.
 CPU_CONTROLLER_OVERRIDES = {"mjx": ("mpc.control_dt=0.1",)}
 # In every mode: the LSTM carries its state between periods (one cell per period, not its window); on
 # held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
 ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
+
+
+def controller_overrides(name: str, user_set: list[str], *, cpu: bool) -> list[str]:
+    """The per-controller overrides of ``name``, less any field the user's ``--set`` names (a --set wins)."""
+    given = {item.partition("=")[0].strip() for item in user_set}
+    extra = (list(ALWAYS_OVERRIDES.get(name, ())) + list(CONTROLLER_OVERRIDES.get(name, ()))
+             + list(CPU_CONTROLLER_OVERRIDES.get(name, ()) if cpu else ()))
+    return [o for o in extra if o.partition("=")[0] not in given]
+
+
 # Named settings presets (``--preset``), from sweeps with experiments/tune_stable.py of the stable MPC on
 # the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.38; steer_std=0.05 with
 # steer_set=stable 2.95; steer_std=0.03 with temperature=1.0 2.52 (left turn 3.19 -> 2.46, PTE ~0.4 ->
@@ -557,11 +567,7 @@ def main(argv=None) -> int:
         write_report(out, results, evals, enotes)
 
     for name in names:
-        extra_over = (list(ALWAYS_OVERRIDES.get(name, ()))
-                      + list(CONTROLLER_OVERRIDES.get(name, ())))
-        if backend == "cpu" and mode != "quick":
-            given = {item.partition("=")[0] for item in args.set}
-            extra_over += [o for o in CPU_CONTROLLER_OVERRIDES.get(name, ()) if o.partition("=")[0] not in given]
+        extra_over = controller_overrides(name, args.set, cpu=backend == "cpu" and mode != "quick")
         cs = config_lib.override(settings, extra_over) if extra_over else settings
         cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
         results["controller_overrides"][name] = extra_over

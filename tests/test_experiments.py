@@ -35,6 +35,17 @@ def test_find_evals_reads_nested_reports():
     assert found["lstm"]["single_step_cm"] == 0.2  # the first occurrence wins
 
 
+def test_controller_overrides_give_way_to_the_users_set():
+    full = thesis.controller_overrides("mjx", [], cpu=True)
+    assert "mpc.samples=64" in full and "mpc.control_dt=0.1" in full
+    mine = thesis.controller_overrides("mjx", ["mpc.samples=128", " mpc.control_dt =0.02"], cpu=True)
+    assert not any(o.startswith(("mpc.samples=", "mpc.control_dt=")) for o in mine)
+    assert "mpc.horizon=6" in mine and "mpc.oracle_timestep=0.01" in mine
+    assert "mpc.control_dt=0.1" not in thesis.controller_overrides("mjx", [], cpu=False)
+    assert thesis.controller_overrides("lstm", ["mpc.stream_history=false"], cpu=False) == []
+    assert thesis.controller_overrides("stable", [], cpu=True) == []
+
+
 @pytest.mark.slow
 def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
     evals = tmp_path / "eval.json"
