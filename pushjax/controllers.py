@@ -28,7 +28,10 @@ def load_learned(name: str, model_dir: Optional[str] = None):
     from pushjax.models import checkpoint
 
     directory = Path(model_dir) if model_dir else SHIPPED.get(name)
-    if directory is None or not Path(directory).exists():
+    if model_dir and not directory.exists():
+        raise ConfigError(f"run.model_dir={model_dir}: no such directory (a model written by "
+                          f"`pushjax train {name} --out MODEL_DIR`)")
+    if directory is None or not directory.exists():
         raise ConfigError(f"controller '{name}' needs a trained model: run `pushjax train {name} --data DIR "
                           f"--out MODEL_DIR` and pass --set run.model_dir=MODEL_DIR")
     model, params, _ = checkpoint.load(directory)

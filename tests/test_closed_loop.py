@@ -274,7 +274,7 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys):
 def test_learned_controller_without_checkpoint_says_how_to_train(tmp_path):
     with pytest.raises(ConfigError, match="pushjax train gp"):
         build_mpc(SETTINGS, "gp")
-    with pytest.raises(ConfigError, match="pushjax train lstm"):
+    with pytest.raises(ConfigError, match="missing: no such directory.*pushjax train lstm"):
         build_mpc(SETTINGS, "lstm", model_dir=str(tmp_path / "missing"))
 
 

@@ -111,5 +111,5 @@ def test_cli_fits_the_slip_and_the_controller_and_evaluation_use_it(tmp_path, tm
     report = json.loads(capsys.readouterr().out)
     assert set(report["models"]) == {"stable-fitted", "stable", "constant_velocity"}
     lstm_dir = tmp_path / "nothing"
-    with pytest.raises(ConfigError, match="needs a trained model"):
+    with pytest.raises(ConfigError, match="no such directory"):
         build_mpc(settings_, "stable", model_dir=str(lstm_dir))
