@@ -32,9 +32,11 @@ WAYPOINT = np.array([1.0, 0.3])
 # Model variants: the LSTM with its history carried between calls, and without the fused kernel.
 VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel": "bf16"},
             "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
-            "lstm-stream-bf16-hoist": {"stream_history": True}}
-# Variants whose params carry a kernel set up here (launch options MPCConfig does not name).
-FUSED = {"lstm-stream-bf16-hoist": {"precision": "bf16", "hoist_controls": True}}
+            "lstm-stream-bf16-16x4": {"stream_history": True}, "lstm-stream-bf16-16x4-hoist": {"stream_history": True}}
+# Variants whose params carry a kernel set up here (launch options MPCConfig does not name): earlier
+# launch settings, against the defaults of lstm_kernel.launch_defaults that `lstm-stream-bf16` takes.
+FUSED = {"lstm-stream-bf16-16x4": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": False},
+         "lstm-stream-bf16-16x4-hoist": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": True}}
 
 
 def bench_model(model_name: str, step_dt: float):

@@ -162,6 +162,20 @@ def test_fused_kernel_equals_the_xla_rollout(cfg, hoist):
         model.fused_params(params, "fp8")
 
 
+def test_fused_kernel_launch_defaults_follow_the_padded_width():
+    from pushjax.models import lstm_kernel
+
+    for hidden, hp in ((20, 32), (128, 128), (200, 256)):
+        model = LSTMModel(config=LSTMConfig(hidden=hidden, history=4))
+        fused = model.fused_params(random_params(model, 1), "bf16")["fused"]
+        want = lstm_kernel.launch_defaults(hp)
+        assert (fused.hp, fused.block, fused.num_warps, fused.hoist_controls) == (
+            hp, want["block"], want["num_warps"], want["hoist_controls"])
+    assert lstm_kernel.launch_defaults(256)["block"] < lstm_kernel.launch_defaults(128)["block"]  # spills
+    with pytest.raises(ValueError, match="power of two"):
+        model.fused_params(random_params(model, 1), "bf16", block=24)
+
+
 def test_config_is_validated():
     from pushjax.config import ConfigError
 

@@ -16,7 +16,8 @@ Every width is zero-padded to a power of two, as Triton's blocks need. Padded hi
 zero and stay there, so the result equals :meth:`LSTMModel.rollout_world`; a test checks that in
 interpreter mode. Products run with bfloat16 weights (``precision="bf16"``, the default and the
 fastest), in TF32 (``"tf32"``) or in full float32 (``"ieee"``). The per-step weight reads bound the
-kernel. On an H100 only bf16 beats XLA's rollout, by 1.9x at K=4096, H=30 (BENCHMARKS.md).
+kernel. On an H100 only bf16 beats XLA's rollout, by 2.1x at K=4096, H=30 with hidden 128; with 200
+hidden units (padded to 256) it spills registers and is slower than XLA (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -63,15 +64,26 @@ class FusedLSTM(struct.PyTreeNode):
     hidden: int = struct.field(pytree_node=False)
     hp: int = struct.field(pytree_node=False)         # hidden padded to a power of two
     precision: str = struct.field(pytree_node=False)  # tf32 | ieee | bf16
-    block: int = struct.field(pytree_node=False, default=16)     # candidates per program
-    num_warps: int = struct.field(pytree_node=False, default=4)
+    block: int = struct.field(pytree_node=False, default=32)     # candidates per program
+    num_warps: int = struct.field(pytree_node=False, default=8)
     interpret: bool = struct.field(pytree_node=False, default=False)
     hoist_controls: bool = struct.field(pytree_node=False, default=False)
 
 
-def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_warps: int = 4,
-            interpret: bool | None = None, hoist_controls: bool = False) -> FusedLSTM:
-    """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs.
+def launch_defaults(hp: int) -> dict:
+    """Candidates per program, warps and hoisting for a hidden width padded to ``hp``, the fastest
+    measured in bf16 at K=4096, H=30 on an H100 (BENCHMARKS.md): 32 x 8 with hoisted controls at 128
+    (0.99 ms against XLA's 2.10); 16 x 8 hoisted at 256, where larger blocks spill registers (3.3 ms,
+    slower than XLA's 2.6)."""
+    if hp <= 128:
+        return {"block": 32, "num_warps": 8, "hoist_controls": True}
+    return {"block": 16, "num_warps": 8, "hoist_controls": True}
+
+
+def prepare(params: dict, config, precision: str = "bf16", block: int | None = None, num_warps: int | None = None,
+            interpret: bool | None = None, hoist_controls: bool | None = None) -> FusedLSTM:
+    """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs;
+    ``block``, ``num_warps`` and ``hoist_controls`` left None take :func:`launch_defaults`.
 
     ``hoist_controls``: the control encoder and its gate rows, which do not depend on the recurrent
     state, run before the kernel as a few large XLA products over all K x T controls; the kernel then
@@ -84,6 +96,12 @@ def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_
     ctrl = _mlp_layers(net["ctrl_enc"], POSE_IN)
     hid = config.hidden
     hp = _pow2(hid)
+    chosen = launch_defaults(hp)
+    block = chosen["block"] if block is None else int(block)
+    num_warps = chosen["num_warps"] if num_warps is None else int(num_warps)
+    hoist_controls = chosen["hoist_controls"] if hoist_controls is None else bool(hoist_controls)
+    if block < 1 or block & (block - 1) or num_warps < 1 or num_warps & (num_warps - 1):
+        raise ValueError(f"block={block}, num_warps={num_warps}: each must be a power of two")
     kernel = np.asarray(net["cell"]["gates"]["kernel"])
     bias = np.asarray(net["cell"]["gates"]["bias"])
     p, c = config.pose_features[-1], config.control_features[-1]
@@ -133,8 +151,8 @@ def prepare(params: dict, config, precision: str = "bf16", block: int = 16, num_
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
-    # Measured on an H100 (experiments/bench_lstm_kernel.py, hidden 128, K=4096, H=30): XLA 2.03 ms;
-    # bf16 with 16 candidates and 4 warps per program 1.07 ms; TF32 2.4-26 ms (larger blocks spill).
+    # Measured on an H100 (experiments/bench_lstm_kernel.py, hidden 128, K=4096, H=30): XLA 2.03-2.33 ms;
+    # bf16 1.07-1.28 ms at 16 x 4, 0.99 ms at 32 x 8 hoisted; TF32 2.4-26 ms (larger blocks spill).
     """Relative block poses ``(K, T, 3)`` of K rollouts from one LSTM state.
 
     ``c0, h0 (hidden,)``, ``rel0 (3,)``: the shared carry; ``controls (K, T, 2)`` raw (m/s, rad).
