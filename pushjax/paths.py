@@ -76,15 +76,13 @@ def parse(spec: str) -> np.ndarray:
     or ``file:PATH.json`` holding a list of [x, y] or [x, y, theta] points."""
     name, _, arg = spec.partition(":")
     if name == "file":
-        import json
-        from pathlib import Path
-
-        pts = np.asarray(json.loads(Path(arg).read_text()), dtype=float)
-        return pts
+        return _load_points(spec, arg)
     if name not in SHAPES:
         raise ValueError(f"path {spec!r}: unknown shape {name!r}; expected one of "
                          f"{', '.join(SHAPES)} or file:PATH.json")
     if not arg:
+        if name == "semicircle":
+            raise ValueError(f"path {spec!r}: a semicircle needs its radius in m, e.g. semicircle:5")
         return SHAPES[name]()
     try:
         value = float(arg)
@@ -93,6 +91,27 @@ def parse(spec: str) -> np.ndarray:
     if not (value > 0 and math.isfinite(value)):
         raise ValueError(f"path {spec!r}: argument must be a positive length in m")
     return SHAPES[name](value)
+
+
+def _load_points(spec: str, name: str) -> np.ndarray:
+    """The ``(N, 2 or 3)`` points of a ``file:PATH.json`` spec; ValueError naming the file otherwise."""
+    import json
+    from pathlib import Path
+
+    path = Path(name)
+    if not name or not path.is_file():
+        raise ValueError(f"path {spec!r}: {name or '(empty)'!s} is not a file")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ValueError(f"path {spec!r}: cannot read {name} as JSON ({e})") from None
+    try:
+        pts = np.asarray(data, dtype=float)
+    except (TypeError, ValueError):
+        pts = None
+    if pts is None or pts.ndim != 2 or pts.shape[1] not in (2, 3):
+        raise ValueError(f"path {spec!r}: {name} must hold a list of [x, y] or [x, y, theta] points")
+    return pts
 
 
 class Reference(struct.PyTreeNode):

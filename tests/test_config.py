@@ -67,6 +67,11 @@ def test_json_file_then_overrides(tmp_path):
         config_lib.load(Settings, path)
     with pytest.raises(ConfigError, match="does not exist"):
         config_lib.load(Settings, tmp_path / "missing.json")
+    with pytest.raises(ConfigError, match="is a directory"):
+        config_lib.load(Settings, tmp_path)
+    path.write_bytes(b"\xff\xfe{")
+    with pytest.raises(ConfigError, match="cannot be read"):
+        config_lib.load(Settings, path)
 
 
 def test_round_trip_through_json():

@@ -86,3 +86,23 @@ def test_car_block_inflation_covers_a_brute_force_check():
         # and it is not much more conservative than the exact outline (heading bin and sampling slack)
         assert blocked[b].sum() <= 1.8 * brute.sum()
     assert not blocked[0, 15, 10] and blocked[0, 15, 20]  # car behind the block: an obstacle ahead is free
+
+
+def test_empty_maps_refuse_non_finite_or_oversized_extents():
+    grid = occupancy.empty((-1.0, 1.0, 0.0, 0.5), 0.1)
+    assert grid.occupied.shape == (5, 20) and not grid.occupied.any()
+    for extent in ((0.0, float("inf"), 0.0, 1.0), (0.0, 1.0, float("nan"), 1.0), (0.0, 1.0, 0.0)):
+        with pytest.raises(occupancy.MapError, match="finite"):
+            occupancy.empty(extent, 0.1)
+    with pytest.raises(occupancy.MapError, match="resolution"):
+        occupancy.empty((0.0, 1.0, 0.0, 1.0), 0.0)
+    with pytest.raises(occupancy.MapError, match="allowed"):
+        occupancy.empty((0.0, 1e6, 0.0, 10.0), 0.05)
+
+
+def test_plan_command_checks_the_goal_before_sizing_the_map(capsys):
+    from pushjax.cli import main
+
+    for goal in (["inf", "1.5"], ["nan", "0"]):
+        assert main(["plan", "--start", "0", "0", "0", "--goal", *goal]) != 0
+        assert "must be two finite numbers" in capsys.readouterr().err

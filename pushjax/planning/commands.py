@@ -66,8 +66,9 @@ def _primitives(args) -> int:
 
 def _plan(args) -> int:
     from pushjax.planning import mprim, occupancy
-    from pushjax.planning.planner import planner_from_settings
+    from pushjax.planning.planner import check_start_goal, planner_from_settings
 
+    check_start_goal(args.start, args.goal)  # before the map is sized from them
     settings = _settings_with(args)
     prims = mprim.read(args.mprim) if args.mprim else None
     if args.map:

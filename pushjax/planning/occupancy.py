@@ -65,11 +65,23 @@ def from_array(occupied, resolution: float, origin=(0.0, 0.0)) -> OccupancyMap:
     return OccupancyMap(occ, float(resolution), (float(origin[0]), float(origin[1])))
 
 
+# The planner holds a few (headings, H, W) arrays per map: 4 M cells x 16 headings is ~1 GB of them.
+MAX_EMPTY_CELLS = 4_000_000
+
+
 def empty(extent, resolution: float) -> OccupancyMap:
     """An obstacle-free map covering ``extent`` = (x_min, x_max, y_min, y_max) m."""
-    x0, x1, y0, y1 = extent
+    if len(extent) != 4 or not all(math.isfinite(float(v)) for v in extent):
+        raise MapError(f"extent={list(extent)} must be four finite numbers x_min x_max y_min y_max (m)")
+    if not (math.isfinite(resolution) and resolution > 0):
+        raise MapError(f"resolution={resolution} must be > 0 m")
+    x0, x1, y0, y1 = (float(v) for v in extent)
     w = max(1, int(math.ceil((x1 - x0) / resolution - 1e-9)))
     h = max(1, int(math.ceil((y1 - y0) / resolution - 1e-9)))
+    if w * h > MAX_EMPTY_CELLS:
+        raise MapError(f"an empty map over x [{x0:g}, {x1:g}], y [{y0:g}, {y1:g}] m at {resolution} m cells "
+                       f"would have {float(w) * h:.3g} cells, over the {MAX_EMPTY_CELLS:,} allowed; use a coarser "
+                       f"resolution or a map file")
     return from_array(np.zeros((h, w), dtype=bool), resolution, (x0, y0))
 
 

@@ -155,10 +155,7 @@ class Planner:
 
     def check_query(self, start, goal_xy):
         """Raises ValueError for a start outside the map or in collision, or a goal outside the map."""
-        if len(start) != 3 or not all(math.isfinite(float(v)) for v in start):
-            raise ValueError(f"start={list(start)} must be three finite numbers x y theta (m, m, rad)")
-        if len(goal_xy) != 2 or not all(math.isfinite(float(v)) for v in goal_xy):
-            raise ValueError(f"goal={list(goal_xy)} must be two finite numbers x y (m)")
+        check_start_goal(start, goal_xy)
         x0, x1, y0, y1 = self.grid.extent
         if not self.grid.contains(start[0], start[1]):
             raise ValueError(f"start ({start[0]}, {start[1]}) m is outside the map "
@@ -235,6 +232,14 @@ class Planner:
         return PlanResult(True, "found", best * COST_UNIT, block, car, moves, recon, err, elapsed, iters)
 
 
+def check_start_goal(start, goal_xy) -> None:
+    """Raises ValueError unless ``start`` is three finite numbers and ``goal_xy`` two."""
+    if len(start) != 3 or not all(math.isfinite(float(v)) for v in start):
+        raise ValueError(f"start={list(start)} must be three finite numbers x y theta (m, m, rad)")
+    if len(goal_xy) != 2 or not all(math.isfinite(float(v)) for v in goal_xy):
+        raise ValueError(f"goal={list(goal_xy)} must be two finite numbers x y (m)")
+
+
 def planner_from_settings(settings, grid=None, prims=None, footprint: str | None = None,
                           extent=None, search: str = "auto") -> Planner:
     """A :class:`Planner` for ``settings`` (``settings.planner`` and the scene's car and block).
@@ -262,6 +267,7 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
 def plan_from_origin(settings, goal):
     """Plans a push from the origin (heading +x, where the simulator resets the block) to ``goal``
     (x, y) m on an empty map reaching 2 m beyond both; returns the planner's result."""
+    check_start_goal((0.0, 0.0, 0.0), goal)
     res = settings.planner.resolution
     extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
     return planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), tuple(goal))

@@ -1,0 +1,48 @@
+"""Path specs (``--path``): analytic shapes against closed-form end poses, files, and clear errors."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from pushjax.paths import parse
+
+
+@settings(max_examples=25, deadline=None)
+@given(radius=st.floats(0.2, 20.0))
+def test_shapes_end_where_geometry_says(radius):
+    semi = parse(f"semicircle:{radius}")
+    np.testing.assert_allclose(semi[-1], [0.0, 2 * radius, math.pi], atol=1e-9)
+    np.testing.assert_allclose(np.hypot(semi[:, 0], semi[:, 1] - radius), radius, atol=1e-9)
+    line = parse(f"straight:{radius}")
+    np.testing.assert_allclose(line[-1], [radius, 0.0, 0.0], atol=1e-12)
+    turn = parse(f"left-turn:{radius}")  # 1 m lead, quarter circle, 1 m exit
+    np.testing.assert_allclose(turn[-1], [1.0 + radius, radius + 1.0, math.pi / 2], atol=1e-9)
+    s = parse(f"s-turn:{radius}")
+    assert s[-1, 1] > 0 and abs(s[-1, 2]) < 1e-9  # shifted left, heading +x again
+
+
+def test_file_paths_load_points_and_refuse_anything_else(tmp_path):
+    good = tmp_path / "path.json"
+    good.write_text(json.dumps([[0, 0], [1, 0.5], [2, 1.0]]))
+    np.testing.assert_array_equal(parse(f"file:{good}"), [[0, 0], [1, 0.5], [2, 1.0]])
+    cases = {"object.json": json.dumps({"points": [[0, 0], [1, 0]]}), "ragged.json": "[[0, 0], [1]]",
+             "flat.json": "[0, 1, 2]", "wide.json": "[[0, 0, 0, 0]]", "broken.json": "[[0, 0],"}
+    for name, text in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(ValueError, match=name):
+            parse(f"file:{tmp_path / name}")
+    for missing in (str(tmp_path), str(tmp_path / "absent.json"), ""):
+        with pytest.raises(ValueError, match="is not a file"):
+            parse(f"file:{missing}")
+
+
+@pytest.mark.parametrize("spec, message", [("semicircle", "needs its radius"), ("wiggle:3", "unknown shape"),
+                                           ("straight:abc", "must be a number"), ("s-turn:-1", "positive"),
+                                           ("left-turn:inf", "positive"), ("semicircle:nan", "positive")])
+def test_bad_specs_say_what_is_wrong(spec, message):
+    with pytest.raises(ValueError, match=message):
+        parse(spec)
