@@ -52,6 +52,18 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     return out
 
 
+def make_out_dir(out) -> Path:
+    """``out`` as a created directory; ValueError naming it when it is a file or cannot be made."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"--out {out}: cannot create the directory ({e.strerror or e})") from None
+    return out
+
+
 def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
                    animate: bool = False) -> dict:
     """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
@@ -63,6 +75,7 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     from pushjax.paths import Reference
     from pushjax.sim.env import PushEnv
 
+    out = make_out_dir(out)  # before the loop: a bad --out must not cost the run
     run = settings.run
     env = PushEnv(settings.scene, settings.sim)
     mpc = build_mpc(settings)
@@ -91,8 +104,6 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     result.update(controller=run.controller, path=label, offset_m=run.offset, wall_s=round(wall, 2),
                   sim_time_s=round(len(log["block"]) * settings.sim.control_dt, 2), mpc_candidates=mpc.num_candidates,
                   horizon=settings.mpc.horizon, scheme=settings.mpc.scheme)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     plot = plot_run(log, np.asarray(path_points), out / "push.png",
                     f"{run.controller} MPC on {label}: success={result['success']}, "
                     f"PTE {100 * result['pte_m']:.1f} cm, DFC {100 * result['dfc_m']:.1f} cm",
@@ -142,11 +153,11 @@ def _demo(args) -> int:
 
     settings = load_settings(args)
     goal = tuple(args.goal)
+    out = make_out_dir(args.out)
     plan = plan_from_origin(settings, goal)
     if not plan.found:
         print(f"pushjax demo: the planner found no path to {goal}: {plan.message}")
         return 1
-    out = Path(args.out)
     result = run_experiment(settings, plan.block_path, out, f"planned path to ({goal[0]}, {goal[1]})",
                             animate=not args.no_animation)
     result.update(plan_cost_m=plan.cost, plan_time_s=plan.plan_time_s, goal=list(goal))

@@ -61,6 +61,10 @@ def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = N
         from pushjax.sim.env import PushEnv
 
         if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
+            ratio = settings.sim.control_dt / cfg.oracle_timestep
+            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+                raise ConfigError(f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
+                                  f"sim.control_dt={settings.sim.control_dt} s a whole number of times")
             scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))
         env = PushEnv(scene, settings.sim)
         model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)

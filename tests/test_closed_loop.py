@@ -256,6 +256,8 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys):
     assert (tmp_path / "push.png").stat().st_size > 5000
     assert main(["run", "--path", "spiral:3", "--out", str(tmp_path)]) == 2
     assert "spiral" in capsys.readouterr().err
+    assert main(args[:6] + [str(tmp_path / "metrics.json")] + args[7:]) == 2  # refused before the loop
+    assert "is a file" in capsys.readouterr().err
     # With recovery on, a push that never loses the block is one push and no approach.
     assert main(args[:6] + [str(tmp_path / "recover")] + args[7:] + ["--set", "run.recover=2"]) == 0
     rec = json.loads(capsys.readouterr().out)

@@ -163,6 +163,17 @@ def test_generate_command_json_summary(tmp_path, capsys, dataset):
         np.testing.assert_array_equal(a, b)
     assert main(["generate", "--out", str(out), "--set", "scene.friction_block_ground=-1"]) == 2
     assert "friction_block_ground" in capsys.readouterr().err
+    one = ["generate", "--trajectories", "1", "--out", str(tmp_path / "one"), "--quiet", "--seed", "0"]
+    for o in OVERRIDES[:2] + OVERRIDES[3:]:
+        one += ["--set", o]
+    assert main(one) == 0
+    assert "the test split is empty" in capsys.readouterr().err
+    assert main(["generate", "--out", str(tmp_path / "x"), "--coordinator", "host0:1234", "--process-id", "1"]) == 2
+    assert "--coordinator, --process-id need --distributed" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+    for count in ("0", "-3"):
+        assert main(["plot-data", str(out), "--out", str(tmp_path / "c.png"), "--count", count]) == 2
+        assert "at least one" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -114,5 +114,5 @@ def test_mjx_oracle_may_step_its_own_physics_coarser_than_the_plant():
     mpc = build_mpc(settings, "mjx")
     assert mpc.model.env.substeps == 2 and float(mpc.params.opt.timestep) == pytest.approx(0.01)
     assert settings.scene.physics.timestep == 0.002  # the plant keeps its own step
-    with pytest.raises(ConfigError, match="whole multiple"):
+    with pytest.raises(ConfigError, match="mpc.oracle_timestep=0.003 s must divide"):
         build_mpc(config_lib.override(settings, ["mpc.oracle_timestep=0.003"]), "mjx")

@@ -48,6 +48,10 @@ def _generate(args) -> int:
     if args.seed is not None:
         data = dataclasses.replace(data, seed=args.seed)
     settings = dataclasses.replace(settings, data=data)
+    stray = [flag for flag, value in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
+                                      ("--process-id", args.process_id)) if value is not None]
+    if stray and not args.distributed:  # else every host would write every shard on its own
+        raise ValueError(f"{', '.join(stray)} need --distributed")
     if args.distributed:
         import jax
 
@@ -61,6 +65,9 @@ def _generate(args) -> int:
 
         plot_trajectories(data_lib.load(args.out).trajectories, args.plot)
         summary["plot"] = str(args.plot)
+    if summary["test"] == 0:  # said now, not first by `pushjax evaluate`
+        print(f"pushjax generate: warning: the test split is empty ({summary['trajectories']} trajectories at "
+              f"data.test_fraction={settings.data.test_fraction}); evaluation needs at least one", file=sys.stderr)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
@@ -76,6 +83,8 @@ def _plot_data(args) -> int:
     from pushjax import data as data_lib
     from pushjax.plots import plot_trajectories
 
+    if args.count < 1:
+        raise ValueError(f"--count {args.count}: plot at least one trajectory")
     ds = data_lib.load(args.data)
     print(f"wrote {plot_trajectories(ds.trajectories, args.out, max_count=args.count)}")
     return 0
