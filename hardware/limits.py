@@ -13,7 +13,7 @@ from hardware.confio import in_range, require
 
 @dataclasses.dataclass(frozen=True)
 class Limits:
-    """Command limits of the MuSHR car (REFERENCE section 1).
+    """Command limits of the MuSHR car (its MuJoCo model and VESC configuration).
 
     ``max_speed`` m/s (|speed|, VESC config: about 0.93); ``min_steer`` / ``max_steer`` rad (the
     model's joint limit is +-0.38; the servo clip of the real car allows about -0.42..+0.32, applied

@@ -23,7 +23,7 @@ from pushjax.config import ConfigError, Validated, param
 
 @dataclasses.dataclass(frozen=True)
 class CarParams(Validated):
-    """Geometry and command limits of the MuSHR car (REFERENCE section 1)."""
+    """Geometry and command limits of the MuSHR car (from its MuJoCo model and the MuSHR VESC configuration)."""
 
     wheelbase: float = param(0.2965, lo=0.05, hi=2.0, lo_open=True, doc="axle to axle, m")
     track: float = param(0.23, lo=0.05, hi=2.0, doc="wheel centre to wheel centre across, m")

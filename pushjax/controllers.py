@@ -127,8 +127,15 @@ def hardware_controller(name: str, params: dict):
     from pushjax.settings import Settings
 
     params = dict(params or {})
+    given = params.pop("set", {})
+    # "set": {"mpc.samples": 64} or the CLI's ["mpc.samples=64"]
+    if isinstance(given, dict):
+        given = [f"{k}={v}" for k, v in given.items()]
+    elif not (isinstance(given, (list, tuple)) and all(isinstance(o, str) for o in given)):
+        raise ConfigError(f"controller params 'set' must map fields to values ({{\"mpc.samples\": 64}}) or list "
+                          f"\"field=value\" strings, got {given!r}")
     # The onboard loop sends every command off the device: read it from pinned host memory.
-    overrides = ["mpc.command_on_host=true"] + [f"{k}={v}" for k, v in params.pop("set", {}).items()]
+    overrides = ["mpc.command_on_host=true"] + list(given)
     settings = config_lib.override(Settings(), overrides)
     model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
     mpc = build_mpc(settings, model_name, params.pop("model_dir", None))

@@ -231,7 +231,7 @@ def stable_curvature_limits(mu, side, axle_to_face, depth=None, offset=0.0, bump
     Both are tightest at the block's far corner on the inside of the turn, which gives
     ``kappa_max = s / (depth/2 - axle_x + s (side/2 + offset))`` with ``s = min(mu, slope)``, and the
     mirror image for right turns. For a centred full-face contact this is
-    ``R_min = side/2 + (axle_to_face + depth) max(1, 1/mu)`` (REFERENCE section 4).
+    ``R_min = side/2 + (axle_to_face + depth) max(1, 1/mu)`` (Lynch and Mason's STABLE bound for any pressure distribution; checked in tests/test_mechanics.py).
     Arguments and return as :func:`ellipsoid_curvature_limits`.
     """
     depth = side if depth is None else depth

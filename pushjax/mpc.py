@@ -38,7 +38,7 @@ from pushjax.paths import Reference
 
 @dataclasses.dataclass(frozen=True)
 class MPCConfig(Validated):
-    """Controller settings; defaults follow the original work (REFERENCE section 6) where it had one."""
+    """Controller settings; defaults follow the original work's controller where it had one."""
 
     scheme: str = param("mppi", choices=("lattice", "mppi", "cem"))
     samples: int = param(1024, lo=1, hi=1 << 20, doc="K for mppi and cem (lattice: the library size)")

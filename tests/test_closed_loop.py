@@ -288,6 +288,11 @@ def test_hardware_binding_returns_finite_commands():
     ctrl.reset(obs)
     speed, steer = ctrl(obs)
     assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left
+    listed = make_controller("mpc_stable", {"set": ["mpc.samples=32"]})  # the CLI's form works too
+    assert listed.mpc.config.samples == 32 and listed.mpc.config.command_on_host
+    for bad in ("mpc.samples=32", {"mpc.nosuch": 1}, [32]):
+        with pytest.raises(ConfigError):
+            make_controller("mpc_stable", {"set": bad})
 
 
 def test_shipped_lstm_checkpoint_drives_the_mpc():

@@ -1,4 +1,4 @@
-"""Stable-pushing mechanics against closed forms and REFERENCE section 4."""
+"""Stable-pushing mechanics against closed forms and published values."""
 
 import math
 
@@ -68,7 +68,7 @@ def test_limit_surface_twist_wrench_inverse(vx, vy, w, c):
 def test_reference_section_4(mu, r_e, d_e, r_s, d_s):
     out = m.stable_push_set(mu, A, D, L)
     e, s = out["ellipsoid"], out["stable"]
-    # closed forms of REFERENCE section 4 to 1e-4, and its rounded table to its printed digits
+    # the closed forms to 1e-4, and its rounded table to its printed digits
     assert float(e["r_min"]) == pytest.approx((D + A / 2) / mu, abs=1e-4)
     assert float(s["r_min"]) == pytest.approx(A / 2 + (D + A) * max(1, 1 / mu), abs=1e-4)
     assert float(e["delta_max"]) == pytest.approx(math.atan(mu * L / (D + A / 2)), abs=1e-4)

@@ -1,6 +1,6 @@
 """MuSHR motor-controller adapter: speed to VESC ERPM, steering to servo position.
 
-Mapping (MuSHR VESC config, REFERENCE section 1): ``erpm = gain * speed + offset`` with gain -3500
+Mapping (MuSHR VESC config): ``erpm = gain * speed + offset`` with gain -3500
 ERPM per m/s and offset 0; ``servo = gain * steer + offset`` with gain 0.95 per rad and offset 0.55,
 clipped to [0.15, 0.85] (about -0.42..+0.32 rad). The VESC itself has no command timeout: the stop on
 link loss comes from the receiver. Note the motor controller bumps non-zero speeds below about

@@ -1,4 +1,4 @@
-"""Exact Gaussian-process pushing model (thesis section 5, REFERENCE section 3): first-order Markov.
+"""Exact Gaussian-process pushing model (thesis section 5): first-order Markov.
 
 Inputs ``x = (p_t, u_t)`` (relative pose (3,) + control (2,)), plus the last change ``p_t - p_{t-1}``
 (3,) when ``velocity_input`` (the default: the block's velocity relative to the car is not a function

@@ -32,7 +32,7 @@ from pushjax.models.base import MAX_HISTORY, History, PushModel
 
 @dataclasses.dataclass(frozen=True)
 class LSTMConfig(Validated):
-    """Architecture of the LSTM model (defaults: the original network, REFERENCE section 3)."""
+    """Architecture of the LSTM model (defaults: the original work's network)."""
 
     pose_features: tuple[int, ...] = param((50, 50, 100), doc="pose encoder widths (input 3)")
     control_features: tuple[int, ...] = param((50, 50, 100), doc="control encoder widths (input 2)")

@@ -17,7 +17,7 @@ POLICIES = ("straight", "curved", "random")
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig(Validated):
-    """Dataset generation (defaults: thesis section 4.2.1 and REFERENCE section 2)."""
+    """Dataset generation (defaults: thesis section 4.2.1 and the original work's collection code)."""
 
     trajectories: int = param(536, lo=1, doc="number of trajectories")
     seed: int = param(0, lo=0)

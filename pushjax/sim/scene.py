@@ -21,7 +21,7 @@ UNIFORM_SQUARE_C = (math.sqrt(2.0) + math.log(1.0 + math.sqrt(2.0))) / 6.0
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig(Validated):
-    """MuJoCo solver options (REFERENCE section 1 and 9)."""
+    """MuJoCo solver options (the original work used dt 0.002, Newton, elliptic cones)."""
 
     timestep: float = param(0.002, lo=1e-5, hi=0.05, doc="physics step, s")
     iterations: int = param(4, lo=1, hi=100, doc="constraint solver iterations (fixed cost under vmap)")
@@ -34,7 +34,7 @@ class PhysicsConfig(Validated):
 
 @dataclasses.dataclass(frozen=True)
 class SceneConfig(Validated):
-    """Every physical quantity of the pushing scene. Defaults follow the thesis (REFERENCE section 1)."""
+    """Every physical quantity of the pushing scene. Defaults follow the thesis."""
 
     car: CarParams = param(CarParams())
     car_model: str = param("wheeled", choices=("wheeled", "planar"),
