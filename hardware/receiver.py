@@ -55,6 +55,7 @@ class ReceiverConfig:
         in_range(f"{path}timeout", self.timeout, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_age", self.max_age, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_future", self.max_future, 0.0, 10.0)
+        self.limits.check(f"{path}limits.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -80,6 +81,7 @@ class Receiver:
     ``wall`` s of the wall clock, comparable with the sender's ``send_time`` (freshness)."""
 
     def __init__(self, config: ReceiverConfig = ReceiverConfig(), key: Optional[bytes] = None):
+        config.check()  # also when built in Python, not from JSON: a NaN timeout would never trip
         self.config = config
         self._key = key
         self.state = DISARMED

@@ -97,6 +97,20 @@ def test_mushr_mapping_matches_the_vesc_config():
     assert lo == pytest.approx(-0.4 / 0.95) and hi == pytest.approx(0.3 / 0.95)
     with pytest.raises(ValueError):
         m.servo(math.nan)
+    with pytest.raises(ValueError):
+        m.erpm(math.inf)
+    assert MushrMapping(speed_to_erpm_offset=500.0).erpm(0.0) == 0.0  # a stop never spins the motor
+
+
+@pytest.mark.parametrize("mapping, field", [
+    ({"speed_to_erpm_gain": math.nan}, "speed_to_erpm_gain"), ({"steer_to_servo_offset": math.nan}, "offset"),
+    ({"steer_to_servo_gain": 0.0}, "steer_to_servo_gain"), ({"servo_min": 0.9, "servo_max": 0.1}, "servo_min"),
+    ({"servo_max": 1.5}, "servo_max"), ({"steer_to_servo_offset": 0.95}, "steer_to_servo_offset"),
+    ({"speed_to_erpm_offset": math.inf}, "speed_to_erpm_offset"), ({"servo_gain": 1.0}, "servo_gain"),
+    ({"servo_min": "low"}, "servo_min")])
+def test_mushr_mapping_refuses_values_that_could_reach_the_vesc(mapping, field):
+    with pytest.raises(ConfigError, match=field):
+        make_adapter({"kind": "mushr", "mapping": mapping})
 
 
 def test_mushr_adapter_sends_mapped_values_to_the_bridge():

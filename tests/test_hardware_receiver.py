@@ -137,6 +137,17 @@ def test_stop_flag_latches_a_stop():
     assert rx.tick(0.09).stopped
 
 
+@pytest.mark.parametrize("config", [ReceiverConfig(timeout=math.nan), ReceiverConfig(max_age=-1.0),
+                                    ReceiverConfig(limits=Limits(max_speed=math.nan)),
+                                    ReceiverConfig(limits=Limits(max_accel=math.inf)),
+                                    ReceiverConfig(limits=Limits(min_steer=0.2, max_steer=0.1))])
+def test_receiver_built_in_python_checks_its_config(config):
+    from hardware.confio import ConfigError
+
+    with pytest.raises(ConfigError):
+        Receiver(config, key=KEY)
+
+
 def test_starts_disarmed():
     rx = Receiver(key=KEY)
     feed(rx, 1, 0.0, speed=0.5)

@@ -15,11 +15,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from typing import Optional
 
 from hardware import udp
 from hardware.adapters.base import Adapter
+from hardware.confio import ConfigError, from_dict, in_range, require
 from hardware.limits import clamp
 
 
@@ -34,8 +36,26 @@ class MushrMapping:
     servo_min: float = 0.15
     servo_max: float = 0.85
 
+    def __post_init__(self):
+        """Refuses a mapping that could send a non-finite or out-of-range value to the VESC."""
+        path = "adapter.mapping."
+        in_range(path + "speed_to_erpm_gain", self.speed_to_erpm_gain, -1e5, 1e5)
+        require(self.speed_to_erpm_gain != 0, path + "speed_to_erpm_gain", "must not be 0")
+        in_range(path + "speed_to_erpm_offset", self.speed_to_erpm_offset, -1e4, 1e4)
+        in_range(path + "steer_to_servo_gain", self.steer_to_servo_gain, -10.0, 10.0)
+        require(self.steer_to_servo_gain != 0, path + "steer_to_servo_gain", "must not be 0")
+        in_range(path + "servo_min", self.servo_min, 0.0, 1.0)
+        in_range(path + "servo_max", self.servo_max, 0.0, 1.0)
+        require(self.servo_min < self.servo_max, path + "servo_min", "must be below servo_max")
+        in_range(path + "steer_to_servo_offset", self.steer_to_servo_offset, self.servo_min, self.servo_max)
+
     def erpm(self, speed: float) -> float:
-        """ERPM for ``speed`` m/s."""
+        """ERPM for ``speed`` m/s (raises on non-finite input). Zero speed is zero ERPM: the offset
+        trims moving speeds only, so a stop never spins the motor."""
+        if not math.isfinite(float(speed)):
+            raise ValueError(f"erpm: non-finite speed {speed!r}")
+        if speed == 0.0:
+            return 0.0
         return self.speed_to_erpm_gain * float(speed) + self.speed_to_erpm_offset
 
     def servo(self, steer: float) -> float:
@@ -58,7 +78,9 @@ class MushrAdapter(Adapter):
 
     def __init__(self, bridge_host: str = udp.LOOPBACK, bridge_port: int = 47020,
                  mapping: Optional[dict] = None):
-        self.mapping = MushrMapping(**(mapping or {}))
+        if mapping is not None and not isinstance(mapping, dict):
+            raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
+        self.mapping = from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
         self._addr = (bridge_host, int(bridge_port))
         self._sock = udp.sender_socket()
         self.last: Optional[tuple[float, float]] = None
