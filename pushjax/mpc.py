@@ -208,6 +208,16 @@ def check_history(history: History) -> None:
                              f"{'(3,)' if name == 'car' else f'(N, {want})'}")
         if not on_device and not np.all(np.isfinite(np.asarray(value, np.float64))):
             raise ValueError(f"observation field {name} holds NaN or inf")
+    rows, controls = np.shape(history.block_rel)[0], np.shape(history.control)[0]
+    if rows < 1 or controls != rows:
+        raise ValueError(f"observation has {rows} pose rows and {controls} control rows; expected the same "
+                         f"number, at least one (History.from_arrays pads them)")
+    length = history.length
+    if not isinstance(length, (jax.Array, jax.core.Tracer)):
+        n = int(np.asarray(length))
+        if not 1 <= n <= rows:
+            raise ValueError(f"observation length={n} must count the valid rows, 1 to {rows}: a history "
+                             f"without a current pose cannot be controlled")
 
 
 def pack_history(history: History) -> np.ndarray:

@@ -136,6 +136,31 @@ def test_bad_input_is_refused_before_device_work():
         MPCConfig(speed=2.0)
 
 
+def test_malformed_histories_are_refused_not_misread():
+    cfg = MPCConfig(samples=16, horizon=3)
+    mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    ref = Reference.from_points(straight(2.0))
+    car = np.array([-0.27, 0.0, 0.0])
+    bad_arrays = {"block_rel has shape": (np.zeros((0, 3)), np.zeros((0, 2)), car, 1),
+                  "block_rel has shape ": (np.zeros(6), np.zeros((1, 2)), car, 2),
+                  "control has shape": (np.zeros((2, 3)), np.zeros(3), car, 2),
+                  "controls between them": (np.zeros((3, 3)), np.zeros((0, 2)), car, 3),
+                  "size=0": (np.zeros((1, 3)), np.zeros((0, 2)), car, 0),
+                  "car has shape": (np.zeros((1, 3)), np.zeros((0, 2)), car[:2], 1)}
+    for message, (rel, ctl, c, size) in bad_arrays.items():
+        with pytest.raises(ValueError, match=message.strip()):
+            History.from_arrays(rel, ctl, c, size=size)
+    kept = History.from_arrays(np.tile(REL, (2, 1)), np.ones((5, 2)), car, size=2)  # older controls ignored
+    assert kept.control.shape == (2, 2) and int(kept.length) == 2
+    rows = lambda n: np.tile(REL, (n, 1)).astype(np.float32)  # noqa: E731
+    for message, hist in {"3 pose rows and 2 control rows": History(rows(3), np.zeros((2, 2), np.float32),
+                                                                    np.asarray(3), car),
+                          "length=0": History(rows(1), np.zeros((1, 2), np.float32), np.asarray(0), car),
+                          "length=9": History(rows(2), np.zeros((2, 2), np.float32), np.asarray(9), car)}.items():
+        with pytest.raises(ValueError, match=message):
+            mpc.step(mpc.init(), hist, ref)
+
+
 def test_device_history_is_not_copied_to_the_host_and_nan_on_device_stops():
     cfg = MPCConfig(samples=32, horizon=4)
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))

@@ -53,18 +53,35 @@ class History(struct.PyTreeNode):
         between them (``control (T, 2)``) into a History of ``size`` rows.
 
         Built with NumPy on the host, so a control loop pays no device dispatch (and no compile for
-        each new history length) before its one jitted MPC call.
+        each new history length) before its one jitted MPC call. ``block_rel`` may be one pose
+        ``(3,)``; controls older than the kept poses are ignored; too few controls, no pose, a
+        ``size`` below 1 or fields of other shapes raise ValueError.
         """
-        block_rel = np.asarray(block_rel, np.float32).reshape(-1, 3)
-        control = np.asarray(control, np.float32).reshape(-1, 2)
+        block_rel = np.asarray(block_rel, np.float32)
+        if block_rel.shape == (3,):
+            block_rel = block_rel[None]
+        if block_rel.ndim != 2 or block_rel.shape[1] != 3 or block_rel.shape[0] < 1:
+            raise ValueError(f"block_rel has shape {block_rel.shape}; expected (T+1, 3) poses, at least one")
+        control = np.asarray(control, np.float32)
+        if control.size == 0:
+            control = np.zeros((0, 2), np.float32)
+        if control.ndim != 2 or control.shape[1] != 2:
+            raise ValueError(f"control has shape {control.shape}; expected (T, 2) (speed m/s, steer rad)")
+        car = np.asarray(car, np.float32)
+        if car.shape != (3,):
+            raise ValueError(f"car has shape {car.shape}; expected (3,) = (x m, y m, theta rad)")
+        if int(size) != size or size < 1:
+            raise ValueError(f"size={size} must be a whole number of rows, at least 1")
+        size = int(size)
         n = min(size, block_rel.shape[0])
+        if control.shape[0] < n - 1:
+            raise ValueError(f"{n} poses need the {n - 1} controls between them; got {control.shape[0]}")
         rel = np.zeros((size, 3), np.float32)
         rel[size - n:] = block_rel[-n:]
         ctl = np.zeros((size, 2), np.float32)
         if n > 1:
             ctl[size - n:size - 1] = control[-(n - 1):]
-        return cls(block_rel=rel, control=ctl, length=np.asarray(n, np.int32),
-                   car=np.asarray(car, np.float32), sim_state=sim_state)
+        return cls(block_rel=rel, control=ctl, length=np.asarray(n, np.int32), car=car, sim_state=sim_state)
 
     @property
     def current(self) -> jax.Array:
