@@ -36,6 +36,9 @@ from pushjax.models.base import History, PushModel
 from pushjax.paths import Reference
 
 
+MAX_LATTICE = 1 << 20  # sequences in a lattice library, as for mpc.samples
+
+
 @dataclasses.dataclass(frozen=True)
 class MPCConfig(Validated):
     """Controller settings; defaults follow the original work's controller where it had one."""
@@ -71,7 +74,7 @@ class MPCConfig(Validated):
     w_terminal: float = param(0.0, lo=0.0, doc="extra weight on the last step's tracking error")
     w_smooth: float = param(0.0, lo=0.0, doc="weight of |steer change| between horizon steps")
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
-    seed: int = param(0, lo=0)
+    seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits: larger seeds would collide)")
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
     fused_kernel: str = param("auto", choices=("auto", "off", "bf16", "tf32", "ieee"),
                               doc="fused GPU kernels. auto: on a GPU the stable model's rollouts and cost run as "
@@ -97,6 +100,10 @@ class MPCConfig(Validated):
                               f"[{self.speed_min}, {self.speed_max}]")
         if self.scheme == "lattice" and self.horizon % self.lattice_blocks:
             raise ConfigError(f"horizon={self.horizon} must be a multiple of lattice_blocks={self.lattice_blocks}")
+        if self.scheme == "lattice" and self.steer_levels ** self.lattice_blocks > MAX_LATTICE:
+            raise ConfigError(f"steer_levels={self.steer_levels} ** lattice_blocks={self.lattice_blocks} = "
+                              f"{float(self.steer_levels) ** self.lattice_blocks:.3g} sequences; at most {MAX_LATTICE:,} "
+                              f"(the cap of mpc.samples)")
         if self.scheme == "cem" and self.cem_elites > self.samples:
             raise ConfigError(f"cem_elites={self.cem_elites} exceeds samples={self.samples}")
 

@@ -124,7 +124,11 @@ class Reference(struct.PyTreeNode):
 
     @classmethod
     def from_points(cls, points, size: int = DEFAULT_SIZE) -> "Reference":
-        """Resamples ``points (N, 2 or 3)`` uniformly in arc length. Raises ValueError on bad input."""
+        """Resamples ``points (N, 2 or 3)`` m uniformly in arc length to ``size`` >= 2 points. The
+        heading is the path's own tangent; a third column of ``points`` is accepted and not used.
+        Raises ValueError on bad input, and on coordinates beyond float32's range."""
+        if int(size) != size or size < 2:
+            raise ValueError(f"reference size={size} must be a whole number of points, at least 2")
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
             raise ValueError(f"reference points must have shape (N, 2) or (N, 3), got {pts.shape}")
@@ -132,6 +136,9 @@ class Reference(struct.PyTreeNode):
             raise ValueError(f"reference needs at least two points, got {len(pts)}")
         if not np.all(np.isfinite(pts)):
             raise ValueError("reference points hold NaN or inf")
+        if np.abs(pts[:, :2]).max() > 1e6:  # kilometres of path would lose float32 precision; beyond, inf
+            raise ValueError(f"reference points reach {np.abs(pts[:, :2]).max():.3g} m; at most 1e6 m")
+        size = int(size)
         seg = np.hypot(*np.diff(pts[:, :2], axis=0).T)
         keep = np.concatenate([[True], seg > 1e-9])
         pts, seg = pts[keep], seg[seg > 1e-9]

@@ -134,6 +134,10 @@ def test_bad_input_is_refused_before_device_work():
         MPCConfig(scheme="lattice", horizon=10)
     with pytest.raises(ConfigError, match="speed"):
         MPCConfig(speed=2.0)
+    with pytest.raises(ConfigError, match="sequences; at most"):
+        MPCConfig(scheme="lattice", steer_levels=101, lattice_blocks=6, horizon=6)
+    with pytest.raises(ConfigError, match="seed"):
+        MPCConfig(seed=2**32)
 
 
 def test_malformed_histories_are_refused_not_misread():

@@ -46,3 +46,15 @@ def test_file_paths_load_points_and_refuse_anything_else(tmp_path):
 def test_bad_specs_say_what_is_wrong(spec, message):
     with pytest.raises(ValueError, match=message):
         parse(spec)
+
+
+def test_reference_refuses_what_it_cannot_represent():
+    from pushjax.paths import Reference
+
+    for size in (0, 1, 2.5):
+        with pytest.raises(ValueError, match="size"):
+            Reference.from_points([[0.0, 0.0], [1.0, 0.0]], size=size)
+    with pytest.raises(ValueError, match="at most 1e6 m"):
+        Reference.from_points([[0.0, 0.0], [1e39, 0.0]])
+    ref = Reference.from_points([[0.0, 0.0, 1.0], [0.0, 2.0, 1.0]], size=2)  # heading from the tangent
+    np.testing.assert_allclose(np.asarray(ref.points), [[0, 0, math.pi / 2], [0, 2, math.pi / 2]], atol=1e-6)
