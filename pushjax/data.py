@@ -122,6 +122,17 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
     missing = [k for k in TRAJ_FIELDS + POSE_FIELDS + ("control",) if k not in cols]
     if missing:
         raise DatasetError(f"shard {path} lacks fields {missing}")
+    rows = len(cols["car_pose"])
+    want = {"car_pose": (rows, 3), "block_pose": (rows, 3), "contact": (rows,),
+            "control": (len(cols["control"]), 2), **{k: (len(cols["index"]),) for k in TRAJ_FIELDS}}
+    for name, shape in want.items():
+        if cols[name].shape != shape:
+            raise DatasetError(f"shard {path}: field {name} has shape {cols[name].shape}; expected {shape}")
+    for name in ("car_pose", "block_pose", "control"):
+        if not np.all(np.isfinite(cols[name])):
+            raise DatasetError(f"shard {path}: field {name} holds NaN or inf")
+    if np.any(cols["length"] < 0):
+        raise DatasetError(f"shard {path}: negative trajectory lengths")
     out, p, c = [], 0, 0
     for i, n in enumerate(cols["length"].astype(int)):
         out.append(Trajectory(index=int(cols["index"][i]), policy=int(cols["policy"][i]),
@@ -152,11 +163,62 @@ def read_manifest(directory: Path) -> dict | None:
         manifest = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise DatasetError(f"{path} is not valid JSON: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DatasetError(f"{path} cannot be read: {e}") from None
+    if not isinstance(manifest, dict):
+        raise DatasetError(f"{path} must hold a JSON object, got {type(manifest).__name__}")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(f"{directory} holds a dataset of schema_version {version}; this pushjax "
                            f"writes and reads {SCHEMA_VERSION}. Use another --out directory.")
+    check_manifest(path, manifest)
     return manifest
+
+
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def check_manifest(path: Path, manifest: dict) -> None:
+    """Raises DatasetError naming ``path`` unless the manifest's fields are well formed and
+    consistent: a positive ``dt``; a split of distinct indices; shards with a plain file name in the
+    directory, a hash, and disjoint index ranges; and, when ``complete``, ranges covering the split."""
+    def bad(message: str):
+        raise DatasetError(f"{path}: {message}")
+
+    dt = manifest.get("dt")
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and np.isfinite(dt) and dt > 0):
+        bad(f"dt={dt!r} must be a positive number of seconds")
+    split = manifest.get("split")
+    if not (isinstance(split, dict) and all(isinstance(split.get(k), list) for k in ("train", "test"))):
+        bad("split must hold 'train' and 'test' lists of trajectory indices")
+    indices = split["train"] + split["test"]
+    if not all(_whole(i) and i >= 0 for i in indices) or len(set(indices)) != len(indices):
+        bad("split indices must be distinct whole numbers >= 0, each in one split only")
+    shards = manifest.get("shards")
+    if not isinstance(shards, list):
+        bad("shards must be a list")
+    ranges = []
+    for k, shard in enumerate(shards):
+        if not isinstance(shard, dict):
+            bad(f"shards[{k}] must be an object")
+        name, first, count = shard.get("file"), shard.get("first"), shard.get("count")
+        if not (isinstance(name, str) and name and Path(name).name == name and name not in (".", "..")):
+            bad(f"shards[{k}].file={name!r} must be a file name inside the dataset directory")
+        if not isinstance(shard.get("sha256"), str):
+            bad(f"shards[{k}] lacks its sha256")
+        if not (_whole(first) and _whole(count) and first >= 0 and count >= 1):
+            bad(f"shards[{k}]: first={first!r} and count={count!r} must be whole numbers, count >= 1")
+        ranges.append((first, first + count, name))
+    ranges.sort()
+    for (lo, hi, a), (lo2, _, b) in zip(ranges, ranges[1:]):
+        if lo2 < hi:
+            bad(f"shards {a} and {b} overlap in trajectory indices (or one is listed twice)")
+    if manifest.get("complete"):
+        covered = {i for lo, hi, _ in ranges for i in range(lo, hi)}
+        if covered != set(indices):
+            bad(f"marked complete, but its shards hold {len(covered)} trajectories and its split names "
+                f"{len(indices)}")
 
 
 def write_manifest(directory: Path, manifest: dict) -> None:
@@ -200,9 +262,16 @@ def load(directory: str | Path, verify: bool = True) -> Dataset:
     trajs: list[Trajectory] = []
     for shard in manifest["shards"]:
         path = directory / shard["file"]
-        if verify and (not path.exists() or sha256(path) != shard["sha256"]):
-            raise DatasetError(f"shard {path} is missing or does not match its hash in the manifest")
-        trajs += unpack_shard(path, float(manifest["dt"]))
+        if not path.is_file():
+            raise DatasetError(f"shard {path} is missing or not a file")
+        if verify and sha256(path) != shard["sha256"]:
+            raise DatasetError(f"shard {path} does not match its hash in the manifest")
+        got = unpack_shard(path, float(manifest["dt"]))
+        want = list(range(shard["first"], shard["first"] + shard["count"]))
+        if [t.index for t in got] != want:
+            raise DatasetError(f"shard {path} holds trajectories {[t.index for t in got][:5]}...; its manifest "
+                               f"entry says {shard['count']} from index {shard['first']}")
+        trajs += got
     trajs.sort(key=lambda t: t.index)
     return Dataset(manifest=manifest, trajectories=trajs)
 

@@ -149,6 +149,70 @@ def test_damaged_shard_is_detected(dataset, tmp_path):
         data_lib.unpack_shard(shard, 0.02)
 
 
+def _tampered(dataset, tmp_path, name, edit):
+    """A copy of the dataset with its manifest edited by ``edit(manifest) -> manifest``."""
+    import shutil
+
+    copy = tmp_path / name
+    shutil.copytree(dataset[0], copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    (copy / "manifest.json").write_text(json.dumps(edit(manifest)))
+    return copy
+
+
+def _with(key, value):
+    return lambda m: {**m, key: value}
+
+
+def _shards(edit):
+    return lambda m: {**m, "shards": edit(m["shards"])}
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    ("list", lambda m: [], "JSON object"),
+    ("no-dt", lambda m: {k: v for k, v in m.items() if k != "dt"}, "dt=None"),
+    ("nan-dt", _with("dt", float("nan")), "dt=nan"),
+    ("neg-dt", _with("dt", -1), "dt=-1"),
+    ("no-split", _with("split", None), "split"),
+    ("shared-index", lambda m: {**m, "split": {"train": m["split"]["train"] + m["split"]["test"][:1],
+                                               "test": m["split"]["test"]}}, "distinct"),
+    ("shards-dict", _with("shards", {}), "shards must be a list"),
+    ("twice", _shards(lambda s: s + s[:1]), "overlap"),
+    ("dropped", _shards(lambda s: s[1:]), "marked complete"),
+    ("outside", _shards(lambda s: [{**s[0], "file": "../elsewhere.npz"}] + s[1:]), "inside the dataset"),
+    ("no-hash", _shards(lambda s: [{k: v for k, v in s[0].items() if k != "sha256"}] + s[1:]), "sha256"),
+    ("count", _shards(lambda s: [{**s[0], "count": 99}] + s[1:]), "overlap|holds trajectories"),
+])
+def test_inconsistent_manifests_are_refused(dataset, tmp_path, name, edit, message):
+    with pytest.raises(data_lib.DatasetError, match=message):
+        data_lib.load(_tampered(dataset, tmp_path, name, edit))
+
+
+def test_unreadable_manifests_and_bad_shard_contents_are_refused(dataset, tmp_path):
+    binary = _tampered(dataset, tmp_path, "binary", lambda m: m)
+    (binary / "manifest.json").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(data_lib.DatasetError, match="cannot be read"):
+        data_lib.load(binary)
+    folder = _tampered(dataset, tmp_path, "folder", lambda m: m)
+    shard = folder / json.loads((folder / "manifest.json").read_text())["shards"][0]["file"]
+    shard.unlink()
+    shard.mkdir()
+    with pytest.raises(data_lib.DatasetError, match="not a file"):
+        data_lib.load(folder)
+    for field, damage in (("car_pose", lambda a: a[:, :2]), ("block_pose", lambda a: np.where(a == a.max(), np.nan, a))):
+        copy = _tampered(dataset, tmp_path, f"bad-{field}", lambda m: m)
+        manifest = json.loads((copy / "manifest.json").read_text())
+        path = copy / manifest["shards"][0]["file"]
+        with np.load(path) as z:
+            cols = {k: z[k] for k in z.files}
+        cols[field] = damage(cols[field])
+        np.savez(path, **cols)
+        manifest["shards"][0]["sha256"] = data_lib.sha256(path)  # re-hashed: only the contents are wrong
+        (copy / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(data_lib.DatasetError, match=field):
+            data_lib.load(copy)
+
+
 def test_generate_command_json_summary(tmp_path, capsys, dataset):
     out = tmp_path / "cli"
     args = ["generate", "--trajectories", "5", "--out", str(out), "--seed", "0", "--json", "--quiet",
