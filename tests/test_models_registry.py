@@ -103,3 +103,43 @@ def test_baselines_and_error_definitions(tmp_path_factory):
     np.testing.assert_allclose(r["multi_step"]["0.5"]["final_cm"], 100 * expect, rtol=1e-4)
     with pytest.raises(ValueError, match="dt"):
         evaluate.evaluate(registry.build("stable", dt=0.1), None, test, plan)
+
+
+def _shipped_copy(tmp_path, name, edit=None):
+    """A copy of the shipped LSTM checkpoint, its model.json edited by ``edit(spec) -> spec``."""
+    import shutil
+
+    from pushjax.controllers import SHIPPED
+
+    copy = tmp_path / name
+    shutil.copytree(SHIPPED["lstm"], copy)
+    if edit is not None:
+        spec = json.loads((copy / "model.json").read_text())
+        (copy / "model.json").write_text(json.dumps(edit(spec)))
+    return copy
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    ("hidden", lambda s: {**s, "config": {**s["config"], "hidden": 128}}, "do not match the model's config"),
+    ("no-params", lambda s: {**s, "has_params": False}, "needs params"),
+    ("inf-dt", lambda s: {**s, "dt": float("inf")}, "dt=inf"),
+    ("no-dt", lambda s: {k: v for k, v in s.items() if k != "dt"}, "dt=None"),
+    ("list", lambda s: [s], "JSON object"),
+])
+def test_damaged_model_directories_are_refused_at_load(tmp_path, name, edit, message):
+    with pytest.raises(checkpoint.CheckpointError, match=message):
+        checkpoint.load(_shipped_copy(tmp_path, name, edit))
+
+
+def test_unreadable_or_broken_params_are_refused_at_load(tmp_path):
+    binary = _shipped_copy(tmp_path, "binary")
+    (binary / "model.json").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(checkpoint.CheckpointError, match="cannot be read"):
+        checkpoint.load(binary)
+    for victim in ("params/_METADATA", "params/manifest.ocdbt"):
+        broken = _shipped_copy(tmp_path, victim.replace("/", "-"))
+        (broken / victim).unlink()
+        with pytest.raises(checkpoint.CheckpointError, match="cannot be restored"):
+            checkpoint.load(broken)
+    model, params, _ = checkpoint.load(_shipped_copy(tmp_path, "intact"))  # the copy itself is fine
+    assert model.name == "lstm" and params is not None

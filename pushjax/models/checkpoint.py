@@ -15,6 +15,7 @@ Other models are unchanged. Any other version is refused with :class:`Checkpoint
 from __future__ import annotations
 
 import json
+import math
 import shutil
 from pathlib import Path
 from typing import Any
@@ -70,7 +71,10 @@ def model_from_spec(spec: dict) -> PushModel:
     if cfg is not None:
         cfg = config_lib.from_dict(registry.CONFIGS[name], cfg)
     car = config_lib.from_dict(car_lib.CarParams, spec.get("car_params") or {})
-    return registry.build(name, cfg, dt=float(spec["dt"]), car_params=car)
+    dt = spec.get("dt")
+    if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
+        raise CheckpointError(f"model dt={dt!r} must be a positive number of seconds")
+    return registry.build(name, cfg, dt=float(dt), car_params=car)
 
 
 def save(directory, model: PushModel, params: Any, meta: dict | None = None) -> Path:
@@ -102,9 +106,14 @@ def read_spec(directory) -> dict:
     if not path.exists():
         raise CheckpointError(f"{directory} has no {SPEC}: not a pushjax model directory")
     try:
-        return json.loads(path.read_text())
+        spec = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{path} is not valid JSON: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{path} cannot be read: {e}") from None
+    if not isinstance(spec, dict):
+        raise CheckpointError(f"{path} must hold a JSON object, got {type(spec).__name__}")
+    return spec
 
 
 def load(directory) -> tuple[PushModel, Any, dict]:
@@ -115,8 +124,37 @@ def load(directory) -> tuple[PushModel, Any, dict]:
     spec = read_spec(directory)
     model = model_from_spec(spec)
     params = None
+    if not spec.get("has_params", True) and model.name in registry.LEARNED:
+        raise CheckpointError(f"{directory}: a {model.name} model needs params, but its {SPEC} says it has none")
     if spec.get("has_params", True):
-        if not (directory / "params").exists():
+        if not (directory / "params").is_dir():
             raise CheckpointError(f"{directory} lacks its params/ checkpoint")
-        params = ocp.StandardCheckpointer().restore(directory / "params")
+        try:
+            params = ocp.StandardCheckpointer().restore(directory / "params")
+        except Exception as e:  # noqa: BLE001  (tensorstore and orbax raise many kinds for one cause)
+            reason = str(e).splitlines()[0][:300] if str(e) else type(e).__name__
+            raise CheckpointError(f"{directory}/params cannot be restored (damaged or incomplete): {reason}") from None
+        check_params(directory, model, params)
     return model, params, spec.get("meta", {})
+
+
+def check_params(directory, model: PushModel, params: Any) -> None:
+    """Raises CheckpointError unless ``params`` has the tree and shapes the model's config builds
+    (networks only: a GP's shapes follow its data)."""
+    init = getattr(model, "init_params", None)
+    if init is None:
+        return
+    want = jax.eval_shape(lambda k: init(k), jax.random.PRNGKey(0))
+    got_shapes = jax.tree.map(lambda a: tuple(np.shape(a)), params)
+    want_shapes = jax.tree.map(lambda a: tuple(a.shape), want)
+    if jax.tree.structure(got_shapes) != jax.tree.structure(want_shapes) or got_shapes != want_shapes:
+        flat_got = dict(_flat_shapes(got_shapes))
+        diffs = [f"{k}: {flat_got.get(k)} (config says {v})" for k, v in _flat_shapes(want_shapes)
+                 if flat_got.get(k) != v]
+        raise CheckpointError(f"{directory}: params do not match the model's config in {SPEC}: "
+                              + ("; ".join(diffs[:3]) or "different parameter trees"))
+
+
+def _flat_shapes(tree) -> list[tuple[str, tuple]]:
+    leaves = jax.tree_util.tree_flatten_with_path(tree, is_leaf=lambda x: isinstance(x, tuple))[0]
+    return [(jax.tree_util.keystr(path), shape) for path, shape in leaves]
