@@ -276,8 +276,11 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
         g["verdict"] = verdict
         js[c] = g
         pf = lambda b: "pass" if b else "**fail**"  # noqa: E731
-        off_txt = (f"{pf(g['offsets']['pass'])}: tried up to +-{max_off:g} cm"
-                   + (f", lost {', '.join(off_fail)}" if off_fail else ", all succeed"))
+        if not offset_runs:
+            off_txt = "**fail**: not run"
+        else:
+            off_txt = (f"{pf(g['offsets']['pass'])}: tried up to +-{max_off:g} cm"
+                       + (f", lost {', '.join(off_fail)}" if off_fail else ", all succeed"))
         lines.append(f"| {c} | {pf(g['all_succeed']['pass'])}: {ok}/{len(thesis_runs)}"
                      f"{f' ({skipped} skipped)' if skipped else ''} | "
                      f"{pf(g['pte']['pass'])}: {pte_mean:.2f} (worst {max(pte):.2f}) | "
