@@ -195,6 +195,16 @@ def model_for(name: str, settings, dataset: data_lib.Dataset) -> PushModel:
     return registry.build(name, settings.model, dt=dataset.dt, car_params=car)
 
 
+def all_finite(tree) -> bool:
+    """True when every array leaf of ``tree`` is finite (None leaves allowed)."""
+    return all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(tree))
+
+
+def raise_diverged(step: int, loss: float):
+    raise ValueError(f"training diverged at step {step} (loss {loss}); nothing of it was saved, and an "
+                     f"earlier checkpoint in train_state/ is kept. Lower train.lr or train.clip_norm")
+
+
 def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[Trajectory], cfg: TrainConfig,
                   out: Path, resume: bool = True, progress: bool = True, time_limit_s: float | None = None):
     """Trains an LSTM or Transformer; returns ``(params, log)`` and writes ``out/train_state``.
@@ -219,7 +229,15 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
     if resume and manager.latest_step() is not None:
         step = manager.latest_step()
         target = {"net": params["net"], "opt_state": opt_state}
-        restored = manager.restore(step, args=ocp.args.StandardRestore(jax.tree.map(np.asarray, target)))
+        mismatch = (f"--out {out} holds an interrupted run (train_state/) of another model or config, which "
+                    f"cannot resume as this {model.name}; use another directory or --fresh")
+        try:
+            restored = manager.restore(step, args=ocp.args.StandardRestore(jax.tree.map(np.asarray, target)))
+        except Exception as e:  # noqa: BLE001  (orbax and flax raise many kinds for a mismatched tree)
+            raise ValueError(f"{mismatch} ({type(e).__name__})") from None
+        shapes = lambda t: jax.tree.map(np.shape, t)  # noqa: E731  (orbax restores the saved shapes as they are)
+        if shapes(restored) != shapes(target):
+            raise ValueError(mismatch)
         params, opt_state = {"norm": stats, "net": restored["net"]}, restored["opt_state"]
         prev = out / "train_log.json"
         if prev.exists():
@@ -283,11 +301,15 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
             running, count = jnp.zeros((), jnp.float32), 0
             bar.set_postfix(loss=f"{log['train_loss'][-1]:.4f}",
                             val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-")
+        if log["train_loss"] and not np.isfinite(log["train_loss"][-1]):
+            raise_diverged(done, log["train_loss"][-1])
         if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
             log["wall_s"] += time.perf_counter() - t_begin
             t_begin = time.perf_counter()
-            manager.save(done, args=ocp.args.StandardSave(jax.tree.map(np.asarray, {"net": params["net"],
-                                                                                    "opt_state": opt_state})))
+            state = jax.tree.map(np.asarray, {"net": params["net"], "opt_state": opt_state})
+            if not all_finite(state["net"]):  # never checkpoint diverged weights over good ones
+                raise_diverged(done, float("nan"))
+            manager.save(done, args=ocp.args.StandardSave(state))
             manager.wait_until_finished()
             data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
         if stop:
@@ -375,8 +397,9 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
         old = checkpoint.read_spec(out)
         same_config = name == "stable" or old.get("config") == checkpoint.model_spec(model)["config"]  # refits replace
         if old.get("name") != name or not same_config:
-            raise ValueError(f"--out {out} holds a different model ({old.get('name')}); use another directory "
-                             "or --fresh")
+            what = (f"a {name} model of another config" if old.get("name") == name
+                    else f"a different model ({old.get('name')})")
+            raise ValueError(f"--out {out} holds {what}; use another directory or --fresh")
     if not resume:
         import shutil
 
@@ -384,6 +407,9 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
             if p.exists():
                 shutil.rmtree(p)
     trn, tst = dataset.split("train"), dataset.split("test")
+    if not any(len(t.control) for t in trn):
+        raise ValueError(f"the train split of {data_dir} holds no trajectory with a control step; "
+                         "generate more trajectories")
     if name == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
     elif name == "stable":
@@ -391,6 +417,9 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
     else:
         params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress,
                                     time_limit_s=time_limit_s)
+    final = log["train_loss"][-1] if log.get("train_loss") else None
+    if (final is not None and not np.isfinite(final)) or not all_finite(params):
+        raise_diverged(log.get("steps_done") or 0, final if final is not None else float("nan"))
     meta = {"dataset": str(data_dir), "dataset_seed": dataset.manifest.get("seed"),
             "train": None if name == "stable" else config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
             "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None,

@@ -33,6 +33,8 @@ def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
     # A different model into the same directory is refused; bad names get a clear error.
     assert main(["train", "transformer", "--data", str(data), "--out", str(out), "--small", "--quiet"]) == 2
     assert "different model" in capsys.readouterr().err
+    assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--small", "--quiet"]) == 2
+    assert "lstm model of another config" in capsys.readouterr().err
     assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--set", "train.steps=0"]) == 2
 
 
@@ -54,6 +56,23 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     log = json.loads((tmp_path / "b" / "train_log.json").read_text())
     assert log["steps"] == [5, 10, 15, 20]
+
+
+def test_diverged_or_mismatched_training_saves_nothing(tmp_path, tmp_path_factory):
+    data = shared_dataset(tmp_path_factory)
+    small = train_lib.small_overrides("lstm") + ["model.lstm.hidden=8", "train.steps=4", "train.log_every=2",
+                                                   "train.checkpoint_every=2"]
+    wild = config_lib.override(Settings(), small + ["train.lr=1e30", "train.clip_norm=1e30"])
+    with pytest.raises(ValueError, match="diverged"):
+        train_lib.train("lstm", data, tmp_path / "nan", wild, progress=False)
+    assert not (tmp_path / "nan" / "model.json").exists()
+    # An interrupted run of one config cannot be resumed as another: one clear error, no traceback.
+    first = config_lib.override(Settings(), small)
+    train_lib.train("lstm", data, tmp_path / "run", first, progress=False)
+    (tmp_path / "run" / "model.json").unlink()  # as if killed before the end
+    other = config_lib.override(first, ["model.lstm.hidden=12"])
+    with pytest.raises(ValueError, match="interrupted run"):
+        train_lib.train("lstm", data, tmp_path / "run", other, progress=False)
 
 
 def test_untrainable_name_is_refused(tmp_path):
