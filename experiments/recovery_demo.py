@@ -22,6 +22,7 @@ import numpy as np
 from pushjax import config as config_lib
 from pushjax.closed_loop import ClosedLoop
 from pushjax.controllers import build_mpc
+from pushjax.outputs import make_out_dir
 from pushjax.paths import parse
 from pushjax.recovery import Recovery, RecoveryConfig
 from pushjax.settings import Settings
@@ -32,6 +33,7 @@ SMALL = ["scene.car_model=planar", "mpc.samples=256"]
 
 def run_demo(settings, path_spec: str, offset: float, out: Path, attempts: int = 3) -> dict:
     """Runs the push with recovery (its first phase is the push without); writes metrics and a plot."""
+    out = make_out_dir(out)  # before the run: a bad --out must not cost it
     env = PushEnv(settings.scene, settings.sim)
     loop = ClosedLoop(env, build_mpc(settings, "stable"), settings.run.goal_tolerance, settings.run.chunk)
     path = parse(path_spec)
@@ -39,7 +41,6 @@ def run_demo(settings, path_spec: str, offset: float, out: Path, attempts: int =
     m = result["metrics"]
     summary = {"path": path_spec, "offset_m": offset, "without_recovery": m["first_push"],
                "with_recovery": {k: v for k, v in m.items() if k != "first_push"}}
-    out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
     plot(result, path, out / "recovery.png", summary)
     return {**summary, "result": result}
@@ -82,8 +83,12 @@ def main(argv=None) -> int:
     p.add_argument("--attempts", type=int, default=3)
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args(argv)
-    settings = config_lib.override(Settings(), SMALL + args.set)
-    s = run_demo(settings, args.path, args.offset, Path(args.out), args.attempts)
+    try:
+        settings = config_lib.override(Settings(), SMALL + args.set)
+        s = run_demo(settings, args.path, args.offset, Path(args.out), args.attempts)
+    except ValueError as e:  # ConfigError too
+        print(f"recovery_demo: error: {e}", file=sys.stderr)
+        return 2
     w, r = s["without_recovery"], s["with_recovery"]
     print(f"without recovery: success={w['success']} ({w['lost_reason']}), goal error {100 * w['goal_error_m']:.1f} cm")
     print(f"with recovery:    success={r['success']} after {r['attempts']} attempt(s), goal error "

@@ -415,6 +415,10 @@ class ClosedLoop:
             if noise_xy < 0 or noise_yaw < 0 or not np.isfinite([noise_xy, noise_yaw]).all():
                 raise ValueError(f"noise_xy={noise_xy} m and noise_yaw={noise_yaw} rad must be >= 0")
             if env_state is None:
+                try:  # the same ranges as a batch's
+                    Variations(offset=[offset], heading=[heading])
+                except ValueError as e:
+                    raise ValueError(str(e).replace("Variations.", "").replace("[0]", "")) from None
                 env_state = self.env.reset(heading, offset)
             state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed,
                                          limit=int(limits[0])))

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pushjax.outputs import make_out_dir
+
 
 def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: float,
              steer_limits=None) -> Path:
@@ -49,18 +51,6 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     fig.tight_layout()
     fig.savefig(out, dpi=110)
     plt.close(fig)
-    return out
-
-
-def make_out_dir(out) -> Path:
-    """``out`` as a created directory; ValueError naming it when it is a file or cannot be made."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ValueError(f"--out {out} is a file, not a directory")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise ValueError(f"--out {out}: cannot create the directory ({e.strerror or e})") from None
     return out
 
 

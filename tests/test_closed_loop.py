@@ -200,6 +200,10 @@ def test_per_loop_references_and_limits_are_validated(loop):
         loop.run(ref, batch_offsets=np.zeros(2), max_time=[1.0, 0.0])
     with pytest.raises(ValueError, match="sequence of them"):
         loop.run("left-turn:2")
+    for kwargs, message in (({"offset": float("nan")}, "offset=nan is outside"), ({"offset": 5.0}, "offset=5.0"),
+                            ({"heading": float("inf")}, "heading=inf")):
+        with pytest.raises(ValueError, match=message):  # a single loop is checked like a batch
+            loop.run(ref, max_time=0.1, **kwargs)
 
 
 def test_variations_are_validated():

@@ -106,3 +106,10 @@ def test_plan_command_checks_the_goal_before_sizing_the_map(capsys):
     for goal in (["inf", "1.5"], ["nan", "0"]):
         assert main(["plan", "--start", "0", "0", "0", "--goal", *goal]) != 0
         assert "must be two finite numbers" in capsys.readouterr().err
+
+
+def test_plan_command_refuses_a_plot_path_that_is_a_directory(tmp_path, capsys):
+    from pushjax.cli import main
+
+    assert main(["plan", "--start", "0", "0", "0", "--goal", "1", "0", "--plot", str(tmp_path)]) == 2
+    assert "is a directory" in capsys.readouterr().err

@@ -144,3 +144,12 @@ def test_malformed_mprim_names_the_problem(tmp_path, old, new, match):
     f.write_text(SBPL_STYLE.replace(old, new, 1))
     with pytest.raises(mprim.MprimError, match=match):
         mprim.read(f)
+
+
+def test_binary_or_directory_mprim_is_named(tmp_path):
+    f = tmp_path / "garbage.mprim"
+    f.write_bytes(b"\xa1\xff\x00resolution")
+    with pytest.raises(mprim.MprimError, match="garbage.mprim: not a text"):
+        mprim.read(f)
+    with pytest.raises(mprim.MprimError, match="is a directory"):
+        mprim.read(tmp_path)

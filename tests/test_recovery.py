@@ -76,3 +76,10 @@ def test_lost_block_is_recovered_and_reaches_the_goal(tmp_path):
     saved = json.loads((tmp_path / "metrics.json").read_text())
     assert saved["with_recovery"]["success"] and not saved["without_recovery"]["success"]
     assert (tmp_path / "recovery.png").stat().st_size > 5000
+
+
+def test_demo_refuses_a_bad_out_before_running(tmp_path, capsys):
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    assert recovery_demo.main(["--out", str(afile), "--attempts", "0", "--path", "straight:0.5"]) == 2
+    assert "is a file" in capsys.readouterr().err

@@ -30,6 +30,13 @@ def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
         assert r["single_step_cm"] > 0 and set(r["multi_step"]) == {"0.5", "1", "4+"}
         assert r["multi_step"]["0.5"]["mean_cm"] <= r["multi_step"]["0.5"]["final_cm"] * 10
     assert (out / "rollouts.png").exists() and (out / "evaluation.json").exists()
+    evaluate = ["evaluate", "--model", str(out), "--data", str(data)]
+    for bad, message in ((["--out", str(tmp_path)], "is a directory"), (["--samples", "0"], "at least 1"),
+                         (["--starts", "-1"], "at least 1"), (["--distances", "0"], "positive metres")):
+        assert main(evaluate + bad) == 2  # refused before any evaluation
+        assert message in capsys.readouterr().err
+    assert main(["evaluate", "--model", str(tmp_path / "typo"), "--data", str(data)]) == 2
+    assert "not a pushjax model" in capsys.readouterr().err and not (tmp_path / "typo").exists()
     # A different model into the same directory is refused; bad names get a clear error.
     assert main(["train", "transformer", "--data", str(data), "--out", str(out), "--small", "--quiet"]) == 2
     assert "different model" in capsys.readouterr().err

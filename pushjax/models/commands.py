@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -60,13 +61,19 @@ def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts
 
 
 def _evaluate(args) -> int:
-    from pushjax.models import evaluate
+    from pushjax.models import checkpoint, evaluate
+    from pushjax.outputs import check_out_file
 
-    plot = args.plot if args.plot is not None else str(Path(args.model) / "rollouts.png")
+    checkpoint.read_spec(args.model)  # a model directory, before any output is placed in it
+
+    if args.samples < 1 or args.starts < 1:
+        raise ValueError(f"--samples {args.samples} and --starts {args.starts} must each be at least 1")
+    if not all(math.isfinite(d) and d > 0 for d in args.distances + args.full_min):
+        raise ValueError(f"--distances {args.distances} and --full-min {args.full_min} must be positive metres")
+    plot = str(check_out_file(args.plot if args.plot is not None else Path(args.model) / "rollouts.png", "--plot"))
+    out = check_out_file(args.out if args.out else Path(args.model) / "evaluation.json")
     report = evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
                           plot=plot, full_min=tuple(args.full_min))
-    out = Path(args.out) if args.out else Path(args.model) / "evaluation.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(report, indent=2))
     if args.json:
         print(json.dumps(report, indent=2))

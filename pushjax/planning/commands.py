@@ -69,6 +69,10 @@ def _plan(args) -> int:
     from pushjax.planning.planner import check_start_goal, planner_from_settings
 
     check_start_goal(args.start, args.goal)  # before the map is sized from them
+    if args.plot:
+        from pushjax.outputs import check_out_file
+
+        check_out_file(args.plot, "--plot")
     settings = _settings_with(args)
     prims = mprim.read(args.mprim) if args.mprim else None
     if args.map:

@@ -54,7 +54,11 @@ def write(path, prims: PrimitiveSet) -> Path:
 class _Lines:
     def __init__(self, path: Path):
         self.path = path
-        self.lines = [(i + 1, ln.strip()) for i, ln in enumerate(path.read_text().splitlines()) if ln.strip()]
+        try:
+            text = path.read_text()
+        except UnicodeDecodeError:
+            raise MprimError(f"{path}: not a text .mprim file") from None
+        self.lines = [(i + 1, ln.strip()) for i, ln in enumerate(text.splitlines()) if ln.strip()]
         self.pos = 0
 
     def error(self, msg, lineno=None):
@@ -86,6 +90,8 @@ class _Lines:
 def read(path) -> PrimitiveSet:
     """Reads an SBPL ``.mprim`` file; raises :class:`MprimError` naming the line on malformed input."""
     path = Path(path)
+    if path.is_dir():
+        raise MprimError(f"{path} is a directory, not a motion primitive file")
     if not path.is_file():
         raise FileNotFoundError(f"motion primitive file {path} does not exist")
     src = _Lines(path)

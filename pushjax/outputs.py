@@ -1,0 +1,28 @@
+"""Output paths, checked before a command does its work, so a bad ``--out`` or ``--plot`` never
+costs a finished run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def make_out_dir(out, flag: str = "--out") -> Path:
+    """``out`` as a created directory; ValueError naming it when it is a file or cannot be made."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{flag} {out} is a file, not a directory")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"{flag} {out}: cannot create the directory ({e.strerror or e})") from None
+    return out
+
+
+def check_out_file(path, flag: str = "--out") -> Path:
+    """``path`` as a writable file path: its directory created, ValueError when it is a directory or
+    its parent cannot be made."""
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{flag} {path} is a directory; give a file name")
+    make_out_dir(path.parent, flag=f"{flag} {path}: its directory")
+    return path
