@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import math
 import sys
 import time
 from pathlib import Path
@@ -189,6 +190,8 @@ def main(argv=None) -> int:
         if not all(0 <= i < len(conds) for i in picks):
             raise SystemExit(f"--conditions {args.conditions}: indices must lie in [0, {len(conds) - 1}]")
         conds = [conds[i] for i in picks]
+    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise SystemExit(f"--max-time {args.max_time}: a positive number of seconds (leave it out for the default)")
     v = variations(conds, args.seed)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -199,7 +202,8 @@ def main(argv=None) -> int:
     runs, records = [], []
     # One batched run for every path and condition: one reference and time limit per loop.
     refs = {label: Reference.from_points(pts) for label, pts in paths.items()}
-    limits = {label: args.max_time or default_max_time(ref, settings.mpc.speed) for label, ref in refs.items()}
+    limits = {label: args.max_time if args.max_time is not None else default_max_time(ref, settings.mpc.speed)
+              for label, ref in refs.items()}
     labels = [label for label in paths for _ in conds]
     logs = loop.run([refs[label] for label in labels], max_time=[limits[label] for label in labels],
                     variations=Variations.from_rows(v.rows() * len(paths)))

@@ -40,6 +40,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -439,18 +440,34 @@ def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     print("\n".join(md_tables) + "\n" + goals_md)
 
 
+def read_run(directory) -> dict:
+    """The ``thesis.json`` of a run directory; SystemExit naming the file when it is not one."""
+    f = Path(directory) / "thesis.json"
+    if not f.is_file():
+        raise SystemExit(f"--merge: {f} does not exist (run experiments/thesis.py --out {directory} first)")
+    try:
+        part = json.loads(f.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise SystemExit(f"--merge: {f} cannot be read as JSON ({e})") from None
+    rows = part.get("rows") if isinstance(part, dict) else None
+    keys = ("controller", "experiment", "runs", "aggregate")
+    if not (isinstance(rows, list) and all(isinstance(r, dict) and all(k in r for k in keys) for r in rows)):
+        raise SystemExit(f"--merge: {f} is not a thesis.py report (it needs rows with {', '.join(keys)})")
+    return part
+
+
 def merge(dirs: list[str], out: Path, args=None) -> int:
     """One report from several runs (e.g. one controller per GPU call): their rows side by side.
     A controller run in more than one directory keeps the first directory's rows. With
     ``--model-eval`` or ``--models`` and ``--data`` in ``args``, the model errors (and Fig. 5.2) come
     from those, as in a run, instead of from the runs' own."""
-    parts = []
-    for d in dirs:
-        f = Path(d) / "thesis.json"
-        if not f.exists():
-            raise SystemExit(f"--merge: {f} does not exist (run experiments/thesis.py --out {d} first)")
-        parts.append(json.loads(f.read_text()))
+    parts = [read_run(d) for d in dirs]
     first = parts[0]
+    for d, part in zip(dirs[1:], parts[1:]):
+        if part.get("mode") != first.get("mode") or part.get("car_model") != first.get("car_model"):
+            raise SystemExit(f"--merge: {d} ran mode {part.get('mode')} on the {part.get('car_model')} car, "
+                             f"{dirs[0]} mode {first.get('mode')} on the {first.get('car_model')} car; their "
+                             "numbers do not belong in one table")
     merged = {k: first.get(k) for k in ("device", "mode", "backend", "car_model", "overrides", "preset", "seed",
                                           "offsets_cm", "extra_offsets_cm", "stable_steer_limits_rad")}
     merged.update(rows=[], ran=[], controllers=[], controller_overrides={}, plots=[], wall_s=0.0,
@@ -458,8 +475,6 @@ def merge(dirs: list[str], out: Path, args=None) -> int:
                   summary=first.get("summary", "") + f" Merged from {len(dirs)} runs: {', '.join(map(str, dirs))}.",
                   notes=[])
     for d, part in zip(dirs, parts):
-        if part.get("mode") != first.get("mode") or part.get("car_model") != first.get("car_model"):
-            merged["notes"].append(f"{d}: mode {part.get('mode')}, car {part.get('car_model')} differ from the first run")
         new = [c for c in part.get("ran", part.get("controllers", [])) if c not in merged["ran"]]
         merged["ran"] += new
         merged["controllers"] += new
@@ -516,7 +531,10 @@ def build_parser():
 def main(argv=None) -> int:
     import jax
 
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.budget_min is not None and not (math.isfinite(args.budget_min) and args.budget_min > 0):
+        parser.error(f"--budget-min {args.budget_min}: a positive number of minutes (leave it out for no budget)")
     if args.merge:
         return merge(args.merge, Path(args.out), args)
     t_start = time.perf_counter()

@@ -150,3 +150,25 @@ def test_goals_say_when_no_displacement_run_was_made():
     offsets = [{**run, "path": "left turn", "offset_cm": o, "success": o != -5.0} for o in (-5.0, 5.0)]
     text, js = thesis_report.goals(rows + [{"controller": "gp", "experiment": "3", "runs": offsets}], ["gp"])
     assert "tried up to +-5 cm, lost left turn -5" in text and not js["gp"]["offsets"]["pass"]
+
+
+def test_merge_refuses_what_is_not_a_report_of_the_same_setting(tmp_path):
+    good = {"mode": "quick", "car_model": "planar", "rows": [], "ran": []}
+    cases = {"broken": "{not json", "list": "[]", "no-rows": json.dumps({"mode": "quick"}),
+             "bad-rows": json.dumps({**good, "rows": [{"controller": "stable"}]}),
+             "other-car": json.dumps({**good, "car_model": "wheeled"})}
+    (tmp_path / "good").mkdir()
+    (tmp_path / "good" / "thesis.json").write_text(json.dumps(good))
+    messages = {"broken": "cannot be read", "list": "not a thesis.py report", "no-rows": "not a thesis.py report",
+                "bad-rows": "not a thesis.py report", "other-car": "do not belong in one table"}
+    for name, text in cases.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "thesis.json").write_text(text)
+        with pytest.raises(SystemExit, match=messages[name]):
+            thesis.main(["--merge", str(tmp_path / "good"), str(tmp_path / name), "--out", str(tmp_path / "m")])
+    (tmp_path / "dir" / "thesis.json").mkdir(parents=True)
+    with pytest.raises(SystemExit, match="does not exist"):
+        thesis.main(["--merge", str(tmp_path / "dir"), "--out", str(tmp_path / "m")])
+    for budget in ("0", "nan", "-1"):
+        with pytest.raises(SystemExit):
+            thesis.main(["--budget-min", budget, "--out", str(tmp_path / "b")])

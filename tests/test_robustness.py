@@ -77,3 +77,10 @@ def test_every_path_and_condition_run_in_one_batch(tmp_path):
     for a, b in zip(both[2:], one):
         for k in ("pte_m", "dfc_m", "goal_error_m"):
             assert abs(a[k] - b[k]) < 2e-3, (a["condition"], k)
+
+
+def test_a_zero_or_nan_time_limit_is_refused_not_ignored(tmp_path):
+    for limit in ("0", "nan"):
+        with pytest.raises(SystemExit, match="--max-time"):
+            robustness.main(ARGS[:-2] + ["--max-time", limit, "--out", str(tmp_path / limit)])
+        assert not (tmp_path / limit).exists()
