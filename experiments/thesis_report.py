@@ -269,8 +269,8 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
                             "skipped": skipped},
             "pte": {"pass": pte_mean < GOAL_PTE_CM, "mean_cm": pte_mean, "worst_cm": max(pte)},
             "dfc": {"pass": dfc_mean < GOAL_DFC_CM, "mean_cm": dfc_mean, "worst_cm": max(dfc)},
-            "offsets": {"pass": max_off >= GOAL_OFFSET_CM and not off_fail, "max_offset_tried_cm": max_off,
-                        "failed": off_fail},
+            "offsets": {"pass": max_off >= GOAL_OFFSET_CM and not off_fail and skipped == 0,
+                        "max_offset_tried_cm": max_off, "failed": off_fail},
         }
         verdict = "PASS" if all(v["pass"] for v in g.values()) else "FAIL"
         g["verdict"] = verdict
@@ -280,7 +280,8 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
             off_txt = "**fail**: not run"
         else:
             off_txt = (f"{pf(g['offsets']['pass'])}: tried up to +-{max_off:g} cm"
-                       + (f", lost {', '.join(off_fail)}" if off_fail else ", all succeed"))
+                       + (f", lost {', '.join(off_fail)}" if off_fail else ", all tried succeed")
+                       + (f", {skipped} runs skipped" if skipped else ""))
         lines.append(f"| {c} | {pf(g['all_succeed']['pass'])}: {ok}/{len(thesis_runs)}"
                      f"{f' ({skipped} skipped)' if skipped else ''} | "
                      f"{pf(g['pte']['pass'])}: {pte_mean:.2f} (worst {max(pte):.2f}) | "
