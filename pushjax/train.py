@@ -55,7 +55,7 @@ class TrainConfig(Validated):
     rollout_batch: int = param(64, lo=1, doc="rollouts per step")
     log_every: int = param(50, lo=1, doc="steps between loss records")
     checkpoint_every: int = param(500, lo=1, doc="steps between resumable checkpoints")
-    seed: int = param(0, lo=0)
+    seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits, as jax.random.key keeps)")
 
 
 # ``--small``: settings that train in seconds on a CPU (applied before the user's --set).

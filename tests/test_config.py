@@ -121,3 +121,10 @@ def test_command_line_compilation_cache(tmp_path, monkeypatch):
     finally:
         jax.config.update("jax_compilation_cache_dir", before)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_time)
+
+
+def test_every_seed_is_32_bits():
+    for field in ("train.seed", "data.seed", "mpc.seed"):
+        assert config_lib.override(Settings(), [f"{field}={2**32 - 1}"]) is not None
+        with pytest.raises(ConfigError, match=field):
+            config_lib.override(Settings(), [f"{field}={2**32}"])

@@ -20,7 +20,7 @@ class DataConfig(Validated):
     """Dataset generation (defaults: thesis section 4.2.1 and the original work's collection code)."""
 
     trajectories: int = param(536, lo=1, doc="number of trajectories")
-    seed: int = param(0, lo=0)
+    seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits, as the other seeds)")
     policy_weights: tuple[float, float, float] = param((1.0, 1.0, 1.0), doc="straight, curved, random")
     speed_min: float = param(0.3, lo=0.0, lo_open=True, doc="m/s")
     speed_max: float = param(1.0, lo=0.0, lo_open=True, doc="m/s")
