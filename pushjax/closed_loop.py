@@ -34,7 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pushjax import metrics, se2
 from pushjax._mjx import mjx
-from pushjax.config import ConfigError, Validated, param
+from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
@@ -542,9 +542,10 @@ def command_hold(mpc_dt: float, sim_dt: float) -> int:
     ratio = mpc_dt / sim_dt
     if ratio <= 1.0 + 1e-6:
         return 1
-    if abs(ratio - round(ratio)) > 1e-6:
+    hold = whole_ratio(mpc_dt, sim_dt)
+    if hold is None:
         raise ConfigError(f"mpc.control_dt={mpc_dt} s must be a whole multiple of sim.control_dt={sim_dt} s")
-    return int(round(ratio))
+    return hold
 
 
 def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):

@@ -21,6 +21,13 @@ class ConfigError(ValueError):
     """A config field that does not exist, or holds a value of the wrong type or range."""
 
 
+def whole_ratio(longer: float, shorter: float) -> int | None:
+    """``longer / shorter`` when it is a whole number >= 1 (to 1e-6, for float periods), else None."""
+    ratio = longer / shorter
+    n = round(ratio)
+    return int(n) if n >= 1 and abs(ratio - n) <= 1e-6 else None
+
+
 def param(default: Any, *, lo: float | None = None, hi: float | None = None,
           lo_open: bool = False, hi_open: bool = False, choices: Iterable[Any] | None = None,
           doc: str = "") -> Any:

@@ -15,7 +15,7 @@ from typing import Optional
 
 import numpy as np
 
-from pushjax.config import ConfigError
+from pushjax.config import ConfigError, whole_ratio
 from pushjax.models.base import History
 from pushjax.mpc import MPC
 
@@ -61,8 +61,7 @@ def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = N
         from pushjax.sim.env import PushEnv
 
         if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
-            ratio = settings.sim.control_dt / cfg.oracle_timestep
-            if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+            if whole_ratio(settings.sim.control_dt, cfg.oracle_timestep) is None:
                 raise ConfigError(f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
                                   f"sim.control_dt={settings.sim.control_dt} s a whole number of times")
             scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))

@@ -30,7 +30,7 @@ import numpy as np
 from flax import struct
 
 from pushjax import noise, se2
-from pushjax.config import ConfigError, Validated, param
+from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.models import stable_kernel
 from pushjax.models.base import History, PushModel
 from pushjax.paths import Reference
@@ -247,14 +247,14 @@ class MPC:
 
     def __init__(self, config: MPCConfig, model: PushModel, params: Any = None, scene=None,
                  obstacles: Optional[ObstacleMap] = None):
-        ratio = config.step_dt / model.dt
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        repeat = whole_ratio(config.step_dt, model.dt)
+        if repeat is None:
             raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
                               f"dt={model.dt} s")
         self.config, self.model = config, model
         self.params = self.prepare_params(params)
         self.obstacles = obstacles
-        self.repeat = int(round(ratio))
+        self.repeat = repeat
         self.bounds = steer_bounds(config, scene)
         self.library = (jnp.asarray(lattice_library(config, self.bounds))
                         if config.scheme == "lattice" else None)

@@ -301,8 +301,8 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
             running, count = jnp.zeros((), jnp.float32), 0
             bar.set_postfix(loss=f"{log['train_loss'][-1]:.4f}",
                             val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-")
-        if log["train_loss"] and not np.isfinite(log["train_loss"][-1]):
-            raise_diverged(done, log["train_loss"][-1])
+            if not np.isfinite(log["train_loss"][-1]):  # once per logged loss, not every step
+                raise_diverged(done, log["train_loss"][-1])
         if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
             log["wall_s"] += time.perf_counter() - t_begin
             t_begin = time.perf_counter()

@@ -23,7 +23,7 @@ from pushjax._mjx import mjx
 
 from pushjax import car as car_lib
 from pushjax import se2
-from pushjax.config import ConfigError, Validated, param
+from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.sim.scene import SceneConfig, block_rest_height, build_mjcf
 
 LOST_NONE, LOST_TIMEOUT, LOST_SLIDE, LOST_BEHIND = 0, 1, 2, 3
@@ -94,12 +94,12 @@ class PushEnv:
     """The pushing scene in MJX. Build once per scene; every function jits with the model as argument."""
 
     def __init__(self, scene: SceneConfig = SceneConfig(), sim: SimConfig = SimConfig()):
-        ratio = sim.control_dt / scene.physics.timestep
-        if abs(ratio - round(ratio)) > 1e-6 or round(ratio) < 1:
+        substeps = whole_ratio(sim.control_dt, scene.physics.timestep)
+        if substeps is None:
             raise ConfigError(f"sim.control_dt={sim.control_dt} must be a whole multiple of "
                               f"scene.physics.timestep={scene.physics.timestep}")
         self.scene, self.sim = scene, sim
-        self.substeps = int(round(ratio))
+        self.substeps = substeps
         self.xml = build_mjcf(scene)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.mjx_model = mjx.put_model(self.mj_model)
