@@ -4,7 +4,10 @@ pytorch-mppi on the same kinematic car model and the same tracking cost, in the 
     python experiments/bench_mpc.py --out results/bench      # sizes chosen by backend
 
 Every timed call includes sampling, K rollouts of H steps, the cost and the update, and ends with the
-command on the host (block_until_ready / torch.cuda.synchronize). Prints a table, writes bench_mpc.json.
+command ready (block_until_ready / torch.cuda.synchronize). ``--observations host`` (default) hands
+every controller its observation as a host array at each call, as from a simulator or motion capture,
+so each call pays one host-to-device transfer; ``device`` gives each one an array already on the
+device. Prints a table, writes bench_mpc.json.
 """
 
 from __future__ import annotations
@@ -29,9 +32,12 @@ L, DT, SPEED = 0.2965, 0.12, 0.5
 WAYPOINT = np.array([1.0, 0.3])
 
 
-# Model variants: the LSTM with its history carried between calls, and without the fused kernel.
+# Model variants: the LSTM with its history carried between calls, and without the fused kernel; the
+# step's call options (a state that is not donated, the history through pinned host memory).
 VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel": "bf16"},
             "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
+            "lstm-stream-bf16-pinned": {"stream_history": True, "fused_kernel": "bf16", "pinned_observation": True},
+            "stable-kept": {"donate_state": False}, "stable-pinned": {"pinned_observation": True},
             "lstm-stream-bf16-16x4": {"stream_history": True}, "lstm-stream-bf16-16x4-hoist": {"stream_history": True}}
 # Variants whose params carry a kernel set up here (launch options MPCConfig does not name): earlier
 # launch settings, against the defaults of lstm_kernel.launch_defaults that `lstm-stream-bf16` takes.
@@ -43,7 +49,7 @@ def bench_model(model_name: str, step_dt: float):
     """(model, params) with random weights of the size the issue names: the stable model; the LSTM
     (hidden 128, 50-row history); the GP (the default 2000 points, velocity input); the default
     Transformer (cached keys and values)."""
-    if model_name == "stable":
+    if model_name.startswith("stable"):
         return StableModel(dt=step_dt), None
     from pushjax.models import common
     from pushjax.models.registry import build
@@ -67,11 +73,12 @@ def bench_model(model_name: str, step_dt: float):
     raise ValueError(f"unknown model {model_name!r}")
 
 
-def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") -> dict:
+def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on_device: bool = False) -> dict:
     """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
-    + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS."""
+    + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS. ``on_device``: the
+    history is already on the device (else NumPy arrays at each call)."""
     blocks = 3 if h % 3 == 0 else 2  # 9 levels ** 3 blocks, or 27 ** 2 (both 729 sequences)
-    cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name == "stable" else 0.02,
+    cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name.startswith("stable") else 0.02,
                     control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27,
                     **VARIANTS.get(model_name, {}))
     model, params = bench_model(model_name, cfg.step_dt)
@@ -84,9 +91,12 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") ->
     hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
                                np.array([-0.27, 0.0, 0.0]), size=n)
     hist = jax.tree_util.tree_map(np.asarray, hist)
+    if on_device:
+        hist = jax.device_put(hist)
     state = mpc.init(history=hist)
     t = time.perf_counter()
-    jax.block_until_ready(mpc.step(state, hist, ref)[0])
+    u, state, _ = mpc.step(state, hist, ref)  # the step consumes the state it is given: chain the new one
+    jax.block_until_ready(u)
     compile_s = time.perf_counter() - t
     holder = {"s": state}
 
@@ -100,7 +110,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi") ->
             "ms": med * 1e3, "best_ms": best * 1e3}
 
 
-def jax_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
+def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict | None:
     try:
         from jax_mppi import mppi
     except ImportError:
@@ -117,7 +127,7 @@ def jax_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
     config, state = mppi.create(nx=3, nu=2, noise_sigma=jnp.diag(jnp.array([1e-4, 0.12 ** 2])), num_samples=k,
                                 horizon=h, lambda_=0.05, u_min=jnp.array([0.0, -0.38]), u_max=jnp.array([1.0, 0.38]))
     command = jax.jit(lambda s, x: mppi.command(config, s, x, dynamics=dynamics, running_cost=running_cost))
-    x0 = jnp.zeros(3)
+    x0 = jnp.zeros(3) if on_device else np.zeros(3, np.float32)
     t = time.perf_counter()
     jax.block_until_ready(command(state, x0)[0])
     compile_s = time.perf_counter() - t
@@ -131,7 +141,7 @@ def jax_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
     return {"impl": "jax-mppi", "K": k, "H": h, "compile_s": round(compile_s, 2), "ms": med * 1e3, "best_ms": best * 1e3}
 
 
-def torch_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
+def torch_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict | None:
     try:
         import torch
         from pytorch_mppi import MPPI
@@ -150,10 +160,10 @@ def torch_mppi_peer(k: int, h: int, repeats: int) -> dict | None:
 
     ctrl = MPPI(dynamics, running_cost, 3, torch.diag(torch.tensor([1e-4, 0.12 ** 2])), num_samples=k, horizon=h,
                 lambda_=0.05, device=dev, u_min=torch.tensor([0.0, -0.38]), u_max=torch.tensor([1.0, 0.38]))
-    x0 = torch.zeros(3, device=dev)
+    x0 = torch.zeros(3, device=dev if on_device else "cpu")
 
     def call():
-        ctrl.command(x0)
+        ctrl.command(x0.to(dev))
         if dev == "cuda":
             torch.cuda.synchronize()
 
@@ -174,8 +184,12 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")
     p.add_argument("--lstm-max", type=int, default=4096 * 100, help="largest K x H timed for the learned models")
+    p.add_argument("--observations", choices=("host", "device"), default="host",
+                   help="where each call's observation comes from, for every controller alike")
     args = p.parse_args(argv)
     info = device_info()
+    info["observations"] = args.observations
+    on_device = args.observations == "device"
     print(f"device: {info}")
     rows = []
 
@@ -187,17 +201,17 @@ def main(argv=None) -> int:
 
     for h in (int(x) for x in args.hs.split(",")):
         if args.lattice:
-            record(ours("stable", 729, h, args.repeats, scheme="lattice"))
+            record(ours("stable", 729, h, args.repeats, scheme="lattice", on_device=on_device))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
-                if m != "stable" and k * h > args.lstm_max:
+                if not m.startswith("stable") and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
-                record(ours(m, k, h, args.repeats))
+                record(ours(m, k, h, args.repeats, on_device=on_device))
             for peer in args.peers.split(","):
                 if not peer:
                     continue
                 try:
-                    r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats)
+                    r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats, on_device)
                 except Exception as e:  # a peer's failure must not hide the other numbers
                     print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
                     r = None

@@ -34,6 +34,7 @@ CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
     "stable-16384x100": ("stable", 16384, 100, 0, 1, {}),
     "stable-16384x100-xla": ("stable", 16384, 100, 0, 1, {"fused_kernel": "off"}),
     "stable-4096x12": ("stable", 4096, 12, 0, 1, {}),
+    "stable-4096x30": ("stable", 4096, 30, 0, 1, {}),
     "stable-1024x12": ("stable", 1024, 12, 0, 1, {}),
     "stable-1024x12-xla": ("stable", 1024, 12, 0, 1, {"fused_kernel": "off"}),
     "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),
@@ -95,10 +96,18 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 
     timed("step_device_history", lambda: step(dev_hist))
     timed("step_and_fetch", lambda: np.asarray(step(hist)))
     timed("step_and_device_get", lambda: jax.device_get(step(hist)))
-    # What XLA made of the step: kernel-producing ops of the optimised program.
+    # The same program called directly: the step without its Python checks and packing.
     from pushjax.mpc import pack_history
 
-    text = mpc._step_packed.lower(params, holder["s"], pack_history(hist), ref).compile().as_text()
+    packed = pack_history(hist)
+
+    def packed_call():
+        u, holder["s"], _ = mpc._step_packed(params, holder["s"], packed, ref)
+        return u
+
+    timed("packed_call_only", packed_call)
+    # What XLA made of the step: kernel-producing ops of the optimised program.
+    text = mpc._step_packed.lower(params, holder["s"], packed, ref).compile().as_text()
     row.update(_op_counts(text))
     if hlo_dir is not None:
         (hlo_dir / f"{name}.hlo.txt").write_text(text)
@@ -111,6 +120,9 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 
         row["kernel_profile"] = prof
         for k in prof.get("top", []):
             print(f"  {k['us_per_step']:8.1f} us  x{k['calls_per_step']:<5.3g} {k['kernel']}")
+        print("  host events (nested ones overlap):")
+        for k in prof.get("host_top", []):
+            print(f"  {k['us_per_step']:8.1f} us  x{k['calls_per_step']:<5.3g} {k['event']}")
     return row
 
 
@@ -128,8 +140,12 @@ def kernel_profile(step, trace_dir: Path, steps: int = 20, top: int = 12) -> dic
     if not files:
         return {"error": "no trace written"}
     data = ProfileData.from_file(str(files[-1]))
-    kernels = []
+    kernels, host = [], {}
     for plane in data.planes:
+        if plane.name.startswith("/host"):  # host threads: dispatch, launches, copies (nested events overlap)
+            for line in plane.lines:
+                for e in line.events:
+                    host.setdefault(e.name, []).append(e.duration_ns)
         if not plane.name.startswith("/device:GPU"):
             continue
         for line in plane.lines:
@@ -148,7 +164,27 @@ def kernel_profile(step, trace_dir: Path, steps: int = 20, top: int = 12) -> dic
             "busy_us_per_step": sum(k[2] for k in kernels) / steps / 1e3,
             "span_us_per_step": (end - start) / steps / 1e3,
             "top": [{"kernel": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
-                    for n, d in ranked]}
+                    for n, d in ranked],
+            "host_top": [{"event": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
+                         for n, d in sorted(host.items(), key=lambda kv: -sum(kv[1]))[:3 * top]]}
+
+
+def call_ladder(repeats: int) -> dict:
+    """What a jitted call costs before any work: one tiny kernel on a device array, on a NumPy array
+    (one transfer), with 16 device arguments, and with 16 outputs (ms, medians)."""
+    x, xs = jax.device_put(np.zeros(2, np.float32)), jax.device_put(np.zeros((16, 2), np.float32))
+    args = [jax.device_put(np.full(2, i, np.float32)) for i in range(16)]
+    plain = jax.jit(lambda a: a + 1.0)
+    many_in = jax.jit(lambda *a: sum(a))
+    many_out = jax.jit(lambda a: tuple(a[i] + 1.0 for i in range(16)))
+    host = np.zeros(254, np.float32)
+    cases = {"one_kernel": lambda: plain(x), "one_kernel_numpy_arg": lambda: plain(host),
+             "16_args": lambda: many_in(*args), "16_outputs": lambda: many_out(xs)}
+    row = {"case": "call ladder"}
+    for name, fn in cases.items():
+        jax.block_until_ready(fn())
+        row[name] = time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+    return row
 
 
 def fetch_floor(repeats: int) -> dict:
@@ -200,10 +236,12 @@ def main(argv=None) -> int:
         print_table(rows[-1:], [c for c in rows[-1] if c != "kernel_profile"])
     fetch = fetch_floor(args.repeats)
     print_table([fetch], list(fetch))
+    ladder = call_ladder(args.repeats)
+    print_table([ladder], list(ladder))
     print("\nMPC step breakdown (ms, median)")
     print_table(rows, [c for c in rows[0] if c != "kernel_profile"])
     write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
-                                                 "fetch": fetch})
+                                                 "fetch": fetch, "ladder": ladder})
     return 0
 
 

@@ -4,6 +4,9 @@
     state = mpc.init()
     command, state, info = mpc.step(state, history, reference)   # one jitted call, never recompiles
 
+Each step consumes the state passed in (``donate_state``, on by default: its buffers hold the new
+state, which on a GPU keeps the step's CUDA graph pointed at the same memory); keep the returned one.
+
 Candidates ``(K, H, 2)`` come from the original work's fixed lattice library (steering levels x
 constant-steer blocks, optionally pruned by dispersion), from Gaussian samples around the warm-started
 plan weighted by MPPI (counter-based, :mod:`pushjax.noise`), or from CEM iterations. Every candidate is
@@ -84,6 +87,14 @@ class MPCConfig(Validated):
                                   "in Pallas' interpreter (slow, for tests)")
     command_on_host: bool = param(False, doc="the step writes the command (2,) into pinned host memory, so reading it "
                                               "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)")
+    donate_state: bool = param(True, doc="the step reuses the buffers of the state passed in for the state it "
+                                          "returns, so the state passed in is consumed: keep using the returned "
+                                          "one (a consumed state gets a clear error). On a GPU this saves re-pointing "
+                                          "the step's CUDA graph at new buffers every call; false keeps every state "
+                                          "usable")
+    pinned_observation: bool = param(False, doc="a host (NumPy) history is put in pinned host memory and copied to "
+                                               "the device inside the step, instead of by a transfer call of its own "
+                                               "(where the device offers pinned host memory)")
     stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
                                              "newest row (LSTM: one cell per call, not the window; each call "
                                              "must see the history one control period after the last)")
@@ -197,23 +208,27 @@ def _disperse(lib: np.ndarray, config: MPCConfig, keep: int) -> np.ndarray:
     return np.array(sorted(chosen))
 
 
+_HISTORY_FIELDS = (("block_rel", 2, 3), ("control", 2, 2), ("car", 1, 3))  # (name, ndim, last axis)
+
+
 def check_history(history: History) -> None:
     """Raises ValueError before any device work if a concrete history is malformed: wrong shapes,
     or NaN / inf in host (NumPy) fields. Fields already on the device are checked for shape only:
     checking their values would copy them to the host at every call. Non-finite device values make
     every rollout non-finite, so the step stops the car (``info.stopped``)."""
-    for name in ("block_rel", "control", "car"):
+    for name, ndim, want in _HISTORY_FIELDS:  # runs at every call: kept lean
         value = getattr(history, name)
         if isinstance(value, jax.core.Tracer):
             return
-        on_device = isinstance(value, jax.Array)
-        shape = tuple(value.shape) if on_device else np.shape(value)
-        want = {"block_rel": 3, "control": 2, "car": 3}[name]
-        ndim = 1 if name == "car" else 2
+        shape = tuple(np.shape(value))
         if len(shape) != ndim or shape[-1] != want:
             raise ValueError(f"observation field {name} has shape {shape}; expected "
                              f"{'(3,)' if name == 'car' else f'(N, {want})'}")
-        if not on_device and not np.all(np.isfinite(np.asarray(value, np.float64))):
+        if isinstance(value, jax.Array):
+            continue
+        if not (isinstance(value, np.ndarray) and value.dtype.kind == "f"):
+            value = np.asarray(value, np.float64)
+        if not np.isfinite(value).all():
             raise ValueError(f"observation field {name} holds NaN or inf")
     rows, controls = np.shape(history.block_rel)[0], np.shape(history.control)[0]
     if rows < 1 or controls != rows:
@@ -225,6 +240,15 @@ def check_history(history: History) -> None:
         if not 1 <= n <= rows:
             raise ValueError(f"observation length={n} must count the valid rows, 1 to {rows}: a history "
                              f"without a current pose cannot be controlled")
+
+
+def check_not_consumed(state: MPCState) -> None:
+    """Raises ValueError if ``state``'s buffers were donated to an earlier step (``donate_state``)."""
+    for leaf in jax.tree_util.tree_leaves(state):
+        if isinstance(leaf, jax.Array) and not isinstance(leaf, jax.core.Tracer) and leaf.is_deleted():
+            raise ValueError("this MPCState was consumed by an earlier mpc.step (mpc.donate_state=true reuses its "
+                             "buffers): pass the state that step returned, or set mpc.donate_state=false to keep "
+                             "every state usable")
 
 
 def pack_history(history: History) -> np.ndarray:
@@ -270,27 +294,41 @@ class MPC:
         self._fused_cost = (model.fused_cost and config.fused_kernel != "off" and self._candidate_sharding is None
                             and (obstacles is None or config.w_obstacle == 0)
                             and (config.fused_kernel != "auto" or jax.default_backend() == "gpu"))
-        self._step = jax.jit(self._step_impl)
+        self._step = jax.jit(self._step_impl, donate_argnums=self._donate)
         self._step_packed = self._jit_packed_step()
-        self._host_output_unproven = config.command_on_host
+        self._host_memory_unproven = config.command_on_host or config.pinned_observation
+
+    @property
+    def _donate(self) -> tuple[int, ...]:
+        """``donate_argnums`` of the jitted steps: the state (argument 1) where ``donate_state``."""
+        return (1,) if self.config.donate_state else ()
 
     @property
     def _single_device_host_output(self) -> bool:
         """``command_on_host`` applies: one device holds the whole step (no split candidates)."""
         return self.config.command_on_host and self._candidate_sharding is None
 
+    def _pinned_host(self):
+        """(device, pinned host) shardings of the first local device, or None where it has no pinned
+        host memory or the candidates are split over several devices."""
+        from jax.sharding import SingleDeviceSharding
+
+        dev = jax.local_devices()[0]
+        if self._candidate_sharding is not None or "pinned_host" not in {m.kind for m in dev.addressable_memories()}:
+            return None
+        return SingleDeviceSharding(dev), SingleDeviceSharding(dev, memory_kind="pinned_host")
+
     def _jit_packed_step(self):
         """The jitted step for host histories; with ``command_on_host`` its command output lives in
-        pinned host memory (where the device offers it), the state and info on the device."""
-        if self._single_device_host_output:
-            from jax.sharding import SingleDeviceSharding
-
-            dev = jax.local_devices()[0]
-            if "pinned_host" in {m.kind for m in dev.addressable_memories()}:
-                on_dev = SingleDeviceSharding(dev)
-                return jax.jit(self._step_packed_impl,
-                               out_shardings=(SingleDeviceSharding(dev, memory_kind="pinned_host"), on_dev, on_dev))
-        return jax.jit(self._step_packed_impl)
+        pinned host memory (where the device offers it), the state and info on the device; with
+        ``pinned_observation`` its packed history arrives there."""
+        shardings = self._pinned_host()
+        self._observation_sharding = shardings if self.config.pinned_observation and shardings else None
+        if self._single_device_host_output and shardings is not None:
+            on_dev, on_host = shardings
+            return jax.jit(self._step_packed_impl, donate_argnums=self._donate,
+                           out_shardings=(on_host, on_dev, on_dev))
+        return jax.jit(self._step_packed_impl, donate_argnums=self._donate)
 
     def prepare_params(self, params):
         """``params`` with the model's fused rollout kernel set up, as ``fused_kernel`` asks."""
@@ -322,7 +360,9 @@ class MPC:
                                    length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
             carry = self.model.init(self.params if params is None else params, prev)
         state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
-        if self._single_device_host_output:
+        if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
+            state = jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), state)
+        if self._single_device_host_output or self._observation_sharding is not None:
             # Committed like the step's outputs, so the first and later calls share one program.
             state = jax.device_put(state, jax.local_devices()[0])
         return state
@@ -464,8 +504,11 @@ class MPC:
                                  model_carry=carry if self.streaming else None), info
 
     def step(self, state: MPCState, history: History, reference: Reference, params=None):
-        """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``."""
+        """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``. With
+        ``donate_state`` (the default) ``state`` is consumed: pass the returned state to the next call."""
         check_history(history)
+        if self.config.donate_state:
+            check_not_consumed(state)
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
         params = self.params if params is None else self.prepare_params(params)
@@ -473,25 +516,31 @@ class MPC:
                                              for f in ("block_rel", "control", "length", "car")):
             # A history from the host travels as one buffer: one transfer instead of four.
             packed = pack_history(history)
-            if self._host_output_unproven:
-                return self._first_host_output_step(params, state, packed, reference)
+            if self._observation_sharding is not None:
+                packed = jax.device_put(packed, self._observation_sharding[1])
+            if self._host_memory_unproven:
+                return self._first_host_memory_step(params, state, packed, reference)
             return self._step_packed(params, state, packed, reference)
         return self._step(params, state, history, reference)
 
-    def _first_host_output_step(self, params, state, packed, reference):
-        """The first ``command_on_host`` call: a backend that refuses host-memory outputs gets the
-        plain step (with a warning) instead of an error; later calls skip this check."""
+    def _first_host_memory_step(self, params, state, packed, reference):
+        """The first call with ``command_on_host`` or ``pinned_observation``: a backend that refuses
+        pinned host memory gets the plain step (with a warning) instead of an error; later calls
+        skip this check."""
         import warnings
 
         try:
             out = self._step_packed(params, state, packed, reference)
         except Exception as e:  # noqa: BLE001  (any compile refusal of the memory kind)
-            warnings.warn(f"mpc.command_on_host: this backend refused a pinned-host output "
-                          f"({type(e).__name__}: {str(e)[:200]}); the command stays in device memory")
-            self._step_packed = jax.jit(self._step_packed_impl)
-            out = self._step_packed(params, state, packed, reference)
-        self._host_output_unproven = False
+            warnings.warn(f"mpc.command_on_host / mpc.pinned_observation: this backend refused pinned host memory "
+                          f"({type(e).__name__}: {str(e)[:200]}); the step uses device memory only")
+            self._observation_sharding = None
+            self._step_packed = jax.jit(self._step_packed_impl, donate_argnums=self._donate)
+            out = self._step_packed(params, state, np.asarray(packed), reference)
+        self._host_memory_unproven = False
         return out
 
     def _step_packed_impl(self, params, state, packed, reference):
+        if self._observation_sharding is not None:  # pinned host memory -> the device, inside the program
+            packed = jax.device_put(packed, self._observation_sharding[0])
         return self._step_impl(params, state, unpack_history(packed), reference)

@@ -169,9 +169,8 @@ def test_device_history_is_not_copied_to_the_host_and_nan_on_device_stops():
     cfg = MPCConfig(samples=32, horizon=4)
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     ref = Reference.from_points(straight(2.0))
-    state = mpc.init()
     good = jax.device_put(history())
-    mpc.step(state, good, ref)  # compile outside the guard
+    _, state, _ = mpc.step(mpc.init(), good, ref)  # compile outside the guard
     fresh = jax.device_put(history(rel=REL + [0, 0.01, 0]))
 
     real = np.asarray
@@ -187,10 +186,12 @@ def test_device_history_is_not_copied_to_the_host_and_nan_on_device_stops():
     assert not bool(info.stopped) and float(u[0]) > 0
     with pytest.raises(ValueError, match="shape"):
         mpc.step(state, good.replace(car=jnp.zeros(2)), ref)
+    progress = float(state.progress)
     u, state2, info = mpc.step(state, jax.device_put(history(rel=[np.nan, 0, 0])), ref)
     assert bool(info.stopped) and int(info.num_valid) == 0
     np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
-    assert float(state2.progress) == float(state.progress)  # the NaN did not move the progress
+    assert float(state2.progress) == progress  # the NaN did not move the progress
+    assert not good.car.is_deleted()  # the donated state never held the caller's history buffers
 
 
 def test_reference_resampling_and_distance():
@@ -242,8 +243,38 @@ def test_waypoints_past_the_end_follow_the_setting(extend):
     np.testing.assert_allclose(way[:, 1:], 0.0, atol=1e-6)
 
 
+def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
+    from pushjax.models.lstm import LSTMConfig
+    from pushjax.models.registry import build
+
+    model = build("lstm", LSTMConfig(hidden=8, history=4, pose_features=(8,), control_features=(8,),
+                                     head_features=(8,)), dt=0.02)
+    params = model.init_params(jax.random.PRNGKey(1))
+    cfg = MPCConfig(samples=32, horizon=5, step_dt=0.02, stream_history=True)
+    kept, donated = (MPC(dataclasses.replace(cfg, donate_state=d), model, params) for d in (False, True))
+    ref = Reference.from_points(semicircle(2.0))
+    rng = np.random.default_rng(0)
+    rows = REL + rng.normal(0, 0.005, (6, 3))
+    key = jax.random.PRNGKey(3)
+    first = jax.device_put(History.from_arrays(rows[:1], np.zeros((0, 2)), CAR, size=4))
+    states = [m.init(key, history=first) for m in (kept, donated)]
+    for t in range(1, 6):  # the same chain through both; the histories alternate host and device
+        hist = History.from_arrays(rows[max(0, t - 3):t + 1], np.full((min(t, 3), 2), [0.5, 0.02]), CAR, size=4)
+        hist = jax.device_put(hist) if t % 2 else hist
+        (u0, states[0], i0), (u1, new, i1) = (m.step(s, hist, ref) for m, s in zip((kept, donated), states))
+        np.testing.assert_allclose(np.asarray(u0), np.asarray(u1), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(i0.predicted_block), np.asarray(i1.predicted_block), atol=1e-6)
+        consumed, states[1] = states[1], new
+        with pytest.raises(ValueError, match="consumed by an earlier mpc.step"):
+            donated.step(consumed, hist, ref)
+        if t % 2:
+            assert not hist.car.is_deleted()  # the caller's device history is never donated
+    assert not key.is_deleted() and not first.car.is_deleted()  # nor init's key and history
+    assert donated._step._cache_size() == 1 and donated._step_packed._cache_size() == 1
+
+
 def test_packed_host_history_gives_the_same_step():
-    mpc = MPC(MPCConfig(samples=64, horizon=6), StableModel(dt=0.12))
+    mpc = MPC(MPCConfig(samples=64, horizon=6, donate_state=False), StableModel(dt=0.12))  # one state, twice
     hist = History.from_arrays(np.array([[0.27, 0.01, 0.02]]), np.zeros((0, 2)), np.array([0.1, -0.2, 0.3]))
     ref = Reference.from_points(semicircle(3.0))
     state = mpc.init()
@@ -253,10 +284,11 @@ def test_packed_host_history_gives_the_same_step():
     np.testing.assert_allclose(np.asarray(a[2].predicted_block), np.asarray(b[2].predicted_block), atol=1e-6)
 
 
-def test_command_on_host_gives_the_same_step_in_host_memory():
+@pytest.mark.parametrize("option", ["command_on_host", "pinned_observation"])
+def test_pinned_host_memory_options_give_the_same_step(option):
     ref = Reference.from_points(semicircle(2.0))
     cfg = MPCConfig(samples=64)
-    plain, host = MPC(cfg, StableModel(dt=cfg.step_dt)), MPC(dataclasses.replace(cfg, command_on_host=True),
+    plain, host = MPC(cfg, StableModel(dt=cfg.step_dt)), MPC(dataclasses.replace(cfg, **{option: True}),
                                                                StableModel(dt=cfg.step_dt))
     sp, sh = plain.init(), host.init()
     for k in range(3):
@@ -265,7 +297,9 @@ def test_command_on_host_gives_the_same_step_in_host_memory():
         uh, sh, ih = host.step(sh, h, ref)
         np.testing.assert_allclose(np.asarray(uh), np.asarray(up), atol=1e-6)
         np.testing.assert_allclose(ih.predicted_block, ip.predicted_block, atol=1e-6)
-    assert uh.sharding.memory_kind == "pinned_host" and sh.nominal.sharding.memory_kind != "pinned_host"
+    on_host = "pinned_host" if option == "command_on_host" else "device"
+    assert uh.sharding.memory_kind == on_host and sh.nominal.sharding.memory_kind != "pinned_host"
+    assert (host._observation_sharding is not None) == (option == "pinned_observation")
     assert host._step_packed._cache_size() == 1
 
 
