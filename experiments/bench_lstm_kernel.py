@@ -5,7 +5,7 @@
 For each LSTM size (hidden 128 with a 50-row history as in issue 5's probe, and the shipped model's
 200) and K x H, it times the K rollouts alone (``MPC.rollouts``: car arcs, model, world poses) with
 the XLA program and with the kernel at each precision, candidates per program, warp count and
-placement of the control encoder (in the kernel, or hoisted before it), and
+placement of the control encoder (in the kernel, or hoisted before it) and hidden units per product, and
 reports the largest block-position difference to the float32 XLA result. Prints a table (ms,
 medians) and writes bench_lstm_kernel.json. On a CPU the kernel runs in Pallas' interpreter: use
 ``--quick`` there (correctness only; the times mean nothing).
@@ -58,13 +58,14 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
         print_table(rows[-1:], list(rows[-1]))
 
     timed("xla", params, precision="f32")
-    for precision, block, warps, hoist in setups:
+    for precision, block, warps, hoist, chunk in setups:
+        chunk = chunk or None  # 0: the launch default (128 hidden units, or the whole padded width below)
         try:
-            p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist)
-            timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist)
+            p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist, chunk=chunk)
+            timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist, chunk=p["fused"].chunk)
         except Exception as e:  # a launch setup Triton refuses must not hide the others
-            print(f"fused {precision} block={block} warps={warps} hoist={hoist} failed: {type(e).__name__}: "
-                  f"{str(e)[:300]}")
+            print(f"fused {precision} block={block} warps={warps} hoist={hoist} chunk={chunk} failed: "
+                  f"{type(e).__name__}: {str(e)[:300]}")
     return rows
 
 
@@ -114,6 +115,8 @@ def main(argv=None) -> int:
     p.add_argument("--blocks", default="16,32,64")
     p.add_argument("--warps", default="4,8")
     p.add_argument("--hoist", default="0,1", help="control encoder in the kernel (0) or hoisted before it (1)")
+    p.add_argument("--chunks", default="0", help="hidden units per product (0: the default; widths too wide are "
+                                                 "skipped with a message)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="one small size and setup (CPU correctness check)")
     p.add_argument("--trained", default=None, metavar="DATA_DIR",
@@ -132,7 +135,8 @@ def main(argv=None) -> int:
         args.sizes, args.precisions, args.blocks, args.warps, args.repeats = "16:64x5", "ieee", "16", "4", 2
     setups = list(itertools.product(args.precisions.split(","), (int(b) for b in args.blocks.split(",")),
                                     (int(w) for w in args.warps.split(",")),
-                                    (bool(int(v)) for v in args.hoist.split(","))))
+                                    (bool(int(v)) for v in args.hoist.split(",")),
+                                    (int(c) for c in args.chunks.split(","))))
     info = device_info()
     print(f"device: {info}")
     rows = []

@@ -139,11 +139,11 @@ def test_streaming_advance_equals_the_window_until_it_fills():
 @pytest.mark.parametrize("cfg", [CFG, LSTMConfig(hidden=20, head_features=(6, 5), history=4),
                                  LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(),
                                             history=4)])
-@pytest.mark.parametrize("hoist", [False, True])
-def test_fused_kernel_equals_the_xla_rollout(cfg, hoist):
+@pytest.mark.parametrize("hoist,chunk", [(False, None), (True, None), (True, 16)])
+def test_fused_kernel_equals_the_xla_rollout(cfg, hoist, chunk):
     """The Pallas kernel (interpreted on the CPU) against the vmapped rollout: odd widths, deeper and
     single-layer heads, K not a multiple of the block; with the control encoder in the kernel or
-    hoisted before it."""
+    hoisted before it; with the hidden products whole or in chunks of 16 units (two at hidden 20)."""
     model = LSTMModel(config=cfg)
     params = random_params(model, 8)
     rng = np.random.default_rng(9)
@@ -153,8 +153,9 @@ def test_fused_kernel_equals_the_xla_rollout(cfg, hoist):
     controls = jnp.asarray(rng.normal(size=(k, t, 2)) * 0.3, jnp.float32)
     car = jnp.asarray([0.4, -1.0, 2.0])
     want_cars, want = model.rollout_batch(params, carry, car, controls)
-    fused = model.fused_params(params, "ieee", block=16, hoist_controls=hoist)
+    fused = model.fused_params(params, "ieee", block=16, hoist_controls=hoist, chunk=chunk)
     assert fused["fused"].interpret and fused["fused"].hoist_controls == hoist  # no GPU here: Pallas' interpreter
+    assert fused["fused"].chunk == (chunk or fused["fused"].hp)
     cars, rels = model.rollout_batch(fused, carry, car, controls)
     np.testing.assert_allclose(rels, want, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(cars, want_cars, atol=1e-6)
@@ -169,11 +170,14 @@ def test_fused_kernel_launch_defaults_follow_the_padded_width():
         model = LSTMModel(config=LSTMConfig(hidden=hidden, history=4))
         fused = model.fused_params(random_params(model, 1), "bf16")["fused"]
         want = lstm_kernel.launch_defaults(hp)
-        assert (fused.hp, fused.block, fused.num_warps, fused.hoist_controls) == (
-            hp, want["block"], want["num_warps"], want["hoist_controls"])
+        assert (fused.hp, fused.block, fused.num_warps, fused.hoist_controls, fused.chunk) == (
+            hp, want["block"], want["num_warps"], want["hoist_controls"], min(hp, 128))
     assert lstm_kernel.launch_defaults(256)["block"] < lstm_kernel.launch_defaults(128)["block"]  # spills
     with pytest.raises(ValueError, match="power of two"):
         model.fused_params(random_params(model, 1), "bf16", block=24)
+    for chunk in (8, 48, 512):  # below 16, not a power of two, wider than the padded 256
+        with pytest.raises(ValueError, match="chunk"):
+            model.fused_params(random_params(model, 1), "bf16", chunk=chunk)
 
 
 def test_config_is_validated():

@@ -68,22 +68,31 @@ class FusedLSTM(struct.PyTreeNode):
     num_warps: int = struct.field(pytree_node=False, default=8)
     interpret: bool = struct.field(pytree_node=False, default=False)
     hoist_controls: bool = struct.field(pytree_node=False, default=False)
+    chunk: int = struct.field(pytree_node=False, default=128)   # hidden units per product (divides hp)
+
+
+MAX_CHUNK = 128  # hidden units per product: a 128 x 128 bf16 weight tile per load
 
 
 def launch_defaults(hp: int) -> dict:
-    """Candidates per program, warps and hoisting for a hidden width padded to ``hp``, the fastest
-    measured in bf16 at K=4096, H=30 on an H100 (BENCHMARKS.md): 32 x 8 with hoisted controls at 128
-    (0.99 ms against XLA's 2.10); 16 x 8 hoisted at 256, where larger blocks spill registers (3.3 ms,
-    slower than XLA's 2.6)."""
+    """Candidates per program, warps, hoisting and product chunk for a hidden width padded to ``hp``,
+    the fastest measured in bf16 at K=4096, H=30 on an H100 (BENCHMARKS.md): 32 x 8 with hoisted
+    controls at 128 (0.99 ms against XLA's 2.10); 16 x 8 hoisted at 256. Widths above 128 run their
+    products in chunks of 128 hidden units: whole 256-wide products spilled registers (3.3 ms, slower
+    than XLA's 2.6)."""
+    chunk = min(hp, MAX_CHUNK)
     if hp <= 128:
-        return {"block": 32, "num_warps": 8, "hoist_controls": True}
-    return {"block": 16, "num_warps": 8, "hoist_controls": True}
+        return {"block": 32, "num_warps": 8, "hoist_controls": True, "chunk": chunk}
+    return {"block": 16, "num_warps": 8, "hoist_controls": True, "chunk": chunk}
 
 
 def prepare(params: dict, config, precision: str = "bf16", block: int | None = None, num_warps: int | None = None,
-            interpret: bool | None = None, hoist_controls: bool | None = None) -> FusedLSTM:
+            interpret: bool | None = None, hoist_controls: bool | None = None, chunk: int | None = None) -> FusedLSTM:
     """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs;
-    ``block``, ``num_warps`` and ``hoist_controls`` left None take :func:`launch_defaults`.
+    ``block``, ``num_warps``, ``hoist_controls`` and ``chunk`` left None take :func:`launch_defaults`.
+
+    ``chunk``: hidden units per product (a power of two, 16 up to the padded width): the gate and head
+    products over the hidden state run in ``hp / chunk`` pieces, so each weight tile stays small.
 
     ``hoist_controls``: the control encoder and its gate rows, which do not depend on the recurrent
     state, run before the kernel as a few large XLA products over all K x T controls; the kernel then
@@ -100,8 +109,11 @@ def prepare(params: dict, config, precision: str = "bf16", block: int | None = N
     block = chosen["block"] if block is None else int(block)
     num_warps = chosen["num_warps"] if num_warps is None else int(num_warps)
     hoist_controls = chosen["hoist_controls"] if hoist_controls is None else bool(hoist_controls)
+    chunk = chosen["chunk"] if chunk is None else int(chunk)
     if block < 1 or block & (block - 1) or num_warps < 1 or num_warps & (num_warps - 1):
         raise ValueError(f"block={block}, num_warps={num_warps}: each must be a power of two")
+    if chunk < 16 or chunk & (chunk - 1) or chunk > hp:
+        raise ValueError(f"chunk={chunk}: a power of two from 16 to the padded hidden width {hp}")
     kernel = np.asarray(net["cell"]["gates"]["kernel"])
     bias = np.asarray(net["cell"]["gates"]["bias"])
     p, c = config.pose_features[-1], config.control_features[-1]
@@ -147,7 +159,7 @@ def prepare(params: dict, config, precision: str = "bf16", block: int | None = N
                          for head in heads],
                "stats": stats}
     return FusedLSTM(weights=weights, hidden=hid, hp=hp, precision=precision, block=block, num_warps=num_warps,
-                     interpret=default_interpret(interpret), hoist_controls=bool(hoist_controls))
+                     interpret=default_interpret(interpret), hoist_controls=bool(hoist_controls), chunk=chunk)
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
@@ -172,6 +184,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
     dot_dtype = jnp.bfloat16 if precision == "bf16" else jnp.float32
     dot_precision = jax.lax.Precision.HIGHEST if precision == "ieee" else jax.lax.Precision.DEFAULT
     hoist = fused.hoist_controls
+    chunk, n_chunks = fused.chunk, fused.hp // fused.chunk
 
     def dot(a, w):
         return jnp.matmul(a.astype(dot_dtype), w, precision=dot_precision, preferred_element_type=jnp.float32)
@@ -190,13 +203,21 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         w = jax.tree_util.tree_unflatten(treedef, list(w_refs))
         st = {k_: r[...] for k_, r in w["stats"].items()}
         col = jax.lax.broadcasted_iota(jnp.int32, (block, POSE_IN), 1)
-        c = jnp.broadcast_to(start_ref[pl.ds(0, 1), :], (block, hp))
-        h = jnp.broadcast_to(start_ref[pl.ds(1, 1), :], (block, hp))
+        # The cell and hidden state as n_chunks pieces of (block, chunk): every product over them is a
+        # sum of chunk-row products, so no weight tile is wider than chunk x chunk (hp > chunk spilled).
+        c = tuple(jnp.broadcast_to(start_ref[pl.ds(0, 1), pl.ds(j * chunk, chunk)], (block, chunk))
+                  for j in range(n_chunks))
+        h = tuple(jnp.broadcast_to(start_ref[pl.ds(1, 1), pl.ds(j * chunk, chunk)], (block, chunk))
+                  for j in range(n_chunks))
         rel = jnp.broadcast_to(start_ref[pl.ds(2, 1), pl.ds(0, POSE_IN)], (block, POSE_IN))
+
+        def over_hidden(hh, w_ref, cols):
+            """``hh @ w_ref[:, cols]`` with ``hh`` in chunks (rows of ``w_ref`` by chunk)."""
+            return sum(dot(part, w_ref[pl.ds(j * chunk, chunk), cols]) for j, part in enumerate(hh))
 
         def head(hh, layers, chained):
             k0, b0, rows = layers[0]
-            z = dot(hh, k0[...]) + b0[...]
+            z = over_hidden(hh, k0, slice(None)) + b0[...]
             for j, prev in enumerate(chained):
                 z = z + prev * rows[pl.ds(j, 1), :]
             z = jnp.maximum(z, 0.0) if len(layers) > 1 else z
@@ -212,15 +233,15 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
             cf = None if hoist else mlp(u_ref[i], w["ctrl"])
             gw, gb = w["gates"], w["gate_bias"]
 
-            def gate(g):
-                sl = pl.ds(g * hp, hp)
+            def gate(g, j):  # gate g's pre-activation for hidden units j * chunk .. (j + 1) * chunk
+                sl = pl.ds(g * hp + j * chunk, chunk)
                 inputs = (u_ref[i, :, sl].astype(jnp.float32) if hoist
                           else dot(cf, gw["ctrl"][:, sl]) + gb[:, sl])
-                return dot(pf, gw["pose"][:, sl]) + dot(h, gw["hidden"][:, sl]) + inputs
+                return dot(pf, gw["pose"][:, sl]) + over_hidden(h, gw["hidden"], sl) + inputs
 
             sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))  # noqa: E731
-            c = sig(gate(1)) * c + sig(gate(0)) * jnp.tanh(gate(2))
-            h = sig(gate(3)) * jnp.tanh(c)
+            c = tuple(sig(gate(1, j)) * c[j] + sig(gate(0, j)) * jnp.tanh(gate(2, j)) for j in range(n_chunks))
+            h = tuple(sig(gate(3, j)) * jnp.tanh(c[j]) for j in range(n_chunks))
             x = head(h, w["heads"][0], [])
             y = head(h, w["heads"][1], [x])
             th = head(h, w["heads"][2], [x, y])
