@@ -59,7 +59,7 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
 
     timed("xla", params, precision="f32")
     for precision, block, warps, hoist, chunk in setups:
-        chunk = chunk or None  # 0: the launch default (128 hidden units, or the whole padded width below)
+        chunk = chunk or None  # 0: the launch default (the whole padded width)
         try:
             p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist, chunk=chunk)
             timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist, chunk=p["fused"].chunk)
@@ -115,8 +115,8 @@ def main(argv=None) -> int:
     p.add_argument("--blocks", default="16,32,64")
     p.add_argument("--warps", default="4,8")
     p.add_argument("--hoist", default="0,1", help="control encoder in the kernel (0) or hoisted before it (1)")
-    p.add_argument("--chunks", default="0", help="hidden units per product (0: the default; widths too wide are "
-                                                 "skipped with a message)")
+    p.add_argument("--chunks", default="0", help="hidden units per product (0: the default, the whole width; wider than "
+                                                 "the padded width is skipped with a message)")
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="one small size and setup (CPU correctness check)")
     p.add_argument("--trained", default=None, metavar="DATA_DIR",

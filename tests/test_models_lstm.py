@@ -171,7 +171,7 @@ def test_fused_kernel_launch_defaults_follow_the_padded_width():
         fused = model.fused_params(random_params(model, 1), "bf16")["fused"]
         want = lstm_kernel.launch_defaults(hp)
         assert (fused.hp, fused.block, fused.num_warps, fused.hoist_controls, fused.chunk) == (
-            hp, want["block"], want["num_warps"], want["hoist_controls"], min(hp, 128))
+            hp, want["block"], want["num_warps"], want["hoist_controls"], hp)
     assert lstm_kernel.launch_defaults(256)["block"] < lstm_kernel.launch_defaults(128)["block"]  # spills
     with pytest.raises(ValueError, match="power of two"):
         model.fused_params(random_params(model, 1), "bf16", block=24)

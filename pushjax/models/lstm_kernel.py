@@ -17,7 +17,9 @@ zero and stay there, so the result equals :meth:`LSTMModel.rollout_world`; a tes
 interpreter mode. Products run with bfloat16 weights (``precision="bf16"``, the default and the
 fastest), in TF32 (``"tf32"``) or in full float32 (``"ieee"``). The per-step weight reads bound the
 kernel. On an H100 only bf16 beats XLA's rollout, by 2.1x at K=4096, H=30 with hidden 128; with 200
-hidden units (padded to 256) it spills registers and is slower than XLA (BENCHMARKS.md).
+hidden units (padded to 256) it spills registers and is slower than XLA (BENCHMARKS.md). ``chunk=128``
+runs the products over the hidden state in 128-unit pieces, so no weight tile is wider than 128 x 128;
+it is tested equal to XLA but not yet timed on a GPU, so the default keeps whole products.
 """
 
 from __future__ import annotations
@@ -68,22 +70,19 @@ class FusedLSTM(struct.PyTreeNode):
     num_warps: int = struct.field(pytree_node=False, default=8)
     interpret: bool = struct.field(pytree_node=False, default=False)
     hoist_controls: bool = struct.field(pytree_node=False, default=False)
-    chunk: int = struct.field(pytree_node=False, default=128)   # hidden units per product (divides hp)
-
-
-MAX_CHUNK = 128  # hidden units per product: a 128 x 128 bf16 weight tile per load
+    chunk: int = struct.field(pytree_node=False, default=0)   # hidden units per product (divides hp; 0: hp)
 
 
 def launch_defaults(hp: int) -> dict:
     """Candidates per program, warps, hoisting and product chunk for a hidden width padded to ``hp``,
     the fastest measured in bf16 at K=4096, H=30 on an H100 (BENCHMARKS.md): 32 x 8 with hoisted
-    controls at 128 (0.99 ms against XLA's 2.10); 16 x 8 hoisted at 256. Widths above 128 run their
-    products in chunks of 128 hidden units: whole 256-wide products spilled registers (3.3 ms, slower
-    than XLA's 2.6)."""
-    chunk = min(hp, MAX_CHUNK)
+    controls at 128 (0.99 ms against XLA's 2.10); 16 x 8 hoisted at 256, where larger blocks spill
+    registers (3.3 ms, slower than XLA's 2.6). Products span the whole padded width: chunks of 128
+    units (``chunk=128`` at 256, which loads no weight tile wider than 128 x 128) are tested for
+    equality but not yet timed on a GPU."""
     if hp <= 128:
-        return {"block": 32, "num_warps": 8, "hoist_controls": True, "chunk": chunk}
-    return {"block": 16, "num_warps": 8, "hoist_controls": True, "chunk": chunk}
+        return {"block": 32, "num_warps": 8, "hoist_controls": True, "chunk": hp}
+    return {"block": 16, "num_warps": 8, "hoist_controls": True, "chunk": hp}
 
 
 def prepare(params: dict, config, precision: str = "bf16", block: int | None = None, num_warps: int | None = None,
@@ -184,7 +183,8 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
     dot_dtype = jnp.bfloat16 if precision == "bf16" else jnp.float32
     dot_precision = jax.lax.Precision.HIGHEST if precision == "ieee" else jax.lax.Precision.DEFAULT
     hoist = fused.hoist_controls
-    chunk, n_chunks = fused.chunk, fused.hp // fused.chunk
+    chunk = fused.chunk or hp
+    n_chunks = hp // chunk
 
     def dot(a, w):
         return jnp.matmul(a.astype(dot_dtype), w, precision=dot_precision, preferred_element_type=jnp.float32)
@@ -204,7 +204,8 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         st = {k_: r[...] for k_, r in w["stats"].items()}
         col = jax.lax.broadcasted_iota(jnp.int32, (block, POSE_IN), 1)
         # The cell and hidden state as n_chunks pieces of (block, chunk): every product over them is a
-        # sum of chunk-row products, so no weight tile is wider than chunk x chunk (hp > chunk spilled).
+        # sum of chunk-row products, so no weight tile is wider than chunk x chunk (at 256, whole products
+        # spilled registers).
         c = tuple(jnp.broadcast_to(start_ref[pl.ds(0, 1), pl.ds(j * chunk, chunk)], (block, chunk))
                   for j in range(n_chunks))
         h = tuple(jnp.broadcast_to(start_ref[pl.ds(1, 1), pl.ds(j * chunk, chunk)], (block, chunk))
