@@ -258,6 +258,7 @@ def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
     key = jax.random.PRNGKey(3)
     first = jax.device_put(History.from_arrays(rows[:1], np.zeros((0, 2)), CAR, size=4))
     states = [m.init(key, history=first) for m in (kept, donated)]
+    kept_outputs = []
     for t in range(1, 6):  # the same chain through both; the histories alternate host and device
         hist = History.from_arrays(rows[max(0, t - 3):t + 1], np.full((min(t, 3), 2), [0.5, 0.02]), CAR, size=4)
         hist = jax.device_put(hist) if t % 2 else hist
@@ -269,6 +270,8 @@ def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
             donated.step(consumed, hist, ref)
         if t % 2:
             assert not hist.car.is_deleted()  # the caller's device history is never donated
+        kept_outputs.append((u1, i1))
+        assert not any(a.is_deleted() for a in jax.tree_util.tree_leaves(kept_outputs))  # nor earlier outputs
     assert not key.is_deleted() and not first.car.is_deleted()  # nor init's key and history
     assert donated._step._cache_size() == 1 and donated._step_packed._cache_size() == 1
 
