@@ -136,10 +136,13 @@ def test_streaming_advance_equals_the_window_until_it_fills():
     np.testing.assert_array_equal(np.asarray(fresh.h), 0.0)
 
 
-@pytest.mark.parametrize("cfg", [CFG, LSTMConfig(hidden=20, head_features=(6, 5), history=4),
-                                 LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(),
-                                            history=4)])
-@pytest.mark.parametrize("hoist,chunk", [(False, None), (True, None), (True, 16)])
+KERNEL_CFGS = [CFG, LSTMConfig(hidden=20, head_features=(6, 5), history=4),
+               LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(), history=4)]
+
+
+# Chunked products once, at hidden 20 (two chunks of 16): the interpreter is slow.
+@pytest.mark.parametrize("cfg,hoist,chunk", [(c, h, None) for c in KERNEL_CFGS for h in (False, True)]
+                         + [(KERNEL_CFGS[1], True, 16)])
 def test_fused_kernel_equals_the_xla_rollout(cfg, hoist, chunk):
     """The Pallas kernel (interpreted on the CPU) against the vmapped rollout: odd widths, deeper and
     single-layer heads, K not a multiple of the block; with the control encoder in the kernel or
