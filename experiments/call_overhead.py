@@ -18,6 +18,7 @@ medians) and writes call_overhead.json.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -25,27 +26,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import numpy as np
-from jax.sharding import SingleDeviceSharding
 
 from _common import device_info, print_table, time_call, write_json
 from mpc_breakdown import CASES, build
-from pushjax.mpc import pack_history
+from pushjax.mpc import pack_history, pinned_host_shardings
 from pushjax.paths import Reference, semicircle
 
 DEFAULT_CASES = ("stable-4096x30", "stable-1024x12", "lstm128-4096x30-stream-bf16")
 
 
-def _shardings():
-    dev = jax.local_devices()[0]
-    kinds = {m.kind for m in dev.addressable_memories()}
-    host = SingleDeviceSharding(dev, memory_kind="pinned_host") if "pinned_host" in kinds else None
-    return SingleDeviceSharding(dev), host
-
-
 def transfer_ladder(repeats: int, size: int = 254) -> dict:
     """A tiny jitted call (ms) whose argument is: a device array, a NumPy array, ``device_put`` of
     one, and one put in pinned host memory and moved to the device inside the program."""
-    on_dev, on_host = _shardings()
+    on_dev, on_host = pinned_host_shardings() or (None, None)
     x = np.zeros(size, np.float32)
     plain = jax.jit(lambda a: a[:2] + 1.0)
     cases = {"device_array": lambda: plain(dev_x), "numpy": lambda: plain(x),
@@ -71,7 +64,7 @@ def measure(name: str, repeats: int) -> dict:
     ref = Reference.from_points(semicircle(3.0))
     packed = pack_history(hist)
     dev_packed = jax.device_put(packed)
-    on_dev, on_host = _shardings()
+    on_dev, on_host = pinned_host_shardings() or (None, None)
     impl = mpc._step_packed_impl
     programs = {"plain": jax.jit(impl), "donated": jax.jit(impl, donate_argnums=(1,))}
     if on_host is not None:
@@ -115,8 +108,6 @@ def main(argv=None) -> int:
     for name in args.cases.split(","):
         rows.append(measure(name, args.repeats))
         print_table(rows[-1:], list(rows[-1]))
-    import os
-
     write_json(args.out, "call_overhead", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
                                            "ladder": ladder, "rows": rows})
     return 0

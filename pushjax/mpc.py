@@ -251,6 +251,17 @@ def check_not_consumed(state: MPCState) -> None:
                              "every state usable")
 
 
+def pinned_host_shardings():
+    """(device, pinned host) shardings of the first local device, or None where it has no pinned
+    host memory."""
+    from jax.sharding import SingleDeviceSharding
+
+    dev = jax.local_devices()[0]
+    if "pinned_host" not in {m.kind for m in dev.addressable_memories()}:
+        return None
+    return SingleDeviceSharding(dev), SingleDeviceSharding(dev, memory_kind="pinned_host")
+
+
 def pack_history(history: History) -> np.ndarray:
     """A host-side History of N rows as one float32 vector ``(5 N + 4,)``: rows, controls, car, length."""
     return np.concatenate([np.asarray(history.block_rel, np.float32).ravel(),
@@ -308,21 +319,11 @@ class MPC:
         """``command_on_host`` applies: one device holds the whole step (no split candidates)."""
         return self.config.command_on_host and self._candidate_sharding is None
 
-    def _pinned_host(self):
-        """(device, pinned host) shardings of the first local device, or None where it has no pinned
-        host memory or the candidates are split over several devices."""
-        from jax.sharding import SingleDeviceSharding
-
-        dev = jax.local_devices()[0]
-        if self._candidate_sharding is not None or "pinned_host" not in {m.kind for m in dev.addressable_memories()}:
-            return None
-        return SingleDeviceSharding(dev), SingleDeviceSharding(dev, memory_kind="pinned_host")
-
     def _jit_packed_step(self):
         """The jitted step for host histories; with ``command_on_host`` its command output lives in
         pinned host memory (where the device offers it), the state and info on the device; with
         ``pinned_observation`` its packed history arrives there."""
-        shardings = self._pinned_host()
+        shardings = None if self._candidate_sharding is not None else pinned_host_shardings()
         self._observation_sharding = shardings if self.config.pinned_observation and shardings else None
         if self._single_device_host_output and shardings is not None:
             on_dev, on_host = shardings
