@@ -128,9 +128,10 @@ def test_contact_loss_when_block_is_behind_the_bumper(env):
     q = np.asarray(s.data.qpos).copy()
     q[env.mj_model.joint("block_x").qposadr[0]] = float(s.obs.car[0]) + 0.1  # behind the face at 0.22 m
     q[env.mj_model.joint("block_y").qposadr[0]] = 0.3  # beside the car, clear of it
-    s = s.replace(data=s.data.replace(qpos=jnp.asarray(q)))
+    s = s.replace(data=s.data.replace(qpos=jnp.asarray(q)))  # an uncommitted leaf in a committed state
     s = env.step(s, np.array([0.0, 0.0]))
     assert int(s.lost) == LOST_BEHIND
+    assert env._step_jit._cache_size() == 1  # the edited state reused the step program
 
 
 @pytest.mark.slow

@@ -80,6 +80,10 @@ def test_dataset_schema_and_contents(dataset):
         # The car drives the block forward: it ends ahead of where it started, in the car's frame.
         assert t.block_rel[-1, 0] > 0.2 and t.path_length > 0.05
     assert len(ds.split("train")) == 4 and len(ds.split("test")) == 1
+    # Shards of 2, 2 and 1: the short last shard is padded, so one chunk program serves all three, and
+    # a later run with these settings (as in the tests below) reuses the traced runner.
+    runner = gen.cached_runner(SETTINGS.scene, SETTINGS.sim, SETTINGS.data.redraw_every, SETTINGS.data.chunk_steps)
+    assert runner._chunk._cache_size() == 1
 
 
 def test_killed_run_leaves_whole_shards_and_resumes(tmp_path, dataset, monkeypatch):
@@ -259,7 +263,7 @@ def test_four_devices_give_the_same_data(dataset, tmp_path):
     four = data_lib.load(out)
     assert [t.index for t in four.trajectories] == [t.index for t in dataset[2].trajectories]
     for a, b in zip(arrays(four), arrays(dataset[2])):
-        np.testing.assert_allclose(a, b, atol=2e-4)  # float32 rounding of differently fused programs
+        np.testing.assert_allclose(a, b, atol=1e-3)  # float32 rounding of differently batched programs, through contacts
 
 
 def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset, tmp_path):

@@ -31,7 +31,7 @@ def numpy_slides(y0, controls, slip, dt):
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2 ** 16), horizon=st.integers(1, 20))
+@given(seed=st.integers(0, 2 ** 16), horizon=st.sampled_from([1, 7, 20]))  # few shapes: each compiles
 def test_slip_rollout_matches_numpy_and_the_stepwise_scan(seed, horizon):
     rng = np.random.default_rng(seed)
     controls = np.stack([rng.uniform(-0.5, 1.0, horizon), rng.uniform(-0.38, 0.38, horizon)], -1).astype(np.float32)

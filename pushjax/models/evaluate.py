@@ -178,6 +178,12 @@ def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) ->
         return {"n": 0, **{k: None for k in keys}, "steps": 0, "metres": 0.0}
     horizon = int((picks[:, 2] - picks[:, 1]).max())
     cars, rels = predict_rollouts(model, params, trajs, picks[:, :2], horizon)
+    recorded_cars = np.zeros_like(cars)  # zero-padded past each rollout's end, like the controls
+    for k, (i, t0, t1) in enumerate(picks):
+        recorded_cars[k, :t1 - t0] = trajs[i].car_pose[t0 + 1:t1 + 1]
+    # World block poses of every rollout in one call each (per-rollout calls compile per length).
+    world_blocks = np.asarray(se2.compose(jnp.asarray(cars), jnp.asarray(rels)))
+    placed_blocks = np.asarray(se2.compose(jnp.asarray(recorded_cars), jnp.asarray(rels)))
     mean, final, wmean, wfinal, metres, paths = [], [], [], [], [], []
     for k, (i, t0, t1) in enumerate(picks):
         h = t1 - t0
@@ -185,16 +191,14 @@ def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) ->
         err = np.linalg.norm(rels[k, :h, :2] - true_rel[:, :2], axis=-1)
         mean.append(err.mean())
         final.append(err[-1])
-        wb = np.asarray(se2.compose(jnp.asarray(cars[k, :h]), jnp.asarray(rels[k, :h])))
-        werr = np.linalg.norm(wb[:, :2] - trajs[i].block_pose[t0 + 1:t1 + 1, :2], axis=-1)
+        werr = np.linalg.norm(world_blocks[k, :h, :2] - trajs[i].block_pose[t0 + 1:t1 + 1, :2], axis=-1)
         wmean.append(werr.mean())
         wfinal.append(werr[-1])
         s = _travel(trajs[i])
         metres.append(s[t1] - s[t0])
         if k < keep:
-            pred = np.asarray(se2.compose(jnp.asarray(trajs[i].car_pose[t0 + 1:t1 + 1]), jnp.asarray(rels[k, :h])))
             paths.append({"traj": int(i), "t0": int(t0), "true": trajs[i].block_pose[t0:t1 + 1, :2],
-                          "pred": np.concatenate([trajs[i].block_pose[t0:t0 + 1, :2], pred[:, :2]])})
+                          "pred": np.concatenate([trajs[i].block_pose[t0:t0 + 1, :2], placed_blocks[k, :h, :2]])})
     cm = 100.0
     out = {"n": len(picks), "mean_cm": float(np.mean(mean) * cm), "sd_cm": float(np.std(mean) * cm),
            "final_cm": float(np.mean(final) * cm), "median_cm": float(np.median(final) * cm),

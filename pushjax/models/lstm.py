@@ -160,7 +160,8 @@ class LSTMModel(PushModel):
 
     def init_params(self, key, stats=None):
         """Fresh parameters; ``stats`` from :func:`common.dataset_stats` (identity if None)."""
-        net = self.net.init(key, self.zero_state(), jnp.zeros(3), jnp.zeros(2))["params"]
+        # One jitted program: eager flax init dispatches (and compiles) every initialiser op apart.
+        net = jax.jit(lambda k: self.net.init(k, self.zero_state(), jnp.zeros(3), jnp.zeros(2)))(key)["params"]
         return {"norm": stats if stats is not None else common.identity_stats(), "net": net}
 
     def _cell(self, params, state, pose, control):

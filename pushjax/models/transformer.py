@@ -232,7 +232,7 @@ class TransformerModel(PushModel):
 
     def init_params(self, key, stats=None):
         n = self.config.history
-        net = self.net.init(key, jnp.zeros((n, 3)), jnp.zeros((n, 2)), 0)["params"]
+        net = jax.jit(lambda k: self.net.init(k, jnp.zeros((n, 3)), jnp.zeros((n, 2)), 0))(key)["params"]  # as the LSTM's
         return {"norm": stats if stats is not None else common.identity_stats(), "net": net}
 
     def _apply(self, params, block_rel, control, start, method=None):

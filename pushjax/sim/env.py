@@ -238,9 +238,28 @@ class PushEnv:
     def step(self, state: State, action) -> State:
         """Advances one environment by one control period. ``action``: (2,) = (speed m/s, steer rad)."""
         check_action(action)
-        return self._step_jit(self.mjx_model, state, jnp.asarray(action, jnp.float32))
+        return self._step_jit(self.mjx_model, commit_edits(state), jnp.asarray(action, jnp.float32))
 
     def step_batch(self, state: State, actions) -> State:
         """Advances a batch by one control period. ``actions``: (B, 2)."""
         check_action(actions)
-        return self._step_batch_jit(self.mjx_model, state, jnp.asarray(actions, jnp.float32))
+        return self._step_batch_jit(self.mjx_model, commit_edits(state), jnp.asarray(actions, jnp.float32))
+
+
+def commit_edits(tree):
+    """``tree`` with its uncommitted leaves put on the one device its committed leaves are on.
+
+    jit keys its cache on whether each argument is committed to a device. A state from ``reset`` is
+    committed; one edited with ``state.replace(...)`` and ``jnp.asarray`` (or NumPy) leaves is not
+    wholly, and would recompile the MJX step (tens of seconds on a CPU). Trees that are uniform, or
+    committed across several devices, are returned unchanged."""
+    leaves = jax.tree_util.tree_leaves(tree)
+    committed = [x for x in leaves if isinstance(x, jax.Array) and x.committed]
+    if not committed or len(committed) == len(leaves):
+        return tree
+    devices = committed[0].sharding.device_set
+    if len(devices) != 1:
+        return tree
+    device = next(iter(devices))
+    return jax.tree_util.tree_map(
+        lambda x: x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device), tree)

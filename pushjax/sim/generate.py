@@ -35,6 +35,23 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("batch",))
 
 
+_RUNNERS: dict = {}  # (scene, sim, redraw_every, chunk_steps, device ids) -> BatchRunner
+_MAX_RUNNERS = 4
+
+
+def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None) -> "BatchRunner":
+    """The BatchRunner of these settings, built once per process: later ``generate`` calls with equal
+    settings (a resumed run, the next dataset of a sweep) reuse its traced programs instead of
+    tracing MJX again (seconds per call on a CPU)."""
+    mesh = mesh if mesh is not None else batch_mesh()
+    key = (scene, sim, redraw_every, chunk_steps, tuple(d.id for d in mesh.devices.flat), mesh.axis_names)
+    if key not in _RUNNERS:
+        if len(_RUNNERS) >= _MAX_RUNNERS:
+            _RUNNERS.pop(next(iter(_RUNNERS)))  # the oldest
+        _RUNNERS[key] = BatchRunner(PushEnv(scene, sim), redraw_every, chunk_steps, mesh)
+    return _RUNNERS[key]
+
+
 def _pad(x: np.ndarray, n: int) -> np.ndarray:
     """Pads axis 0 to length ``n`` by repeating the last row (padding rows are dropped later)."""
     if len(x) == n:
@@ -64,11 +81,16 @@ class BatchRunner:
 
         return jax.lax.scan(body, state, None, length=self.chunk_steps)
 
-    def run(self, spec: EpisodeSpec, progress: Optional[Callable[[int], None]] = None) -> list[dict]:
-        """Simulates every episode of ``spec`` until it is done; returns per-trajectory dicts."""
+    def run(self, spec: EpisodeSpec, progress: Optional[Callable[[int], None]] = None,
+            batch: int = 0) -> list[dict]:
+        """Simulates every episode of ``spec`` until it is done; returns per-trajectory dicts.
+
+        The batch is padded (with copies of the last episode) to at least ``batch`` rows and to a
+        multiple of the device count, so a dataset's short last shard reuses the full shards' program.
+        """
         n = len(spec.index)
         n_dev = self.mesh.devices.size
-        b = -(-n // n_dev) * n_dev
+        b = -(-max(n, batch) // n_dev) * n_dev
         put = lambda x: jax.device_put(jnp.asarray(_pad(np.asarray(x), b), jnp.float32), self._shard)
         model = jax.device_put(self.env.mjx_model, self._replicated)
         state = self._reset(model, put(spec.heading), put(spec.offset), put(spec.yaw_offset))
@@ -204,8 +226,8 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
     done = _finished_shards(out, manifest)
     n_shards = -(-cfg.trajectories // cfg.shard_size)
     todo = [k for k in range(n_shards) if k not in done and k % count == index]
-    env = PushEnv(settings.scene, settings.sim)
-    runner = BatchRunner(env, cfg.redraw_every, cfg.chunk_steps, mesh)
+    runner = cached_runner(settings.scene, settings.sim, cfg.redraw_every, cfg.chunk_steps, mesh)
+    env = runner.env
     limit = -(-settings.sim.max_steps // env.substeps)
     t0 = time.perf_counter()
     physics_steps = 0
@@ -221,7 +243,7 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
         lo, hi = k * cfg.shard_size, min((k + 1) * cfg.shard_size, cfg.trajectories)
         spec = episode_specs(cfg, np.arange(lo, hi), settings.sim.max_steps)
         before = bar.n
-        trajs = runner.run(spec, progress=bar.update)
+        trajs = runner.run(spec, progress=bar.update, batch=min(cfg.shard_size, cfg.trajectories))
         bar.update(limit - (bar.n - before))
         physics_steps += sum(t["length"] for t in trajs) * env.substeps
         name = f"shard-{k:05d}.npz"
