@@ -35,23 +35,6 @@ def batch_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("batch",))
 
 
-_RUNNERS: dict = {}  # (scene, sim, redraw_every, chunk_steps, device ids) -> BatchRunner
-_MAX_RUNNERS = 4
-
-
-def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None) -> "BatchRunner":
-    """The BatchRunner of these settings, built once per process: later ``generate`` calls with equal
-    settings (a resumed run, the next dataset of a sweep) reuse its traced programs instead of
-    tracing MJX again (seconds per call on a CPU)."""
-    mesh = mesh if mesh is not None else batch_mesh()
-    key = (scene, sim, redraw_every, chunk_steps, tuple(d.id for d in mesh.devices.flat), mesh.axis_names)
-    if key not in _RUNNERS:
-        if len(_RUNNERS) >= _MAX_RUNNERS:
-            _RUNNERS.pop(next(iter(_RUNNERS)))  # the oldest
-        _RUNNERS[key] = BatchRunner(PushEnv(scene, sim), redraw_every, chunk_steps, mesh)
-    return _RUNNERS[key]
-
-
 def _pad(x: np.ndarray, n: int) -> np.ndarray:
     """Pads axis 0 to length ``n`` by repeating the last row (padding rows are dropped later)."""
     if len(x) == n:
@@ -60,7 +43,8 @@ def _pad(x: np.ndarray, n: int) -> np.ndarray:
 
 
 class BatchRunner:
-    """Runs batches of episodes in the MJX environment; compiled once per (env, batch size)."""
+    """Runs batches of episodes in the MJX environment; compiled once per (env, batch size).
+    ``cached_runner`` keeps one per settings for the process."""
 
     def __init__(self, env: PushEnv, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None):
         self.env, self.redraw_every, self.chunk_steps = env, redraw_every, chunk_steps
@@ -196,6 +180,23 @@ def _global_barrier(name: str) -> None:
         from jax.experimental import multihost_utils
 
         multihost_utils.sync_global_devices(name)
+
+
+_RUNNERS: dict = {}  # (scene, sim, redraw_every, chunk_steps, device ids) -> BatchRunner
+_MAX_RUNNERS = 4
+
+
+def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None) -> BatchRunner:
+    """The BatchRunner of these settings, built once per process: later ``generate`` calls with equal
+    settings (a resumed run, the next dataset of a sweep) reuse its traced programs instead of
+    tracing MJX again (seconds per call on a CPU)."""
+    mesh = mesh if mesh is not None else batch_mesh()
+    key = (scene, sim, redraw_every, chunk_steps, tuple(d.id for d in mesh.devices.flat), mesh.axis_names)
+    if key not in _RUNNERS:
+        if len(_RUNNERS) >= _MAX_RUNNERS:
+            _RUNNERS.pop(next(iter(_RUNNERS)))  # the oldest
+        _RUNNERS[key] = BatchRunner(PushEnv(scene, sim), redraw_every, chunk_steps, mesh)
+    return _RUNNERS[key]
 
 
 def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Mesh] = None,
