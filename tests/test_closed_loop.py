@@ -159,15 +159,19 @@ def test_a_loop_that_passes_the_goal_ends_there(loop):
 
 
 @pytest.mark.slow
-def test_a_slower_mpc_holds_each_command_for_its_period(loop):
+def test_a_slower_mpc_holds_each_command_and_loops_outlast_the_episode_limit(loop):
     """mpc.control_dt = 5 x sim.control_dt: one MPC call per 5 periods, its command held; the first
-    call sees the same state as the every-period loop's, so both start with the same command."""
-    slow = config_lib.override(SETTINGS, ["mpc.control_dt=0.1"])
-    held = ClosedLoop(loop.env, build_mpc(slow, "stable"), chunk=SETTINGS.run.chunk)
+    call sees the same state as the every-period loop's, so both start with the same command. The
+    simulator's episodes here last 0.2 s (sim.max_steps=100), and the 1 s loop runs on past them.
+    (One loop program for both checks: each closed-loop program compiles for ~20 s on a CPU.)"""
+    slow = config_lib.override(SETTINGS, ["mpc.control_dt=0.1", "sim.max_steps=100"])
+    held = ClosedLoop(PushEnv(slow.scene, slow.sim), build_mpc(slow, "stable"), chunk=SETTINGS.run.chunk)
     assert held.hold == 5
     log = held.run(PATH, max_time=1.0)[0]
     u = log["command"]
     assert log["steps"] == 50 and u.shape == (50, 2)
+    assert log["lost"] == 0  # ran the full second, five episode limits; no contact loss
+    assert held._chunk._cache_size() == 1  # the first chunk and the next share one program
     blocks = u.reshape(10, 5, 2)
     np.testing.assert_array_equal(blocks, np.repeat(blocks[:, :1], 5, axis=1))
     assert np.any(np.abs(np.diff(blocks[:, 0, 1])) > 0)  # it did replan
@@ -330,16 +334,6 @@ def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
     m = metrics.score_cycle_log(path, reference=np.array([[0.0, 0.0], [1.0, 0.0]]))
     assert m["success"] and np.isclose(m["dfc_m"], 0.01) and np.isclose(m["pte_m"], 0.01)
     assert m["cycles"] == 12 and m["overruns"] == 1 and np.isclose(m["cycle_ms_p50"], 4.0)
-
-
-@pytest.mark.slow
-def test_loops_outlast_the_simulators_episode_limit(loop):
-    short = config_lib.override(SETTINGS, ["sim.max_steps=100"])  # 0.2 s episodes in the simulator
-    env = PushEnv(short.scene, short.sim)
-    runner = ClosedLoop(env, loop.mpc, chunk=SETTINGS.run.chunk)
-    log = runner.run(Reference.from_points(PATH), max_time=1.0)[0]
-    assert log["steps"] == 50 and log["lost"] == 0  # ran the full second; no contact loss
-    assert runner._chunk._cache_size() == 1  # the first chunk and the next share one program
 
 
 @pytest.mark.slow

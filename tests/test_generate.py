@@ -231,10 +231,11 @@ def test_generate_command_json_summary(tmp_path, capsys, dataset):
         np.testing.assert_array_equal(a, b)
     assert main(["generate", "--out", str(out), "--set", "scene.friction_block_ground=-1"]) == 2
     assert "friction_block_ground" in capsys.readouterr().err
-    one = ["generate", "--trajectories", "1", "--out", str(tmp_path / "one"), "--quiet", "--seed", "0"]
+    # Two trajectories (one shard, the program above) hold out round(0.2 * 2) = 0 of them.
+    few = ["generate", "--trajectories", "2", "--out", str(tmp_path / "few"), "--quiet", "--seed", "0"]
     for o in OVERRIDES[:2] + OVERRIDES[3:]:
-        one += ["--set", o]
-    assert main(one) == 0
+        few += ["--set", o]
+    assert main(few) == 0
     assert "the test split is empty" in capsys.readouterr().err
     assert main(["generate", "--out", str(tmp_path / "x"), "--coordinator", "host0:1234", "--process-id", "1"]) == 2
     assert "--coordinator, --process-id need --distributed" in capsys.readouterr().err

@@ -67,6 +67,7 @@ def _gauss(d2):
     return jnp.where(arg < -40.0, 0.0, jnp.exp(jnp.maximum(arg, -40.0)))
 
 
+@jax.jit  # one program per shape when called eagerly (op-by-op dispatch compiles each op)
 def log_marginal_likelihood(x, y, log_ls, log_sf2, log_sn2, jitter=0.0):
     """``log p(y | x)`` of a zero-mean GP; ``x (N, D)``, ``y (N,)``. Same formula as scikit-learn."""
     n = x.shape[0]
@@ -76,6 +77,7 @@ def log_marginal_likelihood(x, y, log_ls, log_sf2, log_sn2, jitter=0.0):
     return -0.5 * y @ alpha - jnp.sum(jnp.log(jnp.diag(chol))) - 0.5 * n * math.log(2 * math.pi)
 
 
+@jax.jit
 def lml_and_grad(x, y, h, jitter=0.0):
     """Log marginal likelihood and its analytic gradient w.r.t. ``h = {"log_ls" (D,), "log_sf2", "log_sn2"}``.
 
@@ -101,6 +103,7 @@ def lml_and_grad(x, y, h, jitter=0.0):
     return lml, grad
 
 
+@jax.jit
 def solve_alpha(x, y, log_ls, log_sf2, log_sn2, jitter=0.0):
     """``K^-1 y`` (N,)."""
     n = x.shape[0]
@@ -108,6 +111,7 @@ def solve_alpha(x, y, log_ls, log_sf2, log_sn2, jitter=0.0):
     return jax.scipy.linalg.cho_solve((jnp.linalg.cholesky(k), True), y)
 
 
+@jax.jit
 def predict_mean(x_train, alpha, x, log_ls, log_sf2):
     """Posterior mean at ``x (M, D)``: ``k(x, X) alpha`` (M,)."""
     return rbf(x, x_train, log_ls, log_sf2) @ alpha
@@ -221,7 +225,7 @@ class GPModel(PushModel):
                                                           jnp.asarray(next_rel[idx], jnp.float64)))
             f = min(self.config.fit_points, m)
             log_ls, log_sf2, log_sn2, lml, curve = fit_hyperparameters(x[:f], y[:f], self.config, k_fit, progress)
-            alpha = jax.vmap(lambda ls, sf, sn, yy: solve_alpha(x, yy, ls, sf, sn, self.config.jitter))(
+            alpha = jax.jit(jax.vmap(lambda ls, sf, sn, yy: solve_alpha(x, yy, ls, sf, sn, self.config.jitter)))(
                 log_ls, log_sf2, log_sn2, y.T)
             to32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)  # noqa: E731
             params = {"norm": {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}, "x": to32(x),
