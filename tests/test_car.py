@@ -58,7 +58,7 @@ def test_zero_steer_limit_is_nan_free_and_continuous():
     near = car.step_exact(pose, jnp.array([0.8, 1e-6]), 0.5)
     assert np.all(np.isfinite(np.asarray(at_zero)))
     np.testing.assert_allclose(np.asarray(at_zero), np.asarray(near), atol=1e-5)
-    grad = jax.grad(lambda s: car.step_exact(pose, jnp.stack([0.8, s]), 0.5).sum())(0.0)
+    grad = jax.jit(jax.grad(lambda s: car.step_exact(pose, jnp.stack([0.8, s]), 0.5).sum()))(0.0)
     assert np.isfinite(grad)
 
 

@@ -40,14 +40,15 @@ def test_every_heading_has_straight_and_turns(prims):
 
 def test_poses_lie_on_true_car_arcs_within_the_steering_limit(prims):
     """Rear-axle poses behind the block: each step is a pure arc (no sideways slip) with |kappa| <= max."""
-    for p in prims.primitives:
-        if p.is_reconfiguration:
-            continue
-        rear = np.asarray(se2.compose(p.poses, np.array([-GEOM.axle_to_centre, 0.0, 0.0])))
-        step = np.asarray(se2.log(se2.relative(rear[:-1], rear[1:])))
-        assert np.all(step[:, 0] > 0), "the car drives forward only"
-        np.testing.assert_allclose(step[:, 1], 0.0, atol=2e-6)
-        assert np.all(np.abs(step[:, 2] / step[:, 0]) <= GEOM.kappa_max * (1 + 1e-4))
+    moving = [p for p in prims.primitives if not p.is_reconfiguration]
+    # Every primitive's consecutive pose pairs in one array (one shape: one compile, not one per primitive).
+    before = np.concatenate([p.poses[:-1] for p in moving])
+    after = np.concatenate([p.poses[1:] for p in moving])
+    axle = np.array([-GEOM.axle_to_centre, 0.0, 0.0])
+    step = np.asarray(se2.log(se2.relative(se2.compose(before, axle), se2.compose(after, axle))))
+    assert np.all(step[:, 0] > 0), "the car drives forward only"
+    np.testing.assert_allclose(step[:, 1], 0.0, atol=2e-6)
+    assert np.all(np.abs(step[:, 2] / step[:, 0]) <= GEOM.kappa_max * (1 + 1e-4))
 
 
 def test_ends_land_on_cells_and_headings(prims):
