@@ -45,16 +45,28 @@ def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
     assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--set", "train.steps=0"]) == 2
 
 
-def test_resume_continues_exactly(tmp_path, tmp_path_factory):
+def test_resume_continues_exactly(tmp_path, tmp_path_factory, monkeypatch):
+    from pushjax import data as data_lib
+
     data = shared_dataset(tmp_path_factory)
     base = train_lib.small_overrides("transformer") + ["train.checkpoint_every=10", "train.log_every=5"]
-    full = config_lib.override(Settings(), base + ["train.steps=20"])
-    half = config_lib.override(Settings(), base + ["train.steps=20"])
-    train_lib.train("transformer", data, tmp_path / "a", full, progress=False)
-    # Run b: stop after 10 steps, then resume to 20. Both schedules agree on steps 0-9 (all warm-up: the
-    # small settings warm up for 10 steps), so b equals an interrupted a.
-    train_lib.train("transformer", data, tmp_path / "b", config_lib.override(half, ["train.steps=10"]), progress=False)
-    train_lib.train("transformer", data, tmp_path / "b", half, progress=False)
+    settings = config_lib.override(Settings(), base + ["train.steps=20"])
+    train_lib.train("transformer", data, tmp_path / "a", settings, progress=False)
+    # Run b is killed right after its step-10 checkpoint (the training log is written last), then resumed.
+    real = data_lib.atomic_write_bytes
+
+    def killed_after_first_log(path, payload):
+        real(path, payload)
+        if path.name == "train_log.json":
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(data_lib, "atomic_write_bytes", killed_after_first_log)
+    with pytest.raises(KeyboardInterrupt):
+        train_lib.train("transformer", data, tmp_path / "b", settings, progress=False)
+    monkeypatch.setattr(data_lib, "atomic_write_bytes", real)
+    assert json.loads((tmp_path / "b" / "train_log.json").read_text())["steps"] == [5, 10]
+    assert not (tmp_path / "b" / "model.json").exists()
+    train_lib.train("transformer", data, tmp_path / "b", settings, progress=False)
     _, pa, _ = checkpoint.load(tmp_path / "a")
     _, pb, _ = checkpoint.load(tmp_path / "b")
     import jax
@@ -67,9 +79,10 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory):
 
 def test_diverged_or_mismatched_training_saves_nothing(tmp_path, tmp_path_factory):
     data = shared_dataset(tmp_path_factory)
-    small = train_lib.small_overrides("lstm") + ["model.lstm.hidden=8", "train.steps=4", "train.log_every=2",
+    # The settings of test_cli_train_and_evaluate's model (its training program, compiled once).
+    small = train_lib.small_overrides("lstm") + ["model.lstm.hidden=16", "train.steps=40", "train.log_every=2",
                                                    "train.checkpoint_every=2"]
-    wild = config_lib.override(Settings(), small + ["train.lr=1e30", "train.clip_norm=1e30"])
+    wild = config_lib.override(Settings(), small + ["train.lr=1e30", "train.clip_norm=1e30", "train.steps=4"])
     with pytest.raises(ValueError, match="diverged"):
         train_lib.train("lstm", data, tmp_path / "nan", wild, progress=False)
     assert not (tmp_path / "nan" / "model.json").exists()
