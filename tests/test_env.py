@@ -151,3 +151,19 @@ def test_bad_actions_are_refused_before_any_device_work():
         from pushjax.sim.env import SimConfig
 
         PushEnv(SceneConfig(), SimConfig(control_dt=0.003))
+
+
+def test_commit_edits_commits_only_a_mixed_tree():
+    import jax
+
+    from pushjax.sim.env import commit_edits
+
+    device = jax.devices()[0]
+    committed = {"a": jax.device_put(jnp.ones(3), device), "b": jax.device_put(jnp.zeros(2), device)}
+    assert commit_edits(committed) is committed
+    loose = {"a": jnp.ones(3), "b": np.zeros(2)}
+    assert commit_edits(loose) is loose  # nothing committed: nothing to match
+    mixed = commit_edits({"a": committed["a"], "b": jnp.arange(4.0), "c": np.full(2, 7.0)})
+    assert all(x.committed and x.sharding.device_set == {device} for x in jax.tree_util.tree_leaves(mixed))
+    np.testing.assert_array_equal(mixed["b"], np.arange(4.0))
+    np.testing.assert_array_equal(mixed["c"], [7.0, 7.0])
