@@ -2,9 +2,6 @@
 
 import dataclasses
 import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -94,32 +91,33 @@ def test_zero_noise_batch_equals_the_noiseless_single_loop(loop, varied_batch):
     np.testing.assert_allclose(varied_batch[2]["block"], nominal["block"], atol=2e-3)
 
 
+# A fresh process with two host devices (started at collection, see tests/conftest.py): the batch of 3
+# is padded to 8 and split 4 + 4.
+TWO_DEVICES = textwrap.dedent(f"""
+    import sys
+    import jax, numpy as np
+    from pushjax import config as config_lib
+    from pushjax.closed_loop import ClosedLoop, Variations
+    from pushjax.controllers import build_mpc
+    from pushjax.paths import Reference, parse
+    from pushjax.settings import Settings
+    from pushjax.sim.env import PushEnv
+    assert jax.local_device_count() == 2, jax.devices()
+    settings = config_lib.override(Settings(), {OVERRIDES!r})
+    loop = ClosedLoop(PushEnv(settings.scene, settings.sim), build_mpc(settings, "stable"), chunk=settings.run.chunk)
+    logs = loop.run(Reference.from_points(parse({PATH_SPEC!r})), variations=Variations(**{VARIED.__dict__!r}),
+                    max_time={VARIED_TIME!r})
+    assert loop.last_batch == {{"loops": 3, "padded": 8, "devices": 2}}, loop.last_batch
+    np.savez(sys.argv[1] + ".npz", **{{f"{{k}}{{i}}": log[k] for i, log in enumerate(logs) for k in ("block", "observed")}})
+""")
+BACKGROUND_RUNS = {"test_two_devices_shard_the_batch_and_give_the_same_loops": (TWO_DEVICES, 2)}
+
+
 @pytest.mark.slow
-def test_two_devices_shard_the_batch_and_give_the_same_loops(loop, varied_batch, tmp_path):
-    # A fresh process with two host devices: the batch of 3 is padded to 8 and split 4 + 4.
-    script = textwrap.dedent(f"""
-        import sys
-        import jax, numpy as np
-        from pushjax import config as config_lib
-        from pushjax.closed_loop import ClosedLoop, Variations
-        from pushjax.controllers import build_mpc
-        from pushjax.paths import Reference, parse
-        from pushjax.settings import Settings
-        from pushjax.sim.env import PushEnv
-        assert jax.local_device_count() == 2, jax.devices()
-        settings = config_lib.override(Settings(), {OVERRIDES!r})
-        loop = ClosedLoop(PushEnv(settings.scene, settings.sim), build_mpc(settings, "stable"), chunk=settings.run.chunk)
-        logs = loop.run(Reference.from_points(parse({PATH_SPEC!r})), variations=Variations(**{VARIED.__dict__!r}),
-                        max_time={VARIED_TIME!r})
-        assert loop.last_batch == {{"loops": 3, "padded": 8, "devices": 2}}, loop.last_batch
-        np.savez(sys.argv[1], **{{f"{{k}}{{i}}": log[k] for i, log in enumerate(logs) for k in ("block", "observed")}})
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
-    out = tmp_path / "two.npz"
-    res = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True, text=True,
-                         timeout=900)
-    assert res.returncode == 0, res.stderr[-3000:]
-    two = np.load(out)
+def test_two_devices_shard_the_batch_and_give_the_same_loops(loop, varied_batch, background_run):
+    returncode, stderr, out = background_run()
+    assert returncode == 0, stderr
+    two = np.load(f"{out}.npz")
     assert loop.last_batch["devices"] == 1 and loop.last_batch["padded"] == 4
     for i, log in enumerate(varied_batch):
         assert len(two[f"block{i}"]) == len(log["block"])

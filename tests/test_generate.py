@@ -245,22 +245,23 @@ def test_generate_command_json_summary(tmp_path, capsys, dataset):
         assert "at least one" in capsys.readouterr().err
 
 
+# A fresh process with four host devices (started at collection, see tests/conftest.py).
+FOUR_DEVICES = textwrap.dedent(f"""
+    import sys
+    from pushjax import config as config_lib
+    from pushjax.settings import Settings
+    from pushjax.sim import generate as gen
+    import jax
+    assert jax.local_device_count() == 4, jax.devices()
+    gen.generate(sys.argv[1], config_lib.override(Settings(), {OVERRIDES!r}), progress=False)
+""")
+BACKGROUND_RUNS = {"test_four_devices_give_the_same_data": (FOUR_DEVICES, 4)}
+
+
 @pytest.mark.slow
-def test_four_devices_give_the_same_data(dataset, tmp_path):
-    script = textwrap.dedent(f"""
-        import os, sys
-        from pushjax import config as config_lib
-        from pushjax.settings import Settings
-        from pushjax.sim import generate as gen
-        import jax
-        assert jax.local_device_count() == 4, jax.devices()
-        gen.generate(sys.argv[1], config_lib.override(Settings(), {OVERRIDES!r}), progress=False)
-    """)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
-    out = tmp_path / "four"
-    res = subprocess.run([sys.executable, "-c", script, str(out)], env=env, capture_output=True, text=True,
-                         timeout=600)
-    assert res.returncode == 0, res.stderr[-3000:]
+def test_four_devices_give_the_same_data(dataset, background_run):
+    returncode, stderr, out = background_run(600)
+    assert returncode == 0, stderr
     four = data_lib.load(out)
     assert [t.index for t in four.trajectories] == [t.index for t in dataset[2].trajectories]
     for a, b in zip(arrays(four), arrays(dataset[2])):
@@ -287,9 +288,6 @@ def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset
 @pytest.mark.parametrize("given", ["", "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_enable_fast_math=false"])
 def test_importing_pushjax_turns_off_the_cpu_scheduler_that_deadlocked_large_batches(given):
     """The workaround is in XLA_FLAGS before any backend starts, and a user's own setting stands."""
-    import subprocess
-    import sys
-
     env = dict(os.environ, XLA_FLAGS=given)
     code = "import os, pushjax, jax; jax.devices(); print(os.environ['XLA_FLAGS'])"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
