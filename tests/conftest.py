@@ -25,16 +25,16 @@ import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 
-_BACKGROUND: dict = {}  # test name -> (process, its directory, its stderr file)
+_BACKGROUND: dict = {}  # test name -> (process, its directory)
 
 
 def _start_background(name: str, script: str, devices: int) -> None:
     root = Path(tempfile.mkdtemp(prefix="pushjax-background-"))
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
-    err = open(root / "stderr.txt", "w")
-    proc = subprocess.Popen([sys.executable, "-c", script, str(root / "out")], env=env,
-                            stdout=subprocess.DEVNULL, stderr=err)
-    _BACKGROUND[name] = (proc, root, err)
+    with open(root / "stderr.txt", "w") as err:  # the child keeps its own descriptor
+        proc = subprocess.Popen([sys.executable, "-c", script, str(root / "out")], env=env,
+                                stdout=subprocess.DEVNULL, stderr=err)
+    _BACKGROUND[name] = (proc, root)
 
 
 def pytest_collection_finish(session):
@@ -53,22 +53,20 @@ def background_run(request):
     def wait(timeout_s: float = 900.0):
         if name not in _BACKGROUND:  # not started at collection (e.g. the module was not collected)
             _start_background(name, *request.module.BACKGROUND_RUNS[name])
-        proc, root, err = _BACKGROUND[name]
+        proc, root = _BACKGROUND[name]
         try:
             proc.wait(timeout_s)
         except subprocess.TimeoutExpired:
             proc.kill()
             raise
-        err.flush()
         return proc.returncode, (root / "stderr.txt").read_text()[-3000:], root / "out"
 
     return wait
 
 
 def pytest_sessionfinish(session, exitstatus):
-    for proc, root, err in _BACKGROUND.values():
+    for proc, root in _BACKGROUND.values():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        err.close()
         shutil.rmtree(root, ignore_errors=True)

@@ -178,12 +178,14 @@ def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) ->
         return {"n": 0, **{k: None for k in keys}, "steps": 0, "metres": 0.0}
     horizon = int((picks[:, 2] - picks[:, 1]).max())
     cars, rels = predict_rollouts(model, params, trajs, picks[:, :2], horizon)
-    recorded_cars = np.zeros_like(cars)  # zero-padded past each rollout's end, like the controls
-    for k, (i, t0, t1) in enumerate(picks):
-        recorded_cars[k, :t1 - t0] = trajs[i].car_pose[t0 + 1:t1 + 1]
-    # World block poses of every rollout in one call each (per-rollout calls compile per length).
+    # World block poses in one call each (per-rollout calls compile per length): moved with the model's
+    # car for the scores; placed with the recorded car (zero-padded past a rollout's end) for the
+    # ``keep`` plotted paths.
     world_blocks = np.asarray(se2.compose(jnp.asarray(cars), jnp.asarray(rels)))
-    placed_blocks = np.asarray(se2.compose(jnp.asarray(recorded_cars), jnp.asarray(rels)))
+    recorded_cars = np.zeros_like(cars[:keep])
+    for k, (i, t0, t1) in enumerate(picks[:keep]):
+        recorded_cars[k, :t1 - t0] = trajs[i].car_pose[t0 + 1:t1 + 1]
+    placed_blocks = np.asarray(se2.compose(jnp.asarray(recorded_cars), jnp.asarray(rels[:keep])))
     mean, final, wmean, wfinal, metres, paths = [], [], [], [], [], []
     for k, (i, t0, t1) in enumerate(picks):
         h = t1 - t0
