@@ -38,7 +38,8 @@ class CarConfig:
     """``bind``/``port``: UDP address of the command stream (port 0: any free port, reported on
     stdout); ``key_file``/``key_env``: the shared HMAC key (unset: unauthenticated); ``tick_hz``: output
     and watchdog rate, Hz; ``duration_s``: stop after this long (None: run until signalled);
-    ``adapter``: which actuators (see :mod:`hardware.adapters`)."""
+    ``adapter``: which actuators (see :mod:`hardware.adapters`). The tick period may be at most half
+    the watchdog ``receiver.timeout``, so the output follows commands well within their lifetime."""
 
     bind: str = udp.LOOPBACK
     port: int = 47010
@@ -53,6 +54,9 @@ class CarConfig:
     def check(self, path: str = "") -> None:
         confio.in_range(f"{path}port", self.port, 0, 65535)
         confio.in_range(f"{path}tick_hz", self.tick_hz, 1.0, 2000.0)
+        confio.require(self.tick_hz * self.receiver.timeout >= 2.0, f"{path}tick_hz",
+                       f"{self.tick_hz!r} Hz ticks less than twice per watchdog timeout "
+                       f"(receiver.timeout={self.receiver.timeout!r} s); use at least {2.0 / self.receiver.timeout:g} Hz")
         if self.duration_s is not None:
             confio.in_range(f"{path}duration_s", self.duration_s, 0.0, None, lo_open=True)
         confio.require(isinstance(self.adapter.get("kind"), str), f"{path}adapter.kind", "is required")
@@ -64,7 +68,8 @@ class CarConfig:
 
 class CarServer:
     """Receives datagrams on ``sock``, feeds the :class:`Receiver`, and applies its output through
-    ``adapter`` every ``1 / tick_hz`` s. ``on_event`` gets dicts for state changes."""
+    ``adapter`` every ``1 / tick_hz`` s, and also at once when the watchdog expires between two ticks
+    (so a stop never waits for the next tick). ``on_event`` gets dicts for state changes."""
 
     def __init__(self, sock, receiver: Receiver, adapter: Adapter, tick_hz: float = 100.0,
                  on_event: Optional[Callable[[dict], Any]] = None):
@@ -87,25 +92,30 @@ class CarServer:
                 now = time.monotonic()
                 if duration is not None and now - start >= duration:
                     break
-                readable, _, _ = select.select([self.sock], [], [], max(0.0, min(next_tick - now, self.period)))
+                due = min(next_tick, self.receiver.expires_at() + 1e-4)  # trip without waiting for a tick
+                readable, _, _ = select.select([self.sock], [], [], max(0.0, min(due - now, self.period)))
                 if readable:
                     for data in udp.drain(self.sock):
                         self.receiver.handle(data, time.monotonic(), time.time())
                 now = time.monotonic()
-                if now >= next_tick:
+                scheduled = now >= next_tick
+                if scheduled or now > self.receiver.expires_at():
                     out = self.receiver.tick(now)
                     if not guarded_apply(self.adapter, out.speed, out.steer, out.stopped):
                         self.replaced += 1
                     self.ticks += 1
-                    next_tick += self.period
-                    if next_tick < now:  # fell behind: do not burst-catch-up
-                        next_tick = now + self.period
+                    if scheduled:
+                        next_tick += self.period
+                        if next_tick < now:  # fell behind: do not burst-catch-up
+                            next_tick = now + self.period
                 if self.receiver.state != state:
                     state = self.receiver.state
                     self.on_event({"event": "state", "state": state, "wall": time.time()})
         finally:
-            guarded_apply(self.adapter, 0.0, self.receiver.steer, True)
-            self.adapter.close()
+            try:
+                guarded_apply(self.adapter, 0.0, self.receiver.steer, True)
+            finally:
+                self.adapter.close()
 
     def stats(self) -> dict:
         return {"counts": dict(self.receiver.counts), "trips": self.receiver.trips, "ticks": self.ticks,
@@ -124,10 +134,15 @@ def main(argv=None) -> int:
         cfg = confio.load_json(CarConfig, args.config)
         key = load_key(cfg.key_file, cfg.key_env, "car")
         adapter = make_adapter(cfg.adapter)
-    except (confio.ConfigError, ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:  # ConfigError and KeyConfigError are ValueErrors
         print(f"car: error: {e}", file=sys.stderr)
         return 2
-    sock = udp.bind_udp(cfg.bind, cfg.port)
+    try:
+        sock = udp.bind_udp(cfg.bind, cfg.port)
+    except (ValueError, OSError) as e:  # address in use, not an address of this machine, ...
+        adapter.close()
+        print(f"car: error: cannot listen on {cfg.bind}:{cfg.port}: {e}", file=sys.stderr)
+        return 2
     server = CarServer(sock, Receiver(cfg.receiver, key), adapter, cfg.tick_hz, _emit)
     signal.signal(signal.SIGTERM, lambda *_: server.stop_event.set())
     signal.signal(signal.SIGINT, lambda *_: server.stop_event.set())

@@ -23,6 +23,7 @@ latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -33,7 +34,7 @@ import traceback
 from typing import Any, Optional
 
 from hardware import confio, udp
-from hardware.controllers import Observation, make_controller
+from hardware.controllers import Observation, PushMonitor, make_controller
 from hardware.cyclelog import CycleLog
 from hardware.keys import load_key
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
@@ -42,7 +43,8 @@ from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
 @dataclasses.dataclass(frozen=True)
 class ControlLoopConfig:
     """``rate_hz``: control rate, Hz; ``duration_s``: run bound, s; ``max_cycles``: cycle bound;
-    ``goal``: block goal (x m, y m); ``stop_at_goal``: end when the controller reports ``goal``;
+    ``goal``: block goal (x m, y m); ``stop_at_goal``: end when the controller reports the push over
+    (status ``goal``, ``passed`` or ``lost``; see :class:`hardware.controllers.PushMonitor`);
     ``pose_wait_s``: how long to wait for the first pose, s."""
 
     rate_hz: float = 50.0
@@ -81,6 +83,7 @@ class UdpSink:
                  key_env: Optional[str] = None, arm_packets: int = 10):
         from hardware.sender import CommandSender
 
+        udp.check_port("sink.port", port)
         self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets)
 
     def send(self, speed: float, steer: float) -> None:
@@ -116,7 +119,7 @@ def build_source(spec: dict):
         kw = _pick(spec, "source", ("mjcf", "car_pose", "block_pose"))
         confio.require("mjcf" in kw, "source.mjcf", "is required for the sim source")
         return SimSource(**kw)
-    kw = _pick(spec, "source", ("bind", "port", "fd", "key_file", "key_env", "max_age"))
+    kw = _pick(spec, "source", ("bind", "port", "fd", "key_file", "key_env", "max_age", "allow_unauthenticated"))
     key = load_key(kw.pop("key_file", None), kw.pop("key_env", None), "source")
     return MocapSource(key=key, **kw)
 
@@ -143,6 +146,7 @@ class ControlLoop:
         self.cycle_times: list[float] = []
         self.lateness: list[float] = []
         self.reached_goal = False
+        self.final_status: Optional[str] = None  # the controller's goal / passed / lost, once seen
         self.last_obs: Optional[Observation] = None
         self._reset_done = False
         self._prev = (0.0, 0.0)
@@ -159,7 +163,7 @@ class ControlLoop:
             if not self._reset_done:
                 self.controller.reset(obs)
                 self._reset_done = True
-            speed, steer = self.controller(obs)
+            speed, steer = (float(v) for v in self.controller(obs))  # NumPy / JAX scalars too
             status = getattr(self.controller, "status", "ok")
             if not (math.isfinite(speed) and math.isfinite(steer)):
                 self.non_finite += 1
@@ -181,6 +185,8 @@ class ControlLoop:
             self.overruns += 1
         if status == "goal":
             self.reached_goal = True
+        if status in PushMonitor.TERMINAL:
+            self.final_status = status
         return row
 
     def run(self, duration_s: float, max_cycles: Optional[int] = None) -> dict:
@@ -200,8 +206,8 @@ class ControlLoop:
                     self.log.write(row)
                 if isinstance(self.source, SimSource):
                     self.source.advance(self.period)
-                if self.reached_goal and self.stop_at_goal:
-                    break
+                if self.final_status is not None and self.stop_at_goal:
+                    break  # at the goal, past it, or lost: the push is over
                 k += 1
                 now = time.monotonic()
                 if t0 + k * self.period < now:  # overran: skip to the next future slot
@@ -216,19 +222,21 @@ class ControlLoop:
         obs = self.last_obs
         return {"cycles": self.cycles, "overruns": self.overruns, "skipped_slots": self.skipped,
                 "no_pose_cycles": self.no_pose, "controller_non_finite": self.non_finite,
-                "reached_goal": self.reached_goal,
+                "reached_goal": self.reached_goal, "final_status": self.final_status,
                 "block": list(obs.block) if obs else None, "car": list(obs.car) if obs else None}
 
 
 def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush=True)) -> dict:
     """Builds everything from ``cfg``, runs, and always leaves the car commanded to stop."""
     controller = make_controller(cfg.controller["name"], cfg.controller.get("params"))
-    source = build_source(cfg.source)
-    sink = None
-    log = None
-    try:
+    with contextlib.ExitStack() as cleanup:  # runs every step below even if one of them raises
+        source = build_source(cfg.source)
+        cleanup.callback(source.close)
         sink = build_sink(cfg.sink, source)
+        cleanup.callback(sink.close)
+        cleanup.callback(sink.stop)  # again after the loop's own stop: harmless, and covers early failures
         log = CycleLog(cfg.log["path"], cfg.log.get("format"))
+        cleanup.callback(log.close)
         loop = ControlLoop(source, sink, controller, log, cfg.rate_hz, cfg.goal, cfg.stop_at_goal)
 
         def on_signal(*_):
@@ -237,18 +245,12 @@ def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush
         signal.signal(signal.SIGTERM, on_signal)
         signal.signal(signal.SIGINT, on_signal)
         emit({"event": "ready", "mocap_port": getattr(source, "port", None)})
-        if wait_for_pose(source, cfg.pose_wait_s) is None and cfg.pose_wait_s > 0:
+        if (wait_for_pose(source, cfg.pose_wait_s, running=lambda: loop.running) is None
+                and cfg.pose_wait_s > 0 and loop.running):
             emit({"event": "warning", "message": f"no pose within pose_wait_s={cfg.pose_wait_s} s"})
         stats = loop.run(cfg.duration_s, cfg.max_cycles)
         emit({"event": "final", **stats, "log": cfg.log["path"]})
         return stats
-    finally:
-        if sink is not None:
-            sink.stop()  # again: harmless, and covers failures before the loop started
-            sink.close()
-        if log is not None:
-            log.close()
-        source.close()
 
 
 def main(argv=None) -> int:
@@ -258,7 +260,7 @@ def main(argv=None) -> int:
     try:
         cfg = confio.load_json(ControlLoopConfig, args.config)
         run_config(cfg)
-    except (confio.ConfigError, ValueError, FileNotFoundError, RuntimeError) as e:
+    except (ValueError, OSError, RuntimeError) as e:  # config, key, port in use, log path, unavailable
         print(f"control_loop: error: {e}", file=sys.stderr)
         return 2
     except Exception:  # noqa: BLE001 - the stop was sent in run_config's finally

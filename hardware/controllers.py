@@ -46,6 +46,39 @@ def block_in_car_frame(car, block) -> tuple[float, float]:
     return c * dx + s * dy, -s * dx + c * dy
 
 
+class PushMonitor:
+    """Whether a push is over, judged from the poses alone: the block is within ``goal_tolerance`` m of
+    the goal (``"goal"``), has gone past it along the approach direction (``"passed"``), or is lost
+    (``"lost"``): behind the car's origin, more than ``lost_distance`` m ahead of the bumper face
+    (``bumper_offset`` m ahead of the origin) or more than ``lost_lateral`` m beside the car's axis.
+    Every controller of the onboard loop stops on these; :data:`TERMINAL` lists them."""
+
+    TERMINAL = ("goal", "passed", "lost")
+
+    def __init__(self, goal_tolerance: float = 0.05, lost_distance: float = 0.5, lost_lateral: float = 0.2,
+                 bumper_offset: float = 0.22, owner: str = "controller"):
+        for name, v in (("goal_tolerance", goal_tolerance), ("lost_distance", lost_distance),
+                        ("lost_lateral", lost_lateral), ("bumper_offset", bumper_offset)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{owner}.{name}={v!r} must be a positive finite number")
+        self.goal_tolerance, self.lost_distance = goal_tolerance, lost_distance
+        self.lost_lateral, self.bumper_offset = lost_lateral, bumper_offset
+
+    def check(self, car, block, goal, approach_from) -> Optional[str]:
+        """``"goal"``, ``"passed"``, ``"lost"`` or None (push on). ``approach_from``: (x, y) m, a point
+        the block comes from toward the goal (the start of a straight push, or the path's last
+        point before the goal)."""
+        if math.hypot(goal[0] - block[0], goal[1] - block[1]) <= self.goal_tolerance:
+            return "goal"
+        ux, uy = goal[0] - approach_from[0], goal[1] - approach_from[1]
+        if ux * ux + uy * uy < 1e-12 or (block[0] - goal[0]) * ux + (block[1] - goal[1]) * uy >= 0:
+            return "passed"  # the block went by the goal: stop rather than push on
+        bx, by = block_in_car_frame(car, block)
+        if bx < 0 or bx - self.bumper_offset > self.lost_distance or abs(by) > self.lost_lateral:
+            return "lost"
+        return None
+
+
 class PurePursuitPush:
     """Geometric baseline: push the block along the straight line from its start to the goal.
 
@@ -57,9 +90,9 @@ class PurePursuitPush:
     from the block relative to the heading (pure pursuit with the block as the tracked point).
     ``k_center`` rad/rad adds a turn toward the block's bearing in the car frame, which keeps it near
     the bumper's centre. Speed is ``speed`` m/s, tapering within ``slow_radius`` m of the
-    goal but not below ``min_speed`` (the VESC bumps smaller speeds up); 0 once the block is within
-    ``goal_tolerance`` m (status ``goal``), once it is abreast of the goal (``passed``), or when it is lost (more than ``lost_distance`` m from the bumper
-    face, or beside / behind it).
+    goal but not below ``min_speed`` (the VESC bumps smaller speeds up); 0 once the push is over:
+    the block within ``goal_tolerance`` m (status ``goal``), abreast of the goal (``passed``) or lost
+    (see :class:`PushMonitor`).
     """
 
     def __init__(self, speed: float = 0.4, lookahead: float = 0.3, k_center: float = 0.2,
@@ -67,17 +100,15 @@ class PurePursuitPush:
                  max_steer: float = 0.38, slow_radius: float = 0.3, min_speed: float = 0.27,
                  goal_tolerance: float = 0.05, lost_distance: float = 0.5, lost_lateral: float = 0.2):
         for name, v in (("speed", speed), ("lookahead", lookahead), ("wheelbase", wheelbase),
-                        ("max_steer", max_steer), ("slow_radius", slow_radius),
-                        ("goal_tolerance", goal_tolerance), ("lost_distance", lost_distance),
-                        ("lost_lateral", lost_lateral)):
+                        ("max_steer", max_steer), ("slow_radius", slow_radius)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"pure_pursuit.{name}={v!r} must be a positive finite number")
         if not 0 <= min_speed <= speed:
             raise ValueError(f"pure_pursuit.min_speed={min_speed!r} must lie in [0, speed={speed}]")
+        self.monitor = PushMonitor(goal_tolerance, lost_distance, lost_lateral, bumper_offset, "pure_pursuit")
         self.speed, self.lookahead, self.k_center = speed, lookahead, k_center
         self.wheelbase, self.rear_to_origin, self.bumper_offset = wheelbase, rear_to_origin, bumper_offset
         self.max_steer, self.slow_radius, self.min_speed = max_steer, slow_radius, min_speed
-        self.goal_tolerance, self.lost_distance, self.lost_lateral = goal_tolerance, lost_distance, lost_lateral
         self.start: Optional[tuple[float, float]] = None
         self.status = "idle"
 
@@ -99,17 +130,12 @@ class PurePursuitPush:
         if self.start is None:
             self.reset(obs)
         car, block, goal = obs.car, obs.block, obs.goal
-        dist = math.hypot(goal[0] - block[0], goal[1] - block[1])
-        if dist <= self.goal_tolerance:
-            self.status = "goal"
-            return 0.0, 0.0
-        if self._progress(block, goal) >= 1.0:
-            self.status = "passed"  # the block went by the goal: stop rather than push on
+        ended = self.monitor.check(car, block, goal, self.start)
+        if ended is not None:
+            self.status = ended
             return 0.0, 0.0
         bx, by = block_in_car_frame(car, block)
-        if bx < 0 or bx - self.bumper_offset > self.lost_distance or abs(by) > self.lost_lateral:
-            self.status = "lost"
-            return 0.0, 0.0
+        dist = math.hypot(goal[0] - block[0], goal[1] - block[1])
         px, py = self._lookahead_point(block, goal)
         # The block rides a point D ahead of the rear axle; on a path of curvature kappa that point
         # moves at atan(D kappa) from the heading. Choose kappa so it moves toward the lookahead point.
@@ -122,16 +148,6 @@ class PurePursuitPush:
         speed = self.speed * min(1.0, dist / self.slow_radius)
         self.status = "push"
         return max(speed, self.min_speed), steer
-
-    def _progress(self, block, goal) -> float:
-        """Fraction of the reference line the block has covered (1: abreast of the goal)."""
-        sx, sy = self.start
-        ux, uy = goal[0] - sx, goal[1] - sy
-        length2 = ux * ux + uy * uy
-        if length2 < 1e-12:
-            return 1.0
-        return ((block[0] - sx) * ux + (block[1] - sy) * uy) / length2
-
 
 class StopController:
     """Always (0, 0): for dry runs of the link."""

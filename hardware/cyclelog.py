@@ -20,6 +20,9 @@ COLUMNS = ("t", "cycle", "car_x", "car_y", "car_theta", "block_x", "block_y", "b
 
 
 def _clean(v):
+    """A JSON / CSV-ready value: NumPy and JAX scalars become Python numbers, non-finite floats None."""
+    if hasattr(v, "item") and not isinstance(v, (str, bytes)):
+        v = v.item()
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v

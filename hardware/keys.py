@@ -4,6 +4,7 @@ errors name the file or variable, never its content."""
 from __future__ import annotations
 
 import os
+import stat
 from pathlib import Path
 from typing import Optional
 
@@ -18,17 +19,30 @@ def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
              field: str = "key") -> Optional[bytes]:
     """The key bytes, or ``None`` when neither source is configured (unauthenticated link).
 
-    ``key_file``: path of a file whose content (surrounding whitespace stripped) is the key.
-    ``key_env``: name of an environment variable holding the key. At most one may be given; the key
-    must hold at least ``MIN_KEY_BYTES`` bytes.
+    ``key_file``: path of a file whose content (surrounding whitespace stripped) is the key; on POSIX
+    it must not be readable by group or others (``chmod 600``), as ssh asks of its keys.
+    ``key_env``: name of an environment variable holding the key. At most one may be given; an
+    empty string is refused rather than read as "no key" (omit the field or set it to null for an
+    unauthenticated link); the key must hold at least ``MIN_KEY_BYTES`` bytes.
     """
+    for name, value in (("key_file", key_file), ("key_env", key_env)):
+        if value is not None and not (isinstance(value, str) and value.strip()):
+            raise KeyConfigError(f"{field}.{name}: {value!r} is empty or not a string; omit it or set it "
+                                 f"to null for an unauthenticated link")
     if key_file and key_env:
         raise KeyConfigError(f"{field}: give key_file or key_env, not both")
     if key_file:
         path = Path(key_file)
         if not path.is_file():
             raise KeyConfigError(f"{field}.key_file: no such file '{key_file}'")
-        key = path.read_bytes().strip()
+        mode = path.stat().st_mode
+        if os.name == "posix" and mode & (stat.S_IRWXG | stat.S_IRWXO):
+            raise KeyConfigError(f"{field}.key_file '{key_file}' is open to group or others (mode "
+                                 f"{stat.S_IMODE(mode):o}); restrict it with chmod 600")
+        try:
+            key = path.read_bytes().strip()
+        except OSError as e:
+            raise KeyConfigError(f"{field}.key_file: cannot read '{key_file}' ({e.strerror})") from None
         where = f"{field}.key_file '{key_file}'"
     elif key_env:
         value = os.environ.get(key_env)

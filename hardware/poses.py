@@ -12,6 +12,7 @@ from collections import Counter
 from typing import Optional, Sequence
 
 from hardware import protocol, udp
+from hardware.confio import in_range, require
 from hardware.limits import finite
 
 
@@ -27,10 +28,17 @@ class PoseSample:
 class MocapSource:
     """Listens for pose packets on a UDP socket (``bind:port`` or inherited ``fd``). A packet is kept
     when it authenticates (with ``key``), its sequence number is newer than the last kept, and its
-    values are finite; ``read`` returns it while its age is at most ``max_age`` s."""
+    values are finite; ``read`` returns it while its age is at most ``max_age`` s (in (0, 10]: a frozen
+    pose must go stale). Like the car, it refuses a non-loopback ``bind`` without a key unless
+    ``allow_unauthenticated``: anyone on the network could otherwise steer the loop with fake poses."""
 
     def __init__(self, bind: str = udp.LOOPBACK, port: int = 47040, fd: Optional[int] = None,
-                 key: Optional[bytes] = None, max_age: float = 0.1):
+                 key: Optional[bytes] = None, max_age: float = 0.1, allow_unauthenticated: bool = False):
+        in_range("source.max_age", max_age, 0.0, 10.0, lo_open=True)
+        require(fd is not None or udp.is_loopback(bind) or key is not None or allow_unauthenticated,
+                "source.bind", f"'{bind}' is not loopback: set key_file or key_env (or allow_unauthenticated: true)")
+        if fd is None:
+            udp.check_port("source.port", port)
         self.sock = udp.bind_udp(bind, port, fd)
         self.port = self.sock.getsockname()[1]
         self._key = key
@@ -101,10 +109,12 @@ class SimSink:
         pass
 
 
-def wait_for_pose(source, timeout: float, poll: float = 0.005) -> Optional[PoseSample]:
-    """Polls ``source`` until a fresh pose arrives or ``timeout`` s pass."""
+def wait_for_pose(source, timeout: float, poll: float = 0.005,
+                  running=lambda: True) -> Optional[PoseSample]:
+    """Polls ``source`` until a fresh pose arrives, ``timeout`` s pass, or ``running()`` turns false
+    (a signal asked the program to stop)."""
     end = time.monotonic() + timeout
-    while time.monotonic() < end:
+    while time.monotonic() < end and running():
         p = source.read(time.time())
         if p is not None:
             return p

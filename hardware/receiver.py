@@ -15,14 +15,16 @@ changes nothing. The watchdog judges the command's age, not its arrival: an acce
 ``timeout`` s after it was *sent* (its age at arrival is subtracted).
 
 Per output tick (:meth:`Receiver.tick`): when armed and the watchdog has expired, the receiver trips:
-it outputs a stop and stays stopped (latched) until re-armed by an accepted packet carrying
-``FLAG_ARM`` or by :meth:`rearm`. Otherwise the output moves toward the target under the slew limits
+it outputs a stop and stays stopped (latched) until re-armed: locally by :meth:`rearm`, or by a new
+sender session, i.e. an accepted ``FLAG_STOP`` packet (which disarms) followed by one carrying
+``FLAG_ARM``. ``FLAG_ARM`` alone does not lift a trip, so a sender that stalls while it still sends
+its arming packets cannot re-arm the car it just tripped. Otherwise the output moves toward the target under the slew limits
 (``max_accel`` m/s^2, ``max_steer_rate`` rad/s). A stop (disarmed, tripped, or ``FLAG_STOP``) sets the
 speed to 0 at once, without slew (braking is the motor controller's job), and holds the steering.
 
 States: ``disarmed`` (start, or after a stop packet), ``armed``, ``tripped`` (watchdog latched).
-Re-arming never bypasses the checks: it takes an accepted packet (with ``FLAG_ARM``, or any accepted
-packet after a local :meth:`Receiver.rearm`).
+``FLAG_ARM`` arms from ``disarmed`` only. Re-arming never bypasses the checks: it takes an accepted
+packet (with ``FLAG_ARM`` while disarmed, or any accepted packet after a local :meth:`Receiver.rearm`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from collections import Counter
 from typing import Optional
 
 from hardware import protocol
-from hardware.confio import in_range
+from hardware.confio import in_range, require
 from hardware.limits import Limits, clamp, finite, slew
 
 DISARMED, ARMED, TRIPPED = "disarmed", "armed", "tripped"
@@ -43,8 +45,8 @@ REJECT_REASONS = protocol.REASONS[1:] + ("old_seq", "stale", "future", "non_fini
 @dataclasses.dataclass(frozen=True)
 class ReceiverConfig:
     """``timeout`` s: watchdog on the age of the last accepted command (MuSHR mux: 0.2);
-    ``max_age`` s: oldest accepted packet; ``max_future`` s: how far a send time may lie ahead of the
-    receiver's clock (clock skew)."""
+    ``max_age`` s: oldest accepted packet, below ``timeout`` (an older one would expire on arrival);
+    ``max_future`` s: how far a send time may lie ahead of the receiver's clock (clock skew)."""
 
     timeout: float = 0.2
     max_age: float = 0.1
@@ -55,6 +57,9 @@ class ReceiverConfig:
         in_range(f"{path}timeout", self.timeout, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_age", self.max_age, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_future", self.max_future, 0.0, 10.0)
+        require(self.max_age < self.timeout, f"{path}max_age",
+                f"{self.max_age!r} s must be below timeout={self.timeout!r} s: an accepted packet that "
+                f"old would already have expired")
         self.limits.check(f"{path}limits.")
 
 
@@ -115,7 +120,7 @@ class Receiver:
             self.state = DISARMED
             self.speed = self.target_speed = 0.0
             self._arm_next = False
-        elif cmd.arm or self._arm_next:
+        elif self._arm_next or (cmd.arm and self.state == DISARMED):
             self.state = ARMED
             self._arm_next = False
         return verdict
@@ -141,6 +146,10 @@ class Receiver:
         """Explicit local re-arm (operator action): the next accepted packet arms the receiver as if
         it carried ``FLAG_ARM``. Until then the output stays a stop."""
         self._arm_next = True
+
+    def expires_at(self) -> float:
+        """Monotonic time (s) at which an armed receiver trips without a fresh command; inf otherwise."""
+        return self._deadline if self.state == ARMED else math.inf
 
     def tick(self, mono: float) -> Output:
         """The command to apply now. Never returns a non-finite value."""

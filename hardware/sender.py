@@ -26,17 +26,29 @@ def time_seq() -> int:
 
 
 class CommandSender:
-    """Encodes and sends commands to ``host:port``. The first ``arm_packets`` commands carry
-    ``FLAG_ARM`` (several, so one lost packet does not leave the car disarmed); later ones do not, so a
-    car whose watchdog tripped stays stopped until an operator restarts the sender or re-arms it."""
+    """Encodes and sends commands to ``host:port``.
+
+    A session that arms (``arm_packets`` > 0) opens with a stop packet and then marks its first
+    ``arm_packets`` commands with ``FLAG_ARM`` (several, so one lost packet does not leave the car
+    disarmed). The stop is what lets a new session re-arm a car whose watchdog tripped (the receiver
+    honours ``FLAG_ARM`` only while disarmed); a session that stalls after it opened cannot, so the
+    car stays stopped until an operator restarts the sender or re-arms the car.
+    """
+
+    MAX_ARM_PACKETS = 1000
 
     def __init__(self, host: str, port: int, key: Optional[bytes] = None, arm_packets: int = 10,
                  seq_start: Optional[int] = None):
+        udp.check_port("port", port)
+        if not (isinstance(arm_packets, int) and not isinstance(arm_packets, bool)
+                and 0 <= arm_packets <= self.MAX_ARM_PACKETS):
+            raise ValueError(f"arm_packets={arm_packets!r} must be an integer in [0, {self.MAX_ARM_PACKETS}]")
         self._addr = (host, int(port))
         self._key = key
         self._sock = udp.sender_socket()
         self.seq = time_seq() if seq_start is None else int(seq_start)
-        self.arm_left = int(arm_packets)
+        self.arm_left = arm_packets
+        self._opened = arm_packets == 0  # a session that never arms sends no opening stop
         self.sent = 0
 
     def packet(self, speed: float, steer: float, stop: bool = False, send_time: Optional[float] = None) -> bytes:
@@ -50,7 +62,13 @@ class CommandSender:
         return protocol.encode_command(protocol.Command(self.seq, t, speed, steer, flags), self._key)
 
     def send(self, speed: float, steer: float, stop: bool = False) -> bool:
-        """Sends one command (speed m/s, steer rad); ``stop`` sends a latched stop instead."""
+        """Sends one command (speed m/s, steer rad); ``stop`` sends a latched stop instead. The first
+        command of an arming session is preceded by its opening stop."""
+        if not self._opened:
+            self._opened = True
+            if not stop:
+                udp.send(self._sock, self.packet(0.0, steer, stop=True), self._addr)
+                self.sent += 1
         ok = udp.send(self._sock, self.packet(0.0 if stop else speed, steer, stop), self._addr)
         self.sent += 1
         return ok
@@ -69,6 +87,7 @@ class PoseSender:
     """Encodes and sends motion-capture pose packets to ``host:port``."""
 
     def __init__(self, host: str, port: int, key: Optional[bytes] = None):
+        udp.check_port("port", port)
         self._addr = (host, int(port))
         self._key = key
         self._sock = udp.sender_socket()
@@ -97,7 +116,11 @@ def main(argv=None) -> int:
     if not 0 < args.rate <= 10000 or not 0 < args.duration <= 3600:
         print("sender: --rate must lie in (0, 10000] and --duration in (0, 3600]", file=sys.stderr)
         return 2
-    sender = CommandSender(args.host, args.port, load_key(args.key_file, args.key_env))
+    try:
+        sender = CommandSender(args.host, args.port, load_key(args.key_file, args.key_env))
+    except (ValueError, OSError) as e:  # a port out of range, a missing or open key file
+        print(f"sender: error: {e}", file=sys.stderr)
+        return 2
     running = [True]
     signal.signal(signal.SIGTERM, lambda *_: running.__setitem__(0, False))
     period, start = 1.0 / args.rate, time.monotonic()

@@ -20,6 +20,12 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def check_port(field: str, port) -> None:
+    """Raises ValueError naming ``field`` unless ``port`` is an integer in [0, 65535]."""
+    if not (isinstance(port, int) and not isinstance(port, bool) and 0 <= port <= 65535):
+        raise ValueError(f"{field}={port!r} must be a UDP port, an integer in [0, 65535]")
+
+
 def bind_udp(host: str = LOOPBACK, port: int = 0, fd: Optional[int] = None) -> socket.socket:
     """A non-blocking UDP socket bound to ``host:port`` (port 0: the OS picks one), or the already
     bound socket inherited as file descriptor ``fd`` (socket activation; tests use it to break the
@@ -27,6 +33,7 @@ def bind_udp(host: str = LOOPBACK, port: int = 0, fd: Optional[int] = None) -> s
     if fd is not None:
         sock = socket.socket(fileno=fd)
     else:
+        check_port("port", port)
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.bind((host, port))
     sock.setblocking(False)
@@ -57,5 +64,5 @@ def send(sock: socket.socket, data: bytes, addr: tuple[str, int]) -> bool:
     try:
         sock.sendto(data, addr)
         return True
-    except OSError:
+    except (OSError, OverflowError):  # OverflowError: a port outside 0..65535
         return False

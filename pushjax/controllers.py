@@ -79,28 +79,45 @@ class HardwareMPC:
 
     Observations carry world poses of car and block and the block's goal; the reference is the
     straight segment from the block's pose at ``reset`` to the goal, or ``path`` when given.
+    ``monitor`` (a :class:`hardware.controllers.PushMonitor`, by default with the run's 3 cm goal
+    tolerance and the scene's bumper offset) ends the push: once the block is at the goal, past it,
+    or lost, the command is a stop and ``status`` says which (``goal``, ``passed``, ``lost``);
+    while pushing it is ``push``, or ``no_finite_rollout`` when the MPC found no finite candidate.
     """
 
-    def __init__(self, mpc: MPC, path: Optional[np.ndarray] = None):
+    def __init__(self, mpc: MPC, path: Optional[np.ndarray] = None, monitor=None):
+        from hardware.controllers import PushMonitor
         from pushjax.paths import Reference
 
+        if path is not None:
+            Reference.from_points(path)  # a bad path fails here, not at the loop's first cycle
         self.mpc, self.path, self._reference_cls = mpc, path, Reference
+        self.monitor = monitor or PushMonitor(goal_tolerance=0.03)
         self.n = max(1, mpc.model.history_size)
         self.reference = None
         self.state = None
+        self.status = "idle"
 
     def reset(self, obs) -> None:
         block = np.asarray(obs.block, dtype=float)
         goal = np.asarray(obs.goal, dtype=float)[:2]
         pts = self.path if self.path is not None else np.stack([block[:2], goal])
         self.reference = self._reference_cls.from_points(pts)
+        # Where the block approaches the goal from: the path's last point short of the goal.
+        far = np.linalg.norm(pts[:, :2] - goal, axis=1) > 1e-9
+        self.approach_from = tuple(pts[np.flatnonzero(far)[-1], :2]) if far.any() else tuple(block[:2])
         self.state = self.mpc.init()
         self.rel = _relative(np.asarray(obs.car, float), block)[None]
         self.ctl = np.zeros((0, 2))
+        self.status = "reset"
 
     def __call__(self, obs) -> tuple[float, float]:
         if self.state is None:
             self.reset(obs)
+        ended = self.monitor.check(obs.car, obs.block, obs.goal, self.approach_from)
+        if ended is not None:
+            self.status = ended
+            return 0.0, 0.0
         car = np.asarray(obs.car, float)
         rel = _relative(car, np.asarray(obs.block, float))
         prev = np.asarray(getattr(obs, "prev_command", (0.0, 0.0)) or (0.0, 0.0), dtype=float)
@@ -109,6 +126,7 @@ class HardwareMPC:
         history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
         command, self.state, info = self.mpc.step(self.state, history, self.reference)
         command = np.asarray(command, dtype=float)
+        self.status = "no_finite_rollout" if bool(info.stopped) else "push"
         return float(command[0]), float(command[1])
 
 
@@ -121,7 +139,10 @@ def _relative(car: np.ndarray, block: np.ndarray) -> np.ndarray:
 
 
 def hardware_controller(name: str, params: dict):
-    """Factory used by :mod:`hardware.controllers` for ``mpc_<model>`` names."""
+    """Factory used by :mod:`hardware.controllers` for ``mpc_<model>`` names. ``params``: ``set``
+    (settings overrides), ``model_dir``, ``path`` (reference points), and the push monitor's
+    ``goal_tolerance`` (default ``run.goal_tolerance``), ``lost_distance`` and ``lost_lateral`` m."""
+    from hardware.controllers import PushMonitor
     from pushjax import config as config_lib
     from pushjax.settings import Settings
 
@@ -136,9 +157,13 @@ def hardware_controller(name: str, params: dict):
     # The onboard loop sends every command off the device: read it from pinned host memory.
     overrides = ["mpc.command_on_host=true"] + list(given)
     settings = config_lib.override(Settings(), overrides)
-    model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
-    mpc = build_mpc(settings, model_name, params.pop("model_dir", None))
-    path = params.pop("path", None)
+    path, model_dir = params.pop("path", None), params.pop("model_dir", None)
+    ends = {k: params.pop(k) for k in ("goal_tolerance", "lost_distance", "lost_lateral") if k in params}
     if params:
-        raise ConfigError(f"unknown controller params {sorted(params)}; known: set, model_dir, path")
-    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None)
+        raise ConfigError(f"unknown controller params {sorted(params)}; known: set, model_dir, path, "
+                          f"goal_tolerance, lost_distance, lost_lateral")
+    monitor = PushMonitor(**{"goal_tolerance": settings.run.goal_tolerance, **ends},
+                          bumper_offset=settings.scene.bumper_offset, owner=name)
+    model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
+    mpc = build_mpc(settings, model_name, model_dir)
+    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor)

@@ -294,6 +294,16 @@ def test_hardware_binding_returns_finite_commands():
     ctrl.reset(obs)
     speed, steer = ctrl(obs)
     assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left
+    assert ctrl.status == "push"
+    # the push ends, with a stop, at the goal (run.goal_tolerance, 3 cm), past it, or with the block lost
+    ends = {"goal": ((1.75, 0.49, 0.0), (2.02, 0.5, 0.0)), "passed": ((2.0, 0.6, 0.0), (2.3, 0.6, 0.0)),
+            "lost": ((0.0, 0.0, 0.0), (0.1, 0.4, 0.0))}
+    for status, (car, block) in ends.items():
+        assert ctrl(Observation(0.1, car, block, (2.0, 0.5))) == (0.0, 0.0) and ctrl.status == status
+    with pytest.raises(ValueError, match="mpc_stable.goal_tolerance"):
+        make_controller("mpc_stable", {"goal_tolerance": -1.0})
+    with pytest.raises(ConfigError, match="unknown controller params"):
+        make_controller("mpc_stable", {"tolerance": 0.1})
     listed = make_controller("mpc_stable", {"set": ["mpc.samples=32"]})  # the CLI's form works too
     assert listed.mpc.config.samples == 32 and listed.mpc.config.command_on_host
     for bad in ("mpc.samples=32", {"mpc.nosuch": 1}, [32]):

@@ -3,6 +3,7 @@ finite guard, Ackermann steering and the CPU MuJoCo adapters."""
 
 import json
 import math
+import os
 import subprocess
 import sys
 import time
@@ -45,7 +46,15 @@ def test_keys_from_file_and_env_never_echo_the_key(tmp_path, monkeypatch):
     secret = "s3cret-value-that-must-not-leak"
     f = tmp_path / "key"
     f.write_text(secret + "\n")
+    f.chmod(0o644)
+    with pytest.raises(KeyConfigError, match="chmod 600") as e:  # readable by others: refused, like ssh
+        load_key(key_file=str(f))
+    assert secret not in str(e.value)
+    f.chmod(0o600)
     assert load_key(key_file=str(f)) == secret.encode()
+    for empty in ({"key_file": ""}, {"key_env": "  "}):  # an empty name is not "no key"
+        with pytest.raises(KeyConfigError, match="empty"):
+            load_key(**empty)
     monkeypatch.setenv("PJ_KEY", secret)
     assert load_key(key_env="PJ_KEY") == secret.encode()
     assert load_key() is None
@@ -77,6 +86,13 @@ def test_car_config_errors_name_the_field():
         make_adapter({"kind": "log", "colour": "red"})
     with pytest.raises(ConfigError, match="adapter.mjcf"):
         make_adapter({"kind": "mujoco"})
+    # ticks too slow for the watchdog: the output would lag the commands by most of their lifetime
+    with pytest.raises(ConfigError, match="tick_hz.*at least 10 Hz"):
+        from_dict(CarConfig, {"tick_hz": 5, "receiver": {"timeout": 0.2}})
+    for spec in ({"kind": "mushr", "bridge_port": 70000}, {"kind": "sim_link", "port": -1},
+                 {"kind": "mujoco", "mjcf": "x.xml", "mocap_port": 1 << 16}):
+        with pytest.raises(ValueError, match="port.*0, 65535"):
+            make_adapter(spec)
 
 
 def test_car_cli_reports_config_errors(tmp_path):
@@ -85,6 +101,29 @@ def test_car_cli_reports_config_errors(tmp_path):
     out = subprocess.run([sys.executable, "-m", "hardware.car", "--config", str(cfg)],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2 and "tick_hz" in out.stderr
+
+
+def test_car_setup_failures_are_one_line_errors(tmp_path, capsys):
+    """A port in use, a log path that is a directory, an unreadable key: exit 2 with the reason."""
+    from hardware.car import main
+
+    taken = udp.bind_udp(udp.LOOPBACK, 0)
+    key = tmp_path / "key"
+    key.write_text("k" * 32)
+    key.chmod(0o000)
+    cases = {"cannot listen": {"port": taken.getsockname()[1], "adapter": {"kind": "log", "path": str(tmp_path / "a")}},
+             "Is a directory": {"adapter": {"kind": "log", "path": str(tmp_path)}}}
+    if os.geteuid() != 0:  # root reads any file
+        cases["cannot read"] = {"key_file": str(key)}
+    try:
+        for reason, setup in cases.items():
+            cfg = tmp_path / "car.json"
+            cfg.write_text(json.dumps(setup))
+            assert main(["--config", str(cfg)]) == 2
+            err = capsys.readouterr().err
+            assert err.startswith("car: error:") and reason in err and "Traceback" not in err
+    finally:
+        taken.close()
 
 
 def test_mushr_mapping_matches_the_vesc_config():

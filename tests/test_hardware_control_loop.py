@@ -5,6 +5,7 @@ import json
 import math
 import time
 
+import numpy as np
 import pytest
 
 from hardware import protocol, udp
@@ -126,6 +127,57 @@ def test_exception_sends_stop_and_propagates(tmp_path):
     with pytest.raises(RuntimeError, match="blew up"):
         loop.run(duration_s=5.0)
     assert sink.stops == 1 and len(sink.sent) == 4
+
+
+class Ending(Scripted):
+    """Pushes for ``after`` cycles, then reports ``status`` (and stops) as the push monitor would."""
+
+    def __init__(self, after, status):
+        super().__init__(value=(np.float32(0.3), np.float64(0.05)))  # NumPy scalars, as JAX models give
+        self.after, self.end, self.status = after, status, "push"
+
+    def __call__(self, obs):
+        if self.n >= self.after:
+            self.status = self.end
+            return 0.0, 0.0
+        return super().__call__(obs)
+
+
+@pytest.mark.parametrize("status", ["goal", "passed", "lost"])
+def test_loop_ends_when_the_push_is_over_and_logs_numpy_commands(tmp_path, status):
+    log = CycleLog(tmp_path / "log.jsonl")
+    sink = FakeSink()
+    stats = ControlLoop(FakeSource(), sink, Ending(3, status), log, rate_hz=200.0).run(duration_s=5.0)
+    log.close()
+    rows = read_log(tmp_path / "log.jsonl")
+    assert stats["cycles"] == 4 and stats["final_status"] == status and stats["reached_goal"] == (status == "goal")
+    assert [r["status"] for r in rows] == ["push"] * 3 + [status] and rows[0]["speed"] == pytest.approx(0.3)
+    assert sink.sent[-1] == (0.0, 0.0) and sink.stops == 1
+    stats = ControlLoop(FakeSource(), FakeSink(), Ending(3, status), None, rate_hz=200.0,
+                        stop_at_goal=False).run(duration_s=5.0, max_cycles=6)
+    assert stats["cycles"] == 6  # told not to stop: it runs on, commanding zero speed
+
+
+def test_pose_wait_ends_on_a_signal_and_bad_sources_and_sinks_are_refused():
+    from hardware.control_loop import UdpSink
+    from hardware.poses import wait_for_pose
+    from hardware.sender import CommandSender
+
+    start = time.monotonic()
+    assert wait_for_pose(FakeSource(missing=range(10**6)), 30.0, running=lambda: False) is None
+    assert time.monotonic() - start < 1.0
+    with pytest.raises(ConfigError, match="source.bind"):  # spoofable poses from the network
+        MocapSource(bind="0.0.0.0", port=0)
+    for age in (math.inf, 1e300, -0.1, 0.0):  # a frozen pose must go stale
+        with pytest.raises(ConfigError, match="source.max_age"):
+            MocapSource(port=0, max_age=age)
+    with pytest.raises(ValueError, match="source.port"):
+        MocapSource(port=70000)
+    with pytest.raises(ValueError, match="sink.port"):
+        UdpSink(port=70000)
+    for n in (-1, 10**12, 2.5, True):
+        with pytest.raises(ValueError, match="arm_packets"):
+            CommandSender(udp.LOOPBACK, 47010, arm_packets=n)
 
 
 def test_missing_pose_commands_zero_speed_and_non_finite_output_is_refused():

@@ -52,13 +52,13 @@ class RecordingReceiver(Receiver):
 class CarThread:
     """A CarServer on 127.0.0.1:0 in a thread, always stopped by ``close``."""
 
-    def __init__(self, key=KEY, timeout=TIMEOUT, max_age=0.1):
+    def __init__(self, key=KEY, timeout=TIMEOUT, max_age=0.1, tick_hz=100.0):
         self.sock = udp.bind_udp(udp.LOOPBACK, 0)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.port = self.sock.getsockname()[1]
         self.receiver = RecordingReceiver(ReceiverConfig(timeout=timeout, max_age=max_age), key)
         self.adapter = RecordingAdapter()
-        self.server = CarServer(self.sock, self.receiver, self.adapter, tick_hz=100.0)
+        self.server = CarServer(self.sock, self.receiver, self.adapter, tick_hz=tick_hz)
         self.thread = threading.Thread(target=self.server.run, kwargs={"duration": 60.0}, daemon=True)
         self.thread.start()
 
@@ -152,6 +152,53 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
     stops = [t for t, _, _, stopped in calls if stopped and t > last_send - 0.05]
     slack = stall([t for t, *_ in calls], last_send - TIMEOUT, stops[0] if stops else last_send)
     assert stops and stops[0] - last_send <= TIMEOUT + STOP_MARGIN + slack
+
+
+def test_a_sender_that_stalls_while_arming_leaves_the_car_tripped_until_a_new_session(car):
+    """The trip latches even though the stalled sender's later packets still carry FLAG_ARM; a new
+    sender session (an operator restarting the loop) opens with a stop and re-arms."""
+    sender = CommandSender(udp.LOOPBACK, car.port, key=KEY, arm_packets=10)
+    try:
+        for _ in range(3):
+            sender.send(0.4, 0.0)
+            time.sleep(0.01)
+        assert wait_until(lambda: car.receiver.state == "armed", 2.0)
+        time.sleep(TIMEOUT + 0.15)  # the controller stalls: the watchdog trips
+        assert car.receiver.state == "tripped" and sender.arm_left == 7
+        for _ in range(15):  # the rest of the arming packets, then plain ones
+            sender.send(0.4, 0.0)
+            time.sleep(0.01)
+        assert wait_until(lambda: len(car.receiver.accepted) >= 19, 2.0)  # opening stop + 3 + 15
+        assert car.receiver.state == "tripped" and car.adapter.snapshot()[-1][3]
+    finally:
+        sender.close()
+    restarted = CommandSender(udp.LOOPBACK, car.port, key=KEY, arm_packets=10)
+    try:
+        for _ in range(5):
+            restarted.send(0.4, 0.0)
+            time.sleep(0.01)
+        assert wait_until(lambda: car.receiver.state == "armed" and not car.adapter.snapshot()[-1][3], 2.0)
+    finally:
+        restarted.stop()
+        restarted.close()
+
+
+def test_watchdog_stops_the_car_between_slow_ticks():
+    """With ticks 0.1 s apart the stop still comes about ``timeout`` s after the last command was sent,
+    not up to a tick later."""
+    slow = CarThread(tick_hz=10.0)
+    sender = CommandSender(udp.LOOPBACK, slow.port, key=KEY, arm_packets=3)
+    try:
+        for _ in range(5):
+            sender.send(0.3, 0.0)
+            last = time.monotonic()
+            time.sleep(0.02)
+        assert wait_until(lambda: slow.receiver.state == "tripped", 2.0)
+        stop_at = next(t for t, _, _, stopped in slow.adapter.snapshot() if stopped and t > last)
+        assert stop_at - last < TIMEOUT + 0.03, stop_at - last
+    finally:
+        sender.close()
+        slow.close()
 
 
 def test_replayed_packets_rejected_after_acceptance_and_when_stale():

@@ -73,7 +73,7 @@ def test_clamps_to_limits_and_slew_limits_output():
 
 
 def test_slew_step_is_bounded_after_a_late_tick():
-    rx = Receiver(ReceiverConfig(timeout=5.0, max_age=5.0), key=KEY)
+    rx = Receiver(ReceiverConfig(timeout=5.0, max_age=4.0), key=KEY)
     feed(rx, 1, 0.0, speed=0.9, flags=FLAG_ARM)
     rx.tick(0.0)
     out = rx.tick(1.0)  # a tick 1 s late may not jump to the target
@@ -99,9 +99,14 @@ def test_watchdog_trips_latches_and_needs_rearm():
         t = 0.25 + 0.01 * k
         assert feed(rx, 200 + k, t, speed=0.5).accepted
         assert rx.tick(t).stopped
-    # an accepted packet with FLAG_ARM does
+    # nor do FLAG_ARM packets: a sender that stalled while still arming must not re-arm the car
     feed(rx, 300, 0.5, speed=0.5, flags=FLAG_ARM)
-    assert rx.state == ARMED and not rx.tick(0.51).stopped
+    assert rx.state == TRIPPED and rx.tick(0.51).stopped
+    # a new sender session does: its opening stop disarms, and its FLAG_ARM packets then arm
+    feed(rx, 301, 0.52, speed=0.0, flags=FLAG_STOP)
+    assert rx.state == DISARMED and rx.tick(0.53).stopped
+    feed(rx, 302, 0.54, speed=0.5, flags=FLAG_ARM)
+    assert rx.state == ARMED and not rx.tick(0.55).stopped
 
 
 def test_watchdog_judges_command_age_not_arrival():
@@ -140,6 +145,7 @@ def test_stop_flag_latches_a_stop():
 @pytest.mark.parametrize("config", [ReceiverConfig(timeout=math.nan), ReceiverConfig(max_age=-1.0),
                                     ReceiverConfig(limits=Limits(max_speed=math.nan)),
                                     ReceiverConfig(limits=Limits(max_accel=math.inf)),
+                                    ReceiverConfig(timeout=0.2, max_age=0.2),  # would expire on arrival
                                     ReceiverConfig(limits=Limits(min_steer=0.2, max_steer=0.1))])
 def test_receiver_built_in_python_checks_its_config(config):
     from hardware.confio import ConfigError

@@ -80,6 +80,7 @@ class MushrAdapter(Adapter):
                  mapping: Optional[dict] = None):
         if mapping is not None and not isinstance(mapping, dict):
             raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
+        udp.check_port("adapter.bridge_port", bridge_port)
         self.mapping = from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
         self._addr = (bridge_host, int(bridge_port))
         self._sock = udp.sender_socket()

@@ -19,6 +19,7 @@ class SimLinkAdapter(Adapter):
     name = "sim_link"
 
     def __init__(self, host: str = udp.LOOPBACK, port: int = 47030):
+        udp.check_port("adapter.port", port)
         self._sender = CommandSender(host, port, key=None, arm_packets=0)
 
     def apply(self, speed: float, steer: float, stopped: bool) -> None:
@@ -43,6 +44,8 @@ class MujocoAdapter(Adapter):
         from hardware.mujoco_sim import MujocoSim
         from hardware.simulator import RealtimeSim
 
+        if mocap_port is not None:
+            udp.check_port("adapter.mocap_port", mocap_port)
         sim = MujocoSim(mjcf, car_pose, block_pose)
         publisher = None
         if mocap_port is not None:
