@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     except config_lib.ConfigError as e:
         print(f"pushjax: config error: {e}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, OSError) as e:  # OSError: a path that is missing, not a directory, refused...
         print(f"pushjax: error: {e}", file=sys.stderr)
         return 2
 

@@ -240,6 +240,11 @@ class ClosedLoop:
             raise ValueError("mpc.stream_history feeds one history row per MPC call; with "
                              f"mpc.control_dt = {self.hold} x sim.control_dt turn it off")
         self.n_hist = max(1, mpc.model.history_size)
+        if self.n_hist > 1 and abs(mpc.model.dt - env.sim.control_dt) > 1e-9:
+            # The loop records one history row per sim.control_dt; the model reads rows model.dt apart.
+            raise ConfigError(f"the {mpc.model.name} model reads history rows {mpc.model.dt} s apart (its "
+                              f"training data's control period), but sim.control_dt={env.sim.control_dt} s; "
+                              f"set sim.control_dt={mpc.model.dt} or train on data of that period")
         self.uses_sim = getattr(mpc.model, "name", "") == "mjx"
         self.mesh = mesh
         self._chunk = jax.jit(self._chunk_impl)

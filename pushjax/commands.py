@@ -13,9 +13,10 @@ from pushjax.outputs import make_out_dir
 
 
 def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: float,
-             steer_limits=None) -> Path:
-    """Reference, block and car paths; DFC and steering against time. Returns the PNG path."""
-    from pushjax.plots import _pyplot
+             steer_limits=None, control_dt: float = 0.02) -> Path:
+    """Reference, block and car paths; DFC and steering against time (``control_dt`` s per logged
+    row). Returns the PNG path."""
+    from pushjax.plots import _pyplot, save_figure
 
     plt = _pyplot()
     fig = plt.figure(figsize=(11, 6))
@@ -30,7 +31,7 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     ax.set_ylabel("y (m)")
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=9)
-    t = np.arange(len(log["slide"])) * 0.02
+    t = np.arange(len(log["slide"])) * control_dt
     ax2 = fig.add_subplot(2, 2, 2)
     ax2.plot(t, 100 * log["slide"], color="tab:orange")
     ax2.axhline(100 * bumper_half, color="r", ls=":", lw=0.8)
@@ -46,12 +47,8 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     ax3.set_xlabel("time (s)")
     ax3.set_ylabel("steering (rad)")
     ax3.grid(alpha=0.3)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, tight=False)
 
 
 def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
@@ -97,8 +94,11 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     plot = plot_run(log, np.asarray(path_points), out / "push.png",
                     f"{run.controller} MPC on {label}: success={result['success']}, "
                     f"PTE {100 * result['pte_m']:.1f} cm, DFC {100 * result['dfc_m']:.1f} cm",
-                    0.5 * settings.scene.bumper_length, mpc.bounds)
+                    0.5 * settings.scene.bumper_length, mpc.bounds, settings.sim.control_dt)
     result["plot"] = str(plot)
+    stale = out / "push.gif"
+    if not animate and stale.exists():  # an earlier run's animation must not pass for this run's
+        stale.unlink()
     if animate:
         from pushjax.plots import animate_push
 

@@ -57,6 +57,17 @@ def _range_text(meta: Mapping[str, Any]) -> str:
     return f"{left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}{right}"
 
 
+def _kind_text(value: Any) -> str:
+    """What a field without a numeric range takes, from its default."""
+    if isinstance(value, bool):
+        return "true or false"
+    if isinstance(value, str):
+        return "a string"
+    if isinstance(value, tuple):
+        return "a list"
+    return "a number" if isinstance(value, (int, float)) else "any"
+
+
 def _check_scalar(path: str, value: Any, meta: Mapping[str, Any]) -> None:
     choices = meta.get("choices")
     if choices is not None and value not in choices:
@@ -240,5 +251,9 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, str, str]]:
         if dataclasses.is_dataclass(value):
             rows += describe(type(value), name + ".")
         else:
-            rows.append((name, value, _range_text(f.metadata), f.metadata.get("doc", "")))
+            numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
+            bounded = f.metadata.get("choices") is not None or f.metadata.get("lo") is not None \
+                or f.metadata.get("hi") is not None
+            allowed = _range_text(f.metadata) if numeric or bounded else _kind_text(value)
+            rows.append((name, value, allowed, f.metadata.get("doc", "")))
     return rows

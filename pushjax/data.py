@@ -21,6 +21,7 @@ Row j of trajectory i's poses is the state before its control j; row j+1 the sta
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import os
@@ -79,11 +80,20 @@ def package_versions() -> dict[str, str]:
     return out
 
 
+@functools.lru_cache(maxsize=None)
+def _umask() -> int:
+    """The process' file-creation mask (read once: reading it means setting it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: Path, payload: bytes) -> None:
     """Writes ``payload`` to ``path`` so that readers see the old file or the new one, never a part."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; give the file the mode open() would
         with os.fdopen(fd, "wb") as f:
             f.write(payload)
             f.flush()
@@ -170,7 +180,8 @@ def read_manifest(directory: Path) -> dict | None:
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
         raise DatasetError(f"{directory} holds a dataset of schema_version {version}; this pushjax "
-                           f"writes and reads {SCHEMA_VERSION}. Use another --out directory.")
+                           f"writes and reads {SCHEMA_VERSION}. Regenerate it with this pushjax (`pushjax "
+                           f"generate --out DIR`), or read it with the pushjax that wrote it.")
     check_manifest(path, manifest)
     return manifest
 

@@ -272,8 +272,11 @@ def stable_push_set(mu, side, axle_to_face, wheelbase, c=None, offset=0.0, bumpe
     return out
 
 
-def check_push_geometry(mu, side, axle_to_face, wheelbase, offset=0.0, bumper_length=None) -> None:
-    """Raises ValueError naming the field when concrete push-geometry inputs are out of range."""
+def check_push_geometry(mu, side, axle_to_face, wheelbase, offset=0.0, bumper_length=None, c=None) -> None:
+    """Raises ValueError naming the field when concrete push-geometry inputs are out of range
+    (``c``, the limit surface's length scale, when given: a finite number > 0 m)."""
+    if c is not None and not (math.isfinite(float(c)) and float(c) > 0.0):
+        raise ValueError(f"c={c} must be a finite number > 0 m (the limit surface's length scale)")
     checks = [("mu_pusher", mu, 0.0), ("side", side, 0.0), ("wheelbase", wheelbase, 0.0),
               ("axle_to_face", axle_to_face, -1e-300)]
     for name, value, lo in checks:

@@ -184,6 +184,8 @@ def lattice_library(config: MPCConfig, bounds, dt_speed=None) -> np.ndarray:
     import itertools
 
     levels = np.linspace(bounds[0], bounds[1], config.steer_levels)
+    if config.steer_levels == 1:  # one level: drive straight (or as near as the bounds allow)
+        levels = np.array([np.clip(0.0, bounds[0], bounds[1])])
     block = config.horizon // config.lattice_blocks
     seqs = [np.repeat(np.array(c), block) for c in itertools.product(levels, repeat=config.lattice_blocks)]
     steer = np.array(seqs)

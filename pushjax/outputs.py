@@ -3,11 +3,13 @@ costs a finished run."""
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 
 def make_out_dir(out, flag: str = "--out") -> Path:
-    """``out`` as a created directory; ValueError naming it when it is a file or cannot be made."""
+    """``out`` as a created, writable directory; ValueError naming it when it is a file, cannot be
+    made, or refuses a file (a read-only mount or directory): a probe file is written and removed."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{flag} {out} is a file, not a directory")
@@ -15,6 +17,11 @@ def make_out_dir(out, flag: str = "--out") -> Path:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise ValueError(f"{flag} {out}: cannot create the directory ({e.strerror or e})") from None
+    try:
+        with tempfile.TemporaryFile(dir=out, prefix=".pushjax-probe-"):
+            pass
+    except OSError as e:
+        raise ValueError(f"{flag} {out}: cannot write into the directory ({e.strerror or e})") from None
     return out
 
 

@@ -16,17 +16,24 @@ from flax import struct
 from pushjax import se2
 
 DEFAULT_SIZE = 1024
+MAX_SHAPE_POINTS = 100_000  # an analytic piece's points: ``spacing`` apart, coarser on huge shapes
+
+
+def _count(length: float, spacing: float) -> int:
+    """Points of a piece ``length`` m long, ``spacing`` m apart, at most MAX_SHAPE_POINTS (the
+    :class:`Reference` resamples to ~1000 anyway, so a 100 km line need not hold 1e7 points)."""
+    return max(2, min(MAX_SHAPE_POINTS, int(math.ceil(length / spacing)) + 1))
 
 
 def straight(length: float = 3.0, spacing: float = 0.01) -> np.ndarray:
-    n = max(2, int(math.ceil(length / spacing)) + 1)
+    n = _count(length, spacing)
     x = np.linspace(0.0, length, n)
     return np.column_stack([x, np.zeros(n), np.zeros(n)])
 
 
 def arc(radius: float, angle: float, spacing: float = 0.01, start=(0.0, 0.0, 0.0)) -> np.ndarray:
     """Circular arc of ``radius`` m turning ``angle`` rad (+ = left) from pose ``start``."""
-    n = max(2, int(math.ceil(abs(angle) * radius / spacing)) + 1)
+    n = _count(abs(angle) * radius, spacing)
     phi = np.linspace(0.0, angle, n)
     sign = 1.0 if angle >= 0 else -1.0
     local = np.column_stack([radius * np.sin(np.abs(phi)), sign * radius * (1 - np.cos(phi)), phi])

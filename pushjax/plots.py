@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 
-
 def _pyplot():
     import matplotlib
 
@@ -15,12 +14,15 @@ def _pyplot():
     return plt
 
 
-def _save(plt, fig, path, dpi: int = 110) -> Path:
-    """Writes ``fig`` to ``path`` (creating its folder), closes it and returns the path."""
+def save_figure(fig, path, dpi: int = 110, tight: bool = True) -> Path:
+    """Writes ``fig`` to ``path`` (creating its folder; a name without a suffix gets ``.png``, as
+    matplotlib would add it), closes it and returns the path written."""
     path = Path(path)
+    if not path.suffix:
+        path = path.with_name(path.name + ".png")
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, bbox_inches="tight")
-    plt.close(fig)
+    fig.savefig(path, dpi=dpi, **({"bbox_inches": "tight"} if tight else {}))
+    _pyplot().close(fig)
     return path
 
 
@@ -44,11 +46,7 @@ def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectorie
     ax.grid(alpha=0.3)
     if len(trajs):
         ax.legend(fontsize=7, loc="best")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)
 
 
 def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, slide_limit: float | None = None,
@@ -103,7 +101,7 @@ def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, sl
     if sc is not None:
         fig.colorbar(sc, ax=flat, shrink=0.8, label="steering (rad)")
     fig.suptitle(title)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def plot_block_predictions(panels, path: str | Path, title: str = "multi-step block predictions") -> Path:
@@ -140,7 +138,7 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
     for k in range(n, rows * cols):
         axes[k // cols][k % cols].axis("off")
     fig.suptitle(title)
-    return _save(plt, fig, path)
+    return save_figure(fig, path)
 
 
 def _box(center_pose, forward: float, back: float, half_width: float):

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from pushjax.config import Validated, param
+from pushjax.config import ConfigError, Validated, param
 from pushjax.sim.env import SimConfig
 from pushjax.sim.scene import SceneConfig
 from pushjax.sim.policies import DataConfig
@@ -30,3 +30,9 @@ class Settings(Validated):
     run: RunConfig = param(RunConfig())
     model: ModelConfig = param(ModelConfig())
     train: TrainConfig = param(TrainConfig())
+
+    def _check(self):
+        half = 0.5 * self.scene.bumper_length
+        if abs(self.run.offset) >= half:  # the block's centre would start beyond the bumper's end
+            raise ConfigError(f"run.offset={self.run.offset} m puts the block off the bumper: it must lie within "
+                              f"+-{half:g} m (half of scene.bumper_length={self.scene.bumper_length} m)")

@@ -13,8 +13,9 @@ gradient clipping. Batches come from ``numpy.random.default_rng((seed, step))``,
 resumed from its last checkpoint (``out/train_state``, orbax) continues exactly. The GP instead fits
 its hyperparameters (:meth:`pushjax.models.gp.GPModel.fit`).
 
-An output directory holds the model (``model.json`` + ``params/``, see
-:mod:`pushjax.models.checkpoint`), ``train_log.json``, ``loss_curve.png`` and ``train_state/``.
+An output directory holds the model (``model.json`` + ``params-<id>/``, see
+:mod:`pushjax.models.checkpoint`), ``train_log.json``, ``loss_curve.png``, ``train_state/`` and
+``train_run.json`` (the dataset it trains on: a resume on another dataset is refused).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import dataclasses
 import functools
 import json
 import time
+import warnings
 from pathlib import Path
 from typing import Sequence
 
@@ -234,17 +236,24 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
         try:
             restored = manager.restore(step, args=ocp.args.StandardRestore(jax.tree.map(np.asarray, target)))
         except Exception as e:  # noqa: BLE001  (orbax and flax raise many kinds for a mismatched tree)
-            raise ValueError(f"{mismatch} ({type(e).__name__})") from None
+            reason = (str(e).splitlines() or [""])[0][:200] or type(e).__name__
+            raise ValueError(f"--out {out}: the interrupted run's train_state/ step {step} cannot be restored: "
+                             f"it is damaged, or of another model or config than this {model.name} ({reason}); "
+                             f"use another directory or --fresh") from None
         shapes = lambda t: jax.tree.map(np.shape, t)  # noqa: E731  (orbax restores the saved shapes as they are)
         if shapes(restored) != shapes(target):
             raise ValueError(mismatch)
         params, opt_state = {"norm": stats, "net": restored["net"]}, restored["opt_state"]
         prev = out / "train_log.json"
         if prev.exists():
-            old = json.loads(prev.read_text())
-            keep = [i for i, s in enumerate(old["steps"]) if s <= step]
-            log = {"steps": [old["steps"][i] for i in keep], "train_loss": [old["train_loss"][i] for i in keep],
-                   "val_loss": [old["val_loss"][i] for i in keep], "wall_s": old.get("wall_s", 0.0)}
+            try:
+                old = json.loads(prev.read_text())
+                keep = [i for i, s in enumerate(old["steps"]) if s <= step]
+                log = {"steps": [old["steps"][i] for i in keep], "train_loss": [old["train_loss"][i] for i in keep],
+                       "val_loss": [old["val_loss"][i] for i in keep], "wall_s": old.get("wall_s", 0.0)}
+            except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError) as e:
+                raise ValueError(f"{prev} (the interrupted run's loss history) cannot be read ({e}); delete it "
+                                 f"to resume without the earlier curve, or use --fresh") from None
         start = step
 
     use_rollout = cfg.rollout_weight > 0
@@ -338,9 +347,11 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
     wall = time.perf_counter() - t
     curve = info["curve"]
     steps = list(range(1, len(curve) + 1))
+    points = int(params["x"].shape[0])
+    fitted = min(model.config.fit_points, points)  # the hyperparameters see this many of them
     return params, {"steps": steps, "train_loss": [float(c) for c in curve], "val_loss": [None] * len(curve),
-                    "wall_s": wall, "lml": info["lml"], "points": int(params["x"].shape[0]),
-                    "samples_per_s": model.config.fit_steps * model.config.fit_points * model.config.restarts / wall}
+                    "wall_s": wall, "lml": info["lml"], "points": points, "fit_points": fitted,
+                    "samples_per_s": model.config.fit_steps * fitted * model.config.restarts / wall}
 
 
 def train_stable(model, train: Sequence[Trajectory]):
@@ -358,7 +369,7 @@ def train_stable(model, train: Sequence[Trajectory]):
 
 
 def plot_loss(log: dict, path: Path, title: str) -> Path:
-    from pushjax.plots import _pyplot
+    from pushjax.plots import _pyplot, save_figure
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
@@ -372,10 +383,27 @@ def plot_loss(log: dict, path: Path, title: str) -> Path:
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend()
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)
+
+
+RUN_RECORD = "train_run.json"  # which dataset a run in ``out`` trains on, so a resume keeps to it
+
+
+def _check_same_data(out: Path, data_dir, resuming: bool) -> None:
+    """Records the dataset (path and manifest hash) a run trains on; a resume from another dataset
+    is refused, since it would continue the old weights on new data without saying so."""
+    record = {"dataset": str(Path(data_dir).resolve()),
+              "manifest_sha256": data_lib.sha256(Path(data_dir) / data_lib.MANIFEST)}
+    path = out / RUN_RECORD
+    if resuming and (out / "train_state").exists() and path.exists():
+        try:
+            old = json.loads(path.read_text())
+        except (ValueError, OSError, UnicodeDecodeError):
+            old = None
+        if isinstance(old, dict) and old != record:
+            raise ValueError(f"--out {out} holds an interrupted run on another dataset ({old.get('dataset')}, "
+                             f"or its manifest changed since); resume it with that --data, or use --fresh")
+    data_lib.atomic_write_bytes(path, json.dumps(record, indent=2).encode())
 
 
 def train(name: str, data_dir, out, settings, resume: bool = True, progress: bool = True,
@@ -406,6 +434,10 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
         for p in (out / "train_state", out / "params"):
             if p.exists():
                 shutil.rmtree(p)
+    _check_same_data(out, data_dir, resume and name in ("lstm", "transformer"))
+    if not dataset.manifest.get("complete", True):
+        warnings.warn(f"{data_dir} is an incomplete dataset ({len(dataset.trajectories)} trajectories so far); "
+                      "run `pushjax generate` on it again to finish it", stacklevel=2)
     trn, tst = dataset.split("train"), dataset.split("test")
     if not any(len(t.control) for t in trn):
         raise ValueError(f"the train split of {data_dir} holds no trajectory with a control step; "

@@ -323,6 +323,10 @@ def test_shipped_lstm_checkpoint_drives_the_mpc():
     u, _, info = mpc.step(mpc.init(), hist, Reference.from_points(parse("straight:2")))
     assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.1 and not bool(info.stopped)
     assert np.isfinite(np.asarray(info.predicted_block)).all()
+    # Its history rows are 0.02 s apart: a loop recording them every 0.04 s is refused, not run.
+    slow = config_lib.override(SETTINGS, ["sim.control_dt=0.04", "mpc.control_dt=0.04"])
+    with pytest.raises(ConfigError, match="history rows 0.02 s apart.*sim.control_dt=0.04"):
+        ClosedLoop(PushEnv(slow.scene, slow.sim), mpc)
 
 
 @pytest.mark.parametrize("suffix", [".jsonl", ".csv"])

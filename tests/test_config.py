@@ -92,6 +92,37 @@ def test_config_show_cli(capsys):
     assert "scene.nope" in capsys.readouterr().err
 
 
+def test_the_block_must_start_on_the_bumper():
+    assert config_lib.override(Settings(), ["run.offset=0.1"]).run.offset == 0.1
+    with pytest.raises(config_lib.ConfigError, match="off the bumper"):
+        config_lib.override(Settings(), ["run.offset=0.15"])
+
+
+def test_output_paths_are_checked_before_the_work(tmp_path, monkeypatch, capsys):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pushjax import outputs
+    from pushjax.plots import save_figure
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    assert main(["generate", "--out", str(blocker / "data"), "--trajectories", "2"]) == 2  # no traceback
+    assert "pushjax: error:" in capsys.readouterr().err
+
+    def refuses(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(outputs.tempfile, "TemporaryFile", refuses)  # a read-only directory or mount
+    with pytest.raises(ValueError, match="cannot write into the directory"):
+        outputs.make_out_dir(tmp_path / "ro")
+    monkeypatch.undo()
+    written = save_figure(plt.figure(), tmp_path / "plot")  # no suffix: .png, and the path says so
+    assert written == tmp_path / "plot.png" and written.exists()
+
+
 def test_console_script_entry_point():
     out = subprocess.run([sys.executable, "-m", "pushjax.cli", "config", "show", "--set", "sim.gap=0.02"],
                          capture_output=True, text=True, timeout=120)

@@ -3,6 +3,8 @@ and the same data on one device and on four."""
 
 import json
 import os
+import shutil
+import stat
 import subprocess
 import sys
 import textwrap
@@ -106,7 +108,12 @@ def test_killed_run_leaves_whole_shards_and_resumes(tmp_path, dataset, monkeypat
     monkeypatch.setattr(data_lib, "atomic_write_bytes", real)
     partial = data_lib.load(out)  # what is on disk is a valid, incomplete dataset
     assert not partial.manifest["complete"] and len(partial.trajectories) == 2
+    from pushjax.train import train
+
+    with pytest.warns(UserWarning, match="incomplete dataset"):  # usable, but said
+        train("stable", out, tmp_path / "fit", SETTINGS, progress=False)
     assert sorted(p.name for p in out.glob("shard-*")) == ["shard-00000.npz"]
+    (out / "shard-00001.json").write_text("{}")  # a stray sidecar, not a shard record: made again
 
     summary = gen.generate(out, SETTINGS, progress=False)
     assert summary["shards_written"] == 2 and summary["complete"]
@@ -116,6 +123,10 @@ def test_killed_run_leaves_whole_shards_and_resumes(tmp_path, dataset, monkeypat
         np.testing.assert_array_equal(a, b)
     # Running again on a complete dataset writes nothing.
     assert gen.generate(out, SETTINGS, progress=False)["shards_written"] == 0
+    umask = os.umask(0o022)
+    os.umask(umask)
+    for name in ("manifest.json", "shard-00000.npz"):  # atomic writes get the mode open() would give
+        assert stat.S_IMODE((out / name).stat().st_mode) == 0o666 & ~umask, name
 
 
 def test_refuses_other_config_schema_and_foreign_dirs(dataset, tmp_path):
@@ -132,6 +143,15 @@ def test_refuses_other_config_schema_and_foreign_dirs(dataset, tmp_path):
     with pytest.raises(data_lib.DatasetError, match="schema_version 99"):
         gen.generate(old, SETTINGS, progress=False)
 
+    unnumbered = tmp_path / "unnumbered"  # a manifest whose shard records are not generate's
+    shutil.copytree(out, unnumbered)
+    manifest = json.loads((unnumbered / "manifest.json").read_text())
+    for rec in manifest["shards"]:
+        del rec["shard"]
+    (unnumbered / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(data_lib.DatasetError, match=r"shards\[0\] is not a shard record"):
+        gen.generate(unnumbered, SETTINGS, progress=False)
+
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
@@ -141,8 +161,6 @@ def test_refuses_other_config_schema_and_foreign_dirs(dataset, tmp_path):
 
 
 def test_damaged_shard_is_detected(dataset, tmp_path):
-    import shutil
-
     copy = tmp_path / "copy"
     shutil.copytree(dataset[0], copy)
     shard = copy / "shard-00001.npz"
@@ -155,8 +173,6 @@ def test_damaged_shard_is_detected(dataset, tmp_path):
 
 def _tampered(dataset, tmp_path, name, edit):
     """A copy of the dataset with its manifest edited by ``edit(manifest) -> manifest``."""
-    import shutil
-
     copy = tmp_path / name
     shutil.copytree(dataset[0], copy)
     manifest = json.loads((copy / "manifest.json").read_text())

@@ -146,5 +146,8 @@ def test_offset_block_shrinks_the_stable_set():
 def test_geometry_errors_name_the_field():
     with pytest.raises(ValueError, match="mu_pusher"):
         m.check_push_geometry(-0.1, A, D, L)
+    for c in (math.nan, -1.0, 0.0):  # the limit surface's length scale
+        with pytest.raises(ValueError, match="c="):
+            m.check_push_geometry(0.5, A, D, L, c=c)
     with pytest.raises(ValueError, match="side"):
         m.check_push_geometry(0.5, 0.0, D, L)

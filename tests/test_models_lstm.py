@@ -190,6 +190,8 @@ def test_config_is_validated():
         LSTMConfig(history=501)
     with pytest.raises(ConfigError, match="pose_features"):
         LSTMConfig(pose_features=(8, 0))
+    with pytest.raises(ConfigError, match="control_features must hold at least one"):
+        LSTMConfig(control_features=())
 
 
 def test_brief_training_beats_baselines(tmp_path, tmp_path_factory):

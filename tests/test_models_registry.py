@@ -59,6 +59,38 @@ def test_param_free_and_gp_checkpoints(tmp_path):
     _, p2, _ = checkpoint.load(tmp_path / "g")
     for k in ("x", "alpha", "log_ls"):
         np.testing.assert_array_equal(p2[k], params[k])
+    # A GP relabelled with another input set, and a stable model given params, are refused by shape.
+    spec_path = tmp_path / "g" / "model.json"
+    spec = json.loads(spec_path.read_text())
+    spec_path.write_text(json.dumps({**spec, "config": {**spec["config"], "velocity_input": not spec["config"]["velocity_input"]}}))
+    with pytest.raises(checkpoint.CheckpointError, match="do not match the model's config"):
+        checkpoint.load(tmp_path / "g")
+    spec_path.write_text(json.dumps({**spec, "name": "stable", "config": None}))
+    with pytest.raises(checkpoint.CheckpointError, match="has no params"):
+        checkpoint.load(tmp_path / "g")
+
+
+def test_a_save_killed_midway_leaves_the_earlier_model(tmp_path, monkeypatch):
+    """Params go to a new directory first and model.json is replaced last, so a save that dies in
+    between leaves the earlier model loadable; the next save clears what the dead one left."""
+    model = registry.build("lstm", SMALL["lstm"], dt=0.04)
+    first, second = model.init_params(jax.random.key(0)), model.init_params(jax.random.key(1))
+    checkpoint.save(tmp_path, model, first, {"n": 1})
+
+    def dies(path, payload):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoint, "atomic_write_bytes", dies)
+    with pytest.raises(KeyboardInterrupt):
+        checkpoint.save(tmp_path, model, second, {"n": 2})
+    monkeypatch.undo()
+    _, params, meta = checkpoint.load(tmp_path)
+    assert meta == {"n": 1} and jax.tree.all(jax.tree.map(np.array_equal, params, first))
+    assert len(list(tmp_path.glob("params-*"))) == 2
+    checkpoint.save(tmp_path, model, second, {"n": 3})
+    _, params, meta = checkpoint.load(tmp_path)
+    assert meta == {"n": 3} and jax.tree.all(jax.tree.map(np.array_equal, params, second))
+    assert len(list(tmp_path.glob("params-*"))) == 1
 
 
 def test_version_one_gp_without_velocity_input_loads_first_order():
@@ -103,6 +135,12 @@ def test_baselines_and_error_definitions(tmp_path_factory):
     np.testing.assert_allclose(r["multi_step"]["0.5"]["final_cm"], 100 * expect, rtol=1e-4)
     with pytest.raises(ValueError, match="dt"):
         evaluate.evaluate(registry.build("stable", dt=0.1), None, test, plan)
+
+
+def test_lstm_params_relabelled_as_a_gp_are_refused(tmp_path):
+    copy = _shipped_copy(tmp_path, "as-gp", lambda s: {**s, "name": "gp", "config": {}})
+    with pytest.raises(checkpoint.CheckpointError, match="do not match the model's config"):
+        checkpoint.load(copy)
 
 
 def _shipped_copy(tmp_path, name, edit=None):

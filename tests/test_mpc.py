@@ -34,6 +34,9 @@ def test_lattice_library_is_the_original_one():
     pruned = lattice_library(dataclasses.replace(cfg, lattice_keep=30), (-0.38, 0.38))
     assert pruned.shape == (31, 12, 2)
     assert len({tuple(r.ravel()) for r in pruned.round(5)}) == 31  # dispersion keeps distinct ones
+    single = lattice_library(dataclasses.replace(cfg, steer_levels=1), (-0.38, 0.38))
+    assert single.shape == (2, 12, 2) and np.all(single[0, :, 1] == 0)  # one level: straight, not -max
+    assert np.all(lattice_library(dataclasses.replace(cfg, steer_levels=1), (0.1, 0.3))[0, :, 1] == np.float32(0.1))
 
 
 def test_stable_steering_set_comes_from_the_mechanics():

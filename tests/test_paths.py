@@ -48,6 +48,15 @@ def test_bad_specs_say_what_is_wrong(spec, message):
         parse(spec)
 
 
+def test_huge_shapes_stay_small_and_paths_beyond_float32_are_refused():
+    from pushjax.paths import MAX_SHAPE_POINTS, Reference
+
+    big = parse("semicircle:2e5")  # 1 cm spacing would be 63 million points
+    assert len(big) <= MAX_SHAPE_POINTS and np.hypot(*big[-1, :2]) == pytest.approx(4e5)
+    with pytest.raises(ValueError, match="at most 1e6 m"):
+        Reference.from_points(parse("straight:1e7"))
+
+
 def test_reference_refuses_what_it_cannot_represent():
     from pushjax.paths import Reference
 

@@ -1,6 +1,7 @@
 """Training: the CLI trains and evaluates a small model, runs resume exactly, bad names are refused."""
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -66,6 +67,16 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory, monkeypatch):
     monkeypatch.setattr(data_lib, "atomic_write_bytes", real)
     assert json.loads((tmp_path / "b" / "train_log.json").read_text())["steps"] == [5, 10]
     assert not (tmp_path / "b" / "model.json").exists()
+    log_path = tmp_path / "b" / "train_log.json"
+    intact = log_path.read_bytes()
+    log_path.write_bytes(intact[: len(intact) // 2])  # a damaged loss history is named, not a bare JSON error
+    with pytest.raises(ValueError, match="train_log.json .* cannot be read"):
+        train_lib.train("transformer", data, tmp_path / "b", settings, progress=False)
+    log_path.write_bytes(intact)
+    moved = tmp_path / "other-data"  # the same files elsewhere: another dataset as far as a resume knows
+    shutil.copytree(data, moved)
+    with pytest.raises(ValueError, match="interrupted run on another dataset"):
+        train_lib.train("transformer", moved, tmp_path / "b", settings, progress=False)
     train_lib.train("transformer", data, tmp_path / "b", settings, progress=False)
     _, pa, _ = checkpoint.load(tmp_path / "a")
     _, pb, _ = checkpoint.load(tmp_path / "b")

@@ -2,13 +2,19 @@
 
 Layout of a model directory::
 
-    model.json     checkpoint_version, name, config (architecture), dt, car_params, meta (free-form)
-    params/        orbax StandardCheckpointer tree of the model's params (absent for param-free models)
+    model.json     checkpoint_version, name, config (architecture), dt, car_params, meta (free-form),
+                   params_dir (the directory below holding the params)
+    params-<id>/   orbax StandardCheckpointer tree of the model's params (absent for param-free models)
 
-Versions: 2 (written now) and 1 (read). Version 1 predates ``TransformerConfig.attention``: its
-Transformers were the recomputed-window network, so a version-1 Transformer spec loads with
-``attention="recompute"`` (and a default ``window``). A version-1 GP spec without
-``velocity_input`` predates that option and was first-order: it loads with ``velocity_input=False``.
+A save writes the params into a new directory first and then replaces ``model.json`` (atomically),
+and only then removes the params of the earlier save, so a save killed at any point leaves the
+earlier model or the new one, never a ``model.json`` beside params it does not describe.
+
+Versions: 3 (written now; adds ``params_dir``), 2 and 1 (read; their params are in ``params/``).
+Version 1 predates ``TransformerConfig.attention``: its Transformers were the recomputed-window
+network, so a version-1 Transformer spec loads with ``attention="recompute"`` (and a default
+``window``). A version-1 GP spec without ``velocity_input`` predates that option and was
+first-order: it loads with ``velocity_input=False``.
 Other models are unchanged. Any other version is refused with :class:`CheckpointError`.
 """
 
@@ -17,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import time
 from pathlib import Path
 from typing import Any
 
@@ -29,8 +36,9 @@ from pushjax.data import atomic_write_bytes
 from pushjax.models import registry
 from pushjax.models.base import PushModel
 
-CHECKPOINT_VERSION = 2
-READABLE_VERSIONS = (1, 2)
+CHECKPOINT_VERSION = 3
+READABLE_VERSIONS = (1, 2, 3)
+LEGACY_PARAMS_DIR = "params"  # versions 1 and 2
 SPEC = "model.json"
 
 
@@ -54,6 +62,8 @@ def _upgrade(spec: dict) -> dict:
         raise CheckpointError(f"model checkpoint_version is {version!r}; this pushjax reads {readable}. "
                               "Retrain the model or use the pushjax version that wrote it.")
     spec = dict(spec)
+    if version in (1, 2):
+        spec.setdefault("params_dir", LEGACY_PARAMS_DIR)
     if version == 1 and spec.get("name") == "transformer" and spec.get("config") is not None:
         spec["config"] = {"attention": "recompute", **spec["config"]}
     if version == 1 and spec.get("name") == "gp" and spec.get("config") is not None:
@@ -78,20 +88,24 @@ def model_from_spec(spec: dict) -> PushModel:
 
 
 def save(directory, model: PushModel, params: Any, meta: dict | None = None) -> Path:
-    """Writes ``model`` and ``params`` to ``directory`` (replacing an earlier save there)."""
+    """Writes ``model`` and ``params`` to ``directory``, replacing an earlier save there atomically:
+    a reader (or a save killed midway) sees the old model or the new one, never a mix."""
     import orbax.checkpoint as ocp
 
     directory = Path(directory).resolve()
     directory.mkdir(parents=True, exist_ok=True)
-    target = directory / "params"
-    if target.exists():
-        shutil.rmtree(target)
+    params_dir = None
     if params is not None:
+        params_dir = f"params-{time.time_ns():x}"
         ckpt = ocp.StandardCheckpointer()
-        ckpt.save(target, jax.tree.map(np.asarray, params))
+        ckpt.save(directory / params_dir, jax.tree.map(np.asarray, params))
         ckpt.wait_until_finished()
-    spec = model_spec(model) | {"meta": meta or {}, "has_params": params is not None}
+    spec = model_spec(model) | {"meta": meta or {}, "has_params": params is not None, "params_dir": params_dir}
     atomic_write_bytes(directory / SPEC, json.dumps(spec, indent=2, default=_json_default).encode())
+    # model.json now names the new params: drop the earlier saves' (and any a killed save left).
+    for old in [LEGACY_PARAMS_DIR, *(p.name for p in directory.glob("params-*"))]:
+        if old != params_dir and (directory / old).is_dir():
+            shutil.rmtree(directory / old, ignore_errors=True)
     return directory
 
 
@@ -127,26 +141,44 @@ def load(directory) -> tuple[PushModel, Any, dict]:
     if not spec.get("has_params", True) and model.name in registry.LEARNED:
         raise CheckpointError(f"{directory}: a {model.name} model needs params, but its {SPEC} says it has none")
     if spec.get("has_params", True):
-        if not (directory / "params").is_dir():
-            raise CheckpointError(f"{directory} lacks its params/ checkpoint")
+        target = _params_path(directory, spec)
         try:
-            params = ocp.StandardCheckpointer().restore(directory / "params")
+            params = ocp.StandardCheckpointer().restore(target)
         except Exception as e:  # noqa: BLE001  (tensorstore and orbax raise many kinds for one cause)
             reason = str(e).splitlines()[0][:300] if str(e) else type(e).__name__
-            raise CheckpointError(f"{directory}/params cannot be restored (damaged or incomplete): {reason}") from None
+            raise CheckpointError(f"{target} cannot be restored (damaged or incomplete): {reason}") from None
         check_params(directory, model, params)
     return model, params, spec.get("meta", {})
 
 
+def _params_path(directory: Path, spec: dict) -> Path:
+    """The params directory ``model.json`` names (``params/`` before version 3), checked to exist."""
+    name = _upgrade(spec).get("params_dir")
+    if not (isinstance(name, str) and name and Path(name).name == name and name not in (".", "..")):
+        raise CheckpointError(f"{directory}/{SPEC}: params_dir={name!r} must name a directory beside it")
+    target = directory / name
+    if not target.is_dir():
+        raise CheckpointError(f"{directory} lacks its {name}/ checkpoint")
+    return target
+
+
 def check_params(directory, model: PushModel, params: Any) -> None:
     """Raises CheckpointError unless ``params`` has the tree and shapes the model's config builds
-    (networks only: a GP's shapes follow its data)."""
-    init = getattr(model, "init_params", None)
-    if init is None:
+    (a network's from its initialiser; a GP's from its config and its number of kept points), and
+    unless a model without params has none."""
+    init, gp_shapes = getattr(model, "init_params", None), getattr(model, "param_shapes", None)
+    if init is None and gp_shapes is None:
+        if params is not None and model.name not in registry.LEARNED:
+            raise CheckpointError(f"{directory}: a {model.name} model has no params, but params were saved with it")
         return
-    want = jax.eval_shape(lambda k: init(k), jax.random.PRNGKey(0))
     got_shapes = jax.tree.map(lambda a: tuple(np.shape(a)), params)
-    want_shapes = jax.tree.map(lambda a: tuple(a.shape), want)
+    if init is not None:
+        want = jax.eval_shape(lambda k: init(k), jax.random.PRNGKey(0))
+        want_shapes = jax.tree.map(lambda a: tuple(a.shape), want)
+    else:
+        x = params.get("x") if isinstance(params, dict) else None
+        want_shapes = jax.tree.map(tuple, gp_shapes(int(np.shape(x)[0]) if np.ndim(x) == 2 else 0),
+                                   is_leaf=lambda v: isinstance(v, tuple))
     if jax.tree.structure(got_shapes) != jax.tree.structure(want_shapes) or got_shapes != want_shapes:
         flat_got = dict(_flat_shapes(got_shapes))
         diffs = [f"{k}: {flat_got.get(k)} (config says {v})" for k, v in _flat_shapes(want_shapes)

@@ -257,7 +257,7 @@ def strip_paths(results: dict) -> dict:
 
 def plot_rollouts(results: dict[str, dict], path, max_panels: int = 6) -> Path | None:
     """PNG of true (black) vs predicted (coloured, one per model) block paths of the kept rollouts."""
-    from pushjax.plots import _pyplot
+    from pushjax.plots import _pyplot, save_figure
 
     first = next((m for r in results.values() for m in r["multi_step"].values() if m.get("paths")), None)
     if first is None:
@@ -284,8 +284,4 @@ def plot_rollouts(results: dict[str, dict], path, max_panels: int = 6) -> Path |
     for k in range(n, rows * cols):
         axes[k // cols][k % cols].axis("off")
     fig.suptitle("open-loop block rollouts (recorded car poses), x/y in m")
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

@@ -193,6 +193,14 @@ class GPModel(PushModel):
     def __post_init__(self):
         object.__setattr__(self, "history_size", 2 if self.config.velocity_input else 1)
 
+    def param_shapes(self, points: int) -> dict:
+        """The params tree :meth:`fit` makes for ``points`` kept samples, as shapes: standardising
+        stats, inputs ``x (M, D)``, one ``alpha (M,)`` and set of hyperparameters per output."""
+        d = 8 if self.config.velocity_input else 5
+        norm = {f"{k}_{s}": (n,) for k, n in (("pose", 3), ("ctrl", 2), ("delta", 3)) for s in ("mean", "std")}
+        return {"norm": norm, "x": (points, d), "alpha": (3, points), "log_ls": (3, d), "log_sf2": (3,),
+                "log_sn2": (3,)}
+
     def inputs(self, stats, block_rel, control, last_delta):
         """Standardised GP inputs ``(..., D)``."""
         parts = [common.norm_pose(stats, block_rel), common.norm_ctrl(stats, control)]

@@ -44,6 +44,9 @@ class LSTMConfig(Validated):
         for name in ("pose_features", "control_features", "head_features"):
             if any(f < 1 for f in getattr(self, name)):
                 raise ConfigError(f"LSTMConfig.{name}={getattr(self, name)} must hold positive widths")
+        for name in ("pose_features", "control_features"):  # the encoders' last width feeds the cell
+            if not getattr(self, name):
+                raise ConfigError(f"LSTMConfig.{name} must hold at least one layer width")
 
 
 class LSTMCell(nn.Module):

@@ -15,7 +15,7 @@ def _stable(args) -> int:
     d = scene.car.rear_to_origin + scene.bumper_offset if args.axle_to_face is None else args.axle_to_face
     wb = scene.car.wheelbase if args.wheelbase is None else args.wheelbase
     bumper = args.bumper_length
-    mechanics.check_push_geometry(mu, side, d, wb, args.offset, bumper)
+    mechanics.check_push_geometry(mu, side, d, wb, args.offset, bumper, c=args.c)
     out = mechanics.stable_push_set(mu, side, d, wb, c=args.c, offset=args.offset,
                                     bumper_length=float("inf") if bumper is None else bumper)
     report = {"inputs": {"mu_pusher": mu, "side_m": side, "axle_to_face_m": d, "wheelbase_m": wb,
@@ -90,15 +90,16 @@ def _plan(args) -> int:
     planner = planner_from_settings(settings, grid=grid, prims=prims, footprint=args.footprint, extent=extent)
     planner.plan(args.start, args.goal, args.spacing)  # compiles; the timed plan below reuses it
     result = planner.plan(args.start, args.goal, args.spacing)
+    plot = None
     if args.plot:
         from pushjax.planning.plot import plot_plan
 
-        plot_plan(planner, result, args.plot, start=args.start, goal=args.goal)
+        plot = str(plot_plan(planner, result, args.plot, start=args.start, goal=args.goal))
     if args.json:
         out = result.to_json()
         out["start"], out["goal"] = list(args.start), list(args.goal)
-        if args.plot:
-            out["plot"] = args.plot
+        if plot:
+            out["plot"] = plot
         print(json.dumps(out))
     elif result.found:
         print(f"found: cost {result.cost:.4f} m, {len(result.moves)} primitives "

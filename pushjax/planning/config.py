@@ -12,7 +12,7 @@ class PlannerConfig(Validated):
     """x-y-theta lattice, motion primitives and search. Defaults follow the thesis where it has one."""
 
     resolution: float = param(0.05, lo=0.005, hi=1.0, doc="lattice cell size, m")
-    num_headings: int = param(16, lo=4, hi=64, doc="heading bins; a multiple of 4")
+    num_headings: int = param(16, lo=8, hi=64, doc="heading bins; a multiple of 4 (turns need at least 8)")
     steer_source: str = param("thesis", choices=("thesis", "ellipsoid", "stable", "fixed"),
                               doc="steering limit: thesis 0.15 rad, the mechanics bounds, or steer_limit")
     steer_limit: float = param(0.15, lo=0.0, hi=0.6, lo_open=True, doc="rad; used when steer_source=fixed")

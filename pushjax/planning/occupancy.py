@@ -121,6 +121,8 @@ def load_yaml(path) -> OccupancyMap:
     negate = meta.get("negate", 0)
     if negate not in (0, 1, True, False):
         raise MapError(f"{path}: negate={negate!r} must be 0 or 1")
+    if not (isinstance(meta["image"], str) and meta["image"].strip()):
+        raise MapError(f"{path}: image={meta['image']!r} must be the image file's path")
     image = Path(meta["image"])
     if not image.is_absolute():
         image = path.parent / image

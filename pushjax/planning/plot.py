@@ -9,11 +9,9 @@ import numpy as np
 
 def plot_plan(planner, result, path, start=None, goal=None) -> Path:
     """Writes a PNG of ``result`` (a :class:`PlanResult`) on ``planner``'s map; returns the path."""
-    import matplotlib
+    from pushjax.plots import _pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     grid = planner.grid
     x0, x1, y0, y1 = grid.extent
     fig, ax = plt.subplots(figsize=(7, 7 * (y1 - y0) / max(x1 - x0, 1e-9) + 0.5))
@@ -37,8 +35,4 @@ def plot_plan(planner, result, path, start=None, goal=None) -> Path:
     ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal",
            title=(f"cost {result.cost:.3f} m, {len(result.moves)} primitives" if result.found else result.message))
     ax.legend(loc="best", fontsize=8)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return save_figure(fig, path)

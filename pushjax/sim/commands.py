@@ -58,13 +58,16 @@ def _generate(args) -> int:
         # Explicit flags, or what the cluster (SLURM, Open MPI, ...) tells jax when they are omitted.
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
+    if args.plot:
+        from pushjax.outputs import check_out_file
+
+        check_out_file(args.plot, "--plot")  # before the work: a bad --plot must not cost the dataset
     summary = generate(args.out, settings, progress=not args.quiet)
     if args.plot:
         from pushjax import data as data_lib
         from pushjax.plots import plot_trajectories
 
-        plot_trajectories(data_lib.load(args.out).trajectories, args.plot)
-        summary["plot"] = str(args.plot)
+        summary["plot"] = str(plot_trajectories(data_lib.load(args.out).trajectories, args.plot))
     if summary["test"] == 0:  # said now, not first by `pushjax evaluate`
         print(f"pushjax generate: warning: the test split is empty ({summary['trajectories']} trajectories at "
               f"data.test_fraction={settings.data.test_fraction}); evaluation needs at least one", file=sys.stderr)

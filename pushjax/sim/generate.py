@@ -2,12 +2,13 @@
 
 One dataset shard is one batch of episodes simulated in lockstep (finished episodes freeze). The
 batch axis is split over every local device with ``jax.sharding`` (a 1-D mesh named ``batch``), so
-the same code runs on one CPU, one GPU or many; a trajectory depends only on the seed and its index.
+the same code runs on one CPU, one GPU or many; a trajectory's controls depend only on the seed and
+its index (its poses too, up to float32 rounding that depends on the batch: see :mod:`policies`).
 
 Several hosts (``jax.distributed``) share one output directory on a shared file system: process
 ``i`` of ``n`` simulates the shards ``k`` with ``k % n == i`` on its own devices and records each in
 a sidecar ``shard-k.json``; after a barrier, process 0 writes the complete manifest. The data equal
-a one-process run's, since each trajectory depends only on the seed and its index.
+a one-process run's with the same shard size, since each shard depends only on the seed and its indices.
 """
 
 from __future__ import annotations
@@ -164,15 +165,27 @@ def _sidecar(out: Path, k: int) -> Path:
 
 def _finished_shards(out: Path, manifest: dict) -> dict[int, dict]:
     """Records of shards whose file is present and intact: from the manifest and from sidecars."""
-    records = {s["shard"]: s for s in manifest["shards"]}
+    records = {}
+    for k, rec in enumerate(manifest["shards"]):
+        if not _is_shard_record(rec):
+            raise data_lib.DatasetError(f"--out {out}: manifest shards[{k}] is not a shard record of "
+                                        "`pushjax generate` (shard, file, sha256); use another directory")
+        records[rec["shard"]] = rec
     for side in out.glob("shard-*.json"):
         try:
             rec = json.loads(side.read_text())
-        except (json.JSONDecodeError, OSError):
+        except (json.JSONDecodeError, OSError, UnicodeDecodeError):
             continue  # a sidecar being written right now; its shard is redone or picked up later
-        records.setdefault(rec["shard"], rec)
+        if _is_shard_record(rec):  # anything else is not ours: its shard is simply made again
+            records.setdefault(rec["shard"], rec)
     return {k: r for k, r in records.items()
             if (out / r["file"]).exists() and data_lib.sha256(out / r["file"]) == r["sha256"]}
+
+
+def _is_shard_record(rec) -> bool:
+    return (isinstance(rec, dict) and isinstance(rec.get("shard"), int) and not isinstance(rec["shard"], bool)
+            and isinstance(rec.get("file"), str) and _SHARD_FILE.match(rec["file"]) is not None
+            and isinstance(rec.get("sha256"), str))
 
 
 def _global_barrier(name: str) -> None:

@@ -1,7 +1,10 @@
 """The thesis' data-collection policies (section 4.2.1) as tables of piecewise-constant controls.
 
 Every trajectory's controls are drawn from ``numpy.random.default_rng((seed, index))``, so a
-trajectory depends only on the seed and its index: never on batch size, shard or device count.
+trajectory's controls depend only on the seed and its index: never on batch size, shard or device
+count. Its simulated poses depend on them too, up to float32 rounding: XLA may order a batch's sums
+differently at another batch size, and contacts amplify the rounding to a few millimetres over a
+long trajectory (BENCHMARKS.md and ``tests/test_generate.py`` measure it).
 """
 
 from __future__ import annotations
