@@ -45,10 +45,13 @@ def c_rectangle(width, depth):
     Mean of r over [0, A] x [0, B] (A, B half sides, D = hypot(A, B)) is
     ``(2 A B D + A^3 ln((B + D) / A) + B^3 ln((A + D) / B)) / (6 A B)``.
     """
-    a = 0.5 * jnp.asarray(width)
-    b = 0.5 * jnp.asarray(depth)
-    d = jnp.hypot(a, b)
-    return (2.0 * a * b * d + a**3 * jnp.log((b + d) / a) + b**3 * jnp.log((a + d) / b)) / (6.0 * a * b)
+    a = 0.5 * jnp.asarray(width, dtype=float)
+    b = 0.5 * jnp.asarray(depth, dtype=float)
+    thin = (a == 0) | (b == 0)  # a rod: the mean distance along it, half its half-length
+    a_s, b_s = jnp.where(thin, 1.0, a), jnp.where(thin, 1.0, b)  # keeps the closed form (and its grad) finite
+    d = jnp.hypot(a_s, b_s)
+    full = (2.0 * a_s * b_s * d + a_s**3 * jnp.log((b_s + d) / a_s) + b_s**3 * jnp.log((a_s + d) / b_s)) / (6.0 * a_s * b_s)
+    return jnp.where(thin, 0.5 * (a + b), full)
 
 
 def c_disk(radius):
@@ -215,7 +218,10 @@ def ellipsoid_curvature_limits(c, mu, side, axle_to_face, depth=None, offset=0.0
     # n . (1 - k e, -k axle_x, c^2 k) >= 0  ->  a + b k >= 0
     a = n[:, 0]
     b = -n[:, 0] * offset - n[:, 1] * axle_x + n[:, 2] * jnp.asarray(c) ** 2
-    return _interval_from_linear(a, b)
+    k_min, k_max, ok = _interval_from_linear(a, b)
+    # A contact of zero length (a corner on the bumper's end) holds nothing; and, as for the stable
+    # bound, the set is feasible only when the straight push is in it.
+    return k_min, k_max, ok & (y_hi > y_lo) & (k_min <= 0.0) & (k_max >= 0.0)
 
 
 def stable_curvature_limits(mu, side, axle_to_face, depth=None, offset=0.0, bumper_length=jnp.inf):
@@ -268,8 +274,14 @@ def stable_push_set(mu, side, axle_to_face, wheelbase, c=None, offset=0.0, bumpe
             ("stable", stable_curvature_limits(mu, side, axle_to_face, None, offset, bumper_length))):
         d_lo, d_hi = steering_limits(k_lo, k_hi, wheelbase)
         out[name] = {"kappa_min": k_lo, "kappa_max": k_hi, "delta_min": d_lo, "delta_max": d_hi,
-                     "r_min": 1.0 / jnp.minimum(k_hi, -k_lo), "feasible": ok}
+                     "r_min": _radius(jnp.minimum(k_hi, -k_lo)), "feasible": ok}
     return out
+
+
+def _radius(kappa):
+    """1 / kappa for kappa > 0; inf otherwise (no turn, or -0.0 from a zero interval)."""
+    kappa = jnp.asarray(kappa)
+    return jnp.where(kappa > 0.0, 1.0 / jnp.where(kappa > 0.0, kappa, 1.0), jnp.inf)
 
 
 def check_push_geometry(mu, side, axle_to_face, wheelbase, offset=0.0, bumper_length=None, c=None) -> None:

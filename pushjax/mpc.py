@@ -130,7 +130,8 @@ class MPCState(struct.PyTreeNode):
 
 class ObstacleMap(struct.PyTreeNode):
     """Occupied cells for the obstacle cost: ``occupied (rows, cols)`` float (1 = occupied), row 0 at
-    the bottom; ``origin (2,)`` m of the lower-left corner; ``resolution`` m per cell. Outside = free."""
+    the bottom; ``origin (2,)`` m of the lower-left corner; ``resolution`` m per cell. Outside = free.
+    Build it with :meth:`from_grid`, which checks and converts its inputs."""
 
     occupied: jax.Array
     origin: jax.Array
@@ -213,6 +214,21 @@ def _disperse(lib: np.ndarray, config: MPCConfig, keep: int) -> np.ndarray:
 _HISTORY_FIELDS = (("block_rel", 2, 3), ("control", 2, 2), ("car", 1, 3))  # (name, ndim, last axis)
 
 
+def check_model_params(model: PushModel, params) -> None:
+    """Raises ValueError at construction when a learned model gets no params or params of another
+    tree or shape (they would otherwise fail deep inside the first jitted step)."""
+    from pushjax.models import checkpoint, registry
+
+    if model.name not in registry.LEARNED:
+        return
+    if params is None:
+        raise ValueError(f"the {model.name} model needs its params (from init_params, fit, or "
+                         f"pushjax.models.checkpoint.load)")
+    if isinstance(params, dict) and "fused" in params:  # a rollout kernel set up by fused_params
+        params = {k: v for k, v in params.items() if k != "fused"}
+    checkpoint.check_params("MPC", model, params, against="the model's config")
+
+
 def check_history(history: History) -> None:
     """Raises ValueError before any device work if a concrete history is malformed: wrong shapes,
     or NaN / inf in host (NumPy) fields. Fields already on the device are checked for shape only:
@@ -222,6 +238,9 @@ def check_history(history: History) -> None:
         value = getattr(history, name)
         if isinstance(value, jax.core.Tracer):
             return
+        if isinstance(value, (list, tuple)):
+            raise ValueError(f"observation field {name} is a {type(value).__name__}; build the history with "
+                             f"History.from_arrays, which takes lists")
         shape = tuple(np.shape(value))
         if len(shape) != ndim or shape[-1] != want:
             raise ValueError(f"observation field {name} has shape {shape}; expected "
@@ -289,6 +308,7 @@ class MPC:
             raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
                               f"dt={model.dt} s")
         self.config, self.model = config, model
+        check_model_params(model, params)
         self.params = self.prepare_params(params)
         self.obstacles = obstacles
         self.repeat = repeat
@@ -434,7 +454,7 @@ class MPC:
         car_pose = history.car
         block_now = se2.compose(car_pose, history.current)
         s_near = reference.nearest(block_now[:2], state.progress - 0.25, state.progress + 1.0)
-        progress = jnp.maximum(state.progress, s_near)
+        progress = jnp.where(jnp.isfinite(s_near), jnp.maximum(state.progress, s_near), state.progress)  # NaN pose: stay
         ref = self.waypoints(reference, progress)
         if self.streaming and state.model_carry is not None:
             carry = self.model.advance(params, state.model_carry, history)
@@ -512,6 +532,9 @@ class MPC:
         check_history(history)
         if self.config.donate_state:
             check_not_consumed(state)
+        if np.shape(state.nominal) != (self.config.horizon, 2):
+            raise ValueError(f"state plans {np.shape(state.nominal)[0]} steps but this MPC's horizon is "
+                             f"{self.config.horizon}: pass the state this MPC's init() made")
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
         params = self.params if params is None else self.prepare_params(params)

@@ -191,11 +191,21 @@ class Reference(struct.PyTreeNode):
         return jnp.concatenate([xy, heading], axis=-1)
 
     def nearest(self, xy, s_lo=None, s_hi=None):
-        """Arc length of the path point nearest to ``xy (2,)``, optionally within [s_lo, s_hi]."""
-        d = jnp.sum((self.points[:, :2] - xy) ** 2, axis=-1)
+        """Arc length (m) of the point of the resampled polyline nearest to ``xy (2,)``, optionally
+        within [s_lo, s_hi]. It projects onto the segments, so it is exact however coarse the
+        sampling (a window narrower than the spacing still finds the point inside it)."""
+        a, b = self.points[:-1, :2], self.points[1:, :2]
+        s0, s1 = self.s[:-1], self.s[1:]
+        ab = b - a
+        t = jnp.clip(jnp.sum((xy - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
+        s = s0 + t * (s1 - s0)
         if s_lo is not None:
-            d = jnp.where((self.s >= s_lo) & (self.s <= s_hi), d, jnp.inf)
-        return self.s[jnp.argmin(d)]
+            s = jnp.clip(s, jnp.maximum(s0, s_lo), jnp.minimum(s1, s_hi))  # the part of each segment in the window
+        f = ((s - s0) / jnp.maximum(s1 - s0, 1e-12))[:, None]
+        d = jnp.sum((a + f * ab - xy) ** 2, axis=-1)
+        if s_lo is not None:
+            d = jnp.where((s1 >= s_lo) & (s0 <= s_hi), d, jnp.inf)
+        return s[jnp.argmin(d)]
 
     def distance(self, xy):
         """Distance (m) from points ``xy (..., 2)`` to the resampled polyline."""

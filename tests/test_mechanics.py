@@ -30,7 +30,7 @@ def _brute_c(width, depth, n=600):
     return np.hypot(gx, gy).mean()
 
 
-@pytest.mark.parametrize("w,d", [(0.1, 0.1), (0.2, 0.05), (0.03, 0.12)])
+@pytest.mark.parametrize("w,d", [(0.1, 0.1), (0.2, 0.05), (0.03, 0.12), (0.2, 0.0), (0.0, 0.2)])
 def test_rectangle_closed_form_against_integration(w, d):
     assert float(m.c_rectangle(w, d)) == pytest.approx(_brute_c(w, d), rel=1e-5)
     assert float(m.c_grid(jnp.ones((300, 300)), w, d)) == pytest.approx(float(m.c_rectangle(w, d)), rel=1e-4)
@@ -141,6 +141,12 @@ def test_offset_block_shrinks_the_stable_set():
     assert float(shifted["stable"]["kappa_max"]) < float(centred["stable"]["kappa_max"])
     off = m.stable_push_set(0.5, A, D, L, offset=0.2, bumper_length=0.225)  # block off the bumper line
     assert not bool(off["stable"]["feasible"])
+    for offset in (0.2, -0.2):  # a corner exactly on the bumper's end: a contact of zero length
+        corner = m.stable_push_set(0.5, A, D, L, offset=offset, bumper_length=0.3)
+        assert not bool(corner["ellipsoid"]["feasible"]) and not bool(corner["stable"]["feasible"])
+    frictionless = m.stable_push_set(0.0, A, D, L)  # only the straight push: no turn, R_min infinite
+    for name in ("ellipsoid", "stable"):
+        assert float(frictionless[name]["r_min"]) == math.inf, name
 
 
 def test_geometry_errors_name_the_field():

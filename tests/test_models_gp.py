@@ -63,6 +63,21 @@ def test_fitted_likelihood_reaches_sklearn_optimum():
         assert float(lml[d]) >= best - max(0.5, 2e-3 * abs(best))
 
 
+def test_an_integer_history_starts_a_float_carry():
+    from pushjax.models.base import History
+    from pushjax.models.gp import GPModel
+
+    rows = np.array([[1, 0, 0], [2, 1, 0]])
+    ints = History(block_rel=rows, control=np.zeros((2, 2), int), length=np.int32(2), car=np.zeros(3, int))
+    floats = History(block_rel=rows.astype(np.float32), control=np.zeros((2, 2), np.float32), length=np.int32(2),
+                     car=np.zeros(3, np.float32))
+    model = GPModel(config=gp.GPConfig(velocity_input=True))
+    a, b = model.init(None, ints), model.init(None, floats)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        assert x.dtype == jnp.float32
+        np.testing.assert_array_equal(x, y)
+
+
 def test_config_bounds():
     from pushjax.config import ConfigError
 

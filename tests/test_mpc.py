@@ -141,6 +141,27 @@ def test_bad_input_is_refused_before_device_work():
         MPCConfig(scheme="lattice", steer_levels=101, lattice_blocks=6, horizon=6)
     with pytest.raises(ConfigError, match="seed"):
         MPCConfig(seed=2**32)
+    longer = MPC(dataclasses.replace(cfg, horizon=24), StableModel(dt=cfg.step_dt))
+    with pytest.raises(ValueError, match="horizon is 12"):  # a state of another MPC
+        mpc.step(longer.init(), history(), ref)
+    with pytest.raises(ValueError, match="History.from_arrays"):
+        mpc.step(mpc.init(), History(block_rel=[list(REL)], control=[[0.0, 0.0]], length=1, car=list(CAR)), ref)
+
+
+def test_learned_models_without_or_with_foreign_params_are_refused_at_construction():
+    from pushjax.models import registry
+    from pushjax.models.lstm import LSTMConfig
+    from pushjax.models.transformer import TransformerConfig
+
+    with pytest.raises(ValueError, match="gp model needs its params"):
+        MPC(MPCConfig(samples=8), registry.build("gp"))
+    lstm = registry.build("lstm", LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,),
+                                             history=6))
+    other = registry.build("transformer", TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,),
+                                                           history=6))
+    with pytest.raises(ValueError, match="params do not match the model's config"):
+        MPC(MPCConfig(samples=8), lstm, other.init_params(jax.random.key(0)))
+    assert MPC(MPCConfig(samples=8), lstm, lstm.init_params(jax.random.key(0))).params is not None
 
 
 def test_malformed_histories_are_refused_not_misread():
@@ -213,6 +234,33 @@ def test_reference_resampling_and_distance():
     upper = q[:, 1] >= 0  # points whose nearest circle point lies on the drawn half
     near = upper & (q[:, 0] > 0.5)
     np.testing.assert_allclose(distance_to_path(q[near], pts), circle[near], atol=1e-3)
+
+
+@pytest.mark.parametrize("size", [3, 8, 1024])
+def test_nearest_point_projects_onto_the_polyline_however_coarse(size):
+    """Against a dense NumPy sampling of the same polyline, within a window or not; a window narrower
+    than the grid spacing still finds its point (progress along a coarse reference advances)."""
+    rng = np.random.default_rng(size)
+    ref = Reference.from_points(np.cumsum(rng.normal(size=(12, 2)), axis=0), size=size)
+    p, s = np.asarray(ref.points[:, :2], np.float64), np.asarray(ref.s, np.float64)
+    f = np.linspace(0.0, 1.0, 4001)[:, None]
+    dense = np.concatenate([p[i] + f * (p[i + 1] - p[i]) for i in range(len(p) - 1)])
+    dense_s = np.concatenate([s[i] + f[:, 0] * (s[i + 1] - s[i]) for i in range(len(p) - 1)])
+    for _ in range(20):
+        q = rng.normal(size=2) * 3.0
+        lo = rng.uniform(0.0, s[-1])
+        hi = lo + rng.uniform(0.05, 1.0)
+        for window in ((None, None), (lo, hi)):
+            inside = np.ones_like(dense_s, bool) if window[0] is None else (dense_s >= lo) & (dense_s <= hi)
+            best = np.argmin(np.where(inside, np.sum((dense - q) ** 2, axis=1), np.inf))
+            got = float(ref.nearest(jnp.asarray(q, jnp.float32), *window))
+            d_got = np.interp(got, dense_s, dense[:, 0]) - q[0], np.interp(got, dense_s, dense[:, 1]) - q[1]
+            assert np.hypot(*d_got) <= np.hypot(*(dense[best] - q)) + 2e-3 * max(1.0, s[-1] / 1000)
+    coarse = Reference.from_points(straight(10.0), size=8)  # grid points 1.43 m apart
+    progress = 0.0
+    for x in (0.3, 1.0, 2.0, 3.0):
+        progress = max(progress, float(coarse.nearest(jnp.array([x, 0.0]), progress - 0.25, progress + 1.0)))
+        assert progress == pytest.approx(x, abs=1e-5)
 
 
 def test_reference_lookup_interpolates_like_numpy():

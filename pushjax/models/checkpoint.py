@@ -162,7 +162,7 @@ def _params_path(directory: Path, spec: dict) -> Path:
     return target
 
 
-def check_params(directory, model: PushModel, params: Any) -> None:
+def check_params(directory, model: PushModel, params: Any, against: str = f"the model's config in {SPEC}") -> None:
     """Raises CheckpointError unless ``params`` has the tree and shapes the model's config builds
     (a network's from its initialiser; a GP's from its config and its number of kept points), and
     unless a model without params has none."""
@@ -183,7 +183,7 @@ def check_params(directory, model: PushModel, params: Any) -> None:
         flat_got = dict(_flat_shapes(got_shapes))
         diffs = [f"{k}: {flat_got.get(k)} (config says {v})" for k, v in _flat_shapes(want_shapes)
                  if flat_got.get(k) != v]
-        raise CheckpointError(f"{directory}: params do not match the model's config in {SPEC}: "
+        raise CheckpointError(f"{directory}: params do not match {against}: "
                               + ("; ".join(diffs[:3]) or "different parameter trees"))
 
 

@@ -256,11 +256,13 @@ class GPModel(PushModel):
         return jnp.sum(k * params["alpha"], -1)
 
     def init(self, params, history: History) -> GPCarry:
-        if history.block_rel.shape[0] > 1:
-            delta = jnp.where(history.length > 1, common.pose_delta(history.block_rel[-2], history.block_rel[-1]), 0.0)
+        rows = jnp.asarray(history.block_rel, jnp.float32)  # an integer history works as for the networks
+        if rows.shape[0] > 1:
+            delta = jnp.where(history.length > 1, common.pose_delta(rows[-2], rows[-1]), 0.0)
         else:
             delta = jnp.zeros(3, jnp.float32)
-        return GPCarry(block_rel=history.current, delta=delta, car=jnp.asarray(history.car, jnp.float32))
+        return GPCarry(block_rel=jnp.asarray(history.current, jnp.float32), delta=delta,
+                       car=jnp.asarray(history.car, jnp.float32))
 
     def step(self, params, carry: GPCarry, car_pose, control):
         delta = self.predict_delta(params, carry.block_rel, control, carry.delta)
