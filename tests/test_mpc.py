@@ -243,23 +243,25 @@ def test_nearest_point_projects_onto_the_polyline_however_coarse(size):
     rng = np.random.default_rng(size)
     ref = Reference.from_points(np.cumsum(rng.normal(size=(12, 2)), axis=0), size=size)
     p, s = np.asarray(ref.points[:, :2], np.float64), np.asarray(ref.s, np.float64)
-    f = np.linspace(0.0, 1.0, 4001)[:, None]
+    f = np.linspace(0.0, 1.0, max(41, 40000 // (len(p) - 1)))[:, None]  # ~40k dense points in all
     dense = np.concatenate([p[i] + f * (p[i + 1] - p[i]) for i in range(len(p) - 1)])
     dense_s = np.concatenate([s[i] + f[:, 0] * (s[i + 1] - s[i]) for i in range(len(p) - 1)])
+    nearest = jax.jit(lambda r, q, lo, hi: r.nearest(q, lo, hi))  # one program, not one per eager op
     for _ in range(20):
         q = rng.normal(size=2) * 3.0
         lo = rng.uniform(0.0, s[-1])
         hi = lo + rng.uniform(0.05, 1.0)
-        for window in ((None, None), (lo, hi)):
-            inside = np.ones_like(dense_s, bool) if window[0] is None else (dense_s >= lo) & (dense_s <= hi)
+        for window in ((-np.inf, np.inf), (lo, hi)):  # an unbounded window is no window
+            inside = (dense_s >= window[0]) & (dense_s <= window[1])
             best = np.argmin(np.where(inside, np.sum((dense - q) ** 2, axis=1), np.inf))
-            got = float(ref.nearest(jnp.asarray(q, jnp.float32), *window))
+            got = float(nearest(ref, jnp.asarray(q, jnp.float32), *map(np.float32, window)))
             d_got = np.interp(got, dense_s, dense[:, 0]) - q[0], np.interp(got, dense_s, dense[:, 1]) - q[1]
             assert np.hypot(*d_got) <= np.hypot(*(dense[best] - q)) + 2e-3 * max(1.0, s[-1] / 1000)
     coarse = Reference.from_points(straight(10.0), size=8)  # grid points 1.43 m apart
     progress = 0.0
     for x in (0.3, 1.0, 2.0, 3.0):
-        progress = max(progress, float(coarse.nearest(jnp.array([x, 0.0]), progress - 0.25, progress + 1.0)))
+        s_near = nearest(coarse, jnp.array([x, 0.0]), np.float32(progress - 0.25), np.float32(progress + 1.0))
+        progress = max(progress, float(s_near))
         assert progress == pytest.approx(x, abs=1e-5)
 
 
