@@ -61,9 +61,7 @@ class CarConfig:
             confio.in_range(f"{path}duration_s", self.duration_s, 0.0, None, lo_open=True)
         confio.require(isinstance(self.adapter.get("kind"), str), f"{path}adapter.kind", "is required")
         authenticated = bool(self.key_file or self.key_env)
-        confio.require(udp.is_loopback(self.bind) or authenticated or self.allow_unauthenticated,
-                       f"{path}bind", f"'{self.bind}' is not loopback: set key_file or key_env "
-                       f"(or allow_unauthenticated: true)")
+        confio.require_key_off_loopback(f"{path}bind", self.bind, authenticated, self.allow_unauthenticated)
 
 
 class CarServer:

@@ -26,6 +26,15 @@ def require(cond: bool, path: str, message: str) -> None:
         raise ConfigError(f"{path}: {message}")
 
 
+def require_key_off_loopback(path: str, bind: str, authenticated: bool, allow_unauthenticated: bool) -> None:
+    """Raises :class:`ConfigError` naming ``path`` when ``bind`` is not loopback and the link has no
+    key (unless ``allow_unauthenticated``): anyone on the network could otherwise send the packets."""
+    from hardware.udp import is_loopback
+
+    require(is_loopback(bind) or authenticated or allow_unauthenticated, path,
+            f"'{bind}' is not loopback: set key_file or key_env (or allow_unauthenticated: true)")
+
+
 def in_range(path: str, value: float, lo: float | None = None, hi: float | None = None,
              lo_open: bool = False) -> None:
     """Checks a finite number lies in [lo, hi] (``(lo, hi]`` with ``lo_open``)."""

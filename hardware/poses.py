@@ -12,7 +12,7 @@ from collections import Counter
 from typing import Optional, Sequence
 
 from hardware import protocol, udp
-from hardware.confio import in_range, require
+from hardware.confio import in_range, require_key_off_loopback
 from hardware.limits import finite
 
 
@@ -35,8 +35,8 @@ class MocapSource:
     def __init__(self, bind: str = udp.LOOPBACK, port: int = 47040, fd: Optional[int] = None,
                  key: Optional[bytes] = None, max_age: float = 0.1, allow_unauthenticated: bool = False):
         in_range("source.max_age", max_age, 0.0, 10.0, lo_open=True)
-        require(fd is not None or udp.is_loopback(bind) or key is not None or allow_unauthenticated,
-                "source.bind", f"'{bind}' is not loopback: set key_file or key_env (or allow_unauthenticated: true)")
+        if fd is None:
+            require_key_off_loopback("source.bind", bind, key is not None, allow_unauthenticated)
         if fd is None:
             udp.check_port("source.port", port)
         self.sock = udp.bind_udp(bind, port, fd)

@@ -126,7 +126,8 @@ class HardwareMPC:
         history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
         command, self.state, info = self.mpc.step(self.state, history, self.reference)
         command = np.asarray(command, dtype=float)
-        self.status = "no_finite_rollout" if bool(info.stopped) else "push"
+        # Only a stop can mean "no finite rollout": read that flag from the device only then.
+        self.status = "no_finite_rollout" if command[0] == 0.0 and bool(info.stopped) else "push"
         return float(command[0]), float(command[1])
 
 
