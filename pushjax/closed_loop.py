@@ -43,6 +43,8 @@ from pushjax.sim.scene import build_mjcf
 
 CONTROLLERS = ("lstm", "gp", "transformer", "stable", "mjx")
 OVERSHOT = "block passed the goal"  # the log's lost_reason of a loop that missed the goal and went on
+TIME_LIMIT = "time limit"  # lost_reason of a loop that kept the block but ran out of time short of the goal
+UNFINISHED = "stopped before its end"  # lost_reason of a loop that ``stop`` ended while it was still going
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,7 +56,8 @@ class RunConfig(Validated):
     offset: float = param(0.0, lo=-0.2, hi=0.2, doc="initial lateral displacement of the block, m")
     goal_tolerance: float = param(0.03, lo=0.0, lo_open=True, doc="m")
     max_time: Optional[float] = param(None, lo=0.0, lo_open=True,
-                                      doc="s; None: twice the path length at the MPC speed plus 5 s")
+                                      doc="s, of each push (with run.recover, of each replanned push too); "
+                                      "None: twice the push's path length at the MPC speed plus 5 s")
     chunk: int = param(50, lo=1, doc="control periods per device call")
     model_dir: Optional[str] = param(None, doc="checkpoint of a learned model (default: the shipped one)")
     recover: int = param(0, lo=0, hi=10, doc="when the block is lost: re-approach, replan and push again, "
@@ -587,16 +590,30 @@ def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dic
         end = int(np.argmax(done)) + 1 if done.any() else len(done)
         lost = int(final.env.lost[i] if batched else final.env.lost)
         overshot = bool(final.overshot[i] if batched else final.overshot)
+        success = bool(final.success[i] if batched else final.success)
         logs.append({
             "car": pick(rec.car)[:end], "block": pick(rec.block)[:end], "observed": pick(rec.observed)[:end],
             "slide": pick(rec.slide)[:end], "contact": pick(rec.contact)[:end],
             "command": pick(rec.command)[:end], "best_cost": pick(rec.best_cost)[:end],
             "stopped": pick(rec.stopped)[:end],
-            "success": bool(final.success[i] if batched else final.success), "lost": lost,
-            "lost_reason": OVERSHOT if overshot else LOST_REASONS[lost], "steps": end, "finished": bool(done.any()),
+            "success": success, "lost": lost,
+            "lost_reason": _end_reason(success, lost, overshot, bool(done.any())), "steps": end,
+            "finished": bool(done.any()),
             "final_state": jax.tree_util.tree_map(lambda x: x[i], final.env) if batched else final.env,
         })
     return logs
+
+
+def _end_reason(success: bool, lost: int, overshot: bool, finished: bool) -> str:
+    """Why a loop ended: "none" at the goal, else the simulator's lost reason, :data:`OVERSHOT`,
+    :data:`TIME_LIMIT` (block kept but the goal not reached in time) or :data:`UNFINISHED`."""
+    if lost:
+        return LOST_REASONS[lost]
+    if overshot:
+        return OVERSHOT
+    if success:
+        return LOST_REASONS[lost]
+    return TIME_LIMIT if finished else UNFINISHED
 
 
 def score(log: dict, path: np.ndarray, tolerance: float = 0.03) -> dict:

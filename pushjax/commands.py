@@ -76,7 +76,7 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
         from pushjax.recovery import Recovery, RecoveryConfig
 
         recovered = Recovery(loop, settings, RecoveryConfig(max_attempts=run.recover)).run(
-            np.asarray(path_points), offset=run.offset, max_time=max_time)
+            np.asarray(path_points), offset=run.offset, max_time=run.max_time)  # None: each push its own
         log = recovered["log"]
         bar.update(log["steps"] if "steps" in log else len(log["block"]))
     else:

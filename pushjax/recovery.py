@@ -273,7 +273,9 @@ class Recovery:
     # ----- the whole run --------------------------------------------------------------------------
     def run(self, path, offset: float = 0.0, heading: float = 0.0, max_time: Optional[float] = None) -> dict:
         """Pushes along ``path (N, 2|3)`` from a reset with ``offset`` m / ``heading`` rad, recovering
-        up to ``max_attempts`` times. Returns ``{"log", "phases", "metrics"}``."""
+        up to ``max_attempts`` times. ``max_time`` (s) limits each push; None gives each push the
+        default for its own path (:func:`~pushjax.closed_loop.default_max_time`), so a short replanned
+        push to a nearby goal gets a short limit. Returns ``{"log", "phases", "metrics"}``."""
         path = np.asarray(path, dtype=float)
         goal = path[-1, :2]
         tol = self.loop.tol

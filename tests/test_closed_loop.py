@@ -10,7 +10,7 @@ import pytest
 from pushjax import config as config_lib
 from pushjax import metrics
 from pushjax.cli import main
-from pushjax.closed_loop import ClosedLoop, Variations, score
+from pushjax.closed_loop import TIME_LIMIT, UNFINISHED, ClosedLoop, Variations, score
 from pushjax.config import ConfigError
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
@@ -146,7 +146,7 @@ def test_a_batch_runs_one_reference_and_time_limit_per_loop(loop, varied_batch):
     singles = [loop.run(PATH, max_time=1.0)[0], loop.run(other, offset=0.01, max_time=0.5)[0]]
     for got, single, steps in zip(logs, singles, (50, 25)):
         assert got["steps"] == single["steps"] == steps and got["finished"] and single["finished"]
-        assert not got["success"] and got["lost"] == 0  # ended by the time limit
+        assert not got["success"] and got["lost"] == 0 and got["lost_reason"] == TIME_LIMIT
         np.testing.assert_allclose(got["block"], single["block"], atol=2e-3)
     assert logs[1]["block"][-1, 1] == pytest.approx(0.0, abs=0.03)  # the straight loop went straight
 
@@ -197,6 +197,7 @@ def test_stop_ends_a_run_early_and_marks_it_unfinished(loop):
     calls = []
     log = loop.run(PATH, max_time=3.0, progress=calls.append, stop=lambda: True)[0]
     assert log["steps"] == SETTINGS.run.chunk and not log["finished"] and calls == [SETTINGS.run.chunk]
+    assert log["lost_reason"] == UNFINISHED
 
 
 def test_per_loop_references_and_limits_are_validated(loop):

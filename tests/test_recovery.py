@@ -43,36 +43,71 @@ def test_push_heading_picks_the_face_towards_the_goal():
         RecoveryConfig(max_attempts=-1)
 
 
-def test_an_attempt_after_a_failed_approach_starts_where_that_approach_stopped(monkeypatch):
-    """The loop, planner and driving are stand-ins: only the bookkeeping between attempts is under test."""
+def _world(x):  # a stand-in state whose block sits at (x, 0.5), the car behind it
+    from types import SimpleNamespace
+
+    return SimpleNamespace(obs=SimpleNamespace(block=np.array([x, 0.5, 0.0]), car=np.array([x - 0.4, 0.5, 0.0])))
+
+
+def _log(state, success=False):
+    rows = {k: np.zeros((2, 3)) for k in ("car", "block", "observed")}
+    rows.update(slide=np.zeros(2), contact=np.zeros(2, bool), command=np.zeros((2, 2)))
+    return {**rows, "success": success, "final_state": state, "lost": 1, "lost_reason": "x"}
+
+
+def _stand_in_recovery(monkeypatch, run, replanned, attempts=3):
+    """A Recovery whose loop (``run``), planner (always ``replanned``) and manoeuvre are stand-ins:
+    only the bookkeeping between attempts is under test."""
     from types import SimpleNamespace
 
     from pushjax import recovery
 
-    def world(x):  # a state whose block sits at (x, 0.5), the car behind it
-        return SimpleNamespace(obs=SimpleNamespace(block=np.array([x, 0.5, 0.0]), car=np.array([x - 0.4, 0.5, 0.0])))
-
-    def log(state, success=False):
-        rows = {k: np.zeros((2, 3)) for k in ("car", "block", "observed")}
-        rows.update(slide=np.zeros(2), contact=np.zeros(2, bool), command=np.zeros((2, 2)))
-        return {**rows, "success": success, "final_state": state, "lost": 1, "lost_reason": "x"}
-
     loop = SimpleNamespace(env=SimpleNamespace(scene=SETTINGS.scene, sim=SETTINGS.sim), tol=0.03,
-                           mpc=SimpleNamespace(config=SETTINGS.mpc), run=lambda ref, **kw: [log(world(1.0))])
-    rec = recovery.Recovery(loop, SETTINGS, RecoveryConfig(max_attempts=3))
+                           mpc=SimpleNamespace(config=SETTINGS.mpc), run=run)
+    rec = recovery.Recovery(loop, SETTINGS, RecoveryConfig(max_attempts=attempts))
     monkeypatch.setattr(recovery, "score", lambda *a: {})
-    monkeypatch.setattr(rec, "plan_block_path", lambda start, goal, extent: np.array([[0, 0, 0], [3.0, 0, 0]]))
+    monkeypatch.setattr(rec, "plan_block_path", lambda start, goal, extent: replanned)
     monkeypatch.setattr(rec, "manoeuvre", lambda car, block, heading: (0.3, np.zeros((2, 3))))
+    return rec
+
+
+def test_an_attempt_after_a_failed_approach_starts_where_that_approach_stopped(monkeypatch):
+    rec = _stand_in_recovery(monkeypatch, lambda ref, **kw: [_log(_world(1.0))], np.array([[0, 0, 0], [3.0, 0, 0]]))
     seen = []
 
     def drive(state, backoff, path):  # each approach moves the car on 0.1 m and fails
         seen.append(float(state.obs.block[0]))
-        moved = world(seen[-1] + 0.1)
-        return moved, log(moved), False
+        moved = _world(seen[-1] + 0.1)
+        return moved, _log(moved), False
 
     monkeypatch.setattr(rec, "drive", drive)
     out = rec.run(np.array([[0.0, 0.0], [3.0, 0.0]]))
     assert seen == pytest.approx([1.0, 1.1, 1.2]) and out["metrics"]["attempts"] == 3
+
+
+def test_each_push_gets_its_own_time_limit(monkeypatch):
+    """Without max_time a replanned 1 m push gets the default of 1 m, not that of the first 3 m path;
+    a given max_time limits every push alike."""
+    from pushjax.closed_loop import default_max_time
+    from pushjax.paths import Reference
+
+    limits = []
+
+    def run(ref, max_time, **kw):
+        limits.append(max_time)
+        return [_log(_world(1.0))]
+
+    short = np.array([[1.0, 0.5, 0.0], [2.0, 0.5, 0.0]])
+    rec = _stand_in_recovery(monkeypatch, run, short, attempts=1)
+    monkeypatch.setattr(rec, "drive", lambda state, backoff, path: (_world(1.0), _log(_world(1.0)), True))
+    first = np.array([[0.0, 0.0], [3.0, 0.0]])
+    rec.run(first)
+    speed = SETTINGS.mpc.speed
+    expected = [default_max_time(Reference.from_points(p), speed) for p in (first, short)]
+    assert limits == pytest.approx(expected) and expected[1] < expected[0]
+    limits.clear()
+    rec.run(first, max_time=7.0)
+    assert limits == [7.0, 7.0]
 
 
 @pytest.mark.slow
