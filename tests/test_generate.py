@@ -323,6 +323,18 @@ def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset
         gen.generate(out, SETTINGS, progress=False, process_index=2, process_count=2)
 
 
+def test_each_process_removes_only_the_stale_temp_files_it_would_write(tmp_path):
+    """A write in flight by another process of a multi-host run must survive this one's start."""
+    names = [".shard-00000.npz.a1.tmp", ".shard-00001.npz.b2.tmp", ".shard-00001.json.c3.tmp",
+             ".shard-00002.npz.d4.tmp", ".manifest.json.e5.tmp"]
+    for name in names:
+        (tmp_path / name).write_bytes(b"partial")
+    gen._remove_stale_temps(tmp_path, index=1, count=2)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(set(names) - set(names[1:3]))
+    gen._remove_stale_temps(tmp_path, index=0, count=2)
+    assert not list(tmp_path.iterdir())
+
+
 @pytest.mark.parametrize("given", ["", "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_enable_fast_math=false"])
 def test_importing_pushjax_turns_off_the_cpu_scheduler_that_deadlocked_large_batches(given):
     """The workaround is in XLA_FLAGS before any backend starts, and a user's own setting stands."""

@@ -176,6 +176,16 @@ def prepare_output(out: Path, settings) -> dict:
 _SHARD_FILE = re.compile(r"^shard-\d{5}\.(npz|json)$")
 
 
+def _remove_stale_temps(out: Path, index: int, count: int) -> None:
+    """Deletes the partial files a killed run left (``.NAME.*.tmp``) that this process would write:
+    those of its own shards (``k % count == index``), and, for process 0, every other one (the
+    manifest's). Another process' temp file may be a write in flight, so it is left alone."""
+    for stale in out.glob(".*.tmp"):
+        shard = re.match(r"\.shard-(\d+)\.", stale.name)
+        if (int(shard.group(1)) % count == index) if shard else index == 0:
+            stale.unlink(missing_ok=True)
+
+
 def _sidecar(out: Path, k: int) -> Path:
     return out / f"shard-{k:05d}.json"
 
@@ -270,9 +280,7 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
                       f"{settings.sim.approach_timeout} s: the slowest episodes end before they touch the block",
                       stacklevel=2)
     manifest = prepare_output(out, settings)
-    if index == 0:
-        for stale in out.glob(".*.tmp"):
-            stale.unlink()
+    _remove_stale_temps(out, index, count)
     digest, versions = config_hash(settings), data_lib.package_versions()
     done = _finished_shards(out, manifest, settings, digest)
     n_shards = -(-cfg.trajectories // cfg.shard_size)
