@@ -90,9 +90,9 @@ class BatchRunner:
             state, rec = self._chunk(model, state, segments)
             rec = jax.tree_util.tree_map(np.asarray, rec)
             chunks.append(rec)
+            if progress is not None:  # the last chunk may run past the limit: count only up to it
+                progress(min(self.chunk_steps, limit - taken))
             taken += self.chunk_steps
-            if progress is not None:
-                progress(self.chunk_steps)
             if rec[4][-1, :n].all():
                 break
         car, block, contact, action, done, lost = (np.concatenate(parts, axis=0)
