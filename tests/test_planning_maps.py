@@ -114,3 +114,10 @@ def test_plan_command_refuses_a_plot_path_that_is_a_directory(tmp_path, capsys):
 
     assert main(["plan", "--start", "0", "0", "0", "--goal", "1", "0", "--plot", str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_arrays_with_nan_cells_and_inverted_extents_are_refused():
+    with pytest.raises(occupancy.MapError, match="NaN"):
+        occupancy.from_array(np.full((3, 3), np.nan), 0.1)
+    with pytest.raises(occupancy.MapError, match="x_max > x_min"):
+        occupancy.empty((5.0, 0.0, 0.0, 1.0), 0.1)

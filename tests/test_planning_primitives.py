@@ -63,8 +63,8 @@ def test_ends_land_on_cells_and_headings(prims):
 
 
 def test_short_and_reconfiguration_primitives(prims):
-    short = [p for p in prims.for_angle(0) if p.end_angle == 0 and p.length < 0.3]
-    assert short and short[0].dx == 3 and short[0].dy == 0
+    short = sorted((p.dx, p.dy) for p in prims.for_angle(0) if p.end_angle == 0 and p.length < 0.3)
+    assert short == [(1, 0), (3, 0)]  # the shortest straight and the short_length one
     recon = [p for p in prims.for_angle(0) if p.is_reconfiguration]
     assert sorted(p.end_angle for p in recon) == [4, 12]
 
@@ -139,6 +139,8 @@ def test_reads_a_file_laid_out_like_sbpl(tmp_path):
     ("intermediateposes: 3\n0.0000 0.0000 0.0000", "intermediateposes: 3\n0.0000 zero 0.0000", "intermediate pose"),
     ("totalnumberofprimitives: 3", "totalnumberofprimitives: 4", "file ends"),
     ("startangle_c: 1", "startangle_c: 7", "startangle_c"),
+    ("0.2000 0.0000 0.0000", "0.2000 0.0000 1.0000", "last intermediate pose has theta=1.0000"),
+    ("0.0000 0.0000 1.5708\n0.0000 0.1000", "0.0000 0.0000 0.0000\n0.0000 0.1000", "first intermediate pose"),
 ])
 def test_malformed_mprim_names_the_problem(tmp_path, old, new, match):
     f = tmp_path / "bad.mprim"

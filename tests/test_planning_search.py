@@ -10,7 +10,7 @@ import pytest
 from pushjax.cli import main
 from pushjax.planning import occupancy
 from pushjax.planning.config import PlannerConfig
-from pushjax.planning.lattice import COST_UNIT
+
 from pushjax.planning.planner import Planner, resample
 from pushjax.planning.primitives import PushGeometry, generate
 
@@ -57,7 +57,7 @@ def test_cost_equals_networkx_on_random_maps(prims, seed):
             for bb in range(N):
                 graph.add_edge((bb, jj, ii), "goal", weight=0)
         try:
-            expect = nx.dijkstra_path_length(graph, (b, j, i), "goal") * COST_UNIT
+            expect = nx.dijkstra_path_length(graph, (b, j, i), "goal") * planner.lattice.unit
         except (nx.NetworkXNoPath, nx.NodeNotFound):
             expect = None
         graph.remove_node("goal")
@@ -67,7 +67,7 @@ def test_cost_equals_networkx_on_random_maps(prims, seed):
             assert result.found
             assert result.cost == pytest.approx(expect, abs=1e-6)
             # the path read back is consistent with the cost
-            total = sum(planner.lattice.cost[k] for k, _ in result.moves) * COST_UNIT
+            total = sum(planner.lattice.cost[k] for k, _ in result.moves) * planner.lattice.unit
             assert total == pytest.approx(result.cost, abs=1e-9)
             assert np.hypot(result.block_path[-1, 0] - gx, result.block_path[-1, 1] - gy) <= 0.03 + 1e-9
 
@@ -197,5 +197,42 @@ def test_wavefront_and_capacity_fallback_match_the_frontier(prims):
             found += 1
             assert a.cost == pytest.approx(w.cost, abs=1e-9) and a.cost == pytest.approx(t.cost, abs=1e-9)
             for r in (w, t):
-                assert sum(fast.lattice.cost[k] for k, _ in r.moves) * COST_UNIT == pytest.approx(r.cost, abs=1e-9)
+                assert sum(fast.lattice.cost[k] for k, _ in r.moves) * fast.lattice.unit == pytest.approx(r.cost, abs=1e-9)
     assert found >= 2
+
+
+def test_dear_primitives_and_long_plans_keep_exact_costs():
+    """Costs stay in int32 when a re-approach costs ~1.6 km or a plan runs 1.1 km: the unit coarsens
+    (both were 'no path' with micrometres)."""
+    from pushjax.planning.lattice import INF, primitive_cost_m
+
+    geom = PushGeometry(axle_to_centre=0.428, kappa_max=math.tan(0.3) / 0.2965)
+    dear = PlannerConfig(resolution=0.1, num_headings=8, primitive_length=0.4, reconfiguration=True,
+                         reconfig_cost_mult=1000)
+    prims = generate(dear, geom)
+    planner = Planner(prims, occupancy.empty((0.0, 1.0, 0.0, 2.0), 0.1), dear, footprint=None)
+    assert planner.lattice.cost.max() < INF // 1000
+    r = planner.plan((0.45, 0.45, 0.0), (0.45, 1.25))
+    assert r.found and r.reconfigurations == 1
+    exact = sum(primitive_cost_m(prims.primitives[k], dear.rotate_cost_m_per_rad, 8) for k, _ in r.moves)
+    assert r.cost == pytest.approx(exact, rel=1e-5)
+    far = PlannerConfig(resolution=1.0, num_headings=8, primitive_length=5.0)
+    planner = Planner(generate(far, geom), occupancy.empty((0.0, 1200.0, 0.0, 8.0), 1.0), far, footprint=None)
+    r = planner.plan((0.5, 4.5, 0.0), (1100.5, 4.5))
+    assert r.found and r.cost == pytest.approx(1100.0, rel=1e-5) and planner.lattice.max_cost_m > 1100.0
+
+
+def test_goals_below_the_origin_and_short_straight_pushes_are_planned():
+    """plan_from_origin's map reaches 2 m beyond a goal on any side (it began at -2 m); 0.5 m ahead is no
+    combination of 20- and 3-cell straights, and the one-cell straight makes it one."""
+    from pushjax.planning.planner import extent_around, plan_from_origin
+    from pushjax.settings import Settings
+
+    settings = Settings()
+    ahead = plan_from_origin(settings, (0.5, 0.0))
+    assert ahead.found and ahead.cost == pytest.approx(0.5, abs=1e-4)
+    right = plan_from_origin(settings, (2.5, -2.5))  # was outside the map (y from -2.025 m)
+    assert right.found and right.goal_error <= settings.planner.goal_tolerance + 1e-9
+    x0, x1, y0, y1 = extent_around((0.0, 0.0), (-1.5, -0.5), 0.05)
+    assert x0 <= -3.5 and y0 <= -2.5 and x1 >= 2.0 and y1 >= 2.0
+    assert (x0 / 0.05) % 1 == pytest.approx(0.5)  # cells centred on the start

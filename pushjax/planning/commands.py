@@ -66,7 +66,7 @@ def _primitives(args) -> int:
 
 def _plan(args) -> int:
     from pushjax.planning import mprim, occupancy
-    from pushjax.planning.planner import check_start_goal, planner_from_settings
+    from pushjax.planning.planner import check_start_goal, extent_around, planner_from_settings
 
     check_start_goal(args.start, args.goal)  # before the map is sized from them
     if args.plot:
@@ -80,13 +80,8 @@ def _plan(args) -> int:
         extent = None
     else:
         grid = None
-        xs = [args.start[0], args.goal[0]]
-        ys = [args.start[1], args.goal[1]]
         res = settings.planner.resolution if prims is None else prims.resolution
-        # cells centred on the start pose, a margin of 2 m round start and goal
-        x0 = args.start[0] - res * (round((args.start[0] - min(xs) + 2.0) / res) + 0.5)
-        y0 = args.start[1] - res * (round((args.start[1] - min(ys) + 2.0) / res) + 0.5)
-        extent = (x0, max(xs) + 2.0, y0, max(ys) + 2.0)
+        extent = extent_around(args.start[:2], args.goal, res)
     planner = planner_from_settings(settings, grid=grid, prims=prims, footprint=args.footprint, extent=extent)
     planner.plan(args.start, args.goal, args.spacing)  # compiles; the timed plan below reuses it
     result = planner.plan(args.start, args.goal, args.spacing)

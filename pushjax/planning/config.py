@@ -19,7 +19,8 @@ class PlannerConfig(Validated):
     primitive_length: float = param(1.0, lo=0.05, hi=5.0, doc="target length of the long primitives, m")
     turn_steps: tuple[int, ...] = param((1,), doc="heading-bin changes of the turning primitives (each +-)")
     turn_cost_mult: int = param(2, lo=1, hi=100, doc="additionalactioncostmult of turns (SBPL pushing: 2)")
-    short_primitives: bool = param(True, doc="add the shortest straight primitive of each heading")
+    short_primitives: bool = param(True, doc="add short straight primitives of each heading: one of "
+                                   "short_length and the shortest one (so every cell ahead can be reached)")
     short_length: float = param(0.15, lo=0.0, hi=2.0, doc="target length of the short primitives, m")
     reconfiguration: bool = param(False, doc="add +-90 deg re-approach primitives (car leaves, pushes another face)")
     reconfig_cost_mult: int = param(3, lo=1, hi=1000, doc="cost multiplier of a re-approach")
@@ -30,7 +31,6 @@ class PlannerConfig(Validated):
     path_spacing: float = param(0.05, lo=0.001, hi=1.0, doc="spacing of the output reference path, m")
     footprint: str = param("car+block", choices=("car+block", "point"),
                            doc="what is inflated into the map: the car and block outline, or the block centre only")
-    obstacle_threshold: float = param(0.65, lo=0.0, hi=1.0, doc="map_server occupied_thresh when a YAML omits it")
 
     def _check(self):
         if self.num_headings % 4:

@@ -98,8 +98,8 @@ def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> ja
     jj, ii = np.mgrid[-(h - 1): h, -(w - 1): w]
     dist = np.hypot(ii, jj)
     goal = dist <= radius_cells
-    euclid = np.floor(np.maximum(dist - radius_cells, 0.0) * lat.prims.resolution * lat.min_cost_per_m
-                      * (1 - 1e-9)).astype(np.int32)
+    euclid = np.minimum(np.floor(np.maximum(dist - radius_cells, 0.0) * lat.prims.resolution * lat.min_cost_per_m
+                                 * (1 - 1e-9)), INF).astype(np.int32)
     euclid[goal] = 0
     # start cells of each primitive whose swept cells stay inside the box, per (heading, slot)
     tab = Tables(lat)

@@ -6,8 +6,10 @@ at once (``g[end] = min(g[end], g[start] + cost)``, one shifted slice per primit
 fixed-capacity arrays and this wavefront, both with the path read back on the device.) An admissible Euclidean heuristic ``h`` bounds what can still matter: the loop
 stops as soon as no state improved with ``g + h`` below the best goal cost found. Then every state on
 an optimal path is exact (its predecessor would otherwise have improved with ``g + h <= f* < best``),
-so the result is optimal. Costs are integers in micrometres, as SBPL keeps integer costs: sums are
-exact, and the path is read back by matching ``g[end] == g[start] + cost``.
+so the result is optimal. Costs are integers, as SBPL keeps them: sums are exact, and the path is read
+back by matching ``g[end] == g[start] + cost``. The unit is a micrometre, coarser where a primitive
+costs more than ``MAX_PRIMITIVE_UNITS`` micrometres, so that any plan of up to ~1000 of the dearest
+primitives stays below ``INF`` in int32.
 
 Shapes: ``n`` heading bins, map ``(H, W)``, ``P`` primitives. Costs ``(P, H, W)`` int32 are indexed by
 the primitive's end cell (``INF`` where the move is blocked or starts outside the map).
@@ -26,7 +28,8 @@ from pushjax.planning.frontier import wavefront
 from pushjax.planning.primitives import PrimitiveSet
 
 INF = (1 << 30) - 1  # INF + INF still fits in int32
-COST_UNIT = 1e-6  # m per integer cost unit
+COST_UNIT = 1e-6  # m per integer cost unit, the finest (see Lattice.unit)
+MAX_PRIMITIVE_UNITS = 1 << 20  # the dearest primitive costs at most this many units
 
 
 def primitive_cost_m(p, rotate_cost_m_per_rad: float, num_headings: int) -> float:
@@ -56,6 +59,7 @@ class Lattice:
     cost: np.ndarray  # (P,) int64 cost units
     swept: tuple[np.ndarray, ...]  # per primitive (K, 3): heading bin, di, dj of the cells it passes
     min_cost_per_m: float  # cost units per metre of displacement, lower bound over primitives
+    unit: float = COST_UNIT  # m per cost unit
 
     @classmethod
     def build(cls, prims: PrimitiveSet, shape, rotate_cost_m_per_rad: float = 1.0) -> "Lattice":
@@ -67,10 +71,11 @@ class Lattice:
         end = np.array([p.end_angle for p in prims.primitives])
         dx = np.array([p.dx for p in prims.primitives])
         dy = np.array([p.dy for p in prims.primitives])
-        cost = np.array([math.ceil(primitive_cost_m(p, rotate_cost_m_per_rad, n) / COST_UNIT - 1e-6)
-                         for p in prims.primitives], dtype=np.int64)
-        if (cost <= 0).any():
+        cost_m = np.array([primitive_cost_m(p, rotate_cost_m_per_rad, n) for p in prims.primitives])
+        if not (np.isfinite(cost_m).all() and (cost_m > 0).all()):
             raise ValueError("every primitive needs a positive cost (rotate_cost_m_per_rad > 0, lengths > 0)")
+        unit = max(COST_UNIT, float(cost_m.max()) / MAX_PRIMITIVE_UNITS)
+        cost = np.array([math.ceil(c / unit - 1e-6) for c in cost_m], dtype=np.int64)
         swept = []
         for p in prims.primitives:
             cells = np.stack([np.mod(np.round(p.poses[:, 2] / step), n),
@@ -79,8 +84,13 @@ class Lattice:
         moving = (dx != 0) | (dy != 0)
         disp = res * np.hypot(dx, dy)
         # the heuristic's slope: every cost unit buys at most 1/min_cost_per_m metres of displacement
-        ratio = float(np.min(cost[moving] / disp[moving])) if moving.any() else 1.0 / COST_UNIT
-        return cls(prims, tuple(int(s) for s in shape), start, end, dx, dy, cost, tuple(swept), ratio)
+        ratio = float(np.min(cost[moving] / disp[moving])) if moving.any() else 1.0 / unit
+        return cls(prims, tuple(int(s) for s in shape), start, end, dx, dy, cost, tuple(swept), ratio, unit)
+
+    @property
+    def max_cost_m(self) -> float:
+        """The dearest plan the int32 costs hold, m (cost units below ``INF``)."""
+        return INF * self.unit
 
     @property
     def margin(self) -> int:
@@ -116,7 +126,8 @@ class Lattice:
         jj, ii = np.mgrid[0:h, 0:w]
         dist = np.hypot(ii - goal_xy_cells[0], jj - goal_xy_cells[1]) - tolerance_cells
         res = self.prims.resolution
-        return np.floor(np.maximum(dist, 0.0) * res * self.min_cost_per_m * (1 - 1e-9)).astype(np.int32)
+        units = np.floor(np.maximum(dist, 0.0) * res * self.min_cost_per_m * (1 - 1e-9))
+        return np.minimum(units, INF).astype(np.int32)  # clipped: a far cell must not wrap negative
 
     @partial(jax.jit, static_argnums=0)
     def search(self, costs, start, goal_mask, heuristic):

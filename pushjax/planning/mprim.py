@@ -134,6 +134,13 @@ def read(path) -> PrimitiveSet:
             raise src.error(f"intermediate poses run from ({poses[0, 0]:.4f}, {poses[0, 1]:.4f}) to "
                             f"({poses[-1, 0]:.4f}, {poses[-1, 1]:.4f}) m, but endpose_c is ({dx}, {dy}) cells "
                             f"of {res} m from the start cell", ln_end)
+        step = 2 * math.pi / n
+        for pose, bin_, which in ((poses[0], start, "first"), (poses[-1], end, "last")):
+            # the search bins swept cells by pose heading: a pose off its bin would be checked wrongly
+            off = (pose[2] - bin_ * step + math.pi) % (2 * math.pi) - math.pi
+            if abs(off) > 0.5 * step + 1e-6:
+                raise src.error(f"the {which} intermediate pose has theta={pose[2]:.4f} rad, outside heading bin "
+                                f"{bin_ % n} of {n} ({bin_ % n * step:.4f} rad)", ln_end)
         prims.append(Primitive(start, dx, dy, end % n, mult, poses))
     if src.pos < len(src.lines):
         lineno, text = src.lines[src.pos]

@@ -61,7 +61,14 @@ def from_array(occupied, resolution: float, origin=(0.0, 0.0)) -> OccupancyMap:
         raise MapError(f"resolution={resolution} must be > 0 m")
     if len(origin) != 2 or not all(math.isfinite(float(v)) for v in origin):
         raise MapError(f"origin={origin} must be two finite numbers (m)")
-    occ = arr.astype(bool) if arr.dtype == bool else np.asarray(arr, dtype=float) > 0.5
+    if arr.dtype != bool:
+        try:
+            arr = np.asarray(arr, dtype=float)
+        except (TypeError, ValueError):
+            raise MapError(f"occupied must hold bools or numbers, got dtype {np.asarray(occupied).dtype}") from None
+        if not np.isfinite(arr).all():  # a NaN cell is not known to be free
+            raise MapError(f"occupied holds {int((~np.isfinite(arr)).sum())} NaN or infinite cells")
+    occ = arr if arr.dtype == bool else arr > 0.5
     return OccupancyMap(occ, float(resolution), (float(origin[0]), float(origin[1])))
 
 
@@ -76,6 +83,8 @@ def empty(extent, resolution: float) -> OccupancyMap:
     if not (math.isfinite(resolution) and resolution > 0):
         raise MapError(f"resolution={resolution} must be > 0 m")
     x0, x1, y0, y1 = (float(v) for v in extent)
+    if not (x1 > x0 and y1 > y0):
+        raise MapError(f"extent={list(extent)} must have x_max > x_min and y_max > y_min")
     w = max(1, int(math.ceil((x1 - x0) / resolution - 1e-9)))
     h = max(1, int(math.ceil((y1 - y0) / resolution - 1e-9)))
     if w * h > MAX_EMPTY_CELLS:

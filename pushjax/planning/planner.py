@@ -18,7 +18,7 @@ import numpy as np
 
 from pushjax.planning import frontier, occupancy
 from pushjax.planning.config import PlannerConfig
-from pushjax.planning.lattice import COST_UNIT, INF, Lattice
+from pushjax.planning.lattice import INF, Lattice
 from pushjax.planning.primitives import PrimitiveSet
 
 
@@ -168,6 +168,11 @@ class Planner:
         if not self.grid.contains(goal_xy[0], goal_xy[1]):
             raise ValueError(f"goal ({goal_xy[0]}, {goal_xy[1]}) m is outside the map "
                              f"x in [{x0}, {x1}), y in [{y0}, {y1})")
+        reach = math.hypot(goal_xy[0] - start[0], goal_xy[1] - start[1]) - self.config.goal_tolerance
+        if reach * self.lattice.min_cost_per_m >= INF:
+            raise ValueError(f"the goal is {reach:.1f} m away, and plans dearer than {self.lattice.max_cost_m:.0f} m "
+                             f"cannot be represented with these primitives; use a coarser resolution or longer "
+                             f"primitives")
         b, j, i = self.snap(start)
         if self.blocked[b, j, i]:
             raise ValueError(f"start ({start[0]}, {start[1]}, {start[2]}) is in collision: the "
@@ -235,7 +240,7 @@ class Planner:
         err = float(np.hypot(block[-1, 0] - goal_xy[0], block[-1, 1] - goal_xy[1]))
         recon = sum(1 for k, _ in steps if self.prims.primitives[k].is_reconfiguration)
         message = "found" if steps else "the start's grid cell already is a goal cell"
-        return PlanResult(True, message, best * COST_UNIT, block, car, moves, recon, err, elapsed, iters)
+        return PlanResult(True, message, best * self.lattice.unit, block, car, moves, recon, err, elapsed, iters)
 
 
 def check_start_goal(start, goal_xy) -> None:
@@ -270,10 +275,19 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
                    search=search)
 
 
+def extent_around(start_xy, goal_xy, resolution: float, margin: float = 2.0) -> tuple[float, ...]:
+    """(x_min, x_max, y_min, y_max) m of an empty map reaching ``margin`` m beyond ``start_xy`` and
+    ``goal_xy`` on every side, its cells centred on the start (so the start snaps without error)."""
+    lo = []
+    for k in (0, 1):
+        below = start_xy[k] - min(start_xy[k], goal_xy[k]) + margin
+        lo.append(start_xy[k] - resolution * (round(below / resolution) + 0.5))
+    return (lo[0], max(start_xy[0], goal_xy[0]) + margin, lo[1], max(start_xy[1], goal_xy[1]) + margin)
+
+
 def plan_from_origin(settings, goal):
     """Plans a push from the origin (heading +x, where the simulator resets the block) to ``goal``
     (x, y) m on an empty map reaching 2 m beyond both; returns the planner's result."""
     check_start_goal((0.0, 0.0, 0.0), goal)
-    res = settings.planner.resolution
-    extent = (-2.0 - 0.5 * res, max(goal[0], 0) + 2.0, -2.0 - 0.5 * res, max(goal[1], 0) + 2.0)
+    extent = extent_around((0.0, 0.0), goal, settings.planner.resolution)
     return planner_from_settings(settings, extent=extent).plan((0.0, 0.0, 0.0), tuple(goal))

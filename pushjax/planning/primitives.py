@@ -133,8 +133,8 @@ def _push_primitive(start_angle, end_angle, res, n, geom, target, spacing, mult)
 
 
 def generate(config: PlannerConfig, geom: PushGeometry) -> PrimitiveSet:
-    """Primitives for every heading bin: straight and turns of ``turn_steps`` bins, short straights,
-    and optional reconfigurations; duplicates (same end cell and heading) are dropped."""
+    """Primitives for every heading bin: straight and turns of ``turn_steps`` bins, short straights
+    (``short_length`` and the shortest), and optional reconfigurations; duplicates (same end cell and heading) are dropped."""
     n, res = config.num_headings, config.resolution
     spacing = res / config.samples_per_cell
     prims: list[Primitive] = []
@@ -144,7 +144,9 @@ def generate(config: PlannerConfig, geom: PushGeometry) -> PrimitiveSet:
             specs += [(s, config.primitive_length, config.turn_cost_mult),
                       (-s, config.primitive_length, config.turn_cost_mult)]
         if config.short_primitives:
-            specs.append((0, max(config.short_length, res), 1))
+            # the short_length straight, and the shortest one: with the long straight alone, goals
+            # some cells ahead (0.5 m at 5 cm cells: 10 = 20a + 3b has no solution) are unreachable
+            specs += [(0, max(config.short_length, res), 1), (0, res, 1)]
         seen = set()
         for step, target, mult in specs:
             p = _push_primitive(a, a + step, res, n, geom, target, spacing, mult)
