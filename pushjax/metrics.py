@@ -10,8 +10,16 @@ from __future__ import annotations
 import numpy as np
 
 
+def _path(path) -> np.ndarray:
+    path = np.asarray(path, dtype=np.float64)
+    if path.ndim != 2 or path.shape[1] < 2 or len(path) < 2:
+        raise ValueError(f"path must be (M, 2+) with at least two points, got shape {path.shape}")
+    return path
+
+
 def distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
-    """Distance (m) of each of ``points (T, 2)`` to the polyline ``path (M, 2+)``."""
+    """Distance (m) of each of ``points (T, 2)`` to the polyline ``path (M, 2+)``, M >= 2."""
+    path = _path(path)
     a, b = path[:-1, :2], path[1:, :2]
     ab = b - a
     p = np.asarray(points, dtype=np.float64)[:, None, :]
@@ -22,6 +30,9 @@ def distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
 def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, lost: bool,
                     tolerance: float = 0.03) -> dict:
     """Metrics of one closed-loop run: ``block_xy (T, 2)``, ``slide (T,)`` m, reference ``path (M, 2+)``."""
+    block_xy, path = np.asarray(block_xy, dtype=np.float64), _path(path)
+    if block_xy.ndim != 2 or block_xy.shape[1] != 2 or len(block_xy) < 1:
+        raise ValueError(f"block_xy must be (T, 2) with T >= 1, got shape {block_xy.shape}")
     goal_error = float(np.linalg.norm(block_xy[-1] - path[-1, :2]))
     return {"success": bool(goal_error <= tolerance and not lost),
             "pte_m": float(np.mean(distance_to_path(block_xy, path))),

@@ -17,6 +17,20 @@ from pushjax import se2
 
 DEFAULT_SIZE = 1024
 MAX_SHAPE_POINTS = 100_000  # an analytic piece's points: ``spacing`` apart, coarser on huge shapes
+# Arcs are sampled this finely (m) because the Reference's heading is its chords' direction: the
+# error is spacing / (2 R), 2 mrad on a 0.5 m radius.
+ARC_SPACING = 0.002
+
+
+def _positive(name: str, value: float) -> float:
+    """``value`` as a float; ValueError unless it is a finite number > 0."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} must be a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise ValueError(f"{name}={value!r} must be a finite number > 0")
+    return v
 
 
 def _count(length: float, spacing: float) -> int:
@@ -26,13 +40,17 @@ def _count(length: float, spacing: float) -> int:
 
 
 def straight(length: float = 3.0, spacing: float = 0.01) -> np.ndarray:
+    """A straight line ``length`` m along +x from the origin."""
+    length, spacing = _positive("length", length), _positive("spacing", spacing)
     n = _count(length, spacing)
     x = np.linspace(0.0, length, n)
     return np.column_stack([x, np.zeros(n), np.zeros(n)])
 
 
-def arc(radius: float, angle: float, spacing: float = 0.01, start=(0.0, 0.0, 0.0)) -> np.ndarray:
-    """Circular arc of ``radius`` m turning ``angle`` rad (+ = left) from pose ``start``."""
+def arc(radius: float, angle: float, spacing: float = ARC_SPACING, start=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Circular arc of ``radius`` m turning ``angle`` rad (+ = left, not 0) from pose ``start``."""
+    radius, spacing = _positive("radius", radius), _positive("spacing", spacing)
+    _positive("|angle|", abs(float(angle)))
     n = _count(abs(angle) * radius, spacing)
     phi = np.linspace(0.0, angle, n)
     sign = 1.0 if angle >= 0 else -1.0
@@ -61,6 +79,7 @@ def semicircle(radius: float) -> np.ndarray:
 
 def s_turn(radius: float = 3.0, angle: float = math.pi / 4, lead: float = 0.5) -> np.ndarray:
     """A straight lead, a left arc, a right arc of the same angle, a straight exit."""
+    radius, lead = _positive("radius", radius), _positive("lead", lead)
     a = straight(lead)
     b = arc(radius, angle, start=a[-1])
     c = arc(radius, -angle, start=b[-1])
@@ -70,6 +89,7 @@ def s_turn(radius: float = 3.0, angle: float = math.pi / 4, lead: float = 0.5) -
 
 def left_turn(radius: float = 3.0, lead: float = 1.0) -> np.ndarray:
     """A straight lead, a quarter circle to the left, a straight exit."""
+    radius, lead = _positive("radius", radius), _positive("lead", lead)
     a = straight(lead)
     b = arc(radius, math.pi / 2, start=a[-1])
     return chain(a, b, _place(straight(lead), b[-1]))
@@ -112,12 +132,16 @@ def _load_points(spec: str, name: str) -> np.ndarray:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"path {spec!r}: cannot read {name} as JSON ({e})") from None
-    try:
-        pts = np.asarray(data, dtype=float)
-    except (TypeError, ValueError):
-        pts = None
+    rows_ok = isinstance(data, list) and data and all(  # strings, booleans, nulls would convert (null to NaN)
+        isinstance(row, list) and len(row) in (2, 3)
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in data)
+    pts = np.asarray(data, dtype=float) if rows_ok and len({len(row) for row in data}) == 1 else None
     if pts is None or pts.ndim != 2 or pts.shape[1] not in (2, 3):
-        raise ValueError(f"path {spec!r}: {name} must hold a list of [x, y] or [x, y, theta] points")
+        raise ValueError(f"path {spec!r}: {name} must hold a list of [x, y] or [x, y, theta] points (numbers)")
+    if len(pts) < 2:
+        raise ValueError(f"path {spec!r}: {name} holds {len(pts)} point; a path needs at least two")
+    if not np.isfinite(pts).all():
+        raise ValueError(f"path {spec!r}: {name} holds NaN or infinite coordinates")
     return pts
 
 
@@ -137,8 +161,9 @@ class Reference(struct.PyTreeNode):
         """Resamples ``points (N, 2 or 3)`` m uniformly in arc length to ``size`` >= 2 points. The
         heading is the path's own tangent; a third column of ``points`` is accepted and not used.
         Raises ValueError on bad input, and on coordinates beyond float32's range."""
-        if int(size) != size or size < 2:
-            raise ValueError(f"reference size={size} must be a whole number of points, at least 2")
+        if isinstance(size, bool) or not isinstance(size, (int, np.integer, float)) or not math.isfinite(size) \
+                or int(size) != size or size < 2:
+            raise ValueError(f"reference size={size!r} must be a whole number of points, at least 2")
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
             raise ValueError(f"reference points must have shape (N, 2) or (N, 3), got {pts.shape}")
@@ -195,21 +220,24 @@ class Reference(struct.PyTreeNode):
         f = (u - i)[..., None]
         p0, p1 = self.points[i], self.points[i + 1]
         xy = p0[..., :2] + f * (p1[..., :2] - p0[..., :2])
-        heading = p0[..., 2:] + f * se2.angle_diff(p1[..., 2:], p0[..., 2:])
+        heading = se2.wrap_angle(p0[..., 2:] + f * se2.angle_diff(p1[..., 2:], p0[..., 2:]))
         if extend:
             xy = xy + jnp.maximum(s - self.length, 0.0)[..., None] * self.goal_direction
         return jnp.concatenate([xy, heading], axis=-1)
 
     def nearest(self, xy, s_lo=None, s_hi=None):
         """Arc length (m) of the point of the resampled polyline nearest to ``xy (2,)``, optionally
-        within [s_lo, s_hi]. It projects onto the segments, so it is exact however coarse the
-        sampling (a window narrower than the spacing still finds the point inside it)."""
+        within [s_lo, s_hi] (clipped to the path: a window past an end gives that end). It projects
+        onto the segments, so it is exact however coarse the sampling (a window narrower than the
+        spacing still finds the point inside it)."""
         a, b = self.points[:-1, :2], self.points[1:, :2]
         s0, s1 = self.s[:-1], self.s[1:]
         ab = b - a
         t = jnp.clip(jnp.sum((xy - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
         s = s0 + t * (s1 - s0)
         if s_lo is not None:
+            s_lo = jnp.clip(s_lo, 0.0, self.length)
+            s_hi = jnp.clip(s_hi, s_lo, self.length)
             s = jnp.clip(s, jnp.maximum(s0, s_lo), jnp.minimum(s1, s_hi))  # the part of each segment in the window
         f = ((s - s0) / jnp.maximum(s1 - s0, 1e-12))[:, None]
         d = jnp.sum((a + f * ab - xy) ** 2, axis=-1)

@@ -39,7 +39,7 @@ class RecoveryConfig:
 
     max_attempts: int = 3
     speed: float = 0.4            # approach speed
-    backoffs: tuple = (0.4, 0.8)  # reverse distances tried, m
+    backoffs: tuple = (0.4, 0.8, 0.0)  # reverse distances tried in order, m (0: drive off forwards)
     standoffs: tuple = (0.6, 1.0, 1.5)  # staging distance behind the pre-push pose, m
     turn_radius: Optional[float] = None  # Dubins radius, m; None: 1.25 x the car's minimum
     lookahead: float = 0.25       # pure pursuit, m
@@ -49,6 +49,8 @@ class RecoveryConfig:
     def __post_init__(self):
         if self.max_attempts < 0:
             raise ValueError(f"max_attempts={self.max_attempts} must be >= 0")
+        if not self.backoffs or not all(math.isfinite(b) and b >= 0 for b in self.backoffs):
+            raise ValueError(f"backoffs={self.backoffs} must be distances >= 0 m, at least one")
         for name in ("speed", "lookahead", "approach_time"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)} must be > 0")
@@ -161,16 +163,28 @@ class Recovery:
         self.radius = config.turn_radius or 1.25 * car.wheelbase / math.tan(car.max_steer)
         # The car origin sits this far behind the block centre at the pre-push pose (as at reset).
         self.standback = self.env.scene.bumper_offset + self.env.sim.gap + 0.5 * self.env.scene.block_side
-        self._planner = planner
+        self._planner = planner  # given: used for every plan; None: built per map extent
+        self._planners: dict = {}  # extent -> planner on an empty map over it
 
     # ----- planning -------------------------------------------------------------------------------
-    def plan_block_path(self, start, goal_xy, extent) -> Optional[np.ndarray]:
-        """Block path (N, 3) from pose ``start`` to ``goal_xy`` with the lattice planner, or None."""
-        if self._planner is None:
-            from pushjax.planning.planner import planner_from_settings
+    def _planner_for(self, extent):
+        """The given planner, else one on an empty map over ``extent``: a cached one whose map holds
+        ``extent`` (so a later run or attempt reuses its compiled search), or a new one."""
+        if self._planner is not None:
+            return self._planner
+        for (x0, x1, y0, y1), planner in self._planners.items():
+            if x0 <= extent[0] and extent[1] <= x1 and y0 <= extent[2] and extent[3] <= y1:
+                return planner
+        from pushjax.planning.planner import planner_from_settings
 
-            self._planner = planner_from_settings(self.settings, extent=extent)
-        plan = self._planner.plan(tuple(float(v) for v in start), tuple(float(v) for v in goal_xy))
+        planner = self._planners[tuple(extent)] = planner_from_settings(self.settings, extent=extent)
+        return planner
+
+    def plan_block_path(self, start, goal_xy, extent) -> Optional[np.ndarray]:
+        """Block path (N, 3) from pose ``start`` to ``goal_xy`` with the lattice planner on a map over
+        ``extent`` (x_min, x_max, y_min, y_max) m, or None when it finds none. Raises ValueError when
+        start or goal lie off the planner's map or the start is in collision."""
+        plan = self._planner_for(extent).plan(tuple(float(v) for v in start), tuple(float(v) for v in goal_xy))
         if not plan.found:
             return None
         # The planner snaps start and goal to its lattice: begin at the block, end at the goal itself.
@@ -280,8 +294,6 @@ class Recovery:
         goal = path[-1, :2]
         tol = self.loop.tol
         margin = 3.0
-        extent = (float(min(path[:, 0].min(), 0.0) - margin), float(path[:, 0].max() + margin),
-                  float(min(path[:, 1].min(), 0.0) - margin), float(path[:, 1].max() + margin))
         phases = []
 
         def push(reference_points, **kw):
@@ -301,11 +313,19 @@ class Recovery:
             if np.hypot(*(block[:2] - goal)) <= tol:
                 break  # at the goal after all (the loss came on arrival)
             heading_b = push_heading(block, goal)
-            new_path = self.plan_block_path((block[0], block[1], heading_b), goal, extent)
+            # the map holds the path, the origin and the block where it is now, with a margin, in
+            # whole metres so that later attempts and runs mostly reuse one planner
+            xs, ys = np.append(path[:, 0], (0.0, block[0])), np.append(path[:, 1], (0.0, block[1]))
+            extent = (math.floor(xs.min() - margin), math.ceil(xs.max() + margin),
+                      math.floor(ys.min() - margin), math.ceil(ys.max() + margin))
+            try:
+                new_path, why = self.plan_block_path((block[0], block[1], heading_b), goal, extent), "no plan to the goal"
+            except ValueError as e:  # the block's pose is in collision on the planner's map, or off it
+                new_path, why = None, f"no plan to the goal: {e}"
             move = self.manoeuvre(np.asarray(state.obs.car, dtype=float), block, heading_b)
             if new_path is None or move is None:
                 phases.append({"kind": "give-up", "log": None,
-                               "why": "no plan to the goal" if new_path is None else "no collision-free approach"})
+                               "why": why if new_path is None else "no collision-free approach"})
                 break
             state, alog, reached = self.drive(state, *move)
             phases.append({"kind": "approach", "log": alog, "reached": reached, "backoff_m": move[0]})

@@ -30,7 +30,10 @@ def test_file_paths_load_points_and_refuse_anything_else(tmp_path):
     good.write_text(json.dumps([[0, 0], [1, 0.5], [2, 1.0]]))
     np.testing.assert_array_equal(parse(f"file:{good}"), [[0, 0], [1, 0.5], [2, 1.0]])
     cases = {"object.json": json.dumps({"points": [[0, 0], [1, 0]]}), "ragged.json": "[[0, 0], [1]]",
-             "flat.json": "[0, 1, 2]", "wide.json": "[[0, 0, 0, 0]]", "broken.json": "[[0, 0],"}
+             "flat.json": "[0, 1, 2]", "wide.json": "[[0, 0, 0, 0]]", "broken.json": "[[0, 0],",
+             "null.json": "[[0, null], [1, 0]]", "nan.json": "[[0, NaN], [1, 0]]", "huge.json": "[[0, 1e400], [1, 0]]",
+             "strings.json": '[["0", "0"], ["1", "0"]]', "bools.json": "[[true, false], [1, 0]]",
+             "one.json": "[[0, 0]]", "empty.json": "[]"}
     for name, text in cases.items():
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=name):
@@ -67,3 +70,51 @@ def test_reference_refuses_what_it_cannot_represent():
         Reference.from_points([[0.0, 0.0], [1e39, 0.0]])
     ref = Reference.from_points([[0.0, 0.0, 1.0], [0.0, 2.0, 1.0]], size=2)  # heading from the tangent
     np.testing.assert_allclose(np.asarray(ref.points), [[0, 0, math.pi / 2], [0, 2, math.pi / 2]], atol=1e-6)
+
+
+def test_shape_builders_refuse_what_parse_refuses():
+    from pushjax.paths import arc, left_turn, s_turn, semicircle, straight
+
+    for build, arg in ((semicircle, -3.0), (semicircle, 0.0), (straight, -2.0), (s_turn, -3.0),
+                       (left_turn, float("nan")), (straight, None)):
+        with pytest.raises(ValueError, match="must be"):
+            build(arg)
+    with pytest.raises(ValueError, match="angle"):
+        arc(1.0, 0.0)
+    with pytest.raises(ValueError, match="size"):
+        from pushjax.paths import Reference
+
+        Reference.from_points([[0.0, 0.0], [1.0, 0.0]], size=float("inf"))
+
+
+@pytest.mark.parametrize("radius", [0.5, 3.0])
+def test_reference_headings_follow_the_arc(radius):
+    """The heading of a resampled semicircle is the circle's tangent within 3 mrad, wrapped to [-pi, pi)."""
+    from pushjax.paths import Reference
+
+    ref = Reference.from_points(parse(f"semicircle:{radius}"))
+    s = np.linspace(0.0, float(ref.length), 97)
+    got = np.asarray(ref.at(s))[:, 2]
+    exact = s / radius  # the tangent of a left circle starting along +x
+    assert np.all(np.abs((got - exact + math.pi) % (2 * math.pi) - math.pi) < 3e-3)
+    assert np.all((got >= -math.pi) & (got < math.pi))
+
+
+def test_nearest_in_a_window_past_either_end_gives_that_end():
+    from pushjax.paths import Reference
+
+    ref = Reference.from_points(parse("semicircle:1"))
+    length = float(ref.length)
+    assert float(ref.nearest(np.array([0.0, 0.0]), length + 1, length + 2)) == pytest.approx(length)
+    assert float(ref.nearest(np.array([0.0, 2.0]), -3.0, -1.0)) == pytest.approx(0.0)
+    assert float(ref.nearest(np.array([1.0, 1.0]), 0.0, length)) == pytest.approx(0.5 * length, abs=1e-2)
+
+
+def test_metrics_refuse_paths_of_one_point_and_empty_logs():
+    from pushjax import metrics
+
+    with pytest.raises(ValueError, match="at least two points"):
+        metrics.distance_to_path(np.zeros((3, 2)), [[0.0, 0.0]])
+    np.testing.assert_allclose(metrics.distance_to_path([[0.5, 1.0]], [[0.0, 0.0], [1.0, 0.0]]), [1.0])
+    with pytest.raises(ValueError, match="T >= 1"):
+        metrics.episode_metrics(np.zeros((0, 2)), np.zeros(0), [[0.0, 0.0], [1.0, 0.0]], False)

@@ -56,7 +56,7 @@ def _log(state, success=False):
 
 
 def _stand_in_recovery(monkeypatch, run, replanned, attempts=3):
-    """A Recovery whose loop (``run``), planner (always ``replanned``) and manoeuvre are stand-ins:
+    """A Recovery whose loop (``run``), planner (always ``replanned``, unless None) and manoeuvre are stand-ins:
     only the bookkeeping between attempts is under test."""
     from types import SimpleNamespace
 
@@ -66,7 +66,8 @@ def _stand_in_recovery(monkeypatch, run, replanned, attempts=3):
                            mpc=SimpleNamespace(config=SETTINGS.mpc), run=run)
     rec = recovery.Recovery(loop, SETTINGS, RecoveryConfig(max_attempts=attempts))
     monkeypatch.setattr(recovery, "score", lambda *a: {})
-    monkeypatch.setattr(rec, "plan_block_path", lambda start, goal, extent: replanned)
+    if replanned is not None:
+        monkeypatch.setattr(rec, "plan_block_path", lambda start, goal, extent: replanned)
     monkeypatch.setattr(rec, "manoeuvre", lambda car, block, heading: (0.3, np.zeros((2, 3))))
     return rec
 
@@ -150,3 +151,46 @@ def test_demo_refuses_a_bad_out_before_running(tmp_path, capsys):
     afile.write_text("x")
     assert recovery_demo.main(["--out", str(afile), "--attempts", "0", "--path", "straight:0.5"]) == 2
     assert "is a file" in capsys.readouterr().err
+
+
+def test_a_block_behind_the_car_is_approached_forwards():
+    """Reversing into a block behind the car collides at every backoff but 0: the car drives off."""
+    from types import SimpleNamespace
+
+    from pushjax import recovery
+
+    loop = SimpleNamespace(env=SimpleNamespace(scene=SETTINGS.scene, sim=SETTINGS.sim), tol=0.03)
+    rec = recovery.Recovery(loop, SETTINGS)
+    car, block = np.array([0.0, 0.0, 0.0]), np.array([-0.5, 0.0, 0.0])
+    backoff, path = rec.manoeuvre(car, block, push_heading(block, (-3.0, 0.0)))
+    assert backoff == 0.0 and len(path) > 10
+    assert not rec._collides(path, block)
+    with pytest.raises(ValueError, match="backoffs"):
+        RecoveryConfig(backoffs=(0.4, -0.1))
+
+
+def test_planners_are_kept_per_map_and_off_map_plans_give_up(monkeypatch):
+    """A later plan on a map the first one holds reuses it; a larger map builds another; a start
+    the planner refuses ends the attempts with its reason instead of an exception."""
+    import pushjax.planning.planner as planner_mod
+
+    class StubPlanner:  # refuses starts off its map, as Planner.check_query does
+        def __init__(self, settings, extent):
+            self.extent = extent
+            built.append(extent)
+
+        def plan(self, start, goal):
+            x0, x1, y0, y1 = self.extent
+            assert not (x0 <= start[0] < x1 and y0 <= start[1] < y1), "only off-map starts are planned here"
+            raise ValueError(f"start {start[:2]} is outside the map")
+
+    built = []
+    monkeypatch.setattr(planner_mod, "planner_from_settings", StubPlanner)
+    rec = _stand_in_recovery(monkeypatch, lambda ref, **kw: [_log(_world(1.0))], None, attempts=1)
+    assert rec._planner_for((-3, 6, -3, 3)) is rec._planner_for((-2, 5, -3, 3)) and len(built) == 1
+    rec._planner_for((-11, 3, -3, 7))
+    assert len(built) == 2
+    rec._planners = {}
+    monkeypatch.setattr(rec, "_planner_for", lambda extent: StubPlanner(None, (5, 6, 5, 6)))
+    give_up = rec.run(np.array([[0.0, 0.0], [3.0, 0.0]]))["phases"][-1]
+    assert give_up["kind"] == "give-up" and "outside the map" in give_up["why"]
