@@ -31,6 +31,7 @@ from hardware import confio, udp
 from hardware.adapters import Adapter, guarded_apply, make_adapter
 from hardware.keys import load_key
 from hardware.receiver import Receiver, ReceiverConfig
+from hardware.signals import on_stop_signals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,8 +143,7 @@ def main(argv=None) -> int:
         print(f"car: error: cannot listen on {cfg.bind}:{cfg.port}: {e}", file=sys.stderr)
         return 2
     server = CarServer(sock, Receiver(cfg.receiver, key), adapter, cfg.tick_hz, _emit)
-    signal.signal(signal.SIGTERM, lambda *_: server.stop_event.set())
-    signal.signal(signal.SIGINT, lambda *_: server.stop_event.set())
+    on_stop_signals(server.stop_event.set)
     signal.signal(signal.SIGUSR1, lambda *_: server.receiver.rearm())
     _emit({"event": "listening", "port": sock.getsockname()[1], "authenticated": key is not None,
            "adapter": cfg.adapter["kind"]})

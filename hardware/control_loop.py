@@ -27,7 +27,6 @@ import contextlib
 import dataclasses
 import json
 import math
-import signal
 import sys
 import time
 import traceback
@@ -38,6 +37,7 @@ from hardware.controllers import Observation, PushMonitor, make_controller
 from hardware.cyclelog import CycleLog
 from hardware.keys import load_key
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
+from hardware.signals import on_stop_signals
 
 
 @dataclasses.dataclass(frozen=True)
@@ -242,8 +242,7 @@ def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush
         def on_signal(*_):
             loop.running = False
 
-        signal.signal(signal.SIGTERM, on_signal)
-        signal.signal(signal.SIGINT, on_signal)
+        on_stop_signals(on_signal)
         emit({"event": "ready", "mocap_port": getattr(source, "port", None)})
         if (wait_for_pose(source, cfg.pose_wait_s, running=lambda: loop.running) is None
                 and cfg.pose_wait_s > 0 and loop.running):

@@ -13,6 +13,7 @@ from typing import Optional, Sequence
 
 from hardware import protocol, udp
 from hardware.confio import in_range, require_key_off_loopback
+from hardware.keys import check_key_bytes
 from hardware.limits import finite
 
 
@@ -35,11 +36,18 @@ class MocapSource:
     def __init__(self, bind: str = udp.LOOPBACK, port: int = 47040, fd: Optional[int] = None,
                  key: Optional[bytes] = None, max_age: float = 0.1, allow_unauthenticated: bool = False):
         in_range("source.max_age", max_age, 0.0, 10.0, lo_open=True)
+        check_key_bytes(key)
         if fd is None:
             require_key_off_loopback("source.bind", bind, key is not None, allow_unauthenticated)
-        if fd is None:
             udp.check_port("source.port", port)
         self.sock = udp.bind_udp(bind, port, fd)
+        if fd is not None:  # an inherited socket (systemd listens on every address by default)
+            try:
+                require_key_off_loopback("source.fd", self.sock.getsockname()[0], key is not None,
+                                         allow_unauthenticated)
+            except BaseException:
+                self.sock.close()
+                raise
         self.port = self.sock.getsockname()[1]
         self._key = key
         self.max_age = max_age

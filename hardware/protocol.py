@@ -24,6 +24,8 @@ import hmac
 import struct
 from typing import Optional, Union
 
+from hardware.keys import check_key_bytes
+
 VERSION = 1
 COMMAND_MAGIC = b"PJXC"
 POSE_MAGIC = b"PJXP"
@@ -98,6 +100,7 @@ def _check_seq(seq: int) -> None:
 def _check_key(key: Optional[bytes]) -> None:
     if key is not None and (not isinstance(key, (bytes, bytearray)) or len(key) == 0):
         raise ValueError("key must be non-empty bytes or None")
+    check_key_bytes(key)
 
 
 def _seal(header_flags: int, magic: bytes, body: bytes, key: Optional[bytes]) -> bytes:

@@ -36,6 +36,7 @@ from typing import Optional
 
 from hardware import protocol
 from hardware.confio import in_range, require
+from hardware.keys import check_key_bytes
 from hardware.limits import Limits, clamp, finite, slew
 
 DISARMED, ARMED, TRIPPED = "disarmed", "armed", "tripped"
@@ -46,7 +47,9 @@ REJECT_REASONS = protocol.REASONS[1:] + ("old_seq", "stale", "future", "non_fini
 class ReceiverConfig:
     """``timeout`` s: watchdog on the age of the last accepted command (MuSHR mux: 0.2);
     ``max_age`` s: oldest accepted packet, below ``timeout`` (an older one would expire on arrival);
-    ``max_future`` s: how far a send time may lie ahead of the receiver's clock (clock skew)."""
+    ``max_future`` s: how far a send time may lie ahead of the receiver's clock (clock skew), with
+    ``max_age + max_future < timeout``: a command drives the car at most ``timeout + max_future`` s
+    after its send time."""
 
     timeout: float = 0.2
     max_age: float = 0.1
@@ -60,6 +63,10 @@ class ReceiverConfig:
         require(self.max_age < self.timeout, f"{path}max_age",
                 f"{self.max_age!r} s must be below timeout={self.timeout!r} s: an accepted packet that "
                 f"old would already have expired")
+        # A send time up to max_future ahead counts as age 0, so a command may drive the car for up
+        # to timeout + max_future s after it was sent: keep the skew allowance inside the timeout.
+        require(self.max_age + self.max_future < self.timeout, f"{path}max_future",
+                f"{self.max_future!r} s plus max_age={self.max_age!r} s must be below timeout={self.timeout!r} s")
         self.limits.check(f"{path}limits.")
 
 
@@ -87,6 +94,7 @@ class Receiver:
 
     def __init__(self, config: ReceiverConfig = ReceiverConfig(), key: Optional[bytes] = None):
         config.check()  # also when built in Python, not from JSON: a NaN timeout would never trip
+        check_key_bytes(key)  # also here: code building a Receiver need not come through load_key
         self.config = config
         self._key = key
         self.state = DISARMED
@@ -104,6 +112,9 @@ class Receiver:
     # -- packets -------------------------------------------------------------------------------
     def handle(self, data, mono: float, wall: float) -> Verdict:
         """Checks one datagram and, if accepted, updates the target and the watchdog."""
+        # A deadline that passed while no tick ran (a stalled loop) trips now: a fresh packet must
+        # not quietly extend a timeout that has already expired.
+        self._expire(mono)
         verdict = self._check(data, wall)
         self.counts[verdict.reason] += 1
         if not verdict.accepted:
@@ -147,6 +158,12 @@ class Receiver:
         it carried ``FLAG_ARM``. Until then the output stays a stop."""
         self._arm_next = True
 
+    def _expire(self, mono: float) -> None:
+        """Latches the trip once the last accepted command's deadline has passed."""
+        if self.state == ARMED and mono > self._deadline:
+            self.state = TRIPPED
+            self.trips += 1
+
     def expires_at(self) -> float:
         """Monotonic time (s) at which an armed receiver trips without a fresh command; inf otherwise."""
         return self._deadline if self.state == ARMED else math.inf
@@ -155,9 +172,7 @@ class Receiver:
         """The command to apply now. Never returns a non-finite value."""
         dt = 0.0 if self._last_tick is None else min(max(mono - self._last_tick, 0.0), self.config.limits.max_dt)
         self._last_tick = mono
-        if self.state == ARMED and mono > self._deadline:
-            self.state = TRIPPED
-            self.trips += 1
+        self._expire(mono)
         if self.state != ARMED:
             self.speed = 0.0
             return Output(0.0, self.steer, True)

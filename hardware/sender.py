@@ -11,13 +11,13 @@ sends a stop on exit.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import time
 from typing import Optional
 
 from hardware import protocol, udp
 from hardware.keys import load_key
+from hardware.signals import on_stop_signals
 
 
 def time_seq() -> int:
@@ -122,7 +122,7 @@ def main(argv=None) -> int:
         print(f"sender: error: {e}", file=sys.stderr)
         return 2
     running = [True]
-    signal.signal(signal.SIGTERM, lambda *_: running.__setitem__(0, False))
+    on_stop_signals(lambda: running.__setitem__(0, False))
     period, start = 1.0 / args.rate, time.monotonic()
     k = 0
     print('{"event": "sending"}', flush=True)

@@ -87,10 +87,10 @@ class Proc:
             return "(running)"
         return self.popen.stderr.read()[-2000:] if self.popen.stderr else ""
 
-    def terminate(self, timeout: float = 10.0) -> int:
-        """SIGTERM, then wait (SIGKILL after ``timeout`` s); returns the exit code."""
+    def terminate(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> int:
+        """``sig`` (SIGTERM), then wait (SIGKILL after ``timeout`` s); returns the exit code."""
         if self.popen.poll() is None:
-            self.popen.send_signal(signal.SIGTERM)
+            self.popen.send_signal(sig)
         try:
             return self.popen.wait(timeout)
         except subprocess.TimeoutExpired:

@@ -68,6 +68,14 @@ def test_keys_from_file_and_env_never_echo_the_key(tmp_path, monkeypatch):
         load_key(str(f), "PJ_KEY")
     with pytest.raises(KeyConfigError, match="no such file"):
         load_key(str(tmp_path / "missing"))
+    # the key itself pasted where its file or variable name belongs is not echoed either
+    pasted = "3f9a1c0e5b7d2468ace13579bdf02468"
+    for kw in ({"key_env": pasted}, {"key_file": pasted}, {"key_file": "nodir/" + pasted}):
+        with pytest.raises(KeyConfigError, match="not shown") as e:
+            load_key(**kw)
+        assert pasted not in str(e.value)
+    with pytest.raises(KeyConfigError, match="PJ_NOT_THERE_2"):  # a name is still named
+        load_key(key_env="PJ_NOT_THERE_2")
 
 
 def test_car_config_errors_name_the_field():
@@ -138,7 +146,9 @@ def test_mushr_mapping_matches_the_vesc_config():
         m.servo(math.nan)
     with pytest.raises(ValueError):
         m.erpm(math.inf)
-    assert MushrMapping(speed_to_erpm_offset=500.0).erpm(0.0) == 0.0  # a stop never spins the motor
+    trimmed = MushrMapping(speed_to_erpm_offset=300.0)
+    assert trimmed.erpm(0.0) == 0.0  # a stop never spins the motor
+    assert trimmed.erpm(0.01) == 0.0 and trimmed.erpm(0.5) == -1450.0  # nor does a trim reverse it
 
 
 @pytest.mark.parametrize("mapping, field", [
@@ -146,6 +156,7 @@ def test_mushr_mapping_matches_the_vesc_config():
     ({"steer_to_servo_gain": 0.0}, "steer_to_servo_gain"), ({"servo_min": 0.9, "servo_max": 0.1}, "servo_min"),
     ({"servo_max": 1.5}, "servo_max"), ({"steer_to_servo_offset": 0.95}, "steer_to_servo_offset"),
     ({"speed_to_erpm_offset": math.inf}, "speed_to_erpm_offset"), ({"servo_gain": 1.0}, "servo_gain"),
+    ({"speed_to_erpm_offset": 3000.0}, "speed_to_erpm_offset"),
     ({"servo_min": "low"}, "servo_min")])
 def test_mushr_mapping_refuses_values_that_could_reach_the_vesc(mapping, field):
     with pytest.raises(ConfigError, match=field):

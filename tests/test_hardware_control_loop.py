@@ -3,6 +3,7 @@ stops on shutdown and on exceptions, and the cycle log formats."""
 
 import json
 import math
+import signal
 import time
 
 import numpy as np
@@ -168,6 +169,9 @@ def test_pose_wait_ends_on_a_signal_and_bad_sources_and_sinks_are_refused():
     assert time.monotonic() - start < 1.0
     with pytest.raises(ConfigError, match="source.bind"):  # spoofable poses from the network
         MocapSource(bind="0.0.0.0", port=0)
+    inherited = udp.bind_udp("0.0.0.0", 0)  # as a systemd socket unit hands it over
+    with pytest.raises(ConfigError, match="source.fd"):
+        MocapSource(fd=inherited.detach())
     for age in (math.inf, 1e300, -0.1, 0.0):  # a frozen pose must go stale
         with pytest.raises(ConfigError, match="source.max_age"):
             MocapSource(port=0, max_age=age)
@@ -258,8 +262,10 @@ def test_sim_source_lockstep_pushes_the_block(tmp_path):
     assert rows[-1]["block_x"] > rows[0]["block_x"]
 
 
-def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path):
-    """A real control-loop process fed by a pose stream: on SIGTERM its last packets are stops."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path, sig):
+    """A real control-loop process fed by a pose stream: on SIGTERM, or SIGHUP from a dropped ssh
+    session, its last packets are stops."""
     car = udp.bind_udp(udp.LOOPBACK, 0)
     cfg = tmp_path / "loop.json"
     cfg.write_text(json.dumps({
@@ -277,7 +283,7 @@ def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path):
             got += [protocol.decode_command(d).packet for d in udp.drain(car)]
             time.sleep(0.01)
         poses.close()
-        assert proc.terminate() == 0
+        assert proc.terminate(sig=sig) == 0
         end = time.monotonic() + 2
         while time.monotonic() < end:
             got += [protocol.decode_command(d).packet for d in udp.drain(car)]

@@ -86,7 +86,7 @@ def test_watchdog_trips_latches_and_needs_rearm():
     assert rx.state == ARMED
     assert not rx.tick(0.1).stopped
     # garbage, forged, replayed and stale packets keep arriving: none may feed the watchdog
-    for i, t in enumerate([0.15, 0.18, 0.19, 0.21]):
+    for i, t in enumerate([0.15, 0.18, 0.19, 0.195]):
         rx.handle(b"garbage", t, WALL0 + t)
         rx.handle(pkt(100 + i, t, key=b"forger-key-0123456789"), t, WALL0 + t)
         rx.handle(pkt(1, 0.0), t, WALL0 + t)
@@ -110,7 +110,7 @@ def test_watchdog_trips_latches_and_needs_rearm():
 
 
 def test_watchdog_judges_command_age_not_arrival():
-    rx = Receiver(ReceiverConfig(timeout=0.2, max_age=0.15), key=KEY)
+    rx = Receiver(ReceiverConfig(timeout=0.2, max_age=0.12), key=KEY)
     # sent at t=0, arrives 0.1 s late: it expires 0.2 s after it was sent, i.e. at t=0.2
     assert rx.handle(pkt(1, 0.0, flags=FLAG_ARM), 0.1, WALL0 + 0.1).accepted
     assert not rx.tick(0.19).stopped
@@ -146,12 +146,32 @@ def test_stop_flag_latches_a_stop():
                                     ReceiverConfig(limits=Limits(max_speed=math.nan)),
                                     ReceiverConfig(limits=Limits(max_accel=math.inf)),
                                     ReceiverConfig(timeout=0.2, max_age=0.2),  # would expire on arrival
+                                    ReceiverConfig(max_future=0.1),  # a skewed sender would outlast the timeout
                                     ReceiverConfig(limits=Limits(min_steer=0.2, max_steer=0.1))])
 def test_receiver_built_in_python_checks_its_config(config):
     from hardware.confio import ConfigError
 
     with pytest.raises(ConfigError):
         Receiver(config, key=KEY)
+
+
+def test_an_expired_deadline_trips_even_when_a_packet_comes_before_the_next_tick():
+    """A loop that stalled 1 s (5 timeouts) between ticks must not let the next packet carry on."""
+    rx = Receiver(key=KEY)
+    feed(rx, 1, 0.0, flags=FLAG_ARM)
+    assert not rx.tick(0.0).stopped
+    assert feed(rx, 2, 1.0).accepted
+    assert rx.state == TRIPPED and rx.trips == 1 and rx.tick(1.0).stopped
+
+
+@pytest.mark.parametrize("key", [b"", b"short-key", "a-text-key-0123456789"])
+def test_receivers_refuse_empty_short_or_text_keys(key):
+    from hardware.keys import KeyConfigError
+    from hardware.poses import MocapSource
+
+    for build in (lambda: Receiver(key=key), lambda: MocapSource(port=0, key=key)):
+        with pytest.raises(KeyConfigError, match="key"):
+            build()
 
 
 def test_starts_disarmed():

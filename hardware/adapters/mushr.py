@@ -41,7 +41,10 @@ class MushrMapping:
         path = "adapter.mapping."
         in_range(path + "speed_to_erpm_gain", self.speed_to_erpm_gain, -1e5, 1e5)
         require(self.speed_to_erpm_gain != 0, path + "speed_to_erpm_gain", "must not be 0")
-        in_range(path + "speed_to_erpm_offset", self.speed_to_erpm_offset, -1e4, 1e4)
+        # a trim, not a speed: at most 0.1 m/s worth, so it can neither reverse a slow command nor
+        # add much to the receiver's speed limit
+        trim = 0.1 * abs(self.speed_to_erpm_gain)
+        in_range(path + "speed_to_erpm_offset", self.speed_to_erpm_offset, -trim, trim)
         in_range(path + "steer_to_servo_gain", self.steer_to_servo_gain, -10.0, 10.0)
         require(self.steer_to_servo_gain != 0, path + "steer_to_servo_gain", "must not be 0")
         in_range(path + "servo_min", self.servo_min, 0.0, 1.0)
@@ -51,12 +54,15 @@ class MushrMapping:
 
     def erpm(self, speed: float) -> float:
         """ERPM for ``speed`` m/s (raises on non-finite input). Zero speed is zero ERPM: the offset
-        trims moving speeds only, so a stop never spins the motor."""
+        trims moving speeds only, so a stop never spins the motor, and a trim that would reverse a
+        slow command gives 0 instead."""
         if not math.isfinite(float(speed)):
             raise ValueError(f"erpm: non-finite speed {speed!r}")
         if speed == 0.0:
             return 0.0
-        return self.speed_to_erpm_gain * float(speed) + self.speed_to_erpm_offset
+        raw = self.speed_to_erpm_gain * float(speed)
+        out = raw + self.speed_to_erpm_offset
+        return out if out * raw > 0.0 else 0.0  # the trim never turns the wheels the other way
 
     def servo(self, steer: float) -> float:
         """Servo position for ``steer`` rad, clipped (raises on non-finite input)."""
