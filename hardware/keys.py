@@ -52,7 +52,7 @@ def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
     """
     for name, value in (("key_file", key_file), ("key_env", key_env)):
         if value is not None and not (isinstance(value, str) and value.strip()):
-            raise KeyConfigError(f"{field}.{name}: {type(value).__name__ if value else repr(value)} is empty or not a string; omit it or set it "
+            raise KeyConfigError(f"{field}.{name}: {value!r} is empty or not a string; omit it or set it "
                                  f"to null for an unauthenticated link")
     if key_file and key_env:
         raise KeyConfigError(f"{field}: give key_file or key_env, not both")
