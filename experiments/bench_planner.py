@@ -109,7 +109,6 @@ def main(argv=None) -> int:
     import networkx as nx
 
     from pushjax.planning import frontier
-    from pushjax.planning.lattice import COST_UNIT
     from pushjax.planning.planner import planner_from_settings
     from pushjax.settings import Settings
 
@@ -122,6 +121,7 @@ def main(argv=None) -> int:
     planner = planner_from_settings(settings, grid=grid)
     prep_s = time.perf_counter() - t0
     lat = planner.lattice
+    unit = lat.unit  # m per integer cost unit
     # the heuristic table alone, built afresh (construction above also built it, inside prep_s)
     radius = frontier.goal_radius_cells(settings.planner.goal_tolerance / args.resolution)
     t0 = time.perf_counter()
@@ -197,8 +197,8 @@ def main(argv=None) -> int:
         row = {"query": q, "start": list(start), "goal": list(goal), "cost_m": res.cost, "iterations": res.iterations,
                "expansions": int(answer[4]), "jax_plan_ms": 1e3 * statistics.median(times),
                "jax_query_ms": 1e3 * statistics.median(query),
-               "heapq_ms": 1e3 * hq_s, "heapq_cost_m": None if hq is None else hq * COST_UNIT,
-               "heapq_table_ms": 1e3 * hq_t_s, "heapq_table_cost_m": None if hq_t is None else hq_t * COST_UNIT}
+               "heapq_ms": 1e3 * hq_s, "heapq_cost_m": None if hq is None else hq * unit,
+               "heapq_table_ms": 1e3 * hq_t_s, "heapq_table_cost_m": None if hq_t is None else hq_t * unit}
         for method, other in others.items():
             ts = []
             for _ in range(args.repeats):
@@ -217,7 +217,7 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             c = nx.astar_path_length(graph, s_state, "goal", heuristic=h_fn, weight="weight")
             row["networkx_ms"] = 1e3 * (time.perf_counter() - t)
-            row["networkx_cost_m"] = c * COST_UNIT
+            row["networkx_cost_m"] = c * unit
             graph.remove_node("goal")
         for key in ["heapq_cost_m", "heapq_table_cost_m", "networkx_cost_m"] + [f"cost_m_{m}" for m in others]:
             if key in row and row[key] is not None and abs(row[key] - res.cost) > 1e-6:
