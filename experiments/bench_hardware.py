@@ -110,7 +110,7 @@ def bench_socket(n: int, key) -> dict:
     """Packets/s over loopback into a receiver thread (recv + handle), sender in this thread."""
     sock = udp.bind_udp(udp.LOOPBACK, 0)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
-    rx = Receiver(ReceiverConfig(max_age=5.0), key)
+    rx = Receiver(ReceiverConfig(timeout=10.0, max_age=5.0), key)  # packets queue up: accept them all
     done = threading.Event()
     stamps = []
 
@@ -136,7 +136,7 @@ def bench_socket(n: int, key) -> dict:
     sender.close()
     handled = len(stamps)
     span = (stamps[-1] - t0) if stamps else float("nan")
-    return {"sent": n, "handled": handled, "accepted": rx.counts["ok"], "authenticated": key is not None,
+    return {"sent": n + 1, "handled": handled,  # n commands and the session's opening STOP "accepted": rx.counts["ok"], "authenticated": key is not None,
             "seconds": span, "packets_per_s": handled / span if stamps else 0.0}
 
 

@@ -310,3 +310,18 @@ def test_sender_killed_with_sigkill_car_stops_within_timeout(tmp_path):
     assert all(r["stopped"] and r["speed"] == 0.0 for r in after if r["mono"] >= first_stop["mono"])
     assert final["trips"] == 1 and final["state"] == "tripped"
     assert "sigkill-test-key" not in "".join(car_proc.lines)  # the key is never printed
+
+
+def test_link_benchmark_runs_end_to_end(tmp_path):
+    """A short run of experiments/bench_hardware.py (it broke once when the receiver's checks grew)."""
+    import json
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    import bench_hardware
+
+    assert bench_hardware.main(["--rates", "50", "--duration", "0.5", "--packets", "300", "--out", str(tmp_path)]) in (0, None)
+    out = json.loads((tmp_path / "bench_hardware.json").read_text())
+    assert out["control_loop"][0]["cycles"] > 0 and out["control_loop"][0]["car_accepted"] > 0
+    assert all(row["accepted"] == row["sent"] for row in out["socket"])  # every queued packet accepted
