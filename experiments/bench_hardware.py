@@ -136,7 +136,8 @@ def bench_socket(n: int, key) -> dict:
     sender.close()
     handled = len(stamps)
     span = (stamps[-1] - t0) if stamps else float("nan")
-    return {"sent": n + 1, "handled": handled,  # n commands and the session's opening STOP "accepted": rx.counts["ok"], "authenticated": key is not None,
+    # sent: n commands and the session's opening STOP
+    return {"sent": n + 1, "handled": handled, "accepted": rx.counts["ok"], "authenticated": key is not None,
             "seconds": span, "packets_per_s": handled / span if stamps else 0.0}
 
 
