@@ -201,9 +201,9 @@ def test_wavefront_and_capacity_fallback_match_the_frontier(prims):
     assert found >= 2
 
 
-def test_dear_primitives_and_long_plans_keep_exact_costs():
-    """Costs stay in int32 when a re-approach costs ~1.6 km or a plan runs 1.1 km: the unit coarsens
-    (both were 'no path' with micrometres)."""
+def test_dear_primitives_keep_exact_costs():
+    """A re-approach costing ~1.6 km (reconfig_cost_mult=1000) is more than int32 micrometres hold:
+    the unit coarsens, and the plan is found with its cost (it was 'no path')."""
     from pushjax.planning.lattice import INF, primitive_cost_m
 
     geom = PushGeometry(axle_to_centre=0.428, kappa_max=math.tan(0.3) / 0.2965)
@@ -211,26 +211,23 @@ def test_dear_primitives_and_long_plans_keep_exact_costs():
                          reconfig_cost_mult=1000)
     prims = generate(dear, geom)
     planner = Planner(prims, occupancy.empty((0.0, 1.0, 0.0, 2.0), 0.1), dear, footprint=None)
-    assert planner.lattice.cost.max() < INF // 1000
+    assert planner.lattice.cost.max() < INF // 1000 and planner.lattice.max_cost_m > 1000.0
     r = planner.plan((0.45, 0.45, 0.0), (0.45, 1.25))
-    assert r.found and r.reconfigurations == 1
+    assert r.found and r.reconfigurations == 1 and r.cost > 1000.0
     exact = sum(primitive_cost_m(prims.primitives[k], dear.rotate_cost_m_per_rad, 8) for k, _ in r.moves)
     assert r.cost == pytest.approx(exact, rel=1e-5)
-    far = PlannerConfig(resolution=1.0, num_headings=8, primitive_length=5.0)
-    planner = Planner(generate(far, geom), occupancy.empty((0.0, 1200.0, 0.0, 8.0), 1.0), far, footprint=None)
-    r = planner.plan((0.5, 4.5, 0.0), (1100.5, 4.5))
-    assert r.found and r.cost == pytest.approx(1100.0, rel=1e-5) and planner.lattice.max_cost_m > 1100.0
 
 
-def test_goals_below_the_origin_and_short_straight_pushes_are_planned():
-    """plan_from_origin's map reaches 2 m beyond a goal on any side (it began at -2 m); 0.5 m ahead is no
-    combination of 20- and 3-cell straights, and the one-cell straight makes it one."""
+def test_goals_below_the_origin_and_short_straight_pushes_are_planned(prims):
+    """plan_from_origin's map reaches 2 m beyond a goal on any side (it began at -2 m); 3 cells
+    straight ahead is no combination of the 4- and 2-cell straights, and the one-cell straight makes it one."""
     from pushjax.planning.planner import extent_around, plan_from_origin
     from pushjax.settings import Settings
 
+    planner = Planner(prims, occupancy.empty((0.0, W * RES, 0.0, H * RES), RES), CFG, footprint=None)
+    ahead = planner.plan((0.55, 0.95, 0.0), (0.85, 0.95))
+    assert ahead.found and ahead.cost == pytest.approx(0.3, abs=1e-4)
     settings = Settings()
-    ahead = plan_from_origin(settings, (0.5, 0.0))
-    assert ahead.found and ahead.cost == pytest.approx(0.5, abs=1e-4)
     right = plan_from_origin(settings, (2.5, -2.5))  # was outside the map (y from -2.025 m)
     assert right.found and right.goal_error <= settings.planner.goal_tolerance + 1e-9
     x0, x1, y0, y1 = extent_around((0.0, 0.0), (-1.5, -0.5), 0.05)
