@@ -17,14 +17,21 @@ def _path(path) -> np.ndarray:
     return path
 
 
-def distance_to_path(points: np.ndarray, path: np.ndarray) -> np.ndarray:
-    """Distance (m) of each of ``points (T, 2)`` to the polyline ``path (M, 2+)``, M >= 2."""
+def distance_to_path(points: np.ndarray, path: np.ndarray, chunk: int = 256) -> np.ndarray:
+    """Distance (m) of each of ``points (T, 2)`` to the polyline ``path (M, 2+)``, M >= 2. Points go
+    ``chunk`` at a time, so memory stays ``chunk x M`` however long the log (an arc sampled every
+    2 mm has ~8000 points)."""
     path = _path(path)
     a, b = path[:-1, :2], path[1:, :2]
     ab = b - a
-    p = np.asarray(points, dtype=np.float64)[:, None, :]
-    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
+    ab2 = np.maximum(np.sum(ab * ab, -1), 1e-12)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    out = np.empty(len(pts))
+    for lo in range(0, len(pts), chunk):
+        p = pts[lo: lo + chunk, None, :]
+        t = np.clip(np.sum((p - a) * ab, -1) / ab2, 0.0, 1.0)
+        out[lo: lo + chunk] = np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
+    return out
 
 
 def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, lost: bool,

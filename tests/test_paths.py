@@ -116,5 +116,8 @@ def test_metrics_refuse_paths_of_one_point_and_empty_logs():
     with pytest.raises(ValueError, match="at least two points"):
         metrics.distance_to_path(np.zeros((3, 2)), [[0.0, 0.0]])
     np.testing.assert_allclose(metrics.distance_to_path([[0.5, 1.0]], [[0.0, 0.0], [1.0, 0.0]]), [1.0])
+    rng = np.random.default_rng(0)  # chunks of points give what one pass gives
+    pts, path = rng.normal(size=(600, 2)), np.cumsum(rng.normal(size=(40, 2)), axis=0)
+    np.testing.assert_array_equal(metrics.distance_to_path(pts, path, chunk=7), metrics.distance_to_path(pts, path, 10**4))
     with pytest.raises(ValueError, match="T >= 1"):
         metrics.episode_metrics(np.zeros((0, 2)), np.zeros(0), [[0.0, 0.0], [1.0, 0.0]], False)
