@@ -110,6 +110,10 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
             "ms": med * 1e3, "best_ms": best * 1e3}
 
 
+PEER_NEEDS = {"jax-mppi": "pip install jax-mppi; it needs Python 3.12 or newer",
+              "pytorch-mppi": "pip install pytorch-mppi (and torch)"}
+
+
 def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict | None:
     try:
         from jax_mppi import mppi
@@ -192,6 +196,7 @@ def main(argv=None) -> int:
     on_device = args.observations == "device"
     print(f"device: {info}")
     rows = []
+    skipped: dict = {}  # peer -> why it was not timed
 
     def record(r):
         """Keeps, prints and writes a row at once: a run cut short keeps what it measured."""
@@ -208,18 +213,22 @@ def main(argv=None) -> int:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
                 record(ours(m, k, h, args.repeats, on_device=on_device))
             for peer in args.peers.split(","):
-                if not peer:
+                if not peer or peer in skipped:
                     continue
                 try:
                     r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats, on_device)
                 except Exception as e:  # a peer's failure must not hide the other numbers
                     print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
                     r = None
-                if r is not None:
+                    continue
+                if r is None:  # not importable here: said once, and kept in the JSON
+                    skipped[peer] = PEER_NEEDS[peer]
+                    print(f"{peer}: skipped, not importable ({PEER_NEEDS[peer]})")
+                else:
                     record(r)
     print("\nController step latency (ms, median)")
     print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
-    write_json(args.out, "bench_mpc", {"device": info, "rows": rows})
+    write_json(args.out, "bench_mpc", {"device": info, "rows": rows, "skipped_peers": skipped})
     return 0
 
 

@@ -156,8 +156,9 @@ def main(argv=None) -> int:
             semis.append({"radius_m": radius, "steer_rad": steer, **r})
             print(f"  semicircle {radius} m: steer {steer:.3f} rad, DFC {r['dfc_cm']:.2f} cm", flush=True)
 
-    print_table(rows, ["contact", "steer_rad", "speed_m_s", "jitter_rad", "slide_cm_per_m", "slide_cm", "lost",
-                       "stable_limit_rad", "inside_stable_set"])
+    if rows:  # --variants '' runs the semicircles alone
+        print_table(rows, ["contact", "steer_rad", "speed_m_s", "jitter_rad", "slide_cm_per_m", "slide_cm", "lost",
+                           "stable_limit_rad", "inside_stable_set"])
     if semis:
         print("\nOpen-loop constant-steering pushes along the semicircles (0.5 m/s, default contact):")
         print_table(semis, ["radius_m", "steer_rad", "dfc_cm", "slide_cm", "slide_cm_per_m", "lost"])

@@ -118,6 +118,8 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 
         row["device_busy_ms"] = prof.get("busy_us_per_step", float("nan")) / 1e3
         row["kernels"] = prof.get("kernels_per_step")
         row["kernel_profile"] = prof
+        if "error" in prof:
+            print(f"  --profile: {prof['error']} (device kernels are traced on a GPU only)")
         for k in prof.get("top", []):
             print(f"  {k['us_per_step']:8.1f} us  x{k['calls_per_step']:<5.3g} {k['kernel']}")
         print("  host events (nested ones overlap):")

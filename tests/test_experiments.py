@@ -179,3 +179,10 @@ def test_merge_refuses_what_is_not_a_report_of_the_same_setting(tmp_path):
     for budget in ("0", "nan", "-1"):
         with pytest.raises(SystemExit):
             thesis.main(["--budget-min", budget, "--out", str(tmp_path / "b")])
+
+
+def test_print_table_of_no_rows_prints_the_header(capsys):
+    from _common import print_table
+
+    print_table([], ["contact", "slide_cm"])
+    assert capsys.readouterr().out.split("\n")[0].split() == ["contact", "slide_cm"]
