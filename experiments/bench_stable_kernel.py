@@ -89,9 +89,8 @@ def main(argv=None) -> int:
         k, h = (int(v) for v in size.split("x"))
         rows += case(k, h, setups, args.repeats)
     print("\nStable model: sample, roll out and score K candidates (ms, median)")
-    columns = [c for c in ("K", "H", "impl", "block", "warps", "unroll", "ms", "max_rel_diff")
-               if any(c in r for r in rows)]  # the XLA row has no launch setup: take every row's columns
-    print_table(rows, columns + [c for c in dict.fromkeys(k for r in rows for k in r) if c not in columns])
+    # every row's columns, not the first row's: the XLA row has no launch setup
+    print_table(rows, list(dict.fromkeys(k for r in rows for k in r)))
     write_json(args.out, "bench_stable_kernel", {"device": info, "rows": rows})
     return 0
 

@@ -97,14 +97,8 @@ def _check_seq(seq: int) -> None:
         raise ValueError(f"seq={seq!r} must be an integer in [0, 2**64 - 1]")
 
 
-def _check_key(key: Optional[bytes]) -> None:
-    if key is not None and (not isinstance(key, (bytes, bytearray)) or len(key) == 0):
-        raise ValueError("key must be non-empty bytes or None")
-    check_key_bytes(key)
-
-
 def _seal(header_flags: int, magic: bytes, body: bytes, key: Optional[bytes]) -> bytes:
-    _check_key(key)
+    check_key_bytes(key)
     if header_flags & ~KNOWN_FLAGS:
         raise ValueError(f"flags={header_flags:#x} holds unknown bits; known bits {KNOWN_FLAGS:#x}")
     flags = (header_flags | FLAG_AUTH) if key is not None else (header_flags & ~FLAG_AUTH)

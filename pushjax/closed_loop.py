@@ -607,12 +607,10 @@ def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dic
 def _end_reason(success: bool, lost: int, overshot: bool, finished: bool) -> str:
     """Why a loop ended: "none" at the goal, else the simulator's lost reason, :data:`OVERSHOT`,
     :data:`TIME_LIMIT` (block kept but the goal not reached in time) or :data:`UNFINISHED`."""
-    if lost:
-        return LOST_REASONS[lost]
+    if lost or success:
+        return LOST_REASONS[lost]  # "none" at the goal
     if overshot:
         return OVERSHOT
-    if success:
-        return LOST_REASONS[lost]
     return TIME_LIMIT if finished else UNFINISHED
 
 
