@@ -12,7 +12,7 @@ import importlib
 import json
 import sys
 
-from pushjax import config as config_lib
+from pushjax import config as config_lib, outputs
 
 # Modules that add subcommands, in the order they appear in --help.
 COMMAND_MODULES = (
@@ -107,10 +107,14 @@ def main(argv=None) -> int:
         return int(args.handler(args) or 0)
     except config_lib.ConfigError as e:
         print(f"pushjax: config error: {e}", file=sys.stderr)
+        outputs.remove_created_if_empty()
         return 2
     except (ValueError, OSError) as e:  # OSError: a path that is missing, not a directory, refused...
         print(f"pushjax: error: {e}", file=sys.stderr)
+        outputs.remove_created_if_empty()
         return 2
+    finally:
+        outputs.forget_created()  # a later main() in this process removes only what it made
 
 
 if __name__ == "__main__":

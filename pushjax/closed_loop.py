@@ -428,6 +428,7 @@ class ClosedLoop:
                     Variations(offset=[offset], heading=[heading])
                 except ValueError as e:
                     raise ValueError(str(e).replace("Variations.", "").replace("[0]", "")) from None
+                self._check_offsets([offset])
                 env_state = self.env.reset(heading, offset)
             state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed,
                                          limit=int(limits[0])))
@@ -438,7 +439,20 @@ class ClosedLoop:
         if env_state is not None or env_model is not None:
             raise ValueError("env_state and env_model apply to a single loop; batched loops start from resets "
                              "and take their physics from variations")
+        self._check_offsets(variations.column("offset", 0.0))
         return self._run_batch(references, variations, params, limits, progress, stop)
+
+    def _check_offsets(self, offsets) -> None:
+        """Raises ValueError for a start offset whose block centre lies off this scene's bumper (the
+        Variations bounds allow +-0.2 m, for any bumper; this one may be shorter)."""
+        half = 0.5 * self.env.scene.bumper_length
+        offsets = np.asarray(offsets, dtype=np.float64)
+        bad = ~(np.abs(offsets) < half)
+        if bad.any():
+            i = int(np.argmax(bad))
+            where = f"offset[{i}]" if offsets.size > 1 else "offset"
+            raise ValueError(f"{where}={offsets[i]:g} m puts the block off the bumper: it must lie within "
+                             f"+-{half:g} m (half of scene.bumper_length={self.env.scene.bumper_length} m)")
 
     def _limits(self, max_time, loops: Optional[int]) -> np.ndarray:
         """Control periods allowed per loop, (1,) or (B,), from ``max_time`` (s, one or one per loop)."""

@@ -116,7 +116,8 @@ def _print(result: dict, as_json: bool) -> None:
         print(json.dumps(result, indent=2))
     else:
         print(f"{result['controller']} on {result['path']}: success={result['success']} "
-              f"PTE={100 * result['pte_m']:.2f} cm DFC={100 * result['dfc_m']:.2f} cm "
+              f"PTE={100 * result['pte_m']:.2f}+-{100 * result['pte_std_m']:.2f} cm "
+              f"DFC={100 * result['dfc_m']:.2f}+-{100 * result['dfc_std_m']:.2f} cm "
               f"goal error={100 * result['goal_error_m']:.2f} cm ({result['lost_reason']}); "
               f"wrote {result['plot']}")
 

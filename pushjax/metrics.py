@@ -1,13 +1,23 @@
 """Metrics of thesis section 5.1: success, path tracking error (PTE), distance from centre (DFC).
 
-* success: the block ends within ``tolerance`` (3 cm) of the goal without losing the bumper contact;
+* success: the block ends within ``tolerance`` (3 cm) of the goal without losing the bumper contact,
+  having followed the path to its end (a path that ends where it starts, or passes by its own end, is
+  not done by staying there);
 * PTE: mean over time of the distance from the block's centre to the reference path, m;
 * DFC: mean over time of |offset of the block's centre along the bumper from its centre|, m.
+
+Each run also gets the standard deviation over time of both (``pte_std_m``, ``dfc_std_m``);
+:func:`aggregate` gives means and standard deviations over runs (thesis Tables 5.1-5.4).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from pushjax.paths import END_LAG
+
+TRACK_BACK, TRACK_AHEAD = 0.25, 1.0  # m: the window of :func:`path_progress`, as the MPC tracks its own
+TRACK_SPACING = 0.01  # m: path_progress resamples finer paths to this, and skips smaller moves
 
 
 def _path(path) -> np.ndarray:
@@ -34,16 +44,61 @@ def distance_to_path(points: np.ndarray, path: np.ndarray, chunk: int = 256) -> 
     return out
 
 
+def path_progress(points: np.ndarray, path: np.ndarray) -> float:
+    """Arc length (m) along the polyline ``path (M, 2+)`` that ``points (T, 2)``, in time order, reach.
+
+    Tracked as the MPC tracks its own progress: each point moves the progress to its nearest place on
+    the path between ``TRACK_BACK`` m behind and ``TRACK_AHEAD`` m (plus the point's distance from
+    the one before, for sparse logs) ahead of the progress so far, which never decreases. Where the
+    path passes near itself (a loop closing on its start, a U-turn), a point is so credited with the
+    stretch it is following, not with the one it happens to be near."""
+    path = _path(path)[:, :2]
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
+    if cum[-1] > 0 and len(path) > cum[-1] / TRACK_SPACING:  # finer than needed: resampled, for speed
+        grid = np.linspace(0.0, cum[-1], int(np.ceil(cum[-1] / TRACK_SPACING)) + 1)
+        path = np.column_stack([np.interp(grid, cum, path[:, 0]), np.interp(grid, cum, path[:, 1])])
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    seg = np.linalg.norm(ab, axis=-1)
+    start = np.concatenate([[0.0], np.cumsum(seg)])[:-1]  # (M-1,) arc length where each segment starts
+    ab2 = np.maximum(seg ** 2, 1e-12)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    progress, last = 0.0, None
+    for k, p in enumerate(pts):
+        step = 0.0 if last is None else float(np.hypot(*(p - last)))
+        if last is not None and step < TRACK_SPACING and k < len(pts) - 1:  # too small a move to search
+            continue
+        ahead = TRACK_AHEAD + step
+        last = p
+        lo = max(int(np.searchsorted(start, progress - TRACK_BACK, side="right")) - 1, 0)
+        hi = int(np.searchsorted(start, progress + ahead, side="right"))
+        t = np.clip(np.sum((p - a[lo:hi]) * ab[lo:hi], -1) / ab2[lo:hi], 0.0, 1.0)
+        d = np.linalg.norm(p - (a[lo:hi] + t[:, None] * ab[lo:hi]), axis=-1)
+        i = int(np.argmin(d))
+        s = np.clip(start[lo + i] + t[i] * seg[lo + i], progress - TRACK_BACK, progress + ahead)
+        progress = max(progress, float(s))
+    return progress
+
+
 def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, lost: bool,
                     tolerance: float = 0.03) -> dict:
-    """Metrics of one closed-loop run: ``block_xy (T, 2)``, ``slide (T,)`` m, reference ``path (M, 2+)``."""
+    """Metrics of one closed-loop run: ``block_xy (T, 2)``, ``slide (T,)`` m, reference ``path (M, 2+)``.
+    ``reached_end``: the block's :func:`path_progress` came within ``tolerance`` + 0.25 m of the path's
+    length (the margin a tracker may lag by); success needs it, besides ending near the goal."""
     block_xy, path = np.asarray(block_xy, dtype=np.float64), _path(path)
     if block_xy.ndim != 2 or block_xy.shape[1] != 2 or len(block_xy) < 1:
         raise ValueError(f"block_xy must be (T, 2) with T >= 1, got shape {block_xy.shape}")
+    slide = np.asarray(slide, dtype=np.float64)
+    if slide.shape != (len(block_xy),):
+        raise ValueError(f"slide must be ({len(block_xy)},), one value per block position, got shape {slide.shape}")
     goal_error = float(np.linalg.norm(block_xy[-1] - path[-1, :2]))
-    return {"success": bool(goal_error <= tolerance and not lost),
-            "pte_m": float(np.mean(distance_to_path(block_xy, path))),
-            "dfc_m": float(np.mean(np.abs(slide))),
+    length = float(np.sum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1)))
+    reached_end = path_progress(block_xy, path) >= length - (tolerance + END_LAG)
+    track = distance_to_path(block_xy, path)
+    return {"success": bool(goal_error <= tolerance and not lost and reached_end), "reached_end": bool(reached_end),
+            "pte_m": float(np.mean(track)), "pte_std_m": float(np.std(track)),
+            "dfc_m": float(np.mean(np.abs(slide))), "dfc_std_m": float(np.std(np.abs(slide))),
             "goal_error_m": goal_error, "lost_contact": bool(lost)}
 
 

@@ -4,6 +4,11 @@
     state = mpc.init()
     command, state, info = mpc.step(state, history, reference)   # one jitted call, never recompiles
 
+or, in functional form (the state knows the controller that made it):
+
+    state = pushjax.mpc.init(MPCConfig(), model, params, scene)
+    command, state, info = pushjax.mpc.step(state, history, reference)
+
 Each step consumes the state passed in (``donate_state``, on by default: its buffers hold the new
 state, which on a GPU keeps the step's CUDA graph pointed at the same memory); keep the returned one.
 
@@ -126,6 +131,8 @@ class MPCState(struct.PyTreeNode):
     key: jax.Array       # PRNG key
     progress: jax.Array  # () m along the reference reached so far (never decreases)
     model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
+    # The MPC that made this state (static: part of the tree's structure, so never traced), for step().
+    controller: Any = struct.field(pytree_node=False, default=None)
 
 
 class ObstacleMap(struct.PyTreeNode):
@@ -159,14 +166,17 @@ class MPCInfo(struct.PyTreeNode):
     waypoint: jax.Array        # (3,) lookahead waypoint (first horizon step's reference)
     predicted_block: jax.Array  # (H, 3) best candidate's block poses in the world
     predicted_car: jax.Array   # (H, 3) best candidate's car poses
-    plan: jax.Array            # (H, 2) best (lattice) or weighted (mppi/cem) control sequence
+    plan: jax.Array            # (H, 2) the plan sent: best (lattice; cem: the better of the final mean
+    #                            and the warm start) or MPPI-weighted control sequence
     progress: jax.Array        # () m along the reference
 
 
 def steer_bounds(config: MPCConfig, scene=None) -> tuple[float, float]:
-    """(min, max) steering in rad: the car's limit, or the stable push set for ``scene``."""
+    """(min, max) steering in rad: ``max_steer``, capped by ``scene``'s car limit where a scene is
+    given (planning beyond what the car can steer wastes candidates), or the stable push set."""
     if config.steer_set == "car":
-        return -config.max_steer, config.max_steer
+        lim = config.max_steer if scene is None else min(config.max_steer, scene.car.max_steer)
+        return -lim, lim
     from pushjax import mechanics
     from pushjax.sim.scene import SceneConfig
 
@@ -234,6 +244,9 @@ def check_history(history: History) -> None:
     or NaN / inf in host (NumPy) fields. Fields already on the device are checked for shape only:
     checking their values would copy them to the host at every call. Non-finite device values make
     every rollout non-finite, so the step stops the car (``info.stopped``)."""
+    if not isinstance(history, History):
+        raise ValueError(f"the observation must be a pushjax.models.base.History (History.from_arrays builds one "
+                         f"from arrays), got {type(history).__name__}")
     for name, ndim, want in _HISTORY_FIELDS:  # runs at every call: kept lean
         value = getattr(history, name)
         if isinstance(value, jax.core.Tracer):
@@ -257,7 +270,10 @@ def check_history(history: History) -> None:
                          f"number, at least one (History.from_arrays pads them)")
     length = history.length
     if not isinstance(length, (jax.Array, jax.core.Tracer)):
-        n = int(np.asarray(length))
+        value = np.asarray(length)
+        if value.shape != () or value.dtype.kind not in "iuf" or not np.isfinite(value) or value != np.floor(value):
+            raise ValueError(f"observation length={length!r} must be a whole number of valid rows")
+        n = int(value)
         if not 1 <= n <= rows:
             raise ValueError(f"observation length={n} must count the valid rows, 1 to {rows}: a history "
                              f"without a current pose cannot be controlled")
@@ -270,6 +286,45 @@ def check_not_consumed(state: MPCState) -> None:
             raise ValueError("this MPCState was consumed by an earlier mpc.step (mpc.donate_state=true reuses its "
                              "buffers): pass the state that step returned, or set mpc.donate_state=false to keep "
                              "every state usable")
+
+
+def check_reference(reference: Reference) -> None:
+    """Raises ValueError if a :class:`Reference` (one built by hand, not by ``from_points``) has
+    points other than ``(M >= 2, 3)``, arc lengths other than ``(M,)``, or non-finite or non-positive
+    length. Its values are read from the device, so :meth:`MPC.step` checks each new Reference once."""
+    shape, s_shape = tuple(np.shape(reference.points)), tuple(np.shape(reference.s))
+    if len(shape) != 2 or shape[1] != 3 or shape[0] < 2:
+        raise ValueError(f"reference points have shape {shape}; expected (M, 3) with at least two points "
+                         f"(Reference.from_points builds them)")
+    if s_shape != shape[:1] or np.shape(reference.length) != ():
+        raise ValueError(f"reference arc lengths have shape {s_shape} and its length {np.shape(reference.length)}; "
+                         f"expected ({shape[0]},) and ()")
+    if any(isinstance(v, jax.core.Tracer) for v in (reference.points, reference.s, reference.length)):
+        return
+    points, s, length = (np.asarray(v, np.float64) for v in (reference.points, reference.s, reference.length))
+    if not (np.isfinite(points).all() and np.isfinite(s).all() and np.isfinite(length)):
+        raise ValueError("reference holds NaN or inf")
+    if not length > 0 or np.any(np.diff(s) <= 0):
+        raise ValueError(f"reference has length {float(length):g} m and arc lengths that do not increase: "
+                         f"it must be a path of positive length (Reference.from_points builds one)")
+
+
+def init(config: MPCConfig, model: PushModel, params: Any = None, scene=None,
+         obstacles: Optional["ObstacleMap"] = None, *, key: Optional[jax.Array] = None,
+         history: Optional[History] = None) -> MPCState:
+    """Functional form of ``MPC(config, model, params, scene, obstacles).init(key, history)``: the first
+    state of a new controller, which the state carries (``state.controller``) for :func:`step`. Build
+    it once: each call compiles a new controller; its steps never recompile."""
+    return MPC(config, model, params, scene, obstacles).init(key, history)
+
+
+def step(state: MPCState, observation: History, reference, params=None):
+    """Functional form of ``state.controller.step(state, observation, reference)``: ``(command (2,) =
+    (speed m/s, steer rad), new state, info)``; ``reference`` is a :class:`Reference` or path points."""
+    if not isinstance(state, MPCState) or not isinstance(state.controller, MPC):
+        raise ValueError("pushjax.mpc.step needs a state made by pushjax.mpc.init or MPC.init (and then "
+                         "returned by step), which carries its controller")
+    return state.controller.step(state, observation, reference, params)
 
 
 def pinned_host_shardings():
@@ -330,6 +385,7 @@ class MPC:
         self._step = jax.jit(self._step_impl, donate_argnums=self._donate)
         self._step_packed = self._jit_packed_step()
         self._host_memory_unproven = config.command_on_host or config.pinned_observation
+        self._checked_reference = None  # the last Reference that check_reference passed
 
     @property
     def _donate(self) -> tuple[int, ...]:
@@ -382,7 +438,8 @@ class MPC:
                                    control=jnp.roll(jnp.asarray(history.control), 1, axis=0),
                                    length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
             carry = self.model.init(self.params if params is None else params, prev)
-        state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry)
+        state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry,
+                         controller=self)
         if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
             state = jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), state)
         if self._single_device_host_output or self._observation_sharding is not None:
@@ -506,15 +563,21 @@ class MPC:
                 cands = self.clip(mean[None] + std[None] * jax.random.normal(k, (c.samples, c.horizon, 2)))
                 cands = cands.at[0].set(mean)
                 costs, _ = evaluate(cands)
-                elite = cands[jnp.argsort(costs)[: c.cem_elites]]
-                return (elite.mean(0), jnp.maximum(elite.std(0), 1e-3)), None
+                order = jnp.argsort(costs)[: c.cem_elites]
+                # Only finite rollouts are elites; with none, the distribution stays as it was.
+                ok = jnp.isfinite(costs[order]).astype(cands.dtype)[:, None, None]
+                n = ok.sum()
+                elite = cands[order]
+                new_mean = jnp.sum(elite * ok, 0) / jnp.maximum(n, 1.0)
+                new_std = jnp.sqrt(jnp.sum(ok * (elite - new_mean) ** 2, 0) / jnp.maximum(n, 1.0))
+                return (jnp.where(n > 0, new_mean, mean), jnp.where(n > 0, jnp.maximum(new_std, 1e-3), std)), None
 
             std0 = jnp.tile(jnp.array([max(c.speed_std, 1e-3), c.steer_std], jnp.float32), (c.horizon, 1))
             (mean, _), _ = jax.lax.scan(iteration, (state.nominal, std0), jax.random.split(sub, c.cem_iterations))
             cands = jnp.concatenate([mean[None], state.nominal[None]], axis=0)
             costs, pick = evaluate(cands)
-            best = jnp.argmin(costs)
-            plan = cands[0]
+            best = jnp.argmin(costs)  # the mean, unless the warm start rolls out better (or only it is finite)
+            plan = cands[best]
         num_valid = jnp.sum(jnp.isfinite(costs))
         stopped = num_valid == 0
         plan = jnp.where(stopped, jnp.zeros_like(plan), self.clip(plan))
@@ -523,8 +586,8 @@ class MPC:
         car_best, block_best = pick(best)
         info = MPCInfo(best_cost=costs[best], num_valid=num_valid, stopped=stopped, waypoint=ref[0],
                        predicted_block=block_best, predicted_car=car_best, plan=plan, progress=progress)
-        return command, MPCState(nominal=nominal.astype(jnp.float32), key=key, progress=progress,
-                                 model_carry=carry if self.streaming else None), info
+        return command, state.replace(nominal=nominal.astype(jnp.float32), key=key, progress=progress,
+                                      model_carry=carry if self.streaming else None), info
 
     def step(self, state: MPCState, history: History, reference: Reference, params=None):
         """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``. With
@@ -535,8 +598,16 @@ class MPC:
         if np.shape(state.nominal) != (self.config.horizon, 2):
             raise ValueError(f"state plans {np.shape(state.nominal)[0]} steps but this MPC's horizon is "
                              f"{self.config.horizon}: pass the state this MPC's init() made")
+        rows = np.shape(history.block_rel)[0]
+        if rows != max(1, self.model.history_size):
+            raise ValueError(f"observation has {rows} rows; the {self.model.name} model reads "
+                             f"{max(1, self.model.history_size)} (History.from_arrays(..., size="
+                             f"model.history_size) pads or trims to that)")
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
+        elif reference is not self._checked_reference:  # reads the device once per new Reference
+            check_reference(reference)
+            self._checked_reference = reference
         params = self.params if params is None else self.prepare_params(params)
         if history.sim_state is None and all(isinstance(getattr(history, f), np.ndarray)
                                              for f in ("block_rel", "control", "length", "car")):

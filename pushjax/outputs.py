@@ -13,6 +13,7 @@ def make_out_dir(out, flag: str = "--out") -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{flag} {out} is a file, not a directory")
+    missing = [d for d in (out, *out.parents) if not d.exists()]
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -22,7 +23,28 @@ def make_out_dir(out, flag: str = "--out") -> Path:
             pass
     except OSError as e:
         raise ValueError(f"{flag} {out}: cannot write into the directory ({e.strerror or e})") from None
+    _CREATED.extend(missing)  # innermost first
     return out
+
+
+_CREATED: list[Path] = []  # directories make_out_dir created, for remove_created_if_empty
+
+
+def remove_created_if_empty() -> None:
+    """Removes the directories that :func:`make_out_dir` created and that are still empty, so a
+    command that fails before writing anything leaves no trace (a directory that held files before,
+    or holds any now, stays)."""
+    while _CREATED:
+        d = _CREATED.pop(0)
+        try:
+            d.rmdir()  # only an empty directory goes
+        except OSError:
+            pass
+
+
+def forget_created() -> None:
+    """Forgets the directories :func:`make_out_dir` created (a command ended; they are its results)."""
+    _CREATED.clear()
 
 
 def check_out_file(path, flag: str = "--out") -> Path:

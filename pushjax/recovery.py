@@ -356,7 +356,8 @@ def _metrics(phases, goal, success, attempts, dt) -> dict:
     steps = sum(len(p["log"]["car"]) for p in phases if p.get("log") is not None)
     return {"success": success, "attempts": attempts, "pushes": len(pushes),
             "goal_error_m": float(np.hypot(*(last["block"][-1, :2] - goal))),
-            "pte_m": float(dist.mean()), "dfc_m": float(np.abs(slide).mean()),
+            "pte_m": float(dist.mean()), "pte_std_m": float(dist.std()),
+            "dfc_m": float(np.abs(slide).mean()), "dfc_std_m": float(np.abs(slide).std()),
             "first_push": pushes[0]["metrics"], "time_s": steps * dt,
             "phases": [{"kind": p["kind"], "steps": len(p["log"]["car"]) if p.get("log") is not None else 0,
                         **({"lost_reason": p["log"]["lost_reason"], "success": p["log"]["success"]}

@@ -46,6 +46,8 @@ def test_a_path_that_passes_its_own_goal_is_pushed_to_its_end(loop):
     circle = np.column_stack([0.5 * np.sin(t), 0.5 * (1 - np.cos(t))])
     log = loop.run(Reference.from_points(circle), max_time=1.0)[0]
     assert not log["success"] and log["steps"] >= 50  # pushed on for the whole second
+    m = score(log, circle)  # the metric agrees: near the goal, but the circle was not driven
+    assert not m["success"] and not m["reached_end"]
     ref = Reference.from_points(circle)
     assert bool(ref.near_end(ref.length - 0.1, 0.03)) and not bool(ref.near_end(0.0, 0.03))
 
@@ -218,6 +220,11 @@ def test_per_loop_references_and_limits_are_validated(loop):
                             ({"heading": float("inf")}, "heading=inf")):
         with pytest.raises(ValueError, match=message):  # a single loop is checked like a batch
             loop.run(ref, max_time=0.1, **kwargs)
+    # Within Variations' bounds for any bumper, but off this scene's (half of 0.225 m): refused.
+    with pytest.raises(ValueError, match=r"offset=0.15 m puts the block off the bumper: it must lie within \+-0.1125"):
+        loop.run(ref, offset=0.15, max_time=0.1)
+    with pytest.raises(ValueError, match="offset\\[1\\]=-0.12 m puts the block off the bumper"):
+        loop.run(ref, variations=Variations(offset=[0.0, -0.12]), max_time=0.1)
 
 
 def test_variations_are_validated():
@@ -256,9 +263,34 @@ def test_metrics_against_direct_computation():
     np.testing.assert_allclose(metrics.distance_to_path(pts, path), [0.2, 0.3, np.hypot(1, 1), 1.0])
     m = metrics.episode_metrics(np.array([[0, 0], [1.0, 0.98]]), np.array([0.01, -0.03]), path, lost=False)
     assert m["success"] and np.isclose(m["dfc_m"], 0.02) and np.isclose(m["goal_error_m"], 0.02)
+    assert np.isclose(m["dfc_std_m"], 0.01) and m["pte_m"] == 0.0 and m["pte_std_m"] == 0.0
+    off = metrics.episode_metrics(pts[:2], np.zeros(2), path, lost=False)  # 0.2 and 0.3 m off the path
+    assert np.isclose(off["pte_m"], 0.25) and np.isclose(off["pte_std_m"], 0.05)
     assert not metrics.episode_metrics(np.array([[1.0, 1.0]]), np.zeros(1), path, lost=True)["success"]
     agg = metrics.aggregate([m, {**m, "success": False, "pte_m": 0.0}])
     assert agg["successes"] == 1 and agg["success_rate"] == 0.5
+
+
+def test_success_needs_the_path_followed_to_its_end():
+    t = np.linspace(0.0, 2 * np.pi, 400)
+    circle = np.column_stack([np.sin(t), 1 - np.cos(t)])  # ends where it starts
+    staying = np.zeros((50, 2)) + 0.01
+    m = metrics.episode_metrics(staying, np.zeros(50), circle, lost=False)
+    assert m["goal_error_m"] < 0.03 and not m["reached_end"] and not m["success"]
+    rng = np.random.default_rng(0)
+    driven = circle[::3] + rng.normal(0, 0.005, (len(circle[::3]), 2))
+    m = metrics.episode_metrics(driven, np.zeros(len(driven)), circle, lost=False)
+    assert m["reached_end"] and m["success"]
+    assert metrics.path_progress(driven[:70], circle) == pytest.approx(70 * 3 * 2 * np.pi / 399, abs=0.05)
+    # A hairpin whose end lies 4 cm beside its start: a block that stays at the start has not pushed it.
+    hairpin = np.concatenate([np.column_stack([np.linspace(0, 1, 50), np.zeros(50)]),
+                              np.column_stack([np.linspace(1, 0, 50), np.full(50, 0.04)])])
+    assert not metrics.episode_metrics(np.zeros((5, 2)) + [0.0, 0.03], np.zeros(5), hairpin, False)["success"]
+    # Sparse logs are credited with the path between their rows (here 1.4 m apart).
+    corner = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    assert metrics.episode_metrics(np.array([[0.0, 0.0], [1.0, 0.99]]), np.zeros(2), corner, False)["success"]
+    with pytest.raises(ValueError, match="slide must be \\(2,\\)"):
+        metrics.episode_metrics(np.zeros((2, 2)), np.zeros(3), corner, False)
 
 
 @pytest.mark.slow

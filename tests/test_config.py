@@ -126,6 +126,13 @@ def test_output_paths_are_checked_before_the_work(tmp_path, monkeypatch, capsys)
     with pytest.raises(ValueError, match="cannot write into the directory"):
         outputs.make_out_dir(tmp_path / "ro")
     monkeypatch.undo()
+    # A command that fails after making its --out leaves no empty directories; one that held files stays.
+    nested = tmp_path / "new" / "deeper"
+    assert main(["run", "--controller", "gp", "--path", "straight:1", "--out", str(nested)]) == 2
+    assert "needs a trained model" in capsys.readouterr().err and not (tmp_path / "new").exists()
+    (tmp_path / "kept").mkdir()
+    assert main(["run", "--controller", "gp", "--path", "straight:1", "--out", str(tmp_path / "kept")]) == 2
+    assert (tmp_path / "kept").is_dir()
     written = save_figure(plt.figure(), tmp_path / "plot")  # no suffix: .png, and the path says so
     assert written == tmp_path / "plot.png" and written.exists()
 

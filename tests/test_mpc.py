@@ -119,6 +119,53 @@ def test_nan_rollouts_are_discarded_and_all_nan_means_stop():
     np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
 
 
+def _replayed(mpc, info, hist, ref):
+    """(cost, block (H, 3)) of rolling ``info.plan`` out again through ``mpc``'s model."""
+    carry = mpc.model.init(mpc.params, jax.tree_util.tree_map(jnp.asarray, hist))
+    plan = jnp.asarray(info.plan)[None]
+    cars, block, rel = mpc.rollouts(mpc.params, carry, jnp.asarray(hist.car), plan)
+    return float(mpc.cost(block, rel, plan, mpc.waypoints(ref, info.progress))[0]), np.asarray(block[0])
+
+
+@pytest.mark.parametrize("samples, elites", [(16, 8), (32, 32), (24, 1)])
+def test_cem_sends_a_finite_rollout_and_reports_the_plan_it_sends(samples, elites):
+    """Elites are finite rollouts only, and the command is the better of the final mean and the warm
+    start: never a plan whose rollout was discarded. ``info`` describes the plan that is sent."""
+    cfg = MPCConfig(scheme="cem", samples=samples, horizon=6, cem_elites=elites, cem_iterations=2, donate_state=False)
+    ref = Reference.from_points(semicircle(2.0))  # turns left, where the model below blows up
+    for model, params in ((NaNModel(dt=cfg.step_dt), jnp.asarray(False)), (StableModel(dt=cfg.step_dt), None)):
+        mpc = MPC(cfg, model, params=params)
+        for seed in range(3):
+            u, _, info = mpc.step(mpc.init(jax.random.PRNGKey(seed)), history(), ref)
+            cost, block = _replayed(mpc, info, history(), ref)
+            assert np.isfinite(cost) and not bool(info.stopped)
+            assert cost == pytest.approx(float(info.best_cost), rel=1e-5, abs=1e-6)
+            np.testing.assert_allclose(np.asarray(info.predicted_block), block, atol=1e-5)
+            np.testing.assert_array_equal(np.asarray(u), np.asarray(info.plan)[0])
+            if isinstance(model, NaNModel):
+                assert np.all(np.asarray(info.plan)[:, 1] <= 0.0)  # no left turn: those rollouts are NaN
+
+
+def test_functional_init_and_step_drive_the_controller_that_made_the_state():
+    from pushjax import mpc as mpc_lib
+
+    cfg = MPCConfig(samples=32, horizon=5)
+    ref = Reference.from_points(semicircle(2.0))
+    state = mpc_lib.init(cfg, StableModel(dt=cfg.step_dt), key=jax.random.PRNGKey(2))
+    controller = state.controller
+    u, state, info = mpc_lib.step(state, history(), ref)
+    assert state.controller is controller and np.isfinite(np.asarray(u)).all() and float(u[0]) > 0
+    for k in range(3):  # the state's controller is static: it never retraces the step
+        u, state, info = mpc_lib.step(state, history(REL + [0, 0.003 * k, 0]), ref)
+    assert controller._step_packed._cache_size() == 1
+    same = MPC(cfg, StableModel(dt=cfg.step_dt))
+    u2, _, _ = same.step(same.init(jax.random.PRNGKey(2)), history(), ref)
+    u1, _, _ = mpc_lib.step(mpc_lib.init(cfg, StableModel(dt=cfg.step_dt), key=jax.random.PRNGKey(2)), history(), ref)
+    np.testing.assert_allclose(np.asarray(u1), np.asarray(u2), atol=1e-7)
+    with pytest.raises(ValueError, match="made by pushjax.mpc.init"):
+        mpc_lib.step(dataclasses.replace(state, controller=None), history(), ref)
+
+
 def test_bad_input_is_refused_before_device_work():
     cfg = MPCConfig()
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
@@ -146,6 +193,36 @@ def test_bad_input_is_refused_before_device_work():
         mpc.step(longer.init(), history(), ref)
     with pytest.raises(ValueError, match="History.from_arrays"):
         mpc.step(mpc.init(), History(block_rel=[list(REL)], control=[[0.0, 0.0]], length=1, car=list(CAR)), ref)
+    for not_a_history in (None, (REL, CAR), {"block_rel": REL}):
+        with pytest.raises(ValueError, match="must be a pushjax.models.base.History"):
+            mpc.step(mpc.init(), not_a_history, ref)
+    rows = np.tile(REL, (2, 1)).astype(np.float32)
+    for length in (np.nan, 1.7, "2", np.array([1, 2])):
+        with pytest.raises(ValueError, match="whole number of valid rows"):
+            mpc.step(mpc.init(), History(rows, np.zeros((2, 2), np.float32), length, CAR), ref)
+    with pytest.raises(ValueError, match="observation has 2 rows; the stable model reads 1"):
+        mpc.step(mpc.init(), History.from_arrays(rows, np.zeros((1, 2)), CAR, size=2), ref)
+
+
+def test_references_built_by_hand_are_checked_once_each():
+    mpc = MPC(MPCConfig(samples=16, horizon=3, donate_state=False), StableModel(dt=0.12))
+    state = mpc.init()
+    good = Reference.from_points(straight(2.0))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    bad = {"at least two points": Reference(points=f32(np.zeros((1, 3))), s=f32(np.zeros(1)), length=f32(0.0)),
+           "expected \\(5,\\) and \\(\\)": Reference(points=f32(np.zeros((5, 3))), s=f32(np.zeros(4)),
+                                                   length=f32(1.0)),
+           "NaN or inf": good.replace(points=good.points.at[3, 0].set(jnp.nan)),
+           "positive length": good.replace(length=f32(0.0)),
+           "do not increase": good.replace(s=jnp.zeros_like(good.s))}
+    for message, ref in bad.items():
+        with pytest.raises(ValueError, match=message):
+            mpc.step(state, history(), ref)
+    with mock.patch("pushjax.mpc.check_reference", wraps=__import__("pushjax.mpc").mpc.check_reference) as checked:
+        for _ in range(3):
+            mpc.step(state, history(), good)
+        mpc.step(state, history(), Reference.from_points(straight(3.0)))
+    assert checked.call_count == 2  # once per new Reference object, not per call
 
 
 def test_learned_models_without_or_with_foreign_params_are_refused_at_construction():
