@@ -75,6 +75,7 @@ _FIELDS = {
     "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
     "seed": (0, False, 2 ** 31 - 1, "seed of the observation noise"),
 }
+VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
 PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
 PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
 

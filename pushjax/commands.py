@@ -25,7 +25,7 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     ax.plot(log["block"][:, 0], log["block"][:, 1], "-", color="tab:orange", lw=2, label="block")
     ax.plot(log["car"][:, 0], log["car"][:, 1], "-", color="tab:blue", lw=1, label="car")
     ax.plot(*path[-1, :2], "k*", ms=12, label="goal")
-    ax.set_aspect("equal")
+    ax.set_aspect("equal", adjustable="datalim")  # a straight path keeps a readable box
     ax.grid(alpha=0.3)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
@@ -111,6 +111,117 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     return result
 
 
+def parse_vary(items) -> dict:
+    """``["offset=-0.02,0,0.02", "mass_scale=0.5,2"]`` -> ``{"offset": [-0.02, 0.0, 0.02], ...}``, the
+    levels of a batched run (:meth:`Variations.grid`). ValueError names a bad item."""
+    from pushjax.closed_loop import VARIATION_FIELDS
+
+    levels = {}
+    for item in items:
+        name, sep, values = item.partition("=")
+        name = name.strip()
+        if not sep or name not in VARIATION_FIELDS:
+            raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,... with FIELD one of {', '.join(VARIATION_FIELDS)}")
+        if name in levels:
+            raise ValueError(f"--vary {name} is given twice; list all its values in one --vary")
+        try:
+            vals = [float(v) for v in values.split(",") if v.strip()]
+        except ValueError:
+            raise ValueError(f"--vary {item!r}: the values must be numbers separated by commas") from None
+        if not vals:
+            raise ValueError(f"--vary {item!r}: no values")
+        levels[name] = [int(v) for v in vals] if name == "seed" and all(v == int(v) for v in vals) else vals
+    return levels
+
+
+MAX_BATCH = 4096  # loops of one batched `pushjax run`
+
+
+def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: str, levels: dict,
+                         progress: bool = True) -> dict:
+    """``settings.run.controller`` along ``path_points`` once per combination of ``levels`` (the full
+    factorial, :meth:`Variations.grid`), all loops in one batched run; writes metrics.json (each loop's
+    metrics with its conditions, and their aggregate), log.npz and push.png (every block path)."""
+    from tqdm.auto import tqdm
+
+    from pushjax import metrics
+    from pushjax.closed_loop import ClosedLoop, Variations, default_max_time, score
+    from pushjax.controllers import build_mpc
+    from pushjax.paths import Reference
+    from pushjax.sim.env import PushEnv
+
+    run = settings.run
+    if run.recover:
+        raise ValueError("run.recover applies to a single run; leave out --vary or set run.recover=0")
+    levels = dict(levels)
+    levels.setdefault("offset", [run.offset])  # the scene's offset for every loop unless varied
+    count = int(np.prod([len(v) for v in levels.values()]))
+    if count > MAX_BATCH:
+        raise ValueError(f"--vary gives {count} loops; at most {MAX_BATCH} in one run")
+    variations = Variations.grid(**levels)  # checks every value's range
+    out = make_out_dir(out)
+    env = PushEnv(settings.scene, settings.sim)
+    mpc = build_mpc(settings)
+    reference = Reference.from_points(path_points)
+    max_time = run.max_time or default_max_time(reference, settings.mpc.speed)
+    loop = ClosedLoop(env, mpc, run.goal_tolerance, run.chunk)
+    bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=f"run {run.controller} x{count}",
+               unit="step", disable=not progress)
+    t0 = time.perf_counter()
+    logs = loop.run(reference, variations=variations, max_time=max_time, progress=bar.update)
+    bar.close()
+    wall = time.perf_counter() - t0
+    runs = [{**conditions, **score(log, np.asarray(path_points), run.goal_tolerance)}
+            for conditions, log in zip(variations.rows(), logs)]
+    result = {"controller": run.controller, "path": label, "loops": count, "varied": sorted(levels),
+              "aggregate": metrics.aggregate(runs), "runs": runs, "wall_s": round(wall, 2),
+              "mpc_candidates": mpc.num_candidates, "horizon": settings.mpc.horizon, "scheme": settings.mpc.scheme}
+    np.savez(out / "log.npz", **{f"loop{i}_{k}": v for i, log in enumerate(logs) for k, v in log.items()
+                                 if isinstance(v, np.ndarray)})
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))  # before the plot: a failing plot loses nothing
+    result["plot"] = str(plot_batch(logs, runs, np.asarray(path_points), out / "push.png",
+                                    f"{run.controller} MPC on {label}: {result['aggregate']['successes']}/{count} "
+                                    f"succeed"))
+    (out / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def plot_batch(logs: list, runs: list, path: np.ndarray, out: Path, title: str) -> Path:
+    """Every loop's block path over the reference, green where it succeeded, red where not."""
+    from pushjax.plots import _pyplot, save_figure
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 6))
+    ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
+    for log, r in zip(logs, runs):
+        ax.plot(log["block"][:, 0], log["block"][:, 1], "-", lw=1, alpha=0.7,
+                color="tab:green" if r["success"] else "tab:red")
+    ax.plot([], [], "-", color="tab:green", label="block (success)")
+    ax.plot([], [], "-", color="tab:red", label="block (failure)")
+    ax.plot(*path[-1, :2], "k*", ms=12, label="goal")
+    ax.set_aspect("equal", adjustable="datalim")  # a straight path keeps a readable box
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=9)
+    return save_figure(fig, out)
+
+
+def _print_batch(result: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(result, indent=2))
+        return
+    for r in result["runs"]:
+        cond = " ".join(f"{k}={r[k]:g}" for k in result["varied"])
+        print(f"{cond}: success={r['success']} PTE={100 * r['pte_m']:.2f} cm DFC={100 * r['dfc_m']:.2f} cm "
+              f"goal error={100 * r['goal_error_m']:.2f} cm ({r['lost_reason']})")
+    a = result["aggregate"]
+    print(f"{result['controller']} on {result['path']}: {a['successes']}/{a['runs']} succeed, PTE "
+          f"{100 * a['pte_m']['mean']:.2f}+-{100 * a['pte_m']['std']:.2f} cm, DFC {100 * a['dfc_m']['mean']:.2f}"
+          f"+-{100 * a['dfc_m']['std']:.2f} cm over loops; wrote {result['plot']}")
+
+
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=2))
@@ -133,6 +244,14 @@ def _run(args) -> int:
     if args.path:
         run = dataclasses.replace(run, path=args.path)
     settings = dataclasses.replace(settings, run=run)
+    if args.vary:
+        if args.animate:
+            raise ValueError("--animate draws a single run; leave it out with --vary")
+        levels = parse_vary(args.vary)
+        result = run_batch_experiment(settings, parse(run.path), Path(args.out), run.path, levels,
+                                      progress=not args.json)
+        _print_batch(result, args.json)
+        return 0
     result = run_experiment(settings, parse(run.path), Path(args.out), run.path, progress=not args.json,
                             animate=args.animate)
     _print(result, args.json)
@@ -171,6 +290,11 @@ def register(sub, common) -> None:
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.add_argument("--animate", action="store_true", help="also write push.gif, a top-down animation")
+    p.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
+                   help="batched mode: one closed loop per combination of the values given (repeat --vary for "
+                        "more fields; the full factorial), all in one batched run. FIELD: offset (m), heading "
+                        "(rad), friction_block_ground, friction_block_bumper, mass_scale, noise_xy (m), "
+                        "noise_yaw (rad), seed")
     p.set_defaults(handler=_run)
 
     p = sub.add_parser("demo", parents=[common], help="plan a push and execute it with the MPC in MJX")

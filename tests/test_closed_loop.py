@@ -334,6 +334,47 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys, monkeypatch):
         assert im.n_frames == 8 and im.size[0] > 100
 
 
+@pytest.mark.slow
+def test_run_command_batched_mode_equals_the_python_batch(tmp_path, capsys, loop):
+    """`pushjax run --vary ...` runs the full factorial of the levels in one batch (the fields varied
+    and the batch size of VARIED, so the fixture's program serves) and writes each loop's metrics,
+    their aggregate and one plot."""
+    levels = {"offset": [0.02, -0.01, 0.0], "friction_block_ground": [0.3], "friction_block_bumper": [0.8],
+              "mass_scale": [2.0], "noise_xy": [0.004], "noise_yaw": [0.02], "seed": [7]}
+    args = ["run", "--controller", "stable", "--path", PATH_SPEC, "--out", str(tmp_path), "--json",
+            "--set", f"run.max_time={VARIED_TIME}"] + [a for o in OVERRIDES for a in ("--set", o)]
+    args += [a for k, v in levels.items() for a in ("--vary", f"{k}={','.join(map(str, v))}")]
+    assert main(args) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["loops"] == 3 and [r["offset"] for r in result["runs"]] == levels["offset"]
+    assert all(r["mass_scale"] == 2.0 and r["seed"] == 7 for r in result["runs"])
+    logs = loop.run(Reference.from_points(PATH), variations=Variations.grid(**levels), max_time=VARIED_TIME)
+    for got, log in zip(result["runs"], logs):
+        want = score(log, PATH)
+        assert got["success"] == want["success"] and got["pte_m"] == pytest.approx(want["pte_m"], abs=1e-6)
+        assert got["dfc_m"] == pytest.approx(want["dfc_m"], abs=1e-6)
+    agg = result["aggregate"]
+    assert agg["runs"] == 3 and agg["pte_m"]["mean"] == pytest.approx(np.mean([r["pte_m"] for r in result["runs"]]))
+    assert json.loads((tmp_path / "metrics.json").read_text())["plot"] == str(tmp_path / "push.png")
+    assert (tmp_path / "push.png").stat().st_size > 5000 and "loop2_block" in np.load(tmp_path / "log.npz")
+
+
+def test_run_command_batched_mode_refuses_bad_levels_before_any_work(tmp_path, capsys):
+    base = ["run", "--path", "straight:1", "--out", str(tmp_path / "out")]
+    for vary, message in (("spin=1,2", "FIELD one of offset"), ("offset=a,b", "numbers separated by commas"),
+                          ("offset=", "no values"), ("offset=0.5", "offset"), ("mass_scale=0", "mass_scale")):
+        assert main(base + ["--vary", vary]) == 2
+        assert message in capsys.readouterr().err
+    assert main(base + ["--vary", "offset=0", "--vary", "offset=0.01"]) == 2
+    assert "given twice" in capsys.readouterr().err
+    assert main(base + ["--vary", "offset=0", "--set", "run.recover=1"]) == 2
+    assert "run.recover applies to a single run" in capsys.readouterr().err
+    assert main(base + ["--vary", "seed=" + ",".join(map(str, range(70))), "--vary", "offset=" +
+                        ",".join(str(0.001 * i) for i in range(70))]) == 2
+    assert "at most 4096" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_learned_controller_without_checkpoint_says_how_to_train(tmp_path):
     with pytest.raises(ConfigError, match="pushjax train gp"):
         build_mpc(SETTINGS, "gp")
