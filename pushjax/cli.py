@@ -105,12 +105,9 @@ def main(argv=None) -> int:
     use_compilation_cache()
     try:
         return int(args.handler(args) or 0)
-    except config_lib.ConfigError as e:
-        print(f"pushjax: config error: {e}", file=sys.stderr)
-        outputs.remove_created_if_empty()
-        return 2
-    except (ValueError, OSError) as e:  # OSError: a path that is missing, not a directory, refused...
-        print(f"pushjax: error: {e}", file=sys.stderr)
+    except (config_lib.ConfigError, ValueError, OSError) as e:  # OSError: a path missing, refused...
+        kind = "config error" if isinstance(e, config_lib.ConfigError) else "error"
+        print(f"pushjax: {kind}: {e}", file=sys.stderr)
         outputs.remove_created_if_empty()
         return 2
     finally:

@@ -21,16 +21,10 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     plt = _pyplot()
     fig = plt.figure(figsize=(11, 6))
     ax = fig.add_subplot(1, 2, 1)
-    ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
+    _path_axes(ax, path, title)
     ax.plot(log["block"][:, 0], log["block"][:, 1], "-", color="tab:orange", lw=2, label="block")
     ax.plot(log["car"][:, 0], log["car"][:, 1], "-", color="tab:blue", lw=1, label="car")
-    ax.plot(*path[-1, :2], "k*", ms=12, label="goal")
-    ax.set_aspect("equal", adjustable="datalim")  # a straight path keeps a readable box
-    ax.grid(alpha=0.3)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
     ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=9)
     t = np.arange(len(log["slide"])) * control_dt
     ax2 = fig.add_subplot(2, 2, 2)
     ax2.plot(t, 100 * log["slide"], color="tab:orange")
@@ -51,26 +45,44 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
     return save_figure(fig, out, tight=False)
 
 
-def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
-                   animate: bool = False) -> dict:
-    """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
-    (and push.gif, a top-down animation, with ``animate``)."""
+def _loop_for(settings, path_points: np.ndarray, progress: bool, desc: str):
+    """(loop, mpc, reference, max_time s, progress bar) of ``settings.run`` along ``path_points``."""
     from tqdm.auto import tqdm
 
-    from pushjax.closed_loop import ClosedLoop, default_max_time, score
+    from pushjax.closed_loop import ClosedLoop, default_max_time
     from pushjax.controllers import build_mpc
     from pushjax.paths import Reference
     from pushjax.sim.env import PushEnv
 
-    out = make_out_dir(out)  # before the loop: a bad --out must not cost the run
     run = settings.run
-    env = PushEnv(settings.scene, settings.sim)
     mpc = build_mpc(settings)
     reference = Reference.from_points(path_points)
     max_time = run.max_time or default_max_time(reference, settings.mpc.speed)
-    loop = ClosedLoop(env, mpc, run.goal_tolerance, run.chunk)
-    bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=f"run {run.controller}",
-               unit="step", disable=not progress)
+    loop = ClosedLoop(PushEnv(settings.scene, settings.sim), mpc, run.goal_tolerance, run.chunk)
+    bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=desc, unit="step", disable=not progress)
+    return loop, mpc, reference, max_time, bar
+
+
+def _path_axes(ax, path: np.ndarray, title: str) -> None:
+    """The reference and its goal on ``ax``, equal axes (widened limits keep a straight push readable)."""
+    ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
+    ax.plot(*path[-1, :2], "k*", ms=12, label="goal")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title, fontsize=9)
+
+
+def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
+                   animate: bool = False) -> dict:
+    """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
+    (and push.gif, a top-down animation, with ``animate``)."""
+    from pushjax.closed_loop import score
+
+    out = make_out_dir(out)  # before the loop: a bad --out must not cost the run
+    run = settings.run
+    loop, mpc, reference, max_time, bar = _loop_for(settings, path_points, progress, f"run {run.controller}")
     t0 = time.perf_counter()
     if run.recover:
         from pushjax.recovery import Recovery, RecoveryConfig
@@ -142,13 +154,8 @@ def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: st
     """``settings.run.controller`` along ``path_points`` once per combination of ``levels`` (the full
     factorial, :meth:`Variations.grid`), all loops in one batched run; writes metrics.json (each loop's
     metrics with its conditions, and their aggregate), log.npz and push.png (every block path)."""
-    from tqdm.auto import tqdm
-
     from pushjax import metrics
-    from pushjax.closed_loop import ClosedLoop, Variations, default_max_time, score
-    from pushjax.controllers import build_mpc
-    from pushjax.paths import Reference
-    from pushjax.sim.env import PushEnv
+    from pushjax.closed_loop import Variations, score
 
     run = settings.run
     if run.recover:
@@ -160,13 +167,7 @@ def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: st
         raise ValueError(f"--vary gives {count} loops; at most {MAX_BATCH} in one run")
     variations = Variations.grid(**levels)  # checks every value's range
     out = make_out_dir(out)
-    env = PushEnv(settings.scene, settings.sim)
-    mpc = build_mpc(settings)
-    reference = Reference.from_points(path_points)
-    max_time = run.max_time or default_max_time(reference, settings.mpc.speed)
-    loop = ClosedLoop(env, mpc, run.goal_tolerance, run.chunk)
-    bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=f"run {run.controller} x{count}",
-               unit="step", disable=not progress)
+    loop, mpc, reference, max_time, bar = _loop_for(settings, path_points, progress, f"run {run.controller} x{count}")
     t0 = time.perf_counter()
     logs = loop.run(reference, variations=variations, max_time=max_time, progress=bar.update)
     bar.close()
@@ -192,19 +193,13 @@ def plot_batch(logs: list, runs: list, path: np.ndarray, out: Path, title: str) 
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
-    ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
+    _path_axes(ax, path, title)
     for log, r in zip(logs, runs):
         ax.plot(log["block"][:, 0], log["block"][:, 1], "-", lw=1, alpha=0.7,
                 color="tab:green" if r["success"] else "tab:red")
     ax.plot([], [], "-", color="tab:green", label="block (success)")
     ax.plot([], [], "-", color="tab:red", label="block (failure)")
-    ax.plot(*path[-1, :2], "k*", ms=12, label="goal")
-    ax.set_aspect("equal", adjustable="datalim")  # a straight path keeps a readable box
-    ax.grid(alpha=0.3)
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
     ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=9)
     return save_figure(fig, out)
 
 

@@ -27,6 +27,18 @@ def _path(path) -> np.ndarray:
     return path
 
 
+def _arc_lengths(path: np.ndarray) -> np.ndarray:
+    """(M,) arc length (m) at each vertex of the polyline ``path (M, 2+)``."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1))])
+
+
+def _nearest_on_segments(p: np.ndarray, a: np.ndarray, ab: np.ndarray, ab2: np.ndarray):
+    """(t, distance) of points ``p (..., 1, 2)`` to segments ``a + t ab`` (``(S, 2)``; ``ab2 = |ab|^2``),
+    t in [0, 1], per point and segment: ``(..., S)`` each."""
+    t = np.clip(np.sum((p - a) * ab, -1) / ab2, 0.0, 1.0)
+    return t, np.linalg.norm(p - (a + t[..., None] * ab), axis=-1)
+
+
 def distance_to_path(points: np.ndarray, path: np.ndarray, chunk: int = 256) -> np.ndarray:
     """Distance (m) of each of ``points (T, 2)`` to the polyline ``path (M, 2+)``, M >= 2. Points go
     ``chunk`` at a time, so memory stays ``chunk x M`` however long the log (an arc sampled every
@@ -38,9 +50,7 @@ def distance_to_path(points: np.ndarray, path: np.ndarray, chunk: int = 256) -> 
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     out = np.empty(len(pts))
     for lo in range(0, len(pts), chunk):
-        p = pts[lo: lo + chunk, None, :]
-        t = np.clip(np.sum((p - a) * ab, -1) / ab2, 0.0, 1.0)
-        out[lo: lo + chunk] = np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
+        out[lo: lo + chunk] = np.min(_nearest_on_segments(pts[lo: lo + chunk, None, :], a, ab, ab2)[1], axis=1)
     return out
 
 
@@ -53,7 +63,7 @@ def path_progress(points: np.ndarray, path: np.ndarray) -> float:
     path passes near itself (a loop closing on its start, a U-turn), a point is so credited with the
     stretch it is following, not with the one it happens to be near."""
     path = _path(path)[:, :2]
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
+    cum = _arc_lengths(path)
     if cum[-1] > 0 and len(path) > cum[-1] / TRACK_SPACING:  # finer than needed: resampled, for speed
         grid = np.linspace(0.0, cum[-1], int(np.ceil(cum[-1] / TRACK_SPACING)) + 1)
         path = np.column_stack([np.interp(grid, cum, path[:, 0]), np.interp(grid, cum, path[:, 1])])
@@ -73,8 +83,7 @@ def path_progress(points: np.ndarray, path: np.ndarray) -> float:
         last = p
         lo = max(int(np.searchsorted(start, progress - TRACK_BACK, side="right")) - 1, 0)
         hi = int(np.searchsorted(start, progress + ahead, side="right"))
-        t = np.clip(np.sum((p - a[lo:hi]) * ab[lo:hi], -1) / ab2[lo:hi], 0.0, 1.0)
-        d = np.linalg.norm(p - (a[lo:hi] + t[:, None] * ab[lo:hi]), axis=-1)
+        t, d = _nearest_on_segments(p, a[lo:hi], ab[lo:hi], ab2[lo:hi])
         i = int(np.argmin(d))
         s = np.clip(start[lo + i] + t[i] * seg[lo + i], progress - TRACK_BACK, progress + ahead)
         progress = max(progress, float(s))
@@ -93,12 +102,11 @@ def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, l
     if slide.shape != (len(block_xy),):
         raise ValueError(f"slide must be ({len(block_xy)},), one value per block position, got shape {slide.shape}")
     goal_error = float(np.linalg.norm(block_xy[-1] - path[-1, :2]))
-    length = float(np.sum(np.linalg.norm(np.diff(path[:, :2], axis=0), axis=-1)))
-    reached_end = path_progress(block_xy, path) >= length - (tolerance + END_LAG)
-    track = distance_to_path(block_xy, path)
+    reached_end = path_progress(block_xy, path) >= _arc_lengths(path)[-1] - (tolerance + END_LAG)
+    track, off_centre = distance_to_path(block_xy, path), np.abs(slide)
     return {"success": bool(goal_error <= tolerance and not lost and reached_end), "reached_end": bool(reached_end),
             "pte_m": float(np.mean(track)), "pte_std_m": float(np.std(track)),
-            "dfc_m": float(np.mean(np.abs(slide))), "dfc_std_m": float(np.std(np.abs(slide))),
+            "dfc_m": float(np.mean(off_centre)), "dfc_std_m": float(np.std(off_centre)),
             "goal_error_m": goal_error, "lost_contact": bool(lost)}
 
 

@@ -23,7 +23,7 @@ def make_out_dir(out, flag: str = "--out") -> Path:
             pass
     except OSError as e:
         raise ValueError(f"{flag} {out}: cannot write into the directory ({e.strerror or e})") from None
-    _CREATED.extend(missing)  # innermost first
+    _CREATED.extend(missing)
     return out
 
 
@@ -34,12 +34,12 @@ def remove_created_if_empty() -> None:
     """Removes the directories that :func:`make_out_dir` created and that are still empty, so a
     command that fails before writing anything leaves no trace (a directory that held files before,
     or holds any now, stays)."""
-    while _CREATED:
-        d = _CREATED.pop(0)
+    for d in sorted(_CREATED, key=lambda d: len(d.parts), reverse=True):  # innermost first
         try:
             d.rmdir()  # only an empty directory goes
         except OSError:
             pass
+    _CREATED.clear()
 
 
 def forget_created() -> None:
