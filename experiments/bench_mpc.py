@@ -38,6 +38,7 @@ VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel
             "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
             "lstm-stream-bf16-pinned": {"stream_history": True, "fused_kernel": "bf16", "pinned_observation": True},
             "stable-kept": {"donate_state": False}, "stable-pinned": {"pinned_observation": True},
+            "stable-xla": {"fused_kernel": "off"},  # vectorised XLA rollouts (the CPU default is the loop)
             "lstm-stream-bf16-16x4": {"stream_history": True}, "lstm-stream-bf16-16x4-hoist": {"stream_history": True}}
 # Variants whose params carry a kernel set up here (launch options MPCConfig does not name): earlier
 # launch settings, against the defaults of lstm_kernel.launch_defaults that `lstm-stream-bf16` takes.

@@ -17,7 +17,8 @@ constant-steer blocks, optionally pruned by dispersion), from Gaussian samples a
 plan weighted by MPPI (counter-based, :mod:`pushjax.noise`), or from CEM iterations. Every candidate is
 rolled out through the model with ``vmap``; the model's history is encoded once (``model.init``) and
 shared by all K. On a GPU the stable model's candidates are drawn, rolled out and scored in one fused
-kernel instead (:mod:`pushjax.models.stable_kernel`, ``fused_kernel``).
+kernel instead (:mod:`pushjax.models.stable_kernel`, ``fused_kernel``); on a CPU in one XLA loop over
+the horizon with polynomial trigonometry (:mod:`pushjax.models.stable_loop`).
 
 Cost (thesis eq. 4.6), summed over the horizon: ``|p_block - p_ref|`` weighted by ``Q = diag(q_x, q_y,
 q_theta)`` (default diag(1, 1, 0)) plus ``w_slide * |slide|``, the block's offset along the bumper;
@@ -37,9 +38,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from pushjax import noise, se2
+from pushjax import fastmath, noise, se2
 from pushjax.config import ConfigError, Validated, param, whole_ratio
-from pushjax.models import stable_kernel
+from pushjax.models import stable_kernel, stable_loop
 from pushjax.models.base import History, PushModel
 from pushjax.paths import Reference
 
@@ -86,10 +87,11 @@ class MPCConfig(Validated):
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
     fused_kernel: str = param("auto", choices=("auto", "off", "bf16", "tf32", "ieee"),
                               doc="fused GPU kernels. auto: on a GPU the stable model's rollouts and cost run as "
-                                  "one exact float32 kernel, the LSTM stays on XLA. bf16, tf32, ieee: the LSTM's "
-                                  "rollout kernel in that precision too (H100: bf16 halves its time; tf32 and ieee "
-                                  "are slower than XLA). off: XLA only. Off GPUs only explicit modes run them, "
-                                  "in Pallas' interpreter (slow, for tests)")
+                                  "one exact float32 kernel, the LSTM stays on XLA; on a CPU the stable model's "
+                                  "run as one XLA loop over the horizon (pushjax.models.stable_loop). bf16, tf32, "
+                                  "ieee: the LSTM's rollout kernel in that precision too (H100: bf16 halves its "
+                                  "time; tf32 and ieee are slower than XLA). off: vectorised XLA only. Off GPUs "
+                                  "explicit modes run the kernels in Pallas' interpreter (slow, for tests)")
     command_on_host: bool = param(False, doc="the step writes the command (2,) into pinned host memory, so reading it "
                                               "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)")
     donate_state: bool = param(True, doc="the step reuses the buffers of the state passed in for the state it "
@@ -379,9 +381,11 @@ class MPC:
                 raise ConfigError(f"mpc.samples={self.num_candidates} candidates do not split evenly over {n} devices")
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self._candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
-        self._fused_cost = (model.fused_cost and config.fused_kernel != "off" and self._candidate_sharding is None
-                            and (obstacles is None or config.w_obstacle == 0)
-                            and (config.fused_kernel != "auto" or jax.default_backend() == "gpu"))
+        fusable = (model.fused_cost and config.fused_kernel != "off" and self._candidate_sharding is None
+                   and (obstacles is None or config.w_obstacle == 0))
+        # The stable model's rollouts and cost in one pass: GPU kernels, or an XLA loop on a CPU.
+        self._fused_cost = fusable and (config.fused_kernel != "auto" or jax.default_backend() == "gpu")
+        self._loop_cost = fusable and config.fused_kernel == "auto" and jax.default_backend() == "cpu"
         self._step = jax.jit(self._step_impl, donate_argnums=self._donate)
         self._step_packed = self._jit_packed_step()
         self._host_memory_unproven = config.command_on_host or config.pinned_observation
@@ -500,6 +504,11 @@ class MPC:
         return noise.Sampling(speed_std=c.speed_std, steer_std=c.steer_std, speed_bounds=(c.speed_min, c.speed_max),
                               steer_bounds=tuple(self.bounds))
 
+    def _one_rollout(self, params, carry, car_pose, controls):
+        """World (car (H, 3), block (H, 3)) poses of one candidate ``controls (H, 2)``, through XLA."""
+        cars, block, _ = self.rollouts(params, carry, car_pose, controls[None])
+        return cars[0], block[0]
+
     def _best_poses(self, carry, car_pose, cands_t, i):
         """(car (H, 3), block (H, 3)) of candidate ``i`` of ``cands_t (H, 2, K)``, by the fused kernel."""
         return stable_kernel.best_rollout(car_pose, carry.block_rel, cands_t, i, self.config.step_dt,
@@ -525,6 +534,10 @@ class MPC:
                 costs = stable_kernel.rollout_cost(car_pose, carry.block_rel, controls, ref, self._cost_terms(),
                                                    c.step_dt, self.model.car_params)
                 return costs, lambda i: self._best_poses(carry, car_pose, controls[i][..., None], 0)
+            if self._loop_cost:
+                costs = stable_loop.rollout_cost(car_pose, carry.block_rel, controls, ref, self._cost_terms(),
+                                                 c.step_dt, self.model.car_params)
+                return costs, lambda i: self._one_rollout(params, carry, car_pose, controls[i])
             if self._candidate_sharding is not None:
                 # Each device rolls out its slice of K; XLA reduces argmin / weights across devices.
                 controls = jax.lax.with_sharding_constraint(controls, self._candidate_sharding)
@@ -548,6 +561,14 @@ class MPC:
                     self._cost_terms(), c.step_dt, self.model.car_params)
                 pick = lambda i: self._best_poses(carry, car_pose, cands_t, i)  # noqa: E731
                 weighted_sum = lambda w: jnp.tensordot(cands_t[:, :, :c.samples], w, axes=(2, 0))  # noqa: E731
+            elif self._loop_cost:  # drawn a step at a time in the loop; drawn again where needed
+                sampling = self._sampling()
+                costs = stable_loop.sample_rollout_cost(car_pose, carry.block_rel, state.nominal, seed, c.samples,
+                                                        sampling, ref, self._cost_terms(), c.step_dt,
+                                                        self.model.car_params)
+                pick = lambda i: self._one_rollout(  # noqa: E731
+                    params, carry, car_pose, noise.candidate(state.nominal, seed, i, sampling, fastmath.sincos))
+                weighted_sum = lambda w: noise.weighted_sum(state.nominal, seed, w, sampling, fastmath.sincos)  # noqa: E731
             else:
                 cands = noise.sample(state.nominal, seed, c.samples, self._sampling())
                 costs, pick = evaluate(cands)

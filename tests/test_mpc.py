@@ -528,11 +528,14 @@ def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
     return out
 
 
+@pytest.mark.parametrize("impl", ["kernel", "loop"])
 @settings(max_examples=6, deadline=None)
-@given(st.integers(1, 300), st.integers(1, 20), st.integers(0, 2 ** 31 - 1))
-def test_fused_stable_cost_kernel_matches_numpy(k, h, seed):
+@given(k=st.integers(1, 300), h=st.integers(1, 20), seed=st.integers(0, 2 ** 31 - 1))
+def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
+    """The GPU kernel (interpreted here) and the CPU loop give the float64 per-step cost."""
     from pushjax.car import CarParams
-    from pushjax.models.stable_kernel import CostTerms, rollout_cost
+    from pushjax.models import stable_kernel, stable_loop
+    from pushjax.models.stable_kernel import CostTerms
 
     rng = np.random.default_rng(seed)
     cfg = MPCConfig(q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2),
@@ -544,30 +547,36 @@ def test_fused_stable_cost_kernel_matches_numpy(k, h, seed):
     controls[0, :, 1] = 0.0  # straight
     ref = np.stack([*rng.normal(size=(2, h)), rng.uniform(-np.pi, np.pi, h)], -1).astype(np.float32)
     terms = CostTerms(**{f: getattr(cfg, f) for f in ("q_x", "q_y", "q_theta", "w_slide", "w_terminal", "w_smooth")})
+    extra = {"block": 64} if impl == "kernel" else {}
+    rollout_cost = (stable_kernel if impl == "kernel" else stable_loop).rollout_cost
     got = rollout_cost(jnp.asarray(car, jnp.float32), jnp.asarray(rel, jnp.float32), jnp.asarray(controls),
-                       jnp.asarray(ref), terms, 0.12, car_params, block=64)
+                       jnp.asarray(ref), terms, 0.12, car_params, **extra)
     want = numpy_stable_cost(car, rel, controls, ref, 0.12, cfg, car_params)
     np.testing.assert_allclose(np.asarray(got), want, rtol=2e-5, atol=2e-4 * h)
 
 
 def test_fused_stable_cost_kernel_gives_the_same_step():
-    """The MPC through the kernel (interpreted off GPUs) returns the XLA path's command and prediction."""
+    """The MPC through the kernel (interpreted off GPUs) and, on a CPU, through the loop (auto)
+    returns the XLA path's command and prediction."""
     ref = Reference.from_points(semicircle(2.0))
     out = {}
-    for mode in ("off", "ieee"):
+    modes = ("off", "ieee", "auto")
+    for mode in modes:
         for scheme in ("mppi", "lattice", "cem"):
             cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice_blocks=2, steer_levels=4, cem_elites=8,
                             fused_kernel=mode, w_smooth=0.3, step_dt=0.12)
             mpc = MPC(cfg, StableModel(dt=0.04))
-            assert mpc._fused_cost == (mode != "off")
+            assert mpc._fused_cost == (mode == "ieee" or (mode == "auto" and jax.default_backend() == "gpu"))
+            assert mpc._loop_cost == (mode == "auto" and jax.default_backend() == "cpu")
             state = mpc.init()
             for _ in range(2):
                 u, state, info = mpc.step(state, history(REL + [0, 0.01, 0.02]), ref)
             out[mode, scheme] = (np.asarray(u), np.asarray(info.predicted_block), float(info.best_cost))
-    for scheme in ("mppi", "lattice", "cem"):
-        np.testing.assert_allclose(out["ieee", scheme][0], out["off", scheme][0], rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(out["ieee", scheme][1], out["off", scheme][1], atol=1e-4)
-        np.testing.assert_allclose(out["ieee", scheme][2], out["off", scheme][2], rtol=1e-4)
+    for mode in modes[1:]:
+        for scheme in ("mppi", "lattice", "cem"):
+            np.testing.assert_allclose(out[mode, scheme][0], out["off", scheme][0], rtol=1e-4, atol=1e-5)
+            np.testing.assert_allclose(out[mode, scheme][1], out["off", scheme][1], atol=1e-4)
+            np.testing.assert_allclose(out[mode, scheme][2], out["off", scheme][2], rtol=1e-4)
     # auto runs it on GPUs only; a subclass with its own motion never does.
     assert MPC(MPCConfig(), StableModel())._fused_cost == (jax.default_backend() == "gpu")
     assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost
@@ -579,11 +588,12 @@ def test_fused_stable_step_under_vmap_equals_the_xla_path():
     hists = [history(REL + [0, d, 0.01 * i]) for i, d in enumerate((-0.02, 0.0, 0.015))]
     batch = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *hists)
     out = {}
-    for mode in ("off", "ieee"):
+    for mode in ("off", "ieee", "auto"):
         mpc = MPC(MPCConfig(samples=40, horizon=5, fused_kernel=mode), StableModel(dt=0.12))
         states = jax.vmap(lambda k: mpc.init(k))(jax.random.split(jax.random.PRNGKey(0), 3))
         u, _, info = jax.jit(jax.vmap(mpc._step_impl, in_axes=(None, 0, 0, None)))(None, states, batch, ref)
         out[mode] = (np.asarray(u), np.asarray(info.predicted_block))
-    np.testing.assert_allclose(out["ieee"][0], out["off"][0], rtol=1e-4, atol=1e-5)
-    np.testing.assert_allclose(out["ieee"][1], out["off"][1], atol=1e-4)
+    for mode in ("ieee", "auto"):
+        np.testing.assert_allclose(out[mode][0], out["off"][0], rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(out[mode][1], out["off"][1], atol=1e-4)
     assert len({tuple(r) for r in out["off"][0].round(6)}) == 3  # the loops really differ

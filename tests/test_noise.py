@@ -58,3 +58,30 @@ def test_the_kernel_draws_the_xla_candidates():
                                                    block=32)
     want = np.asarray(noise.sample(nominal, seed, k, sampling))
     np.testing.assert_allclose(np.asarray(cands_t[:, :, :k]).transpose(2, 0, 1), want, atol=1e-6)
+
+
+def test_the_cpu_draws_sums_and_single_candidates_are_the_sampled_ones():
+    """Polynomial trigonometry draws the backend's numbers to float rounding; the step-at-a-time
+    helpers (one candidate, one step, the weighted sum, the loop's costs) give ``sample``'s."""
+    from pushjax import fastmath
+    from pushjax.models import stable_loop
+    from pushjax.models.stable_kernel import CostTerms
+
+    rng = np.random.default_rng(5)
+    h, k = 9, 257
+    nominal = jnp.asarray(np.stack([rng.uniform(0.2, 0.8, h), rng.uniform(-0.3, 0.3, h)], -1), jnp.float32)
+    sampling = noise.Sampling(0.1, 0.12, (0.0, 1.0), (-0.38, 0.38))
+    seed = noise.seed_words(jax.random.PRNGKey(11))
+    fast = np.asarray(noise.sample(nominal, seed, k, sampling, fastmath.sincos))
+    np.testing.assert_allclose(fast, np.asarray(noise.sample(nominal, seed, k, sampling)), atol=2e-6)
+    for i in (0, 1, 200, k - 1):
+        np.testing.assert_array_equal(np.asarray(noise.candidate(nominal, seed, i, sampling, fastmath.sincos)), fast[i])
+    v, phi = noise.step_candidates(nominal, seed, 4, k, sampling, fastmath.sincos)
+    np.testing.assert_array_equal(np.stack([np.asarray(v), np.asarray(phi)], -1), fast[:, 4])
+    w = rng.uniform(0, 1, k).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(noise.weighted_sum(nominal, seed, jnp.asarray(w), sampling, fastmath.sincos)),
+                               np.einsum("k,khc->hc", w.astype(np.float64), fast), rtol=1e-5, atol=1e-5)
+    car, rel, ref = jnp.asarray([0.1, -0.2, 0.3]), jnp.asarray([0.27, 0.01, 0.0]), jnp.asarray(rng.normal(size=(h, 3)))
+    drawn = stable_loop.sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, CostTerms(w_smooth=0.2), 0.12)
+    given = stable_loop.rollout_cost(car, rel, jnp.asarray(fast), ref, CostTerms(w_smooth=0.2), 0.12)
+    np.testing.assert_allclose(np.asarray(drawn), np.asarray(given), rtol=1e-6)

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 
 from pushjax import car as car_lib
+from pushjax.fastmath import jnp_sincos
 from pushjax.models.pallas_util import launch as _launch
 from pushjax.models.pallas_util import wrap_angle as _wrap
 from pushjax.noise import Sampling, draw
@@ -43,11 +44,12 @@ class CostTerms:
     w_smooth: float = 0.0
 
 
-def _arc_step(x, y, c, s, th, v, phi, dt, car_params):
+def _arc_step(x, y, c, s, th, v, phi, dt, car_params, sincos=jnp_sincos):
     """The car origin after holding (v, phi) for dt from (x, y, heading th with cos c, sin s)."""
-    dth = v * jnp.sin(phi) / (jnp.cos(phi) * car_params.wheelbase) * dt  # omega dt, omega = v tan(phi) / L
+    sin_phi, cos_phi = sincos(phi)
+    dth = v * sin_phi / (cos_phi * car_params.wheelbase) * dt  # omega dt, omega = v tan(phi) / L
     vx, vy = v * dt, car_params.rear_to_origin * dth
-    sd, cd = jnp.sin(dth), jnp.cos(dth)
+    sd, cd = sincos(dth)
     small = jnp.abs(dth) < _SMALL_ANGLE
     safe = jnp.where(small, 1.0, dth)
     a = jnp.where(small, 1.0 - dth * dth / 6.0, sd / safe)
@@ -55,6 +57,39 @@ def _arc_step(x, y, c, s, th, v, phi, dt, car_params):
     mx, my = a * vx - b * vy, b * vx + a * vy  # the arc in the car's frame before the step
     # The heading's cos and sin advance by a rotation, so the sequential chain has no trigonometry.
     return x + c * mx - s * my, y + s * mx + c * my, c * cd - s * sd, s * cd + c * sd, th + dth
+
+
+def cost_step(carry, v, phi, ref_t, t, rel, terms: CostTerms, dt, car_params, sincos=jnp_sincos):
+    """One horizon step of the MPC cost for a vector of candidates, in registers (the kernels) or
+    as XLA arrays (:mod:`pushjax.models.stable_loop`). ``carry = (x, y, cos, sin, heading, cost,
+    previous steer, this step's tracking error)``, each shaped like ``v`` and ``phi``, the step's
+    controls; ``ref_t = (x, y, theta)`` the step's reference, ``rel = (x, y, theta)`` the block
+    relative to the car, ``t`` the step (int)."""
+    x, y, c, s, th, cost, prev_steer, _ = carry
+    rx, ry, rth = rel
+    x, y, c, s, th = _arc_step(x, y, c, s, th, v, phi, dt, car_params, sincos)
+    bx, by = x + c * rx - s * ry, y + s * rx + c * ry
+    track = terms.q_x * jnp.abs(bx - ref_t[0]) + terms.q_y * jnp.abs(by - ref_t[1])
+    if terms.q_theta:
+        track = track + terms.q_theta * jnp.abs(_wrap(th + rth - ref_t[2]))
+    cost = cost + track + terms.w_slide * jnp.abs(ry)
+    if terms.w_smooth:
+        cost = cost + jnp.where(t > 0, terms.w_smooth * jnp.abs(phi - prev_steer), 0.0)
+    return x, y, c, s, th, cost, phi, track
+
+
+def start_carry(car_pose, zero):
+    """:func:`cost_step`'s carry before the first step, for the car at ``car_pose (3,)``; ``zero``
+    is a zero vector shaped like the candidates' controls."""
+    th0 = car_pose[2]
+    return (zero + car_pose[0], zero + car_pose[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
+            zero, zero, zero)
+
+
+def final_cost(carry, terms: CostTerms):
+    """The total cost after the last :func:`cost_step` (terminal term added); ``inf`` where not finite."""
+    cost = carry[5] + terms.w_terminal * carry[7]
+    return jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
 
 
 def _start(car_pose, block_rel):
@@ -91,29 +126,17 @@ def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll
 
     def kernel(*refs):
         start_ref, ref_ref, out_ref = refs[0], refs[1], refs[-1]
-        rx, ry, rth = start_ref[3], start_ref[4], start_ref[5]
+        rel = (start_ref[3], start_ref[4], start_ref[5])
         zero = jnp.zeros((block,), jnp.float32)
         k = pl.program_id(0) * block + jax.lax.broadcasted_iota(jnp.int32, (block,), 0)
 
         def body(t, carry):
-            x, y, c, s, th, cost, prev_steer, _ = carry
             v, phi = controls_at(refs, t, k)
-            x, y, c, s, th = _arc_step(x, y, c, s, th, v, phi, dt, car_params)
-            bx, by = x + c * rx - s * ry, y + s * rx + c * ry
-            track = terms.q_x * jnp.abs(bx - ref_ref[t, 0]) + terms.q_y * jnp.abs(by - ref_ref[t, 1])
-            if terms.q_theta:
-                track = track + terms.q_theta * jnp.abs(_wrap(th + rth - ref_ref[t, 2]))
-            cost = cost + track + terms.w_slide * jnp.abs(ry)
-            if terms.w_smooth:
-                cost = cost + jnp.where(t > 0, terms.w_smooth * jnp.abs(phi - prev_steer), 0.0)
-            return x, y, c, s, th, cost, phi, track
+            ref_t = (ref_ref[t, 0], ref_ref[t, 1], ref_ref[t, 2])
+            return cost_step(carry, v, phi, ref_t, t, rel, terms, dt, car_params)
 
-        th0 = start_ref[2]
-        init = (zero + start_ref[0], zero + start_ref[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
-                zero, zero, zero)
-        cost, last = _steps(body, h, init, unroll)[5::2]
-        cost = cost + terms.w_terminal * last
-        out_ref[...] = jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
+        car = (start_ref[0], start_ref[1], start_ref[2])
+        out_ref[...] = final_cost(_steps(body, h, start_carry(car, zero), unroll), terms)
 
     return kernel
 
