@@ -5,8 +5,9 @@ Here the same step (:func:`pushjax.models.stable_kernel.cost_step`) runs on ``(K
 ``fori_loop`` over the H steps. Nothing of size ``K x H`` is stored: the MPPI candidates are drawn
 inside the loop, a step at a time, from the counter-based noise. Sine and cosine are
 :func:`pushjax.fastmath.sincos`, because XLA's CPU ``sin`` and ``cos`` are scalar library calls.
-On the 2-core CPU the whole MPC step is 2x faster than with the vectorised rollout at K = 256 and 9x
-at K = 65536, H = 12 (11.7 ms against 108 ms; experiments/bench_mpc.py, models stable and stable-xla)::
+On the 2-core CPU the whole MPC step is 1.2x faster than with the vectorised rollout at K = 256 and
+9.5x at K = 65536, H = 12 (12.6 ms against 120 ms; experiments/bench_mpc.py, models stable and
+stable-xla)::
 
     costs = rollout_cost(car, rel, controls, ref, terms, dt)                 # given (K, H, 2)
     costs = sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, terms, dt)
