@@ -40,6 +40,8 @@ CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
     "lstm128-4096x30": ("lstm", 4096, 30, 128, 50, {}),
     "lstm128-4096x30-stream": ("lstm", 4096, 30, 128, 50, {"stream_history": True}),
     "lstm128-4096x30-stream-bf16": ("lstm", 4096, 30, 128, 50, {"stream_history": True, "fused_kernel": "bf16"}),
+    "lstm128-256x12": ("lstm", 256, 12, 128, 50, {}),  # the CPU target's size
+    "lstm128-256x12-stream": ("lstm", 256, 12, 128, 50, {"stream_history": True}),
     "lstm200-4096x30": ("lstm", 4096, 30, 200, 100, {}),
     "lstm200-4096x30-stream": ("lstm", 4096, 30, 200, 100, {"stream_history": True}),
 }

@@ -11,9 +11,10 @@ reduction and two short polynomials), which XLA fuses and vectorises like any ot
 Range reduction: ``k = floor(x 2/pi + 1/2)`` quarter turns are taken off in three parts of pi/2
 (Cody and Waite), leaving ``r`` in [-pi/4, pi/4]; then minimax polynomials for sin and cos on that
 interval (degrees 7 and 8, the coefficients of Cephes' ``sinf`` and ``cosf``), swapped and signed by
-``k mod 4``. Measured against float64 NumPy: under 1e-7 absolute error for ``|x| <= 1e3``, under
-1e-6 for ``|x| <= 1e5``; beyond that the reduction loses accuracy (3e-2 at 1e6), so it is meant for
-angles, not arbitrary arguments. NaN for NaN and infinite inputs, as NumPy.
+``k mod 4``. Measured against float64 NumPy: under 1e-7 absolute error for ``|x| <= 1e4``, under
+1e-6 for ``|x| <= 1e5`` (``k`` times the middle part of pi/2 rounds there). Beyond
+``MAX_ARG`` the reduction is no longer exact (at 1e9 it would return values far outside [-1, 1]), so
+larger inputs give NaN, as do NaN and infinite ones: this is for angles, not arbitrary arguments.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ _PIO2_HI, _PIO2_MID, _PIO2_LO = 1.5703125, 4.837512969970703125e-4, 7.5497899548
 _TWO_OVER_PI = np.float32(2.0 / np.pi)
 _SIN = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
 _COS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
+MAX_ARG = 1e5  # |k| < 2**16 below this, where k * _PIO2_HI is exact
 
 
 def sincos(x):
@@ -40,7 +42,9 @@ def sincos(x):
     q = k - 4.0 * jnp.floor(0.25 * k)  # quadrant 0..3, in float (an int convert of NaN is undefined)
     odd = (q == 1.0) | (q == 3.0)
     s, c = jnp.where(odd, c, s), jnp.where(odd, s, c)
-    return jnp.where(q >= 2.0, -s, s), jnp.where((q == 1.0) | (q == 2.0), -c, c)
+    s, c = jnp.where(q >= 2.0, -s, s), jnp.where((q == 1.0) | (q == 2.0), -c, c)
+    ok = jnp.abs(x) <= MAX_ARG  # False for NaN too
+    return jnp.where(ok, s, jnp.nan), jnp.where(ok, c, jnp.nan)
 
 
 def jnp_sincos(x):

@@ -82,7 +82,8 @@ def sample(nominal, seed, k: int, sampling: Sampling, sincos=jnp_sincos):
 
 
 def candidate(nominal, seed, index, sampling: Sampling, sincos=jnp_sincos):
-    """Candidate ``index`` (int scalar, may be traced) of :func:`sample`, alone: ``(H, 2)``."""
+    """Candidate ``index`` of :func:`sample`, alone: ``(H, 2)``. ``index`` is an int scalar in
+    ``0 .. K-1`` and may be traced, so it is not checked (a negative one does not count from the end)."""
     return _candidates(nominal, seed, jnp.asarray(index).astype(jnp.uint32).reshape(1, 1), sampling, sincos)[0]
 
 

@@ -29,6 +29,9 @@ def test_sincos_of_any_angle(x):
     assert abs(c - np.cos(np.float64(np.float32(x)))) < 1.2e-7
 
 
-def test_sincos_of_non_finite_inputs_is_nan():
-    s, c = sincos(np.array([np.nan, np.inf, -np.inf], np.float32))
+def test_sincos_of_non_finite_and_too_large_inputs_is_nan():
+    """Beyond the exact range reduction the answer would be wrong (at 1e9 far outside [-1, 1])."""
+    s, c = sincos(np.array([np.nan, np.inf, -np.inf, 1.01e5, -2e5, 1e9, 3e38], np.float32))
     assert np.isnan(np.asarray(s)).all() and np.isnan(np.asarray(c)).all()
+    s, c = sincos(np.float32(1e5))
+    assert abs(float(s) - np.sin(1e5)) < 2e-6 and abs(float(c) - np.cos(1e5)) < 2e-6

@@ -582,6 +582,25 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost
 
 
+@pytest.mark.parametrize("field", ["rel_theta", "car_theta"])
+def test_a_non_finite_heading_on_the_device_stops_every_path(field):
+    """The heading's tracking weight is 0 by default, yet a NaN or inf heading discards every
+    rollout on the XLA path, the kernel (interpreted here) and the CPU loop alike."""
+    ref = Reference.from_points(semicircle(2.0))
+    for bad in (np.nan, np.inf):
+        rel, car = REL.copy(), CAR.copy()
+        (rel if field == "rel_theta" else car)[2] = bad
+        obs = jax.device_put(history(rel=rel, car=car))  # device histories skip the host's check
+        for mode in ("off", "ieee", "auto"):
+            for scheme in ("mppi", "lattice"):
+                cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice_blocks=1, steer_levels=3,
+                                fused_kernel=mode)
+                mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+                u, _, info = mpc.step(mpc.init(), obs, ref)
+                assert bool(info.stopped) and int(info.num_valid) == 0, (bad, mode, scheme)
+                np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
+
+
 def test_fused_stable_step_under_vmap_equals_the_xla_path():
     """Batched closed loops vmap the step: the kernels' batching must give the per-loop results."""
     ref = Reference.from_points(semicircle(2.0))

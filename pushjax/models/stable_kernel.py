@@ -72,6 +72,8 @@ def cost_step(carry, v, phi, ref_t, t, rel, terms: CostTerms, dt, car_params, si
     track = terms.q_x * jnp.abs(bx - ref_t[0]) + terms.q_y * jnp.abs(by - ref_t[1])
     if terms.q_theta:
         track = track + terms.q_theta * jnp.abs(_wrap(th + rth - ref_t[2]))
+    else:  # weighted by 0, but a non-finite block heading still discards the rollout, as in XLA's cost
+        track = track + 0.0 * rth
     cost = cost + track + terms.w_slide * jnp.abs(ry)
     if terms.w_smooth:
         cost = cost + jnp.where(t > 0, terms.w_smooth * jnp.abs(phi - prev_steer), 0.0)
