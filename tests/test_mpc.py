@@ -582,22 +582,23 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost
 
 
-@pytest.mark.parametrize("field", ["rel_theta", "car_theta"])
-def test_a_non_finite_heading_on_the_device_stops_every_path(field):
-    """The heading's tracking weight is 0 by default, yet a NaN or inf heading discards every
-    rollout on the XLA path, the kernel (interpreted here) and the CPU loop alike."""
+def test_a_non_finite_heading_on_the_device_stops_every_path():
+    """The heading's tracking weight is 0 by default, yet a NaN or inf heading (the block's or the
+    car's) discards every rollout on the XLA path, the kernel (interpreted here) and the CPU loop alike."""
     ref = Reference.from_points(semicircle(2.0))
-    for bad in (np.nan, np.inf):
-        rel, car = REL.copy(), CAR.copy()
-        (rel if field == "rel_theta" else car)[2] = bad
-        obs = jax.device_put(history(rel=rel, car=car))  # device histories skip the host's check
-        for mode in ("off", "ieee", "auto"):
-            for scheme in ("mppi", "lattice"):
-                cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice_blocks=1, steer_levels=3,
-                                fused_kernel=mode)
-                mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+    observations = []
+    for field in (0, 1):
+        for bad in (np.nan, np.inf):
+            poses = [REL.copy(), CAR.copy()]
+            poses[field][2] = bad
+            observations.append(jax.device_put(history(rel=poses[0], car=poses[1])))  # skips the host check
+    for mode in ("off", "ieee", "auto"):
+        for scheme in ("mppi", "lattice"):
+            cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice_blocks=1, steer_levels=3, fused_kernel=mode)
+            mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
+            for obs in observations:
                 u, _, info = mpc.step(mpc.init(), obs, ref)
-                assert bool(info.stopped) and int(info.num_valid) == 0, (bad, mode, scheme)
+                assert bool(info.stopped) and int(info.num_valid) == 0, (mode, scheme)
                 np.testing.assert_array_equal(np.asarray(u), [0.0, 0.0])
 
 
