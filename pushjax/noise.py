@@ -11,7 +11,7 @@ and the XLA code path draws exactly the same ones, so both paths give the same c
 
 Every function takes ``sincos`` for the Box-Muller angle: the backend's sin and cos by default (the
 GPU kernel's numbers), or :func:`pushjax.fastmath.sincos`, which the CPU path uses (XLA's CPU sin
-and cos are scalar calls); the two draw the same numbers to within ~1e-7.
+and cos are scalar calls); the two draw the same numbers to within ~1e-6.
 """
 
 from __future__ import annotations
