@@ -58,7 +58,7 @@ _MODELS = (
                "pushjax.models.transformer:TransformerConfig", learned=True, trainable=True),
     ModelEntry("stable", "stable push: the block rides the bumper (optional fitted slip law)",
                "pushjax.models.stable:StableModel", "pushjax.models.stable:StableConfig", trainable=True),
-    ModelEntry("constant_velocity", "the block keeps its last velocity (a baseline)",
+    ModelEntry("constant_velocity", "the block keeps its last move relative to the car (a baseline)",
                "pushjax.models.baselines:ConstantVelocityModel"),
     ModelEntry("mjx", "the MJX simulator itself (an oracle)", "pushjax.models.mjx_model:MjxModel"),
 )
