@@ -167,12 +167,21 @@ def from_dict(cls: type, data: Mapping[str, Any], _prefix: str = "") -> Any:
     for key, value in data.items():
         path = f"{_prefix}.{key}" if _prefix else key
         if key not in names:
-            raise ConfigError(f"unknown config field '{path}'; known: {', '.join(sorted(names))}")
+            raise _unknown_field(cls, path, key, names)
         kwargs[key] = _coerce(path, value, hints[key])
     try:
         return cls(**kwargs)
     except ConfigError as e:
         raise ConfigError(f"{_prefix + '.' if _prefix else ''}{e}") from None
+
+
+def _unknown_field(cls: type, path: str, key: str, known) -> ConfigError:
+    """The error for field ``key`` (at dotted ``path``) that ``cls`` lacks; a config class may map
+    its former field names to their new places in a class attribute ``_moved``."""
+    moved = getattr(cls, "_moved", {}).get(key)
+    if moved is not None:
+        return ConfigError(f"config field '{path}' has moved to '{path[: -len(key)]}{moved}'")
+    return ConfigError(f"unknown config field '{path}'; known: {', '.join(sorted(known))}")
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:
@@ -207,7 +216,7 @@ def override(cfg: Any, assignments: Iterable[str]) -> Any:
             path = ".".join(keys[: depth + 1])
             fields = {f.name for f in dataclasses.fields(cls)}
             if key not in fields:
-                raise ConfigError(f"unknown config field '{path}'; known: {', '.join(sorted(fields))}")
+                raise _unknown_field(cls, path, key, fields)
             hint = _type_hints(cls)[key]
             if depth == len(keys) - 1:
                 if dataclasses.is_dataclass(hint):

@@ -77,7 +77,7 @@ def draw(sampling: Sampling, seed, nominal_v, nominal_phi, counter, sincos=jnp_s
 
 def sample(nominal, seed, k: int, sampling: Sampling, sincos=jnp_sincos):
     """MPPI's K candidates ``(K, H, 2)`` around ``nominal (H, 2)``, candidate 0 the nominal itself:
-    the numbers :func:`pushjax.models.stable_kernel.sample_rollout_cost` draws inside its kernel."""
+    the numbers :func:`pushjax.mpc.evaluators.fused_gpu.sample_rollout_cost` draws inside its kernel."""
     return _candidates(nominal, seed, jnp.arange(k, dtype=jnp.uint32)[:, None], sampling, sincos)
 
 

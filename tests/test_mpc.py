@@ -12,7 +12,8 @@ from hypothesis import given, settings, strategies as st
 from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
 from pushjax.models.base import MarkovCarry, PushModel
-from pushjax.mpc import MPC, MPCConfig, lattice_library, steer_bounds
+from pushjax.mpc import checks as mpc_checks
+from pushjax.mpc import CEMConfig, CostConfig, LatticeConfig, MPC, MPCConfig, lattice_library, steer_bounds
 from pushjax.paths import Reference, s_turn, semicircle, straight
 
 REL = np.array([0.27, 0.0, 0.0])
@@ -31,12 +32,12 @@ def test_lattice_library_is_the_original_one():
     blocks = lib[:-1, :, 1].reshape(729, 3, 4)
     assert np.all(np.ptp(blocks, axis=2) == 0)  # constant steering within each block of 4 steps
     np.testing.assert_allclose(np.unique(lib[:-1, :, 1]), np.linspace(-0.38, 0.38, 9), atol=1e-6)
-    pruned = lattice_library(dataclasses.replace(cfg, lattice_keep=30), (-0.38, 0.38))
+    pruned = lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(keep=30)), (-0.38, 0.38))
     assert pruned.shape == (31, 12, 2)
     assert len({tuple(r.ravel()) for r in pruned.round(5)}) == 31  # dispersion keeps distinct ones
-    single = lattice_library(dataclasses.replace(cfg, steer_levels=1), (-0.38, 0.38))
+    single = lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(steer_levels=1)), (-0.38, 0.38))
     assert single.shape == (2, 12, 2) and np.all(single[0, :, 1] == 0)  # one level: straight, not -max
-    assert np.all(lattice_library(dataclasses.replace(cfg, steer_levels=1), (0.1, 0.3))[0, :, 1] == np.float32(0.1))
+    assert np.all(lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(steer_levels=1)), (0.1, 0.3))[0, :, 1] == np.float32(0.1))
 
 
 def test_stable_steering_set_comes_from_the_mechanics():
@@ -49,12 +50,13 @@ def test_stable_steering_set_comes_from_the_mechanics():
 def numpy_cost(block, rel, ref, cfg):
     err = np.abs(block - ref)
     err[..., 2] = np.abs((block[..., 2] - ref[..., 2] + np.pi) % (2 * np.pi) - np.pi)
+    cfg = cfg.cost
     track = cfg.q_x * err[..., 0] + cfg.q_y * err[..., 1] + cfg.q_theta * err[..., 2]
     return (track + cfg.w_slide * np.abs(rel[..., 1])).sum(-1) + cfg.w_terminal * track[..., -1]
 
 
 def test_cost_matches_numpy_reference():
-    cfg = MPCConfig(q_theta=0.3, w_terminal=2.0, w_slide=1.5)
+    cfg = MPCConfig(cost=CostConfig(q_theta=0.3, w_terminal=2.0, w_slide=1.5))
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     rng = np.random.default_rng(0)
     block = rng.normal(size=(64, 12, 3)).astype(np.float32)
@@ -68,7 +70,7 @@ def test_cost_matches_numpy_reference():
 def test_rollouts_follow_the_bicycle_model_with_the_block_glued():
     from pushjax import car as car_lib
 
-    cfg = MPCConfig(scheme="lattice", steer_levels=3)
+    cfg = MPCConfig(scheme="lattice", lattice=LatticeConfig(steer_levels=3))
     mpc = MPC(cfg, StableModel(dt=0.04))  # 3 model steps per horizon step
     carry = MarkovCarry(block_rel=jnp.asarray(REL, jnp.float32), car=jnp.asarray(CAR, jnp.float32))
     cars, blocks, rels = mpc.rollouts(None, carry, jnp.asarray(CAR, jnp.float32), mpc.library)
@@ -79,7 +81,7 @@ def test_rollouts_follow_the_bicycle_model_with_the_block_glued():
 
 @pytest.mark.parametrize("scheme", ["lattice", "mppi", "cem"])
 def test_each_scheme_steers_towards_the_path_without_recompiling(scheme):
-    cfg = MPCConfig(scheme=scheme, samples=128, cem_elites=16)
+    cfg = MPCConfig(scheme=scheme, samples=128, cem=CEMConfig(elites=16))
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     state = mpc.init()
     line = Reference.from_points(straight(4.0))
@@ -131,7 +133,8 @@ def _replayed(mpc, info, hist, ref):
 def test_cem_sends_a_finite_rollout_and_reports_the_plan_it_sends(samples, elites):
     """Elites are finite rollouts only, and the command is the better of the final mean and the warm
     start: never a plan whose rollout was discarded. ``info`` describes the plan that is sent."""
-    cfg = MPCConfig(scheme="cem", samples=samples, horizon=6, cem_elites=elites, cem_iterations=2, donate_state=False)
+    cfg = MPCConfig(scheme="cem", samples=samples, horizon=6, cem=CEMConfig(elites=elites, iterations=2),
+                    donate_state=False)
     ref = Reference.from_points(semicircle(2.0))  # turns left, where the model below blows up
     for model, params in ((NaNModel(dt=cfg.step_dt), jnp.asarray(False)), (StableModel(dt=cfg.step_dt), None)):
         mpc = MPC(cfg, model, params=params)
@@ -180,12 +183,12 @@ def test_bad_input_is_refused_before_device_work():
         Reference.from_points(np.zeros((5, 4)))
     with pytest.raises(ConfigError, match="step_dt"):
         MPC(MPCConfig(step_dt=0.13), StableModel(dt=0.02))
-    with pytest.raises(ConfigError, match="lattice_blocks"):
+    with pytest.raises(ConfigError, match="lattice.blocks"):
         MPCConfig(scheme="lattice", horizon=10)
     with pytest.raises(ConfigError, match="speed"):
         MPCConfig(speed=2.0)
     with pytest.raises(ConfigError, match="sequences; at most"):
-        MPCConfig(scheme="lattice", steer_levels=101, lattice_blocks=6, horizon=6)
+        MPCConfig(scheme="lattice", lattice=LatticeConfig(steer_levels=101, blocks=6), horizon=6)
     with pytest.raises(ConfigError, match="seed"):
         MPCConfig(seed=2**32)
     longer = MPC(dataclasses.replace(cfg, horizon=24), StableModel(dt=cfg.step_dt))
@@ -218,7 +221,7 @@ def test_references_built_by_hand_are_checked_once_each():
     for message, ref in bad.items():
         with pytest.raises(ValueError, match=message):
             mpc.step(state, history(), ref)
-    with mock.patch("pushjax.mpc.check_reference", wraps=__import__("pushjax.mpc").mpc.check_reference) as checked:
+    with mock.patch("pushjax.mpc.controller.check_reference", wraps=mpc_checks.check_reference) as checked:
         for _ in range(3):
             mpc.step(state, history(), good)
         mpc.step(state, history(), Reference.from_points(straight(3.0)))
@@ -366,7 +369,7 @@ def test_reference_lookup_interpolates_like_numpy():
 @pytest.mark.parametrize("extend", [False, True])
 def test_waypoints_past_the_end_follow_the_setting(extend):
     ref = Reference.from_points(straight(1.0))
-    mpc = MPC(MPCConfig(samples=8, horizon=5, extend_reference=extend), StableModel(dt=0.12))
+    mpc = MPC(MPCConfig(samples=8, horizon=5, cost=CostConfig(extend_reference=extend)), StableModel(dt=0.12))
     way = np.asarray(mpc.waypoints(ref, jnp.float32(0.9)))
     expected_x = 0.9 + 0.5 * 0.12 * np.arange(1, 6)  # timed: speed x step_dt per horizon step
     np.testing.assert_allclose(way[:, 0], expected_x if extend else np.minimum(expected_x, 1.0), atol=1e-5)
@@ -458,7 +461,7 @@ def test_obstacle_cost_steers_around_an_occupied_cell():
                             resolution=jnp.asarray(0.05))
     np.testing.assert_array_equal(np.asarray(obstacles.lookup(jnp.array([[0.5, 0.0], [0.5, 0.5], [-1.0, 0.0]]))),
                                   [1.0, 0.0, 0.0])
-    cfg = MPCConfig(scheme="lattice", w_obstacle=50.0, q_x=0.1, q_y=0.1)
+    cfg = MPCConfig(scheme="lattice", cost=CostConfig(w_obstacle=50.0, q_x=0.1, q_y=0.1))
     ref = Reference.from_points(straight(3.0))
     free = MPC(cfg, StableModel(dt=cfg.step_dt))
     blocked = MPC(cfg, StableModel(dt=cfg.step_dt), obstacles=obstacles)
@@ -534,12 +537,12 @@ def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
 def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
     """The GPU kernel (interpreted here) and the CPU loop give the float64 per-step cost."""
     from pushjax.car import CarParams
-    from pushjax.models import stable_kernel, stable_loop
-    from pushjax.models.stable_kernel import CostTerms
+    from pushjax.mpc.cost import CostTerms
+    from pushjax.mpc.evaluators import fused_cpu, fused_gpu
 
     rng = np.random.default_rng(seed)
-    cfg = MPCConfig(q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2),
-                    w_smooth=rng.uniform(0, 1))
+    cfg = CostConfig(q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2),
+                     w_smooth=rng.uniform(0, 1))
     car_params = CarParams(wheelbase=rng.uniform(0.2, 0.5), rear_to_origin=rng.uniform(0.0, 0.2))
     car = np.array([*rng.normal(size=2), rng.uniform(-np.pi, np.pi)])
     rel = np.array([0.27, rng.normal() * 0.03, rng.normal() * 0.1])
@@ -548,7 +551,7 @@ def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
     ref = np.stack([*rng.normal(size=(2, h)), rng.uniform(-np.pi, np.pi, h)], -1).astype(np.float32)
     terms = CostTerms(**{f: getattr(cfg, f) for f in ("q_x", "q_y", "q_theta", "w_slide", "w_terminal", "w_smooth")})
     extra = {"block": 64} if impl == "kernel" else {}
-    rollout_cost = (stable_kernel if impl == "kernel" else stable_loop).rollout_cost
+    rollout_cost = (fused_gpu if impl == "kernel" else fused_cpu).rollout_cost
     got = rollout_cost(jnp.asarray(car, jnp.float32), jnp.asarray(rel, jnp.float32), jnp.asarray(controls),
                        jnp.asarray(ref), terms, 0.12, car_params, **extra)
     want = numpy_stable_cost(car, rel, controls, ref, 0.12, cfg, car_params)
@@ -563,11 +566,12 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     modes = ("off", "ieee", "auto")
     for mode in modes:
         for scheme in ("mppi", "lattice", "cem"):
-            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice_blocks=2, steer_levels=4, cem_elites=8,
-                            fused_kernel=mode, w_smooth=0.3, step_dt=0.12)
+            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice=LatticeConfig(steer_levels=4, blocks=2),
+                            cem=CEMConfig(elites=8), fused_kernel=mode, cost=CostConfig(w_smooth=0.3), step_dt=0.12)
             mpc = MPC(cfg, StableModel(dt=0.04))
-            assert mpc._fused_cost == (mode == "ieee" or (mode == "auto" and jax.default_backend() == "gpu"))
-            assert mpc._loop_cost == (mode == "auto" and jax.default_backend() == "cpu")
+            fused_on_gpu = mode == "ieee" or (mode == "auto" and jax.default_backend() == "gpu")
+            assert (mpc.evaluator.name == "fused_gpu") == fused_on_gpu
+            assert (mpc.evaluator.name == "fused_cpu") == (mode == "auto" and jax.default_backend() == "cpu")
             state = mpc.init()
             for _ in range(2):
                 u, state, info = mpc.step(state, history(REL + [0, 0.01, 0.02]), ref)
@@ -578,8 +582,8 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
             np.testing.assert_allclose(out[mode, scheme][1], out["off", scheme][1], atol=1e-4)
             np.testing.assert_allclose(out[mode, scheme][2], out["off", scheme][2], rtol=1e-4)
     # auto runs it on GPUs only; a subclass with its own motion never does.
-    assert MPC(MPCConfig(), StableModel())._fused_cost == (jax.default_backend() == "gpu")
-    assert not MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False))._fused_cost
+    assert (MPC(MPCConfig(), StableModel()).evaluator.name == "fused_gpu") == (jax.default_backend() == "gpu")
+    assert MPC(MPCConfig(fused_kernel="ieee"), NaNModel(dt=0.12), params=jnp.asarray(False)).evaluator.name == "xla"
 
 
 def test_a_non_finite_heading_on_the_device_stops_every_path():
@@ -594,7 +598,8 @@ def test_a_non_finite_heading_on_the_device_stops_every_path():
             observations.append(jax.device_put(history(rel=poses[0], car=poses[1])))  # skips the host check
     for mode in ("off", "ieee", "auto"):
         for scheme in ("mppi", "lattice"):
-            cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice_blocks=1, steer_levels=3, fused_kernel=mode)
+            cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice=LatticeConfig(steer_levels=3, blocks=1),
+                            fused_kernel=mode)
             mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
             for obs in observations:
                 u, _, info = mpc.step(mpc.init(), obs, ref)

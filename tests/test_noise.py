@@ -47,15 +47,15 @@ def test_seed_words_of_raw_and_typed_keys(make):
 
 
 def test_the_kernel_draws_the_xla_candidates():
-    from pushjax.models import stable_kernel
+    from pushjax.mpc.cost import CostTerms
+    from pushjax.mpc.evaluators import fused_gpu
 
     h, k = 6, 130
     nominal = jnp.tile(jnp.asarray([0.5, 0.05], jnp.float32), (h, 1))
     sampling = noise.Sampling(0.1, 0.12, (0.0, 1.0), (-0.38, 0.38))
     seed = noise.seed_words(jax.random.PRNGKey(1))
-    _, cands_t = stable_kernel.sample_rollout_cost(jnp.zeros(3), jnp.asarray([0.27, 0.0, 0.0]), nominal, seed, k,
-                                                   sampling, jnp.zeros((h, 3)), stable_kernel.CostTerms(), 0.12,
-                                                   block=32)
+    _, cands_t = fused_gpu.sample_rollout_cost(jnp.zeros(3), jnp.asarray([0.27, 0.0, 0.0]), nominal, seed, k,
+                                               sampling, jnp.zeros((h, 3)), CostTerms(), 0.12, block=32)
     want = np.asarray(noise.sample(nominal, seed, k, sampling))
     np.testing.assert_allclose(np.asarray(cands_t[:, :, :k]).transpose(2, 0, 1), want, atol=1e-6)
 
@@ -64,8 +64,8 @@ def test_the_cpu_draws_sums_and_single_candidates_are_the_sampled_ones():
     """Polynomial trigonometry draws the backend's numbers to float rounding; the step-at-a-time
     helpers (one candidate, one step, the weighted sum, the loop's costs) give ``sample``'s."""
     from pushjax import fastmath
-    from pushjax.models import stable_loop
-    from pushjax.models.stable_kernel import CostTerms
+    from pushjax.mpc.cost import CostTerms
+    from pushjax.mpc.evaluators import fused_cpu
 
     rng = np.random.default_rng(5)
     h, k = 9, 257
@@ -82,6 +82,6 @@ def test_the_cpu_draws_sums_and_single_candidates_are_the_sampled_ones():
     np.testing.assert_allclose(np.asarray(noise.weighted_sum(nominal, seed, jnp.asarray(w), sampling, fastmath.sincos)),
                                np.einsum("k,khc->hc", w.astype(np.float64), fast), rtol=1e-5, atol=1e-5)
     car, rel, ref = jnp.asarray([0.1, -0.2, 0.3]), jnp.asarray([0.27, 0.01, 0.0]), jnp.asarray(rng.normal(size=(h, 3)))
-    drawn = stable_loop.sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, CostTerms(w_smooth=0.2), 0.12)
-    given = stable_loop.rollout_cost(car, rel, jnp.asarray(fast), ref, CostTerms(w_smooth=0.2), 0.12)
+    drawn = fused_cpu.sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, CostTerms(w_smooth=0.2), 0.12)
+    given = fused_cpu.rollout_cost(car, rel, jnp.asarray(fast), ref, CostTerms(w_smooth=0.2), 0.12)
     np.testing.assert_allclose(np.asarray(drawn), np.asarray(given), rtol=1e-6)

@@ -101,7 +101,7 @@ class PushModel:
     history_size: int = 1  # rows of History the model reads (1 for Markov models)
     name: str = "model"
     streams: ClassVar[bool] = False  # True where ``advance`` is cheaper than ``init``
-    fused_cost: ClassVar[bool] = False  # True where the MPC's fused kernels model it (stable_kernel.py)
+    fused_cost: ClassVar[bool] = False  # True where the MPC's fused evaluators model it (pushjax.mpc.evaluators)
 
     def init(self, params, history: History):
         raise NotImplementedError

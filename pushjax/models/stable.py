@@ -55,7 +55,7 @@ class StableModel(PushModel):
 
     @property
     def fused_cost(self) -> bool:
-        """The MPC's fused kernels (:mod:`pushjax.models.stable_kernel`) compute the glued block's
+        """The MPC's fused kernels (:mod:`pushjax.mpc.evaluators`) compute the glued block's
         closed-form motion; a slip law or a subclass that changes the motion must not use them."""
         return type(self).rollout_world is StableModel.rollout_world and not any(self.config.slip)
 

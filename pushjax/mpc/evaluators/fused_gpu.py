@@ -1,4 +1,4 @@
-"""The stable-push model's K rollouts and their MPC cost as fused GPU kernels (Pallas on Triton).
+"""The fused GPU evaluator: the stable-push model's K rollouts and their cost as Pallas kernels.
 
 Under a stable push the block rides on the bumper, so a rollout is the car's bicycle arc per step
 and the block's world pose follows from the constant relative pose (:mod:`pushjax.models.stable`).
@@ -12,86 +12,24 @@ thread walks one candidate's horizon in registers and writes only its cost:
 
 ``sample_rollout_cost`` also draws the MPPI candidates in the kernel (:mod:`pushjax.noise`, the
 same numbers as :func:`pushjax.noise.sample` gives in XLA) and returns them as ``(H, 2, K)``. The cost is
-:meth:`pushjax.mpc.MPC.cost` on the stable model's rollouts (thesis eq. 4.6 plus the terminal and
-smoothness terms; obstacles are not handled here), in float32. Off GPUs the kernels run in Pallas'
-interpreter (slow, for tests); tests check them against NumPy and against the XLA path.
+:mod:`pushjax.mpc.cost` on the stable model's rollouts (obstacles are not handled here), in float32,
+one horizon step at a time (:func:`~pushjax.mpc.evaluators.stable_steps.cost_step`). Off GPUs the
+kernels run in Pallas' interpreter (slow, for tests); tests check them against NumPy and against the
+XLA evaluator. :class:`FusedGPU` runs an MPC's steps through them.
 """
 
 from __future__ import annotations
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 
 from pushjax import car as car_lib
-from pushjax.fastmath import jnp_sincos
 from pushjax.models.pallas_util import launch as _launch
 from pushjax.models.pallas_util import wrap_angle as _wrap
+from pushjax.mpc.cost import CostTerms
+from pushjax.mpc.evaluators.base import Evaluator, fusable, on_backend
+from pushjax.mpc.evaluators.stable_steps import arc_step, cost_step, final_cost, start_carry
 from pushjax.noise import Sampling, draw
-from pushjax.se2 import _SMALL_ANGLE  # Taylor series of the arc below this |dtheta|, as se2.exp
-
-
-@dataclasses.dataclass(frozen=True)
-class CostTerms:
-    """The cost's weights (static: compiled into the kernel). Units as in MPCConfig."""
-
-    q_x: float = 1.0
-    q_y: float = 1.0
-    q_theta: float = 0.0
-    w_slide: float = 1.0
-    w_terminal: float = 0.0
-    w_smooth: float = 0.0
-
-
-def _arc_step(x, y, c, s, th, v, phi, dt, car_params, sincos=jnp_sincos):
-    """The car origin after holding (v, phi) for dt from (x, y, heading th with cos c, sin s)."""
-    sin_phi, cos_phi = sincos(phi)
-    dth = v * sin_phi / (cos_phi * car_params.wheelbase) * dt  # omega dt, omega = v tan(phi) / L
-    vx, vy = v * dt, car_params.rear_to_origin * dth
-    sd, cd = sincos(dth)
-    small = jnp.abs(dth) < _SMALL_ANGLE
-    safe = jnp.where(small, 1.0, dth)
-    a = jnp.where(small, 1.0 - dth * dth / 6.0, sd / safe)
-    b = jnp.where(small, dth / 2.0 - dth * dth * dth / 24.0, (1.0 - cd) / safe)
-    mx, my = a * vx - b * vy, b * vx + a * vy  # the arc in the car's frame before the step
-    # The heading's cos and sin advance by a rotation, so the sequential chain has no trigonometry.
-    return x + c * mx - s * my, y + s * mx + c * my, c * cd - s * sd, s * cd + c * sd, th + dth
-
-
-def cost_step(carry, v, phi, ref_t, t, rel, terms: CostTerms, dt, car_params, sincos=jnp_sincos):
-    """One horizon step of the MPC cost for a vector of candidates, in registers (the kernels) or
-    as XLA arrays (:mod:`pushjax.models.stable_loop`). ``carry = (x, y, cos, sin, heading, cost,
-    previous steer, this step's tracking error)``, each shaped like ``v`` and ``phi``, the step's
-    controls; ``ref_t = (x, y, theta)`` the step's reference, ``rel = (x, y, theta)`` the block
-    relative to the car, ``t`` the step (int)."""
-    x, y, c, s, th, cost, prev_steer, _ = carry
-    rx, ry, rth = rel
-    x, y, c, s, th = _arc_step(x, y, c, s, th, v, phi, dt, car_params, sincos)
-    bx, by = x + c * rx - s * ry, y + s * rx + c * ry
-    track = terms.q_x * jnp.abs(bx - ref_t[0]) + terms.q_y * jnp.abs(by - ref_t[1])
-    if terms.q_theta:
-        track = track + terms.q_theta * jnp.abs(_wrap(th + rth - ref_t[2]))
-    else:  # weighted by 0, but a non-finite block heading still discards the rollout, as in XLA's cost
-        track = track + 0.0 * rth
-    cost = cost + track + terms.w_slide * jnp.abs(ry)
-    if terms.w_smooth:
-        cost = cost + jnp.where(t > 0, terms.w_smooth * jnp.abs(phi - prev_steer), 0.0)
-    return x, y, c, s, th, cost, phi, track
-
-
-def start_carry(car_pose, zero):
-    """:func:`cost_step`'s carry before the first step, for the car at ``car_pose (3,)``; ``zero``
-    is a zero vector shaped like the candidates' controls."""
-    th0 = car_pose[2]
-    return (zero + car_pose[0], zero + car_pose[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
-            zero, zero, zero)
-
-
-def final_cost(carry, terms: CostTerms):
-    """The total cost after the last :func:`cost_step` (terminal term added); ``inf`` where not finite."""
-    cost = carry[5] + terms.w_terminal * carry[7]
-    return jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
 
 
 def _start(car_pose, block_rel):
@@ -124,7 +62,7 @@ def _steps(body, h: int, init, unroll: int | None):
 def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll):
     """A kernel body: the cost of ``block`` candidates, whose step-t controls ``controls_at(refs, t)``
     gives as two (block,) vectors; ``refs = (start, ref, *rest)``, the cost written to ``refs[-1]``."""
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # Pallas loads only where a kernel is built
 
     def kernel(*refs):
         start_ref, ref_ref, out_ref = refs[0], refs[1], refs[-1]
@@ -155,7 +93,7 @@ def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float
     True off GPUs. On an H100 128 candidates on 4 warps was the fastest setup at K = 16384, H = 100
     (experiments/bench_stable_kernel.py).
     """
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # Pallas loads only where a kernel is built
 
     _check_block(block)
     k, h = controls.shape[0], controls.shape[1]
@@ -176,7 +114,7 @@ def sample_rollout_cost(car_pose, block_rel, nominal, seed, k: int, sampling: Sa
     """:func:`rollout_cost` of the K candidates :func:`pushjax.noise.sample` would draw around ``nominal (H, 2)``
     with ``seed = (seed0, seed1)`` (uint32 scalars), drawn inside the kernel. Returns (costs (K,),
     candidates ``(H, 2, Kp)``, K padded to a multiple of ``block``; columns past K are padding)."""
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # Pallas loads only where a kernel is built
 
     _check_block(block)
     h = nominal.shape[0]
@@ -209,7 +147,7 @@ def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_
                  unroll: int | None = None, interpret: bool | None = None):
     """World (car (H, 3), block (H, 3)) poses of candidate ``best`` (int scalar) of ``cands_t
     (H, 2, K)``, in one single-program kernel (XLA's version is several small kernels)."""
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # Pallas loads only where a kernel is built
 
     h = cands_t.shape[0]
 
@@ -219,7 +157,7 @@ def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_
         col = jax.lax.broadcasted_iota(jnp.int32, (8,), 0)
 
         def body(t, carry):
-            x, y, c, s, th = _arc_step(*carry, u_ref[t, 0, i], u_ref[t, 1, i], dt, car_params)
+            x, y, c, s, th = arc_step(*carry, u_ref[t, 0, i], u_ref[t, 1, i], dt, car_params)
             values = (x, y, _wrap(th), x + c * rx - s * ry, y + s * rx + c * ry, _wrap(th + rth))
             row = jnp.zeros((8,), jnp.float32)
             for j, val in enumerate(values):
@@ -235,3 +173,34 @@ def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_
                    pl.BlockSpec((h, 8), lambda j: (0, 0)), jax.ShapeDtypeStruct((h, 8), jnp.float32), 1, interpret)
     out = call(_start(car_pose, block_rel), jnp.asarray(best, jnp.int32).reshape(1), cands_t)
     return out[:, :3], out[:, 3:6]
+
+
+class FusedGPU(Evaluator):
+    """The stable model's candidates rolled out and scored in one kernel; only the chosen
+    candidate's poses are rebuilt (:func:`best_rollout`). MPPI's candidates are drawn in the kernel."""
+
+    name = "fused_gpu"
+
+    @classmethod
+    def applies(cls, mpc) -> bool:
+        # auto: on GPUs; an explicit precision also runs the kernels elsewhere (Pallas' interpreter).
+        return fusable(mpc) and (mpc.config.fused_kernel != "auto" or on_backend("gpu"))
+
+    def _args(self):
+        return self.car_pose, self.carry.block_rel
+
+    def costs(self, controls):
+        mpc = self.mpc
+        costs = rollout_cost(*self._args(), controls, self.ref, self.terms, mpc.config.step_dt, mpc.model.car_params)
+        return costs, lambda i: self._best(controls[i][..., None], 0)
+
+    def sample_costs(self, nominal, seed, k, sampling):
+        mpc = self.mpc
+        costs, cands_t = sample_rollout_cost(*self._args(), nominal, seed, k, sampling, self.ref, self.terms,
+                                             mpc.config.step_dt, mpc.model.car_params)
+        return (costs, lambda i: self._best(cands_t, i),
+                lambda w: jnp.tensordot(cands_t[:, :, :k], w, axes=(2, 0)))
+
+    def _best(self, cands_t, i):
+        """(car (H, 3), block (H, 3)) of candidate ``i`` of ``cands_t (H, 2, K)``."""
+        return best_rollout(*self._args(), cands_t, i, self.mpc.config.step_dt, self.mpc.model.car_params)

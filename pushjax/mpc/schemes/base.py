@@ -1,0 +1,88 @@
+"""What every sampling scheme shares, and the registry that finds a scheme by name.
+
+A scheme decides how one MPC step turns rolled-out candidates into the plan it sends: a fixed
+library searched by its best member (:mod:`~pushjax.mpc.schemes.lattice`), Gaussian samples
+weighted by their cost (:mod:`~pushjax.mpc.schemes.mppi`), or a refitted distribution
+(:mod:`~pushjax.mpc.schemes.cem`). It never rolls out a model itself: it hands candidates to an
+:class:`~pushjax.mpc.evaluators.Evaluator`, which knows how K rollouts run on this device. A new
+scheme is one file: a :class:`Scheme` subclass decorated with :func:`register`, its settings a small
+config section of :class:`~pushjax.mpc.MPCConfig` named like the scheme.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, ClassVar, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+
+class Plan(NamedTuple):
+    """One step's choice. ``plan (H, 2)``: the control sequence to send (speed m/s, steer rad),
+    before the controller clips it; ``costs (N,)``: the costs of the candidates it was chosen from
+    (``inf`` where a rollout was not finite); ``best ()``: the index of the cheapest of them;
+    ``pick(i)``: world poses (car (H, 3), block (H, 3)) of candidate ``i``."""
+
+    plan: jax.Array
+    costs: jax.Array
+    best: jax.Array
+    pick: Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+
+
+class Scheme:
+    """A sampling scheme, built once per :class:`~pushjax.mpc.MPC` (outside the jitted step).
+
+    ``config``: the MPC's :class:`~pushjax.mpc.MPCConfig`; ``bounds``: (min, max) steering, rad.
+    Subclasses set :attr:`name`, and write :meth:`update` (and :meth:`check` for settings that
+    depend on each other, :attr:`num_candidates` where it is not ``config.samples``).
+    """
+
+    name: ClassVar[str]
+
+    def __init__(self, config, bounds: tuple[float, float]):
+        self.config, self.bounds = config, bounds
+        self.settings: Any = getattr(config, self.name, None)  # this scheme's config section
+
+    @classmethod
+    def check(cls, config) -> None:
+        """Raises :class:`~pushjax.config.ConfigError` for settings this scheme cannot run."""
+
+    @property
+    def num_candidates(self) -> int:
+        """K, the candidates one step rolls out."""
+        return self.config.samples
+
+    def update(self, evaluator, nominal: jax.Array, key: jax.Array) -> Plan:
+        """The plan for this step from the warm start ``nominal (H, 2)`` and a fresh PRNG ``key``."""
+        raise NotImplementedError
+
+    def clip(self, u: jax.Array) -> jax.Array:
+        """Controls ``u (..., 2)`` clipped to the speed range and the steering bounds."""
+        c = self.config
+        return jnp.stack([jnp.clip(u[..., 0], c.speed_min, c.speed_max),
+                          jnp.clip(u[..., 1], self.bounds[0], self.bounds[1])], axis=-1)
+
+
+_SCHEMES: dict[str, type[Scheme]] = {}
+
+
+def register(cls: type[Scheme]) -> type[Scheme]:
+    """Class decorator: makes ``cls`` the scheme named ``cls.name`` (``mpc.scheme``)."""
+    if not isinstance(getattr(cls, "name", None), str) or not cls.name:
+        raise ValueError(f"scheme class {cls.__name__} needs a non-empty string name")
+    _SCHEMES[cls.name] = cls
+    return cls
+
+
+def get(name: str) -> type[Scheme]:
+    """The scheme class registered as ``name``; a ValueError naming the registered ones otherwise."""
+    try:
+        return _SCHEMES[name]
+    except KeyError:
+        raise ValueError(f"mpc.scheme={name!r} is not a registered scheme; expected one of "
+                         + ", ".join(repr(n) for n in names())) from None
+
+
+def names() -> tuple[str, ...]:
+    """The registered schemes' names, in registration order."""
+    return tuple(_SCHEMES)
