@@ -34,10 +34,10 @@ from typing import Any, Optional
 
 from hardware import confio, udp
 from hardware.controllers import Observation, PushMonitor, make_controller
-from hardware.cyclelog import CycleLog
 from hardware.keys import load_key
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
 from hardware.signals import on_stop_signals
+from pushjax.cyclelog import CycleLog
 
 
 @dataclasses.dataclass(frozen=True)

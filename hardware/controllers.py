@@ -2,16 +2,17 @@
 
 A controller is any object with ``reset(obs)`` (called once with the first observation) and
 ``__call__(obs) -> (speed m/s, steer rad)``. The pushjax MPC controllers plug in through the factory
-(:func:`make_controller`), which asks ``pushjax.controllers.hardware_controller(name, params)`` for them once
-that module exists.
+(:func:`make_controller`), which builds them with :func:`hardware.mpc_controller.hardware_controller`;
+their names come from :mod:`pushjax.registry`, which loads no JAX.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import importlib
 import math
 from typing import Any, Mapping, Optional, Protocol
+
+from pushjax import registry
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,20 +161,21 @@ class StopController:
 
 
 BASELINES = {"pure_pursuit": PurePursuitPush, "stop": StopController}
-# Built by pushjax.controllers (on the control computer, not the car): one per dynamics model.
-MPC_NAMES = ("mpc_stable", "mpc_lstm", "mpc_gp", "mpc_transformer", "mpc_mjx")
+# Built by hardware.mpc_controller (on the control computer, not the car): one per pushjax controller.
+MPC_NAMES = tuple("mpc_" + n for n in registry.CONTROLLERS)
 
 
 class ControllerUnavailable(RuntimeError):
-    """The controller is known by name but its implementation is not available yet."""
+    """The controller is known by name but cannot be built here: pushjax's dependencies are missing."""
 
 
 def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Controller:
     """Builds controller ``name`` with keyword ``params``.
 
     Baselines: ``pure_pursuit``, ``stop``. MPC names (:data:`MPC_NAMES`) are delegated to
-    ``pushjax.controllers.hardware_controller(name, params)``, which must return an object with ``reset`` and
-    ``__call__`` as above; if pushjax is not installed, they raise :class:`ControllerUnavailable`.
+    ``hardware.mpc_controller.hardware_controller(name, params)``, which returns an object with ``reset``
+    and ``__call__`` as above; if pushjax's dependencies (JAX, ...) are not installed, they raise
+    :class:`ControllerUnavailable`.
     """
     params = dict(params or {})
     if name in BASELINES:
@@ -183,16 +185,14 @@ def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Co
             raise ValueError(f"controller.params for '{name}': {e}") from None
     if name in MPC_NAMES:
         try:
-            mpc = importlib.import_module("pushjax.controllers")
+            # Here, not at the top: the car side and the baselines run without JAX.
+            from hardware.mpc_controller import hardware_controller
         except ModuleNotFoundError as e:
-            if e.name not in ("pushjax.controllers", "pushjax"):
-                raise
-            mpc = None
-        factory = getattr(mpc, "hardware_controller", None)
-        if factory is None:
+            if e.name is None or e.name.split(".")[0] in ("hardware", "pushjax"):
+                raise  # a module of this project is missing: a broken install, not a missing dependency
             raise ControllerUnavailable(
-                f"controller.name='{name}' needs pushjax.controllers.hardware_controller(name, params), which is "
-                f"not installed; available now: {', '.join(BASELINES)}")
-        return factory(name, params)
+                f"controller.name='{name}' needs pushjax's dependencies ({e.name} is not installed); "
+                f"available now: {', '.join(BASELINES)}") from e
+        return hardware_controller(name, params)
     raise ValueError(f"controller.name='{name}' is unknown; expected one of "
                      f"{', '.join(list(BASELINES) + list(MPC_NAMES))}")

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
 
 from pushjax import se2
@@ -78,7 +79,6 @@ def rollout(pose, controls, dt, params: CarParams = CarParams(), exact: bool = T
     pose = jnp.broadcast_to(jnp.asarray(pose, jnp.float32), controls.shape[:-2] + (3,))
     if exact:
         return arc_rollout(pose, se2.exp(body_twist(controls, params) * jnp.asarray(dt, jnp.float32)))
-    import jax
 
     def body(p, u):
         p = step_euler(p, u, dt, params)

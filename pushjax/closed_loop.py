@@ -22,6 +22,7 @@ share one compiled program; the padding is dropped from the results.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from typing import Optional, Sequence
 
@@ -32,7 +33,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from pushjax import metrics, se2
+from pushjax import metrics, registry, se2
 from pushjax._mjx import mjx
 from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.models.base import History
@@ -41,7 +42,7 @@ from pushjax.paths import Reference
 from pushjax.sim.env import LOST_REASONS, PushEnv, State, yaw_quat
 from pushjax.sim.scene import build_mjcf
 
-CONTROLLERS = ("lstm", "gp", "transformer", "stable", "mjx")
+CONTROLLERS = registry.CONTROLLERS  # run.controller's choices
 OVERSHOT = "block passed the goal"  # the log's lost_reason of a loop that missed the goal and went on
 TIME_LIMIT = "time limit"  # lost_reason of a loop that kept the block but ran out of time short of the goal
 UNFINISHED = "stopped before its end"  # lost_reason of a loop that ``stop`` ended while it was still going
@@ -51,7 +52,7 @@ UNFINISHED = "stopped before its end"  # lost_reason of a loop that ``stop`` end
 class RunConfig(Validated):
     """One closed-loop experiment."""
 
-    controller: str = param("stable", choices=CONTROLLERS)
+    controller: str = param(registry.DEFAULT_CONTROLLER, choices=CONTROLLERS)
     path: str = param("semicircle:5", doc="straight:L | semicircle:R | s-turn:R | left-turn:R | file:PATH.json")
     offset: float = param(0.0, lo=-0.2, hi=0.2, doc="initial lateral displacement of the block, m")
     goal_tolerance: float = param(0.03, lo=0.0, lo_open=True, doc="m")
@@ -170,8 +171,6 @@ class Variations:
     def grid(cls, **levels: Sequence) -> "Variations":
         """The full factorial of the given levels, e.g. ``grid(offset=[-0.03, 0.03], mass_scale=[0.5, 2])``
         (4 loops; the first field varies slowest)."""
-        import itertools
-
         names = list(levels)
         combos = list(itertools.product(*(list(levels[n]) for n in names)))
         return cls(**{n: [c[k] for c in combos] for k, n in enumerate(names)})

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -107,8 +108,6 @@ def atomic_write_bytes(path: Path, payload: bytes) -> None:
 
 def pack_shard(trajs: list[dict[str, np.ndarray]]) -> bytes:
     """Serialises trajectories (dicts of per-trajectory arrays) into npz bytes of the shard schema."""
-    import io
-
     cols = {k: np.asarray([t[k] for t in trajs]) for k in TRAJ_FIELDS}
     cols["car_pose"] = np.concatenate([t["car_pose"] for t in trajs]).astype(np.float32)
     cols["block_pose"] = np.concatenate([t["block_pose"] for t in trajs]).astype(np.float32)

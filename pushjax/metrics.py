@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pushjax.cyclelog import read_log
 from pushjax.paths import END_LAG
 
 TRACK_BACK, TRACK_AHEAD = 0.25, 1.0  # m: the window of :func:`path_progress`, as the MPC tracks its own
@@ -121,14 +122,12 @@ def aggregate(runs: list[dict]) -> dict:
 
 
 def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float = 0.03) -> dict:
-    """Thesis metrics of an onboard control-loop log (``hardware.cyclelog``, JSON lines or CSV).
+    """Thesis metrics of an onboard control-loop log (:mod:`pushjax.cyclelog`, JSON lines or CSV).
 
     Rows without a fresh pose are skipped. ``reference (M, 2+)`` defaults to the straight segment from
     the block's first logged position to the logged goal. Adds ``cycles``, ``overruns`` and the
     cycle-time percentiles (ms) to :func:`episode_metrics`.
     """
-    from hardware.cyclelog import read_log
-
     rows = read_log(path)
     keys = ("car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta")
     posed = [r for r in rows if all(r.get(k) not in (None, "") for k in keys)]

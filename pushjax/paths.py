@@ -7,7 +7,9 @@ changes array shapes (and so never recompiles the controller).
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
@@ -122,9 +124,6 @@ def parse(spec: str) -> np.ndarray:
 
 def _load_points(spec: str, name: str) -> np.ndarray:
     """The ``(N, 2 or 3)`` points of a ``file:PATH.json`` spec; ValueError naming the file otherwise."""
-    import json
-    from pathlib import Path
-
     path = Path(name)
     if not name or not path.is_file():
         raise ValueError(f"path {spec!r}: {name or '(empty)'!s} is not a file")

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
+from pushjax.sim.policies import POLICIES
+from pushjax.sim.scene import SceneConfig
+
 
 def _pyplot():
-    import matplotlib
+    import matplotlib  # on first use: it takes about a second to import, and most commands draw nothing
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): draws without a screen
 
     return plt
 
@@ -28,8 +33,6 @@ def save_figure(fig, path, dpi: int = 110, tight: bool = True) -> Path:
 
 def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectories", max_count: int = 12) -> Path:
     """Block (solid) and car (dashed) paths of up to ``max_count`` trajectories, to a PNG."""
-    from pushjax.sim.policies import POLICIES
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 7))
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -60,8 +63,6 @@ def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, sl
     ``{name: (slides (M,) m, delta_min (M,), delta_max (M,))}`` for limits that depend on the block's
     offset (curves). ``slide_limit`` m: where the block leaves the bumper (horizontal lines).
     """
-    import numpy as np
-
     plt = _pyplot()
     n = max(1, len(panels))
     cols = min(n, 3)
@@ -110,8 +111,6 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
     ``panels``: ``{title: {"recorded": (T, 2), model name: (T, 2), ...}}`` world xy in m, one subplot
     per trajectory; the recorded path is black, each model a coloured dashed line.
     """
-    import numpy as np
-
     plt = _pyplot()
     n = max(1, len(panels))
     cols = min(n, 2)
@@ -143,8 +142,6 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
 
 def _box(center_pose, forward: float, back: float, half_width: float):
     """Corners (5, 2) of a rectangle reaching ``forward`` m ahead and ``back`` m behind the pose."""
-    import numpy as np
-
     x, y, th = center_pose
     local = np.array([[forward, -half_width], [forward, half_width], [-back, half_width],
                       [-back, -half_width], [forward, -half_width]])
@@ -160,10 +157,7 @@ def animate_push(log: dict, path, out: str | Path, scene=None, dt: float = 0.02,
     log: ``car (T, 3)``, ``block (T, 3)`` world poses; path: ``(N, 2|3)`` m; ``frames`` evenly spaced
     snapshots, played at ``fps``.
     """
-    import numpy as np
-    from matplotlib import animation
-
-    from pushjax.sim.scene import SceneConfig
+    from matplotlib import animation  # matplotlib on use, as in _pyplot
 
     scene = scene or SceneConfig()
     plt = _pyplot()

@@ -29,6 +29,7 @@ import numpy as np
 from pushjax import metrics
 from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.paths import Reference
+from pushjax.planning import planner as planner_lib
 
 TWO_PI = 2.0 * math.pi
 
@@ -175,9 +176,7 @@ class Recovery:
         for (x0, x1, y0, y1), planner in self._planners.items():
             if x0 <= extent[0] and extent[1] <= x1 and y0 <= extent[2] and extent[3] <= y1:
                 return planner
-        from pushjax.planning.planner import planner_from_settings
-
-        planner = self._planners[tuple(extent)] = planner_from_settings(self.settings, extent=extent)
+        planner = self._planners[tuple(extent)] = planner_lib.planner_from_settings(self.settings, extent=extent)
         return planner
 
     def plan_block_path(self, start, goal_xy, extent) -> Optional[np.ndarray]:

@@ -27,7 +27,8 @@ class ModelEntry:
     """A dynamics model. ``model`` / ``config``: ``"module:Class"`` of its
     :class:`~pushjax.models.base.PushModel` and of its architecture config (None: it has none);
     ``learned``: it has params fitted to data (a checkpoint); ``trainable``: ``pushjax train NAME``
-    fits it (the networks and the GP learn, the stable model fits its slip law)."""
+    fits it (the networks and the GP learn, the stable model fits its slip law); ``network``: it
+    trains by gradient steps (optax), so the ``train.*`` settings apply and a run resumes."""
 
     name: str
     summary: str
@@ -35,6 +36,7 @@ class ModelEntry:
     config: Optional[str] = None
     learned: bool = False
     trainable: bool = False
+    network: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,11 +53,11 @@ class ControllerEntry:
 
 _MODELS = (
     ModelEntry("lstm", "LSTM over the pose history (thesis ch. 4)", "pushjax.models.lstm:LSTMModel",
-               "pushjax.models.lstm:LSTMConfig", learned=True, trainable=True),
+               "pushjax.models.lstm:LSTMConfig", learned=True, trainable=True, network=True),
     ModelEntry("gp", "Gaussian process, first-order Markov", "pushjax.models.gp:GPModel",
                "pushjax.models.gp:GPConfig", learned=True, trainable=True),
     ModelEntry("transformer", "causal Transformer over the pose history", "pushjax.models.transformer:TransformerModel",
-               "pushjax.models.transformer:TransformerConfig", learned=True, trainable=True),
+               "pushjax.models.transformer:TransformerConfig", learned=True, trainable=True, network=True),
     ModelEntry("stable", "stable push: the block rides the bumper (optional fitted slip law)",
                "pushjax.models.stable:StableModel", "pushjax.models.stable:StableConfig", trainable=True),
     ModelEntry("constant_velocity", "the block keeps its last move relative to the car (a baseline)",
@@ -75,6 +77,7 @@ _CONTROLLERS = (
 MODELS: tuple[str, ...] = tuple(e.name for e in _MODELS)
 LEARNED: tuple[str, ...] = tuple(e.name for e in _MODELS if e.learned)
 TRAINABLE: tuple[str, ...] = tuple(e.name for e in _MODELS if e.trainable)
+NETWORKS: tuple[str, ...] = tuple(e.name for e in _MODELS if e.network)
 CONTROLLERS: tuple[str, ...] = tuple(e.name for e in _CONTROLLERS)
 DEFAULT_CONTROLLER = "stable"
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import shutil
 import time
 import warnings
 from pathlib import Path
@@ -32,6 +33,7 @@ from typing import Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tqdm.auto import tqdm
 
 from pushjax import car as car_lib
 from pushjax import config as config_lib
@@ -40,6 +42,8 @@ from pushjax.config import Validated, param
 from pushjax.data import Trajectory
 from pushjax.models import checkpoint, common, registry
 from pushjax.models.base import History, PushModel
+from pushjax.models.stable import StableConfig, slip_regression, solve_slip
+from pushjax.plots import _pyplot, save_figure
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,7 +182,7 @@ def rollout_loss(model: PushModel, params, hist_rel, hist_ctl, length, controls,
 
 
 def _optimizer(cfg: TrainConfig):
-    import optax
+    import optax  # here: ~2 s to import, and pushjax.settings imports this module for TrainConfig
 
     sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
                                                end_value=cfg.lr * 0.05)
@@ -186,7 +190,7 @@ def _optimizer(cfg: TrainConfig):
 
 
 def _state_manager(out: Path):
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # here: orbax loads for a checkpoint only (pushjax.settings imports this module)
 
     return ocp.CheckpointManager(out.resolve() / "train_state",
                                  options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
@@ -215,9 +219,8 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
     ``time_limit_s``: stop (and checkpoint) after the first step that ends past this many seconds of
     this call; ``log["stopped_at"]`` then records the step (a later call resumes from there).
     """
-    import optax
-    import orbax.checkpoint as ocp
-    from tqdm.auto import tqdm
+    import optax  # here: ~2 s to import, and pushjax.settings imports this module for TrainConfig
+    import orbax.checkpoint as ocp  # here: orbax loads for a checkpoint only (pushjax.settings imports this module)
 
     flat = FlatData(train)
     flat_val = FlatData(val) if val else None
@@ -338,8 +341,6 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
 
 def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool = True):
     """Fits the GP; returns ``(params, log)``."""
-    from tqdm.auto import tqdm
-
     rel, ctl, nxt, last = transitions(train)
     stats = common.dataset_stats(data_lib.iter_windows(train))
     t = time.perf_counter()
@@ -358,8 +359,6 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
 def train_stable(model, train: Sequence[Trajectory]):
     """Fits the stable model's slip law (:func:`pushjax.models.stable.fit_slip`); returns ``(model, log)``
     with ``log["slip"]`` the coefficients and ``log["rms_m"]`` the residual per control period in contact."""
-    from pushjax.models.stable import StableConfig, slip_regression, solve_slip
-
     t = time.perf_counter()
     x, y = slip_regression(train)  # once: the fit and its residual share the rows
     slip = solve_slip(x, y)
@@ -370,8 +369,6 @@ def train_stable(model, train: Sequence[Trajectory]):
 
 
 def plot_loss(log: dict, path: Path, title: str) -> Path:
-    from pushjax.plots import _pyplot, save_figure
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.plot(log["steps"], log["train_loss"], label="train")
@@ -448,12 +445,10 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
                     else f"a different model ({old.get('name')})")
             raise ValueError(f"--out {out} holds {what}; use another directory or --fresh")
     if not resume:
-        import shutil
-
         for p in (out / "train_state", out / "params"):
             if p.exists():
                 shutil.rmtree(p)
-    _check_same_run(out, data_dir, settings.train, resume and name in ("lstm", "transformer"))
+    _check_same_run(out, data_dir, settings.train, resume and name in registry.NETWORKS)
     if not dataset.manifest.get("complete", True):
         warnings.warn(f"{data_dir} is an incomplete dataset ({len(dataset.trajectories)} trajectories so far); "
                       "run `pushjax generate` on it again to finish it", stacklevel=2)

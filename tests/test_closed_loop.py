@@ -310,15 +310,15 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys, monkeypatch):
     assert "is a file" in capsys.readouterr().err
     # With recovery on, a push that never loses the block is one push and no approach. Its plot
     # is drawn and then the disk fills: the run's metrics were saved before the plots.
-    from pushjax import commands
+    from pushjax.cli import run as run_command
 
-    real_plot = commands.plot_run
+    real_plot = run_command.plot_run
 
     def plot_then_fail(*a, **kw):
         real_plot(*a, **kw)
         raise OSError("No space left on device")
 
-    monkeypatch.setattr(commands, "plot_run", plot_then_fail)
+    monkeypatch.setattr(run_command, "plot_run", plot_then_fail)
     assert main(args[:6] + [str(tmp_path / "recover")] + args[7:] + ["--set", "run.recover=2"]) == 2
     assert "No space left" in capsys.readouterr().err
     rec = json.loads((tmp_path / "recover" / "metrics.json").read_text())
@@ -427,7 +427,7 @@ def test_shipped_lstm_checkpoint_drives_the_mpc():
 
 @pytest.mark.parametrize("suffix", [".jsonl", ".csv"])
 def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
-    from hardware.cyclelog import CycleLog
+    from pushjax.cyclelog import CycleLog
 
     path = tmp_path / f"loop{suffix}"
     log = CycleLog(path)

@@ -14,7 +14,7 @@ from hardware.control_loop import ControlLoop, ControlLoopConfig
 from hardware.controllers import (Observation, PurePursuitPush,
                                   block_in_car_frame, make_controller)
 from hardware.confio import ConfigError, from_dict
-from hardware.cyclelog import COLUMNS, CycleLog, read_log
+from pushjax.cyclelog import COLUMNS, CycleLog, read_log
 from hardware.poses import MocapSource, PoseSample
 from hardware.sender import PoseSender
 from hardware.testing import Proc

@@ -8,7 +8,7 @@ import socket
 
 import pytest
 
-from hardware.cyclelog import read_log
+from pushjax.cyclelog import read_log
 from hardware.testing import Proc
 
 GOAL = (0.7, 0.1)  # the block starts at the origin, the car 4 cm behind it

@@ -94,7 +94,7 @@ def test_brief_fit_beats_baselines_and_vmaps(tmp_path, tmp_path_factory):
     from pushjax import train as train_lib
     from pushjax.models import checkpoint
     from pushjax.models.base import History
-    from pushjax.models.commands import evaluate_dir
+    from pushjax.models.evaluate import evaluate_dir
     from pushjax.settings import Settings
 
     data = shared_dataset(tmp_path_factory)

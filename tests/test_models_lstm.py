@@ -200,7 +200,7 @@ def test_brief_training_beats_baselines(tmp_path, tmp_path_factory):
     from pushjax import config as config_lib
     from pushjax import train as train_lib
     from pushjax.models import checkpoint
-    from pushjax.models.commands import evaluate_dir
+    from pushjax.models.evaluate import evaluate_dir
     from pushjax.settings import Settings
 
     data = shared_dataset(tmp_path_factory)

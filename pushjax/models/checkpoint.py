@@ -90,7 +90,7 @@ def model_from_spec(spec: dict) -> PushModel:
 def save(directory, model: PushModel, params: Any, meta: dict | None = None) -> Path:
     """Writes ``model`` and ``params`` to ``directory``, replacing an earlier save there atomically:
     a reader (or a save killed midway) sees the old model or the new one, never a mix."""
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # here: orbax loads for a save or load only (pushjax.models imports this module)
 
     directory = Path(directory).resolve()
     directory.mkdir(parents=True, exist_ok=True)
@@ -132,7 +132,7 @@ def read_spec(directory) -> dict:
 
 def load(directory) -> tuple[PushModel, Any, dict]:
     """``(model, params, meta)`` from a directory written by :func:`save`."""
-    import orbax.checkpoint as ocp
+    import orbax.checkpoint as ocp  # here: orbax loads for a save or load only (pushjax.models imports this module)
 
     directory = Path(directory).resolve()
     spec = read_spec(directory)

@@ -44,9 +44,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pushjax import data as data_lib
 from pushjax import se2
 from pushjax.data import Trajectory
+from pushjax.models import checkpoint, registry
 from pushjax.models.base import History, PushModel
+from pushjax.plots import _pyplot, save_figure
 
 
 @dataclasses.dataclass
@@ -257,8 +260,6 @@ def strip_paths(results: dict) -> dict:
 
 def plot_rollouts(results: dict[str, dict], path, max_panels: int = 6) -> Path | None:
     """PNG of true (black) vs predicted (coloured, one per model) block paths of the kept rollouts."""
-    from pushjax.plots import _pyplot, save_figure
-
     first = next((m for r in results.values() for m in r["multi_step"].values() if m.get("paths")), None)
     if first is None:
         return None
@@ -285,3 +286,26 @@ def plot_rollouts(results: dict[str, dict], path, max_panels: int = 6) -> Path |
         axes[k // cols][k % cols].axis("off")
     fig.suptitle("open-loop block rollouts (recorded car poses), x/y in m")
     return save_figure(fig, path)
+
+
+def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts=8, seed=0,
+                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6, full_min=(4.0,)) -> dict:
+    """Evaluates the model saved in ``model_dir`` and the baselines on the test split of ``data_dir``.
+
+    Returns ``{"models": {name: metrics}, "plot": path or None, ...}`` (see
+    :mod:`pushjax.models.evaluate` for the definitions).
+    """
+    model, params, meta = checkpoint.load(model_dir)
+    dataset = data_lib.load(data_dir)
+    test = dataset.split("test")
+    plan = make_plan(test, distances, samples, starts, seed, full_min=full_min)
+    # A fitted stable model sits beside the glued baseline of the same name.
+    key = f"{model.name}-fitted" if model.name in baselines else model.name
+    results = {key: evaluate(model, params, test, plan, keep_paths)}
+    for name in baselines:
+        base = registry.build(name, dt=model.dt, car_params=model.car_params)
+        results[name] = evaluate(base, None, test, plan, keep_paths)
+    path = plot_rollouts(results, plot) if plot else None
+    return {"model_dir": str(model_dir), "data": str(data_dir), "test_trajectories": len(test),
+            "distances_m": list(distances), "full_min_m": list(full_min), "definitions": __doc__.split("\n\n", 1)[1].strip(),
+            "models": strip_paths(results), "plot": str(path) if path else None}

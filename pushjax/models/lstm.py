@@ -26,7 +26,7 @@ from flax import struct
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax import car as car_lib
-from pushjax.models import common
+from pushjax.models import common, lstm_kernel
 from pushjax.models.base import MAX_HISTORY, History, PushModel
 
 
@@ -208,8 +208,6 @@ class LSTMModel(PushModel):
     def fused_params(self, params, precision: str = "bf16", **launch):
         """``params`` plus the weights of the fused rollout kernel (:mod:`pushjax.models.lstm_kernel`):
         :meth:`rollout_batch` then runs the K rollouts as one kernel."""
-        from pushjax.models import lstm_kernel
-
         base = {k: v for k, v in params.items() if k != "fused"}
         return {**base, "fused": lstm_kernel.prepare(base, self.config, precision, **launch)}
 
@@ -218,8 +216,6 @@ class LSTMModel(PushModel):
         ``params`` holds one (:meth:`fused_params`), else the vmapped :meth:`rollout_world`."""
         if "fused" not in params:
             return super().rollout_batch(params, carry, car_pose, controls)
-        from pushjax.models import lstm_kernel
-
         cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
         rels = lstm_kernel.rollout(params["fused"], carry.c, carry.h, jnp.asarray(carry.block_rel, jnp.float32),
                                    controls)

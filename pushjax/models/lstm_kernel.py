@@ -169,7 +169,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
     ``c0, h0 (hidden,)``, ``rel0 (3,)``: the shared carry; ``controls (K, T, 2)`` raw (m/s, rad).
     K is padded to a multiple of ``fused.block``.
     """
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # on use: Pallas loads only for a fused kernel
 
     hid, hp, precision, block = fused.hidden, fused.hp, fused.precision, fused.block
     k, t = controls.shape[0], controls.shape[1]

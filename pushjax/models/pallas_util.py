@@ -14,12 +14,12 @@ def default_interpret(interpret: bool | None) -> bool:
 def launch(kernel, grid, in_specs, out_specs, out_shape, num_warps: int, interpret: bool | None):
     """``pl.pallas_call`` with Triton's launch setup (``num_warps``, one pipeline stage) on a GPU,
     or in the interpreter (``interpret``, default: off GPUs)."""
-    from jax.experimental import pallas as pl
+    from jax.experimental import pallas as pl  # on use: Pallas loads only for a fused kernel
 
     interpret = default_interpret(interpret)
     kwargs = {}
     if not interpret:
-        from jax.experimental.pallas import triton as plgpu
+        from jax.experimental.pallas import triton as plgpu  # GPU only: Triton's lowering
 
         kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
     return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,

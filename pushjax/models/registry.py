@@ -1,5 +1,6 @@
 """Model names, their configs, and a factory: ``build(name, config) -> PushModel``.
 
+The names and each model's class and config come from :mod:`pushjax.registry` (written there once).
 Learned models (``lstm``, ``gp``, ``transformer``) take their architecture config, ``stable`` its
 slip law (:class:`~pushjax.models.stable.StableConfig`; default: the glued block), ``constant_velocity``
 none; ``mjx`` needs ``env=PushEnv(...)``. ``ModelConfig`` is the ``model`` section of
@@ -12,17 +13,20 @@ import dataclasses
 from typing import Any
 
 from pushjax import car as car_lib
+from pushjax import registry
 from pushjax.config import Validated, param
 from pushjax.models.base import PushModel
-from pushjax.models.gp import GPConfig, GPModel
-from pushjax.models.lstm import LSTMConfig, LSTMModel
-from pushjax.models.stable import StableConfig, StableModel
-from pushjax.models.transformer import TransformerConfig, TransformerModel
+from pushjax.models.gp import GPConfig
+from pushjax.models.lstm import LSTMConfig
+from pushjax.models.stable import StableConfig
+from pushjax.models.transformer import TransformerConfig
 
-LEARNED = ("lstm", "gp", "transformer")
-TRAINABLE = LEARNED + ("stable",)  # `pushjax train`: the networks and GP learn, the stable model fits its slip
-NAMES = LEARNED + ("stable", "constant_velocity", "mjx")
-CONFIGS = {"lstm": LSTMConfig, "gp": GPConfig, "transformer": TransformerConfig, "stable": StableConfig}
+LEARNED = registry.LEARNED
+TRAINABLE = registry.TRAINABLE  # `pushjax train`: the networks and GP learn, the stable model fits its slip
+NETWORKS = registry.NETWORKS  # trained by gradient steps: train.* applies, a run resumes
+NAMES = registry.MODELS
+# name: architecture config class, for the models that have one (classes of the modules imported above)
+CONFIGS = {n: registry.resolve(registry.model(n).config) for n in NAMES if registry.model(n).config}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,20 +63,12 @@ def build(name: str, config: Any = None, *, dt: float = 0.02,
     if not dt > 0:
         raise ValueError(f"dt={dt} must be positive (the control period, s)")
     common = {"dt": float(dt), "car_params": car_params}
-    if name == "lstm":
-        return LSTMModel(config=model_config(name, config), **common)
-    if name == "gp":
-        return GPModel(config=model_config(name, config), **common)
-    if name == "transformer":
-        return TransformerModel(config=model_config(name, config), **common)
-    if name == "stable":
-        return StableModel(config=model_config(name, config), **common)
-    if name == "constant_velocity":
-        from pushjax.models.baselines import ConstantVelocityModel
-
-        return ConstantVelocityModel(**common)
-    from pushjax.models.mjx_model import MjxModel
-
-    if env is None:
+    if name == "mjx" and env is None:
         raise ValueError("model 'mjx' needs env=PushEnv(...) (the scene to simulate)")
-    return MjxModel(env=env, **common)
+    # Resolved by name: the MJX model's module loads the simulator (mujoco), the others' are loaded already.
+    cls = registry.resolve(registry.model(name).model)
+    if name in CONFIGS:
+        return cls(config=model_config(name, config), **common)
+    if name == "mjx":
+        return cls(env=env, **common)
+    return cls(**common)

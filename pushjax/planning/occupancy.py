@@ -98,8 +98,8 @@ def load_yaml(path) -> OccupancyMap:
     """Loads a map_server map: YAML with ``image``, ``resolution``, ``origin`` [x, y, yaw] and optional
     ``negate``, ``occupied_thresh`` (0.65), ``free_thresh`` (0.196). Black = occupied; cells between
     the thresholds (unknown) count as occupied."""
-    import yaml
-    from PIL import Image
+    import yaml  # map files only: the planner's empty and array maps need no YAML parser
+    from PIL import Image  # nor image decoding
 
     path = Path(path)
     if not path.is_file():
@@ -150,7 +150,7 @@ def load_yaml(path) -> OccupancyMap:
 
 def save_yaml(path, grid: OccupancyMap) -> Path:
     """Writes ``grid`` as map_server YAML + PNG (same stem); returns the YAML path."""
-    from PIL import Image
+    from PIL import Image  # map files only, as in load_yaml
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

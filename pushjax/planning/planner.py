@@ -19,7 +19,7 @@ import numpy as np
 from pushjax.planning import frontier, occupancy
 from pushjax.planning.config import PlannerConfig
 from pushjax.planning.lattice import INF, Lattice
-from pushjax.planning.primitives import PrimitiveSet
+from pushjax.planning.primitives import PrimitiveSet, PushGeometry, generate
 
 
 @dataclasses.dataclass
@@ -259,8 +259,6 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
     stable steering set; ``footprint`` ('car+block' or 'point') to ``settings.planner.footprint``;
     ``search`` is :class:`Planner`'s.
     """
-    from pushjax.planning.primitives import PushGeometry, generate
-
     cfg = settings.planner
     if prims is None:
         prims = generate(cfg, PushGeometry.from_settings(settings))

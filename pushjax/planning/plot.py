@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pushjax.plots import _pyplot, save_figure
+
 
 def plot_plan(planner, result, path, start=None, goal=None) -> Path:
     """Writes a PNG of ``result`` (a :class:`PlanResult`) on ``planner``'s map; returns the path."""
-    from pushjax.plots import _pyplot, save_figure
-
     plt = _pyplot()
     grid = planner.grid
     x0, x1, y0, y1 = grid.extent

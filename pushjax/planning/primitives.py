@@ -16,6 +16,7 @@ import math
 
 import numpy as np
 
+from pushjax import mechanics
 from pushjax.planning import dubins
 from pushjax.planning.config import PlannerConfig
 
@@ -68,8 +69,6 @@ class PushGeometry:
     @classmethod
     def from_settings(cls, settings, planner: PlannerConfig | None = None) -> "PushGeometry":
         """Geometry of ``settings.scene`` with the steering limit chosen by ``planner.steer_source``."""
-        from pushjax import mechanics
-
         planner = planner or settings.planner
         scene = settings.scene
         car = scene.car

@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
+from tqdm.auto import tqdm
 
 from pushjax import config as config_lib
 from pushjax import data as data_lib
@@ -231,7 +232,7 @@ def _is_shard_record(rec) -> bool:
 
 def _global_barrier(name: str) -> None:
     if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
+        from jax.experimental import multihost_utils  # multi-process runs only
 
         multihost_utils.sync_global_devices(name)
 
@@ -265,8 +266,6 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
     which ``jax.distributed.initialize`` sets) split the shards over processes; ``barrier(name)``
     waits for all of them (default: a ``jax.distributed`` barrier when there are several).
     """
-    from tqdm.auto import tqdm
-
     out = Path(out)
     cfg: DataConfig = settings.data
     index = jax.process_index() if process_index is None else int(process_index)

@@ -6,6 +6,10 @@ block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m)
 ``lateness`` (s the cycle started after its slot), ``overrun`` (the cycle ended after its deadline),
 ``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...). Flat columns so a metrics module can score
 either format the same way.
+
+The onboard loop (:mod:`hardware.control_loop`) writes it and :func:`pushjax.metrics.score_cycle_log`
+reads it, so it lives here, in the lower layer; it imports only the standard library (``import
+pushjax.cyclelog`` loads no JAX).
 """
 
 from __future__ import annotations

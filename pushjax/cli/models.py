@@ -7,18 +7,21 @@ import math
 import sys
 from pathlib import Path
 
+from pushjax import config as config_lib
+from pushjax import registry
+from pushjax import train as train_lib
+from pushjax.models import checkpoint, evaluate
+from pushjax.outputs import check_out_file
+from pushjax.settings import Settings
+
 
 def _train(args) -> int:
-    from pushjax import config as config_lib
-    from pushjax import train as train_lib
-    from pushjax.settings import Settings
-
     overrides = (train_lib.small_overrides(args.model) if args.small else []) + list(args.set or [])
     if args.steps is not None:
         overrides.append(f"train.steps={args.steps}")
     # The GP fits its hyperparameters (model.gp.fit_steps, train.seed) and the stable model's slip law
     # is a least-squares fit: the networks' optimiser settings do not reach them.
-    kept = {"gp": ("train.seed=",), "stable": ()}.get(args.model)
+    kept = None if args.model in registry.NETWORKS else {"gp": ("train.seed=",)}.get(args.model, ())
     ignored = [o for o in args.set or [] if o.startswith("train.") and not o.startswith(kept or ())]
     ignored += ["--steps"] if args.steps is not None else []
     if kept is not None and ignored:
@@ -43,36 +46,7 @@ def _train(args) -> int:
     return 0
 
 
-def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts=8, seed=0,
-                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6, full_min=(4.0,)) -> dict:
-    """Evaluates the model saved in ``model_dir`` and the baselines on the test split of ``data_dir``.
-
-    Returns ``{"models": {name: metrics}, "plot": path or None, ...}`` (see
-    :mod:`pushjax.models.evaluate` for the definitions).
-    """
-    from pushjax import data as data_lib
-    from pushjax.models import checkpoint, evaluate, registry
-
-    model, params, meta = checkpoint.load(model_dir)
-    dataset = data_lib.load(data_dir)
-    test = dataset.split("test")
-    plan = evaluate.make_plan(test, distances, samples, starts, seed, full_min=full_min)
-    # A fitted stable model sits beside the glued baseline of the same name.
-    key = f"{model.name}-fitted" if model.name in baselines else model.name
-    results = {key: evaluate.evaluate(model, params, test, plan, keep_paths)}
-    for name in baselines:
-        base = registry.build(name, dt=model.dt, car_params=model.car_params)
-        results[name] = evaluate.evaluate(base, None, test, plan, keep_paths)
-    path = evaluate.plot_rollouts(results, plot) if plot else None
-    return {"model_dir": str(model_dir), "data": str(data_dir), "test_trajectories": len(test),
-            "distances_m": list(distances), "full_min_m": list(full_min), "definitions": evaluate.__doc__.split("\n\n", 1)[1].strip(),
-            "models": evaluate.strip_paths(results), "plot": str(path) if path else None}
-
-
 def _evaluate(args) -> int:
-    from pushjax.models import checkpoint, evaluate
-    from pushjax.outputs import check_out_file
-
     checkpoint.read_spec(args.model)  # a model directory, before any output is placed in it
 
     if args.samples < 1 or args.starts < 1:
@@ -81,7 +55,7 @@ def _evaluate(args) -> int:
         raise ValueError(f"--distances {args.distances} and --full-min {args.full_min} must be positive metres")
     plot = str(check_out_file(args.plot if args.plot is not None else Path(args.model) / "rollouts.png", "--plot"))
     out = check_out_file(args.out if args.out else Path(args.model) / "evaluation.json")
-    report = evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
+    report = evaluate.evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
                           plot=plot, full_min=tuple(args.full_min))
     out.write_text(json.dumps(report, indent=2))
     if args.json:
@@ -97,11 +71,9 @@ def _evaluate(args) -> int:
 
 
 def register(sub, common) -> None:
-    from pushjax.models.registry import TRAINABLE
-
     p = sub.add_parser("train", parents=[common], help="train a pushing dynamics model on a dataset "
                                                        "(stable: fit its slip law)")
-    p.add_argument("model", choices=TRAINABLE)
+    p.add_argument("model", choices=registry.TRAINABLE)
     p.add_argument("--data", required=True, metavar="DIR", help="dataset from `pushjax generate`")
     p.add_argument("--out", required=True, metavar="DIR", help="model directory (resumes if it holds a run)")
     p.add_argument("--small", action="store_true", help="a small model and few steps (CPU, tests)")

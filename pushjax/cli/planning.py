@@ -2,13 +2,19 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+
+from pushjax import mechanics
+from pushjax.cli.common import load_settings
+from pushjax.outputs import check_out_file
+from pushjax.planning import mprim, occupancy
+from pushjax.planning.planner import check_start_goal, extent_around, planner_from_settings
+from pushjax.planning.plot import plot_plan
+from pushjax.planning.primitives import PushGeometry, generate
 
 
 def _stable(args) -> int:
-    from pushjax import mechanics
-    from pushjax.cli import load_settings
-
     scene = load_settings(args).scene
     mu = scene.friction_block_bumper if args.mu_pusher is None else args.mu_pusher
     side = scene.block_side if args.side is None else args.side
@@ -38,10 +44,6 @@ def _stable(args) -> int:
 
 
 def _settings_with(args):
-    import dataclasses
-
-    from pushjax.cli import load_settings
-
     settings = load_settings(args)
     changes = {}
     if getattr(args, "reconfiguration", False):
@@ -52,9 +54,6 @@ def _settings_with(args):
 
 
 def _primitives(args) -> int:
-    from pushjax.planning import mprim
-    from pushjax.planning.primitives import PushGeometry, generate
-
     settings = _settings_with(args)
     geom = PushGeometry.from_settings(settings)
     prims = generate(settings.planner, geom)
@@ -65,13 +64,8 @@ def _primitives(args) -> int:
 
 
 def _plan(args) -> int:
-    from pushjax.planning import mprim, occupancy
-    from pushjax.planning.planner import check_start_goal, extent_around, planner_from_settings
-
     check_start_goal(args.start, args.goal)  # before the map is sized from them
     if args.plot:
-        from pushjax.outputs import check_out_file
-
         check_out_file(args.plot, "--plot")
     settings = _settings_with(args)
     prims = mprim.read(args.mprim) if args.mprim else None
@@ -87,8 +81,6 @@ def _plan(args) -> int:
     result = planner.plan(args.start, args.goal, args.spacing)
     plot = None
     if args.plot:
-        from pushjax.planning.plot import plot_plan
-
         plot = str(plot_plan(planner, result, args.plot, start=args.start, goal=args.goal))
     if args.json:
         out = result.to_json()

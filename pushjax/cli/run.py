@@ -8,16 +8,24 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm.auto import tqdm
 
+from pushjax import metrics, registry
+from pushjax.cli.common import load_settings
+from pushjax.closed_loop import VARIATION_FIELDS, ClosedLoop, Variations, default_max_time, score
+from pushjax.controllers import build_mpc
 from pushjax.outputs import make_out_dir
+from pushjax.paths import Reference, parse
+from pushjax.planning.planner import plan_from_origin
+from pushjax.plots import _pyplot, animate_push, save_figure
+from pushjax.recovery import Recovery, RecoveryConfig
+from pushjax.sim.env import PushEnv
 
 
 def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: float,
              steer_limits=None, control_dt: float = 0.02) -> Path:
     """Reference, block and car paths; DFC and steering against time (``control_dt`` s per logged
     row). Returns the PNG path."""
-    from pushjax.plots import _pyplot, save_figure
-
     plt = _pyplot()
     fig = plt.figure(figsize=(11, 6))
     ax = fig.add_subplot(1, 2, 1)
@@ -47,13 +55,6 @@ def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: fl
 
 def _loop_for(settings, path_points: np.ndarray, progress: bool, desc: str):
     """(loop, mpc, reference, max_time s, progress bar) of ``settings.run`` along ``path_points``."""
-    from tqdm.auto import tqdm
-
-    from pushjax.closed_loop import ClosedLoop, default_max_time
-    from pushjax.controllers import build_mpc
-    from pushjax.paths import Reference
-    from pushjax.sim.env import PushEnv
-
     run = settings.run
     mpc = build_mpc(settings)
     reference = Reference.from_points(path_points)
@@ -78,15 +79,11 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
                    animate: bool = False) -> dict:
     """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
     (and push.gif, a top-down animation, with ``animate``)."""
-    from pushjax.closed_loop import score
-
     out = make_out_dir(out)  # before the loop: a bad --out must not cost the run
     run = settings.run
     loop, mpc, reference, max_time, bar = _loop_for(settings, path_points, progress, f"run {run.controller}")
     t0 = time.perf_counter()
     if run.recover:
-        from pushjax.recovery import Recovery, RecoveryConfig
-
         recovered = Recovery(loop, settings, RecoveryConfig(max_attempts=run.recover)).run(
             np.asarray(path_points), offset=run.offset, max_time=run.max_time)  # None: each push its own
         log = recovered["log"]
@@ -115,8 +112,6 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     if not animate and stale.exists():  # an earlier run's animation must not pass for this run's
         stale.unlink()
     if animate:
-        from pushjax.plots import animate_push
-
         result["animation"] = str(animate_push(log, np.asarray(path_points), out / "push.gif", settings.scene,
                                                settings.sim.control_dt))
     (out / "metrics.json").write_text(json.dumps(result, indent=2))  # now with the plots' paths
@@ -126,8 +121,6 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
 def parse_vary(items) -> dict:
     """``["offset=-0.02,0,0.02", "mass_scale=0.5,2"]`` -> ``{"offset": [-0.02, 0.0, 0.02], ...}``, the
     levels of a batched run (:meth:`Variations.grid`). ValueError names a bad item."""
-    from pushjax.closed_loop import VARIATION_FIELDS
-
     levels = {}
     for item in items:
         name, sep, values = item.partition("=")
@@ -154,9 +147,6 @@ def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: st
     """``settings.run.controller`` along ``path_points`` once per combination of ``levels`` (the full
     factorial, :meth:`Variations.grid`), all loops in one batched run; writes metrics.json (each loop's
     metrics with its conditions, and their aggregate), log.npz and push.png (every block path)."""
-    from pushjax import metrics
-    from pushjax.closed_loop import Variations, score
-
     run = settings.run
     if run.recover:
         raise ValueError("run.recover applies to a single run; leave out --vary or set run.recover=0")
@@ -189,8 +179,6 @@ def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: st
 
 def plot_batch(logs: list, runs: list, path: np.ndarray, out: Path, title: str) -> Path:
     """Every loop's block path over the reference, green where it succeeded, red where not."""
-    from pushjax.plots import _pyplot, save_figure
-
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 6))
     _path_axes(ax, path, title)
@@ -229,9 +217,6 @@ def _print(result: dict, as_json: bool) -> None:
 
 
 def _run(args) -> int:
-    from pushjax.cli import load_settings
-    from pushjax.paths import parse
-
     settings = load_settings(args)
     run = settings.run
     if args.controller:
@@ -255,9 +240,6 @@ def _run(args) -> int:
 
 def _demo(args) -> int:
     """Plans a push to a goal with the lattice planner, then tracks it with the MPC in MJX."""
-    from pushjax.cli import load_settings
-    from pushjax.planning.planner import plan_from_origin
-
     settings = load_settings(args)
     goal = tuple(args.goal)
     out = make_out_dir(args.out)
@@ -279,8 +261,8 @@ def _demo(args) -> int:
 
 def register(sub, common) -> None:
     p = sub.add_parser("run", parents=[common], help="run one MPC controller on a reference path in MJX")
-    p.add_argument("--controller", choices=("lstm", "gp", "transformer", "stable", "mjx"), default=None,
-                   help="default: run.controller (stable)")
+    p.add_argument("--controller", choices=registry.CONTROLLERS, default=None,
+                   help=f"default: run.controller ({registry.DEFAULT_CONTROLLER})")
     p.add_argument("--path", default=None, help="straight:L | semicircle:R | s-turn:R | left-turn:R | file:PATH.json")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true")

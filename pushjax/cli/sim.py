@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 from pathlib import Path
 
+import jax
+import mujoco  # loaded by pushjax.settings (the simulator's config) already
+
+from pushjax import data as data_lib
+from pushjax.cli.common import load_settings
+from pushjax.outputs import check_out_file
+from pushjax.plots import plot_trajectories
+from pushjax.settings import Settings
+from pushjax.sim.generate import generate
+from pushjax.sim.scene import PRESETS, build_mjcf, preset
+
 
 def _scene(args) -> int:
-    import mujoco
-
-    from pushjax.cli import load_settings
-    from pushjax.settings import Settings
-    from pushjax.sim.scene import build_mjcf, preset
-
     # --config and --set apply on top of the preset, every value they name kept.
     base = None if args.preset is None else Settings(scene=preset(args.preset))
     xml = build_mjcf(load_settings(args, base=base).scene)
@@ -29,11 +35,6 @@ def _scene(args) -> int:
 
 
 def _generate(args) -> int:
-    import dataclasses
-
-    from pushjax.cli import load_settings
-    from pushjax.sim.generate import generate
-
     settings = load_settings(args)
     data = settings.data
     if args.trajectories is not None:
@@ -46,20 +47,13 @@ def _generate(args) -> int:
     if stray and not args.distributed:  # else every host would write every shard on its own
         raise ValueError(f"{', '.join(stray)} need --distributed")
     if args.distributed:
-        import jax
-
         # Explicit flags, or what the cluster (SLURM, Open MPI, ...) tells jax when they are omitted.
         jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
     if args.plot:
-        from pushjax.outputs import check_out_file
-
         check_out_file(args.plot, "--plot")  # before the work: a bad --plot must not cost the dataset
     summary = generate(args.out, settings, progress=not args.quiet)
     if args.plot:
-        from pushjax import data as data_lib
-        from pushjax.plots import plot_trajectories
-
         summary["plot"] = str(plot_trajectories(data_lib.load(args.out).trajectories, args.plot))
     if summary["test"] == 0:  # said now, not first by `pushjax evaluate`
         print(f"pushjax generate: warning: the test split is empty ({summary['trajectories']} trajectories at "
@@ -76,9 +70,6 @@ def _generate(args) -> int:
 
 
 def _plot_data(args) -> int:
-    from pushjax import data as data_lib
-    from pushjax.plots import plot_trajectories
-
     if args.count < 1:
         raise ValueError(f"--count {args.count}: plot at least one trajectory")
     ds = data_lib.load(args.data)
@@ -88,7 +79,7 @@ def _plot_data(args) -> int:
 
 def register(sub, common) -> None:
     p = sub.add_parser("scene", parents=[common], help="write the MJCF of the pushing scene")
-    p.add_argument("--preset", choices=("thesis", "original"), default=None)
+    p.add_argument("--preset", choices=PRESETS, default=None)
     p.add_argument("--out", metavar="FILE.xml", default=None, help="default: print to stdout")
     p.set_defaults(handler=_scene)
 

@@ -1,0 +1,7 @@
+"""``python -m pushjax.cli``: the ``pushjax`` command."""
+
+import sys
+
+from pushjax.cli import main
+
+sys.exit(main())
