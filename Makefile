@@ -31,7 +31,7 @@ test: install-test
 	$(BIN)/python -m pytest -q tests
 
 bench: install
-	$(BIN)/python experiments/bench_sim.py --out results/bench
+	$(BIN)/python -m experiments.bench_sim --out results/bench
 
 # The shipped LSTM checkpoint: the default 536-trajectory dataset and 2000 training steps, seed 0.
 # About 3 minutes on one H100 (data 50 s, training 90 s); hours on a 2-core CPU.
@@ -44,9 +44,9 @@ assets: install
 # The thesis' experiments, the robustness grid and the recovery demo: every controller on a GPU;
 # SMALL=1 runs the variants that finish on a 2-core CPU.
 experiments: install
-	$(BIN)/python experiments/thesis.py --out results/thesis $(if $(SMALL),--small,) $(if $(MODELS),--models $(MODELS),)
-	$(BIN)/python experiments/robustness.py --out results/robustness $(if $(SMALL),--small,)
-	$(BIN)/python experiments/recovery_demo.py --out results/recovery
+	$(BIN)/python -m experiments.thesis --out results/thesis $(if $(SMALL),--small,) $(if $(MODELS),--models $(MODELS),)
+	$(BIN)/python -m experiments.robustness --out results/robustness $(if $(SMALL),--small,)
+	$(BIN)/python -m experiments.recovery_demo --out results/recovery
 
 clean:
 	rm -rf $(VENV) .jax_cache results

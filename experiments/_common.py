@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark scripts: device description, timing, table and JSON output."""
+"""Helpers shared by the scripts of ``experiments``: error reporting, device description, timing, table
+and JSON output, and the baseline models evaluated beside the learned ones."""
 
 from __future__ import annotations
 
@@ -10,6 +11,11 @@ import sys
 import time
 from datetime import date
 from pathlib import Path
+
+from pushjax import registry
+
+# The models without fitted params evaluated beside the learned ones (the MJX oracle is the simulator itself).
+BASELINES: tuple[str, ...] = tuple(m for m in registry.MODELS if not registry.model(m).learned and m != "mjx")
 
 
 def clean_errors(name: str):
@@ -71,3 +77,28 @@ def write_json(out: str | Path, name: str, payload: dict, quiet: bool = False) -
     if not quiet:
         print(f"wrote {path}")
     return path
+
+
+def pushing_history(n: int = 1):
+    """A History of ``n`` rows as NumPy arrays, as a simulator or motion capture hands it over: the block
+    0.27 m ahead of the car (centred on the bumper), the car at (-0.27, 0, 0), pushing straight at 0.5 m/s."""
+    import jax
+    import numpy as np
+
+    from pushjax.models import History
+
+    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
+                               np.array([-0.27, 0.0, 0.0]), size=n)
+    return jax.tree_util.tree_map(np.asarray, hist)
+
+
+def random_lstm(hidden: int = 128, history: int = 50):
+    """(model, params): the benchmarks' LSTM with random weights (seed 0) and 0.02 s steps; by default
+    the size of issue 5's probe, hidden 128 over a 50-row history."""
+    import jax
+
+    from pushjax.models.lstm import LSTMConfig
+    from pushjax.models.registry import build
+
+    model = build("lstm", LSTMConfig(hidden=hidden, history=history), dt=0.02)
+    return model, model.init_params(jax.random.PRNGKey(0))

@@ -9,7 +9,7 @@ send (s), ``late`` = wake-up lateness against the schedule (s), ``total`` = slot
 Receiver: packets/s through ``Receiver.handle`` (decode, authenticate, sequence, freshness, finite,
 clamp), with and without HMAC-SHA256; and over a loopback socket into a receiver thread.
 
-    python experiments/bench_hardware.py --controller pure_pursuit --out results/bench_hardware
+    python -m experiments.bench_hardware --controller pure_pursuit --out results/bench_hardware
 """
 
 from __future__ import annotations
@@ -27,16 +27,15 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without reinstalling
-
+from experiments import _common
 from hardware import protocol, udp
 from hardware.control_loop import ControlLoop, UdpSink
 from hardware.controllers import make_controller
-from hardware.cyclelog import CycleLog
 from hardware.poses import MocapSource, wait_for_pose
 from hardware.receiver import Receiver, ReceiverConfig
 from hardware.sender import CommandSender
 from hardware.testing import Proc
+from pushjax.cyclelog import CycleLog
 
 KEY_ENV = "PUSHJAX_BENCH_KEY"
 
@@ -171,7 +170,7 @@ def main(argv=None) -> int:
     sockets = [bench_socket(min(args.packets, 20000), k) for k in (None, b"bench-key-0123456789abcdef")]
     result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0]},
               "control_loop": loops, "receiver": receivers, "socket": sockets}
-    (out / "bench_hardware.json").write_text(json.dumps(result, indent=2))
+    path = _common.write_json(out, "bench_hardware", result, quiet=True)
     print("control loop (ms; cycle = pose read + controller + send; late = wake-up lateness; total = both)")
     print(f"{'controller':14s} {'Hz':>5s} {'cycles':>7s} {'overrun':>7s}  "
           f"{'cycle p50':>9s} {'p99':>7s} {'max':>7s}  {'late p50':>8s} {'p99':>7s} {'max':>7s}  "
@@ -187,7 +186,7 @@ def main(argv=None) -> int:
     for r in sockets:
         print(f"  socket     {'HMAC' if r['authenticated'] else 'plain':5s} {r['packets_per_s']:12.0f}  "
               f"({r['handled']} of {r['sent']} handled)")
-    print(f"wrote {out / 'bench_hardware.json'}")
+    print(f"wrote {path}")
     return 0
 
 

@@ -1,6 +1,6 @@
 """The fused LSTM rollout kernel against the XLA rollout: time and difference, per launch setup.
 
-    python3 experiments/bench_lstm_kernel.py --out results/bench      # on a GPU
+    python -m experiments.bench_lstm_kernel --out results/bench      # on a GPU
 
 For each LSTM size (hidden 128 with a 50-row history as in issue 5's probe, and the shipped model's
 200) and K x H, it times the K rollouts alone (``MPC.rollouts``: car arcs, model, world poses) with
@@ -21,23 +21,18 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
-from pushjax.models.lstm import LSTMCarry, LSTMConfig
-from pushjax.models.registry import build
+from experiments import _common
+from pushjax.models.lstm import LSTMCarry
 from pushjax.mpc import MPC, MPCConfig
 
 
 def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
-    model = build("lstm", LSTMConfig(hidden=hidden, history=50), dt=0.02)
-    params = model.init_params(jax.random.PRNGKey(0))
+    model, params = _common.random_lstm(hidden)
     rng = np.random.default_rng(0)
     carry = LSTMCarry(c=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
                       h=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
@@ -52,10 +47,11 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
 
     def timed(label, p, **extra):
         out = jax.block_until_ready(fn(p, carry, controls))
-        ms = time_call(lambda: jax.block_until_ready(fn(p, carry, controls)), repeats=repeats, warmup=3)[0] * 1e3
+        ms = _common.time_call(lambda: jax.block_until_ready(fn(p, carry, controls)), repeats=repeats,
+                               warmup=3)[0] * 1e3
         diff = float(np.max(np.linalg.norm(np.asarray(out)[..., :2] - ref[..., :2], axis=-1)))
         rows.append({"hidden": hidden, "K": k, "H": h, "impl": label, **extra, "ms": ms, "max_diff_m": diff})
-        print_table(rows[-1:], list(rows[-1]))
+        _common.print_table(rows[-1:], list(rows[-1]))
 
     timed("xla", params, precision="f32")
     for precision, block, warps, hoist, chunk in setups:
@@ -102,7 +98,7 @@ def trained_errors(model_dir, data_dir, precisions, starts: int, steps: int, see
         rows.append({"impl": label, "starts": starts, "steps": steps, "mean_err_cm": float(err.mean()),
                      "final_err_cm": float(err[:, -1].mean()), "mean_gap_to_xla_cm": float(gap.mean()),
                      "max_gap_to_xla_cm": float(gap.max())})
-        print_table(rows[-1:], list(rows[-1]))
+        _common.print_table(rows[-1:], list(rows[-1]))
     return rows
 
 
@@ -128,8 +124,8 @@ def main(argv=None) -> int:
     if args.trained:
         rows = trained_errors(args.model_dir, args.trained, args.precisions.split(","), args.starts, args.steps)
         print(f"\nTrained LSTM, held-out {args.steps}-step rollouts (cm)")
-        print_table(rows, list(rows[0]))
-        write_json(args.out, "lstm_kernel_errors", {"device": device_info(), "rows": rows})
+        _common.print_table(rows, list(rows[0]))
+        _common.write_json(args.out, "lstm_kernel_errors", {"device": _common.device_info(), "rows": rows})
         return 0
     if args.quick:
         args.sizes, args.precisions, args.blocks, args.warps, args.repeats = "16:64x5", "ieee", "16", "4", 2
@@ -137,7 +133,7 @@ def main(argv=None) -> int:
                                     (int(w) for w in args.warps.split(",")),
                                     (bool(int(v)) for v in args.hoist.split(",")),
                                     (int(c) for c in args.chunks.split(","))))
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     rows = []
     for size in args.sizes.split(","):
@@ -145,8 +141,8 @@ def main(argv=None) -> int:
         k, h = (int(x) for x in kh.split("x"))
         rows += case(int(hidden), k, h, setups, args.repeats)
     print("\nLSTM rollouts alone (ms, median; max_diff_m: block position against the XLA float32 rollout)")
-    print_table(rows, list(dict.fromkeys(c for r in rows for c in r)))
-    write_json(args.out, "bench_lstm_kernel", {"device": info, "rows": rows})
+    _common.print_table(rows, list(dict.fromkeys(c for r in rows for c in r)))
+    _common.write_json(args.out, "bench_lstm_kernel", {"device": info, "rows": rows})
     return 0
 
 

@@ -7,8 +7,8 @@ together with the stable and constant-velocity baselines, and times a batched MP
 (K candidates x H steps). Prints a table and writes ``bench_models.json`` (+ loss curves and rollout
 plots) under ``--out``.
 
-    python experiments/bench_models.py --data data/full --out results/bench_models          # one GPU, minutes/model
-    python experiments/bench_models.py --data data/small --out results/bench_models_cpu --small  # CPU
+    python -m experiments.bench_models --data data/full --out results/bench_models          # one GPU, minutes/model
+    python -m experiments.bench_models --data data/small --out results/bench_models_cpu --small  # CPU
 """
 
 from __future__ import annotations
@@ -18,10 +18,8 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-import _common  # noqa: E402
+from experiments import _common
+from pushjax import registry
 
 
 def rollout_timing(model, params, k: int, h: int) -> dict:
@@ -53,7 +51,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--data", required=True, metavar="DIR", help="dataset from `pushjax generate`")
     p.add_argument("--out", default="results/bench_models", metavar="DIR")
-    p.add_argument("--models", nargs="+", default=["lstm", "gp", "transformer"])
+    p.add_argument("--models", nargs="+", default=list(registry.LEARNED))
     p.add_argument("--small", action="store_true", help="small models, few steps (CPU)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (repeatable)")
     p.add_argument("--distances", type=float, nargs="+", default=None, help="default: 0.5 4.0 (--small: 0.5 2.0)")
@@ -67,7 +65,7 @@ def main(argv=None) -> int:
     from pushjax import config as config_lib
     from pushjax import train as train_lib
     from pushjax.models import checkpoint
-    from pushjax.models.commands import evaluate_dir
+    from pushjax.models.evaluate import evaluate_dir
     from pushjax.settings import Settings
 
     distances = tuple(args.distances or ((0.5, 2.0) if args.small else (0.5, 4.0)))
@@ -85,7 +83,7 @@ def main(argv=None) -> int:
         mdir = out / name
         summary = train_lib.train(name, args.data, mdir, settings, resume=not args.fresh, progress=True)
         report = evaluate_dir(mdir, args.data, distances, samples, starts,
-                              baselines=() if baselines_done else ("stable", "constant_velocity"),
+                              baselines=() if baselines_done else _common.BASELINES,
                               plot=mdir / "rollouts.png", full_min=full_min)
         model, params, _ = checkpoint.load(mdir)
         timing = rollout_timing(model, params, k, args.rollout_h)

@@ -1,7 +1,7 @@
 """Latency of one controller step: pushjax's MPC (stable and LSTM models) against jax-mppi and
 pytorch-mppi on the same kinematic car model and the same tracking cost, in the same run.
 
-    python experiments/bench_mpc.py --out results/bench      # sizes chosen by backend
+    python -m experiments.bench_mpc --out results/bench      # sizes chosen by backend
 
 Every timed call includes sampling, K rollouts of H steps, the cost and the update, and ends with the
 command ready (block_until_ready / torch.cuda.synchronize). ``--observations host`` (default) hands
@@ -15,17 +15,14 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
-from pushjax.models import History, StableModel
-from pushjax.mpc import MPC, MPCConfig
+from experiments import _common
+from pushjax.models import StableModel
+from pushjax.mpc import MPC, LatticeConfig, MPCConfig
 from pushjax.paths import Reference, semicircle
 
 L, DT, SPEED = 0.2965, 0.12, 0.5
@@ -57,10 +54,7 @@ def bench_model(model_name: str, step_dt: float):
 
     key = jax.random.PRNGKey(0)
     if model_name.startswith("lstm"):
-        from pushjax.models.lstm import LSTMConfig
-
-        model = build("lstm", LSTMConfig(hidden=128, history=50), dt=0.02)
-        return model, model.init_params(key)
+        return _common.random_lstm()
     if model_name == "transformer":
         model = build("transformer", dt=0.02)
         return model, model.init_params(key)
@@ -80,7 +74,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
     history is already on the device (else NumPy arrays at each call)."""
     blocks = 3 if h % 3 == 0 else 2  # 9 levels ** 3 blocks, or 27 ** 2 (both 729 sequences)
     cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name.startswith("stable") else 0.02,
-                    control_dt=0.02, lattice_blocks=blocks, steer_levels=9 if blocks == 3 else 27,
+                    control_dt=0.02, lattice=LatticeConfig(steer_levels=9 if blocks == 3 else 27, blocks=blocks),
                     **VARIANTS.get(model_name, {}))
     model, params = bench_model(model_name, cfg.step_dt)
     if model_name in FUSED:
@@ -89,9 +83,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
     mpc = MPC(cfg, model, params)
     ref = Reference.from_points(semicircle(3.0))
     # Observations arrive from the host as NumPy arrays, as from a simulator or motion capture.
-    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
-                               np.array([-0.27, 0.0, 0.0]), size=n)
-    hist = jax.tree_util.tree_map(np.asarray, hist)
+    hist = _common.pushing_history(n)
     if on_device:
         hist = jax.device_put(hist)
     state = mpc.init(history=hist)
@@ -105,7 +97,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
         u, holder["s"], _ = mpc.step(holder["s"], hist, ref)
         jax.block_until_ready(u)
 
-    med, best = time_call(call, repeats=repeats, warmup=2)
+    med, best = _common.time_call(call, repeats=repeats, warmup=2)
     return {"impl": f"pushjax-{model_name}" + ("-lattice" if scheme == "lattice" else ""),
             "K": mpc.num_candidates, "H": h, "compile_s": round(compile_s, 2),
             "ms": med * 1e3, "best_ms": best * 1e3}
@@ -142,7 +134,7 @@ def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict
         u, holder["s"] = command(holder["s"], x0)
         jax.block_until_ready(u)
 
-    med, best = time_call(call, repeats=repeats, warmup=2)
+    med, best = _common.time_call(call, repeats=repeats, warmup=2)
     return {"impl": "jax-mppi", "K": k, "H": h, "compile_s": round(compile_s, 2), "ms": med * 1e3, "best_ms": best * 1e3}
 
 
@@ -172,7 +164,7 @@ def torch_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> di
         if dev == "cuda":
             torch.cuda.synchronize()
 
-    med, best = time_call(call, repeats=repeats, warmup=2)
+    med, best = _common.time_call(call, repeats=repeats, warmup=2)
     return {"impl": f"pytorch-mppi ({dev})", "K": k, "H": h, "compile_s": 0.0, "ms": med * 1e3, "best_ms": best * 1e3}
 
 
@@ -192,7 +184,7 @@ def main(argv=None) -> int:
     p.add_argument("--observations", choices=("host", "device"), default="host",
                    help="where each call's observation comes from, for every controller alike")
     args = p.parse_args(argv)
-    info = device_info()
+    info = _common.device_info()
     info["observations"] = args.observations
     on_device = args.observations == "device"
     print(f"device: {info}")
@@ -202,8 +194,8 @@ def main(argv=None) -> int:
     def record(r):
         """Keeps, prints and writes a row at once: a run cut short keeps what it measured."""
         rows.append(r)
-        print_table([r], list(r))
-        write_json(args.out, "bench_mpc", {"device": info, "rows": rows}, quiet=True)
+        _common.print_table([r], list(r))
+        _common.write_json(args.out, "bench_mpc", {"device": info, "rows": rows}, quiet=True)
 
     for h in (int(x) for x in args.hs.split(",")):
         if args.lattice:
@@ -228,8 +220,8 @@ def main(argv=None) -> int:
                 else:
                     record(r)
     print("\nController step latency (ms, median)")
-    print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
-    write_json(args.out, "bench_mpc", {"device": info, "rows": rows, "skipped_peers": skipped})
+    _common.print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
+    _common.write_json(args.out, "bench_mpc", {"device": info, "rows": rows, "skipped_peers": skipped})
     return 0
 
 

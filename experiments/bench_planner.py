@@ -13,21 +13,22 @@ heuristic. ``jax_plan_ms`` is ``Planner.plan`` end to end with the device's defa
 A* on the CPU, dense wavefront elsewhere); ``jax_query_ms`` is its one compiled call alone; every
 method of ``--methods`` is timed too (``plan_ms_<method>``).
 
-    python experiments/bench_planner.py --out results/bench_planner
+    python -m experiments.bench_planner --out results/bench_planner
 """
 
 from __future__ import annotations
 
 import argparse
 import heapq
-import json
 import math
 import platform
 import statistics
+import sys
 import time
-from pathlib import Path
 
 import numpy as np
+
+from experiments import _common
 
 
 def random_map(rng, size, res, count):
@@ -238,12 +239,9 @@ def main(argv=None) -> int:
                "prep_ms": 1e3 * prep_s, "heuristic_table_ms": 1e3 * table_s,
                "first_plan_with_compile_s": compile_s, "first_plan_with_compile_s_other": compile_other,
                "networkx_graph_build_s": graph_s, "median": med, "queries": rows}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_planner.json").write_text(json.dumps(summary, indent=2))
-    print(f"wrote {out / 'bench_planner.json'}")
+    _common.write_json(args.out, "bench_planner", summary)
     return 0
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    sys.exit(main())

@@ -1,9 +1,9 @@
 """Scaling over the local devices: data generation (physics steps/s) and the MPC step with its K
 candidates split over devices, against one device, in one run.
 
-    python experiments/bench_scaling.py --out results/bench          # every device count 1, 2, 4, ... N
+    python -m experiments.bench_scaling --out results/bench          # every device count 1, 2, 4, ... N
     XLA_FLAGS=--xla_force_host_platform_device_count=4 JAX_PLATFORMS=cpu \
-        python experiments/bench_scaling.py --per-device 8 --steps 200   # the code paths on a CPU
+        python -m experiments.bench_scaling --per-device 8 --steps 200   # the code paths on a CPU
 
 Data generation is timed with a fixed batch per device (weak scaling: efficiency = rate_n / (n
 rate_1)) and with a fixed total batch (strong scaling). The MPC (stable model, MPPI) is timed with
@@ -15,14 +15,11 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
+from experiments import _common
 from pushjax import config as config_lib
 from pushjax.settings import Settings
 
@@ -56,21 +53,21 @@ def generation_rate(settings, batch: int, devices) -> tuple[float, float]:
 
 
 def mpc_latency(k: int, h: int, shard: bool, repeats: int) -> float:
-    from pushjax.models import History, StableModel
+    from pushjax.models import StableModel
     from pushjax.mpc import MPC, MPCConfig
     from pushjax.paths import Reference, semicircle
 
     cfg = MPCConfig(samples=k, horizon=h, shard_candidates=shard)
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     ref = Reference.from_points(semicircle(3.0))
-    hist = History.from_arrays(np.array([[0.27, 0.0, 0.0]]), np.zeros((0, 2)), np.array([-0.27, 0.0, 0.0]))
+    hist = _common.pushing_history()
     holder = {"s": mpc.init()}
 
     def call():
         u, holder["s"], _ = mpc.step(holder["s"], hist, ref)
         jax.block_until_ready(u)
 
-    return time_call(call, repeats=repeats, warmup=2)[0] * 1e3
+    return _common.time_call(call, repeats=repeats, warmup=2)[0] * 1e3
 
 
 def main(argv=None) -> int:
@@ -83,7 +80,7 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--set", action="append", default=[], help="settings overrides, e.g. scene.car_model=planar")
     args = p.parse_args(argv)
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     settings = config_lib.override(Settings(), [f"sim.max_steps={args.steps}"] + args.set)
     devices = jax.local_devices()
@@ -97,19 +94,19 @@ def main(argv=None) -> int:
             ideal = base[mode] * n
             gen_rows.append({"scaling": mode, "devices": n, "batch": batch, "wall_s": wall,
                              "physics_steps_per_s": rate, "efficiency": rate / ideal})
-            print_table(gen_rows[-1:], list(gen_rows[-1]))
+            _common.print_table(gen_rows[-1:], list(gen_rows[-1]))
     mpc_rows = []
     for k in (int(x) for x in args.ks.split(",")):
         one = mpc_latency(k, args.horizon, False, args.repeats)
         split = mpc_latency(k, args.horizon, True, args.repeats) if len(devices) > 1 else None
         mpc_rows.append({"K": k, "H": args.horizon, "devices": len(devices), "one_device_ms": one,
                          "split_ms": split, "speedup": (one / split) if split else None})
-        print_table(mpc_rows[-1:], list(mpc_rows[-1]))
+        _common.print_table(mpc_rows[-1:], list(mpc_rows[-1]))
     print("\nData generation")
-    print_table(gen_rows, list(gen_rows[0]))
+    _common.print_table(gen_rows, list(gen_rows[0]))
     print("\nMPC step, candidates split over the devices")
-    print_table(mpc_rows, list(mpc_rows[0]))
-    write_json(args.out, "bench_scaling", {"device": info, "generation": gen_rows, "mpc": mpc_rows})
+    _common.print_table(mpc_rows, list(mpc_rows[0]))
+    _common.write_json(args.out, "bench_scaling", {"device": info, "generation": gen_rows, "mpc": mpc_rows})
     return 0
 
 

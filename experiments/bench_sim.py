@@ -1,8 +1,8 @@
 """Simulator throughput: MJX environment steps per second against CPU MuJoCo on one core, the wall
 time of the default 536-trajectory dataset, and wheeled-against-planar fidelity on the same controls.
 
-    python experiments/bench_sim.py --out results/bench                 # sizes chosen by backend
-    python experiments/bench_sim.py --batches 1024,4096 --no-dataset    # a quick look
+    python -m experiments.bench_sim --out results/bench                 # sizes chosen by backend
+    python -m experiments.bench_sim --batches 1024,4096 --no-dataset    # a quick look
 
 Prints a table per part and writes ``bench_sim.json`` under ``--out``.
 """
@@ -15,14 +15,12 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
+from experiments import _common
 from pushjax import config as config_lib
 from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
@@ -53,7 +51,7 @@ def mjx_rate(scene: SceneConfig, batch: int, controls: int) -> dict:
     t0 = time.perf_counter()
     out = jax.block_until_ready(run(env.mjx_model, state))
     compile_s = time.perf_counter() - t0
-    med, best = time_call(lambda: jax.block_until_ready(run(env.mjx_model, out)), repeats=3)
+    med, best = _common.time_call(lambda: jax.block_until_ready(run(env.mjx_model, out)), repeats=3)
     steps = batch * controls * env.substeps
     return {"batch": batch, "physics_steps": controls * env.substeps, "compile_s": round(compile_s, 2),
             "ms_per_call": round(med * 1e3, 2), "steps_per_s": steps / med, "best_steps_per_s": steps / best}
@@ -131,7 +129,7 @@ def main(argv=None) -> int:
                    help="overrides for the dataset run (default: the 536-trajectory default, one shard on a GPU)")
     p.add_argument("--no-fidelity", action="store_true")
     args = p.parse_args(argv)
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     rows = []
     for name in args.variants.split(","):
@@ -140,22 +138,22 @@ def main(argv=None) -> int:
             r = {"variant": name, **mjx_rate(VARIANTS[name], b, args.controls), "cpu_mujoco_1core_steps_per_s": cpu}
             r["speedup_vs_cpu_core"] = r["steps_per_s"] / cpu
             rows.append(r)
-            print_table([r], list(r))
+            _common.print_table([r], list(r))
     print("\nMJX environment throughput")
-    print_table(rows, ["variant", "batch", "compile_s", "ms_per_call", "steps_per_s", "best_steps_per_s",
-                       "cpu_mujoco_1core_steps_per_s", "speedup_vs_cpu_core"])
+    _common.print_table(rows, ["variant", "batch", "compile_s", "ms_per_call", "steps_per_s", "best_steps_per_s",
+                               "cpu_mujoco_1core_steps_per_s", "speedup_vs_cpu_core"])
     result = {"device": info, "throughput": rows}
     if not args.no_fidelity:
         result["fidelity"] = fidelity()
         print("\nWheeled against planar car, same controls")
-        print_table(result["fidelity"], list(result["fidelity"][0]))
+        _common.print_table(result["fidelity"], list(result["fidelity"][0]))
     if not args.no_dataset:
         overrides = args.dataset_set or (["data.shard_size=536"] if gpu else ["data.trajectories=16", "data.shard_size=16"])
         result["dataset"] = dataset_time(overrides)
         print("\nDataset generation")
-        print_table([result["dataset"]], ["trajectories", "control_steps", "wall_s_first", "wall_s_second",
-                                          "physics_steps_per_s_second"])
-    write_json(args.out, "bench_sim", result)
+        _common.print_table([result["dataset"]], ["trajectories", "control_steps", "wall_s_first", "wall_s_second",
+                                                  "physics_steps_per_s_second"])
+    _common.write_json(args.out, "bench_sim", result)
     return 0
 
 

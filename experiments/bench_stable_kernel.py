@@ -1,10 +1,10 @@
 """The stable model's fused sample-rollout-cost kernel against XLA, per launch setup.
 
-    python3 experiments/bench_stable_kernel.py --out results/bench      # on a GPU
+    python -m experiments.bench_stable_kernel --out results/bench      # on a GPU
 
 For each K x H it times, as one jitted call each: XLA drawing the MPPI candidates, rolling them out
 and scoring them (what ``mpc.fused_kernel=off`` runs), and the kernel doing all three
-(``pushjax.models.stable_kernel.sample_rollout_cost``) for each candidates-per-program and warp
+(``pushjax.mpc.evaluators.fused_gpu.sample_rollout_cost``) for each candidates-per-program and warp
 count and loop unrolling, with the largest cost difference to XLA. Prints a table (ms, medians) and writes
 bench_stable_kernel.json. Off GPUs the kernel runs in Pallas' interpreter: use ``--quick`` there
 (correctness only; the times mean nothing).
@@ -15,24 +15,21 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
+from experiments import _common
 from pushjax import noise
 from pushjax.models import StableModel
 from pushjax.models.base import MarkovCarry
-from pushjax.models import stable_kernel
-from pushjax.mpc import MPC, MPCConfig
+from pushjax.mpc import MPC, MPCConfig, MPPIConfig
+from pushjax.mpc.evaluators import fused_gpu
 
 
 def case(k: int, h: int, setups, repeats: int) -> list[dict]:
-    cfg = MPCConfig(samples=k, horizon=h, step_dt=0.12, speed_std=0.1, fused_kernel="off")
+    cfg = MPCConfig(samples=k, horizon=h, step_dt=0.12, mppi=MPPIConfig(speed_std=0.1), fused_kernel="off")
     mpc = MPC(cfg, StableModel(dt=0.12))
     car = jnp.asarray([0.1, -0.2, 0.3], jnp.float32)
     rel = jnp.asarray([0.27, 0.01, 0.02], jnp.float32)
@@ -40,7 +37,7 @@ def case(k: int, h: int, setups, repeats: int) -> list[dict]:
     nominal = jnp.tile(jnp.asarray([0.5, 0.05], jnp.float32), (h, 1))
     ref = jnp.asarray(np.stack([np.linspace(0.3, 0.3 + 0.06 * h, h), np.full(h, 0.05), np.zeros(h)], -1), jnp.float32)
     seed = jnp.asarray([7, 11], jnp.uint32)
-    sampling, terms = mpc._sampling(), mpc._cost_terms()
+    sampling, terms = mpc.scheme.sampling, mpc.cost_terms
 
     def xla(seed, nominal, ref):
         cands = noise.sample(nominal, (seed[0], seed[1]), k, sampling)
@@ -52,16 +49,17 @@ def case(k: int, h: int, setups, repeats: int) -> list[dict]:
 
     def timed(label, fn, **extra):
         out = np.asarray(jax.block_until_ready(fn(seed, nominal, ref)))
-        ms = time_call(lambda: jax.block_until_ready(fn(seed, nominal, ref)), repeats=repeats, warmup=3)[0] * 1e3
+        ms = _common.time_call(lambda: jax.block_until_ready(fn(seed, nominal, ref)), repeats=repeats,
+                               warmup=3)[0] * 1e3
         rows.append({"K": k, "H": h, "impl": label, **extra, "ms": ms,
                      "max_rel_diff": float(np.max(np.abs(out - want) / np.maximum(np.abs(want), 1e-6)))})
-        print_table(rows[-1:], list(rows[-1]))
+        _common.print_table(rows[-1:], list(rows[-1]))
 
     timed("xla", jax.jit(xla))
     for block, warps, unroll in setups:
         def fused(seed, nominal, ref, block=block, warps=warps, unroll=unroll):
-            return stable_kernel.sample_rollout_cost(car, rel, nominal, (seed[0], seed[1]), k, sampling, ref, terms,
-                                                     cfg.step_dt, block=block, num_warps=warps, unroll=unroll)[0]
+            return fused_gpu.sample_rollout_cost(car, rel, nominal, (seed[0], seed[1]), k, sampling, ref, terms,
+                                                 cfg.step_dt, block=block, num_warps=warps, unroll=unroll)[0]
         try:
             timed("fused", jax.jit(fused), block=block, warps=warps, unroll=unroll)
         except Exception as e:  # a launch setup Triton refuses must not hide the others
@@ -82,7 +80,7 @@ def main(argv=None) -> int:
     if args.quick:
         args.sizes, args.blocks, args.warps, args.unrolls, args.repeats = "100x5", "32", "1", "2", 2
     setups = list(itertools.product(*[[int(v) for v in a.split(",")] for a in (args.blocks, args.warps, args.unrolls)]))
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     rows = []
     for size in args.sizes.split(","):
@@ -90,8 +88,8 @@ def main(argv=None) -> int:
         rows += case(k, h, setups, args.repeats)
     print("\nStable model: sample, roll out and score K candidates (ms, median)")
     # every row's columns, not the first row's: the XLA row has no launch setup
-    print_table(rows, list(dict.fromkeys(k for r in rows for k in r)))
-    write_json(args.out, "bench_stable_kernel", {"device": info, "rows": rows})
+    _common.print_table(rows, list(dict.fromkeys(k for r in rows for k in r)))
+    _common.write_json(args.out, "bench_stable_kernel", {"device": info, "rows": rows})
     return 0
 
 

@@ -1,8 +1,8 @@
 """What one MPC step costs beyond its kernels: the state's buffers, the observation's transfer.
 
-    python experiments/call_overhead.py --out results/bench
+    python -m experiments.call_overhead --out results/bench
 
-Each case (model, K, H as in ``mpc_breakdown.py``) runs the same jitted step program in a chain of
+Each case (model, K, H as in ``experiments.mpc_breakdown``) runs the same jitted step program in a chain of
 calls (each call takes the previous call's state), varying two things:
 
 * the state: passed as usual (the outputs are new buffers, so XLA's command buffer is re-pointed at
@@ -20,15 +20,12 @@ from __future__ import annotations
 import argparse
 import os
 import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
-from mpc_breakdown import CASES, build
+from experiments import _common
+from experiments.mpc_breakdown import CASES, build
 from pushjax.mpc import pack_history, pinned_host_shardings
 from pushjax.paths import Reference, semicircle
 
@@ -51,7 +48,7 @@ def transfer_ladder(repeats: int, size: int = 254) -> dict:
     for name, fn in cases.items():
         try:
             jax.block_until_ready(fn())
-            row[name] = time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+            row[name] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
         except Exception as e:  # noqa: BLE001  (a backend without host memory kinds)
             row[name] = f"failed: {type(e).__name__}"
     return row
@@ -88,7 +85,7 @@ def measure(name: str, repeats: int) -> dict:
             label = f"{prog_name}/{obs_name}"
             try:
                 call()
-                row[label] = time_call(call, repeats=repeats, warmup=3)[0] * 1e3
+                row[label] = _common.time_call(call, repeats=repeats, warmup=3)[0] * 1e3
             except Exception as e:  # noqa: BLE001
                 row[label] = f"failed: {type(e).__name__}: {str(e)[:80]}"
     return row
@@ -100,16 +97,16 @@ def main(argv=None) -> int:
     p.add_argument("--cases", default=",".join(DEFAULT_CASES), help=f"comma list of {', '.join(CASES)}")
     p.add_argument("--repeats", type=int, default=50)
     args = p.parse_args(argv)
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     ladder = [transfer_ladder(args.repeats, n) for n in (9, 254)]
-    print_table(ladder, list(ladder[0]))
+    _common.print_table(ladder, list(ladder[0]))
     rows = []
     for name in args.cases.split(","):
         rows.append(measure(name, args.repeats))
-        print_table(rows[-1:], list(rows[-1]))
-    write_json(args.out, "call_overhead", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                                           "ladder": ladder, "rows": rows})
+        _common.print_table(rows[-1:], list(rows[-1]))
+    _common.write_json(args.out, "call_overhead", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                                                   "ladder": ladder, "rows": rows})
     return 0
 
 

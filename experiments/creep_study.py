@@ -1,7 +1,7 @@
 """Why the block creeps along the bumper: open-loop pushes in CPU MuJoCo, no controller involved.
 
-    python experiments/creep_study.py --out results/creep            # ~1 min on a 2-core CPU
-    python experiments/creep_study.py --car wheeled --distance 3
+    python -m experiments.creep_study --out results/creep            # ~1 min on a 2-core CPU
+    python -m experiments.creep_study --car wheeled --distance 3
 
 Every closed-loop run on a turn shows the block sliding steadily toward the outside of the turn, at
 steering angles that the limit-surface mechanics (``pushjax.mechanics.stable_push_set``) calls stable,
@@ -23,16 +23,13 @@ import dataclasses
 import math
 import sys
 import time
-from pathlib import Path
 from types import SimpleNamespace
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import jax
 import mujoco
 import numpy as np
 
-from _common import clean_errors, device_info, print_table, write_json
+from experiments import _common
 from pushjax import mechanics, se2
 from pushjax.sim.env import PushEnv
 from pushjax.sim.scene import SceneConfig
@@ -102,7 +99,7 @@ def semicircle_steer(scene: SceneConfig, radius: float) -> float:
     return float(np.arctan(scene.car.wheelbase / rear_radius))
 
 
-@clean_errors("creep_study")
+@_common.clean_errors("creep_study")
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/creep")
@@ -157,13 +154,13 @@ def main(argv=None) -> int:
             print(f"  semicircle {radius} m: steer {steer:.3f} rad, DFC {r['dfc_cm']:.2f} cm", flush=True)
 
     if rows:  # --variants '' runs the semicircles alone
-        print_table(rows, ["contact", "steer_rad", "speed_m_s", "jitter_rad", "slide_cm_per_m", "slide_cm", "lost",
-                           "stable_limit_rad", "inside_stable_set"])
+        _common.print_table(rows, ["contact", "steer_rad", "speed_m_s", "jitter_rad", "slide_cm_per_m", "slide_cm",
+                                   "lost", "stable_limit_rad", "inside_stable_set"])
     if semis:
         print("\nOpen-loop constant-steering pushes along the semicircles (0.5 m/s, default contact):")
-        print_table(semis, ["radius_m", "steer_rad", "dfc_cm", "slide_cm", "slide_cm_per_m", "lost"])
-    write_json(args.out, "creep", {"device": device_info(), "car": args.car, "distance_m": args.distance,
-                                   "rows": rows, "semicircles": semis})
+        _common.print_table(semis, ["radius_m", "steer_rad", "dfc_cm", "slide_cm", "slide_cm_per_m", "lost"])
+    _common.write_json(args.out, "creep", {"device": _common.device_info(), "car": args.car,
+                                           "distance_m": args.distance, "rows": rows, "semicircles": semis})
     return 0
 
 

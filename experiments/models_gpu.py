@@ -15,8 +15,8 @@ rollouts of every model), ``loss_curves.png`` and ``models_gpu.tar.gz`` (checkpo
 state, training logs, per-stage results and logs, the dataset manifest). Working files (the dataset)
 go to ``--work`` (default: a temporary directory outside ``--out``).
 
-    python3 experiments/models_gpu.py --out $OUT/models                 # one H100: at most ~9 minutes
-    python3 experiments/models_gpu.py --out results/models_cpu --small  # CPU: tiny data and models
+    python -m experiments.models_gpu --out $OUT/models                 # one H100: at most ~9 minutes
+    python -m experiments.models_gpu --out results/models_cpu --small  # CPU: tiny data and models
 """
 
 from __future__ import annotations
@@ -32,18 +32,17 @@ import time
 import traceback
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from experiments import _common
 
+# The run order: one training stage per learned model of pushjax.registry, the GP first (it fits in seconds).
 STAGES = ("data", "baselines", "gp", "lstm", "transformer")
-MODELS = ("gp", "lstm", "transformer")
 # Seconds per stage (process start, compiles and evaluation included) and for the whole run.
 BUDGETS = {"data": 110, "baselines": 35, "gp": 70, "lstm": 165, "transformer": 140}
 SMALL_BUDGETS = {"data": 240, "baselines": 90, "gp": 150, "lstm": 150, "transformer": 150}
-EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}
+EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}  # of a training stage's budget, kept for evaluation
 # Extra models trained in a stage after its main one: (name, overrides). The first-order GP (the
 # thesis' GP) drifts less over long rollouts than the default GP with the velocity input (CPU).
-VARIANTS = {"gp": [("gp_first_order", ["model.gp.velocity_input=false"])]}  # of a training stage's budget, kept for evaluation
+VARIANTS = {"gp": [("gp_first_order", ["model.gp.velocity_input=false"])]}
 STEPS = {"lstm": 2000, "transformer": 2000}
 SMALL_STEPS = {"lstm": 150, "transformer": 150}
 # --small: planar car, 16 short episodes (about a minute of MJX on a 2-core CPU).
@@ -66,14 +65,6 @@ def _eval_settings(args):
     if args.small:
         return {"distances": (0.5, 2.0), "full_min": (2.0,), "samples": 500, "starts": 4}
     return {"distances": (0.5, 4.0), "full_min": (4.0,), "samples": 5000, "starts": 10}
-
-
-def _device() -> dict:
-    import jax
-
-    d = jax.devices()[0]
-    return {"backend": jax.default_backend(), "device": getattr(d, "device_kind", str(d)),
-            "count": jax.device_count(), "jax": jax.__version__}
 
 
 def _evaluate(model, params, data_dir, ev) -> tuple[dict, dict]:
@@ -112,7 +103,7 @@ def stage_baselines(args, work: Path, data_dir: Path) -> dict:
     ds = data_lib.load(data_dir)
     car = config_lib.from_dict(car_lib.CarParams, ds.manifest.get("config", {}).get("scene", {}).get("car", {}))
     out, paths = {}, {}
-    for name in ("stable", "constant_velocity"):
+    for name in _common.BASELINES:
         t = time.perf_counter()
         errors, paths[name] = _evaluate(registry.build(name, dt=ds.dt, car_params=car), None, data_dir,
                                         _eval_settings(args))
@@ -184,7 +175,7 @@ def run_stage(args) -> int:
     data_dir = Path(args.data) if args.data else work / "data"
     record = {"stage": args.stage, "status": "failed"}
     try:
-        record["device"] = _device()
+        record["device"] = _common.device_info()
         if args.stage == "data":
             record.update(stage_data(args, work))
         elif args.stage == "baselines":
@@ -214,7 +205,8 @@ def _json_default(v):
 
 
 def run_child(args, stage: str, budget: float, work: Path) -> dict:
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--stage", stage, "--work", str(work),
+    # The child finds the package as this process did (the same working directory and environment).
+    cmd = [sys.executable, "-m", "experiments.models_gpu", "--stage", stage, "--work", str(work),
            "--budget", f"{budget:.1f}", "--out", args.out] + (["--small"] if args.small else [])
     if args.data:
         cmd += ["--data", args.data]
@@ -365,7 +357,7 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
 
         plt = _pyplot()
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for name in ("lstm", "transformer"):
+        for name in STEPS:  # the models trained by gradient steps
             f = work / "models" / name / "train_log.json"
             if f.exists():
                 lg = json.loads(f.read_text())

@@ -1,6 +1,6 @@
 """Where one MPC step's time goes: the call floor, the history encoding, the rollouts, the rest.
 
-    python experiments/mpc_breakdown.py --out results/bench
+    python -m experiments.mpc_breakdown --out results/bench
 
 For each case (model, K, H) it times, as separate jitted calls with the same arguments: an empty
 call (dispatch and argument transfer only), the model's history encoding, the K rollouts, the full
@@ -19,14 +19,12 @@ import os
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from _common import device_info, print_table, time_call, write_json
-from pushjax.models import History, StableModel
+from experiments import _common
+from pushjax.models import StableModel
 from pushjax.mpc import MPC, MPCConfig
 from pushjax.paths import Reference, semicircle
 
@@ -55,15 +53,8 @@ def build(kind: str, k: int, h: int, hidden: int, history: int, extra: dict):
     if kind == "stable":
         model, params = StableModel(dt=cfg.step_dt), None
     else:
-        from pushjax.models.lstm import LSTMConfig
-        from pushjax.models.registry import build as build_model
-
-        model = build_model("lstm", LSTMConfig(hidden=hidden, history=history), dt=0.02)
-        params = model.init_params(jax.random.PRNGKey(0))
-    n = max(1, model.history_size)
-    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
-                               np.array([-0.27, 0.0, 0.0]), size=n)
-    return MPC(cfg, model, params), params, jax.tree_util.tree_map(np.asarray, hist)
+        model, params = _common.random_lstm(hidden, history)
+    return MPC(cfg, model, params), params, _common.pushing_history(max(1, model.history_size))
 
 
 def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 12) -> dict:
@@ -83,7 +74,7 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 
 
     def timed(label, fn):
         jax.block_until_ready(fn())  # compile
-        row[label] = time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+        row[label] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
 
     timed("empty_call", lambda: empty(params, state, hist, ref))
     timed("encode", lambda: encode(params, dev_hist))
@@ -187,7 +178,7 @@ def call_ladder(repeats: int) -> dict:
     row = {"case": "call ladder"}
     for name, fn in cases.items():
         jax.block_until_ready(fn())
-        row[name] = time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+        row[name] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
     return row
 
 
@@ -198,14 +189,14 @@ def fetch_floor(repeats: int) -> dict:
     plain = jax.jit(lambda a: a + 1.0)
     row = {"case": "fetch (2,)"}
     jax.block_until_ready(plain(x))
-    row["device_out_ms"] = time_call(lambda: np.asarray(plain(x)), repeats=repeats, warmup=3)[0] * 1e3
+    row["device_out_ms"] = _common.time_call(lambda: np.asarray(plain(x)), repeats=repeats, warmup=3)[0] * 1e3
     try:
         from jax.sharding import SingleDeviceSharding
 
         pinned = jax.jit(lambda a: a + 1.0,
                          out_shardings=SingleDeviceSharding(jax.devices()[0], memory_kind="pinned_host"))
         np.asarray(pinned(x))
-        row["pinned_host_out_ms"] = time_call(lambda: np.asarray(pinned(x)), repeats=repeats, warmup=3)[0] * 1e3
+        row["pinned_host_out_ms"] = _common.time_call(lambda: np.asarray(pinned(x)), repeats=repeats, warmup=3)[0] * 1e3
     except Exception as e:  # not every backend offers host memory kinds
         row["pinned_host_out_ms"] = f"unavailable: {type(e).__name__}"
     return row
@@ -232,20 +223,20 @@ def main(argv=None) -> int:
     hlo_dir = Path(args.hlo) if args.hlo else None
     if hlo_dir is not None:
         hlo_dir.mkdir(parents=True, exist_ok=True)
-    info = device_info()
+    info = _common.device_info()
     print(f"device: {info}")
     rows = []
     for name in args.cases.split(","):
         rows.append(measure(name, args.repeats, hlo_dir, Path(args.profile) if args.profile else None, args.top))
-        print_table(rows[-1:], [c for c in rows[-1] if c != "kernel_profile"])
+        _common.print_table(rows[-1:], [c for c in rows[-1] if c != "kernel_profile"])
     fetch = fetch_floor(args.repeats)
-    print_table([fetch], list(fetch))
+    _common.print_table([fetch], list(fetch))
     ladder = call_ladder(args.repeats)
-    print_table([ladder], list(ladder))
+    _common.print_table([ladder], list(ladder))
     print("\nMPC step breakdown (ms, median)")
-    print_table(rows, [c for c in rows[0] if c != "kernel_profile"])
-    write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows,
-                                                 "fetch": fetch, "ladder": ladder})
+    _common.print_table(rows, [c for c in rows[0] if c != "kernel_profile"])
+    _common.write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
+                                                   "rows": rows, "fetch": fetch, "ladder": ladder})
     return 0
 
 

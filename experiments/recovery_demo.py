@@ -1,8 +1,8 @@
 """Recovery when the block is lost: one push without recovery (the thesis' behaviour) and the same push
 with re-approach and replanning (:mod:`pushjax.recovery`), side by side.
 
-    python experiments/recovery_demo.py --out results/recovery             # 2-core CPU, about a minute
-    python experiments/recovery_demo.py --path left-turn:2 --offset -0.06 --set mpc.samples=1024
+    python -m experiments.recovery_demo --out results/recovery             # 2-core CPU, about a minute
+    python -m experiments.recovery_demo --path left-turn:2 --offset -0.06 --set mpc.samples=1024
 
 Default case: the left turn of radius 2 m with the block 6 cm to the car's right: the stable MPC loses
 the block off the bumper's end in the turn; with recovery the car backs off, drives round behind the
@@ -13,12 +13,12 @@ Writes ``metrics.json`` and ``recovery.png``.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from experiments import _common
 from pushjax import config as config_lib
 from pushjax.closed_loop import ClosedLoop
 from pushjax.controllers import build_mpc
@@ -41,7 +41,7 @@ def run_demo(settings, path_spec: str, offset: float, out: Path, attempts: int =
     m = result["metrics"]
     summary = {"path": path_spec, "offset_m": offset, "without_recovery": m["first_push"],
                "with_recovery": {k: v for k, v in m.items() if k != "first_push"}}
-    (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+    _common.write_json(out, "metrics", summary, quiet=True)
     plot(result, path, out / "recovery.png", summary)
     return {**summary, "result": result}
 
@@ -75,6 +75,7 @@ def plot(result: dict, path: np.ndarray, out: Path, summary: dict) -> Path:
     return out
 
 
+@_common.clean_errors("recovery_demo")
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/recovery")
@@ -83,12 +84,8 @@ def main(argv=None) -> int:
     p.add_argument("--attempts", type=int, default=3)
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args(argv)
-    try:
-        settings = config_lib.override(Settings(), SMALL + args.set)
-        s = run_demo(settings, args.path, args.offset, Path(args.out), args.attempts)
-    except ValueError as e:  # ConfigError too
-        print(f"recovery_demo: error: {e}", file=sys.stderr)
-        return 2
+    settings = config_lib.override(Settings(), SMALL + args.set)
+    s = run_demo(settings, args.path, args.offset, Path(args.out), args.attempts)
     w, r = s["without_recovery"], s["with_recovery"]
     print(f"without recovery: success={w['success']} ({w['lost_reason']}), goal error {100 * w['goal_error_m']:.1f} cm")
     print(f"with recovery:    success={r['success']} after {r['attempts']} attempt(s), goal error "

@@ -6,8 +6,8 @@ Each loop is one condition (a :class:`pushjax.closed_loop.Variations` row); the 
 changes, the controller's model does not. Reports success rate, PTE and DFC per condition and per
 factor level (Markdown + JSON under ``--out``) and a plot.
 
-    python experiments/robustness.py --out results/robustness           # GPU: full factorial, 3 planner paths
-    python experiments/robustness.py --small --out results/robustness_small   # 2-core CPU, a few minutes
+    python -m experiments.robustness --out results/robustness           # GPU: full factorial, 3 planner paths
+    python -m experiments.robustness --small --out results/robustness_small   # 2-core CPU, a few minutes
 
 The full grid is 7 offsets x 3 x 3 frictions x 3 masses x 2 noise levels = 378 loops per path.
 ``--small``: the planar car, 256 MPPI samples, one path and 8 one-factor-at-a-time conditions.
@@ -24,14 +24,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import numpy as np
 
-from _common import clean_errors, device_info, write_json
-from thesis import planned_paths  # the same references as experiment 2
+from experiments import _common
+from experiments.thesis import planned_paths  # the same references as experiment 2
 from pushjax import config as config_lib
-from pushjax import metrics
+from pushjax import metrics, registry
 from pushjax.closed_loop import ClosedLoop, Variations, default_max_time, score
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
@@ -164,12 +162,12 @@ def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
     return out
 
 
-@clean_errors("robustness")
+@_common.clean_errors("robustness")
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/robustness")
     p.add_argument("--small", action="store_true", help="planar car, 256 samples, one path, 8 conditions (CPU)")
-    p.add_argument("--controller", default="stable")
+    p.add_argument("--controller", default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--paths", default=None, help="comma list of path specs (default: the planner's 3; "
                    "--small: left-turn:2)")
     p.add_argument("--conditions", default=None, help="comma list of condition indices to keep (default: all)")
@@ -220,7 +218,7 @@ def main(argv=None) -> int:
                         mu_bumper=settings.scene.friction_block_bumper)
     departs = lambda r: sum(r[k] != nominal_keys[k] for k in FULL_LEVELS)
     results = {
-        "device": device_info(), "controller": args.controller, "overrides": overrides, "seed": args.seed,
+        "device": _common.device_info(), "controller": args.controller, "overrides": overrides, "seed": args.seed,
         "goal_tolerance": settings.run.goal_tolerance, "paths": list(paths), "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
         "conditions": [c["name"] for c in conds],
         "one_factor": [n for n in one_factor_names(nominal_keys) if n in {r["condition"] for r in runs if departs(r) <= 1}],
@@ -229,7 +227,7 @@ def main(argv=None) -> int:
         "overall": metrics.aggregate(runs), "runs": runs, "wall_s": time.perf_counter() - t0,
     }
     (out / "robustness.md").write_text(markdown(results))
-    write_json(out, "robustness", results)
+    _common.write_json(out, "robustness", results)
     plot(results, records, paths, out / "robustness.png")
     print(markdown(results))
     return 0

@@ -7,7 +7,7 @@ best-controller goals of issue 6, and the thesis' plots.
   (one batched closed loop per reference), plus ``--extra-offsets`` (default -5, 5 cm) for the goal
   "success up to +-5 cm" (reported apart from Table 5.4).
 * Model errors (Tables 5.1 and 5.2): read from ``--model-eval FILE.json`` (``pushjax evaluate --json``
-  or ``experiments/models_gpu.py``), else computed with :mod:`pushjax.models.evaluate` on ``--data DIR``
+  or ``experiments.models_gpu``), else computed with :mod:`pushjax.models.evaluate` on ``--data DIR``
   for the checkpoints in ``--models DIR`` (``DIR/lstm``, ``DIR/gp``, ``DIR/transformer``), else read
   from ``DIR/*/evaluation.json``, else skipped with a note.
 * Plots: trajectories per experiment and controller, slide along the bumper against steering with the
@@ -16,10 +16,10 @@ best-controller goals of issue 6, and the thesis' plots.
 
 Modes (the device picks the default):
 
-    python experiments/thesis.py --out results/thesis --models DIR --data DIR   # GPU: every controller, wheeled car
-    python experiments/thesis.py --small --out results/thesis_small             # 2-core CPU: planar car, stable only
-    python experiments/thesis.py --quick --out /tmp/q                           # seconds: one short path each (tests)
-    python experiments/thesis.py --merge A B --out results/thesis               # one report from runs A and B
+    python -m experiments.thesis --out results/thesis --models DIR --data DIR   # GPU: every controller, wheeled car
+    python -m experiments.thesis --small --out results/thesis_small             # 2-core CPU: planar car, stable only
+    python -m experiments.thesis --quick --out /tmp/q                           # seconds: one short path each (tests)
+    python -m experiments.thesis --merge A B --out results/thesis               # one report from runs A and B
 
 A device that limits each call to minutes can run one controller per call (``--controllers lstm
 --out A``, ``--controllers mjx --out B``) and ``--merge`` them afterwards; ``--merge`` with ``--models``
@@ -45,14 +45,12 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import numpy as np
 
-import thesis_report as report
-from _common import clean_errors, device_info, write_json
+from experiments import _common
+from experiments import thesis_report as report
 from pushjax import config as config_lib
-from pushjax import metrics
+from pushjax import metrics, registry
 from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.controllers import SHIPPED, build_mpc
 from pushjax.paths import Reference, arc, semicircle, straight
@@ -65,9 +63,6 @@ EXTRA_OFFSETS_CM = (-5.0, 5.0)
 SMALL_OVERRIDES = ("scene.car_model=planar", "mpc.samples=256")
 # The same shapes as tests/test_closed_loop.py, so the test suite compiles these programs once (cache).
 QUICK_OVERRIDES = ("scene.car_model=planar", "mpc.samples=64", "run.chunk=25")
-LEARNED = ("lstm", "gp", "transformer")
-# Order of the full run: the cheap and the thesis' controllers first, the MJX oracle last.
-FULL_ORDER = ("stable", "lstm", "gp", "transformer", "mjx")
 # Per-controller overrides on top of the mode's (in every mode): the MJX oracle simulates K x H x
 # (step_dt / physics dt) physics steps per control step (1024 x 12 x 60 by default), too many. With
 # 64 candidates, 6 steps and its own physics at 0.01 s (the plant keeps 0.002 s) a control step is 72
@@ -89,17 +84,17 @@ def controller_overrides(name: str, user_set: list[str], *, cpu: bool) -> list[s
     return [o for o in extra if o.partition("=")[0] not in given]
 
 
-# Named settings presets (``--preset``), from sweeps with experiments/tune_stable.py of the stable MPC on
-# the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.38; steer_std=0.05 with
-# steer_set=stable 2.95; steer_std=0.03 with temperature=1.0 2.52 (left turn 3.19 -> 2.46, PTE ~0.4 ->
-# ~0.7 cm); horizon=24 3.79; w_smooth=2, scheme=lattice and reference_mode=lookahead (the thesis' single
-# waypoint) lost the block. None reaches DFC < 1 cm: in MuJoCo's soft contact the block slips along the
-# bumper by a fixed amount per metre that grows faster than the steering and with its jitter
-# (experiments/creep_study.py); a constant-steering push along this semicircle has DFC 2.2 cm.
+# Named settings presets (``--preset``), from sweeps with experiments.tune_stable of the stable MPC on
+# the planar car (K=256), semicircle R=3 m, mean DFC (cm): default 3.38; mppi.steer_std=0.05 with
+# steer_set=stable 2.95; mppi.steer_std=0.03 with mppi.temperature=1.0 2.52 (left turn 3.19 -> 2.46, PTE
+# ~0.4 -> ~0.7 cm); horizon=24 3.79; cost.w_smooth=2, scheme=lattice and cost.reference_mode=lookahead
+# (the thesis' single waypoint) lost the block. None reaches DFC < 1 cm: in MuJoCo's soft contact the
+# block slips along the bumper by a fixed amount per metre that grows faster than the steering and with
+# its jitter (experiments.creep_study); a constant-steering push along this semicircle has DFC 2.2 cm.
 # Quieter sampling removes only the jitter's share.
 PRESETS: dict[str, tuple[str, ...]] = {
-    "thesis": ("mpc.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
-    "best": ("mpc.steer_std=0.03", "mpc.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
+    "thesis": ("mpc.cost.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
+    "best": ("mpc.mppi.steer_std=0.03", "mpc.mppi.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
     # The stable model with the slip law fitted to the default dataset (wheeled car, default scene) by
     # `pushjax train stable --data DATA --out DIR`; refit it for another scene. Only the stable MPC reads it.
     "slip": ("model.stable.slip=[0.0526,-0.1997,3.601]",),
@@ -160,10 +155,10 @@ def available_controllers(args, mode: str) -> tuple[list[str], list[str]]:
     if args.controllers:
         return [c for c in args.controllers.split(",") if c], []
     if mode in ("quick", "small"):
-        return ["stable"], []
+        return [registry.DEFAULT_CONTROLLER], []
     names, notes = [], []
-    for c in FULL_ORDER:
-        if c in LEARNED:
+    for c in registry.CONTROLLERS:  # the thesis' run order: the cheap controllers first, the MJX oracle last
+        if needs_checkpoint(c):
             d = Path(args.models) / c if args.models else None
             if d is not None and d.exists():
                 names.append(c)
@@ -177,8 +172,13 @@ def available_controllers(args, mode: str) -> tuple[list[str], list[str]]:
     return names, notes
 
 
+def needs_checkpoint(name: str) -> bool:
+    """Whether controller ``name`` runs a learned model (an unknown name is left to ``build_mpc`` to refuse)."""
+    return name in registry.CONTROLLERS and registry.controller(name).checkpoint
+
+
 def model_dir_for(args, name: str):
-    if name in LEARNED and args.models and (Path(args.models) / name).exists():
+    if needs_checkpoint(name) and args.models and (Path(args.models) / name).exists():
         return str(Path(args.models) / name)
     return None
 
@@ -311,7 +311,7 @@ def plot_slide_steer(name, logs, settings, out: Path) -> Path:
 def model_checkpoints(models_dir) -> dict:
     if not models_dir:
         return {}
-    return {m: Path(models_dir) / m for m in LEARNED if (Path(models_dir) / m / "model.json").exists()}
+    return {m: Path(models_dir) / m for m in registry.LEARNED if (Path(models_dir) / m / "model.json").exists()}
 
 
 def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, longest: int = 2):
@@ -321,7 +321,8 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
 
     from pushjax import data as data_lib
     from pushjax import se2
-    from pushjax.models import checkpoint, evaluate, registry
+    from pushjax.models import checkpoint, evaluate
+    from pushjax.models import registry as models
     from pushjax.plots import plot_block_predictions
 
     test = data_lib.load(data_dir).split("test")
@@ -338,8 +339,8 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
         why = "; ".join(failed) or f"no checkpoints (lstm/, gp/, transformer/ with model.json) under {models_dir}"
         return {}, None, why
     ref_model = next(iter(loaded.values()))[0]
-    for name in ("stable", "constant_velocity"):
-        base = registry.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
+    for name in _common.BASELINES:
+        base = models.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
         results[name] = evaluate.evaluate(base, None, test, plan)
         loaded.setdefault(name, (base, None))
     # Fig. 5.2: whole held-out trajectories rolled out open loop from their first row (block poses placed
@@ -350,7 +351,7 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
         t = test[int(i)]
         h = min(len(t.control), 3000)
         paths = {"recorded": t.block_pose[:h + 1, :2]}
-        for name in [m for m in ("gp", "lstm", "transformer") if m in loaded] + ["stable"]:
+        for name in [m for m in registry.LEARNED if m in loaded] + ["stable"]:
             model, params = loaded[name]
             _, rel = evaluate.predict_rollouts(model, params, test, np.array([[int(i), 0]]), h, chunk=1)
             world = np.asarray(se2.compose(jnp.asarray(t.car_pose[1:h + 1]), jnp.asarray(rel[0])))
@@ -439,7 +440,7 @@ def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     md += ["", f"Wall time {results['wall_s']:.0f} s. Plots: " + ", ".join(Path(p).name for p in plots)]
     out.mkdir(parents=True, exist_ok=True)
     (out / "tables.md").write_text("\n".join(md) + "\n")
-    write_json(out, "thesis", results)
+    _common.write_json(out, "thesis", results)
     print("\n".join(md_tables) + "\n" + goals_md)
 
 
@@ -447,7 +448,7 @@ def read_run(directory) -> dict:
     """The ``thesis.json`` of a run directory; SystemExit naming the file when it is not one."""
     f = Path(directory) / "thesis.json"
     if not f.is_file():
-        raise SystemExit(f"--merge: {f} does not exist (run experiments/thesis.py --out {directory} first)")
+        raise SystemExit(f"--merge: {f} does not exist (run python -m experiments.thesis --out {directory} first)")
     try:
         part = json.loads(f.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -506,7 +507,7 @@ def build_parser():
     p.add_argument("--models", default=None, help="directory with lstm/, gp/, transformer/ checkpoints")
     p.add_argument("--data", default=None, help="dataset directory: model errors on its test split (with --models)")
     p.add_argument("--model-eval", action="append", default=[], metavar="FILE.json",
-                   help="model evaluation results (pushjax evaluate --json, experiments/models_gpu.py); repeatable")
+                   help="model evaluation results (pushjax evaluate --json, experiments.models_gpu); repeatable")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--small", action="store_true", help="planar car, 256 samples, stable only: a 2-core CPU run")
     mode.add_argument("--quick", action="store_true", help="one short path per experiment, few samples (tests)")
@@ -531,7 +532,7 @@ def build_parser():
     return p
 
 
-@clean_errors("thesis")
+@_common.clean_errors("thesis")
 def main(argv=None) -> int:
     import jax
 
@@ -569,7 +570,7 @@ def main(argv=None) -> int:
     notes += enotes
     env = PushEnv(settings.scene, settings.sim)
     exps, exp3_paths = experiment_paths(settings, mode == "quick")
-    results = {"device": device_info(), "mode": mode, "backend": backend, "car_model": settings.scene.car_model,
+    results = {"device": _common.device_info(), "mode": mode, "backend": backend, "car_model": settings.scene.car_model,
                "controllers": names, "overrides": overrides, "preset": args.preset, "seed": args.seed,
                "goal_tolerance_m": settings.run.goal_tolerance,
                "offsets_cm": list(offsets), "extra_offsets_cm": list(extra), "rows": [], "controller_overrides": {}}
@@ -579,7 +580,7 @@ def main(argv=None) -> int:
               for k, (sl, lo, hi) in stable_limits(settings).items()}
     summary = (f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
                f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
-               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.reference_mode}`, seed {args.seed}, "
+               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.cost.reference_mode}`, seed {args.seed}, "
                f"loops batched by `{batch}`.")
     results.update(summary=summary, model_eval=eval_section, plots=plots, notes=notes, batch=batch,
                    stable_steer_limits_rad=limits)

@@ -21,6 +21,10 @@ import json
 import math
 from pathlib import Path
 
+from experiments import _common
+from pushjax import registry
+
+# The thesis' names of the models and controllers (pushjax.registry's names otherwise), for the tables' columns.
 CONTROLLER_LABELS = {"lstm": "LSTM", "gp": "GP", "transformer": "Transformer", "stable": "Stable pushing",
                      "mjx": "MJX oracle"}
 
@@ -79,7 +83,7 @@ def _agg_cm(agg: dict, key: str):
 
 def find_evals(obj, name=None, out=None) -> dict:
     """``{model name: metrics}`` of every dict with ``single_step_cm`` and ``multi_step`` inside ``obj``
-    (the JSON of ``pushjax evaluate --json``, of ``experiments/models_gpu.py`` or a dict of those);
+    (the JSON of ``pushjax evaluate --json``, of ``experiments.models_gpu`` or a dict of those);
     a name is the key it sits under. The first occurrence of a name wins."""
     out = {} if out is None else out
     if isinstance(obj, dict):
@@ -146,7 +150,7 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
         if c in thesis:
             cols.append((f"{CONTROLLER_LABELS.get(c, c)} (thesis)", c, "thesis"))
     for extra in thesis:
-        if extra not in controllers and extra not in ("lstm", "gp", "stable"):
+        if extra not in controllers and extra not in registry.CONTROLLERS:  # e.g. the thesis' real-world runs
             cols.append((f"{extra} (thesis)", extra, "thesis"))
     metrics = [("Success", "success"), ("PTE (cm): (mean, sd)", "pte"), ("DFC (cm): (mean, sd)", "dfc")]
     if table_id == "5.1":
@@ -207,7 +211,7 @@ def table_5_2(model_evals: dict | None, note: str = ""):
     if not model_evals:
         msg = f"### {TITLES['5.2']}\n\nSkipped: {note or 'no model evaluation available'}.\n"
         return msg, {"table": "5.2", "skipped": note or "no model evaluation available"}
-    order = [m for m in ("lstm", "gp", "transformer", "stable", "constant_velocity") if m in model_evals]
+    order = [m for m in registry.LEARNED + _common.BASELINES if m in model_evals]
     order += [m for m in model_evals if m not in order]
     js = {"table": "5.2", "title": TITLES["5.2"], "columns": {}}
     cols = []

@@ -1,11 +1,11 @@
 """Sweep of settings overrides for one controller on a few thesis paths: which settings lower DFC?
 
-    python experiments/tune_stable.py --out results/tune --paths semicircle:3,left-turn \\
-        --variant base= --variant stable_set=mpc.steer_set=stable --variant smooth=mpc.w_smooth=2
+    python -m experiments.tune_stable --out results/tune --paths semicircle:3,left-turn \\
+        --variant base= --variant stable_set=mpc.steer_set=stable --variant smooth=mpc.cost.w_smooth=2
 
 A variant is ``NAME=OVERRIDE[;OVERRIDE...]`` (``--set`` syntax; empty: the base settings). Every variant
-runs on top of ``--set`` (default: the ``--small`` settings of ``thesis.py``). Paths: ``semicircle:R``,
-the planner references ``straight``, ``s-turn``, ``left-turn`` (as in thesis.py), or any spec of
+runs on top of ``--set`` (default: the ``--small`` settings of ``experiments.thesis``). Paths:
+``semicircle:R``, the planner references ``straight``, ``s-turn``, ``left-turn`` (as there), or any spec of
 :func:`pushjax.paths.parse`. ``--offsets`` runs the paths with those lateral displacements (cm, batched).
 Writes ``tune.json`` and prints one line per variant and path.
 """
@@ -13,18 +13,15 @@ Writes ``tune.json`` and prints one line per variant and path.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
 import numpy as np
 
-import thesis
-from _common import clean_errors
+from experiments import _common, thesis
 from pushjax import config as config_lib
+from pushjax import registry
 from pushjax.closed_loop import ClosedLoop, default_max_time, score
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
@@ -37,7 +34,7 @@ def resolve_paths(specs, settings) -> dict:
     out = {}
     for spec in specs:
         planned_name = {"straight": "straight", "s-turn": "s-turn", "left-turn": "left turn"}.get(spec)
-        if planned_name is not None:  # a bare name: the planner's reference, as in thesis.py
+        if planned_name is not None:  # a bare name: the planner's reference, as in experiments.thesis
             if planned is None:
                 planned = thesis.planned_paths(settings)
             out[spec] = planned[planned_name]
@@ -46,11 +43,11 @@ def resolve_paths(specs, settings) -> dict:
     return out
 
 
-@clean_errors("tune_stable")
+@_common.clean_errors("tune_stable")
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/tune")
-    p.add_argument("--controller", default="stable")
+    p.add_argument("--controller", default=registry.DEFAULT_CONTROLLER)
     p.add_argument("--paths", default="semicircle:3,left-turn")
     p.add_argument("--offsets", default=None, help="comma list of lateral displacements, cm (batched)")
     p.add_argument("--variant", action="append", default=[])
@@ -90,7 +87,7 @@ def main(argv=None) -> int:
                 print(f"{name:>16} {label:>14} {off:+4.0f} cm  success={row['success']!s:5}  "
                       f"PTE {row['pte_cm']:6.2f}  DFC {row['dfc_cm']:6.2f}  max|slide| {row['max_slide_cm']:6.2f} cm  "
                       f"jitter {row['steer_jitter']:.4f}  {row['lost']}  {row['wall_s']:.0f} s", flush=True)
-        (out / "tune.json").write_text(json.dumps({"base": list(base), "rows": rows}, indent=2))
+        _common.write_json(out, "tune", {"base": list(base), "rows": rows}, quiet=True)
     return 0
 
 

@@ -1,17 +1,41 @@
-"""experiments/thesis.py end to end on a tiny configuration: tables, JSON, plots, goals, determinism."""
+"""The experiments package: every script a module of it (``python -m experiments.NAME``); experiments.thesis
+end to end on a tiny configuration: tables, JSON, plots, goals, determinism."""
 
+import importlib
 import json
 import math
+import pkgutil
+import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "experiments"))
+import experiments
+from experiments import _common, thesis, thesis_report
 
-import thesis  # noqa: E402
-import thesis_report  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
+SCRIPTS = sorted(m.name for m in pkgutil.iter_modules(experiments.__path__) if not m.name.startswith("_")
+                 and m.name != "thesis_report")  # thesis_report: the tables of experiments.thesis, no script
+
+
+@pytest.mark.parametrize("name", SCRIPTS)
+def test_every_script_is_a_module_of_the_package_with_a_help(name, capsys):
+    source = (ROOT / "experiments" / f"{name}.py").read_text()
+    assert "sys.path" not in source
+    assert source.rstrip().endswith('if __name__ == "__main__":\n    sys.exit(main())')
+    assert f"python -m experiments.{name} " in source  # its docstring shows the command
+    module = importlib.import_module(f"experiments.{name}")
+    with pytest.raises(SystemExit) as e:
+        module.main(["--help"])
+    assert e.value.code == 0 and capsys.readouterr().out.startswith("usage:")
+
+
+def test_a_script_runs_with_python_dash_m_from_the_repository_root():
+    run = subprocess.run([sys.executable, "-m", "experiments.bench_planner", "--help"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=120)
+    assert run.returncode == 0, run.stderr
+    assert "usage: bench_planner.py" in run.stdout
 
 
 def _eval(single, m05, m4):
@@ -115,7 +139,7 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
 
 
 def test_creep_study_straight_push_holds_and_turns_slide_outward(tmp_path):
-    import creep_study
+    from experiments import creep_study
 
     assert creep_study.main(["--out", str(tmp_path), "--variants", "default,noslip 10", "--distance", "0.6",
                              "--semicircles", "2"]) == 0
@@ -132,7 +156,7 @@ def test_creep_study_straight_push_holds_and_turns_slide_outward(tmp_path):
 
 
 def test_semicircle_steer_puts_the_block_on_the_circle():
-    import creep_study
+    from experiments import creep_study
     from pushjax.sim.scene import SceneConfig
 
     scene = SceneConfig()
@@ -182,7 +206,5 @@ def test_merge_refuses_what_is_not_a_report_of_the_same_setting(tmp_path):
 
 
 def test_print_table_of_no_rows_prints_the_header(capsys):
-    from _common import print_table
-
-    print_table([], ["contact", "slide_cm"])
+    _common.print_table([], ["contact", "slide_cm"])
     assert capsys.readouterr().out.split("\n")[0].split() == ["contact", "slide_cm"]

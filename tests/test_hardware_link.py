@@ -313,13 +313,10 @@ def test_sender_killed_with_sigkill_car_stops_within_timeout(tmp_path):
 
 
 def test_link_benchmark_runs_end_to_end(tmp_path):
-    """A short run of experiments/bench_hardware.py (it broke once when the receiver's checks grew)."""
+    """A short run of experiments.bench_hardware (it broke once when the receiver's checks grew)."""
     import json
-    import sys
-    from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-    import bench_hardware
+    from experiments import bench_hardware
 
     assert bench_hardware.main(["--rates", "50", "--duration", "0.5", "--packets", "300", "--out", str(tmp_path)]) in (0, None)
     out = json.loads((tmp_path / "bench_hardware.json").read_text())

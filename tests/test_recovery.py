@@ -2,18 +2,14 @@
 
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from experiments import recovery_demo
 from pushjax import config as config_lib
 from pushjax.recovery import RecoveryConfig, dubins_poses, dubins_words, push_heading
 from pushjax.settings import Settings
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import recovery_demo  # noqa: E402
 
 # The closed-loop settings of tests/test_closed_loop.py, so its compiled loop program is reused.
 SETTINGS = config_lib.override(Settings(), ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"])

@@ -1,21 +1,17 @@
 """The robustness suite: one batched closed loop over paths and conditions; its metrics against single loops."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from experiments import robustness
 from pushjax import config as config_lib
 from pushjax.closed_loop import ClosedLoop, score
 from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
 from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
-import robustness  # noqa: E402
 
 # The settings, path and batch size (4) of tests/test_closed_loop.py, so the compiled programs are shared.
 OVERRIDES = ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"]
