@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/.jax_cache
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS := 0.5
 
-.PHONY: install install-test demo test bench experiments assets clean
+.PHONY: install install-test demo lint format test bench experiments assets clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -27,7 +27,16 @@ install-test: $(VENV)/.installed-test
 demo: install
 	$(BIN)/pushjax demo --out results/demo
 
-test: install-test
+# ruff (configured in pyproject.toml): lint and formatting are checked before the tests run.
+lint: install-test
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+format: install-test
+	$(BIN)/ruff format .
+	$(BIN)/ruff check --fix .
+
+test: lint
 	$(BIN)/python -m pytest -q tests
 
 bench: install

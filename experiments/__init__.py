@@ -1,1 +1,1 @@
-"""The benchmarks and the thesis' experiments: each script runs as ``python -m experiments.NAME`` from the repository root."""
+"""The benchmarks and the thesis' experiments: each runs as ``python -m experiments.NAME`` from the repository root."""

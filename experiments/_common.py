@@ -22,6 +22,7 @@ def clean_errors(name: str):
     """Decorator for a script's ``main(argv)``: a ValueError (a bad argument, path spec or ``--set``;
     ConfigError too) becomes one ``NAME: error: ...`` line on stderr and exit status 2, as the
     ``pushjax`` command does, instead of a traceback."""
+
     def wrap(main):
         @functools.wraps(main)
         def run(argv=None) -> int:
@@ -30,7 +31,9 @@ def clean_errors(name: str):
             except ValueError as e:
                 print(f"{name}: error: {e}", file=sys.stderr)
                 return 2
+
         return run
+
     return wrap
 
 
@@ -38,9 +41,14 @@ def device_info() -> dict:
     import jax
 
     d = jax.devices()[0]
-    return {"backend": jax.default_backend(), "device": getattr(d, "device_kind", str(d)),
-            "count": jax.device_count(), "jax": jax.__version__, "host": platform.processor() or platform.machine(),
-            "date": date.today().isoformat()}
+    return {
+        "backend": jax.default_backend(),
+        "device": getattr(d, "device_kind", str(d)),
+        "count": jax.device_count(),
+        "jax": jax.__version__,
+        "host": platform.processor() or platform.machine(),
+        "date": date.today().isoformat(),
+    }
 
 
 def time_call(fn, repeats: int = 5, warmup: int = 1) -> tuple[float, float]:
@@ -87,8 +95,9 @@ def pushing_history(n: int = 1):
 
     from pushjax.models import History
 
-    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
-                               np.array([-0.27, 0.0, 0.0]), size=n)
+    hist = History.from_arrays(
+        np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)), np.array([-0.27, 0.0, 0.0]), size=n
+    )
     return jax.tree_util.tree_map(np.asarray, hist)
 
 

@@ -42,8 +42,12 @@ KEY_ENV = "PUSHJAX_BENCH_KEY"
 
 def percentiles(xs) -> dict:
     a = np.asarray(xs, dtype=float)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "max": float(a.max()),
+        "n": int(a.size),
+    }
 
 
 def bench_loop(controller: str, rate: float, duration: float, mjcf: Path, workdir: Path) -> dict:
@@ -54,14 +58,23 @@ def bench_loop(controller: str, rate: float, duration: float, mjcf: Path, workdi
     procs = []
     try:
         sim_cfg = workdir / "sim.json"
-        sim_cfg.write_text(json.dumps({"mjcf": str(mjcf), "mocap_port": mocap.port, "publish_hz": 100,
-                                       "duration_s": duration + 30}))
+        sim_cfg.write_text(
+            json.dumps({"mjcf": str(mjcf), "mocap_port": mocap.port, "publish_hz": 100, "duration_s": duration + 30})
+        )
         sim = Proc(["-m", "hardware.simulator", "--config", str(sim_cfg)])
         procs.append(sim)
         act_port = sim.wait_event("listening", 60)["port"]
         car_cfg = workdir / "car.json"
-        car_cfg.write_text(json.dumps({"port": 0, "key_env": KEY_ENV, "duration_s": duration + 30,
-                                       "adapter": {"kind": "sim_link", "port": act_port}}))
+        car_cfg.write_text(
+            json.dumps(
+                {
+                    "port": 0,
+                    "key_env": KEY_ENV,
+                    "duration_s": duration + 30,
+                    "adapter": {"kind": "sim_link", "port": act_port},
+                }
+            )
+        )
         car = Proc(["-m", "hardware.car", "--config", str(car_cfg)], env=env)
         procs.append(car)
         car_port = car.wait_event("listening", 60)["port"]
@@ -83,19 +96,31 @@ def bench_loop(controller: str, rate: float, duration: float, mjcf: Path, workdi
             p.kill()
         mocap.close()
     total = [a + b for a, b in zip(loop.lateness, loop.cycle_times)]
-    return {"controller": controller, "rate_hz": rate, "duration_s": duration, "cycles": stats["cycles"],
-            "overruns": stats["overruns"], "skipped_slots": stats["skipped_slots"],
-            "no_pose_cycles": stats["no_pose_cycles"], "cycle_s": percentiles(loop.cycle_times),
-            "late_s": percentiles(loop.lateness), "total_s": percentiles(total),
-            "car_accepted": car_final["counts"].get("ok", 0), "car_trips": car_final["trips"]}
+    return {
+        "controller": controller,
+        "rate_hz": rate,
+        "duration_s": duration,
+        "cycles": stats["cycles"],
+        "overruns": stats["overruns"],
+        "skipped_slots": stats["skipped_slots"],
+        "no_pose_cycles": stats["no_pose_cycles"],
+        "cycle_s": percentiles(loop.cycle_times),
+        "late_s": percentiles(loop.lateness),
+        "total_s": percentiles(total),
+        "car_accepted": car_final["counts"].get("ok", 0),
+        "car_trips": car_final["trips"],
+    }
 
 
 def bench_receiver(n: int, key) -> dict:
     """Packets/s through Receiver.handle (in-process, injected clocks)."""
     wall0 = 1.7e9
-    packets = [protocol.encode_command(protocol.Command(i + 1, wall0 + i * 1e-4, 0.5, 0.1,
-                                                        protocol.FLAG_ARM if i == 0 else 0), key)
-               for i in range(n)]
+    packets = [
+        protocol.encode_command(
+            protocol.Command(i + 1, wall0 + i * 1e-4, 0.5, 0.1, protocol.FLAG_ARM if i == 0 else 0), key
+        )
+        for i in range(n)
+    ]
     rx = Receiver(ReceiverConfig(), key)
     t = time.perf_counter()
     for i, data in enumerate(packets):
@@ -115,6 +140,7 @@ def bench_socket(n: int, key) -> dict:
 
     def receive():
         import select
+
         end = time.monotonic() + 60
         while not done.is_set() and time.monotonic() < end:
             r, _, _ = select.select([sock], [], [], 0.05)
@@ -136,8 +162,14 @@ def bench_socket(n: int, key) -> dict:
     handled = len(stamps)
     span = (stamps[-1] - t0) if stamps else float("nan")
     # sent: n commands and the session's opening STOP
-    return {"sent": n + 1, "handled": handled, "accepted": rx.counts["ok"], "authenticated": key is not None,
-            "seconds": span, "packets_per_s": handled / span if stamps else 0.0}
+    return {
+        "sent": n + 1,
+        "handled": handled,
+        "accepted": rx.counts["ok"],
+        "authenticated": key is not None,
+        "seconds": span,
+        "packets_per_s": handled / span if stamps else 0.0,
+    }
 
 
 def ms(x: float) -> str:
@@ -162,30 +194,45 @@ def main(argv=None) -> int:
         mjcf = Path(args.mjcf) if args.mjcf else work / "scene.xml"
         if not args.mjcf:
             from pushjax.sim.scene import SceneConfig, build_mjcf
+
             mjcf.write_text(build_mjcf(SceneConfig()))
         for c in controllers:
             make_controller(c)  # fail early with a clear message
         loops = [bench_loop(c, r, args.duration, mjcf, work) for c in controllers for r in rates]
     receivers = [bench_receiver(args.packets, k) for k in (None, b"bench-key-0123456789abcdef")]
     sockets = [bench_socket(min(args.packets, 20000), k) for k in (None, b"bench-key-0123456789abcdef")]
-    result = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0]},
-              "control_loop": loops, "receiver": receivers, "socket": sockets}
+    result = {
+        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0]},
+        "control_loop": loops,
+        "receiver": receivers,
+        "socket": sockets,
+    }
     path = _common.write_json(out, "bench_hardware", result, quiet=True)
     print("control loop (ms; cycle = pose read + controller + send; late = wake-up lateness; total = both)")
-    print(f"{'controller':14s} {'Hz':>5s} {'cycles':>7s} {'overrun':>7s}  "
-          f"{'cycle p50':>9s} {'p99':>7s} {'max':>7s}  {'late p50':>8s} {'p99':>7s} {'max':>7s}  "
-          f"{'total p50':>9s} {'p99':>7s} {'max':>7s}")
+    print(
+        f"{'controller':14s} {'Hz':>5s} {'cycles':>7s} {'overrun':>7s}  "
+        f"{'cycle p50':>9s} {'p99':>7s} {'max':>7s}  {'late p50':>8s} {'p99':>7s} {'max':>7s}  "
+        f"{'total p50':>9s} {'p99':>7s} {'max':>7s}"
+    )
     for r in loops:
-        c, l, t = r["cycle_s"], r["late_s"], r["total_s"]
-        print(f"{r['controller']:14s} {r['rate_hz']:5.0f} {r['cycles']:7d} {r['overruns']:7d}  "
-              f"{ms(c['p50']):>9s} {ms(c['p99'])} {ms(c['max'])}  {ms(l['p50']):>8s} {ms(l['p99'])} {ms(l['max'])}  "
-              f"{ms(t['p50']):>9s} {ms(t['p99'])} {ms(t['max'])}")
+        c, late, t = r["cycle_s"], r["late_s"], r["total_s"]
+        print(
+            f"{r['controller']:14s} {r['rate_hz']:5.0f} {r['cycles']:7d} {r['overruns']:7d}  "
+            f"{ms(c['p50']):>9s} {ms(c['p99'])} {ms(c['max'])}  "
+            f"{ms(late['p50']):>8s} {ms(late['p99'])} {ms(late['max'])}  "
+            f"{ms(t['p50']):>9s} {ms(t['p99'])} {ms(t['max'])}"
+        )
     print("receiver (packets/s decoded + checked)")
     for r in receivers:
-        print(f"  in-process {'HMAC' if r['authenticated'] else 'plain':5s} {r['packets_per_s']:12.0f}  ({r['packets']} packets)")
+        print(
+            f"  in-process {'HMAC' if r['authenticated'] else 'plain':5s} {r['packets_per_s']:12.0f}  "
+            f"({r['packets']} packets)"
+        )
     for r in sockets:
-        print(f"  socket     {'HMAC' if r['authenticated'] else 'plain':5s} {r['packets_per_s']:12.0f}  "
-              f"({r['handled']} of {r['sent']} handled)")
+        print(
+            f"  socket     {'HMAC' if r['authenticated'] else 'plain':5s} {r['packets_per_s']:12.0f}  "
+            f"({r['handled']} of {r['sent']} handled)"
+        )
     print(f"wrote {path}")
     return 0
 

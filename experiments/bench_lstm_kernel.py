@@ -34,11 +34,13 @@ from pushjax.mpc import MPC, MPCConfig
 def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
     model, params = _common.random_lstm(hidden)
     rng = np.random.default_rng(0)
-    carry = LSTMCarry(c=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
-                      h=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
-                      block_rel=jnp.asarray([0.27, 0.0, 0.0], jnp.float32), car=jnp.zeros(3))
-    controls = jnp.asarray(np.stack([rng.uniform(0.3, 0.7, (k, h)), rng.uniform(-0.38, 0.38, (k, h))], -1),
-                           jnp.float32)
+    carry = LSTMCarry(
+        c=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
+        h=jnp.asarray(rng.normal(size=hidden) * 0.3, jnp.float32),
+        block_rel=jnp.asarray([0.27, 0.0, 0.0], jnp.float32),
+        car=jnp.zeros(3),
+    )
+    controls = jnp.asarray(np.stack([rng.uniform(0.3, 0.7, (k, h)), rng.uniform(-0.38, 0.38, (k, h))], -1), jnp.float32)
     mpc = MPC(MPCConfig(samples=k, horizon=h, step_dt=0.02, fused_kernel="off"), model, params)
     car = jnp.asarray([0.1, -0.2, 0.3], jnp.float32)
     fn = jax.jit(lambda p, c, u: mpc.rollouts(p, c, car, u)[1])
@@ -47,8 +49,9 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
 
     def timed(label, p, **extra):
         out = jax.block_until_ready(fn(p, carry, controls))
-        ms = _common.time_call(lambda: jax.block_until_ready(fn(p, carry, controls)), repeats=repeats,
-                               warmup=3)[0] * 1e3
+        ms = (
+            _common.time_call(lambda: jax.block_until_ready(fn(p, carry, controls)), repeats=repeats, warmup=3)[0] * 1e3
+        )
         diff = float(np.max(np.linalg.norm(np.asarray(out)[..., :2] - ref[..., :2], axis=-1)))
         rows.append({"hidden": hidden, "K": k, "H": h, "impl": label, **extra, "ms": ms, "max_diff_m": diff})
         _common.print_table(rows[-1:], list(rows[-1]))
@@ -60,8 +63,10 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
             p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist, chunk=chunk)
             timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist, chunk=p["fused"].chunk)
         except Exception as e:  # a launch setup Triton refuses must not hide the others
-            print(f"fused {precision} block={block} warps={warps} hoist={hoist} chunk={chunk} failed: "
-                  f"{type(e).__name__}: {str(e)[:300]}")
+            print(
+                f"fused {precision} block={block} warps={warps} hoist={hoist} chunk={chunk} failed: "
+                f"{type(e).__name__}: {str(e)[:300]}"
+            )
     return rows
 
 
@@ -79,8 +84,8 @@ def trained_errors(model_dir, data_dir, precisions, starts: int, steps: int, see
     rng = np.random.default_rng(seed)
     picks = [(i, int(rng.integers(0, len(trajs[i].control) - steps))) for i in rng.integers(0, len(trajs), starts)]
     hist = evaluate.batch_history(trajs, np.asarray(picks), model.history_size)
-    controls = jnp.asarray(np.stack([trajs[i].control[t:t + steps] for i, t in picks]), jnp.float32)
-    true = np.stack([trajs[i].block_rel[t + 1:t + 1 + steps, :2] for i, t in picks])
+    controls = jnp.asarray(np.stack([trajs[i].control[t : t + steps] for i, t in picks]), jnp.float32)
+    true = np.stack([trajs[i].block_rel[t + 1 : t + 1 + steps, :2] for i, t in picks])
 
     def rollouts(p):
         def one(history, u):
@@ -95,9 +100,17 @@ def trained_errors(model_dir, data_dir, precisions, starts: int, steps: int, see
         rel = ref if label == "xla" else rollouts(p)
         err = np.linalg.norm(rel[..., :2] - true, axis=-1) * 100
         gap = np.linalg.norm(rel[..., :2] - ref[..., :2], axis=-1) * 100
-        rows.append({"impl": label, "starts": starts, "steps": steps, "mean_err_cm": float(err.mean()),
-                     "final_err_cm": float(err[:, -1].mean()), "mean_gap_to_xla_cm": float(gap.mean()),
-                     "max_gap_to_xla_cm": float(gap.max())})
+        rows.append(
+            {
+                "impl": label,
+                "starts": starts,
+                "steps": steps,
+                "mean_err_cm": float(err.mean()),
+                "final_err_cm": float(err[:, -1].mean()),
+                "mean_gap_to_xla_cm": float(gap.mean()),
+                "max_gap_to_xla_cm": float(gap.max()),
+            }
+        )
         _common.print_table(rows[-1:], list(rows[-1]))
     return rows
 
@@ -105,18 +118,27 @@ def trained_errors(model_dir, data_dir, precisions, starts: int, steps: int, see
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/bench")
-    p.add_argument("--sizes", default="128:4096x30,200:4096x30,128:16384x30,128:1024x100",
-                   help="hidden:KxH, comma separated")
+    p.add_argument(
+        "--sizes", default="128:4096x30,200:4096x30,128:16384x30,128:1024x100", help="hidden:KxH, comma separated"
+    )
     p.add_argument("--precisions", default="tf32,bf16,ieee")
     p.add_argument("--blocks", default="16,32,64")
     p.add_argument("--warps", default="4,8")
     p.add_argument("--hoist", default="0,1", help="control encoder in the kernel (0) or hoisted before it (1)")
-    p.add_argument("--chunks", default="0", help="hidden units per product (0: the default, the whole width; wider than "
-                                                 "the padded width is skipped with a message)")
+    p.add_argument(
+        "--chunks",
+        default="0",
+        help="hidden units per product (0: the default, the whole width; wider than "
+        "the padded width is skipped with a message)",
+    )
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--quick", action="store_true", help="one small size and setup (CPU correctness check)")
-    p.add_argument("--trained", default=None, metavar="DATA_DIR",
-                   help="instead: held-out rollout errors of a trained LSTM on DATA_DIR's test split, per precision")
+    p.add_argument(
+        "--trained",
+        default=None,
+        metavar="DATA_DIR",
+        help="instead: held-out rollout errors of a trained LSTM on DATA_DIR's test split, per precision",
+    )
     p.add_argument("--model-dir", default=None, help="with --trained: the LSTM checkpoint (default: the shipped one)")
     p.add_argument("--starts", type=int, default=64, help="with --trained: rollouts")
     p.add_argument("--steps", type=int, default=25, help="with --trained: controls per rollout")
@@ -129,10 +151,15 @@ def main(argv=None) -> int:
         return 0
     if args.quick:
         args.sizes, args.precisions, args.blocks, args.warps, args.repeats = "16:64x5", "ieee", "16", "4", 2
-    setups = list(itertools.product(args.precisions.split(","), (int(b) for b in args.blocks.split(",")),
-                                    (int(w) for w in args.warps.split(",")),
-                                    (bool(int(v)) for v in args.hoist.split(",")),
-                                    (int(c) for c in args.chunks.split(","))))
+    setups = list(
+        itertools.product(
+            args.precisions.split(","),
+            (int(b) for b in args.blocks.split(",")),
+            (int(w) for w in args.warps.split(",")),
+            (bool(int(v)) for v in args.hoist.split(",")),
+            (int(c) for c in args.chunks.split(",")),
+        )
+    )
     info = _common.device_info()
     print(f"device: {info}")
     rows = []

@@ -56,7 +56,9 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (repeatable)")
     p.add_argument("--distances", type=float, nargs="+", default=None, help="default: 0.5 4.0 (--small: 0.5 2.0)")
     p.add_argument("--samples", type=int, default=None, help="single-step samples (default 5000; --small 1000)")
-    p.add_argument("--starts", type=int, default=None, help="rollout starts per test trajectory (default 10; --small 6)")
+    p.add_argument(
+        "--starts", type=int, default=None, help="rollout starts per test trajectory (default 10; --small 6)"
+    )
     p.add_argument("--rollout-k", type=int, default=None, help="candidates in the timing (default 1024; --small 64)")
     p.add_argument("--rollout-h", type=int, default=12, help="horizon in the timing (thesis MPC: 12)")
     p.add_argument("--fresh", action="store_true", help="retrain even if --out holds a finished model")
@@ -74,29 +76,52 @@ def main(argv=None) -> int:
     starts = args.starts or (6 if args.small else 10)
     k = args.rollout_k or (64 if args.small else 1024)
     out = Path(args.out)
-    rows, base_rows, payload = [], [], {"device": _common.device_info(), "data": args.data, "small": args.small,
-                         "distances_m": list(distances), "models": {}}
+    rows, base_rows, payload = (
+        [],
+        [],
+        {
+            "device": _common.device_info(),
+            "data": args.data,
+            "small": args.small,
+            "distances_m": list(distances),
+            "models": {},
+        },
+    )
     baselines_done = False
     for name in args.models:
         overrides = (train_lib.small_overrides(name) if args.small else []) + args.set
         settings = config_lib.override(Settings(), overrides)
         mdir = out / name
         summary = train_lib.train(name, args.data, mdir, settings, resume=not args.fresh, progress=True)
-        report = evaluate_dir(mdir, args.data, distances, samples, starts,
-                              baselines=() if baselines_done else _common.BASELINES,
-                              plot=mdir / "rollouts.png", full_min=full_min)
+        report = evaluate_dir(
+            mdir,
+            args.data,
+            distances,
+            samples,
+            starts,
+            baselines=() if baselines_done else _common.BASELINES,
+            plot=mdir / "rollouts.png",
+            full_min=full_min,
+        )
         model, params, _ = checkpoint.load(mdir)
         timing = rollout_timing(model, params, k, args.rollout_h)
-        payload["models"][name] = {"train": summary, "errors": report["models"][name], "rollout": timing,
-                                   "config": config_lib.to_dict(getattr(settings.model, name))}
+        payload["models"][name] = {
+            "train": summary,
+            "errors": report["models"][name],
+            "rollout": timing,
+            "config": config_lib.to_dict(getattr(settings.model, name)),
+        }
         for base, r in report["models"].items():
             if base != name:
                 payload["models"][base] = {"errors": r}
                 base_rows.append(_row(base, r, None, None))
         baselines_done = True
         rows.append(_row(name, report["models"][name], summary, timing))
-    cols = (["model", "train_s", "step_ms", "samples_per_s", "single_cm"] + [f"{d:g}m_cm" for d in distances]
-            + [f"{full_min[0]:g}+m_cm", "rollout_ms"])
+    cols = (
+        ["model", "train_s", "step_ms", "samples_per_s", "single_cm"]
+        + [f"{d:g}m_cm" for d in distances]
+        + [f"{full_min[0]:g}+m_cm", "rollout_ms"]
+    )
     _common.print_table(rows + base_rows, cols)
     _common.write_json(out, "bench_models", payload)
     return 0

@@ -31,16 +31,23 @@ WAYPOINT = np.array([1.0, 0.3])
 
 # Model variants: the LSTM with its history carried between calls, and without the fused kernel; the
 # step's call options (a state that is not donated, the history through pinned host memory).
-VARIANTS = {"lstm-stream": {"stream_history": True}, "lstm-bf16": {"fused_kernel": "bf16"},
-            "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
-            "lstm-stream-bf16-pinned": {"stream_history": True, "fused_kernel": "bf16", "pinned_observation": True},
-            "stable-kept": {"donate_state": False}, "stable-pinned": {"pinned_observation": True},
-            "stable-xla": {"fused_kernel": "off"},  # vectorised XLA rollouts (the CPU default is the loop)
-            "lstm-stream-bf16-16x4": {"stream_history": True}, "lstm-stream-bf16-16x4-hoist": {"stream_history": True}}
+VARIANTS = {
+    "lstm-stream": {"stream_history": True},
+    "lstm-bf16": {"fused_kernel": "bf16"},
+    "lstm-stream-bf16": {"stream_history": True, "fused_kernel": "bf16"},
+    "lstm-stream-bf16-pinned": {"stream_history": True, "fused_kernel": "bf16", "pinned_observation": True},
+    "stable-kept": {"donate_state": False},
+    "stable-pinned": {"pinned_observation": True},
+    "stable-xla": {"fused_kernel": "off"},  # vectorised XLA rollouts (the CPU default is the loop)
+    "lstm-stream-bf16-16x4": {"stream_history": True},
+    "lstm-stream-bf16-16x4-hoist": {"stream_history": True},
+}
 # Variants whose params carry a kernel set up here (launch options MPCConfig does not name): earlier
 # launch settings, against the defaults of lstm_kernel.launch_defaults that `lstm-stream-bf16` takes.
-FUSED = {"lstm-stream-bf16-16x4": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": False},
-         "lstm-stream-bf16-16x4-hoist": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": True}}
+FUSED = {
+    "lstm-stream-bf16-16x4": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": False},
+    "lstm-stream-bf16-16x4-hoist": {"precision": "bf16", "block": 16, "num_warps": 4, "hoist_controls": True},
+}
 
 
 def bench_model(model_name: str, step_dt: float):
@@ -62,9 +69,14 @@ def bench_model(model_name: str, step_dt: float):
         model = build("gp", dt=0.02)
         m, d = model.config.points, 8 if model.config.velocity_input else 5
         k1, k2 = jax.random.split(key)
-        return model, {"norm": common.identity_stats(), "x": jax.random.normal(k1, (m, d)),
-                       "alpha": 1e-3 * jax.random.normal(k2, (3, m)), "log_ls": jnp.zeros((3, d)),
-                       "log_sf2": jnp.zeros(3), "log_sn2": jnp.full(3, -4.0)}
+        return model, {
+            "norm": common.identity_stats(),
+            "x": jax.random.normal(k1, (m, d)),
+            "alpha": 1e-3 * jax.random.normal(k2, (3, m)),
+            "log_ls": jnp.zeros((3, d)),
+            "log_sf2": jnp.zeros(3),
+            "log_sn2": jnp.full(3, -4.0),
+        }
     raise ValueError(f"unknown model {model_name!r}")
 
 
@@ -73,9 +85,15 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
     + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS. ``on_device``: the
     history is already on the device (else NumPy arrays at each call)."""
     blocks = 3 if h % 3 == 0 else 2  # 9 levels ** 3 blocks, or 27 ** 2 (both 729 sequences)
-    cfg = MPCConfig(scheme=scheme, samples=k, horizon=h, step_dt=DT if model_name.startswith("stable") else 0.02,
-                    control_dt=0.02, lattice=LatticeConfig(steer_levels=9 if blocks == 3 else 27, blocks=blocks),
-                    **VARIANTS.get(model_name, {}))
+    cfg = MPCConfig(
+        scheme=scheme,
+        samples=k,
+        horizon=h,
+        step_dt=DT if model_name.startswith("stable") else 0.02,
+        control_dt=0.02,
+        lattice=LatticeConfig(steer_levels=9 if blocks == 3 else 27, blocks=blocks),
+        **VARIANTS.get(model_name, {}),
+    )
     model, params = bench_model(model_name, cfg.step_dt)
     if model_name in FUSED:
         params = model.fused_params(params, **FUSED[model_name])
@@ -98,13 +116,20 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
         jax.block_until_ready(u)
 
     med, best = _common.time_call(call, repeats=repeats, warmup=2)
-    return {"impl": f"pushjax-{model_name}" + ("-lattice" if scheme == "lattice" else ""),
-            "K": mpc.num_candidates, "H": h, "compile_s": round(compile_s, 2),
-            "ms": med * 1e3, "best_ms": best * 1e3}
+    return {
+        "impl": f"pushjax-{model_name}" + ("-lattice" if scheme == "lattice" else ""),
+        "K": mpc.num_candidates,
+        "H": h,
+        "compile_s": round(compile_s, 2),
+        "ms": med * 1e3,
+        "best_ms": best * 1e3,
+    }
 
 
-PEER_NEEDS = {"jax-mppi": "pip install jax-mppi; it needs Python 3.12 or newer",
-              "pytorch-mppi": "pip install pytorch-mppi (and torch)"}
+PEER_NEEDS = {
+    "jax-mppi": "pip install jax-mppi; it needs Python 3.12 or newer",
+    "pytorch-mppi": "pip install pytorch-mppi (and torch)",
+}
 
 
 def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict | None:
@@ -121,8 +146,16 @@ def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict
     def running_cost(x, u):
         return jnp.abs(x[0] - wp[0]) + jnp.abs(x[1] - wp[1])
 
-    config, state = mppi.create(nx=3, nu=2, noise_sigma=jnp.diag(jnp.array([1e-4, 0.12 ** 2])), num_samples=k,
-                                horizon=h, lambda_=0.05, u_min=jnp.array([0.0, -0.38]), u_max=jnp.array([1.0, 0.38]))
+    config, state = mppi.create(
+        nx=3,
+        nu=2,
+        noise_sigma=jnp.diag(jnp.array([1e-4, 0.12**2])),
+        num_samples=k,
+        horizon=h,
+        lambda_=0.05,
+        u_min=jnp.array([0.0, -0.38]),
+        u_max=jnp.array([1.0, 0.38]),
+    )
     command = jax.jit(lambda s, x: mppi.command(config, s, x, dynamics=dynamics, running_cost=running_cost))
     x0 = jnp.zeros(3) if on_device else np.zeros(3, np.float32)
     t = time.perf_counter()
@@ -135,7 +168,14 @@ def jax_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict
         jax.block_until_ready(u)
 
     med, best = _common.time_call(call, repeats=repeats, warmup=2)
-    return {"impl": "jax-mppi", "K": k, "H": h, "compile_s": round(compile_s, 2), "ms": med * 1e3, "best_ms": best * 1e3}
+    return {
+        "impl": "jax-mppi",
+        "K": k,
+        "H": h,
+        "compile_s": round(compile_s, 2),
+        "ms": med * 1e3,
+        "best_ms": best * 1e3,
+    }
 
 
 def torch_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> dict | None:
@@ -149,14 +189,30 @@ def torch_mppi_peer(k: int, h: int, repeats: int, on_device: bool = False) -> di
 
     def dynamics(x, u):
         v, d = u[:, 0], u[:, 1]
-        return torch.stack([x[:, 0] + v * torch.cos(x[:, 2]) * DT, x[:, 1] + v * torch.sin(x[:, 2]) * DT,
-                            x[:, 2] + v / L * torch.tan(d) * DT], dim=1)
+        return torch.stack(
+            [
+                x[:, 0] + v * torch.cos(x[:, 2]) * DT,
+                x[:, 1] + v * torch.sin(x[:, 2]) * DT,
+                x[:, 2] + v / L * torch.tan(d) * DT,
+            ],
+            dim=1,
+        )
 
     def running_cost(x, u):
         return (x[:, 0] - wp[0]).abs() + (x[:, 1] - wp[1]).abs()
 
-    ctrl = MPPI(dynamics, running_cost, 3, torch.diag(torch.tensor([1e-4, 0.12 ** 2])), num_samples=k, horizon=h,
-                lambda_=0.05, device=dev, u_min=torch.tensor([0.0, -0.38]), u_max=torch.tensor([1.0, 0.38]))
+    ctrl = MPPI(
+        dynamics,
+        running_cost,
+        3,
+        torch.diag(torch.tensor([1e-4, 0.12**2])),
+        num_samples=k,
+        horizon=h,
+        lambda_=0.05,
+        device=dev,
+        u_min=torch.tensor([0.0, -0.38]),
+        u_max=torch.tensor([1.0, 0.38]),
+    )
     x0 = torch.zeros(3, device=dev if on_device else "cpu")
 
     def call():
@@ -175,14 +231,23 @@ def main(argv=None) -> int:
     p.add_argument("--ks", default="256,1024,4096,16384,65536" if gpu else "256,729,1024")
     p.add_argument("--hs", default="12,30,100" if gpu else "12,30")
     # The fused kernel runs in Pallas' (slow) interpreter off GPUs: bf16 variants only on a GPU by default.
-    p.add_argument("--models", default="stable,lstm,lstm-stream," + ("lstm-stream-bf16," if gpu else "") + "gp,transformer",
-                   help=f"stable, lstm, gp, transformer, {', '.join(VARIANTS)}")
+    p.add_argument(
+        "--models",
+        default="stable,lstm,lstm-stream," + ("lstm-stream-bf16," if gpu else "") + "gp,transformer",
+        help=f"stable, lstm, gp, transformer, {', '.join(VARIANTS)}",
+    )
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
-    p.add_argument("--lattice", action="store_true", help="also the stable model with the original 729-sequence library")
+    p.add_argument(
+        "--lattice", action="store_true", help="also the stable model with the original 729-sequence library"
+    )
     p.add_argument("--lstm-max", type=int, default=4096 * 100, help="largest K x H timed for the learned models")
-    p.add_argument("--observations", choices=("host", "device"), default="host",
-                   help="where each call's observation comes from, for every controller alike")
+    p.add_argument(
+        "--observations",
+        choices=("host", "device"),
+        default="host",
+        help="where each call's observation comes from, for every controller alike",
+    )
     args = p.parse_args(argv)
     info = _common.device_info()
     info["observations"] = args.observations
@@ -209,7 +274,9 @@ def main(argv=None) -> int:
                 if not peer or peer in skipped:
                     continue
                 try:
-                    r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](k, h, args.repeats, on_device)
+                    r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](
+                        k, h, args.repeats, on_device
+                    )
                 except Exception as e:  # a peer's failure must not hide the other numbers
                     print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
                     r = None

@@ -39,7 +39,7 @@ def random_map(rng, size, res, count):
     for _ in range(count):
         w, h = rng.uniform(0.2, 0.7, 2)
         x, y = rng.uniform(0, size, 2)
-        occ[int(y / res): int((y + h) / res), int(x / res): int((x + w) / res)] = True
+        occ[int(y / res) : int((y + h) / res), int(x / res) : int((x + w) / res)] = True
     occ[:, :1] = occ[:, -1:] = occ[:1] = occ[-1:] = True
     return occupancy.from_array(occ, res)
 
@@ -114,8 +114,9 @@ def main(argv=None) -> int:
     from pushjax.settings import Settings
 
     settings = Settings()
-    settings = dataclasses.replace(settings, planner=dataclasses.replace(
-        settings.planner, resolution=args.resolution, num_headings=args.headings))
+    settings = dataclasses.replace(
+        settings, planner=dataclasses.replace(settings.planner, resolution=args.resolution, num_headings=args.headings)
+    )
     rng = np.random.default_rng(args.seed)
     grid = random_map(rng, args.size, args.resolution, args.obstacles)
     t0 = time.perf_counter()
@@ -128,10 +129,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     jax.block_until_ready(frontier.build_cost_to_go_table(lat, radius))
     table_s = time.perf_counter() - t0
-    print(f"device {jax.devices()[0]}; map {grid.shape[1]}x{grid.shape[0]} cells x {args.headings} headings "
-          f"= {grid.shape[0] * grid.shape[1] * args.headings} states, {len(lat.cost)} primitives; "
-          f"default search {planner.search}; prep (inflate, move costs, heuristic table) {prep_s * 1e3:.0f} ms, "
-          f"of which the table (compile + sweeps) {table_s * 1e3:.0f} ms")
+    print(
+        f"device {jax.devices()[0]}; map {grid.shape[1]}x{grid.shape[0]} cells x {args.headings} headings "
+        f"= {grid.shape[0] * grid.shape[1] * args.headings} states, {len(lat.cost)} primitives; "
+        f"default search {planner.search}; prep (inflate, move costs, heuristic table) {prep_s * 1e3:.0f} ms, "
+        f"of which the table (compile + sweeps) {table_s * 1e3:.0f} ms"
+    )
     others = {}
     for method in [m for m in args.methods.split(",") if m and m != planner.search]:
         others[method] = planner_from_settings(settings, grid=grid, search=method)
@@ -166,7 +169,10 @@ def main(argv=None) -> int:
         t = time.perf_counter()
         graph = build_graph(lat, planner.costs)
         graph_s = time.perf_counter() - t
-        print(f"networkx graph: {graph.number_of_nodes()} nodes, {graph.number_of_edges()} edges, built in {graph_s:.1f} s")
+        print(
+            f"networkx graph: {graph.number_of_nodes()} nodes, {graph.number_of_edges()} edges, "
+            f"built in {graph_s:.1f} s"
+        )
 
     rows = []
     for q, (start, goal, s_state, _) in enumerate(queries):
@@ -189,17 +195,26 @@ def main(argv=None) -> int:
         hq = heapq_astar(lat, planner.costs, s_state, mask, heur)
         hq_s = time.perf_counter() - t
 
-        def h_table(b, j, i):
+        def h_table(b, j, i, cj=cj, ci=ci):
             return int(table[b, j - cj + h_ - 1, i - ci + w_ - 1])
 
         t = time.perf_counter()
         hq_t = heapq_astar(lat, planner.costs, s_state, mask, h_table)
         hq_t_s = time.perf_counter() - t
-        row = {"query": q, "start": list(start), "goal": list(goal), "cost_m": res.cost, "iterations": res.iterations,
-               "expansions": int(answer[4]), "jax_plan_ms": 1e3 * statistics.median(times),
-               "jax_query_ms": 1e3 * statistics.median(query),
-               "heapq_ms": 1e3 * hq_s, "heapq_cost_m": None if hq is None else hq * unit,
-               "heapq_table_ms": 1e3 * hq_t_s, "heapq_table_cost_m": None if hq_t is None else hq_t * unit}
+        row = {
+            "query": q,
+            "start": list(start),
+            "goal": list(goal),
+            "cost_m": res.cost,
+            "iterations": res.iterations,
+            "expansions": int(answer[4]),
+            "jax_plan_ms": 1e3 * statistics.median(times),
+            "jax_query_ms": 1e3 * statistics.median(query),
+            "heapq_ms": 1e3 * hq_s,
+            "heapq_cost_m": None if hq is None else hq * unit,
+            "heapq_table_ms": 1e3 * hq_t_s,
+            "heapq_table_cost_m": None if hq_t is None else hq_t * unit,
+        }
         for method, other in others.items():
             ts = []
             for _ in range(args.repeats):
@@ -212,7 +227,7 @@ def main(argv=None) -> int:
             goal_nodes = [(b, j, i) for j, i in np.argwhere(mask) for b in range(args.headings)]
             graph.add_weighted_edges_from((n_, "goal", 0) for n_ in goal_nodes if n_ in graph)
 
-            def h_fn(u, v):
+            def h_fn(u, v, heur=heur):
                 return 0 if u == "goal" else int(heur[u[1], u[2]])
 
             t = time.perf_counter()
@@ -229,16 +244,31 @@ def main(argv=None) -> int:
     cols = ["jax_plan_ms", "jax_query_ms", "heapq_ms", "networkx_ms", "heapq_table_ms"] + extra
     print(f"{'query':>5} {'cost m':>8} {'iters':>5} {'expanded':>8} " + " ".join(f"{c:>14}" for c in cols))
     for r in rows:
-        print(f"{r['query']:>5} {r['cost_m']:>8.3f} {r['iterations']:>5} {r['expansions']:>8} "
-              + " ".join(f"{r.get(c, float('nan')):>14.1f}" for c in cols))
+        print(
+            f"{r['query']:>5} {r['cost_m']:>8.3f} {r['iterations']:>5} {r['expansions']:>8} "
+            + " ".join(f"{r.get(c, float('nan')):>14.1f}" for c in cols)
+        )
     med = {k: statistics.median(r[k] for r in rows) for k in cols if all(k in r for r in rows)}
     print("median: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items()))
-    summary = {"device": str(jax.devices()[0]), "platform": platform.platform(), "processor": platform.processor(),
-               "map_cells": list(grid.shape), "headings": args.headings, "resolution_m": args.resolution,
-               "primitives": len(lat.cost), "obstacles": args.obstacles, "seed": args.seed, "search": planner.search,
-               "prep_ms": 1e3 * prep_s, "heuristic_table_ms": 1e3 * table_s,
-               "first_plan_with_compile_s": compile_s, "first_plan_with_compile_s_other": compile_other,
-               "networkx_graph_build_s": graph_s, "median": med, "queries": rows}
+    summary = {
+        "device": str(jax.devices()[0]),
+        "platform": platform.platform(),
+        "processor": platform.processor(),
+        "map_cells": list(grid.shape),
+        "headings": args.headings,
+        "resolution_m": args.resolution,
+        "primitives": len(lat.cost),
+        "obstacles": args.obstacles,
+        "seed": args.seed,
+        "search": planner.search,
+        "prep_ms": 1e3 * prep_s,
+        "heuristic_table_ms": 1e3 * table_s,
+        "first_plan_with_compile_s": compile_s,
+        "first_plan_with_compile_s_other": compile_other,
+        "networkx_graph_build_s": graph_s,
+        "median": med,
+        "queries": rows,
+    }
     _common.write_json(args.out, "bench_planner", summary)
     return 0
 

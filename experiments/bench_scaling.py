@@ -92,15 +92,31 @@ def main(argv=None) -> int:
             rate, wall = generation_rate(settings, batch, devices[:n])
             base.setdefault(mode, rate / n if mode == "weak" else rate)
             ideal = base[mode] * n
-            gen_rows.append({"scaling": mode, "devices": n, "batch": batch, "wall_s": wall,
-                             "physics_steps_per_s": rate, "efficiency": rate / ideal})
+            gen_rows.append(
+                {
+                    "scaling": mode,
+                    "devices": n,
+                    "batch": batch,
+                    "wall_s": wall,
+                    "physics_steps_per_s": rate,
+                    "efficiency": rate / ideal,
+                }
+            )
             _common.print_table(gen_rows[-1:], list(gen_rows[-1]))
     mpc_rows = []
     for k in (int(x) for x in args.ks.split(",")):
         one = mpc_latency(k, args.horizon, False, args.repeats)
         split = mpc_latency(k, args.horizon, True, args.repeats) if len(devices) > 1 else None
-        mpc_rows.append({"K": k, "H": args.horizon, "devices": len(devices), "one_device_ms": one,
-                         "split_ms": split, "speedup": (one / split) if split else None})
+        mpc_rows.append(
+            {
+                "K": k,
+                "H": args.horizon,
+                "devices": len(devices),
+                "one_device_ms": one,
+                "split_ms": split,
+                "speedup": (one / split) if split else None,
+            }
+        )
         _common.print_table(mpc_rows[-1:], list(mpc_rows[-1]))
     print("\nData generation")
     _common.print_table(gen_rows, list(gen_rows[0]))

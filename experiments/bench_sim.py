@@ -40,8 +40,13 @@ def mjx_rate(scene: SceneConfig, batch: int, controls: int) -> dict:
     key = jax.random.PRNGKey(0)
     heading = jax.random.uniform(key, (batch,), minval=-np.pi, maxval=np.pi)
     state = env.reset_batch(heading, jnp.zeros(batch), jnp.zeros(batch))
-    actions = jnp.stack([jax.random.uniform(key, (batch,), minval=0.3, maxval=1.0),
-                         jax.random.uniform(jax.random.PRNGKey(1), (batch,), minval=-0.3, maxval=0.3)], -1)
+    actions = jnp.stack(
+        [
+            jax.random.uniform(key, (batch,), minval=0.3, maxval=1.0),
+            jax.random.uniform(jax.random.PRNGKey(1), (batch,), minval=-0.3, maxval=0.3),
+        ],
+        -1,
+    )
     step = jax.vmap(env._step, in_axes=(None, 0, 0))
 
     @jax.jit
@@ -53,8 +58,14 @@ def mjx_rate(scene: SceneConfig, batch: int, controls: int) -> dict:
     compile_s = time.perf_counter() - t0
     med, best = _common.time_call(lambda: jax.block_until_ready(run(env.mjx_model, out)), repeats=3)
     steps = batch * controls * env.substeps
-    return {"batch": batch, "physics_steps": controls * env.substeps, "compile_s": round(compile_s, 2),
-            "ms_per_call": round(med * 1e3, 2), "steps_per_s": steps / med, "best_steps_per_s": steps / best}
+    return {
+        "batch": batch,
+        "physics_steps": controls * env.substeps,
+        "compile_s": round(compile_s, 2),
+        "ms_per_call": round(med * 1e3, 2),
+        "steps_per_s": steps / med,
+        "best_steps_per_s": steps / best,
+    }
 
 
 def cpu_rate(scene: SceneConfig, steps: int) -> float:
@@ -75,9 +86,13 @@ def fidelity(seconds: float = 3.0) -> list[dict]:
     rows = []
     n = int(seconds / 0.02)
     rng = np.random.default_rng(0)
-    cases = {"straight": np.tile([0.5, 0.0], (n, 1)), "curved 0.15": np.tile([0.5, 0.15], (n, 1)),
-             "random": np.repeat(np.column_stack([rng.uniform(0.3, 1.0, n // 20 + 1),
-                                                  rng.uniform(-0.3, 0.3, n // 20 + 1)]), 20, 0)[:n]}
+    cases = {
+        "straight": np.tile([0.5, 0.0], (n, 1)),
+        "curved 0.15": np.tile([0.5, 0.15], (n, 1)),
+        "random": np.repeat(
+            np.column_stack([rng.uniform(0.3, 1.0, n // 20 + 1), rng.uniform(-0.3, 0.3, n // 20 + 1)]), 20, 0
+        )[:n],
+    }
     envs = {k: PushEnv(VARIANTS[k]) for k in ("wheeled", "planar")}
     for name, u in cases.items():
         traj = {}
@@ -90,12 +105,19 @@ def fidelity(seconds: float = 3.0) -> list[dict]:
                 car.append(np.asarray(s.obs.car))
             traj[k] = (np.array(rel), np.array(car))
         d_rel = np.abs(traj["wheeled"][0] - traj["planar"][0])
-        rows.append({"controls": name, "seconds": seconds,
-                     "slide_wheeled_cm": round(100 * float(traj["wheeled"][0][-1, 1]), 2),
-                     "slide_planar_cm": round(100 * float(traj["planar"][0][-1, 1]), 2),
-                     "max_rel_xy_diff_cm": round(100 * float(d_rel[:, :2].max()), 2),
-                     "max_rel_theta_diff_rad": round(float(d_rel[:, 2].max()), 4),
-                     "final_car_xy_diff_cm": round(100 * float(np.linalg.norm(traj["wheeled"][1][-1, :2] - traj["planar"][1][-1, :2])), 2)})
+        rows.append(
+            {
+                "controls": name,
+                "seconds": seconds,
+                "slide_wheeled_cm": round(100 * float(traj["wheeled"][0][-1, 1]), 2),
+                "slide_planar_cm": round(100 * float(traj["planar"][0][-1, 1]), 2),
+                "max_rel_xy_diff_cm": round(100 * float(d_rel[:, :2].max()), 2),
+                "max_rel_theta_diff_rad": round(float(d_rel[:, 2].max()), 4),
+                "final_car_xy_diff_cm": round(
+                    100 * float(np.linalg.norm(traj["wheeled"][1][-1, :2] - traj["planar"][1][-1, :2])), 2
+                ),
+            }
+        )
     return rows
 
 
@@ -110,10 +132,16 @@ def dataset_time(overrides: list[str]) -> dict:
         t = time.perf_counter()
         generate(Path(tmp) / "ds2", settings, progress=False)
         warm = time.perf_counter() - t
-    return {"overrides": overrides, "trajectories": summary["trajectories"],
-            "control_steps": summary["control_steps"], "block_path_m": summary["block_path_m"],
-            "ended_by": summary["ended_by"], "wall_s_first": round(cold, 2), "wall_s_second": round(warm, 2),
-            "physics_steps_per_s_second": round(summary["control_steps"] * 10 / warm, 1)}
+    return {
+        "overrides": overrides,
+        "trajectories": summary["trajectories"],
+        "control_steps": summary["control_steps"],
+        "block_path_m": summary["block_path_m"],
+        "ended_by": summary["ended_by"],
+        "wall_s_first": round(cold, 2),
+        "wall_s_second": round(warm, 2),
+        "physics_steps_per_s_second": round(summary["control_steps"] * 10 / warm, 1),
+    }
 
 
 def main(argv=None) -> int:
@@ -125,8 +153,12 @@ def main(argv=None) -> int:
     p.add_argument("--controls", type=int, default=3, help="control periods per timed call (10 physics steps each)")
     p.add_argument("--cpu-steps", type=int, default=20000)
     p.add_argument("--no-dataset", action="store_true")
-    p.add_argument("--dataset-set", action="append", default=None,
-                   help="overrides for the dataset run (default: the 536-trajectory default, one shard on a GPU)")
+    p.add_argument(
+        "--dataset-set",
+        action="append",
+        default=None,
+        help="overrides for the dataset run (default: the 536-trajectory default, one shard on a GPU)",
+    )
     p.add_argument("--no-fidelity", action="store_true")
     args = p.parse_args(argv)
     info = _common.device_info()
@@ -140,19 +172,34 @@ def main(argv=None) -> int:
             rows.append(r)
             _common.print_table([r], list(r))
     print("\nMJX environment throughput")
-    _common.print_table(rows, ["variant", "batch", "compile_s", "ms_per_call", "steps_per_s", "best_steps_per_s",
-                               "cpu_mujoco_1core_steps_per_s", "speedup_vs_cpu_core"])
+    _common.print_table(
+        rows,
+        [
+            "variant",
+            "batch",
+            "compile_s",
+            "ms_per_call",
+            "steps_per_s",
+            "best_steps_per_s",
+            "cpu_mujoco_1core_steps_per_s",
+            "speedup_vs_cpu_core",
+        ],
+    )
     result = {"device": info, "throughput": rows}
     if not args.no_fidelity:
         result["fidelity"] = fidelity()
         print("\nWheeled against planar car, same controls")
         _common.print_table(result["fidelity"], list(result["fidelity"][0]))
     if not args.no_dataset:
-        overrides = args.dataset_set or (["data.shard_size=536"] if gpu else ["data.trajectories=16", "data.shard_size=16"])
+        overrides = args.dataset_set or (
+            ["data.shard_size=536"] if gpu else ["data.trajectories=16", "data.shard_size=16"]
+        )
         result["dataset"] = dataset_time(overrides)
         print("\nDataset generation")
-        _common.print_table([result["dataset"]], ["trajectories", "control_steps", "wall_s_first", "wall_s_second",
-                                                  "physics_steps_per_s_second"])
+        _common.print_table(
+            [result["dataset"]],
+            ["trajectories", "control_steps", "wall_s_first", "wall_s_second", "physics_steps_per_s_second"],
+        )
     _common.write_json(args.out, "bench_sim", result)
     return 0
 

@@ -49,17 +49,40 @@ def case(k: int, h: int, setups, repeats: int) -> list[dict]:
 
     def timed(label, fn, **extra):
         out = np.asarray(jax.block_until_ready(fn(seed, nominal, ref)))
-        ms = _common.time_call(lambda: jax.block_until_ready(fn(seed, nominal, ref)), repeats=repeats,
-                               warmup=3)[0] * 1e3
-        rows.append({"K": k, "H": h, "impl": label, **extra, "ms": ms,
-                     "max_rel_diff": float(np.max(np.abs(out - want) / np.maximum(np.abs(want), 1e-6)))})
+        ms = (
+            _common.time_call(lambda: jax.block_until_ready(fn(seed, nominal, ref)), repeats=repeats, warmup=3)[0] * 1e3
+        )
+        rows.append(
+            {
+                "K": k,
+                "H": h,
+                "impl": label,
+                **extra,
+                "ms": ms,
+                "max_rel_diff": float(np.max(np.abs(out - want) / np.maximum(np.abs(want), 1e-6))),
+            }
+        )
         _common.print_table(rows[-1:], list(rows[-1]))
 
     timed("xla", jax.jit(xla))
     for block, warps, unroll in setups:
+
         def fused(seed, nominal, ref, block=block, warps=warps, unroll=unroll):
-            return fused_gpu.sample_rollout_cost(car, rel, nominal, (seed[0], seed[1]), k, sampling, ref, terms,
-                                                 cfg.step_dt, block=block, num_warps=warps, unroll=unroll)[0]
+            return fused_gpu.sample_rollout_cost(
+                car,
+                rel,
+                nominal,
+                (seed[0], seed[1]),
+                k,
+                sampling,
+                ref,
+                terms,
+                cfg.step_dt,
+                block=block,
+                num_warps=warps,
+                unroll=unroll,
+            )[0]
+
         try:
             timed("fused", jax.jit(fused), block=block, warps=warps, unroll=unroll)
         except Exception as e:  # a launch setup Triton refuses must not hide the others

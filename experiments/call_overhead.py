@@ -38,8 +38,11 @@ def transfer_ladder(repeats: int, size: int = 254) -> dict:
     on_dev, on_host = pinned_host_shardings() or (None, None)
     x = np.zeros(size, np.float32)
     plain = jax.jit(lambda a: a[:2] + 1.0)
-    cases = {"device_array": lambda: plain(dev_x), "numpy": lambda: plain(x),
-             "device_put_numpy": lambda: plain(jax.device_put(x))}
+    cases = {
+        "device_array": lambda: plain(dev_x),
+        "numpy": lambda: plain(x),
+        "device_put_numpy": lambda: plain(jax.device_put(x)),
+    }
     dev_x = jax.device_put(x)
     if on_host is not None:
         from_host = jax.jit(lambda a: jax.device_put(a, on_dev)[:2] + 1.0)
@@ -48,7 +51,7 @@ def transfer_ladder(repeats: int, size: int = 254) -> dict:
     for name, fn in cases.items():
         try:
             jax.block_until_ready(fn())
-            row[name] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+            row[name] = _common.time_call(lambda fn=fn: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
         except Exception as e:  # noqa: BLE001  (a backend without host memory kinds)
             row[name] = f"failed: {type(e).__name__}"
     return row
@@ -67,8 +70,7 @@ def measure(name: str, repeats: int) -> dict:
     if on_host is not None:
         moved = lambda p, s, x, r: impl(p, s, jax.device_put(x, on_dev), r)  # noqa: E731
         programs["donated_pinned"] = jax.jit(moved, donate_argnums=(1,))
-    observations = {"device": lambda: dev_packed, "numpy": lambda: packed,
-                    "device_put": lambda: jax.device_put(packed)}
+    observations = {"device": lambda: dev_packed, "numpy": lambda: packed, "device_put": lambda: jax.device_put(packed)}
     if on_host is not None:
         observations["pinned_host"] = lambda: jax.device_put(packed, on_host)
     row = {"case": name}
@@ -78,7 +80,7 @@ def measure(name: str, repeats: int) -> dict:
                 continue
             holder = {"s": jax.tree_util.tree_map(jax.numpy.copy, mpc.init(history=hist))}
 
-            def call():
+            def call(holder=holder, prog=prog, obs=obs):
                 u, holder["s"], _ = prog(params, holder["s"], obs(), ref)
                 return jax.block_until_ready(u)
 
@@ -105,8 +107,11 @@ def main(argv=None) -> int:
     for name in args.cases.split(","):
         rows.append(measure(name, args.repeats))
         _common.print_table(rows[-1:], list(rows[-1]))
-    _common.write_json(args.out, "call_overhead", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                                                   "ladder": ladder, "rows": rows})
+    _common.write_json(
+        args.out,
+        "call_overhead",
+        {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "ladder": ladder, "rows": rows},
+    )
     return 0
 
 

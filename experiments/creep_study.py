@@ -35,9 +35,15 @@ from pushjax.sim.env import PushEnv
 from pushjax.sim.scene import SceneConfig
 
 COMMANDS = [  # (steer rad, speed m/s, steering jitter rad)
-    (0.0, 0.5, 0.0), (0.05, 0.5, 0.0), (0.1, 0.5, 0.0), (0.15, 0.5, 0.0), (0.2, 0.5, 0.0),
-    (0.1, 0.25, 0.0), (0.1, 1.0, 0.0),
-    (0.1, 0.5, 0.03), (0.1, 0.5, 0.06),
+    (0.0, 0.5, 0.0),
+    (0.05, 0.5, 0.0),
+    (0.1, 0.5, 0.0),
+    (0.15, 0.5, 0.0),
+    (0.2, 0.5, 0.0),
+    (0.1, 0.25, 0.0),
+    (0.1, 1.0, 0.0),
+    (0.1, 0.5, 0.03),
+    (0.1, 0.5, 0.06),
 ]
 CONTACT_VARIANTS = {  # name -> (scene changes, physics changes, noslip iterations)
     "default": ({}, {}, 0),
@@ -53,8 +59,17 @@ CONTACT_VARIANTS = {  # name -> (scene changes, physics changes, noslip iteratio
 }
 
 
-def push(env: PushEnv, ctrl_fn, steer: float, speed: float, jitter: float, distance: float,
-         noslip: int = 0, control_dt: float = 0.1, seed: int = 0) -> dict:
+def push(
+    env: PushEnv,
+    ctrl_fn,
+    steer: float,
+    speed: float,
+    jitter: float,
+    distance: float,
+    noslip: int = 0,
+    control_dt: float = 0.1,
+    seed: int = 0,
+) -> dict:
     """Holds the command for ``distance`` m (steering redrawn every ``control_dt`` s when jittered)."""
     model = mujoco.MjModel.from_xml_string(env.xml)
     model.opt.noslip_iterations = noslip
@@ -79,15 +94,25 @@ def push(env: PushEnv, ctrl_fn, steer: float, speed: float, jitter: float, dista
                 break
     rel = np.asarray(se2.relative(np.asarray(env.car_pose(data)), np.asarray(env.block_pose(data))))
     # The first ~0.1 m closes the gap to the block; slip is counted over the whole distance.
-    return {"slide_cm": float(rel[1] * 100), "slide_cm_per_m": float(rel[1] * 100 / distance),
-            "dfc_cm": float(np.mean(slides) * 100), "lost": lost}
+    return {
+        "slide_cm": float(rel[1] * 100),
+        "slide_cm_per_m": float(rel[1] * 100 / distance),
+        "dfc_cm": float(np.mean(slides) * 100),
+        "lost": lost,
+    }
 
 
 def stable_steer_limit(scene: SceneConfig, offset: float) -> float:
     """Largest stable |steering| (rad) by the mechanics for a block ``offset`` m along the bumper."""
     axle_to_face = scene.car.rear_to_origin + scene.bumper_offset
-    sets = mechanics.stable_push_set(scene.friction_block_bumper, scene.block_side, axle_to_face,
-                                     scene.car.wheelbase, offset=offset, bumper_length=scene.bumper_length)
+    sets = mechanics.stable_push_set(
+        scene.friction_block_bumper,
+        scene.block_side,
+        axle_to_face,
+        scene.car.wheelbase,
+        offset=offset,
+        bumper_length=scene.bumper_length,
+    )
     s = sets["stable"]
     return float(min(s["delta_max"], -s["delta_min"]))
 
@@ -95,7 +120,7 @@ def stable_steer_limit(scene: SceneConfig, offset: float) -> float:
 def semicircle_steer(scene: SceneConfig, radius: float) -> float:
     """Steering (rad) that carries a centred block on a circle of ``radius`` m (a rigid, sticking push)."""
     axle_to_block = scene.car.rear_to_origin + scene.bumper_offset + 0.5 * scene.block_side
-    rear_radius = np.sqrt(max(radius ** 2 - axle_to_block ** 2, 1e-9))
+    rear_radius = np.sqrt(max(radius**2 - axle_to_block**2, 1e-9))
     return float(np.arctan(scene.car.wheelbase / rear_radius))
 
 
@@ -105,10 +130,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/creep")
     p.add_argument("--car", default="planar", choices=("planar", "wheeled"))
     p.add_argument("--distance", type=float, default=5.0, help="m driven per push")
-    p.add_argument("--semicircles", default="3,5,7",
-                   help="radii (m): open-loop pushes along the thesis' semicircles, their DFC ('' = none)")
-    p.add_argument("--variants", default=",".join(CONTACT_VARIANTS),
-                   help="comma list of contact variants: " + ", ".join(CONTACT_VARIANTS))
+    p.add_argument(
+        "--semicircles",
+        default="3,5,7",
+        help="radii (m): open-loop pushes along the thesis' semicircles, their DFC ('' = none)",
+    )
+    p.add_argument(
+        "--variants",
+        default=",".join(CONTACT_VARIANTS),
+        help="comma list of contact variants: " + ", ".join(CONTACT_VARIANTS),
+    )
     args = p.parse_args(argv)
     if not args.distance > 0:
         p.error("--distance must be > 0")
@@ -127,8 +158,7 @@ def main(argv=None) -> int:
     rows = []
     for name in names:
         scene_changes, physics_changes, noslip = CONTACT_VARIANTS[name]
-        scene = dataclasses.replace(base, **scene_changes,
-                                    physics=dataclasses.replace(base.physics, **physics_changes))
+        scene = dataclasses.replace(base, **scene_changes, physics=dataclasses.replace(base.physics, **physics_changes))
         env = PushEnv(scene)
         ctrl_fn = jax.jit(lambda qpos, action, env=env: env._ctrl(SimpleNamespace(qpos=qpos), action))
         # Contact variants only on the plain commands; the full command grid on the default contact.
@@ -137,11 +167,19 @@ def main(argv=None) -> int:
             t = time.perf_counter()
             r = push(env, ctrl_fn, steer, speed, jitter, args.distance, noslip=noslip)
             limit = stable_steer_limit(scene, r["slide_cm"] / 100)
-            rows.append({"contact": name, "steer_rad": steer, "speed_m_s": speed, "jitter_rad": jitter, **r,
-                         "stable_limit_rad": limit, "inside_stable_set": abs(steer) + 2 * jitter < limit,
-                         "wall_s": time.perf_counter() - t})
-            print(f"  {name}: steer {steer} speed {speed} jitter {jitter}: {r['slide_cm_per_m']:+.2f} cm/m",
-                  flush=True)
+            rows.append(
+                {
+                    "contact": name,
+                    "steer_rad": steer,
+                    "speed_m_s": speed,
+                    "jitter_rad": jitter,
+                    **r,
+                    "stable_limit_rad": limit,
+                    "inside_stable_set": abs(steer) + 2 * jitter < limit,
+                    "wall_s": time.perf_counter() - t,
+                }
+            )
+            print(f"  {name}: steer {steer} speed {speed} jitter {jitter}: {r['slide_cm_per_m']:+.2f} cm/m", flush=True)
 
     semis = []
     if radii:
@@ -154,13 +192,34 @@ def main(argv=None) -> int:
             print(f"  semicircle {radius} m: steer {steer:.3f} rad, DFC {r['dfc_cm']:.2f} cm", flush=True)
 
     if rows:  # --variants '' runs the semicircles alone
-        _common.print_table(rows, ["contact", "steer_rad", "speed_m_s", "jitter_rad", "slide_cm_per_m", "slide_cm",
-                                   "lost", "stable_limit_rad", "inside_stable_set"])
+        _common.print_table(
+            rows,
+            [
+                "contact",
+                "steer_rad",
+                "speed_m_s",
+                "jitter_rad",
+                "slide_cm_per_m",
+                "slide_cm",
+                "lost",
+                "stable_limit_rad",
+                "inside_stable_set",
+            ],
+        )
     if semis:
         print("\nOpen-loop constant-steering pushes along the semicircles (0.5 m/s, default contact):")
         _common.print_table(semis, ["radius_m", "steer_rad", "dfc_cm", "slide_cm", "slide_cm_per_m", "lost"])
-    _common.write_json(args.out, "creep", {"device": _common.device_info(), "car": args.car,
-                                           "distance_m": args.distance, "rows": rows, "semicircles": semis})
+    _common.write_json(
+        args.out,
+        "creep",
+        {
+            "device": _common.device_info(),
+            "car": args.car,
+            "distance_m": args.distance,
+            "rows": rows,
+            "semicircles": semis,
+        },
+    )
     return 0
 
 

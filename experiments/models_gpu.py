@@ -46,8 +46,14 @@ VARIANTS = {"gp": [("gp_first_order", ["model.gp.velocity_input=false"])]}
 STEPS = {"lstm": 2000, "transformer": 2000}
 SMALL_STEPS = {"lstm": 150, "transformer": 150}
 # --small: planar car, 16 short episodes (about a minute of MJX on a 2-core CPU).
-SMALL_DATA = ["scene.car_model=planar", "sim.max_steps=2500", "data.trajectories=16", "data.shard_size=16",
-              "data.chunk_steps=50", "data.test_fraction=0.25"]
+SMALL_DATA = [
+    "scene.car_model=planar",
+    "sim.max_steps=2500",
+    "data.trajectories=16",
+    "data.shard_size=16",
+    "data.chunk_steps=50",
+    "data.test_fraction=0.25",
+]
 FULL_DATA = ["data.trajectories=536", "data.seed=0", "data.shard_size=536"]
 THESIS = {"lstm": {"single": 0.21, "0.5": 0.366, "4+": 0.434}, "gp": {"single": 0.03, "0.5": 0.288, "4+": 17.603}}
 TARGET_CM = 0.4
@@ -78,8 +84,13 @@ def _evaluate(model, params, data_dir, ev) -> tuple[dict, dict]:
     paths = {}
     for key, m in r["multi_step"].items():
         if m.get("paths"):
-            paths = {"group": key, "paths": [{"traj": p["traj"], "t0": p["t0"], "true": p["true"].tolist(),
-                                              "pred": p["pred"].tolist()} for p in m["paths"]]}
+            paths = {
+                "group": key,
+                "paths": [
+                    {"traj": p["traj"], "t0": p["t0"], "true": p["true"].tolist(), "pred": p["pred"].tolist()}
+                    for p in m["paths"]
+                ],
+            }
     return evaluate.strip_paths({"m": r})["m"], paths
 
 
@@ -105,8 +116,9 @@ def stage_baselines(args, work: Path, data_dir: Path) -> dict:
     out, paths = {}, {}
     for name in _common.BASELINES:
         t = time.perf_counter()
-        errors, paths[name] = _evaluate(registry.build(name, dt=ds.dt, car_params=car), None, data_dir,
-                                        _eval_settings(args))
+        errors, paths[name] = _evaluate(
+            registry.build(name, dt=ds.dt, car_params=car), None, data_dir, _eval_settings(args)
+        )
         out[name] = {"errors": errors, "eval_s": time.perf_counter() - t}
         log(f"{name}: {_brief(errors)}")
     return {"models": out, "paths": paths}
@@ -126,22 +138,35 @@ def stage_model(args, work: Path, data_dir: Path, name: str, budget: float, t_st
     mdir = work / "models" / name
     limit = budget - EVAL_RESERVE[name] - (time.time() - t_start)
     log(f"train {name}: {overrides[-1] if steps else 'GP fit'}, time limit {limit:.0f} s")
-    summary = train_lib.train(name, data_dir, mdir, settings, resume=False, progress=False,
-                              time_limit_s=limit if name != "gp" else None)
-    timing = "" if summary.get("step_ms") is None else \
-        f", compile {summary['compile_s']:.1f} s, {summary['step_ms']:.1f} ms/step, {summary['steps_done']} steps"
+    summary = train_lib.train(
+        name, data_dir, mdir, settings, resume=False, progress=False, time_limit_s=limit if name != "gp" else None
+    )
+    timing = (
+        ""
+        if summary.get("step_ms") is None
+        else f", compile {summary['compile_s']:.1f} s, {summary['step_ms']:.1f} ms/step, {summary['steps_done']} steps"
+    )
     log(f"trained {name}: {summary['wall_s']:.1f} s{timing}, {summary['samples_per_s'] or 0:,.0f} samples/s")
     model, params, _ = checkpoint.load(mdir)
     t = time.perf_counter()
     errors, paths = _evaluate(model, params, data_dir, _eval_settings(args))
     log(f"{name}: {_brief(errors)}")
-    record = {"models": {name: {"train": summary, "errors": errors, "eval_s": time.perf_counter() - t,
-                                "config": config_lib.to_dict(getattr(settings.model, name)),
-                                "train_config": config_lib.to_dict(settings.train)}},
-              "paths": {name: paths}}
+    record = {
+        "models": {
+            name: {
+                "train": summary,
+                "errors": errors,
+                "eval_s": time.perf_counter() - t,
+                "config": config_lib.to_dict(getattr(settings.model, name)),
+                "train_config": config_lib.to_dict(settings.train),
+            }
+        },
+        "paths": {name: paths},
+    }
     # Written now, so that a variant that runs out of time does not lose the main model's result.
-    (work / "results" / f"{name}.json").write_text(json.dumps({"stage": name, "status": "ok", **record},
-                                                               default=_json_default))
+    (work / "results" / f"{name}.json").write_text(
+        json.dumps({"stage": name, "status": "ok", **record}, default=_json_default)
+    )
     for vname, extra in VARIANTS.get(name, []):
         try:
             vs = config_lib.override(settings, extra)
@@ -151,8 +176,13 @@ def stage_model(args, work: Path, data_dir: Path, name: str, budget: float, t_st
             model, params, _ = checkpoint.load(vdir)
             errors, paths = _evaluate(model, params, data_dir, _eval_settings(args))
             log(f"{vname}: trained in {vsum['wall_s']:.1f} s; {_brief(errors)}")
-            record["models"][vname] = {"train": vsum, "errors": errors, "eval_s": time.perf_counter() - t,
-                                       "config": config_lib.to_dict(getattr(vs.model, name)), "overrides": extra}
+            record["models"][vname] = {
+                "train": vsum,
+                "errors": errors,
+                "eval_s": time.perf_counter() - t,
+                "config": config_lib.to_dict(getattr(vs.model, name)),
+                "overrides": extra,
+            }
             record["paths"][vname] = paths
         except Exception as e:
             log(f"variant {vname} failed: {type(e).__name__}: {e}")
@@ -206,8 +236,19 @@ def _json_default(v):
 
 def run_child(args, stage: str, budget: float, work: Path) -> dict:
     # The child finds the package as this process did (the same working directory and environment).
-    cmd = [sys.executable, "-m", "experiments.models_gpu", "--stage", stage, "--work", str(work),
-           "--budget", f"{budget:.1f}", "--out", args.out] + (["--small"] if args.small else [])
+    cmd = [
+        sys.executable,
+        "-m",
+        "experiments.models_gpu",
+        "--stage",
+        stage,
+        "--work",
+        str(work),
+        "--budget",
+        f"{budget:.1f}",
+        "--out",
+        args.out,
+    ] + (["--small"] if args.small else [])
     if args.data:
         cmd += ["--data", args.data]
     for s in args.set:
@@ -240,14 +281,23 @@ def run_child(args, stage: str, budget: float, work: Path) -> dict:
             proc.wait()
             th.join(timeout=5)
             partial = json.loads(result_file.read_text()) if result_file.exists() else {}
-            return {**partial, "stage": stage, "status": "timeout", "stage_s": time.time() - t,
-                    "error": f"killed after {budget + 15:.0f} s (budget {budget:.0f} s)"
-                             + ("; the stage's first results were kept" if partial else "")}
+            return {
+                **partial,
+                "stage": stage,
+                "status": "timeout",
+                "stage_s": time.time() - t,
+                "error": f"killed after {budget + 15:.0f} s (budget {budget:.0f} s)"
+                + ("; the stage's first results were kept" if partial else ""),
+            }
         th.join(timeout=5)
     if result_file.exists():
         return json.loads(result_file.read_text())
-    return {"stage": stage, "status": "failed", "stage_s": time.time() - t,
-            "error": f"exit code {proc.returncode} and no result (see logs/{stage}.log)"}
+    return {
+        "stage": stage,
+        "status": "failed",
+        "stage_s": time.time() - t,
+        "error": f"exit code {proc.returncode} and no result (see logs/{stage}.log)",
+    }
 
 
 def _noise(line: str) -> bool:
@@ -286,8 +336,15 @@ def table(results: dict) -> str:
     for name, m in results["models"].items():
         tr = m.get("train") or {}
         e = m["errors"]
-        row = [name, f(tr.get("wall_s"), 1), f(tr.get("compile_s"), 1), f(tr.get("step_ms"), 1),
-               str(tr.get("steps_done") or ""), f(tr.get("samples_per_s"), 0), f(e["single_step_cm"])]
+        row = [
+            name,
+            f(tr.get("wall_s"), 1),
+            f(tr.get("compile_s"), 1),
+            f(tr.get("step_ms"), 1),
+            str(tr.get("steps_done") or ""),
+            f(tr.get("samples_per_s"), 0),
+            f(e["single_step_cm"]),
+        ]
         for k in keys:
             g = e["multi_step"].get(k)
             if not g or not g["n"]:
@@ -304,20 +361,31 @@ def table(results: dict) -> str:
     out = ["# Pushing models on the held-out split", "", _device_line(results), "", "\n".join(lines), ""]
     if full:
         k = full[0]
-        scored = [(m["errors"]["multi_step"][k]["mean_cm"], n) for n, m in results["models"].items()
-                  if m["errors"]["multi_step"].get(k, {}).get("n")]
+        scored = [
+            (m["errors"]["multi_step"][k]["mean_cm"], n)
+            for n, m in results["models"].items()
+            if m["errors"]["multi_step"].get(k, {}).get("n")
+        ]
         if scored:
             best, who = min(scored)
             verdict = "met" if best < TARGET_CM else "not met"
-            out.append(f"Target (best model under {TARGET_CM} cm over trajectories of {k[:-1]} m or more): "
-                       f"{verdict}, best {who} {best:.3f} cm.")
-    out += ["", "Errors: block position, cm, in the car frame (= world frame with the recorded car pose); "
-            "'mean' = error averaged along each rollout, then over rollouts (thesis Tables 5.1/5.2); "
-            "'final' = at the rollout's last row. Windows start at random rows and end after D m of block "
-            "travel; 'D+' rolls out every whole test trajectory of at least D m from its first row.", ""]
+            out.append(
+                f"Target (best model under {TARGET_CM} cm over trajectories of {k[:-1]} m or more): "
+                f"{verdict}, best {who} {best:.3f} cm."
+            )
+    out += [
+        "",
+        "Errors: block position, cm, in the car frame (= world frame with the recorded car pose); "
+        "'mean' = error averaged along each rollout, then over rollouts (thesis Tables 5.1/5.2); "
+        "'final' = at the rollout's last row. Windows start at random rows and end after D m of block "
+        "travel; 'D+' rolls out every whole test trajectory of at least D m from its first row.",
+        "",
+    ]
     for s, r in results["stages"].items():
-        out.append(f"- stage {s}: {r.get('status')} in {r.get('stage_s', 0):.0f} s"
-                   + (f" ({r['error']})" if r.get("error") else ""))
+        out.append(
+            f"- stage {s}: {r.get('status')} in {r.get('stage_s', 0):.0f} s"
+            + (f" ({r['error']})" if r.get("error") else "")
+        )
     return "\n".join(out) + "\n"
 
 
@@ -345,9 +413,25 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
         from pushjax.models import evaluate
 
         if len(groups) == 1:
-            fake = {name: {"multi_step": {p["group"]: {"paths": [
-                {"traj": q["traj"], "t0": q["t0"], "true": np.asarray(q["true"]), "pred": np.asarray(q["pred"])}
-                for q in p["paths"]]}}} for name, p in paths.items() if p}
+            fake = {
+                name: {
+                    "multi_step": {
+                        p["group"]: {
+                            "paths": [
+                                {
+                                    "traj": q["traj"],
+                                    "t0": q["t0"],
+                                    "true": np.asarray(q["true"]),
+                                    "pred": np.asarray(q["pred"]),
+                                }
+                                for q in p["paths"]
+                            ]
+                        }
+                    }
+                }
+                for name, p in paths.items()
+                if p
+            }
             if evaluate.plot_rollouts(fake, out / "rollouts.png"):
                 made.append("rollouts.png")
     except Exception as e:
@@ -363,8 +447,12 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
                 lg = json.loads(f.read_text())
                 ax.plot(lg["steps"], lg["train_loss"], label=f"{name} train")
                 if any(v is not None for v in lg["val_loss"]):
-                    ax.plot(lg["steps"], [np.nan if v is None else v for v in lg["val_loss"]], "--",
-                            label=f"{name} held-out (teacher forcing)")
+                    ax.plot(
+                        lg["steps"],
+                        [np.nan if v is None else v for v in lg["val_loss"]],
+                        "--",
+                        label=f"{name} held-out (teacher forcing)",
+                    )
         if ax.lines:
             ax.set_yscale("log")
             ax.set_xlabel("step")
@@ -414,10 +502,19 @@ def main(argv=None) -> int:
     p.add_argument("--stages", nargs="+", default=list(STAGES), choices=STAGES)
     p.add_argument("--total-budget", type=float, default=None, help="seconds for everything (default 530; --small 900)")
     for s in STAGES:
-        p.add_argument(f"--budget-{s}", type=float, default=None, help=f"seconds for stage {s} "
-                       f"(default {BUDGETS[s]}; --small {SMALL_BUDGETS[s]})")
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                   help="config override for every training stage (e.g. train.steps=3000)")
+        p.add_argument(
+            f"--budget-{s}",
+            type=float,
+            default=None,
+            help=f"seconds for stage {s} (default {BUDGETS[s]}; --small {SMALL_BUDGETS[s]})",
+        )
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="config override for every training stage (e.g. train.steps=3000)",
+    )
     p.add_argument("--stage", default=None, help=argparse.SUPPRESS)
     p.add_argument("--budget", type=float, default=600.0, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -436,9 +533,17 @@ def main(argv=None) -> int:
         if getattr(args, f"budget_{s}") is not None:
             budgets[s] = getattr(args, f"budget_{s}")
     stages = [s for s in STAGES if s in args.stages and not (s == "data" and args.data)]
-    results = {"date": time.strftime("%Y-%m-%d %H:%M"), "argv": sys.argv[1:], "small": args.small,
-               "work": str(work), "data": str(data_dir), "budgets_s": budgets, "total_budget_s": total,
-               "stages": {}, "models": {}}
+    results = {
+        "date": time.strftime("%Y-%m-%d %H:%M"),
+        "argv": sys.argv[1:],
+        "small": args.small,
+        "work": str(work),
+        "data": str(data_dir),
+        "budgets_s": budgets,
+        "total_budget_s": total,
+        "stages": {},
+        "models": {},
+    }
     log(f"work dir {work}; stages {stages}; total budget {total:.0f} s")
     for stage in stages:
         left = total - (time.time() - t0) - 15.0  # keep time for the plots and the archive
@@ -450,7 +555,10 @@ def main(argv=None) -> int:
         else:
             log(f"stage {stage}: budget {budget:.0f} s")
             merge(results, run_child(args, stage, budget, work))
-            log(f"stage {stage}: {results['stages'][stage]['status']} in {results['stages'][stage].get('stage_s', 0):.0f} s")
+            log(
+                f"stage {stage}: {results['stages'][stage]['status']} "
+                f"in {results['stages'][stage].get('stage_s', 0):.0f} s"
+            )
         results["elapsed_s"] = time.time() - t0
         write_outputs(out, results)
     made = plots(out, results, work)
@@ -461,8 +569,10 @@ def main(argv=None) -> int:
     results["elapsed_s"] = time.time() - t0
     write_outputs(out, results)
     print(table(results))
-    log(f"done in {results['elapsed_s']:.0f} s: {out}/models_gpu.json, models_gpu.md, {', '.join(made)}, "
-        f"{tar.name} ({results['archive']['mb']:.1f} MB)")
+    log(
+        f"done in {results['elapsed_s']:.0f} s: {out}/models_gpu.json, models_gpu.md, {', '.join(made)}, "
+        f"{tar.name} ({results['archive']['mb']:.1f} MB)"
+    )
     return 0 if all(r.get("status") == "ok" for r in results["stages"].values()) else 1
 
 

@@ -43,13 +43,23 @@ CASES = {  # name: (model, K, H, LSTM hidden, LSTM history, MPC settings)
     "lstm200-4096x30": ("lstm", 4096, 30, 200, 100, {}),
     "lstm200-4096x30-stream": ("lstm", 4096, 30, 200, 100, {"stream_history": True}),
 }
-DEFAULT_CASES = ("stable-16384x100", "stable-16384x100-xla", "stable-4096x12", "stable-1024x12", "stable-1024x12-xla", "lstm128-4096x30", "lstm128-4096x30-stream",
-                 "lstm128-4096x30-stream-bf16", "lstm200-4096x30-stream")
+DEFAULT_CASES = (
+    "stable-16384x100",
+    "stable-16384x100-xla",
+    "stable-4096x12",
+    "stable-1024x12",
+    "stable-1024x12-xla",
+    "lstm128-4096x30",
+    "lstm128-4096x30-stream",
+    "lstm128-4096x30-stream-bf16",
+    "lstm200-4096x30-stream",
+)
 
 
 def build(kind: str, k: int, h: int, hidden: int, history: int, extra: dict):
-    cfg = MPCConfig(scheme="mppi", samples=k, horizon=h, step_dt=0.12 if kind == "stable" else 0.02,
-                    control_dt=0.02, **extra)
+    cfg = MPCConfig(
+        scheme="mppi", samples=k, horizon=h, step_dt=0.12 if kind == "stable" else 0.02, control_dt=0.02, **extra
+    )
     if kind == "stable":
         model, params = StableModel(dt=cfg.step_dt), None
     else:
@@ -74,7 +84,7 @@ def measure(name: str, repeats: int, hlo_dir=None, profile_dir=None, top: int = 
 
     def timed(label, fn):
         jax.block_until_ready(fn())  # compile
-        row[label] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+        row[label] = _common.time_call(lambda fn=fn: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
 
     timed("empty_call", lambda: empty(params, state, hist, ref))
     timed("encode", lambda: encode(params, dev_hist))
@@ -147,21 +157,29 @@ def kernel_profile(step, trace_dir: Path, steps: int = 20, top: int = 12) -> dic
             if line.name.startswith("Stream") or "Kernel" in line.name:  # per-stream kernel timelines
                 kernels += [(e.name, e.start_ns, e.duration_ns) for e in line.events]
     if not kernels:
-        return {"error": "no device kernels in the trace",
-                "planes": {p.name: [ln.name for ln in p.lines] for p in data.planes}}
+        return {
+            "error": "no device kernels in the trace",
+            "planes": {p.name: [ln.name for ln in p.lines] for p in data.planes},
+        }
     start = min(k[1] for k in kernels)
     end = max(k[1] + k[2] for k in kernels)
     by_name: dict[str, list[float]] = {}
     for name, _, dur in kernels:
         by_name.setdefault(name, []).append(dur)
     ranked = sorted(by_name.items(), key=lambda kv: -sum(kv[1]))[:top]
-    return {"steps": steps, "kernels_per_step": len(kernels) / steps,
-            "busy_us_per_step": sum(k[2] for k in kernels) / steps / 1e3,
-            "span_us_per_step": (end - start) / steps / 1e3,
-            "top": [{"kernel": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
-                    for n, d in ranked],
-            "host_top": [{"event": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
-                         for n, d in sorted(host.items(), key=lambda kv: -sum(kv[1]))[:3 * top]]}
+    return {
+        "steps": steps,
+        "kernels_per_step": len(kernels) / steps,
+        "busy_us_per_step": sum(k[2] for k in kernels) / steps / 1e3,
+        "span_us_per_step": (end - start) / steps / 1e3,
+        "top": [
+            {"kernel": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3} for n, d in ranked
+        ],
+        "host_top": [
+            {"event": n[:90], "calls_per_step": len(d) / steps, "us_per_step": sum(d) / steps / 1e3}
+            for n, d in sorted(host.items(), key=lambda kv: -sum(kv[1]))[: 3 * top]
+        ],
+    }
 
 
 def call_ladder(repeats: int) -> dict:
@@ -173,12 +191,16 @@ def call_ladder(repeats: int) -> dict:
     many_in = jax.jit(lambda *a: sum(a))
     many_out = jax.jit(lambda a: tuple(a[i] + 1.0 for i in range(16)))
     host = np.zeros(254, np.float32)
-    cases = {"one_kernel": lambda: plain(x), "one_kernel_numpy_arg": lambda: plain(host),
-             "16_args": lambda: many_in(*args), "16_outputs": lambda: many_out(xs)}
+    cases = {
+        "one_kernel": lambda: plain(x),
+        "one_kernel_numpy_arg": lambda: plain(host),
+        "16_args": lambda: many_in(*args),
+        "16_outputs": lambda: many_out(xs),
+    }
     row = {"case": "call ladder"}
     for name, fn in cases.items():
         jax.block_until_ready(fn())
-        row[name] = _common.time_call(lambda: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
+        row[name] = _common.time_call(lambda fn=fn: jax.block_until_ready(fn()), repeats=repeats, warmup=3)[0] * 1e3
     return row
 
 
@@ -193,8 +215,9 @@ def fetch_floor(repeats: int) -> dict:
     try:
         from jax.sharding import SingleDeviceSharding
 
-        pinned = jax.jit(lambda a: a + 1.0,
-                         out_shardings=SingleDeviceSharding(jax.devices()[0], memory_kind="pinned_host"))
+        pinned = jax.jit(
+            lambda a: a + 1.0, out_shardings=SingleDeviceSharding(jax.devices()[0], memory_kind="pinned_host")
+        )
         np.asarray(pinned(x))
         row["pinned_host_out_ms"] = _common.time_call(lambda: np.asarray(pinned(x)), repeats=repeats, warmup=3)[0] * 1e3
     except Exception as e:  # not every backend offers host memory kinds
@@ -205,10 +228,12 @@ def fetch_floor(repeats: int) -> dict:
 def _op_counts(text: str) -> dict:
     import re
 
-    entry = text[text.rfind("ENTRY"):]
-    return {"fusions": len(re.findall(r"= \S+ fusion\(", entry)),
-            "custom_calls": len(re.findall(r"custom-call\(", entry)),
-            "while_loops": len(re.findall(r"\bwhile\(", text))}
+    entry = text[text.rfind("ENTRY") :]
+    return {
+        "fusions": len(re.findall(r"= \S+ fusion\(", entry)),
+        "custom_calls": len(re.findall(r"custom-call\(", entry)),
+        "while_loops": len(re.findall(r"\bwhile\(", text)),
+    }
 
 
 def main(argv=None) -> int:
@@ -235,8 +260,11 @@ def main(argv=None) -> int:
     _common.print_table([ladder], list(ladder))
     print("\nMPC step breakdown (ms, median)")
     _common.print_table(rows, [c for c in rows[0] if c != "kernel_profile"])
-    _common.write_json(args.out, "mpc_breakdown", {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""),
-                                                   "rows": rows, "fetch": fetch, "ladder": ladder})
+    _common.write_json(
+        args.out,
+        "mpc_breakdown",
+        {"device": info, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows, "fetch": fetch, "ladder": ladder},
+    )
     return 0
 
 

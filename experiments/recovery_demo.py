@@ -39,8 +39,12 @@ def run_demo(settings, path_spec: str, offset: float, out: Path, attempts: int =
     path = parse(path_spec)
     result = Recovery(loop, settings, RecoveryConfig(max_attempts=attempts)).run(path, offset=offset)
     m = result["metrics"]
-    summary = {"path": path_spec, "offset_m": offset, "without_recovery": m["first_push"],
-               "with_recovery": {k: v for k, v in m.items() if k != "first_push"}}
+    summary = {
+        "path": path_spec,
+        "offset_m": offset,
+        "without_recovery": m["first_push"],
+        "with_recovery": {k: v for k, v in m.items() if k != "first_push"},
+    }
     _common.write_json(out, "metrics", summary, quiet=True)
     plot(result, path, out / "recovery.png", summary)
     return {**summary, "result": result}
@@ -63,9 +67,12 @@ def plot(result: dict, path: np.ndarray, out: Path, summary: dict) -> Path:
         ax.plot(log["car"][:, 0], log["car"][:, 1], lw=0.8, alpha=0.7, label=f"{i}: {phase['kind']} (car)")
     ax.plot(*path[-1, :2], "k*", ms=12)
     w, r = summary["without_recovery"], summary["with_recovery"]
-    ax.set_title(f"without recovery: success={w['success']} ({w['lost_reason']})\n"
-                 f"with recovery: success={r['success']}, attempts={r['attempts']}, "
-                 f"goal error {100 * r['goal_error_m']:.1f} cm", fontsize=9)
+    ax.set_title(
+        f"without recovery: success={w['success']} ({w['lost_reason']})\n"
+        f"with recovery: success={r['success']}, attempts={r['attempts']}, "
+        f"goal error {100 * r['goal_error_m']:.1f} cm",
+        fontsize=9,
+    )
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
@@ -88,9 +95,11 @@ def main(argv=None) -> int:
     s = run_demo(settings, args.path, args.offset, Path(args.out), args.attempts)
     w, r = s["without_recovery"], s["with_recovery"]
     print(f"without recovery: success={w['success']} ({w['lost_reason']}), goal error {100 * w['goal_error_m']:.1f} cm")
-    print(f"with recovery:    success={r['success']} after {r['attempts']} attempt(s), goal error "
-          f"{100 * r['goal_error_m']:.1f} cm, PTE {100 * r['pte_m']:.2f} cm, DFC {100 * r['dfc_m']:.2f} cm, "
-          f"{r['time_s']:.1f} s simulated; wrote {args.out}/metrics.json and recovery.png")
+    print(
+        f"with recovery:    success={r['success']} after {r['attempts']} attempt(s), goal error "
+        f"{100 * r['goal_error_m']:.1f} cm, PTE {100 * r['pte_m']:.2f} cm, DFC {100 * r['dfc_m']:.2f} cm, "
+        f"{r['time_s']:.1f} s simulated; wrote {args.out}/metrics.json and recovery.png"
+    )
     return 0
 
 

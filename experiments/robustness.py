@@ -39,10 +39,23 @@ from pushjax.sim.env import PushEnv
 # Planner references as in thesis experiment 2: block goals from the origin, heading 0.
 NOISE = (0.005, 0.02)  # the noisy level: 5 mm on x and y, 0.02 rad (1.1 deg) on yaw
 NOMINAL = {"offset_cm": 0.0, "mu_ground": None, "mu_bumper": None, "mass_scale": 1.0, "noise": False}
-FULL_LEVELS = {"offset_cm": (-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0), "mu_ground": (0.3, 0.5, 0.8),
-               "mu_bumper": (0.3, 0.5, 0.8), "mass_scale": (0.5, 1.0, 2.0), "noise": (False, True)}
-SMALL_CONDITIONS = [{}, {"offset_cm": -6.0}, {"offset_cm": 6.0}, {"mu_ground": 0.3}, {"mu_bumper": 0.3},
-                    {"mu_ground": 0.8, "mu_bumper": 0.8}, {"mass_scale": 2.0}, {"noise": True}]
+FULL_LEVELS = {
+    "offset_cm": (-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0),
+    "mu_ground": (0.3, 0.5, 0.8),
+    "mu_bumper": (0.3, 0.5, 0.8),
+    "mass_scale": (0.5, 1.0, 2.0),
+    "noise": (False, True),
+}
+SMALL_CONDITIONS = [
+    {},
+    {"offset_cm": -6.0},
+    {"offset_cm": 6.0},
+    {"mu_ground": 0.3},
+    {"mu_bumper": 0.3},
+    {"mu_ground": 0.8, "mu_bumper": 0.8},
+    {"mass_scale": 2.0},
+    {"noise": True},
+]
 
 
 def condition_name(c: dict, nominal: dict) -> str:
@@ -71,8 +84,9 @@ def one_factor_names(nominal: dict) -> list[str]:
 
 def conditions(settings, small: bool) -> list[dict]:
     """Every condition as a dict of the five factors (friction None resolved to the scene's)."""
-    nominal = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
-                   mu_bumper=settings.scene.friction_block_bumper)
+    nominal = dict(
+        NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
+    )
     if small:
         out = [dict(nominal, **c) for c in SMALL_CONDITIONS]
     else:
@@ -85,13 +99,15 @@ def conditions(settings, small: bool) -> list[dict]:
 
 def variations(conds: list[dict], seed: int) -> Variations:
     """One loop per condition; loop i draws its observation noise from seed ``(seed * 100003 + i) mod 2**31``."""
-    return Variations(offset=[c["offset_cm"] / 100.0 for c in conds],
-                      friction_block_ground=[c["mu_ground"] for c in conds],
-                      friction_block_bumper=[c["mu_bumper"] for c in conds],
-                      mass_scale=[c["mass_scale"] for c in conds],
-                      noise_xy=[NOISE[0] if c["noise"] else 0.0 for c in conds],
-                      noise_yaw=[NOISE[1] if c["noise"] else 0.0 for c in conds],
-                      seed=[(seed * 100003 + i) % 2 ** 31 for i in range(len(conds))])
+    return Variations(
+        offset=[c["offset_cm"] / 100.0 for c in conds],
+        friction_block_ground=[c["mu_ground"] for c in conds],
+        friction_block_bumper=[c["mu_bumper"] for c in conds],
+        mass_scale=[c["mass_scale"] for c in conds],
+        noise_xy=[NOISE[0] if c["noise"] else 0.0 for c in conds],
+        noise_yaw=[NOISE[1] if c["noise"] else 0.0 for c in conds],
+        seed=[(seed * 100003 + i) % 2**31 for i in range(len(conds))],
+    )
 
 
 def summarize(runs: list[dict], key) -> list[dict]:
@@ -103,28 +119,45 @@ def summarize(runs: list[dict], key) -> list[dict]:
 
 
 def markdown(results: dict) -> str:
-    lines = ["# Robustness suite (pushjax)", "", f"controller: {results['controller']}, settings overrides: "
-             f"{results['overrides']}, noise seed {results['seed']}, device {results['device']['device']}", "",
-             f"{len(results['conditions'])} conditions x {len(results['paths'])} paths "
-             f"({', '.join(results['paths'])}), one batched closed loop per path. Success = block within "
-             f"{100 * results['goal_tolerance']:.0f} cm of the goal without losing contact.", "",
-             "## Per condition (over paths)" + (" - one factor at a time; every condition is in the JSON"
-                                                 if len(results["conditions"]) > 40 else ""), "",
-             "| condition | success | PTE (cm) | DFC (cm) |", "|---|---|---|---|"]
+    lines = [
+        "# Robustness suite (pushjax)",
+        "",
+        f"controller: {results['controller']}, settings overrides: "
+        f"{results['overrides']}, noise seed {results['seed']}, device {results['device']['device']}",
+        "",
+        f"{len(results['conditions'])} conditions x {len(results['paths'])} paths "
+        f"({', '.join(results['paths'])}), one batched closed loop per path. Success = block within "
+        f"{100 * results['goal_tolerance']:.0f} cm of the goal without losing contact.",
+        "",
+        "## Per condition (over paths)"
+        + (" - one factor at a time; every condition is in the JSON" if len(results["conditions"]) > 40 else ""),
+        "",
+        "| condition | success | PTE (cm) | DFC (cm) |",
+        "|---|---|---|---|",
+    ]
     rows = results["per_condition"]
     if len(rows) > 40:
         by_name = {r["group"]: r for r in rows}
         rows = [by_name[n] for n in results["one_factor"]]
     for row in rows:
-        lines.append(f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
-                     f"{100 * row['dfc_m']['mean']:.2f} |")
+        lines.append(
+            f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
+            f"{100 * row['dfc_m']['mean']:.2f} |"
+        )
     if results["per_level"]:
-        lines += ["", "## Per factor level (over every other factor and path)", "",
-                  "| factor | level | success rate | PTE (cm) | DFC (cm) |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "## Per factor level (over every other factor and path)",
+            "",
+            "| factor | level | success rate | PTE (cm) | DFC (cm) |",
+            "|---|---|---|---|---|",
+        ]
         for factor, rows in results["per_level"].items():
             for row in rows:
-                lines.append(f"| {factor} | {row['group']} | {100 * row['success_rate']:.0f}% ({row['successes']}/"
-                             f"{row['runs']}) | {100 * row['pte_m']['mean']:.2f} | {100 * row['dfc_m']['mean']:.2f} |")
+                lines.append(
+                    f"| {factor} | {row['group']} | {100 * row['success_rate']:.0f}% ({row['successes']}/"
+                    f"{row['runs']}) | {100 * row['pte_m']['mean']:.2f} | {100 * row['dfc_m']['mean']:.2f} |"
+                )
     lines += ["", f"Wall time {results['wall_s']:.0f} s."]
     return "\n".join(lines) + "\n"
 
@@ -148,11 +181,16 @@ def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
     twin.set_ylabel("cm")
     twin.legend(loc="upper right", fontsize=7)
     ax.set_title("per condition" + (" (one factor at a time)" if shown is not rows else ""), fontsize=9)
-    for name, pts in path_points.items():
+    for _name, pts in path_points.items():
         ax2.plot(pts[:, 0], pts[:, 1], "k--", lw=1)
     for r in runs:
-        ax2.plot(r["block_xy"][:, 0], r["block_xy"][:, 1], lw=0.6,
-                 color="tab:green" if r["success"] else "tab:red", alpha=0.5)
+        ax2.plot(
+            r["block_xy"][:, 0],
+            r["block_xy"][:, 1],
+            lw=0.6,
+            color="tab:green" if r["success"] else "tab:red",
+            alpha=0.5,
+        )
     ax2.set_aspect("equal")
     ax2.grid(alpha=0.3)
     ax2.set_title("block paths (green: success, red: failure)", fontsize=9)
@@ -168,8 +206,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results/robustness")
     p.add_argument("--small", action="store_true", help="planar car, 256 samples, one path, 8 conditions (CPU)")
     p.add_argument("--controller", default=registry.DEFAULT_CONTROLLER)
-    p.add_argument("--paths", default=None, help="comma list of path specs (default: the planner's 3; "
-                   "--small: left-turn:2)")
+    p.add_argument(
+        "--paths", default=None, help="comma list of path specs (default: the planner's 3; --small: left-turn:2)"
+    )
     p.add_argument("--conditions", default=None, help="comma list of condition indices to keep (default: all)")
     p.add_argument("--max-time", type=float, default=None, help="s per loop (default 2 L / v + 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise (>= 0)")
@@ -203,28 +242,46 @@ def main(argv=None) -> int:
     runs, records = [], []
     # One batched run for every path and condition: one reference and time limit per loop.
     refs = {label: Reference.from_points(pts) for label, pts in paths.items()}
-    limits = {label: args.max_time if args.max_time is not None else default_max_time(ref, settings.mpc.speed)
-              for label, ref in refs.items()}
+    limits = {
+        label: args.max_time if args.max_time is not None else default_max_time(ref, settings.mpc.speed)
+        for label, ref in refs.items()
+    }
     labels = [label for label in paths for _ in conds]
-    logs = loop.run([refs[label] for label in labels], max_time=[limits[label] for label in labels],
-                    variations=Variations.from_rows(v.rows() * len(paths)))
-    print(f"{len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in {time.perf_counter() - t0:.1f} s "
-          f"({loop.last_batch['devices']} device(s))", flush=True)
+    logs = loop.run(
+        [refs[label] for label in labels],
+        max_time=[limits[label] for label in labels],
+        variations=Variations.from_rows(v.rows() * len(paths)),
+    )
+    print(
+        f"{len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in {time.perf_counter() - t0:.1f} s "
+        f"({loop.last_batch['devices']} device(s))",
+        flush=True,
+    )
     for label, c, log in zip(labels, conds * len(paths), logs):
         m = score(log, paths[label], settings.run.goal_tolerance)
         runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in FULL_LEVELS}, **m})
         records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
-    nominal_keys = dict(NOMINAL, mu_ground=settings.scene.friction_block_ground,
-                        mu_bumper=settings.scene.friction_block_bumper)
+    nominal_keys = dict(
+        NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
+    )
     departs = lambda r: sum(r[k] != nominal_keys[k] for k in FULL_LEVELS)
     results = {
-        "device": _common.device_info(), "controller": args.controller, "overrides": overrides, "seed": args.seed,
-        "goal_tolerance": settings.run.goal_tolerance, "paths": list(paths), "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
+        "device": _common.device_info(),
+        "controller": args.controller,
+        "overrides": overrides,
+        "seed": args.seed,
+        "goal_tolerance": settings.run.goal_tolerance,
+        "paths": list(paths),
+        "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
         "conditions": [c["name"] for c in conds],
-        "one_factor": [n for n in one_factor_names(nominal_keys) if n in {r["condition"] for r in runs if departs(r) <= 1}],
+        "one_factor": [
+            n for n in one_factor_names(nominal_keys) if n in {r["condition"] for r in runs if departs(r) <= 1}
+        ],
         "per_condition": summarize(runs, lambda r: r["condition"]),
         "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in FULL_LEVELS} if not args.small else {}),
-        "overall": metrics.aggregate(runs), "runs": runs, "wall_s": time.perf_counter() - t0,
+        "overall": metrics.aggregate(runs),
+        "runs": runs,
+        "wall_s": time.perf_counter() - t0,
     }
     (out / "robustness.md").write_text(markdown(results))
     _common.write_json(out, "robustness", results)

@@ -79,8 +79,11 @@ ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
 def controller_overrides(name: str, user_set: list[str], *, cpu: bool) -> list[str]:
     """The per-controller overrides of ``name``, less any field the user's ``--set`` names (a --set wins)."""
     given = {item.partition("=")[0].strip() for item in user_set}
-    extra = (list(ALWAYS_OVERRIDES.get(name, ())) + list(CONTROLLER_OVERRIDES.get(name, ()))
-             + list(CPU_CONTROLLER_OVERRIDES.get(name, ()) if cpu else ()))
+    extra = (
+        list(ALWAYS_OVERRIDES.get(name, ()))
+        + list(CONTROLLER_OVERRIDES.get(name, ()))
+        + list(CPU_CONTROLLER_OVERRIDES.get(name, ()) if cpu else ())
+    )
     return [o for o in extra if o.partition("=")[0] not in given]
 
 
@@ -93,7 +96,7 @@ def controller_overrides(name: str, user_set: list[str], *, cpu: bool) -> list[s
 # its jitter (experiments.creep_study); a constant-steering push along this semicircle has DFC 2.2 cm.
 # Quieter sampling removes only the jitter's share.
 PRESETS: dict[str, tuple[str, ...]] = {
-    "thesis": ("mpc.cost.reference_mode=lookahead",),      # the thesis' cost: one lookahead waypoint
+    "thesis": ("mpc.cost.reference_mode=lookahead",),  # the thesis' cost: one lookahead waypoint
     "best": ("mpc.mppi.steer_std=0.03", "mpc.mppi.temperature=1.0"),  # lowest DFC of the sweeps (still above 1 cm)
     # The stable model with the slip law fitted to the default dataset (wheeled car, default scene) by
     # `pushjax train stable --data DATA --out DIR`; refit it for another scene. Only the stable MPC reads it.
@@ -131,12 +134,16 @@ def planned_paths(settings) -> dict[str, np.ndarray]:
 def experiment_paths(settings, quick: bool) -> tuple[dict, dict]:
     """(experiments 1-2 {name: {label: path}}, the experiment-3 references {label: path})."""
     if quick:  # one short path each: the whole pipeline in seconds (tests)
-        exps = {"1: semicircles": {"arc R=3 m, 1 m (quick)": arc(3.0, 1.0 / 3.0)},
-                "2: planner references": {"straight 1 m (quick)": straight(1.0)}}
+        exps = {
+            "1: semicircles": {"arc R=3 m, 1 m (quick)": arc(3.0, 1.0 / 3.0)},
+            "2: planner references": {"straight 1 m (quick)": straight(1.0)},
+        }
         return exps, exps["2: planner references"]
     planned = planned_paths(settings)
-    exps = {"1: semicircles": {f"semicircle R={r} m": semicircle(float(r)) for r in (3, 5, 7)},
-            "2: planner references": planned}
+    exps = {
+        "1: semicircles": {f"semicircle R={r} m": semicircle(float(r)) for r in (3, 5, 7)},
+        "2: planner references": planned,
+    }
     return exps, planned
 
 
@@ -193,13 +200,26 @@ def stable_limits(settings, points: int = 41) -> dict:
     s = settings.scene
     half = 0.5 * s.bumper_length if settings.sim.slide_limit is None else settings.sim.slide_limit
     slides = np.linspace(-half, half, points)
-    fn = jax.vmap(lambda o: mechanics.stable_push_set(s.friction_block_bumper, s.block_side,
-                                                       s.car.rear_to_origin + s.bumper_offset, s.car.wheelbase,
-                                                       offset=o, bumper_length=s.bumper_length))
+    fn = jax.vmap(
+        lambda o: mechanics.stable_push_set(
+            s.friction_block_bumper,
+            s.block_side,
+            s.car.rear_to_origin + s.bumper_offset,
+            s.car.wheelbase,
+            offset=o,
+            bumper_length=s.bumper_length,
+        )
+    )
     out = fn(jnp.asarray(slides))
     lim = s.car.max_steer
-    return {name: (slides, np.maximum(np.asarray(out[name]["delta_min"]), -lim),
-                   np.minimum(np.asarray(out[name]["delta_max"]), lim)) for name in ("ellipsoid", "stable")}
+    return {
+        name: (
+            slides,
+            np.maximum(np.asarray(out[name]["delta_min"]), -lim),
+            np.minimum(np.asarray(out[name]["delta_max"]), lim),
+        )
+        for name in ("ellipsoid", "stable")
+    }
 
 
 EXP3, EXP3_EXTRA = "3: initial displacement", "3+: extra displacements"
@@ -235,8 +255,9 @@ def run_group(loop, group, speed: float, stop) -> list[dict]:
     return loop.run(refs, batch_offsets=np.array([g[3] for g in group]) / 100.0, max_time=limits, stop=stop)
 
 
-def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, batch="path",
-                   progress=True):
+def run_controller(
+    name, settings, env, exps, exp3_paths, offsets_thesis, offsets_extra, budget, batch="path", progress=True
+):
     """Rows (one per experiment) and logs {experiment: {label: (path, [(run label, log)])}} of one
     controller. Loops that the budget stopped, or that it kept from starting, count as skipped."""
     mpc = build_mpc(settings, name)
@@ -249,7 +270,9 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
     for group in group_plan(run_plan(exps, exp3_paths, offsets_thesis, offsets_extra), batch):
         t0 = time.perf_counter()
         # No group starts past the budget (a new loop may first compile for minutes).
-        group_logs = run_group(loop, group, settings.mpc.speed, budget.spent) if budget.left() > 0 else [None] * len(group)
+        group_logs = (
+            run_group(loop, group, settings.mpc.speed, budget.spent) if budget.left() > 0 else [None] * len(group)
+        )
         wall = time.perf_counter() - t0
         for exp in {g[0] for g in group}:
             walls[exp] += wall
@@ -263,12 +286,24 @@ def run_controller(name, settings, env, exps, exp3_paths, offsets_thesis, offset
             entry[1].append((name if exp != EXP3 else f"{off:+.0f} cm", log))
             if progress:
                 r = runs[key][-1]
-                print(f"  {name:>11} | exp {exp[0]} | {label:<24} {off:+.0f} cm success={r['success']!s:5} "
-                      f"PTE {100 * r['pte_m']:.2f} cm DFC {100 * r['dfc_m']:.2f} cm "
-                      f"{'' if r['success'] else log['lost_reason']}", flush=True)
-    rows = [{"controller": name, "experiment": exp, "runs": runs[exp], "skipped": skipped[exp],
-             "aggregate": metrics.aggregate(runs[exp]), "wall_s": walls[exp]}
-            for exp in runs if exp != EXP3_EXTRA or offsets_extra]
+                print(
+                    f"  {name:>11} | exp {exp[0]} | {label:<24} {off:+.0f} cm success={r['success']!s:5} "
+                    f"PTE {100 * r['pte_m']:.2f} cm DFC {100 * r['dfc_m']:.2f} cm "
+                    f"{'' if r['success'] else log['lost_reason']}",
+                    flush=True,
+                )
+    rows = [
+        {
+            "controller": name,
+            "experiment": exp,
+            "runs": runs[exp],
+            "skipped": skipped[exp],
+            "aggregate": metrics.aggregate(runs[exp]),
+            "wall_s": walls[exp],
+        }
+        for exp in runs
+        if exp != EXP3_EXTRA or offsets_extra
+    ]
     return rows, logs
 
 
@@ -301,12 +336,18 @@ def plot_slide_steer(name, logs, settings, out: Path) -> Path:
         for label, (_, runs) in logs.get(exp, {}).items():
             panels[f"exp {exp[0]}: {label}"] = [(n, lg["command"][:, 1], lg["slide"]) for n, lg in runs]
     half = 0.5 * settings.scene.bumper_length if settings.sim.slide_limit is None else settings.sim.slide_limit
-    return plot_slide_vs_steer(panels, out, stable_limits(settings), half,
-                               title=f"{name} MPC: slide along the bumper against steering, with the "
-                                     "stable-push steering limits (thesis Figs. 5.4/5.5)")
+    return plot_slide_vs_steer(
+        panels,
+        out,
+        stable_limits(settings),
+        half,
+        title=f"{name} MPC: slide along the bumper against steering, with the "
+        "stable-push steering limits (thesis Figs. 5.4/5.5)",
+    )
 
 
 # ----- model evaluation (Tables 5.1/5.2, Fig. 5.2) ------------------------------------------------------
+
 
 def model_checkpoints(models_dir) -> dict:
     if not models_dir:
@@ -350,17 +391,26 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
     for i in order:
         t = test[int(i)]
         h = min(len(t.control), 3000)
-        paths = {"recorded": t.block_pose[:h + 1, :2]}
+        paths = {"recorded": t.block_pose[: h + 1, :2]}
         for name in [m for m in registry.LEARNED if m in loaded] + ["stable"]:
             model, params = loaded[name]
             _, rel = evaluate.predict_rollouts(model, params, test, np.array([[int(i), 0]]), h, chunk=1)
-            world = np.asarray(se2.compose(jnp.asarray(t.car_pose[1:h + 1]), jnp.asarray(rel[0])))
+            world = np.asarray(se2.compose(jnp.asarray(t.car_pose[1 : h + 1]), jnp.asarray(rel[0])))
             paths[name] = np.concatenate([t.block_pose[:1, :2], world[:, :2]])
         panels[f"test trajectory {t.index}: {h} steps, {t.path_length:.1f} m"] = paths
-    plot = plot_block_predictions(panels, out / "multistep_gp_vs_lstm.png",
-                                  "open-loop block predictions fed the recorded controls (thesis Fig. 5.2)")
-    meta = {"data": str(data_dir), "test_trajectories": len(test), "samples": samples, "starts": starts, "seed": seed,
-            "failed": failed}
+    plot = plot_block_predictions(
+        panels,
+        out / "multistep_gp_vs_lstm.png",
+        "open-loop block predictions fed the recorded controls (thesis Fig. 5.2)",
+    )
+    meta = {
+        "data": str(data_dir),
+        "test_trajectories": len(test),
+        "samples": samples,
+        "starts": starts,
+        "seed": seed,
+        "failed": failed,
+    }
     return {"models": evaluate.strip_paths(results), "meta": meta}, plot, "; ".join(failed) or None
 
 
@@ -374,13 +424,14 @@ def model_evaluation(args, out: Path):
         notes += [f"model errors read from {n}" for n in file_notes]
     elif args.models and args.data:
         t0 = time.perf_counter()
-        res, plot, why = compute_model_eval(args.models, args.data, args.eval_samples, args.eval_starts,
-                                            args.seed, out)
+        res, plot, why = compute_model_eval(args.models, args.data, args.eval_samples, args.eval_starts, args.seed, out)
         evals = res.get("models", {})
         section.update(source="computed", meta=res.get("meta"), wall_s=time.perf_counter() - t0)
         if evals:
-            notes.append(f"model errors of {', '.join(evals)} computed on the test split of {args.data} in "
-                         f"{time.perf_counter() - t0:.0f} s")
+            notes.append(
+                f"model errors of {', '.join(evals)} computed on the test split of {args.data} in "
+                f"{time.perf_counter() - t0:.0f} s"
+            )
         if why:
             notes.append(f"model errors not computed for: {why}")
         if plot:
@@ -402,6 +453,7 @@ def model_evaluation(args, out: Path):
 
 # ----- report -----------------------------------------------------------------------------------------
 
+
 def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     """Tables 5.1-5.4, the goals and the per-run table of ``results`` (rows of the controllers in
     ``results["ran"]``) into ``out/tables.md`` and ``out/thesis.json``."""
@@ -409,8 +461,11 @@ def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     tables, md_tables = {}, []
     for tid in ("5.1", "5.2", "5.3", "5.4"):
         if tid == "5.2":
-            note = (report.model_table_note(evals, results["model_eval"].get("source") or "")
-                    if evals else "; ".join(n for n in enotes if "skipped" in n or "not computed" in n))
+            note = (
+                report.model_table_note(evals, results["model_eval"].get("source") or "")
+                if evals
+                else "; ".join(n for n in enotes if "skipped" in n or "not computed" in n)
+            )
             md, js = report.table_5_2(evals, note)
         else:
             md, js = report.closed_loop_table(tid, rows, ran, evals)
@@ -419,24 +474,35 @@ def write_report(out: Path, results: dict, evals: dict, enotes=()) -> None:
     goals_md, goals_js = report.goals(rows, ran)
     results.update(tables=tables, goals=goals_js)
     tol_cm = 100 * results.get("goal_tolerance_m", 0.03)
-    md = ["# Thesis experiments (pushjax)", "", results["summary"], "",
-          f"settings overrides: `{results['overrides']}`"
-          + "".join(f"; {n}: `{o}`" for n, o in results["controller_overrides"].items() if o), "",
-          f"Success = block within {tol_cm:g} cm of the goal without losing contact"
-          + ("" if abs(tol_cm - 3.0) < 1e-9 else " (run.goal_tolerance; **the thesis' successes use 3 cm**)")
-          + "; PTE = mean distance of the block to "
-          "the reference; DFC = mean |slide of the block along the bumper|. Thesis values beside ours "
-          "(thesis chapter 5; its sim used CPU MuJoCo and its own MPC).", ""]
+    md = [
+        "# Thesis experiments (pushjax)",
+        "",
+        results["summary"],
+        "",
+        f"settings overrides: `{results['overrides']}`"
+        + "".join(f"; {n}: `{o}`" for n, o in results["controller_overrides"].items() if o),
+        "",
+        f"Success = block within {tol_cm:g} cm of the goal without losing contact"
+        + ("" if abs(tol_cm - 3.0) < 1e-9 else " (run.goal_tolerance; **the thesis' successes use 3 cm**)")
+        + "; PTE = mean distance of the block to "
+        "the reference; DFC = mean |slide of the block along the bumper|. Thesis values beside ours "
+        "(thesis chapter 5; its sim used CPU MuJoCo and its own MPC).",
+        "",
+    ]
     if notes:
         md += ["Notes:", ""] + [f"* {n}" for n in notes] + [""]
     md += md_tables + [goals_md]
-    md.append("\n## Per run\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | "
-              "goal error (cm) | end |\n|---|---|---|---|---|---|---|---|---|")
+    md.append(
+        "\n## Per run\n\n| controller | experiment | path | offset (cm) | success | PTE (cm) | DFC (cm) | "
+        "goal error (cm) | end |\n|---|---|---|---|---|---|---|---|---|"
+    )
     for r in rows:
         for run in r["runs"]:
-            md.append(f"| {r['controller']} | {r['experiment']} | {run['path']} | {run.get('offset_cm', 0):+.0f} | "
-                      f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | "
-                      f"{100 * run['goal_error_m']:.2f} | {run['lost_reason']} |")
+            md.append(
+                f"| {r['controller']} | {r['experiment']} | {run['path']} | {run.get('offset_cm', 0):+.0f} | "
+                f"{run['success']} | {100 * run['pte_m']:.2f} | {100 * run['dfc_m']:.2f} | "
+                f"{100 * run['goal_error_m']:.2f} | {run['lost_reason']} |"
+            )
     md += ["", f"Wall time {results['wall_s']:.0f} s. Plots: " + ", ".join(Path(p).name for p in plots)]
     out.mkdir(parents=True, exist_ok=True)
     (out / "tables.md").write_text("\n".join(md) + "\n")
@@ -469,15 +535,38 @@ def merge(dirs: list[str], out: Path, args=None) -> int:
     first = parts[0]
     for d, part in zip(dirs[1:], parts[1:]):
         if part.get("mode") != first.get("mode") or part.get("car_model") != first.get("car_model"):
-            raise SystemExit(f"--merge: {d} ran mode {part.get('mode')} on the {part.get('car_model')} car, "
-                             f"{dirs[0]} mode {first.get('mode')} on the {first.get('car_model')} car; their "
-                             "numbers do not belong in one table")
-    merged = {k: first.get(k) for k in ("device", "mode", "backend", "car_model", "overrides", "preset", "seed",
-                                          "offsets_cm", "extra_offsets_cm", "stable_steer_limits_rad")}
-    merged.update(rows=[], ran=[], controllers=[], controller_overrides={}, plots=[], wall_s=0.0,
-                  model_eval={"source": None, "models": {}}, merged_from=[str(d) for d in dirs],
-                  summary=first.get("summary", "") + f" Merged from {len(dirs)} runs: {', '.join(map(str, dirs))}.",
-                  notes=[])
+            raise SystemExit(
+                f"--merge: {d} ran mode {part.get('mode')} on the {part.get('car_model')} car, "
+                f"{dirs[0]} mode {first.get('mode')} on the {first.get('car_model')} car; their "
+                "numbers do not belong in one table"
+            )
+    merged = {
+        k: first.get(k)
+        for k in (
+            "device",
+            "mode",
+            "backend",
+            "car_model",
+            "overrides",
+            "preset",
+            "seed",
+            "offsets_cm",
+            "extra_offsets_cm",
+            "stable_steer_limits_rad",
+        )
+    }
+    merged.update(
+        rows=[],
+        ran=[],
+        controllers=[],
+        controller_overrides={},
+        plots=[],
+        wall_s=0.0,
+        model_eval={"source": None, "models": {}},
+        merged_from=[str(d) for d in dirs],
+        summary=first.get("summary", "") + f" Merged from {len(dirs)} runs: {', '.join(map(str, dirs))}.",
+        notes=[],
+    )
     for d, part in zip(dirs, parts):
         new = [c for c in part.get("ran", part.get("controllers", [])) if c not in merged["ran"]]
         merged["ran"] += new
@@ -500,35 +589,57 @@ def merge(dirs: list[str], out: Path, args=None) -> int:
 
 # ----- main -------------------------------------------------------------------------------------------
 
+
 def build_parser():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/thesis")
     p.add_argument("--controllers", default=None, help="comma list (default: every available; small/quick: stable)")
     p.add_argument("--models", default=None, help="directory with lstm/, gp/, transformer/ checkpoints")
     p.add_argument("--data", default=None, help="dataset directory: model errors on its test split (with --models)")
-    p.add_argument("--model-eval", action="append", default=[], metavar="FILE.json",
-                   help="model evaluation results (pushjax evaluate --json, experiments.models_gpu); repeatable")
+    p.add_argument(
+        "--model-eval",
+        action="append",
+        default=[],
+        metavar="FILE.json",
+        help="model evaluation results (pushjax evaluate --json, experiments.models_gpu); repeatable",
+    )
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--small", action="store_true", help="planar car, 256 samples, stable only: a 2-core CPU run")
     mode.add_argument("--quick", action="store_true", help="one short path per experiment, few samples (tests)")
     mode.add_argument("--full", action="store_true", help="the full run even without a GPU")
     p.add_argument("--preset", default=None, choices=sorted(PRESETS), help="named settings overrides")
     p.add_argument("--seed", type=int, default=0, help="the MPC's seed (mpc.seed)")
-    p.add_argument("--extra-offsets", default=None,
-                   help="comma list of extra lateral displacements (cm) for the +-5 cm goal; default -5,5 "
-                        "(quick: none); 'none' to skip")
-    p.add_argument("--budget-min", type=float, default=None,
-                   help="wall-clock budget of the closed loops, minutes; runs past it are skipped and "
-                        "counted as such (default: none; pass one on machines that limit a job's time)")
+    p.add_argument(
+        "--extra-offsets",
+        default=None,
+        help="comma list of extra lateral displacements (cm) for the +-5 cm goal; default -5,5 "
+        "(quick: none); 'none' to skip",
+    )
+    p.add_argument(
+        "--budget-min",
+        type=float,
+        default=None,
+        help="wall-clock budget of the closed loops, minutes; runs past it are skipped and "
+        "counted as such (default: none; pass one on machines that limit a job's time)",
+    )
     p.add_argument("--eval-samples", type=int, default=2000, help="single-step samples of the model errors")
     p.add_argument("--eval-starts", type=int, default=8, help="rollout starts per test trajectory and distance")
-    p.add_argument("--batch", default=None, choices=("all", "path"),
-                   help="loops per batched run: all of a controller's at once (GPU default), or one batch per "
-                        "experiment and path (CPU default)")
+    p.add_argument(
+        "--batch",
+        default=None,
+        choices=("all", "path"),
+        help="loops per batched run: all of a controller's at once (GPU default), or one batch per "
+        "experiment and path (CPU default)",
+    )
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--set", action="append", default=[])
-    p.add_argument("--merge", nargs="+", default=None, metavar="DIR",
-                   help="write one report into --out from earlier runs' DIR/thesis.json (no closed loops)")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        default=None,
+        metavar="DIR",
+        help="write one report into --out from earlier runs' DIR/thesis.json (no closed loops)",
+    )
     return p
 
 
@@ -561,8 +672,11 @@ def main(argv=None) -> int:
     budget = Budget(args.budget_min)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"thesis experiments: mode={mode}, backend={backend}, car={settings.scene.car_model}, "
-          f"controllers={names}, overrides={overrides}", flush=True)
+    print(
+        f"thesis experiments: mode={mode}, backend={backend}, car={settings.scene.car_model}, "
+        f"controllers={names}, overrides={overrides}",
+        flush=True,
+    )
     for n in notes:
         print(f"note: {n}", flush=True)
 
@@ -570,20 +684,36 @@ def main(argv=None) -> int:
     notes += enotes
     env = PushEnv(settings.scene, settings.sim)
     exps, exp3_paths = experiment_paths(settings, mode == "quick")
-    results = {"device": _common.device_info(), "mode": mode, "backend": backend, "car_model": settings.scene.car_model,
-               "controllers": names, "overrides": overrides, "preset": args.preset, "seed": args.seed,
-               "goal_tolerance_m": settings.run.goal_tolerance,
-               "offsets_cm": list(offsets), "extra_offsets_cm": list(extra), "rows": [], "controller_overrides": {}}
+    results = {
+        "device": _common.device_info(),
+        "mode": mode,
+        "backend": backend,
+        "car_model": settings.scene.car_model,
+        "controllers": names,
+        "overrides": overrides,
+        "preset": args.preset,
+        "seed": args.seed,
+        "goal_tolerance_m": settings.run.goal_tolerance,
+        "offsets_cm": list(offsets),
+        "extra_offsets_cm": list(extra),
+        "rows": [],
+        "controller_overrides": {},
+    }
     all_logs = {}
     batch = args.batch or ("all" if backend != "cpu" else "path")
-    limits = {k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
-              for k, (sl, lo, hi) in stable_limits(settings).items()}
-    summary = (f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
-               f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
-               f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.cost.reference_mode}`, seed {args.seed}, "
-               f"loops batched by `{batch}`.")
-    results.update(summary=summary, model_eval=eval_section, plots=plots, notes=notes, batch=batch,
-                   stable_steer_limits_rad=limits)
+    limits = {
+        k: {"delta_min_at_centre": float(lo[len(sl) // 2]), "delta_max_at_centre": float(hi[len(sl) // 2])}
+        for k, (sl, lo, hi) in stable_limits(settings).items()
+    }
+    summary = (
+        f"mode `{mode}` on {results['device']['backend']} ({results['device']['device']}), car model "
+        f"`{settings.scene.car_model}`, MPC {settings.mpc.scheme} K={settings.mpc.samples} H={settings.mpc.horizon}"
+        f" x {settings.mpc.step_dt} s, reference mode `{settings.mpc.cost.reference_mode}`, seed {args.seed}, "
+        f"loops batched by `{batch}`."
+    )
+    results.update(
+        summary=summary, model_eval=eval_section, plots=plots, notes=notes, batch=batch, stable_steer_limits_rad=limits
+    )
 
     def report_now():
         """The report so far: written after every controller, so a run cut short keeps what it did."""
@@ -593,7 +723,9 @@ def main(argv=None) -> int:
     for name in names:
         extra_over = controller_overrides(name, args.set, cpu=backend == "cpu" and mode != "quick")
         cs = config_lib.override(settings, extra_over) if extra_over else settings
-        cs = dataclasses.replace(cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name)))
+        cs = dataclasses.replace(
+            cs, run=dataclasses.replace(cs.run, controller=name, model_dir=model_dir_for(args, name))
+        )
         results["controller_overrides"][name] = extra_over
         if budget.left() <= 0:
             notes.append(f"{name}: not run, time budget spent")
@@ -611,8 +743,9 @@ def main(argv=None) -> int:
             for exp, per_path in logs.items():
                 if per_path:
                     tag = exp.split(":")[0]
-                    plots.append(str(plot_experiment(per_path, out / f"exp{tag}_{name}.png",
-                                                     f"experiment {exp} - {name} MPC")))
+                    plots.append(
+                        str(plot_experiment(per_path, out / f"exp{tag}_{name}.png", f"experiment {exp} - {name} MPC"))
+                    )
             plots.append(str(plot_slide_steer(name, logs, cs, out / f"slide_steer_{name}.png")))
         report_now()
     report_now()

@@ -25,16 +25,31 @@ from experiments import _common
 from pushjax import registry
 
 # The thesis' names of the models and controllers (pushjax.registry's names otherwise), for the tables' columns.
-CONTROLLER_LABELS = {"lstm": "LSTM", "gp": "GP", "transformer": "Transformer", "stable": "Stable pushing",
-                     "mjx": "MJX oracle"}
+CONTROLLER_LABELS = {
+    "lstm": "LSTM",
+    "gp": "GP",
+    "transformer": "Transformer",
+    "stable": "Stable pushing",
+    "mjx": "MJX oracle",
+}
 
 # Thesis chapter 5 (seed/thesis.txt), (mean, sd) in cm; success as (successes, runs).
 THESIS = {
     "5.1": {
-        "lstm": {"success": (3, 3), "pte": (10.986, 3.980), "dfc": (4.278, 3.318), "multi_0.5": (0.366, 0.338),
-                 "single": 0.21},
-        "gp": {"success": (2, 3), "pte": (10.752, 3.728), "dfc": (4.649, 3.264), "multi_0.5": (0.288, 0.270),
-               "single": 0.03},
+        "lstm": {
+            "success": (3, 3),
+            "pte": (10.986, 3.980),
+            "dfc": (4.278, 3.318),
+            "multi_0.5": (0.366, 0.338),
+            "single": 0.21,
+        },
+        "gp": {
+            "success": (2, 3),
+            "pte": (10.752, 3.728),
+            "dfc": (4.649, 3.264),
+            "multi_0.5": (0.288, 0.270),
+            "single": 0.03,
+        },
         "stable": {"success": (3, 3), "pte": (12.184, 3.995), "dfc": (4.382, 3.178)},
     },
     "5.2": {"lstm": {"multi_4": 0.434}, "gp": {"multi_4": 17.603}},
@@ -57,7 +72,7 @@ TITLES = {
     "5.2": "Table 5.2: multi-step trajectory prediction for longer horizons (rollouts of 4 m or more)",
     "5.3": "Table 5.3: average MPC performance on planner generated trajectories (experiment 2)",
     "5.4": "Table 5.4: average MPC performance on planner trajectories with initial sliding displacements "
-           "(experiment 3: -3, -1, 1, 3 cm)",
+    "(experiment 3: -3, -1, 1, 3 cm)",
 }
 
 # Goals of issue 6 for the best controller.
@@ -80,6 +95,7 @@ def _agg_cm(agg: dict, key: str):
 
 
 # ----- model evaluation results -------------------------------------------------------------------------
+
 
 def find_evals(obj, name=None, out=None) -> dict:
     """``{model name: metrics}`` of every dict with ``single_step_cm`` and ``multi_step`` inside ``obj``
@@ -133,6 +149,7 @@ def _fmt_multi(mean, sd, final, n) -> str:
 
 # ----- tables -------------------------------------------------------------------------------------------
 
+
 def _row_for(rows: list[dict], controller: str, exp_id: str):
     for r in rows:
         if r["controller"] == controller and r["experiment"].startswith(exp_id + ":") and r.get("runs"):
@@ -154,15 +171,20 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
             cols.append((f"{extra} (thesis)", extra, "thesis"))
     metrics = [("Success", "success"), ("PTE (cm): (mean, sd)", "pte"), ("DFC (cm): (mean, sd)", "dfc")]
     if table_id == "5.1":
-        metrics += [("Average multi-step error, 0.5 m (cm): (mean, sd)", "multi_0.5"),
-                    ("Average single-step error (cm): (mean)", "single")]
+        metrics += [
+            ("Average multi-step error, 0.5 m (cm): (mean, sd)", "multi_0.5"),
+            ("Average single-step error (cm): (mean)", "single"),
+        ]
     js = {"table": table_id, "title": TITLES[table_id], "columns": {}}
     for header, key, kind in cols:
         entry = {}
         if kind == "thesis":
             t = thesis.get(key, {})
-            entry = {"success": list(t["success"]) if "success" in t else None,
-                     "pte_cm": list(t["pte"]) if "pte" in t else None, "dfc_cm": list(t["dfc"]) if "dfc" in t else None}
+            entry = {
+                "success": list(t["success"]) if "success" in t else None,
+                "pte_cm": list(t["pte"]) if "pte" in t else None,
+                "dfc_cm": list(t["dfc"]) if "dfc" in t else None,
+            }
             if table_id == "5.1":
                 entry["multi_0.5_cm"] = list(t["multi_0.5"]) if "multi_0.5" in t else None
                 entry["single_cm"] = t.get("single")
@@ -170,8 +192,12 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
             r = _row_for(rows, key, exp_id)
             if r is not None:
                 a = r["aggregate"]
-                entry = {"success": [a["successes"], a["runs"]], "pte_cm": list(_agg_cm(a, "pte_m")),
-                         "dfc_cm": list(_agg_cm(a, "dfc_m")), "skipped": r.get("skipped", 0)}
+                entry = {
+                    "success": [a["successes"], a["runs"]],
+                    "pte_cm": list(_agg_cm(a, "pte_m")),
+                    "dfc_cm": list(_agg_cm(a, "dfc_m")),
+                    "skipped": r.get("skipped", 0),
+                }
             if table_id == "5.1" and model_evals and key in model_evals:
                 mean, sd, final, n, _ = _multi(model_evals[key], ("0.5",))
                 entry["multi_0.5_cm"] = [mean, sd]
@@ -179,8 +205,12 @@ def closed_loop_table(table_id: str, rows: list[dict], controllers: list[str], m
                 entry["multi_0.5_n"] = n
                 entry["single_cm"] = model_evals[key].get("single_step_cm")
         js["columns"][header] = entry
-    lines = [f"### {TITLES[table_id]}", "", "| Metrics | " + " | ".join(h for h, _, _ in cols) + " |",
-             "|---|" + "---|" * len(cols)]
+    lines = [
+        f"### {TITLES[table_id]}",
+        "",
+        "| Metrics | " + " | ".join(h for h, _, _ in cols) + " |",
+        "|---|" + "---|" * len(cols),
+    ]
     for label, key in metrics:
         cells = []
         for header, _, _ in cols:
@@ -218,16 +248,26 @@ def table_5_2(model_evals: dict | None, note: str = ""):
     for m in order:
         mean, sd, final, n, key = _multi(model_evals[m], ("4+", "4"))
         cols.append((f"{CONTROLLER_LABELS.get(m, m)} (ours)", _fmt_multi(mean, sd, final, n)))
-        js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (ours)"] = {"multi_4_mean_cm": mean, "multi_4_sd_cm": sd,
-                                                                  "multi_4_final_cm": final, "n": n, "group": key}
+        js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (ours)"] = {
+            "multi_4_mean_cm": mean,
+            "multi_4_sd_cm": sd,
+            "multi_4_final_cm": final,
+            "n": n,
+            "group": key,
+        }
         if m in THESIS["5.2"]:
             t = THESIS["5.2"][m]["multi_4"]
             cols.append((f"{CONTROLLER_LABELS.get(m, m)} (thesis)", f"{t:.3f}"))
             js["columns"][f"{CONTROLLER_LABELS.get(m, m)} (thesis)"] = {"multi_4_cm": t}
-    lines = [f"### {TITLES['5.2']}", "", "| Metrics | " + " | ".join(h for h, _ in cols) + " |",
-             "|---|" + "---|" * len(cols),
-             "| Average multi-step error for trajectory length >= 4 m (cm): (mean, sd) | "
-             + " | ".join(v for _, v in cols) + " |"]
+    lines = [
+        f"### {TITLES['5.2']}",
+        "",
+        "| Metrics | " + " | ".join(h for h, _ in cols) + " |",
+        "|---|" + "---|" * len(cols),
+        "| Average multi-step error for trajectory length >= 4 m (cm): (mean, sd) | "
+        + " | ".join(v for _, v in cols)
+        + " |",
+    ]
     if note:
         lines += ["", note]
     return "\n".join(lines) + "\n", js
@@ -236,26 +276,38 @@ def table_5_2(model_evals: dict | None, note: str = ""):
 def model_table_note(model_evals, source: str) -> str:
     if not model_evals:
         return ""
-    return (f"Model errors from {source}: block position error (cm) of pushjax.models.evaluate on the held-out "
-            "trajectories; multi-step = (mean, sd) of the error along each rollout; final = at its last row.")
+    return (
+        f"Model errors from {source}: block position error (cm) of pushjax.models.evaluate on the held-out "
+        "trajectories; multi-step = (mean, sd) of the error along each rollout; final = at its last row."
+    )
 
 
 # ----- best-controller goals --------------------------------------------------------------------------
 
+
 def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
     """Per controller: does it meet issue 6's goals? (markdown, json) with the measured values."""
     js = {}
-    lines = ["## Best-controller goals (issue 6)", "",
-             f"Goals: every thesis experiment succeeds; PTE < {GOAL_PTE_CM:g} cm; DFC < {GOAL_DFC_CM:g} cm; "
-             f"success for initial displacements up to +-{GOAL_OFFSET_CM:g} cm. PTE and DFC are checked as the "
-             "mean over all runs of experiments 1-3 (the worst single run is given too); the displacement goal "
-             "over every offset tried on the planner references (experiment 3 plus the extra offsets).", "",
-             "| controller | all thesis runs succeed | PTE < 3 cm | DFC < 1 cm | +-5 cm displacements | verdict |",
-             "|---|---|---|---|---|---|"]
+    lines = [
+        "## Best-controller goals (issue 6)",
+        "",
+        f"Goals: every thesis experiment succeeds; PTE < {GOAL_PTE_CM:g} cm; DFC < {GOAL_DFC_CM:g} cm; "
+        f"success for initial displacements up to +-{GOAL_OFFSET_CM:g} cm. PTE and DFC are checked as the "
+        "mean over all runs of experiments 1-3 (the worst single run is given too); the displacement goal "
+        "over every offset tried on the planner references (experiment 3 plus the extra offsets).",
+        "",
+        "| controller | all thesis runs succeed | PTE < 3 cm | DFC < 1 cm | +-5 cm displacements | verdict |",
+        "|---|---|---|---|---|---|",
+    ]
     for c in controllers:
         mine = [r for r in rows if r["controller"] == c]
-        thesis_runs = [run for r in mine if r["experiment"][0] in "123" for run in r["runs"]
-                       if run.get("offset_cm", 0.0) == 0.0 or abs(run.get("offset_cm", 0.0)) <= 3.0]
+        thesis_runs = [
+            run
+            for r in mine
+            if r["experiment"][0] in "123"
+            for run in r["runs"]
+            if run.get("offset_cm", 0.0) == 0.0 or abs(run.get("offset_cm", 0.0)) <= 3.0
+        ]
         offset_runs = [run for r in mine if r["experiment"][0] == "3" for run in r["runs"]]
         skipped = sum(r.get("skipped", 0) for r in mine)
         if not thesis_runs:
@@ -272,12 +324,19 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
         max_off = min(reach_left, reach_right)
         off_fail = [f"{r['path']} {r['offset_cm']:+g}" for r in offset_runs if not r["success"]]
         g = {
-            "all_succeed": {"pass": ok == len(thesis_runs) and skipped == 0, "value": f"{ok}/{len(thesis_runs)}",
-                            "skipped": skipped},
+            "all_succeed": {
+                "pass": ok == len(thesis_runs) and skipped == 0,
+                "value": f"{ok}/{len(thesis_runs)}",
+                "skipped": skipped,
+            },
             "pte": {"pass": pte_mean < GOAL_PTE_CM, "mean_cm": pte_mean, "worst_cm": max(pte)},
             "dfc": {"pass": dfc_mean < GOAL_DFC_CM, "mean_cm": dfc_mean, "worst_cm": max(dfc)},
-            "offsets": {"pass": max_off >= GOAL_OFFSET_CM and not off_fail and skipped == 0,
-                        "max_offset_tried_cm": max_off, "tried_cm": [-reach_right, reach_left], "failed": off_fail},
+            "offsets": {
+                "pass": max_off >= GOAL_OFFSET_CM and not off_fail and skipped == 0,
+                "max_offset_tried_cm": max_off,
+                "tried_cm": [-reach_right, reach_left],
+                "failed": off_fail,
+            },
         }
         verdict = "PASS" if all(v["pass"] for v in g.values()) else "FAIL"
         g["verdict"] = verdict
@@ -286,11 +345,15 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
         if not offset_runs:
             off_txt = "**fail**: not run"
         else:
-            off_txt = (f"{pf(g['offsets']['pass'])}: tried {-reach_right:+g} to {reach_left:+g} cm"
-                       + (f", lost {', '.join(off_fail)}" if off_fail else ", all tried succeed")
-                       + (f", {skipped} runs skipped" if skipped else ""))
-        lines.append(f"| {c} | {pf(g['all_succeed']['pass'])}: {ok}/{len(thesis_runs)}"
-                     f"{f' ({skipped} skipped)' if skipped else ''} | "
-                     f"{pf(g['pte']['pass'])}: {pte_mean:.2f} (worst {max(pte):.2f}) | "
-                     f"{pf(g['dfc']['pass'])}: {dfc_mean:.2f} (worst {max(dfc):.2f}) | {off_txt} | {verdict} |")
+            off_txt = (
+                f"{pf(g['offsets']['pass'])}: tried {-reach_right:+g} to {reach_left:+g} cm"
+                + (f", lost {', '.join(off_fail)}" if off_fail else ", all tried succeed")
+                + (f", {skipped} runs skipped" if skipped else "")
+            )
+        lines.append(
+            f"| {c} | {pf(g['all_succeed']['pass'])}: {ok}/{len(thesis_runs)}"
+            f"{f' ({skipped} skipped)' if skipped else ''} | "
+            f"{pf(g['pte']['pass'])}: {pte_mean:.2f} (worst {max(pte):.2f}) | "
+            f"{pf(g['dfc']['pass'])}: {dfc_mean:.2f} (worst {max(dfc):.2f}) | {off_txt} | {verdict} |"
+        )
     return "\n".join(lines) + "\n", js

@@ -77,16 +77,27 @@ def main(argv=None) -> int:
             for off, log in zip(offs, logs):
                 m = score(log, path, settings.run.goal_tolerance)
                 steer = np.asarray(log["command"])[:, 1]
-                row = {"variant": name, "overrides": extra, "path": label, "offset_cm": off,
-                       "success": m["success"], "pte_cm": 100 * m["pte_m"], "dfc_cm": 100 * m["dfc_m"],
-                       "max_slide_cm": 100 * float(np.max(np.abs(log["slide"]))), "lost": m["lost_reason"],
-                       "steer_abs_mean": float(np.mean(np.abs(steer))),
-                       "steer_jitter": float(np.mean(np.abs(np.diff(steer)))) if len(steer) > 1 else 0.0,
-                       "wall_s": time.perf_counter() - t0}
+                row = {
+                    "variant": name,
+                    "overrides": extra,
+                    "path": label,
+                    "offset_cm": off,
+                    "success": m["success"],
+                    "pte_cm": 100 * m["pte_m"],
+                    "dfc_cm": 100 * m["dfc_m"],
+                    "max_slide_cm": 100 * float(np.max(np.abs(log["slide"]))),
+                    "lost": m["lost_reason"],
+                    "steer_abs_mean": float(np.mean(np.abs(steer))),
+                    "steer_jitter": float(np.mean(np.abs(np.diff(steer)))) if len(steer) > 1 else 0.0,
+                    "wall_s": time.perf_counter() - t0,
+                }
                 rows.append(row)
-                print(f"{name:>16} {label:>14} {off:+4.0f} cm  success={row['success']!s:5}  "
-                      f"PTE {row['pte_cm']:6.2f}  DFC {row['dfc_cm']:6.2f}  max|slide| {row['max_slide_cm']:6.2f} cm  "
-                      f"jitter {row['steer_jitter']:.4f}  {row['lost']}  {row['wall_s']:.0f} s", flush=True)
+                print(
+                    f"{name:>16} {label:>14} {off:+4.0f} cm  success={row['success']!s:5}  "
+                    f"PTE {row['pte_cm']:6.2f}  DFC {row['dfc_cm']:6.2f}  max|slide| {row['max_slide_cm']:6.2f} cm  "
+                    f"jitter {row['steer_jitter']:.4f}  {row['lost']}  {row['wall_s']:.0f} s",
+                    flush=True,
+                )
         _common.write_json(out, "tune", {"base": list(base), "rows": rows}, quiet=True)
     return 0
 

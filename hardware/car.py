@@ -25,7 +25,8 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Callable, Optional
+from collections.abc import Callable
+from typing import Any
 
 from hardware import confio, udp
 from hardware.adapters import Adapter, guarded_apply, make_adapter
@@ -44,20 +45,23 @@ class CarConfig:
 
     bind: str = udp.LOOPBACK
     port: int = 47010
-    key_file: Optional[str] = None
-    key_env: Optional[str] = None
+    key_file: str | None = None
+    key_env: str | None = None
     allow_unauthenticated: bool = False
     receiver: ReceiverConfig = dataclasses.field(default_factory=ReceiverConfig)
     tick_hz: float = 100.0
-    duration_s: Optional[float] = None
+    duration_s: float | None = None
     adapter: dict = dataclasses.field(default_factory=lambda: {"kind": "log"})
 
     def check(self, path: str = "") -> None:
         confio.in_range(f"{path}port", self.port, 0, 65535)
         confio.in_range(f"{path}tick_hz", self.tick_hz, 1.0, 2000.0)
-        confio.require(self.tick_hz * self.receiver.timeout >= 2.0, f"{path}tick_hz",
-                       f"{self.tick_hz!r} Hz ticks less than twice per watchdog timeout "
-                       f"(receiver.timeout={self.receiver.timeout!r} s); use at least {2.0 / self.receiver.timeout:g} Hz")
+        confio.require(
+            self.tick_hz * self.receiver.timeout >= 2.0,
+            f"{path}tick_hz",
+            f"{self.tick_hz!r} Hz ticks less than twice per watchdog timeout "
+            f"(receiver.timeout={self.receiver.timeout!r} s); use at least {2.0 / self.receiver.timeout:g} Hz",
+        )
         if self.duration_s is not None:
             confio.in_range(f"{path}duration_s", self.duration_s, 0.0, None, lo_open=True)
         confio.require(isinstance(self.adapter.get("kind"), str), f"{path}adapter.kind", "is required")
@@ -70,8 +74,14 @@ class CarServer:
     ``adapter`` every ``1 / tick_hz`` s, and also at once when the watchdog expires between two ticks
     (so a stop never waits for the next tick). ``on_event`` gets dicts for state changes."""
 
-    def __init__(self, sock, receiver: Receiver, adapter: Adapter, tick_hz: float = 100.0,
-                 on_event: Optional[Callable[[dict], Any]] = None):
+    def __init__(
+        self,
+        sock,
+        receiver: Receiver,
+        adapter: Adapter,
+        tick_hz: float = 100.0,
+        on_event: Callable[[dict], Any] | None = None,
+    ):
         self.sock = sock
         self.receiver = receiver
         self.adapter = adapter
@@ -81,7 +91,7 @@ class CarServer:
         self.replaced = 0  # non-finite outputs replaced by a stop (must stay 0)
         self.ticks = 0
 
-    def run(self, duration: Optional[float] = None) -> None:
+    def run(self, duration: float | None = None) -> None:
         """Runs until ``stop_event`` is set or ``duration`` s passed; always leaves the adapter stopped."""
         start = time.monotonic()
         next_tick = start
@@ -117,8 +127,13 @@ class CarServer:
                 self.adapter.close()
 
     def stats(self) -> dict:
-        return {"counts": dict(self.receiver.counts), "trips": self.receiver.trips, "ticks": self.ticks,
-                "replaced_non_finite": self.replaced, "state": self.receiver.state}
+        return {
+            "counts": dict(self.receiver.counts),
+            "trips": self.receiver.trips,
+            "ticks": self.ticks,
+            "replaced_non_finite": self.replaced,
+            "state": self.receiver.state,
+        }
 
 
 def _emit(event: dict) -> None:
@@ -145,8 +160,14 @@ def main(argv=None) -> int:
     server = CarServer(sock, Receiver(cfg.receiver, key), adapter, cfg.tick_hz, _emit)
     on_stop_signals(server.stop_event.set)
     signal.signal(signal.SIGUSR1, lambda *_: server.receiver.rearm())
-    _emit({"event": "listening", "port": sock.getsockname()[1], "authenticated": key is not None,
-           "adapter": cfg.adapter["kind"]})
+    _emit(
+        {
+            "event": "listening",
+            "port": sock.getsockname()[1],
+            "authenticated": key is not None,
+            "adapter": cfg.adapter["kind"],
+        }
+    )
     try:
         server.run(cfg.duration_s)
     finally:

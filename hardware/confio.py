@@ -12,8 +12,9 @@ import json
 import math
 import types
 import typing
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 
 class ConfigError(ValueError):
@@ -31,12 +32,14 @@ def require_key_off_loopback(path: str, bind: str, authenticated: bool, allow_un
     key (unless ``allow_unauthenticated``): anyone on the network could otherwise send the packets."""
     from hardware.udp import is_loopback
 
-    require(is_loopback(bind) or authenticated or allow_unauthenticated, path,
-            f"'{bind}' is not loopback: set key_file or key_env (or allow_unauthenticated: true)")
+    require(
+        is_loopback(bind) or authenticated or allow_unauthenticated,
+        path,
+        f"'{bind}' is not loopback: set key_file or key_env (or allow_unauthenticated: true)",
+    )
 
 
-def in_range(path: str, value: float, lo: float | None = None, hi: float | None = None,
-             lo_open: bool = False) -> None:
+def in_range(path: str, value: float, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> None:
     """Checks a finite number lies in [lo, hi] (``(lo, hi]`` with ``lo_open``)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
     if ok and lo is not None:
@@ -44,8 +47,11 @@ def in_range(path: str, value: float, lo: float | None = None, hi: float | None 
     if ok and hi is not None:
         ok = value <= hi
     left = "(" if lo_open else "["
-    require(ok, path, f"{value!r} is out of range; allowed {left}{'-inf' if lo is None else lo}, "
-                      f"{'inf' if hi is None else hi}]")
+    require(
+        ok,
+        path,
+        f"{value!r} is out of range; allowed {left}{'-inf' if lo is None else lo}, {'inf' if hi is None else hi}]",
+    )
 
 
 def _coerce(path: str, value: Any, hint: Any) -> Any:
@@ -67,8 +73,9 @@ def _coerce(path: str, value: Any, hint: Any) -> Any:
         require(isinstance(value, int) and not isinstance(value, bool), path, f"expected an integer, got {value!r}")
         return value
     if hint is float:
-        require(isinstance(value, (int, float)) and not isinstance(value, bool), path,
-                f"expected a number, got {value!r}")
+        require(
+            isinstance(value, (int, float)) and not isinstance(value, bool), path, f"expected a number, got {value!r}"
+        )
         return float(value)
     if hint is str:
         require(isinstance(value, str), path, f"expected a string, got {value!r}")

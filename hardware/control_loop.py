@@ -30,7 +30,7 @@ import math
 import sys
 import time
 import traceback
-from typing import Any, Optional
+from typing import Any
 
 from hardware import confio, udp
 from hardware.controllers import Observation, PushMonitor, make_controller
@@ -49,7 +49,7 @@ class ControlLoopConfig:
 
     rate_hz: float = 50.0
     duration_s: float = 60.0
-    max_cycles: Optional[int] = None
+    max_cycles: int | None = None
     goal: tuple[float, float] = (1.5, 0.0)
     stop_at_goal: bool = True
     pose_wait_s: float = 5.0
@@ -70,8 +70,11 @@ class ControlLoopConfig:
         for name, allowed in kinds.items():
             kind = getattr(self, name).get("kind")
             confio.require(kind in allowed, f"{path}{name}.kind", f"{kind!r} is not one of {', '.join(allowed)}")
-        confio.require((self.source["kind"] == "sim") == (self.sink["kind"] == "sim"), f"{path}sink.kind",
-                       "'sim' sink and 'sim' source go together")
+        confio.require(
+            (self.source["kind"] == "sim") == (self.sink["kind"] == "sim"),
+            f"{path}sink.kind",
+            "'sim' sink and 'sim' source go together",
+        )
         confio.require(isinstance(self.controller.get("name"), str), f"{path}controller.name", "is required")
         confio.require(isinstance(self.log.get("path"), str), f"{path}log.path", "is required")
 
@@ -79,8 +82,14 @@ class ControlLoopConfig:
 class UdpSink:
     """Sends commands to the car process (see :class:`hardware.sender.CommandSender`)."""
 
-    def __init__(self, host: str = udp.LOOPBACK, port: int = 47010, key_file: Optional[str] = None,
-                 key_env: Optional[str] = None, arm_packets: int = 10):
+    def __init__(
+        self,
+        host: str = udp.LOOPBACK,
+        port: int = 47010,
+        key_file: str | None = None,
+        key_env: str | None = None,
+        arm_packets: int = 10,
+    ):
         from hardware.sender import CommandSender
 
         udp.check_port("sink.port", port)
@@ -135,8 +144,16 @@ def build_sink(spec: dict, source):
 class ControlLoop:
     """Runs ``controller`` on poses from ``source`` at ``rate_hz`` and sends through ``sink``."""
 
-    def __init__(self, source, sink, controller, log: Optional[CycleLog], rate_hz: float = 50.0,
-                 goal: tuple[float, float] = (1.5, 0.0), stop_at_goal: bool = True):
+    def __init__(
+        self,
+        source,
+        sink,
+        controller,
+        log: CycleLog | None,
+        rate_hz: float = 50.0,
+        goal: tuple[float, float] = (1.5, 0.0),
+        stop_at_goal: bool = True,
+    ):
         self.source, self.sink, self.controller, self.log = source, sink, controller, log
         self.period = 1.0 / rate_hz
         self.goal = (float(goal[0]), float(goal[1]))
@@ -146,8 +163,8 @@ class ControlLoop:
         self.cycle_times: list[float] = []
         self.lateness: list[float] = []
         self.reached_goal = False
-        self.final_status: Optional[str] = None  # the controller's goal / passed / lost, once seen
-        self.last_obs: Optional[Observation] = None
+        self.final_status: str | None = None  # the controller's goal / passed / lost, once seen
+        self.last_obs: Observation | None = None
         self._reset_done = False
         self._prev = (0.0, 0.0)
 
@@ -168,8 +185,15 @@ class ControlLoop:
             if not (math.isfinite(speed) and math.isfinite(steer)):
                 self.non_finite += 1
                 speed, steer, status = 0.0, 0.0, "controller_non_finite"
-            row.update(car_x=pose.car[0], car_y=pose.car[1], car_theta=pose.car[2], block_x=pose.block[0],
-                       block_y=pose.block[1], block_theta=pose.block[2], pose_age=obs.pose_age)
+            row.update(
+                car_x=pose.car[0],
+                car_y=pose.car[1],
+                car_theta=pose.car[2],
+                block_x=pose.block[0],
+                block_y=pose.block[1],
+                block_theta=pose.block[2],
+                pose_age=obs.pose_age,
+            )
         else:
             self.no_pose += 1
         self.sink.send(speed, steer)
@@ -177,8 +201,9 @@ class ControlLoop:
         end = time.monotonic()
         cycle_time = end - start_mono
         overrun = end > slot + self.period
-        row.update(speed=speed, steer=steer, cycle_time=cycle_time, lateness=start_mono - slot,
-                   overrun=overrun, status=status)
+        row.update(
+            speed=speed, steer=steer, cycle_time=cycle_time, lateness=start_mono - slot, overrun=overrun, status=status
+        )
         self.cycle_times.append(cycle_time)
         self.lateness.append(start_mono - slot)
         if overrun:
@@ -189,13 +214,14 @@ class ControlLoop:
             self.final_status = status
         return row
 
-    def run(self, duration_s: float, max_cycles: Optional[int] = None) -> dict:
+    def run(self, duration_s: float, max_cycles: int | None = None) -> dict:
         """Runs the loop; always sends a stop at the end (also on exceptions, which propagate)."""
         t0 = time.monotonic()
         k = 0
         try:
-            while (self.running and time.monotonic() - t0 < duration_s
-                   and (max_cycles is None or self.cycles < max_cycles)):
+            while (
+                self.running and time.monotonic() - t0 < duration_s and (max_cycles is None or self.cycles < max_cycles)
+            ):
                 slot = t0 + k * self.period
                 wait = slot - time.monotonic()
                 if wait > 0:
@@ -220,10 +246,17 @@ class ControlLoop:
 
     def stats(self) -> dict:
         obs = self.last_obs
-        return {"cycles": self.cycles, "overruns": self.overruns, "skipped_slots": self.skipped,
-                "no_pose_cycles": self.no_pose, "controller_non_finite": self.non_finite,
-                "reached_goal": self.reached_goal, "final_status": self.final_status,
-                "block": list(obs.block) if obs else None, "car": list(obs.car) if obs else None}
+        return {
+            "cycles": self.cycles,
+            "overruns": self.overruns,
+            "skipped_slots": self.skipped,
+            "no_pose_cycles": self.no_pose,
+            "controller_non_finite": self.non_finite,
+            "reached_goal": self.reached_goal,
+            "final_status": self.final_status,
+            "block": list(obs.block) if obs else None,
+            "car": list(obs.car) if obs else None,
+        }
 
 
 def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush=True)) -> dict:
@@ -244,8 +277,11 @@ def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush
 
         on_stop_signals(on_signal)
         emit({"event": "ready", "mocap_port": getattr(source, "port", None)})
-        if (wait_for_pose(source, cfg.pose_wait_s, running=lambda: loop.running) is None
-                and cfg.pose_wait_s > 0 and loop.running):
+        if (
+            wait_for_pose(source, cfg.pose_wait_s, running=lambda: loop.running) is None
+            and cfg.pose_wait_s > 0
+            and loop.running
+        ):
             emit({"event": "warning", "message": f"no pose within pose_wait_s={cfg.pose_wait_s} s"})
         stats = loop.run(cfg.duration_s, cfg.max_cycles)
         emit({"event": "final", **stats, "log": cfg.log["path"]})

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, Mapping, Optional, Protocol
+from collections.abc import Mapping
+from typing import Any, Protocol
 
 from pushjax import registry
 
@@ -56,16 +57,26 @@ class PushMonitor:
 
     TERMINAL = ("goal", "passed", "lost")
 
-    def __init__(self, goal_tolerance: float = 0.05, lost_distance: float = 0.5, lost_lateral: float = 0.2,
-                 bumper_offset: float = 0.22, owner: str = "controller"):
-        for name, v in (("goal_tolerance", goal_tolerance), ("lost_distance", lost_distance),
-                        ("lost_lateral", lost_lateral), ("bumper_offset", bumper_offset)):
+    def __init__(
+        self,
+        goal_tolerance: float = 0.05,
+        lost_distance: float = 0.5,
+        lost_lateral: float = 0.2,
+        bumper_offset: float = 0.22,
+        owner: str = "controller",
+    ):
+        for name, v in (
+            ("goal_tolerance", goal_tolerance),
+            ("lost_distance", lost_distance),
+            ("lost_lateral", lost_lateral),
+            ("bumper_offset", bumper_offset),
+        ):
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{owner}.{name}={v!r} must be a positive finite number")
         self.goal_tolerance, self.lost_distance = goal_tolerance, lost_distance
         self.lost_lateral, self.bumper_offset = lost_lateral, bumper_offset
 
-    def check(self, car, block, goal, approach_from) -> Optional[str]:
+    def check(self, car, block, goal, approach_from) -> str | None:
         """``"goal"``, ``"passed"``, ``"lost"`` or None (push on). ``approach_from``: (x, y) m, a point
         the block comes from toward the goal (the start of a straight push, or the path's last
         point before the goal)."""
@@ -96,12 +107,28 @@ class PurePursuitPush:
     (see :class:`PushMonitor`).
     """
 
-    def __init__(self, speed: float = 0.4, lookahead: float = 0.3, k_center: float = 0.2,
-                 wheelbase: float = 0.2965, rear_to_origin: float = 0.158, bumper_offset: float = 0.22,
-                 max_steer: float = 0.38, slow_radius: float = 0.3, min_speed: float = 0.27,
-                 goal_tolerance: float = 0.05, lost_distance: float = 0.5, lost_lateral: float = 0.2):
-        for name, v in (("speed", speed), ("lookahead", lookahead), ("wheelbase", wheelbase),
-                        ("max_steer", max_steer), ("slow_radius", slow_radius)):
+    def __init__(
+        self,
+        speed: float = 0.4,
+        lookahead: float = 0.3,
+        k_center: float = 0.2,
+        wheelbase: float = 0.2965,
+        rear_to_origin: float = 0.158,
+        bumper_offset: float = 0.22,
+        max_steer: float = 0.38,
+        slow_radius: float = 0.3,
+        min_speed: float = 0.27,
+        goal_tolerance: float = 0.05,
+        lost_distance: float = 0.5,
+        lost_lateral: float = 0.2,
+    ):
+        for name, v in (
+            ("speed", speed),
+            ("lookahead", lookahead),
+            ("wheelbase", wheelbase),
+            ("max_steer", max_steer),
+            ("slow_radius", slow_radius),
+        ):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"pure_pursuit.{name}={v!r} must be a positive finite number")
         if not 0 <= min_speed <= speed:
@@ -110,7 +137,7 @@ class PurePursuitPush:
         self.speed, self.lookahead, self.k_center = speed, lookahead, k_center
         self.wheelbase, self.rear_to_origin, self.bumper_offset = wheelbase, rear_to_origin, bumper_offset
         self.max_steer, self.slow_radius, self.min_speed = max_steer, slow_radius, min_speed
-        self.start: Optional[tuple[float, float]] = None
+        self.start: tuple[float, float] | None = None
         self.status = "idle"
 
     def reset(self, obs: Observation) -> None:
@@ -150,6 +177,7 @@ class PurePursuitPush:
         self.status = "push"
         return max(speed, self.min_speed), steer
 
+
 class StopController:
     """Always (0, 0): for dry runs of the link."""
 
@@ -169,7 +197,7 @@ class ControllerUnavailable(RuntimeError):
     """The controller is known by name but cannot be built here: pushjax's dependencies are missing."""
 
 
-def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Controller:
+def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Controller:
     """Builds controller ``name`` with keyword ``params``.
 
     Baselines: ``pure_pursuit``, ``stop``. MPC names (:data:`MPC_NAMES`) are delegated to
@@ -192,7 +220,9 @@ def make_controller(name: str, params: Optional[Mapping[str, Any]] = None) -> Co
                 raise  # a module of this project is missing: a broken install, not a missing dependency
             raise ControllerUnavailable(
                 f"controller.name='{name}' needs pushjax's dependencies ({e.name} is not installed); "
-                f"available now: {', '.join(BASELINES)}") from e
+                f"available now: {', '.join(BASELINES)}"
+            ) from e
         return hardware_controller(name, params)
-    raise ValueError(f"controller.name='{name}' is unknown; expected one of "
-                     f"{', '.join(list(BASELINES) + list(MPC_NAMES))}")
+    raise ValueError(
+        f"controller.name='{name}' is unknown; expected one of {', '.join(list(BASELINES) + list(MPC_NAMES))}"
+    )

@@ -22,7 +22,6 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import Optional
 
 from hardware import udp
 
@@ -53,8 +52,14 @@ class Faults:
 class FaultProxy:
     """Runs in a daemon thread between :meth:`start` and :meth:`stop` (or for ``max_duration`` s)."""
 
-    def __init__(self, upstream: tuple[str, int], faults: Faults = Faults(), seed: int = 0,
-                 listen: tuple[str, int] = (udp.LOOPBACK, 0), max_duration: float = 120.0):
+    def __init__(
+        self,
+        upstream: tuple[str, int],
+        faults: Faults = Faults(),
+        seed: int = 0,
+        listen: tuple[str, int] = (udp.LOOPBACK, 0),
+        max_duration: float = 120.0,
+    ):
         faults.check()
         for host in (upstream[0], listen[0]):
             if not udp.is_loopback(host):
@@ -69,10 +74,10 @@ class FaultProxy:
         self._queue: list = []
         self._order = itertools.count()
         self._stop = threading.Event()
-        self._thread: Optional[threading.Thread] = None
+        self._thread: threading.Thread | None = None
         self.counts: Counter = Counter()
 
-    def start(self) -> "FaultProxy":
+    def start(self) -> FaultProxy:
         self._thread = threading.Thread(target=self._run, name="fault-proxy", daemon=True)
         self._thread.start()
         return self

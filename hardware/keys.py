@@ -7,7 +7,6 @@ import os
 import re
 import stat
 from pathlib import Path
-from typing import Optional
 
 MIN_KEY_BYTES = 16
 
@@ -33,15 +32,19 @@ def _shown(value: str) -> str:
     variable name belongs: one long word of key characters mixing letters and digits, with no '.'
     and no existing directory above it."""
     word = re.sub(r"[/+=_-]", "", value)
-    keylike = (len(value) >= MIN_KEY_BYTES and "." not in value and word.isalnum()
-               and any(c.isdigit() for c in word) and any(c.isalpha() for c in word))
+    keylike = (
+        len(value) >= MIN_KEY_BYTES
+        and "." not in value
+        and word.isalnum()
+        and any(c.isdigit() for c in word)
+        and any(c.isalpha() for c in word)
+    )
     if keylike and "/" in value and Path(value).parent.is_dir():
         keylike = False  # a real directory: a path with a mistyped file name
     return f"({len(value)} characters, not shown: it looks like a key itself)" if keylike else f"'{value}'"
 
 
-def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
-             field: str = "key") -> Optional[bytes]:
+def load_key(key_file: str | None = None, key_env: str | None = None, field: str = "key") -> bytes | None:
     """The key bytes, or ``None`` when neither source is configured (unauthenticated link).
 
     ``key_file``: path of a file whose content (surrounding whitespace stripped) is the key; on POSIX
@@ -52,8 +55,10 @@ def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
     """
     for name, value in (("key_file", key_file), ("key_env", key_env)):
         if value is not None and not (isinstance(value, str) and value.strip()):
-            raise KeyConfigError(f"{field}.{name}: {value!r} is empty or not a string; omit it or set it "
-                                 f"to null for an unauthenticated link")
+            raise KeyConfigError(
+                f"{field}.{name}: {value!r} is empty or not a string; omit it or set it "
+                f"to null for an unauthenticated link"
+            )
     if key_file and key_env:
         raise KeyConfigError(f"{field}: give key_file or key_env, not both")
     if key_file:
@@ -62,8 +67,10 @@ def load_key(key_file: Optional[str] = None, key_env: Optional[str] = None,
             raise KeyConfigError(f"{field}.key_file: no such file {_shown(key_file)}")
         mode = path.stat().st_mode
         if os.name == "posix" and mode & (stat.S_IRWXG | stat.S_IRWXO):
-            raise KeyConfigError(f"{field}.key_file {_shown(key_file)} is open to group or others (mode "
-                                 f"{stat.S_IMODE(mode):o}); restrict it with chmod 600")
+            raise KeyConfigError(
+                f"{field}.key_file {_shown(key_file)} is open to group or others (mode "
+                f"{stat.S_IMODE(mode):o}); restrict it with chmod 600"
+            )
         try:
             key = path.read_bytes().strip()
         except OSError as e:

@@ -7,8 +7,6 @@ never imports hardware.
 
 from __future__ import annotations
 
-from typing import Optional
-
 import numpy as np
 
 from hardware.controllers import PushMonitor
@@ -32,7 +30,7 @@ class HardwareMPC:
     while pushing it is ``push``, or ``no_finite_rollout`` when the MPC found no finite candidate.
     """
 
-    def __init__(self, mpc: MPC, path: Optional[np.ndarray] = None, monitor=None):
+    def __init__(self, mpc: MPC, path: np.ndarray | None = None, monitor=None):
         if path is not None:
             Reference.from_points(path)  # a bad path fails here, not at the loop's first cycle
         self.mpc, self.path = mpc, path
@@ -67,15 +65,14 @@ class HardwareMPC:
         car = np.asarray(obs.car, float)
         rel = _relative(car, np.asarray(obs.block, float))
         prev = np.asarray(getattr(obs, "prev_command", (0.0, 0.0)) or (0.0, 0.0), dtype=float)
-        self.rel = np.concatenate([self.rel, rel[None]])[-self.n:]
-        self.ctl = np.concatenate([self.ctl, prev[None]])[-(self.n - 1):] if self.n > 1 else np.zeros((0, 2))
+        self.rel = np.concatenate([self.rel, rel[None]])[-self.n :]
+        self.ctl = np.concatenate([self.ctl, prev[None]])[-(self.n - 1) :] if self.n > 1 else np.zeros((0, 2))
         history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
         command, self.state, info = self.mpc.step(self.state, history, self.reference)
         command = np.asarray(command, dtype=float)
         # Only a stop can mean "no finite rollout": read that flag from the device only then.
         self.status = "no_finite_rollout" if command[0] == 0.0 and bool(info.stopped) else "push"
         return float(command[0]), float(command[1])
-
 
     def _near_end(self) -> bool:
         """Whether the MPC's progress along the path has come near its end (read from the device
@@ -87,8 +84,7 @@ def _relative(car: np.ndarray, block: np.ndarray) -> np.ndarray:
     """Block pose in the car frame, in NumPy (host side of the control loop)."""
     c, s = np.cos(car[2]), np.sin(car[2])
     d = block[:2] - car[:2]
-    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1],
-                     (block[2] - car[2] + np.pi) % (2 * np.pi) - np.pi])
+    return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], (block[2] - car[2] + np.pi) % (2 * np.pi) - np.pi])
 
 
 def hardware_controller(name: str, params: dict):
@@ -101,18 +97,25 @@ def hardware_controller(name: str, params: dict):
     if isinstance(given, dict):
         given = [f"{k}={v}" for k, v in given.items()]
     elif not (isinstance(given, (list, tuple)) and all(isinstance(o, str) for o in given)):
-        raise ConfigError(f"controller params 'set' must map fields to values ({{\"mpc.samples\": 64}}) or list "
-                          f"\"field=value\" strings, got {given!r}")
+        raise ConfigError(
+            f"controller params 'set' must map fields to values ({{\"mpc.samples\": 64}}) or list "
+            f'"field=value" strings, got {given!r}'
+        )
     # The onboard loop sends every command off the device: read it from pinned host memory.
     overrides = ["mpc.command_on_host=true"] + list(given)
     settings = config_lib.override(Settings(), overrides)
     path, model_dir = params.pop("path", None), params.pop("model_dir", None)
     ends = {k: params.pop(k) for k in ("goal_tolerance", "lost_distance", "lost_lateral") if k in params}
     if params:
-        raise ConfigError(f"unknown controller params {sorted(params)}; known: set, model_dir, path, "
-                          f"goal_tolerance, lost_distance, lost_lateral")
-    monitor = PushMonitor(**{"goal_tolerance": settings.run.goal_tolerance, **ends},
-                          bumper_offset=settings.scene.bumper_offset, owner=name)
-    model_name = name[len("mpc_"):] if name.startswith("mpc_") else name
+        raise ConfigError(
+            f"unknown controller params {sorted(params)}; known: set, model_dir, path, "
+            f"goal_tolerance, lost_distance, lost_lateral"
+        )
+    monitor = PushMonitor(
+        **{"goal_tolerance": settings.run.goal_tolerance, **ends},
+        bumper_offset=settings.scene.bumper_offset,
+        owner=name,
+    )
+    model_name = name[len("mpc_") :] if name.startswith("mpc_") else name
     mpc = build_mpc(settings, model_name, model_dir)
     return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor)

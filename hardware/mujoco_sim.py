@@ -12,8 +12,8 @@ body twist ``(v, b omega, omega)`` with ``omega = v tan(phi) / L``.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Optional, Sequence
 
 import numpy as np
 
@@ -45,15 +45,22 @@ class MujocoSim:
     on a free joint or on planar joints (block_x, block_y, block_z, block_yaw), and with the wheeled
     or the planar car."""
 
-    def __init__(self, mjcf: str | Path, car_pose: Optional[Sequence[float]] = None,
-                 block_pose: Optional[Sequence[float]] = None, wheelbase: float = WHEELBASE,
-                 track: float = TRACK, rear_to_origin: float = REAR_TO_ORIGIN):
+    def __init__(
+        self,
+        mjcf: str | Path,
+        car_pose: Sequence[float] | None = None,
+        block_pose: Sequence[float] | None = None,
+        wheelbase: float = WHEELBASE,
+        track: float = TRACK,
+        rear_to_origin: float = REAR_TO_ORIGIN,
+    ):
         import mujoco  # imported here so the rest of hardware never needs it
 
         path = Path(mjcf)
         if not path.is_file():
-            raise FileNotFoundError(f"mjcf: no such scene file '{mjcf}' (write one with "
-                                    f"`pushjax scene --out FILE.xml`)")
+            raise FileNotFoundError(
+                f"mjcf: no such scene file '{mjcf}' (write one with `pushjax scene --out FILE.xml`)"
+            )
         self._mj = mujoco
         self.model = mujoco.MjModel.from_xml_path(str(path))
         self.data = mujoco.MjData(self.model)
@@ -64,8 +71,10 @@ class MujocoSim:
         elif names[:3] == ["vx", "vy", "yaw_rate"]:
             self.kind = "planar"
         else:
-            raise ValueError(f"mjcf: actuators {names} are neither the wheeled (steer_left, steer_right, "
-                             f"throttle) nor the planar (vx, vy, yaw_rate) car")
+            raise ValueError(
+                f"mjcf: actuators {names} are neither the wheeled (steer_left, steer_right, "
+                f"throttle) nor the planar (vx, vy, yaw_rate) car"
+            )
         self._car = self.model.body("car").id
         self._block = self.model.body("block").id
         self.speed = 0.0
@@ -78,7 +87,7 @@ class MujocoSim:
         self._place(car_pose, block_pose)
         mujoco.mj_forward(self.model, self.data)
 
-    def _adr(self, name: str) -> Optional[int]:
+    def _adr(self, name: str) -> int | None:
         try:
             return int(self.model.joint(name).qposadr[0])
         except KeyError:
@@ -114,8 +123,8 @@ class MujocoSim:
         x, y, th = (float(v) for v in car_pose)
         free = self._adr("car")
         if free is not None:
-            qpos[free:free + 2] = (x, y)
-            qpos[free + 3:free + 7] = _quat_z(th)
+            qpos[free : free + 2] = (x, y)
+            qpos[free + 3 : free + 7] = _quat_z(th)
         else:
             for name, v in (("car_x", x), ("car_y", y), ("car_yaw", th)):
                 qpos[self._adr(name)] = v
@@ -123,8 +132,8 @@ class MujocoSim:
         z = self._block_rest_z()
         free = self._adr("block")
         if free is not None:
-            qpos[free:free + 3] = (x, y, z)
-            qpos[free + 3:free + 7] = _quat_z(th)
+            qpos[free : free + 3] = (x, y, z)
+            qpos[free + 3 : free + 7] = _quat_z(th)
         else:
             for name, v in (("block_x", x), ("block_y", y), ("block_z", z), ("block_yaw", th)):
                 adr = self._adr(name)

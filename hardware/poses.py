@@ -9,7 +9,7 @@ import dataclasses
 import math
 import time
 from collections import Counter
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 from hardware import protocol, udp
 from hardware.confio import in_range, require_key_off_loopback
@@ -33,8 +33,15 @@ class MocapSource:
     pose must go stale). Like the car, it refuses a non-loopback ``bind`` without a key unless
     ``allow_unauthenticated``: anyone on the network could otherwise steer the loop with fake poses."""
 
-    def __init__(self, bind: str = udp.LOOPBACK, port: int = 47040, fd: Optional[int] = None,
-                 key: Optional[bytes] = None, max_age: float = 0.1, allow_unauthenticated: bool = False):
+    def __init__(
+        self,
+        bind: str = udp.LOOPBACK,
+        port: int = 47040,
+        fd: int | None = None,
+        key: bytes | None = None,
+        max_age: float = 0.1,
+        allow_unauthenticated: bool = False,
+    ):
         in_range("source.max_age", max_age, 0.0, 10.0, lo_open=True)
         check_key_bytes(key)
         if fd is None:
@@ -43,8 +50,9 @@ class MocapSource:
         self.sock = udp.bind_udp(bind, port, fd)
         if fd is not None:  # an inherited socket (systemd listens on every address by default)
             try:
-                require_key_off_loopback("source.fd", self.sock.getsockname()[0], key is not None,
-                                         allow_unauthenticated)
+                require_key_off_loopback(
+                    "source.fd", self.sock.getsockname()[0], key is not None, allow_unauthenticated
+                )
             except BaseException:
                 self.sock.close()
                 raise
@@ -52,10 +60,10 @@ class MocapSource:
         self._key = key
         self.max_age = max_age
         self._last_seq = -1
-        self.latest: Optional[PoseSample] = None
+        self.latest: PoseSample | None = None
         self.counts: Counter = Counter()
 
-    def read(self, wall_now: float) -> Optional[PoseSample]:
+    def read(self, wall_now: float) -> PoseSample | None:
         for data in udp.drain(self.sock):
             d = protocol.decode_pose(data, self._key)
             if not d.ok:
@@ -84,13 +92,12 @@ class SimSource:
     """An in-process CPU MuJoCo scene stepped in lockstep with the loop (a dry run without the car
     process): commands go straight to the simulator, which advances ``period`` s per cycle."""
 
-    def __init__(self, mjcf: str, car_pose: Optional[Sequence[float]] = None,
-                 block_pose: Optional[Sequence[float]] = None):
+    def __init__(self, mjcf: str, car_pose: Sequence[float] | None = None, block_pose: Sequence[float] | None = None):
         from hardware.mujoco_sim import MujocoSim
 
         self.sim = MujocoSim(mjcf, car_pose, block_pose)
 
-    def read(self, wall_now: float) -> Optional[PoseSample]:
+    def read(self, wall_now: float) -> PoseSample | None:
         car, block = self.sim.poses()
         return PoseSample(wall_now, car, block)
 
@@ -117,8 +124,7 @@ class SimSink:
         pass
 
 
-def wait_for_pose(source, timeout: float, poll: float = 0.005,
-                  running=lambda: True) -> Optional[PoseSample]:
+def wait_for_pose(source, timeout: float, poll: float = 0.005, running=lambda: True) -> PoseSample | None:
     """Polls ``source`` until a fresh pose arrives, ``timeout`` s pass, or ``running()`` turns false
     (a signal asked the program to stop)."""
     end = time.monotonic() + timeout

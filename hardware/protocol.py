@@ -22,7 +22,6 @@ import dataclasses
 import hashlib
 import hmac
 import struct
-from typing import Optional, Union
 
 from hardware.keys import check_key_bytes
 
@@ -31,7 +30,7 @@ COMMAND_MAGIC = b"PJXC"
 POSE_MAGIC = b"PJXP"
 
 FLAG_AUTH = 0x01  # a 32-byte HMAC-SHA256 tag follows the body
-FLAG_ARM = 0x02   # the sender asks the car to (re-)arm; honoured only on an accepted packet
+FLAG_ARM = 0x02  # the sender asks the car to (re-)arm; honoured only on an accepted packet
 FLAG_STOP = 0x04  # the sender asks for a stop that stays latched until the next arm
 KNOWN_FLAGS = FLAG_AUTH | FLAG_ARM | FLAG_STOP
 
@@ -41,11 +40,21 @@ _COMMAND_BODY = struct.Struct("<Qddd")
 _POSE_BODY = struct.Struct("<Qd6d")
 COMMAND_BYTES = _HEADER.size + _COMMAND_BODY.size
 POSE_BYTES = _HEADER.size + _POSE_BODY.size
-MAX_SEQ = 2 ** 64 - 1
+MAX_SEQ = 2**64 - 1
 
 OK = "ok"
-REASONS = ("ok", "not_bytes", "bad_length", "bad_magic", "bad_version", "bad_reserved", "bad_flags",
-           "auth_missing", "auth_unexpected", "auth_bad")
+REASONS = (
+    "ok",
+    "not_bytes",
+    "bad_length",
+    "bad_magic",
+    "bad_version",
+    "bad_reserved",
+    "bad_flags",
+    "auth_missing",
+    "auth_unexpected",
+    "auth_bad",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,7 +93,7 @@ class Pose:
 class Decoded:
     """Result of decoding: ``packet`` is ``None`` unless ``reason == "ok"``."""
 
-    packet: Optional[Union[Command, Pose]]
+    packet: Command | Pose | None
     reason: str
 
     @property
@@ -97,7 +106,7 @@ def _check_seq(seq: int) -> None:
         raise ValueError(f"seq={seq!r} must be an integer in [0, 2**64 - 1]")
 
 
-def _seal(header_flags: int, magic: bytes, body: bytes, key: Optional[bytes]) -> bytes:
+def _seal(header_flags: int, magic: bytes, body: bytes, key: bytes | None) -> bytes:
     check_key_bytes(key)
     if header_flags & ~KNOWN_FLAGS:
         raise ValueError(f"flags={header_flags:#x} holds unknown bits; known bits {KNOWN_FLAGS:#x}")
@@ -108,7 +117,7 @@ def _seal(header_flags: int, magic: bytes, body: bytes, key: Optional[bytes]) ->
     return data
 
 
-def encode_command(cmd: Command, key: Optional[bytes] = None) -> bytes:
+def encode_command(cmd: Command, key: bytes | None = None) -> bytes:
     """Bytes of ``cmd``; tagged with HMAC-SHA256 under ``key`` when one is given. Non-finite speed or
     steer values are encoded as they are (the receiver must reject them), so tests can send them."""
     _check_seq(cmd.seq)
@@ -116,17 +125,16 @@ def encode_command(cmd: Command, key: Optional[bytes] = None) -> bytes:
     return _seal(cmd.flags, COMMAND_MAGIC, body, key)
 
 
-def encode_pose(pose: Pose, key: Optional[bytes] = None) -> bytes:
+def encode_pose(pose: Pose, key: bytes | None = None) -> bytes:
     """Bytes of ``pose``; tagged with HMAC-SHA256 under ``key`` when one is given."""
     _check_seq(pose.seq)
     if len(pose.car) != 3 or len(pose.block) != 3:
         raise ValueError("pose.car and pose.block must each hold (x, y, theta)")
-    body = _POSE_BODY.pack(pose.seq, float(pose.time), *(float(v) for v in pose.car),
-                           *(float(v) for v in pose.block))
+    body = _POSE_BODY.pack(pose.seq, float(pose.time), *(float(v) for v in pose.car), *(float(v) for v in pose.block))
     return _seal(pose.flags, POSE_MAGIC, body, key)
 
 
-def _open(data, magic: bytes, size: int, key: Optional[bytes]) -> tuple[Optional[bytes], int, str]:
+def _open(data, magic: bytes, size: int, key: bytes | None) -> tuple[bytes | None, int, str]:
     """Checks the header and the tag; returns (body bytes, flags, reason)."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
         return None, 0, "not_bytes"
@@ -154,10 +162,10 @@ def _open(data, magic: bytes, size: int, key: Optional[bytes]) -> tuple[Optional
         want = hmac.new(bytes(key), data[:size], hashlib.sha256).digest()
         if not hmac.compare_digest(want, data[size:]):
             return None, 0, "auth_bad"
-    return data[_HEADER.size:size], flags, OK
+    return data[_HEADER.size : size], flags, OK
 
 
-def decode_command(data, key: Optional[bytes] = None) -> Decoded:
+def decode_command(data, key: bytes | None = None) -> Decoded:
     """Parses a command packet. With ``key`` the tag is required and checked (constant time); without
     a key a tagged packet is refused (``auth_unexpected``: the two ends are configured differently)."""
     try:
@@ -170,7 +178,7 @@ def decode_command(data, key: Optional[bytes] = None) -> Decoded:
         return Decoded(None, "bad_length")
 
 
-def decode_pose(data, key: Optional[bytes] = None) -> Decoded:
+def decode_pose(data, key: bytes | None = None) -> Decoded:
     """Parses a motion-capture pose packet; same authentication rules as :func:`decode_command`."""
     try:
         body, flags, reason = _open(data, POSE_MAGIC, POSE_BYTES, key)

@@ -18,9 +18,10 @@ Per output tick (:meth:`Receiver.tick`): when armed and the watchdog has expired
 it outputs a stop and stays stopped (latched) until re-armed: locally by :meth:`rearm`, or by a new
 sender session, i.e. an accepted ``FLAG_STOP`` packet (which disarms) followed by one carrying
 ``FLAG_ARM``. ``FLAG_ARM`` alone does not lift a trip, so a sender that stalls while it still sends
-its arming packets cannot re-arm the car it just tripped. Otherwise the output moves toward the target under the slew limits
-(``max_accel`` m/s^2, ``max_steer_rate`` rad/s). A stop (disarmed, tripped, or ``FLAG_STOP``) sets the
-speed to 0 at once, without slew (braking is the motor controller's job), and holds the steering.
+its arming packets cannot re-arm the car it just tripped. Otherwise the output moves toward the
+target under the slew limits (``max_accel`` m/s^2, ``max_steer_rate`` rad/s). A stop (disarmed,
+tripped, or ``FLAG_STOP``) sets the speed to 0 at once, without slew (braking is the motor
+controller's job), and holds the steering.
 
 States: ``disarmed`` (start, or after a stop packet), ``armed``, ``tripped`` (watchdog latched).
 ``FLAG_ARM`` arms from ``disarmed`` only. Re-arming never bypasses the checks: it takes an accepted
@@ -32,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections import Counter
-from typing import Optional
 
 from hardware import protocol
 from hardware.confio import in_range, require
@@ -60,13 +60,19 @@ class ReceiverConfig:
         in_range(f"{path}timeout", self.timeout, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_age", self.max_age, 0.0, 10.0, lo_open=True)
         in_range(f"{path}max_future", self.max_future, 0.0, 10.0)
-        require(self.max_age < self.timeout, f"{path}max_age",
-                f"{self.max_age!r} s must be below timeout={self.timeout!r} s: an accepted packet that "
-                f"old would already have expired")
+        require(
+            self.max_age < self.timeout,
+            f"{path}max_age",
+            f"{self.max_age!r} s must be below timeout={self.timeout!r} s: an accepted packet that "
+            f"old would already have expired",
+        )
         # A send time up to max_future ahead counts as age 0, so a command may drive the car for up
         # to timeout + max_future s after it was sent: keep the skew allowance inside the timeout.
-        require(self.max_age + self.max_future < self.timeout, f"{path}max_future",
-                f"{self.max_future!r} s plus max_age={self.max_age!r} s must be below timeout={self.timeout!r} s")
+        require(
+            self.max_age + self.max_future < self.timeout,
+            f"{path}max_future",
+            f"{self.max_future!r} s plus max_age={self.max_age!r} s must be below timeout={self.timeout!r} s",
+        )
         self.limits.check(f"{path}limits.")
 
 
@@ -85,26 +91,26 @@ class Verdict:
 
     accepted: bool
     reason: str
-    command: Optional[protocol.Command] = None
+    command: protocol.Command | None = None
 
 
 class Receiver:
     """State machine of the car side. Times: ``mono`` s of a monotonic clock (watchdog, slew);
     ``wall`` s of the wall clock, comparable with the sender's ``send_time`` (freshness)."""
 
-    def __init__(self, config: ReceiverConfig = ReceiverConfig(), key: Optional[bytes] = None):
+    def __init__(self, config: ReceiverConfig = ReceiverConfig(), key: bytes | None = None):
         config.check()  # also when built in Python, not from JSON: a NaN timeout would never trip
         check_key_bytes(key)  # also here: code building a Receiver need not come through load_key
         self.config = config
         self._key = key
         self.state = DISARMED
-        self.last_seq: Optional[int] = None
+        self.last_seq: int | None = None
         self.target_speed = 0.0
         self.target_steer = 0.0
         self.speed = 0.0
         self.steer = 0.0
         self._deadline = -math.inf  # mono time at which the last accepted command expires
-        self._last_tick: Optional[float] = None
+        self._last_tick: float | None = None
         self._arm_next = False
         self.counts: Counter = Counter()
         self.trips = 0

@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Optional
 
 from hardware import protocol, udp
 from hardware.keys import load_key
@@ -37,11 +36,15 @@ class CommandSender:
 
     MAX_ARM_PACKETS = 1000
 
-    def __init__(self, host: str, port: int, key: Optional[bytes] = None, arm_packets: int = 10,
-                 seq_start: Optional[int] = None):
+    def __init__(
+        self, host: str, port: int, key: bytes | None = None, arm_packets: int = 10, seq_start: int | None = None
+    ):
         udp.check_port("port", port)
-        if not (isinstance(arm_packets, int) and not isinstance(arm_packets, bool)
-                and 0 <= arm_packets <= self.MAX_ARM_PACKETS):
+        if not (
+            isinstance(arm_packets, int)
+            and not isinstance(arm_packets, bool)
+            and 0 <= arm_packets <= self.MAX_ARM_PACKETS
+        ):
             raise ValueError(f"arm_packets={arm_packets!r} must be an integer in [0, {self.MAX_ARM_PACKETS}]")
         self._addr = (host, int(port))
         self._key = key
@@ -51,7 +54,7 @@ class CommandSender:
         self._opened = arm_packets == 0  # a session that never arms sends no opening stop
         self.sent = 0
 
-    def packet(self, speed: float, steer: float, stop: bool = False, send_time: Optional[float] = None) -> bytes:
+    def packet(self, speed: float, steer: float, stop: bool = False, send_time: float | None = None) -> bytes:
         """The next packet's bytes (advances the sequence number)."""
         self.seq += 1
         flags = protocol.FLAG_STOP if stop else 0
@@ -86,14 +89,14 @@ class CommandSender:
 class PoseSender:
     """Encodes and sends motion-capture pose packets to ``host:port``."""
 
-    def __init__(self, host: str, port: int, key: Optional[bytes] = None):
+    def __init__(self, host: str, port: int, key: bytes | None = None):
         udp.check_port("port", port)
         self._addr = (host, int(port))
         self._key = key
         self._sock = udp.sender_socket()
         self.seq = time_seq()
 
-    def send(self, car, block, t: Optional[float] = None) -> bool:
+    def send(self, car, block, t: float | None = None) -> bool:
         self.seq += 1
         pose = protocol.Pose(self.seq, time.time() if t is None else t, tuple(car), tuple(block))
         return udp.send(self._sock, protocol.encode_pose(pose, self._key), self._addr)

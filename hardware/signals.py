@@ -5,10 +5,11 @@ terminal's Ctrl-\\ SIGQUIT, and their default action would kill the process mid-
 from __future__ import annotations
 
 import signal
-from typing import Callable
+from collections.abc import Callable
 
-STOP_SIGNALS = tuple(getattr(signal, name) for name in ("SIGTERM", "SIGINT", "SIGHUP", "SIGQUIT")
-                     if hasattr(signal, name))
+STOP_SIGNALS = tuple(
+    getattr(signal, name) for name in ("SIGTERM", "SIGINT", "SIGHUP", "SIGQUIT") if hasattr(signal, name)
+)
 
 
 def on_stop_signals(handler: Callable[[], None]) -> None:

@@ -19,7 +19,6 @@ import signal
 import sys
 import threading
 import time
-from typing import Optional
 
 from hardware import confio, protocol, udp
 from hardware.keys import load_key
@@ -31,14 +30,13 @@ class RealtimeSim:
     """Steps a :class:`hardware.mujoco_sim.MujocoSim` so its time follows a monotonic clock and
     publishes poses every ``1 / publish_hz`` s through ``publisher`` (if any). Thread-safe."""
 
-    def __init__(self, sim, publisher: Optional[PoseSender] = None, publish_hz: float = 100.0,
-                 max_lag: float = 0.1):
+    def __init__(self, sim, publisher: PoseSender | None = None, publish_hz: float = 100.0, max_lag: float = 0.1):
         self.sim = sim
         self.publisher = publisher
         self.publish_period = 1.0 / publish_hz
         self.max_lag = max_lag
         self._lock = threading.Lock()
-        self._t0: Optional[float] = None
+        self._t0: float | None = None
         self._next_publish = 0.0
         self.dropped_time = 0.0  # s of wall time skipped because the machine could not keep up
 
@@ -77,20 +75,22 @@ class SimulatorConfig:
     ``mocap_host``/``mocap_port``: where poses go (None: not published); ``publish_hz``: pose rate;
     ``duration_s``: run time bound, s; ``car_pose``/``block_pose``: start poses (x m, y m, theta rad)."""
 
-    mjcf: Optional[str] = None
+    mjcf: str | None = None
     bind: str = udp.LOOPBACK
     port: int = 0
     mocap_host: str = udp.LOOPBACK
-    mocap_port: Optional[int] = None
-    mocap_key_file: Optional[str] = None
-    mocap_key_env: Optional[str] = None
+    mocap_port: int | None = None
+    mocap_key_file: str | None = None
+    mocap_key_env: str | None = None
     publish_hz: float = 100.0
     duration_s: float = 60.0
-    car_pose: Optional[tuple[float, float, float]] = None
-    block_pose: Optional[tuple[float, float, float]] = None
+    car_pose: tuple[float, float, float] | None = None
+    block_pose: tuple[float, float, float] | None = None
 
     def check(self, path: str = "") -> None:
-        confio.require(self.mjcf is not None, f"{path}mjcf", "is required (write one with `pushjax scene --out FILE.xml`)")
+        confio.require(
+            self.mjcf is not None, f"{path}mjcf", "is required (write one with `pushjax scene --out FILE.xml`)"
+        )
         confio.require(udp.is_loopback(self.bind), f"{path}bind", "the simulator listens on loopback only")
         confio.in_range(f"{path}port", self.port, 0, 65535)
         confio.in_range(f"{path}publish_hz", self.publish_hz, 0.0, 2000.0, lo_open=True)
@@ -103,8 +103,7 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
     sim = MujocoSim(cfg.mjcf, cfg.car_pose, cfg.block_pose)
     publisher = None
     if cfg.mocap_port is not None:
-        publisher = PoseSender(cfg.mocap_host, cfg.mocap_port,
-                               load_key(cfg.mocap_key_file, cfg.mocap_key_env, "mocap"))
+        publisher = PoseSender(cfg.mocap_host, cfg.mocap_port, load_key(cfg.mocap_key_file, cfg.mocap_key_env, "mocap"))
     rt = RealtimeSim(sim, publisher, cfg.publish_hz)
     sock = udp.bind_udp(cfg.bind, cfg.port)
     running = [True]
@@ -130,8 +129,14 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
     finally:
         sock.close()
         car, block = rt.poses()
-        result = {"event": "final", "sim_time": sim.time, "car": car, "block": block,
-                  "commands": commands, "dropped_time": rt.dropped_time}
+        result = {
+            "event": "final",
+            "sim_time": sim.time,
+            "car": car,
+            "block": block,
+            "commands": commands,
+            "dropped_time": rt.dropped_time,
+        }
         print(json.dumps(result), file=out, flush=True)
         if publisher is not None:
             publisher.close()

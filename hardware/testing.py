@@ -10,7 +10,6 @@ import subprocess
 import sys
 import threading
 import time
-from typing import Optional
 
 from hardware.adapters.base import Adapter
 
@@ -47,12 +46,18 @@ class Proc:
     """A child Python process (``python -m module ...``) whose stdout JSON lines are collected by a
     reader thread. Always ended by :meth:`kill` (use it in ``finally``)."""
 
-    def __init__(self, args: list[str], env: Optional[dict] = None, pass_fds=()):
+    def __init__(self, args: list[str], env: dict | None = None, pass_fds=()):
         env = {**os.environ, **(env or {})}
         # the child finds this checkout's hardware package even when it is not installed
         env["PYTHONPATH"] = os.pathsep.join(p for p in (_ROOT, env.get("PYTHONPATH")) if p)
-        self.popen = subprocess.Popen([sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True, env=env, pass_fds=pass_fds)
+        self.popen = subprocess.Popen(
+            [sys.executable, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            pass_fds=pass_fds,
+        )
         self.events: list[dict] = []
         self.lines: list[str] = []
         self._cv = threading.Condition()

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import ipaddress
 import socket
-from typing import Optional
 
 LOOPBACK = "127.0.0.1"
 MAX_DATAGRAM = 2048
@@ -26,7 +25,7 @@ def check_port(field: str, port) -> None:
         raise ValueError(f"{field}={port!r} must be a UDP port, an integer in [0, 65535]")
 
 
-def bind_udp(host: str = LOOPBACK, port: int = 0, fd: Optional[int] = None) -> socket.socket:
+def bind_udp(host: str = LOOPBACK, port: int = 0, fd: int | None = None) -> socket.socket:
     """A non-blocking UDP socket bound to ``host:port`` (port 0: the OS picks one), or the already
     bound socket inherited as file descriptor ``fd`` (socket activation; tests use it to break the
     cycle of who must know whose port first)."""

@@ -35,8 +35,10 @@ class CarParams(Validated):
 
     def _check(self):
         if self.rear_to_origin > self.wheelbase:
-            raise ConfigError(f"rear_to_origin={self.rear_to_origin} must not exceed "
-                              f"wheelbase={self.wheelbase} (the origin lies between the axles)")
+            raise ConfigError(
+                f"rear_to_origin={self.rear_to_origin} must not exceed "
+                f"wheelbase={self.wheelbase} (the origin lies between the axles)"
+            )
 
 
 def body_twist(control, params: CarParams = CarParams()):
@@ -62,9 +64,10 @@ def step_euler(pose, control, dt, params: CarParams = CarParams()):
     vx, vy, w = jnp.moveaxis(body_twist(control, params), -1, 0)
     th = pose[..., 2]
     c, s = jnp.cos(th), jnp.sin(th)
-    return jnp.stack([pose[..., 0] + (c * vx - s * vy) * dt,
-                      pose[..., 1] + (s * vx + c * vy) * dt,
-                      se2.wrap_angle(th + w * dt)], axis=-1)
+    return jnp.stack(
+        [pose[..., 0] + (c * vx - s * vy) * dt, pose[..., 1] + (s * vx + c * vy) * dt, se2.wrap_angle(th + w * dt)],
+        axis=-1,
+    )
 
 
 def rollout(pose, controls, dt, params: CarParams = CarParams(), exact: bool = True):

@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -56,13 +56,21 @@ class RunConfig(Validated):
     path: str = param("semicircle:5", doc="straight:L | semicircle:R | s-turn:R | left-turn:R | file:PATH.json")
     offset: float = param(0.0, lo=-0.2, hi=0.2, doc="initial lateral displacement of the block, m")
     goal_tolerance: float = param(0.03, lo=0.0, lo_open=True, doc="m")
-    max_time: Optional[float] = param(None, lo=0.0, lo_open=True,
-                                      doc="s, of each push (with run.recover, of each replanned push too); "
-                                      "None: twice the push's path length at the MPC speed plus 5 s")
+    max_time: float | None = param(
+        None,
+        lo=0.0,
+        lo_open=True,
+        doc="s, of each push (with run.recover, of each replanned push too); "
+        "None: twice the push's path length at the MPC speed plus 5 s",
+    )
     chunk: int = param(50, lo=1, doc="control periods per device call")
-    model_dir: Optional[str] = param(None, doc="checkpoint of a learned model (default: the shipped one)")
-    recover: int = param(0, lo=0, hi=10, doc="when the block is lost: re-approach, replan and push again, "
-                                           "at most this many times (pushjax.recovery)")
+    model_dir: str | None = param(None, doc="checkpoint of a learned model (default: the shipped one)")
+    recover: int = param(
+        0,
+        lo=0,
+        hi=10,
+        doc="when the block is lost: re-approach, replan and push again, at most this many times (pushjax.recovery)",
+    )
 
 
 # name: (lower bound, lower bound open, upper bound, what it is)
@@ -74,7 +82,7 @@ _FIELDS = {
     "mass_scale": (0.0, True, 100.0, "block mass (and inertia) multiplier"),
     "noise_xy": (0.0, False, 1.0, "std of the observed block x and y, m"),
     "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
-    "seed": (0, False, 2 ** 31 - 1, "seed of the observation noise"),
+    "seed": (0, False, 2**31 - 1, "seed of the observation noise"),
 }
 VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
 PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
@@ -94,14 +102,14 @@ class Variations:
     seed and the period only, not on its place in the batch).
     """
 
-    offset: Optional[Sequence[float]] = None
-    heading: Optional[Sequence[float]] = None
-    friction_block_ground: Optional[Sequence[float]] = None
-    friction_block_bumper: Optional[Sequence[float]] = None
-    mass_scale: Optional[Sequence[float]] = None
-    noise_xy: Optional[Sequence[float]] = None
-    noise_yaw: Optional[Sequence[float]] = None
-    seed: Optional[Sequence[int]] = None
+    offset: Sequence[float] | None = None
+    heading: Sequence[float] | None = None
+    friction_block_ground: Sequence[float] | None = None
+    friction_block_bumper: Sequence[float] | None = None
+    mass_scale: Sequence[float] | None = None
+    noise_xy: Sequence[float] | None = None
+    noise_yaw: Sequence[float] | None = None
+    seed: Sequence[int] | None = None
 
     def __post_init__(self):
         sizes = {}
@@ -111,8 +119,9 @@ class Variations:
                 continue
             a = np.asarray(raw)
             if a.ndim != 1 or a.size == 0:
-                raise ValueError(f"Variations.{name} must be a non-empty 1-D sequence (one value per loop), "
-                                 f"got shape {a.shape}")
+                raise ValueError(
+                    f"Variations.{name} must be a non-empty 1-D sequence (one value per loop), got shape {a.shape}"
+                )
             if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
                 raise ValueError(f"Variations.{name} must hold numbers ({what}), got dtype {a.dtype}")
             if name == "seed" and not (np.issubdtype(a.dtype, np.integer) or np.all(a == np.round(a))):
@@ -150,7 +159,7 @@ class Variations:
         return [{f: getattr(self, f)[i] for f in given} for i in range(self.size)]
 
     @classmethod
-    def from_rows(cls, rows: Sequence[dict]) -> "Variations":
+    def from_rows(cls, rows: Sequence[dict]) -> Variations:
         """From one dict per loop; a field missing from some rows takes its neutral value there."""
         if not rows:
             raise ValueError("Variations.from_rows needs at least one row")
@@ -168,7 +177,7 @@ class Variations:
         return cls(**out)
 
     @classmethod
-    def grid(cls, **levels: Sequence) -> "Variations":
+    def grid(cls, **levels: Sequence) -> Variations:
         """The full factorial of the given levels, e.g. ``grid(offset=[-0.03, 0.03], mass_scale=[0.5, 2])``
         (4 loops; the first field varies slowest)."""
         names = list(levels)
@@ -179,14 +188,14 @@ class Variations:
 class LoopState(struct.PyTreeNode):
     env: State
     mpc: MPCState
-    rel: jax.Array        # (N, 3) history of observed block poses relative to the car
-    ctl: jax.Array        # (N, 2) controls after each of them (last row unused)
-    length: jax.Array     # () valid history rows
-    done: jax.Array       # ()
-    success: jax.Array    # ()
-    overshot: jax.Array   # () ended because the block passed the goal without reaching it
-    steps: jax.Array      # () control periods taken
-    limit: jax.Array      # () control periods allowed (the loop's time limit)
+    rel: jax.Array  # (N, 3) history of observed block poses relative to the car
+    ctl: jax.Array  # (N, 2) controls after each of them (last row unused)
+    length: jax.Array  # () valid history rows
+    done: jax.Array  # ()
+    success: jax.Array  # ()
+    overshot: jax.Array  # () ended because the block passed the goal without reaching it
+    steps: jax.Array  # () control periods taken
+    limit: jax.Array  # () control periods allowed (the loop's time limit)
     noise_key: jax.Array  # (2,) PRNG key of the observation noise
     noise_std: jax.Array  # (3,) std of the observed block (x m, y m, yaw rad)
 
@@ -194,7 +203,7 @@ class LoopState(struct.PyTreeNode):
 class Record(struct.PyTreeNode):
     car: jax.Array
     block: jax.Array
-    observed: jax.Array   # (3,) block pose the controller saw (block + observation noise)
+    observed: jax.Array  # (3,) block pose the controller saw (block + observation noise)
     slide: jax.Array
     contact: jax.Array
     command: jax.Array
@@ -221,8 +230,14 @@ def _observe(obs, delta, std):
 def _quat_mul(a, b):
     aw, ax, ay, az = a[0], a[1], a[2], a[3]
     bw, bx, by, bz = b[0], b[1], b[2], b[3]
-    return jnp.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                      aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw])
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
 
 
 class ClosedLoop:
@@ -231,23 +246,28 @@ class ClosedLoop:
     ``mesh``: a 1-D device mesh with axis ``batch`` for batched runs (default: every local device).
     """
 
-    def __init__(self, env: PushEnv, mpc: MPC, goal_tolerance: float = 0.03, chunk: int = 50,
-                 mesh: Optional[Mesh] = None):
+    def __init__(self, env: PushEnv, mpc: MPC, goal_tolerance: float = 0.03, chunk: int = 50, mesh: Mesh | None = None):
         self.env, self.mpc = env, mpc
         self.tol, self.chunk = goal_tolerance, chunk
         self.hold = command_hold(mpc.config.control_dt, env.sim.control_dt)
         if chunk % self.hold:
-            raise ValueError(f"chunk={chunk} control periods must be a whole number of MPC calls of "
-                             f"{self.hold} periods each (mpc.control_dt / sim.control_dt)")
+            raise ValueError(
+                f"chunk={chunk} control periods must be a whole number of MPC calls of "
+                f"{self.hold} periods each (mpc.control_dt / sim.control_dt)"
+            )
         if self.hold > 1 and mpc.streaming:
-            raise ValueError("mpc.stream_history feeds one history row per MPC call; with "
-                             f"mpc.control_dt = {self.hold} x sim.control_dt turn it off")
+            raise ValueError(
+                "mpc.stream_history feeds one history row per MPC call; with "
+                f"mpc.control_dt = {self.hold} x sim.control_dt turn it off"
+            )
         self.n_hist = max(1, mpc.model.history_size)
         if self.n_hist > 1 and abs(mpc.model.dt - env.sim.control_dt) > 1e-9:
             # The loop records one history row per sim.control_dt; the model reads rows model.dt apart.
-            raise ConfigError(f"the {mpc.model.name} model reads history rows {mpc.model.dt} s apart (its "
-                              f"training data's control period), but sim.control_dt={env.sim.control_dt} s; "
-                              f"set sim.control_dt={mpc.model.dt} or train on data of that period")
+            raise ConfigError(
+                f"the {mpc.model.name} model reads history rows {mpc.model.dt} s apart (its "
+                f"training data's control period), but sim.control_dt={env.sim.control_dt} s; "
+                f"set sim.control_dt={mpc.model.dt} or train on data of that period"
+            )
         self.uses_sim = getattr(mpc.model, "name", "") == "mjx"
         self.mesh = mesh
         self._chunk = jax.jit(self._chunk_impl)
@@ -256,7 +276,7 @@ class ClosedLoop:
         self._varied = None
         self.last_batch = None  # loops, padded loops and devices of the last batched run
 
-    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0, limit=2 ** 30) -> LoopState:
+    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0, limit=2**30) -> LoopState:
         """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none);
         ``limit``: control periods after which the loop ends (its time limit)."""
         n = self.n_hist
@@ -267,19 +287,31 @@ class ClosedLoop:
         ctl = jnp.zeros((n, 2), jnp.float32)
         length = jnp.ones((), jnp.int32)
         # A streaming MPC gets its carry now, so every period of the scan runs the same program.
-        first = History(block_rel=rel, control=ctl, length=length, car=env_state.obs.car) if self.mpc.streaming else None
-        return LoopState(env=env_state, mpc=self.mpc.init(key, history=first), rel=rel, ctl=ctl,
-                         length=length, done=jnp.zeros((), bool),
-                         success=jnp.zeros((), bool), overshot=jnp.zeros((), bool), steps=jnp.zeros((), jnp.int32),
-                         limit=jnp.asarray(limit, jnp.int32), noise_key=noise_key, noise_std=std)
+        first = (
+            History(block_rel=rel, control=ctl, length=length, car=env_state.obs.car) if self.mpc.streaming else None
+        )
+        return LoopState(
+            env=env_state,
+            mpc=self.mpc.init(key, history=first),
+            rel=rel,
+            ctl=ctl,
+            length=length,
+            done=jnp.zeros((), bool),
+            success=jnp.zeros((), bool),
+            overshot=jnp.zeros((), bool),
+            steps=jnp.zeros((), jnp.int32),
+            limit=jnp.asarray(limit, jnp.int32),
+            noise_key=noise_key,
+            noise_std=std,
+        )
 
     def _shift_block(self, state: State, delta) -> State:
         """The environment state with the block moved by ``delta`` (world x, y, yaw): what an MJX
         oracle controller sees when the observation is noisy."""
         q, a = state.data.qpos, self.env._block_qadr
-        q = q.at[a:a + 2].add(delta[:2])
+        q = q.at[a : a + 2].add(delta[:2])
         if self.env.block_free:
-            q = q.at[a + 3:a + 7].set(_quat_mul(yaw_quat(delta[2]), q[a + 3:a + 7]))
+            q = q.at[a + 3 : a + 7].set(_quat_mul(yaw_quat(delta[2]), q[a + 3 : a + 7]))
         else:
             q = q.at[a + 3].add(delta[2])
         return state.replace(data=state.data.replace(qpos=q))
@@ -289,52 +321,73 @@ class ClosedLoop:
         sim_state = None
         if self.uses_sim:
             now = observation_noise(s.noise_key, s.steps, s.noise_std)
-            sim_state = jax.lax.cond(jnp.all(s.noise_std == 0), lambda: s.env,
-                                     lambda: self._shift_block(s.env, now))
-        history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car,
-                          sim_state=sim_state)
+            sim_state = jax.lax.cond(jnp.all(s.noise_std == 0), lambda: s.env, lambda: self._shift_block(s.env, now))
+        history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car, sim_state=sim_state)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
         if self.hold == 1:  # no inner loop: on a GPU each loop iteration costs a launch round trip
             new, rec = self._apply(env_model, s, command, mpc_state, info, reference)
             return new, jax.tree_util.tree_map(lambda x: x[None], rec)
-        return jax.lax.scan(lambda c, _: self._apply(env_model, c, command, mpc_state, info, reference), s, None,
-                            length=self.hold)
+        return jax.lax.scan(
+            lambda c, _: self._apply(env_model, c, command, mpc_state, info, reference), s, None, length=self.hold
+        )
 
     def _apply(self, env_model, s: LoopState, command, mpc_state, info, reference: Reference):
         """One control period under ``command``: simulate, observe, judge goal and loss, record."""
         # The loop's own time limit governs, not the simulator's episode step limit.
         env_state = self.env._step(env_model, s.env.replace(done=jnp.zeros((), bool)), command)
-        observed, obs_rel = _observe(env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std),
-                                     s.noise_std)
+        observed, obs_rel = _observe(
+            env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std), s.noise_std
+        )
         ctl = jnp.roll(s.ctl.at[-1].set(command), -1, axis=0).at[-1].set(0.0)
         rel = jnp.roll(s.rel, -1, axis=0).at[-1].set(obs_rel)
         # Goal and loss are judged on the true pose, never on the noisy observation.
-        at_goal = (jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol) \
-            & reference.near_end(mpc_state.progress, self.tol)  # not where the path passes its own end
+        at_goal = (jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol) & reference.near_end(
+            mpc_state.progress, self.tol
+        )  # not where the path passes its own end
         lost = env_state.lost != 0
         overshot = _passed_goal(reference, mpc_state.progress, env_state.obs.block[:2], self.tol) & ~at_goal
-        new = LoopState(env=env_state, mpc=mpc_state, rel=rel, ctl=ctl,
-                        length=jnp.minimum(s.length + 1, self.n_hist),
-                        done=at_goal | lost | overshot | (s.steps + 1 >= s.limit), success=at_goal & ~lost,
-                        overshot=overshot & ~lost,
-                        steps=s.steps + 1, limit=s.limit, noise_key=s.noise_key, noise_std=s.noise_std)
+        new = LoopState(
+            env=env_state,
+            mpc=mpc_state,
+            rel=rel,
+            ctl=ctl,
+            length=jnp.minimum(s.length + 1, self.n_hist),
+            done=at_goal | lost | overshot | (s.steps + 1 >= s.limit),
+            success=at_goal & ~lost,
+            overshot=overshot & ~lost,
+            steps=s.steps + 1,
+            limit=s.limit,
+            noise_key=s.noise_key,
+            noise_std=s.noise_std,
+        )
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
-        observed = jnp.where(s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std),
-                                              s.noise_std)[0], observed)
-        rec = Record(car=new.env.obs.car, block=new.env.obs.block, observed=observed, slide=new.env.obs.slide,
-                     contact=new.env.obs.contact, command=command, best_cost=info.best_cost,
-                     stopped=info.stopped, done=new.done)
+        observed = jnp.where(
+            s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std), s.noise_std)[0], observed
+        )
+        rec = Record(
+            car=new.env.obs.car,
+            block=new.env.obs.block,
+            observed=observed,
+            slide=new.env.obs.slide,
+            contact=new.env.obs.contact,
+            command=command,
+            best_cost=info.best_cost,
+            stopped=info.stopped,
+            done=new.done,
+        )
         return new, rec
 
     def _chunk_impl(self, env_model, mpc_params, s: LoopState, reference: Reference):
-        s, rec = jax.lax.scan(lambda c, _: self._period(env_model, mpc_params, c, reference), s, None,
-                              length=self.chunk // self.hold)
+        s, rec = jax.lax.scan(
+            lambda c, _: self._period(env_model, mpc_params, c, reference), s, None, length=self.chunk // self.hold
+        )
         return s, jax.tree_util.tree_map(lambda x: x.reshape((-1,) + x.shape[2:]), rec)
 
     def _chunk_vmapped(self, env_model, varied, mpc_params, s: LoopState, references: Reference, idx):
         """vmap of :meth:`_chunk_impl` over loops; ``varied`` holds the model leaves ``idx`` and
         ``references`` every leaf with a leading loop axis (B, ...); every other leaf of ``env_model``
         is shared."""
+
         def one(leaves, state, reference):
             return self._chunk_impl(_with_leaves(env_model, idx, leaves), mpc_params, state, reference)
 
@@ -346,9 +399,12 @@ class ClosedLoop:
         so derived quantities such as inverse weights follow the new mass)."""
         key = (mu_ground, mu_bumper, mass_scale)
         if key not in self._models:
-            scene = dataclasses.replace(self.env.scene, friction_block_ground=mu_ground,
-                                        friction_block_bumper=mu_bumper,
-                                        block_mass=self.env.scene.block_mass * mass_scale)
+            scene = dataclasses.replace(
+                self.env.scene,
+                friction_block_ground=mu_ground,
+                friction_block_bumper=mu_bumper,
+                block_mass=self.env.scene.block_mass * mass_scale,
+            )
             model = mjx.put_model(mujoco.MjModel.from_xml_string(build_mjcf(scene)))
             leaves, treedef = jax.tree_util.tree_flatten(model)
             if treedef != jax.tree_util.tree_structure(self.env.mjx_model):
@@ -362,19 +418,25 @@ class ClosedLoop:
         (copies of the scene's values where nothing varies), so one compiled program serves them all."""
         if self._varied is None:
             sc = self.env.scene
-            probe = self._model_leaves(sc.friction_block_ground * 0.731 + 0.01,
-                                       sc.friction_block_bumper * 0.617 + 0.02, 1.37)
+            probe = self._model_leaves(
+                sc.friction_block_ground * 0.731 + 0.01, sc.friction_block_bumper * 0.617 + 0.02, 1.37
+            )
             base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
             self._varied = tuple(i for i, b in enumerate(base) if not np.array_equal(probe[i], b))
         return self._varied
 
-    def physics_batch(self, variations: "Variations") -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
+    def physics_batch(self, variations: Variations) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
         """(indices of the MJX model leaves that vary with the block's physics, those leaves per loop,
         stacked (B, ...)). Each distinct (friction, friction, mass) triple is one MuJoCo compile."""
         sc = self.env.scene
-        keys = np.stack([variations.column("friction_block_ground", sc.friction_block_ground),
-                         variations.column("friction_block_bumper", sc.friction_block_bumper),
-                         variations.column("mass_scale", 1.0)], axis=1).astype(np.float64)
+        keys = np.stack(
+            [
+                variations.column("friction_block_ground", sc.friction_block_ground),
+                variations.column("friction_block_bumper", sc.friction_block_bumper),
+                variations.column("mass_scale", 1.0),
+            ],
+            axis=1,
+        ).astype(np.float64)
         uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
         idx = self._varied_leaves()
         base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
@@ -382,17 +444,31 @@ class ClosedLoop:
         for row in uniq:
             leaves = self._model_leaves(*(float(v) for v in row))
             if any(not np.array_equal(leaves[i], b) for i, b in enumerate(base) if i not in idx):
-                raise RuntimeError(f"the physics variation {tuple(row)} changed MJX model leaves outside "
-                                   f"the probed set {idx}")
+                raise RuntimeError(
+                    f"the physics variation {tuple(row)} changed MJX model leaves outside the probed set {idx}"
+                )
             per.append(leaves)
         inverse = np.asarray(inverse).reshape(-1)
         return idx, tuple(np.stack([per[u][i] for u in inverse]) for i in idx)
 
     # ----- running -----------------------------------------------------------------------------
-    def run(self, reference, offset: float = 0.0, heading: float = 0.0, max_time=60.0,
-            mpc_params=None, batch_offsets: Optional[np.ndarray] = None, progress=None,
-            variations: Optional[Variations] = None, noise_xy: float = 0.0, noise_yaw: float = 0.0,
-            noise_seed: int = 0, env_state: Optional[State] = None, env_model=None, stop=None) -> list[dict]:
+    def run(
+        self,
+        reference,
+        offset: float = 0.0,
+        heading: float = 0.0,
+        max_time=60.0,
+        mpc_params=None,
+        batch_offsets: np.ndarray | None = None,
+        progress=None,
+        variations: Variations | None = None,
+        noise_xy: float = 0.0,
+        noise_yaw: float = 0.0,
+        noise_seed: int = 0,
+        env_state: State | None = None,
+        env_model=None,
+        stop=None,
+    ) -> list[dict]:
         """Runs one loop, or one per loop of ``variations`` (or per entry of ``batch_offsets``, all at
         ``heading``), and returns per-loop logs (numpy): ``car, block, observed (T, 3)``, ``slide,
         contact (T,)``, ``command (T, 2)``, ... and ``success``, ``lost``, ``lost_reason``, ``steps``,
@@ -430,15 +506,21 @@ class ClosedLoop:
                     raise ValueError(str(e).replace("Variations.", "").replace("[0]", "")) from None
                 self._check_offsets([offset])
                 env_state = self.env.reset(heading, offset)
-            state = _committed(self.init(env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed,
-                                         limit=int(limits[0])))
+            state = _committed(
+                self.init(
+                    env_state, noise_std=[noise_xy, noise_xy, noise_yaw], noise_seed=noise_seed, limit=int(limits[0])
+                )
+            )
             model = self.env.mjx_model if env_model is None else env_model
-            state, rec = self._loop(lambda s: self._chunk(model, params, s, references[0]), state, int(limits[0]),
-                                    progress, stop)
+            state, rec = self._loop(
+                lambda s: self._chunk(model, params, s, references[0]), state, int(limits[0]), progress, stop
+            )
             return _split_logs(rec, state, None)
         if env_state is not None or env_model is not None:
-            raise ValueError("env_state and env_model apply to a single loop; batched loops start from resets "
-                             "and take their physics from variations")
+            raise ValueError(
+                "env_state and env_model apply to a single loop; batched loops start from resets "
+                "and take their physics from variations"
+            )
         self._check_offsets(variations.column("offset", 0.0))
         return self._run_batch(references, variations, params, limits, progress, stop)
 
@@ -451,17 +533,21 @@ class ClosedLoop:
         if bad.any():
             i = int(np.argmax(bad))
             where = f"offset[{i}]" if offsets.size > 1 else "offset"
-            raise ValueError(f"{where}={offsets[i]:g} m puts the block off the bumper: it must lie within "
-                             f"+-{half:g} m (half of scene.bumper_length={self.env.scene.bumper_length} m)")
+            raise ValueError(
+                f"{where}={offsets[i]:g} m puts the block off the bumper: it must lie within "
+                f"+-{half:g} m (half of scene.bumper_length={self.env.scene.bumper_length} m)"
+            )
 
-    def _limits(self, max_time, loops: Optional[int]) -> np.ndarray:
+    def _limits(self, max_time, loops: int | None) -> np.ndarray:
         """Control periods allowed per loop, (1,) or (B,), from ``max_time`` (s, one or one per loop)."""
         t = np.atleast_1d(np.asarray(max_time, dtype=np.float64))
         if t.ndim != 1 or t.size not in (1, loops or 1):
-            raise ValueError(f"max_time must be one number or one per loop ({loops or 1}), got shape {np.shape(max_time)}")
+            raise ValueError(
+                f"max_time must be one number or one per loop ({loops or 1}), got shape {np.shape(max_time)}"
+            )
         if not np.all(np.isfinite(t) & (t > 0)):
             raise ValueError(f"max_time={max_time} must be positive numbers of seconds")
-        periods = np.minimum(np.ceil(t / self.env.sim.control_dt - 1e-9), 2 ** 30).astype(np.int64)  # int32 state
+        periods = np.minimum(np.ceil(t / self.env.sim.control_dt - 1e-9), 2**30).astype(np.int64)  # int32 state
         return periods if loops is None else np.broadcast_to(periods, (loops,)).copy()
 
     def _run_batch(self, references: list, v: Variations, params, limits: np.ndarray, progress, stop) -> list[dict]:
@@ -479,8 +565,13 @@ class ClosedLoop:
         keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (padded, 1))
         std = np.stack([v.column("noise_xy", 0.0), v.column("noise_xy", 0.0), v.column("noise_yaw", 0.0)], 1)
         seeds = pad(v.column("seed", 0).astype(np.int64))
-        state = jax.vmap(self.init)(envs, keys, jnp.asarray(pad(std), jnp.float32),
-                                    jnp.asarray(seeds, jnp.uint32), jnp.asarray(pad(limits), jnp.int32))
+        state = jax.vmap(self.init)(
+            envs,
+            keys,
+            jnp.asarray(pad(std), jnp.float32),
+            jnp.asarray(seeds, jnp.uint32),
+            jnp.asarray(pad(limits), jnp.int32),
+        )
         state = jax.device_put(state, shard)
         # One reference per loop (a shared one is repeated: the same program serves both cases).
         refs = jax.tree_util.tree_map(lambda *xs: pad(np.stack([np.asarray(x) for x in xs])), *references)
@@ -521,22 +612,27 @@ def default_max_time(reference: Reference, speed: float) -> float:
     return 2.0 * float(reference.length) / max(float(speed), 0.05) + 5.0
 
 
-def _references(reference, loops: Optional[int]) -> list[Reference]:
+def _references(reference, loops: int | None) -> list[Reference]:
     """``reference`` as a list of :class:`Reference`: one for a single loop, ``loops`` for a batch (a
     single reference or path is shared by every loop)."""
     as_ref = lambda r: r if isinstance(r, Reference) else Reference.from_points(r)  # noqa: E731
     if isinstance(reference, Reference) or _is_points(reference):
         return [as_ref(reference)] * (loops or 1)
     if not isinstance(reference, (list, tuple)):
-        raise ValueError(f"reference must be a Reference, path points (N, 2|3) or a sequence of them, "
-                         f"got {type(reference).__name__}")
+        raise ValueError(
+            f"reference must be a Reference, path points (N, 2|3) or a sequence of them, got {type(reference).__name__}"
+        )
     refs = [as_ref(r) for r in reference]
     if loops is None or len(refs) != loops:
-        raise ValueError(f"{len(refs)} references given; a sequence of references needs a batched run with "
-                         f"one loop per reference ({loops or 'a single loop'} here)")
+        raise ValueError(
+            f"{len(refs)} references given; a sequence of references needs a batched run with "
+            f"one loop per reference ({loops or 'a single loop'} here)"
+        )
     sizes = {r.points.shape for r in refs}
     if len(sizes) > 1:
-        raise ValueError(f"the references of one batch must have one size (Reference.from_points(size=...)), got {sizes}")
+        raise ValueError(
+            f"the references of one batch must have one size (Reference.from_points(size=...)), got {sizes}"
+        )
     return refs
 
 
@@ -594,27 +690,35 @@ def _time_major(out):
     return state, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
 
 
-def _split_logs(rec: Record, final: LoopState, count: Optional[int]) -> list[dict]:
+def _split_logs(rec: Record, final: LoopState, count: int | None) -> list[dict]:
     """Per-loop logs, each cut after its last period; ``count`` loops of a batch (None: one loop)."""
     logs = []
     batched = count is not None
     for i in range(count if batched else 1):
-        pick = (lambda x: x[:, i]) if batched else (lambda x: x)
+        pick = (lambda x, i=i: x[:, i]) if batched else (lambda x: x)
         done = pick(rec.done)
         end = int(np.argmax(done)) + 1 if done.any() else len(done)
         lost = int(final.env.lost[i] if batched else final.env.lost)
         overshot = bool(final.overshot[i] if batched else final.overshot)
         success = bool(final.success[i] if batched else final.success)
-        logs.append({
-            "car": pick(rec.car)[:end], "block": pick(rec.block)[:end], "observed": pick(rec.observed)[:end],
-            "slide": pick(rec.slide)[:end], "contact": pick(rec.contact)[:end],
-            "command": pick(rec.command)[:end], "best_cost": pick(rec.best_cost)[:end],
-            "stopped": pick(rec.stopped)[:end],
-            "success": success, "lost": lost,
-            "lost_reason": _end_reason(success, lost, overshot, bool(done.any())), "steps": end,
-            "finished": bool(done.any()),
-            "final_state": jax.tree_util.tree_map(lambda x: x[i], final.env) if batched else final.env,
-        })
+        logs.append(
+            {
+                "car": pick(rec.car)[:end],
+                "block": pick(rec.block)[:end],
+                "observed": pick(rec.observed)[:end],
+                "slide": pick(rec.slide)[:end],
+                "contact": pick(rec.contact)[:end],
+                "command": pick(rec.command)[:end],
+                "best_cost": pick(rec.best_cost)[:end],
+                "stopped": pick(rec.stopped)[:end],
+                "success": success,
+                "lost": lost,
+                "lost_reason": _end_reason(success, lost, overshot, bool(done.any())),
+                "steps": end,
+                "finished": bool(done.any()),
+                "final_state": jax.tree_util.tree_map(lambda x, i=i: x[i], final.env) if batched else final.env,
+            }
+        )
     return logs
 
 
@@ -631,6 +735,10 @@ def _end_reason(success: bool, lost: int, overshot: bool, finished: bool) -> str
 def score(log: dict, path: np.ndarray, tolerance: float = 0.03) -> dict:
     """Thesis metrics of one log (see :mod:`pushjax.metrics`)."""
     m = metrics.episode_metrics(log["block"][:, :2], log["slide"], path, log["lost"] != 0, tolerance)
-    m.update(steps=log["steps"], lost_reason=log["lost_reason"], reached_goal=log["success"],
-             stopped_commands=int(np.sum(log["stopped"])))
+    m.update(
+        steps=log["steps"],
+        lost_reason=log["lost_reason"],
+        reached_goal=log["success"],
+        stopped_commands=int(np.sum(log["stopped"])),
+    )
     return m

@@ -13,8 +13,9 @@ import json
 import math
 import types
 import typing
+from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 
 class ConfigError(ValueError):
@@ -28,9 +29,16 @@ def whole_ratio(longer: float, shorter: float) -> int | None:
     return int(n) if n >= 1 and abs(ratio - n) <= 1e-6 else None
 
 
-def param(default: Any, *, lo: float | None = None, hi: float | None = None,
-          lo_open: bool = False, hi_open: bool = False, choices: Iterable[Any] | None = None,
-          doc: str = "") -> Any:
+def param(
+    default: Any,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = False,
+    hi_open: bool = False,
+    choices: Iterable[Any] | None = None,
+    doc: str = "",
+) -> Any:
     """A dataclass field with validation metadata.
 
     Args:
@@ -39,8 +47,14 @@ def param(default: Any, *, lo: float | None = None, hi: float | None = None,
       choices: the allowed values, for string enums.
       doc: one line shown by ``pushjax config show --doc``.
     """
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "hi_open": hi_open,
-            "choices": tuple(choices) if choices is not None else None, "doc": doc}
+    meta = {
+        "lo": lo,
+        "hi": hi,
+        "lo_open": lo_open,
+        "hi_open": hi_open,
+        "choices": tuple(choices) if choices is not None else None,
+        "doc": doc,
+    }
     if isinstance(default, (list, dict, set)):
         raise TypeError("use a tuple or a nested config as a default, not a mutable container")
     if dataclasses.is_dataclass(default):
@@ -186,12 +200,14 @@ def _unknown_field(cls: type, path: str, key: str, known) -> ConfigError:
 
 def to_dict(cfg: Any) -> dict[str, Any]:
     """The config as plain JSON-ready nested dicts (tuples become lists)."""
+
     def conv(v):
         if dataclasses.is_dataclass(v):
             return {f.name: conv(getattr(v, f.name)) for f in dataclasses.fields(v)}
         if isinstance(v, tuple):
             return [conv(x) for x in v]
         return v
+
     return conv(cfg)
 
 
@@ -281,8 +297,11 @@ def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, str, str]]:
             rows += describe(type(value), name + ".")
         else:
             numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-            bounded = f.metadata.get("choices") is not None or f.metadata.get("lo") is not None \
+            bounded = (
+                f.metadata.get("choices") is not None
+                or f.metadata.get("lo") is not None
                 or f.metadata.get("hi") is not None
+            )
             allowed = _range_text(f.metadata) if numeric or bounded else _kind_text(value)
             rows.append((name, value, allowed, f.metadata.get("doc", "")))
     return rows

@@ -14,7 +14,6 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from pathlib import Path
-from typing import Optional
 
 from pushjax import config as config_lib
 from pushjax import registry
@@ -29,18 +28,21 @@ ASSETS = Path(__file__).resolve().parent / "assets"
 SHIPPED = {"lstm": ASSETS / "lstm_small"}
 
 
-def load_learned(name: str, model_dir: Optional[str] = None, scene=None):
+def load_learned(name: str, model_dir: str | None = None, scene=None):
     """(model, params) of a learned model from ``model_dir`` or the shipped checkpoint.
 
     With ``scene`` given, a model trained on data of another scene (its ``meta.scene``) is used
     with a warning that names the differences: a robustness study may want that, a typo may not."""
     directory = Path(model_dir) if model_dir else SHIPPED.get(name)
     if model_dir and not directory.exists():
-        raise ConfigError(f"run.model_dir={model_dir}: no such directory (a model written by "
-                          f"`pushjax train {name} --out MODEL_DIR`)")
+        raise ConfigError(
+            f"run.model_dir={model_dir}: no such directory (a model written by `pushjax train {name} --out MODEL_DIR`)"
+        )
     if directory is None or not directory.exists():
-        raise ConfigError(f"controller '{name}' needs a trained model: run `pushjax train {name} --data DIR "
-                          f"--out MODEL_DIR` and pass --set run.model_dir=MODEL_DIR")
+        raise ConfigError(
+            f"controller '{name}' needs a trained model: run `pushjax train {name} --data DIR "
+            f"--out MODEL_DIR` and pass --set run.model_dir=MODEL_DIR"
+        )
     model, params, meta = checkpoint.load(directory)
     if model.name != name:
         raise ConfigError(f"run.model_dir={directory} holds a '{model.name}' model, not '{name}'")
@@ -48,13 +50,17 @@ def load_learned(name: str, model_dir: Optional[str] = None, scene=None):
     if scene is not None and isinstance(trained_on, dict):
         diffs = list(config_lib.differences(trained_on, config_lib.to_dict(scene)))
         if diffs:
-            warnings.warn(f"the {name} model in {directory} was trained on another scene than this run's: "
-                          + "; ".join(diffs[:4]) + ("; ..." if len(diffs) > 4 else "")
-                          + ". Its predictions may not hold here.", stacklevel=2)
+            warnings.warn(
+                f"the {name} model in {directory} was trained on another scene than this run's: "
+                + "; ".join(diffs[:4])
+                + ("; ..." if len(diffs) > 4 else "")
+                + ". Its predictions may not hold here.",
+                stacklevel=2,
+            )
     return model, params
 
 
-def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = None) -> MPC:
+def build_mpc(settings, name: str | None = None, model_dir: str | None = None) -> MPC:
     """The MPC for controller ``name`` (default ``settings.run.controller``) on ``settings.scene``."""
     name = name or settings.run.controller
     if name not in registry.CONTROLLERS:
@@ -77,8 +83,10 @@ def build_mpc(settings, name: Optional[str] = None, model_dir: Optional[str] = N
     if entry.model == "mjx":
         if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
             if whole_ratio(settings.sim.control_dt, cfg.oracle_timestep) is None:
-                raise ConfigError(f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
-                                  f"sim.control_dt={settings.sim.control_dt} s a whole number of times")
+                raise ConfigError(
+                    f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
+                    f"sim.control_dt={settings.sim.control_dt} s a whole number of times"
+                )
             scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))
         env = PushEnv(scene, settings.sim)
         model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)

@@ -19,8 +19,25 @@ import json
 import math
 from pathlib import Path
 
-COLUMNS = ("t", "cycle", "car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta",
-           "goal_x", "goal_y", "pose_age", "speed", "steer", "cycle_time", "lateness", "overrun", "status")
+COLUMNS = (
+    "t",
+    "cycle",
+    "car_x",
+    "car_y",
+    "car_theta",
+    "block_x",
+    "block_y",
+    "block_theta",
+    "goal_x",
+    "goal_y",
+    "pose_age",
+    "speed",
+    "steer",
+    "cycle_time",
+    "lateness",
+    "overrun",
+    "status",
+)
 
 
 def _clean(v):

@@ -27,10 +27,10 @@ import io
 import json
 import os
 import tempfile
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 
@@ -51,11 +51,11 @@ class Trajectory:
     index: int
     policy: int
     lost: int
-    dt: float                # control period, s
-    car_pose: np.ndarray     # (T+1, 3)
-    block_pose: np.ndarray   # (T+1, 3)
-    contact: np.ndarray      # (T+1,) bool
-    control: np.ndarray      # (T, 2)
+    dt: float  # control period, s
+    car_pose: np.ndarray  # (T+1, 3)
+    block_pose: np.ndarray  # (T+1, 3)
+    contact: np.ndarray  # (T+1,) bool
+    control: np.ndarray  # (T, 2)
 
     @property
     def block_rel(self) -> np.ndarray:
@@ -81,7 +81,7 @@ def package_versions() -> dict[str, str]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _umask() -> int:
     """The process' file-creation mask (read once: reading it means setting it)."""
     mask = os.umask(0o022)
@@ -132,8 +132,13 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
     if missing:
         raise DatasetError(f"shard {path} lacks fields {missing}")
     rows = len(cols["car_pose"])
-    want = {"car_pose": (rows, 3), "block_pose": (rows, 3), "contact": (rows,),
-            "control": (len(cols["control"]), 2), **{k: (len(cols["index"]),) for k in TRAJ_FIELDS}}
+    want = {
+        "car_pose": (rows, 3),
+        "block_pose": (rows, 3),
+        "contact": (rows,),
+        "control": (len(cols["control"]), 2),
+        **{k: (len(cols["index"]),) for k in TRAJ_FIELDS},
+    }
     for name, shape in want.items():
         if cols[name].shape != shape:
             raise DatasetError(f"shard {path}: field {name} has shape {cols[name].shape}; expected {shape}")
@@ -144,10 +149,18 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
         raise DatasetError(f"shard {path}: negative trajectory lengths")
     out, p, c = [], 0, 0
     for i, n in enumerate(cols["length"].astype(int)):
-        out.append(Trajectory(index=int(cols["index"][i]), policy=int(cols["policy"][i]),
-                              lost=int(cols["lost"][i]), dt=dt,
-                              car_pose=cols["car_pose"][p:p + n + 1], block_pose=cols["block_pose"][p:p + n + 1],
-                              contact=cols["contact"][p:p + n + 1], control=cols["control"][c:c + n]))
+        out.append(
+            Trajectory(
+                index=int(cols["index"][i]),
+                policy=int(cols["policy"][i]),
+                lost=int(cols["lost"][i]),
+                dt=dt,
+                car_pose=cols["car_pose"][p : p + n + 1],
+                block_pose=cols["block_pose"][p : p + n + 1],
+                contact=cols["contact"][p : p + n + 1],
+                control=cols["control"][c : c + n],
+            )
+        )
         p += n + 1
         c += n
     if p != len(cols["car_pose"]) or c != len(cols["control"]):
@@ -178,9 +191,11 @@ def read_manifest(directory: Path) -> dict | None:
         raise DatasetError(f"{path} must hold a JSON object, got {type(manifest).__name__}")
     version = manifest.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise DatasetError(f"{directory} holds a dataset of schema_version {version}; this pushjax "
-                           f"writes and reads {SCHEMA_VERSION}. Regenerate it with this pushjax (`pushjax "
-                           f"generate --out DIR`), or read it with the pushjax that wrote it.")
+        raise DatasetError(
+            f"{directory} holds a dataset of schema_version {version}; this pushjax "
+            f"writes and reads {SCHEMA_VERSION}. Regenerate it with this pushjax (`pushjax "
+            f"generate --out DIR`), or read it with the pushjax that wrote it."
+        )
     check_manifest(path, manifest)
     return manifest
 
@@ -193,6 +208,7 @@ def check_manifest(path: Path, manifest: dict) -> None:
     """Raises DatasetError naming ``path`` unless the manifest's fields are well formed and
     consistent: a positive ``dt``; a split of distinct indices; shards with a plain file name in the
     directory, a hash, and disjoint index ranges; and, when ``complete``, ranges covering the split."""
+
     def bad(message: str):
         raise DatasetError(f"{path}: {message}")
 
@@ -221,14 +237,13 @@ def check_manifest(path: Path, manifest: dict) -> None:
             bad(f"shards[{k}]: first={first!r} and count={count!r} must be whole numbers, count >= 1")
         ranges.append((first, first + count, name))
     ranges.sort()
-    for (lo, hi, a), (lo2, _, b) in zip(ranges, ranges[1:]):
+    for (_lo, hi, a), (lo2, _, b) in zip(ranges, ranges[1:]):
         if lo2 < hi:
             bad(f"shards {a} and {b} overlap in trajectory indices (or one is listed twice)")
     if manifest.get("complete"):
         covered = {i for lo, hi, _ in ranges for i in range(lo, hi)}
         if covered != set(indices):
-            bad(f"marked complete, but its shards hold {len(covered)} trajectories and its split names "
-                f"{len(indices)}")
+            bad(f"marked complete, but its shards hold {len(covered)} trajectories and its split names {len(indices)}")
 
 
 def write_manifest(directory: Path, manifest: dict) -> None:
@@ -239,7 +254,7 @@ def split_indices(n: int, test_fraction: float, seed: int) -> tuple[np.ndarray, 
     """(train, test) trajectory indices: a seeded shuffle, the last ``test_fraction`` held out."""
     perm = np.random.default_rng((seed, 0x5EED)).permutation(n)
     n_test = int(round(test_fraction * n))
-    return np.sort(perm[: n - n_test]), np.sort(perm[n - n_test:])
+    return np.sort(perm[: n - n_test]), np.sort(perm[n - n_test :])
 
 
 @dataclass
@@ -279,8 +294,10 @@ def load(directory: str | Path, verify: bool = True) -> Dataset:
         got = unpack_shard(path, float(manifest["dt"]))
         want = list(range(shard["first"], shard["first"] + shard["count"]))
         if [t.index for t in got] != want:
-            raise DatasetError(f"shard {path} holds trajectories {[t.index for t in got][:5]}...; its manifest "
-                               f"entry says {shard['count']} from index {shard['first']}")
+            raise DatasetError(
+                f"shard {path} holds trajectories {[t.index for t in got][:5]}...; its manifest "
+                f"entry says {shard['count']} from index {shard['first']}"
+            )
         trajs += got
     trajs.sort(key=lambda t: t.index)
     return Dataset(manifest=manifest, trajectories=trajs)

@@ -35,6 +35,7 @@ _SQUARE_FACTOR = (_SQRT2 + math.log(1.0 + _SQRT2)) / 6.0  # c / side for a unifo
 # --------------------------------------------------------------------------------------------------
 # Limit-surface size c = m_max / (mu N): pressure-weighted mean distance from the centre of friction.
 
+
 def c_square(side):
     """c (m) of uniform pressure on a square of ``side`` m: ``side (sqrt 2 + ln(1 + sqrt 2)) / 6``."""
     return _SQUARE_FACTOR * jnp.asarray(side)
@@ -51,7 +52,9 @@ def c_rectangle(width, depth):
     thin = (a == 0) | (b == 0)  # a rod: the mean distance along it, half its half-length
     a_s, b_s = jnp.where(thin, 1.0, a), jnp.where(thin, 1.0, b)  # keeps the closed form (and its grad) finite
     d = jnp.hypot(a_s, b_s)
-    full = (2.0 * a_s * b_s * d + a_s**3 * jnp.log((b_s + d) / a_s) + b_s**3 * jnp.log((a_s + d) / b_s)) / (6.0 * a_s * b_s)
+    full = (2.0 * a_s * b_s * d + a_s**3 * jnp.log((b_s + d) / a_s) + b_s**3 * jnp.log((a_s + d) / b_s)) / (
+        6.0 * a_s * b_s
+    )
     return jnp.where(thin, 0.5 * (a + b), full)
 
 
@@ -96,6 +99,7 @@ def rotation_centre_distance(c, offset):
 # --------------------------------------------------------------------------------------------------
 # Ellipsoidal limit surface  fx^2 / f_max^2 + fy^2 / f_max^2 + m^2 / m_max^2 = 1  (thesis eq. 4.14).
 
+
 def limit_surface_value(wrench, f_max, m_max):
     """Left side of eq. 4.14 for ``wrench (..., 3)`` = (fx N, fy N, m N m): 1 on the surface."""
     w = jnp.asarray(wrench)
@@ -128,6 +132,7 @@ def twist_to_wrench(twist, f_max, m_max):
 # --------------------------------------------------------------------------------------------------
 # Composite wrench cone of the line contact.
 
+
 def line_contact_cone(x_face, y_lo, y_hi, mu):
     """Generators ``(4, 3)`` of the composite wrench cone of a flat pusher on the block face.
 
@@ -135,8 +140,10 @@ def line_contact_cone(x_face, y_lo, y_hi, mu):
     each end carries a friction cone of half-angle ``atan(mu)``. Rows: wrenches (fx, fy, m about the
     block centre) of the unit-normal forces (1, +-mu) at the two ends, ordered around the cone.
     """
+
     def w(y, s):
         return jnp.stack([jnp.ones_like(y), s * mu, x_face * s * mu - y])
+
     y_lo, y_hi, mu, x_face = (jnp.asarray(v, dtype=float) for v in (y_lo, y_hi, mu, x_face))
     return jnp.stack([w(y_lo, 1.0), w(y_hi, 1.0), w(y_hi, -1.0), w(y_lo, -1.0)])
 
@@ -170,12 +177,12 @@ def in_wrench_cone(wrench, generators, tol=1e-9):
 # --------------------------------------------------------------------------------------------------
 # The car pushing the block: curvature -> block twist, and the stable curvature interval.
 
+
 def contact_segment(side, offset, bumper_length):
     """Contact segment ``(y_lo, y_hi)`` m in the block frame for a block of ``side`` m whose centre
     sits ``offset`` m left of the car axis, on a bumper ``bumper_length`` m long centred on the axis."""
     half = 0.5 * side
-    return (jnp.maximum(-0.5 * bumper_length - offset, -half),
-            jnp.minimum(0.5 * bumper_length - offset, half))
+    return (jnp.maximum(-0.5 * bumper_length - offset, -half), jnp.minimum(0.5 * bumper_length - offset, half))
 
 
 def block_twist(kappa, axle_x, offset=0.0):
@@ -225,8 +232,7 @@ def ellipsoid_curvature_limits(c, mu, side, axle_to_face, depth=None, offset=0.0
     return k_min, k_max, ok & (y_hi > y_lo) & (k_min <= 0.0) & (k_max >= 0.0)
 
 
-def stable_curvature_limits(mu, side, axle_to_face, depth=None, offset=0.0, bumper_length=jnp.inf,
-                            grid: int = 5):
+def stable_curvature_limits(mu, side, axle_to_face, depth=None, offset=0.0, bumper_length=jnp.inf, grid: int = 5):
     """Conservative stable curvature interval for any pressure on the block (Lynch-Mason STABLE).
 
     With the pressure unknown, the ground friction on the block can act anywhere on its footprint.
@@ -301,6 +307,7 @@ def _centred_pressure_test(mu, side, depth, axle_x, offset, y_lo, y_hi, grid: in
 def _bisect_stable(holds, bound, iters: int = 40):
     """The largest curvature of the same sign as ``bound`` and no larger in size for which
     ``holds`` (assumed to hold on an interval from 0): ``bound`` itself when it holds there."""
+
     def body(_, lo_hi):
         lo, hi = lo_hi
         mid = 0.5 * (lo + hi)
@@ -327,11 +334,18 @@ def stable_push_set(mu, side, axle_to_face, wheelbase, c=None, offset=0.0, bumpe
     c = c_square(side) if c is None else jnp.asarray(c, dtype=float)
     out = {"c": c}
     for name, (k_lo, k_hi, ok) in (
-            ("ellipsoid", ellipsoid_curvature_limits(c, mu, side, axle_to_face, None, offset, bumper_length)),
-            ("stable", stable_curvature_limits(mu, side, axle_to_face, None, offset, bumper_length))):
+        ("ellipsoid", ellipsoid_curvature_limits(c, mu, side, axle_to_face, None, offset, bumper_length)),
+        ("stable", stable_curvature_limits(mu, side, axle_to_face, None, offset, bumper_length)),
+    ):
         d_lo, d_hi = steering_limits(k_lo, k_hi, wheelbase)
-        out[name] = {"kappa_min": k_lo, "kappa_max": k_hi, "delta_min": d_lo, "delta_max": d_hi,
-                     "r_min": _radius(jnp.minimum(k_hi, -k_lo)), "feasible": ok}
+        out[name] = {
+            "kappa_min": k_lo,
+            "kappa_max": k_hi,
+            "delta_min": d_lo,
+            "delta_max": d_hi,
+            "r_min": _radius(jnp.minimum(k_hi, -k_lo)),
+            "feasible": ok,
+        }
     return out
 
 
@@ -346,12 +360,17 @@ def check_push_geometry(mu, side, axle_to_face, wheelbase, offset=0.0, bumper_le
     (``c``, the limit surface's length scale, when given: a finite number > 0 m)."""
     if c is not None and not (math.isfinite(float(c)) and float(c) > 0.0):
         raise ValueError(f"c={c} must be a finite number > 0 m (the limit surface's length scale)")
-    checks = [("mu_pusher", mu, 0.0), ("side", side, 0.0), ("wheelbase", wheelbase, 0.0),
-              ("axle_to_face", axle_to_face, -1e-300)]
+    checks = [
+        ("mu_pusher", mu, 0.0),
+        ("side", side, 0.0),
+        ("wheelbase", wheelbase, 0.0),
+        ("axle_to_face", axle_to_face, -1e-300),
+    ]
     for name, value, lo in checks:
         if not math.isfinite(float(value)) or float(value) <= lo:
-            raise ValueError(f"{name}={value} must be a finite number > {max(lo, 0.0)}"
-                             + (" m" if name != "mu_pusher" else ""))
+            raise ValueError(
+                f"{name}={value} must be a finite number > {max(lo, 0.0)}" + (" m" if name != "mu_pusher" else "")
+            )
     if bumper_length is not None and not float(bumper_length) > 0.0:
         raise ValueError(f"bumper_length={bumper_length} must be > 0 m")
     if not math.isfinite(float(offset)):

@@ -51,7 +51,7 @@ def distance_to_path(points: np.ndarray, path: np.ndarray, chunk: int = 256) -> 
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     out = np.empty(len(pts))
     for lo in range(0, len(pts), chunk):
-        out[lo: lo + chunk] = np.min(_nearest_on_segments(pts[lo: lo + chunk, None, :], a, ab, ab2)[1], axis=1)
+        out[lo : lo + chunk] = np.min(_nearest_on_segments(pts[lo : lo + chunk, None, :], a, ab, ab2)[1], axis=1)
     return out
 
 
@@ -72,7 +72,7 @@ def path_progress(points: np.ndarray, path: np.ndarray) -> float:
     ab = b - a
     seg = np.linalg.norm(ab, axis=-1)
     start = np.concatenate([[0.0], np.cumsum(seg)])[:-1]  # (M-1,) arc length where each segment starts
-    ab2 = np.maximum(seg ** 2, 1e-12)
+    ab2 = np.maximum(seg**2, 1e-12)
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     pts = pts[np.isfinite(pts).all(axis=1)]
     progress, last = 0.0, None
@@ -91,8 +91,9 @@ def path_progress(points: np.ndarray, path: np.ndarray) -> float:
     return progress
 
 
-def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, lost: bool,
-                    tolerance: float = 0.03) -> dict:
+def episode_metrics(
+    block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, lost: bool, tolerance: float = 0.03
+) -> dict:
     """Metrics of one closed-loop run: ``block_xy (T, 2)``, ``slide (T,)`` m, reference ``path (M, 2+)``.
     ``reached_end``: the block's :func:`path_progress` came within ``tolerance`` + 0.25 m of the path's
     length (the margin a tracker may lag by); success needs it, besides ending near the goal."""
@@ -105,10 +106,16 @@ def episode_metrics(block_xy: np.ndarray, slide: np.ndarray, path: np.ndarray, l
     goal_error = float(np.linalg.norm(block_xy[-1] - path[-1, :2]))
     reached_end = path_progress(block_xy, path) >= _arc_lengths(path)[-1] - (tolerance + END_LAG)
     track, off_centre = distance_to_path(block_xy, path), np.abs(slide)
-    return {"success": bool(goal_error <= tolerance and not lost and reached_end), "reached_end": bool(reached_end),
-            "pte_m": float(np.mean(track)), "pte_std_m": float(np.std(track)),
-            "dfc_m": float(np.mean(off_centre)), "dfc_std_m": float(np.std(off_centre)),
-            "goal_error_m": goal_error, "lost_contact": bool(lost)}
+    return {
+        "success": bool(goal_error <= tolerance and not lost and reached_end),
+        "reached_end": bool(reached_end),
+        "pte_m": float(np.mean(track)),
+        "pte_std_m": float(np.std(track)),
+        "dfc_m": float(np.mean(off_centre)),
+        "dfc_std_m": float(np.std(off_centre)),
+        "goal_error_m": goal_error,
+        "lost_contact": bool(lost),
+    }
 
 
 def aggregate(runs: list[dict]) -> dict:
@@ -144,7 +151,10 @@ def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float 
     lost = any(str(r.get("status")) == "lost" for r in rows)
     out = episode_metrics(block[:, :2], slide, np.asarray(reference, float), lost, tolerance)
     times = np.array([float(r["cycle_time"]) for r in rows if r.get("cycle_time") not in (None, "")]) * 1e3
-    out.update(cycles=len(rows), overruns=int(sum(str(r.get("overrun")).lower() in ("true", "1") for r in rows)),
-               cycle_ms_p50=float(np.percentile(times, 50)) if len(times) else None,
-               cycle_ms_p99=float(np.percentile(times, 99)) if len(times) else None)
+    out.update(
+        cycles=len(rows),
+        overruns=int(sum(str(r.get("overrun")).lower() in ("true", "1") for r in rows)),
+        cycle_ms_p50=float(np.percentile(times, 50)) if len(times) else None,
+        cycle_ms_p99=float(np.percentile(times, 99)) if len(times) else None,
+    )
     return out

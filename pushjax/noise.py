@@ -35,7 +35,7 @@ def _mix(x):
 
 def _uniform(bits):
     """Uniform in (0, 1) from the top 24 bits (never 0, so log is finite)."""
-    return ((bits >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
+    return ((bits >> 8).astype(jnp.float32) + 0.5) * (2.0**-24)
 
 
 def normal_pair(seed0, seed1, counter, sincos=jnp_sincos):

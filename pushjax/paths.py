@@ -107,8 +107,9 @@ def parse(spec: str) -> np.ndarray:
     if name == "file":
         return _load_points(spec, arg)
     if name not in SHAPES:
-        raise ValueError(f"path {spec!r}: unknown shape {name!r}; expected one of "
-                         f"{', '.join(SHAPES)} or file:PATH.json")
+        raise ValueError(
+            f"path {spec!r}: unknown shape {name!r}; expected one of {', '.join(SHAPES)} or file:PATH.json"
+        )
     if not arg:
         if name == "semicircle":
             raise ValueError(f"path {spec!r}: a semicircle needs its radius in m, e.g. semicircle:5")
@@ -131,9 +132,16 @@ def _load_points(spec: str, name: str) -> np.ndarray:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ValueError(f"path {spec!r}: cannot read {name} as JSON ({e})") from None
-    rows_ok = isinstance(data, list) and data and all(  # strings, booleans, nulls would convert (null to NaN)
-        isinstance(row, list) and len(row) in (2, 3)
-        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row) for row in data)
+    rows_ok = (
+        isinstance(data, list)
+        and data
+        and all(  # strings, booleans, nulls would convert (null to NaN)
+            isinstance(row, list)
+            and len(row) in (2, 3)
+            and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in row)
+            for row in data
+        )
+    )
     pts = np.asarray(data, dtype=float) if rows_ok and len({len(row) for row in data}) == 1 else None
     if pts is None or pts.ndim != 2 or pts.shape[1] not in (2, 3):
         raise ValueError(f"path {spec!r}: {name} must hold a list of [x, y] or [x, y, theta] points (numbers)")
@@ -156,12 +164,17 @@ class Reference(struct.PyTreeNode):
     length: jnp.ndarray  # () total arc length, m
 
     @classmethod
-    def from_points(cls, points, size: int = DEFAULT_SIZE) -> "Reference":
+    def from_points(cls, points, size: int = DEFAULT_SIZE) -> Reference:
         """Resamples ``points (N, 2 or 3)`` m uniformly in arc length to ``size`` >= 2 points. The
         heading is the path's own tangent; a third column of ``points`` is accepted and not used.
         Raises ValueError on bad input, and on coordinates beyond float32's range."""
-        if isinstance(size, bool) or not isinstance(size, (int, np.integer, float)) or not math.isfinite(size) \
-                or int(size) != size or size < 2:
+        if (
+            isinstance(size, bool)
+            or not isinstance(size, (int, np.integer, float))
+            or not math.isfinite(size)
+            or int(size) != size
+            or size < 2
+        ):
             raise ValueError(f"reference size={size!r} must be a whole number of points, at least 2")
         pts = np.asarray(points, dtype=np.float64)
         if pts.ndim != 2 or pts.shape[1] not in (2, 3):
@@ -183,8 +196,11 @@ class Reference(struct.PyTreeNode):
         x, y = np.interp(grid, s, pts[:, 0]), np.interp(grid, s, pts[:, 1])
         heading = np.arctan2(np.gradient(y), np.gradient(x))
         out = np.column_stack([x, y, heading])
-        return cls(points=jnp.asarray(out, jnp.float32), s=jnp.asarray(grid, jnp.float32),
-                   length=jnp.asarray(s[-1], jnp.float32))
+        return cls(
+            points=jnp.asarray(out, jnp.float32),
+            s=jnp.asarray(grid, jnp.float32),
+            length=jnp.asarray(s[-1], jnp.float32),
+        )
 
     @property
     def goal(self):

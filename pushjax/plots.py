@@ -38,8 +38,14 @@ def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectorie
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, t in enumerate(trajs[:max_count]):
         c = colors[i % len(colors)]
-        ax.plot(t.block_pose[:, 0], t.block_pose[:, 1], "-", color=c, lw=1.5,
-                label=f"#{t.index} {POLICIES[t.policy]} ({t.path_length:.1f} m)")
+        ax.plot(
+            t.block_pose[:, 0],
+            t.block_pose[:, 1],
+            "-",
+            color=c,
+            lw=1.5,
+            label=f"#{t.index} {POLICIES[t.policy]} ({t.path_length:.1f} m)",
+        )
         ax.plot(t.car_pose[:, 0], t.car_pose[:, 1], "--", color=c, lw=0.8, alpha=0.7)
         ax.plot(*t.block_pose[0, :2], "o", color=c, ms=4)
     ax.set_aspect("equal")
@@ -52,8 +58,13 @@ def plot_trajectories(trajs, path: str | Path, title: str = "pushing trajectorie
     return save_figure(fig, path, dpi=120)
 
 
-def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, slide_limit: float | None = None,
-                        title: str = "sliding along the bumper against steering") -> Path:
+def plot_slide_vs_steer(
+    panels,
+    path: str | Path,
+    limits: dict | None = None,
+    slide_limit: float | None = None,
+    title: str = "sliding along the bumper against steering",
+) -> Path:
     """Thesis Figs. 5.4/5.5: the block's slide along the bumper (cm) against the steering angle (rad).
 
     ``panels``: ``{title: [(label, steer (T,), slide (T,) m), ...]}``, one subplot each; points are
@@ -78,8 +89,7 @@ def plot_slide_vs_steer(panels, path: str | Path, limits: dict | None = None, sl
         for j, (label, steer, slide) in enumerate(runs):
             steer, slide = np.asarray(steer, float), 100.0 * np.asarray(slide, float)
             if j == 0:
-                sc = ax.scatter(steer, slide, c=steer, cmap="cool", s=6,
-                                vmin=-0.4, vmax=0.4, label=label, zorder=3)
+                sc = ax.scatter(steer, slide, c=steer, cmap="cool", s=6, vmin=-0.4, vmax=0.4, label=label, zorder=3)
             else:
                 ax.plot(steer, slide, "-", lw=0.7, alpha=0.8, color=colors[j % len(colors)], label=label)
         for k, (lname, lim) in enumerate((limits or {}).items()):
@@ -143,14 +153,22 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
 def _box(center_pose, forward: float, back: float, half_width: float):
     """Corners (5, 2) of a rectangle reaching ``forward`` m ahead and ``back`` m behind the pose."""
     x, y, th = center_pose
-    local = np.array([[forward, -half_width], [forward, half_width], [-back, half_width],
-                      [-back, -half_width], [forward, -half_width]])
+    local = np.array(
+        [
+            [forward, -half_width],
+            [forward, half_width],
+            [-back, half_width],
+            [-back, -half_width],
+            [forward, -half_width],
+        ]
+    )
     c, s = np.cos(th), np.sin(th)
     return local @ np.array([[c, s], [-s, c]]) + [x, y]
 
 
-def animate_push(log: dict, path, out: str | Path, scene=None, dt: float = 0.02, frames: int = 120,
-                 fps: int = 20) -> Path:
+def animate_push(
+    log: dict, path, out: str | Path, scene=None, dt: float = 0.02, frames: int = 120, fps: int = 20
+) -> Path:
     """Top-down animation (GIF) of a closed-loop log: the car with its bumper, the block, their traces
     and the reference. Needs only matplotlib and Pillow (no OpenGL), so it works on headless machines.
 
@@ -173,11 +191,11 @@ def animate_push(log: dict, path, out: str | Path, scene=None, dt: float = 0.02,
     ax.set_aspect("equal")
     ax.grid(alpha=0.3)
     ax.plot(path[:, 0], path[:, 1], "k--", lw=1, label="reference")
-    block_trace, = ax.plot([], [], color="tab:orange", lw=1.5, label="block")
-    car_trace, = ax.plot([], [], color="tab:blue", lw=1, label="car")
-    body, = ax.plot([], [], color="tab:blue", lw=2)
-    bumper, = ax.plot([], [], color="k", lw=3)
-    cube, = ax.plot([], [], color="tab:orange", lw=2)
+    (block_trace,) = ax.plot([], [], color="tab:orange", lw=1.5, label="block")
+    (car_trace,) = ax.plot([], [], color="tab:blue", lw=1, label="car")
+    (body,) = ax.plot([], [], color="tab:blue", lw=2)
+    (bumper,) = ax.plot([], [], color="k", lw=3)
+    (cube,) = ax.plot([], [], color="tab:orange", lw=2)
     stamp = ax.text(0.02, 0.96, "", transform=ax.transAxes, fontsize=9, va="top")
     ax.legend(loc="lower right", fontsize=8)
     length_back = scene.car.rear_to_origin + 0.05

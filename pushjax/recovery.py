@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import numpy as np
 
@@ -39,13 +39,13 @@ class RecoveryConfig:
     """Settings of the re-approach manoeuvre (lengths m, speeds m/s, times s)."""
 
     max_attempts: int = 3
-    speed: float = 0.4            # approach speed
+    speed: float = 0.4  # approach speed
     backoffs: tuple = (0.4, 0.8, 0.0)  # reverse distances tried in order, m (0: drive off forwards)
     standoffs: tuple = (0.6, 1.0, 1.5)  # staging distance behind the pre-push pose, m
-    turn_radius: Optional[float] = None  # Dubins radius, m; None: 1.25 x the car's minimum
-    lookahead: float = 0.25       # pure pursuit, m
-    clearance: float = 0.04       # margin around the block when checking the manoeuvre, m
-    approach_time: float = 40.0   # s, give up an approach after this long
+    turn_radius: float | None = None  # Dubins radius, m; None: 1.25 x the car's minimum
+    lookahead: float = 0.25  # pure pursuit, m
+    clearance: float = 0.04  # margin around the block when checking the manoeuvre, m
+    approach_time: float = 40.0  # s, give up an approach after this long
 
     def __post_init__(self):
         if self.max_attempts < 0:
@@ -123,8 +123,13 @@ def dubins_poses(start, word: str, lengths, radius: float, spacing: float = 0.01
                 pose = pose + [ds * math.cos(pose[2]), ds * math.sin(pose[2]), 0.0]
             else:
                 th1 = pose[2] + k * ds
-                pose = np.array([pose[0] + (math.sin(th1) - math.sin(pose[2])) / k,
-                                 pose[1] - (math.cos(th1) - math.cos(pose[2])) / k, th1])
+                pose = np.array(
+                    [
+                        pose[0] + (math.sin(th1) - math.sin(pose[2])) / k,
+                        pose[1] - (math.cos(th1) - math.cos(pose[2])) / k,
+                        th1,
+                    ]
+                )
             out.append(pose.copy())
     return np.array(out)
 
@@ -133,16 +138,18 @@ def straight_poses(start, length: float, spacing: float = 0.01) -> np.ndarray:
     """Poses along a straight line of ``length`` m (negative: backwards) from ``start``."""
     n = max(1, int(math.ceil(abs(length) / spacing)))
     s = np.linspace(0.0, length, n + 1)
-    return np.column_stack([start[0] + s * math.cos(start[2]), start[1] + s * math.sin(start[2]),
-                            np.full(n + 1, start[2])])
+    return np.column_stack(
+        [start[0] + s * math.cos(start[2]), start[1] + s * math.sin(start[2]), np.full(n + 1, start[2])]
+    )
 
 
 # ----- geometry ---------------------------------------------------------------------------------
 def _offset(pose, ahead: float) -> np.ndarray:
     """Poses ``(..., 3)`` moved ``ahead`` m along their own heading."""
     pose = np.asarray(pose, dtype=float)
-    return np.concatenate([pose[..., :2] + ahead * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1),
-                           pose[..., 2:]], axis=-1)
+    return np.concatenate(
+        [pose[..., :2] + ahead * np.stack([np.cos(pose[..., 2]), np.sin(pose[..., 2])], -1), pose[..., 2:]], axis=-1
+    )
 
 
 def push_heading(block, goal_xy) -> float:
@@ -156,8 +163,9 @@ def push_heading(block, goal_xy) -> float:
 class Recovery:
     """Closed loop with re-approach and replanning on ``loop.env``; ``settings`` give planner and scene."""
 
-    def __init__(self, loop: ClosedLoop, settings, config: RecoveryConfig = RecoveryConfig(),
-                 planner: Optional[Callable] = None):
+    def __init__(
+        self, loop: ClosedLoop, settings, config: RecoveryConfig = RecoveryConfig(), planner: Callable | None = None
+    ):
         self.loop, self.settings, self.config = loop, settings, config
         self.env = loop.env
         car = self.env.scene.car
@@ -179,7 +187,7 @@ class Recovery:
         planner = self._planners[tuple(extent)] = planner_lib.planner_from_settings(self.settings, extent=extent)
         return planner
 
-    def plan_block_path(self, start, goal_xy, extent) -> Optional[np.ndarray]:
+    def plan_block_path(self, start, goal_xy, extent) -> np.ndarray | None:
         """Block path (N, 3) from pose ``start`` to ``goal_xy`` with the lattice planner on a map over
         ``extent`` (x_min, x_max, y_min, y_max) m, or None when it finds none. Raises ValueError when
         start or goal lie off the planner's map or the start is in collision."""
@@ -187,8 +195,13 @@ class Recovery:
         if not plan.found:
             return None
         # The planner snaps start and goal to its lattice: begin at the block, end at the goal itself.
-        return np.vstack([[start[0], start[1], plan.block_path[0, 2]], plan.block_path,
-                          [goal_xy[0], goal_xy[1], plan.block_path[-1, 2]]])
+        return np.vstack(
+            [
+                [start[0], start[1], plan.block_path[0, 2]],
+                plan.block_path,
+                [goal_xy[0], goal_xy[1], plan.block_path[-1, 2]],
+            ]
+        )
 
     def _collides(self, car_poses: np.ndarray, block) -> bool:
         """True where the car footprint (chassis and bumper, origin poses (M, 3)) comes within
@@ -208,7 +221,7 @@ class Recovery:
         """(backoff m, forward rear-axle path (M, 3)) to the pre-push pose behind the face at ``heading``,
         the shortest collision-free one found, or None."""
         target = np.array([block[0], block[1], heading])
-        pre = _offset(target, -self.standback)                 # car origin at the pre-push pose
+        pre = _offset(target, -self.standback)  # car origin at the pre-push pose
         rear_to_origin = self.env.scene.car.rear_to_origin
         for backoff in self.config.backoffs:
             back = straight_poses(car, -backoff)
@@ -216,15 +229,17 @@ class Recovery:
             behind = np.dot(np.asarray(block[:2]) - car[:2], [math.cos(car[2]), math.sin(car[2])]) < 0
             if behind and self._collides(back, block):
                 continue
-            start = _offset(back[-1], -rear_to_origin)         # rear axle after reversing
+            start = _offset(back[-1], -rear_to_origin)  # rear axle after reversing
             best = None
             for standoff in self.config.standoffs:
                 stage = _offset(pre, -standoff)
                 goal = _offset(stage, -rear_to_origin)
                 for word, lengths in dubins_words(start, goal, self.radius):
                     poses = dubins_poses(start, word, lengths, self.radius)
-                    if np.hypot(*(poses[-1, :2] - goal[:2])) > 1e-3 or \
-                            abs((poses[-1, 2] - goal[2] + math.pi) % TWO_PI - math.pi) > 1e-3:
+                    if (
+                        np.hypot(*(poses[-1, :2] - goal[:2])) > 1e-3
+                        or abs((poses[-1, 2] - goal[2] + math.pi) % TWO_PI - math.pi) > 1e-3
+                    ):
                         continue  # not a solution for this geometry
                     if self._collides(_offset(poses, rear_to_origin), block):
                         continue
@@ -273,18 +288,28 @@ class Recovery:
                 steer = math.atan2(2.0 * car_p.wheelbase * math.sin(alpha), ld)
                 command = np.array([cfg.speed, float(np.clip(steer, -car_p.max_steer, car_p.max_steer))])
             state = env.step(state.replace(done=np.zeros((), bool)), command)
-            for k, v in (("car", state.obs.car), ("block", state.obs.block), ("observed", state.obs.block),
-                         ("slide", state.obs.slide), ("contact", state.obs.contact), ("command", command)):
+            for k, v in (
+                ("car", state.obs.car),
+                ("block", state.obs.block),
+                ("observed", state.obs.block),
+                ("slide", state.obs.slide),
+                ("contact", state.obs.contact),
+                ("command", command),
+            ):
                 rows[k].append(np.asarray(v))
         # Stop, and restart the contact bookkeeping: the pushing phase starts like a reset.
         state = env.step(state.replace(done=np.zeros((), bool)), np.zeros(2))
         state = state.replace(last_contact=state.time, lost=np.zeros((), np.int32), done=np.zeros((), bool))
-        log = {k: np.array(v) if v else np.zeros((0,) + ((3,) if k in ("car", "block", "observed") else
-                                                       (2,) if k == "command" else ())) for k, v in rows.items()}
+        log = {
+            k: np.array(v)
+            if v
+            else np.zeros((0,) + ((3,) if k in ("car", "block", "observed") else (2,) if k == "command" else ()))
+            for k, v in rows.items()
+        }
         return state, log, reached
 
     # ----- the whole run --------------------------------------------------------------------------
-    def run(self, path, offset: float = 0.0, heading: float = 0.0, max_time: Optional[float] = None) -> dict:
+    def run(self, path, offset: float = 0.0, heading: float = 0.0, max_time: float | None = None) -> dict:
         """Pushes along ``path (N, 2|3)`` from a reset with ``offset`` m / ``heading`` rad, recovering
         up to ``max_attempts`` times. ``max_time`` (s) limits each push; None gives each push the
         default for its own path (:func:`~pushjax.closed_loop.default_max_time`), so a short replanned
@@ -299,8 +324,14 @@ class Recovery:
             ref = Reference.from_points(reference_points)
             limit = max_time or default_max_time(ref, self.loop.mpc.config.speed)
             log = self.loop.run(ref, max_time=limit, **kw)[0]
-            phases.append({"kind": "push", "log": log, "reference": np.asarray(reference_points),
-                           "metrics": score(log, np.asarray(reference_points), tol)})
+            phases.append(
+                {
+                    "kind": "push",
+                    "log": log,
+                    "reference": np.asarray(reference_points),
+                    "metrics": score(log, np.asarray(reference_points), tol),
+                }
+            )
             return log
 
         log = push(path, offset=offset, heading=heading)
@@ -315,16 +346,24 @@ class Recovery:
             # the map holds the path, the origin and the block where it is now, with a margin, in
             # whole metres so that later attempts and runs mostly reuse one planner
             xs, ys = np.append(path[:, 0], (0.0, block[0])), np.append(path[:, 1], (0.0, block[1]))
-            extent = (math.floor(xs.min() - margin), math.ceil(xs.max() + margin),
-                      math.floor(ys.min() - margin), math.ceil(ys.max() + margin))
+            extent = (
+                math.floor(xs.min() - margin),
+                math.ceil(xs.max() + margin),
+                math.floor(ys.min() - margin),
+                math.ceil(ys.max() + margin),
+            )
             try:
-                new_path, why = self.plan_block_path((block[0], block[1], heading_b), goal, extent), "no plan to the goal"
+                new_path, why = (
+                    self.plan_block_path((block[0], block[1], heading_b), goal, extent),
+                    "no plan to the goal",
+                )
             except ValueError as e:  # the block's pose is in collision on the planner's map, or off it
                 new_path, why = None, f"no plan to the goal: {e}"
             move = self.manoeuvre(np.asarray(state.obs.car, dtype=float), block, heading_b)
             if new_path is None or move is None:
-                phases.append({"kind": "give-up", "log": None,
-                               "why": why if new_path is None else "no collision-free approach"})
+                phases.append(
+                    {"kind": "give-up", "log": None, "why": why if new_path is None else "no collision-free approach"}
+                )
                 break
             state, alog, reached = self.drive(state, *move)
             phases.append({"kind": "approach", "log": alog, "reached": reached, "backoff_m": move[0]})
@@ -333,8 +372,11 @@ class Recovery:
             log = push(new_path, env_state=state)
             state = log["final_state"]
         success = bool(log["success"])
-        return {"log": _concatenate(phases), "phases": phases,
-                "metrics": _metrics(phases, goal, success, attempts, self.env.sim.control_dt)}
+        return {
+            "log": _concatenate(phases),
+            "phases": phases,
+            "metrics": _metrics(phases, goal, success, attempts, self.env.sim.control_dt),
+        }
 
 
 def _concatenate(phases: list[dict]) -> dict:
@@ -353,13 +395,29 @@ def _metrics(phases, goal, success, attempts, dt) -> dict:
     slide = np.concatenate([p["log"]["slide"] for p in pushes])
     last = next(p["log"] for p in reversed(phases) if p.get("log") is not None and "block" in p["log"])
     steps = sum(len(p["log"]["car"]) for p in phases if p.get("log") is not None)
-    return {"success": success, "attempts": attempts, "pushes": len(pushes),
-            "goal_error_m": float(np.hypot(*(last["block"][-1, :2] - goal))),
-            "pte_m": float(dist.mean()), "pte_std_m": float(dist.std()),
-            "dfc_m": float(np.abs(slide).mean()), "dfc_std_m": float(np.abs(slide).std()),
-            "first_push": pushes[0]["metrics"], "time_s": steps * dt,
-            "phases": [{"kind": p["kind"], "steps": len(p["log"]["car"]) if p.get("log") is not None else 0,
-                        **({"lost_reason": p["log"]["lost_reason"], "success": p["log"]["success"]}
-                           if p["kind"] == "push" else {}),
-                        **({"reached": p["reached"]} if p["kind"] == "approach" else {}),
-                        **({"why": p["why"]} if p["kind"] == "give-up" else {})} for p in phases]}
+    return {
+        "success": success,
+        "attempts": attempts,
+        "pushes": len(pushes),
+        "goal_error_m": float(np.hypot(*(last["block"][-1, :2] - goal))),
+        "pte_m": float(dist.mean()),
+        "pte_std_m": float(dist.std()),
+        "dfc_m": float(np.abs(slide).mean()),
+        "dfc_std_m": float(np.abs(slide).std()),
+        "first_push": pushes[0]["metrics"],
+        "time_s": steps * dt,
+        "phases": [
+            {
+                "kind": p["kind"],
+                "steps": len(p["log"]["car"]) if p.get("log") is not None else 0,
+                **(
+                    {"lost_reason": p["log"]["lost_reason"], "success": p["log"]["success"]}
+                    if p["kind"] == "push"
+                    else {}
+                ),
+                **({"reached": p["reached"]} if p["kind"] == "approach" else {}),
+                **({"why": p["why"]} if p["kind"] == "give-up" else {}),
+            }
+            for p in phases
+        ],
+    }

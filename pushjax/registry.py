@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-from typing import Any, Optional
+from typing import Any
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,7 +33,7 @@ class ModelEntry:
     name: str
     summary: str
     model: str
-    config: Optional[str] = None
+    config: str | None = None
     learned: bool = False
     trainable: bool = False
     network: bool = False
@@ -52,16 +52,44 @@ class ControllerEntry:
 
 
 _MODELS = (
-    ModelEntry("lstm", "LSTM over the pose history (thesis ch. 4)", "pushjax.models.lstm:LSTMModel",
-               "pushjax.models.lstm:LSTMConfig", learned=True, trainable=True, network=True),
-    ModelEntry("gp", "Gaussian process, first-order Markov", "pushjax.models.gp:GPModel",
-               "pushjax.models.gp:GPConfig", learned=True, trainable=True),
-    ModelEntry("transformer", "causal Transformer over the pose history", "pushjax.models.transformer:TransformerModel",
-               "pushjax.models.transformer:TransformerConfig", learned=True, trainable=True, network=True),
-    ModelEntry("stable", "stable push: the block rides the bumper (optional fitted slip law)",
-               "pushjax.models.stable:StableModel", "pushjax.models.stable:StableConfig", trainable=True),
-    ModelEntry("constant_velocity", "the block keeps its last move relative to the car (a baseline)",
-               "pushjax.models.baselines:ConstantVelocityModel"),
+    ModelEntry(
+        "lstm",
+        "LSTM over the pose history (thesis ch. 4)",
+        "pushjax.models.lstm:LSTMModel",
+        "pushjax.models.lstm:LSTMConfig",
+        learned=True,
+        trainable=True,
+        network=True,
+    ),
+    ModelEntry(
+        "gp",
+        "Gaussian process, first-order Markov",
+        "pushjax.models.gp:GPModel",
+        "pushjax.models.gp:GPConfig",
+        learned=True,
+        trainable=True,
+    ),
+    ModelEntry(
+        "transformer",
+        "causal Transformer over the pose history",
+        "pushjax.models.transformer:TransformerModel",
+        "pushjax.models.transformer:TransformerConfig",
+        learned=True,
+        trainable=True,
+        network=True,
+    ),
+    ModelEntry(
+        "stable",
+        "stable push: the block rides the bumper (optional fitted slip law)",
+        "pushjax.models.stable:StableModel",
+        "pushjax.models.stable:StableConfig",
+        trainable=True,
+    ),
+    ModelEntry(
+        "constant_velocity",
+        "the block keeps its last move relative to the car (a baseline)",
+        "pushjax.models.baselines:ConstantVelocityModel",
+    ),
     ModelEntry("mjx", "the MJX simulator itself (an oracle)", "pushjax.models.mjx_model:MjxModel"),
 )
 

@@ -7,14 +7,14 @@ from __future__ import annotations
 
 import dataclasses
 
-from pushjax.config import ConfigError, Validated, param
-from pushjax.sim.env import SimConfig
-from pushjax.sim.scene import SceneConfig
-from pushjax.sim.policies import DataConfig
-from pushjax.planning.config import PlannerConfig
-from pushjax.mpc import MPCConfig
 from pushjax.closed_loop import RunConfig
+from pushjax.config import ConfigError, Validated, param
 from pushjax.models.registry import ModelConfig
+from pushjax.mpc import MPCConfig
+from pushjax.planning.config import PlannerConfig
+from pushjax.sim.env import SimConfig
+from pushjax.sim.policies import DataConfig
+from pushjax.sim.scene import SceneConfig
 from pushjax.train import TrainConfig
 
 
@@ -34,5 +34,7 @@ class Settings(Validated):
     def _check(self):
         half = 0.5 * self.scene.bumper_length
         if abs(self.run.offset) >= half:  # the block's centre would start beyond the bumper's end
-            raise ConfigError(f"run.offset={self.run.offset} m puts the block off the bumper: it must lie within "
-                              f"+-{half:g} m (half of scene.bumper_length={self.scene.bumper_length} m)")
+            raise ConfigError(
+                f"run.offset={self.run.offset} m puts the block off the bumper: it must lie within "
+                f"+-{half:g} m (half of scene.bumper_length={self.scene.bumper_length} m)"
+            )

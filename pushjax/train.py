@@ -27,8 +27,8 @@ import json
 import shutil
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -57,8 +57,11 @@ class TrainConfig(Validated):
     weight_decay: float = param(0.0, lo=0.0)
     clip_norm: float = param(1.0, lo=0.0, lo_open=True, doc="global gradient norm clip")
     rollout_weight: float = param(0.5, lo=0.0, doc="weight of the multi-step rollout loss (0: teacher forcing only)")
-    rollout_steps: int = param(50, lo=1, doc="control steps of each training rollout (1 s at 50 Hz; longer "
-                                              "rollouts train long-horizon stability)")
+    rollout_steps: int = param(
+        50,
+        lo=1,
+        doc="control steps of each training rollout (1 s at 50 Hz; longer rollouts train long-horizon stability)",
+    )
     rollout_batch: int = param(64, lo=1, doc="rollouts per step")
     log_every: int = param(50, lo=1, doc="steps between loss records")
     checkpoint_every: int = param(500, lo=1, doc="steps between resumable checkpoints")
@@ -67,12 +70,31 @@ class TrainConfig(Validated):
 
 # ``--small``: settings that train in seconds on a CPU (applied before the user's --set).
 SMALL_OVERRIDES = {
-    "common": ["train.steps=150", "train.batch=16", "train.rollout_batch=8", "train.rollout_steps=8",
-               "train.log_every=25", "train.checkpoint_every=100", "train.warmup=10", "train.lr=3e-3"],
-    "lstm": ["model.lstm.hidden=32", "model.lstm.pose_features=[16,16,32]", "model.lstm.control_features=[16,16,32]",
-             "model.lstm.head_features=[32]", "model.lstm.history=16"],
-    "transformer": ["model.transformer.d_model=32", "model.transformer.heads=2", "model.transformer.layers=1",
-                    "model.transformer.mlp=64", "model.transformer.head_features=[32]", "model.transformer.history=16"],
+    "common": [
+        "train.steps=150",
+        "train.batch=16",
+        "train.rollout_batch=8",
+        "train.rollout_steps=8",
+        "train.log_every=25",
+        "train.checkpoint_every=100",
+        "train.warmup=10",
+        "train.lr=3e-3",
+    ],
+    "lstm": [
+        "model.lstm.hidden=32",
+        "model.lstm.pose_features=[16,16,32]",
+        "model.lstm.control_features=[16,16,32]",
+        "model.lstm.head_features=[32]",
+        "model.lstm.history=16",
+    ],
+    "transformer": [
+        "model.transformer.d_model=32",
+        "model.transformer.heads=2",
+        "model.transformer.layers=1",
+        "model.transformer.mlp=64",
+        "model.transformer.head_features=[32]",
+        "model.transformer.history=16",
+    ],
     "gp": ["model.gp.points=300", "model.gp.fit_points=150", "model.gp.restarts=2", "model.gp.fit_steps=100"],
 }
 
@@ -136,8 +158,14 @@ class FlatData:
         controls = np.where(mask[..., None], self.ctl[fidx], 0.0)
         target = self.rel[off + np.minimum(frow + 1, steps)]
         length = np.minimum(t0 + 1, history)
-        return (hist_rel.astype(np.float32), hist_ctl.astype(np.float32), length.astype(np.int32),
-                controls.astype(np.float32), target.astype(np.float32), mask)
+        return (
+            hist_rel.astype(np.float32),
+            hist_ctl.astype(np.float32),
+            length.astype(np.int32),
+            controls.astype(np.float32),
+            target.astype(np.float32),
+            mask,
+        )
 
 
 def transitions(trajs: Sequence[Trajectory]):
@@ -146,8 +174,12 @@ def transitions(trajs: Sequence[Trajectory]):
     trajs = [t for t in trajs if len(t.control)]
     rel = [t.block_rel for t in trajs]
     last = [np.concatenate([np.zeros((1, 3)), common._np_delta(r[:-2], r[1:-1])]) for r in rel]
-    return (np.concatenate([r[:-1] for r in rel]), np.concatenate([t.control for t in trajs]),
-            np.concatenate([r[1:] for r in rel]), np.concatenate(last).astype(np.float32))
+    return (
+        np.concatenate([r[:-1] for r in rel]),
+        np.concatenate([t.control for t in trajs]),
+        np.concatenate([r[1:] for r in rel]),
+        np.concatenate(last).astype(np.float32),
+    )
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -184,16 +216,18 @@ def rollout_loss(model: PushModel, params, hist_rel, hist_ctl, length, controls,
 def _optimizer(cfg: TrainConfig):
     import optax  # here: ~2 s to import, and pushjax.settings imports this module for TrainConfig
 
-    sched = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1),
-                                               end_value=cfg.lr * 0.05)
+    sched = optax.warmup_cosine_decay_schedule(
+        0.0, cfg.lr, max(cfg.warmup, 1), max(cfg.steps, cfg.warmup + 1), end_value=cfg.lr * 0.05
+    )
     return optax.chain(optax.clip_by_global_norm(cfg.clip_norm), optax.adamw(sched, weight_decay=cfg.weight_decay))
 
 
 def _state_manager(out: Path):
     import orbax.checkpoint as ocp  # here: orbax loads for a checkpoint only (pushjax.settings imports this module)
 
-    return ocp.CheckpointManager(out.resolve() / "train_state",
-                                 options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True))
+    return ocp.CheckpointManager(
+        out.resolve() / "train_state", options=ocp.CheckpointManagerOptions(max_to_keep=2, create=True)
+    )
 
 
 def model_for(name: str, settings, dataset: data_lib.Dataset) -> PushModel:
@@ -208,12 +242,22 @@ def all_finite(tree) -> bool:
 
 
 def raise_diverged(step: int, loss: float):
-    raise ValueError(f"training diverged at step {step} (loss {loss}); nothing of it was saved, and an "
-                     f"earlier checkpoint in train_state/ is kept. Lower train.lr or train.clip_norm")
+    raise ValueError(
+        f"training diverged at step {step} (loss {loss}); nothing of it was saved, and an "
+        f"earlier checkpoint in train_state/ is kept. Lower train.lr or train.clip_norm"
+    )
 
 
-def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[Trajectory], cfg: TrainConfig,
-                  out: Path, resume: bool = True, progress: bool = True, time_limit_s: float | None = None):
+def train_network(
+    model: PushModel,
+    train: Sequence[Trajectory],
+    val: Sequence[Trajectory],
+    cfg: TrainConfig,
+    out: Path,
+    resume: bool = True,
+    progress: bool = True,
+    time_limit_s: float | None = None,
+):
     """Trains an LSTM or Transformer; returns ``(params, log)`` and writes ``out/train_state``.
 
     ``time_limit_s``: stop (and checkpoint) after the first step that ends past this many seconds of
@@ -235,15 +279,19 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
     if resume and manager.latest_step() is not None:
         step = manager.latest_step()
         target = {"net": params["net"], "opt_state": opt_state}
-        mismatch = (f"--out {out} holds an interrupted run (train_state/) of another model or config, which "
-                    f"cannot resume as this {model.name}; use another directory or --fresh")
+        mismatch = (
+            f"--out {out} holds an interrupted run (train_state/) of another model or config, which "
+            f"cannot resume as this {model.name}; use another directory or --fresh"
+        )
         try:
             restored = manager.restore(step, args=ocp.args.StandardRestore(jax.tree.map(np.asarray, target)))
         except Exception as e:  # noqa: BLE001  (orbax and flax raise many kinds for a mismatched tree)
             reason = (str(e).splitlines() or [""])[0][:200] or type(e).__name__
-            raise ValueError(f"--out {out}: the interrupted run's train_state/ step {step} cannot be restored: "
-                             f"it is damaged, or of another model or config than this {model.name} ({reason}); "
-                             f"use another directory or --fresh") from None
+            raise ValueError(
+                f"--out {out}: the interrupted run's train_state/ step {step} cannot be restored: "
+                f"it is damaged, or of another model or config than this {model.name} ({reason}); "
+                f"use another directory or --fresh"
+            ) from None
         shapes = lambda t: jax.tree.map(np.shape, t)  # noqa: E731  (orbax restores the saved shapes as they are)
         if shapes(restored) != shapes(target):
             raise ValueError(mismatch)
@@ -253,11 +301,17 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
             try:
                 old = json.loads(prev.read_text())
                 keep = [i for i, s in enumerate(old["steps"]) if s <= step]
-                log = {"steps": [old["steps"][i] for i in keep], "train_loss": [old["train_loss"][i] for i in keep],
-                       "val_loss": [old["val_loss"][i] for i in keep], "wall_s": old.get("wall_s", 0.0)}
+                log = {
+                    "steps": [old["steps"][i] for i in keep],
+                    "train_loss": [old["train_loss"][i] for i in keep],
+                    "val_loss": [old["val_loss"][i] for i in keep],
+                    "wall_s": old.get("wall_s", 0.0),
+                }
             except (ValueError, KeyError, TypeError, IndexError, UnicodeDecodeError) as e:
-                raise ValueError(f"{prev} (the interrupted run's loss history) cannot be read ({e}); delete it "
-                                 f"to resume without the earlier curve, or use --fresh") from None
+                raise ValueError(
+                    f"{prev} (the interrupted run's loss history) cannot be read ({e}); delete it "
+                    f"to resume without the earlier curve, or use --fresh"
+                ) from None
         start = step
 
     use_rollout = cfg.rollout_weight > 0
@@ -279,8 +333,9 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
         return optax.apply_updates(net, upd), s, total + loss
 
     val_loss_fn = jax.jit(lambda p, b: teacher_forcing_loss(model, p, *b))
-    val_batch = flat_val.teacher_batch(np.random.default_rng((cfg.seed, 1 << 30)), 4 * cfg.batch, window) \
-        if flat_val else None
+    val_batch = (
+        flat_val.teacher_batch(np.random.default_rng((cfg.seed, 1 << 30)), 4 * cfg.batch, window) if flat_val else None
+    )
 
     def batches(step):
         rng = np.random.default_rng((cfg.seed, step))
@@ -293,8 +348,14 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
     running, count = jnp.zeros((), jnp.float32), 0
     t_begin = t_run = time.perf_counter()
     compile_s, done = 0.0, start
-    bar = tqdm(range(start, cfg.steps), initial=start, total=cfg.steps, desc=f"train {model.name}",
-               disable=not progress, dynamic_ncols=True)
+    bar = tqdm(
+        range(start, cfg.steps),
+        initial=start,
+        total=cfg.steps,
+        desc=f"train {model.name}",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
     for step in bar:
         tf, ro = batches(step)
         net, opt_state, running = update(params["net"], opt_state, running, tf, ro)
@@ -312,8 +373,10 @@ def train_network(model: PushModel, train: Sequence[Trajectory], val: Sequence[T
             log["train_loss"].append(float(running) / count)
             log["val_loss"].append(float(val_loss_fn(params, val_batch)) if val_batch is not None else None)
             running, count = jnp.zeros((), jnp.float32), 0
-            bar.set_postfix(loss=f"{log['train_loss'][-1]:.4f}",
-                            val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-")
+            bar.set_postfix(
+                loss=f"{log['train_loss'][-1]:.4f}",
+                val=f"{log['val_loss'][-1]:.4f}" if log["val_loss"][-1] is not None else "-",
+            )
             if not np.isfinite(log["train_loss"][-1]):  # once per logged loss, not every step
                 raise_diverged(done, log["train_loss"][-1])
         if done % cfg.checkpoint_every == 0 or done == cfg.steps or stop:
@@ -351,9 +414,16 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
     steps = list(range(1, len(curve) + 1))
     points = int(params["x"].shape[0])
     fitted = min(model.config.fit_points, points)  # the hyperparameters see this many of them
-    return params, {"steps": steps, "train_loss": [float(c) for c in curve], "val_loss": [None] * len(curve),
-                    "wall_s": wall, "lml": info["lml"], "points": points, "fit_points": fitted,
-                    "samples_per_s": model.config.fit_steps * fitted * model.config.restarts / wall}
+    return params, {
+        "steps": steps,
+        "train_loss": [float(c) for c in curve],
+        "val_loss": [None] * len(curve),
+        "wall_s": wall,
+        "lml": info["lml"],
+        "points": points,
+        "fit_points": fitted,
+        "samples_per_s": model.config.fit_steps * fitted * model.config.restarts / wall,
+    }
 
 
 def train_stable(model, train: Sequence[Trajectory]):
@@ -364,8 +434,14 @@ def train_stable(model, train: Sequence[Trajectory]):
     slip = solve_slip(x, y)
     rms = float(np.sqrt(np.mean((x @ np.asarray(slip) - y) ** 2)))
     return dataclasses.replace(model, config=StableConfig(slip=slip)), {
-        "steps": [1], "train_loss": [rms], "val_loss": [None], "wall_s": time.perf_counter() - t,
-        "slip": list(slip), "rms_m": rms, "transitions": int(len(y))}
+        "steps": [1],
+        "train_loss": [rms],
+        "val_loss": [None],
+        "wall_s": time.perf_counter() - t,
+        "slip": list(slip),
+        "rms_m": rms,
+        "transitions": int(len(y)),
+    }
 
 
 def plot_loss(log: dict, path: Path, title: str) -> Path:
@@ -397,9 +473,12 @@ def _check_same_run(out: Path, data_dir, train_cfg, resuming: bool) -> None:
     refused, since it would continue the old weights differently without saying so. ``train.steps``
     may change (the cosine schedule then spans the new count, with a warning)."""
     settings = config_lib.to_dict(train_cfg)
-    record = {"dataset": str(Path(data_dir).resolve()),
-              "manifest_sha256": data_lib.sha256(Path(data_dir) / data_lib.MANIFEST),
-              "train": {k: v for k, v in settings.items() if k not in _RESUMABLE}, "steps": settings["steps"]}
+    record = {
+        "dataset": str(Path(data_dir).resolve()),
+        "manifest_sha256": data_lib.sha256(Path(data_dir) / data_lib.MANIFEST),
+        "train": {k: v for k, v in settings.items() if k not in _RESUMABLE},
+        "steps": settings["steps"],
+    }
     path = out / RUN_RECORD
     if resuming and (out / "train_state").exists() and path.exists():
         try:
@@ -408,22 +487,30 @@ def _check_same_run(out: Path, data_dir, train_cfg, resuming: bool) -> None:
             old = None
         if isinstance(old, dict):
             if (old.get("dataset"), old.get("manifest_sha256")) != (record["dataset"], record["manifest_sha256"]):
-                raise ValueError(f"--out {out} holds an interrupted run on another dataset ({old.get('dataset')}, "
-                                 f"or its manifest changed since); resume it with that --data, or use --fresh")
+                raise ValueError(
+                    f"--out {out} holds an interrupted run on another dataset ({old.get('dataset')}, "
+                    f"or its manifest changed since); resume it with that --data, or use --fresh"
+                )
             if "train" in old:  # runs recorded before this check kept no settings
                 diffs = list(config_lib.differences(old["train"], record["train"]))
                 if diffs:
-                    raise ValueError(f"--out {out} holds an interrupted run with other train settings: "
-                                     + "; ".join(diffs[:4]) + ". Resume with those, or use --fresh")
+                    raise ValueError(
+                        f"--out {out} holds an interrupted run with other train settings: "
+                        + "; ".join(diffs[:4])
+                        + ". Resume with those, or use --fresh"
+                    )
                 if old.get("steps") != record["steps"]:
-                    warnings.warn(f"resuming with train.steps={record['steps']} (the run began with "
-                                  f"{old.get('steps')}): the learning-rate schedule now spans the new count",
-                                  stacklevel=3)
+                    warnings.warn(
+                        f"resuming with train.steps={record['steps']} (the run began with "
+                        f"{old.get('steps')}): the learning-rate schedule now spans the new count",
+                        stacklevel=3,
+                    )
     data_lib.atomic_write_bytes(path, json.dumps(record, indent=2).encode())
 
 
-def train(name: str, data_dir, out, settings, resume: bool = True, progress: bool = True,
-          time_limit_s: float | None = None) -> dict:
+def train(
+    name: str, data_dir, out, settings, resume: bool = True, progress: bool = True, time_limit_s: float | None = None
+) -> dict:
     """Trains model ``name`` on the train split of ``data_dir``; writes the model to ``out``.
 
     ``time_limit_s`` (networks only): stop early, keeping the weights reached, after that many
@@ -441,8 +528,11 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
         old = checkpoint.read_spec(out)
         same_config = name == "stable" or old.get("config") == checkpoint.model_spec(model)["config"]  # refits replace
         if old.get("name") != name or not same_config:
-            what = (f"a {name} model of another config" if old.get("name") == name
-                    else f"a different model ({old.get('name')})")
+            what = (
+                f"a {name} model of another config"
+                if old.get("name") == name
+                else f"a different model ({old.get('name')})"
+            )
             raise ValueError(f"--out {out} holds {what}; use another directory or --fresh")
     if not resume:
         for p in (out / "train_state", out / "params"):
@@ -450,31 +540,49 @@ def train(name: str, data_dir, out, settings, resume: bool = True, progress: boo
                 shutil.rmtree(p)
     _check_same_run(out, data_dir, settings.train, resume and name in registry.NETWORKS)
     if not dataset.manifest.get("complete", True):
-        warnings.warn(f"{data_dir} is an incomplete dataset ({len(dataset.trajectories)} trajectories so far); "
-                      "run `pushjax generate` on it again to finish it", stacklevel=2)
+        warnings.warn(
+            f"{data_dir} is an incomplete dataset ({len(dataset.trajectories)} trajectories so far); "
+            "run `pushjax generate` on it again to finish it",
+            stacklevel=2,
+        )
     trn, tst = dataset.split("train"), dataset.split("test")
     if not any(len(t.control) for t in trn):
-        raise ValueError(f"the train split of {data_dir} holds no trajectory with a control step; "
-                         "generate more trajectories")
+        raise ValueError(
+            f"the train split of {data_dir} holds no trajectory with a control step; generate more trajectories"
+        )
     if name == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
     elif name == "stable":
         (model, log), params = train_stable(model, trn), None
     else:
-        params, log = train_network(model, trn, tst, settings.train, out, resume=resume, progress=progress,
-                                    time_limit_s=time_limit_s)
+        params, log = train_network(
+            model, trn, tst, settings.train, out, resume=resume, progress=progress, time_limit_s=time_limit_s
+        )
     final = log["train_loss"][-1] if log.get("train_loss") else None
     if (final is not None and not np.isfinite(final)) or not all_finite(params):
         raise_diverged(log.get("steps_done") or 0, final if final is not None else float("nan"))
-    meta = {"dataset": str(data_dir), "dataset_seed": dataset.manifest.get("seed"),
-            "scene": (dataset.manifest.get("config") or {}).get("scene"),  # what the model has seen
-            "train": None if name == "stable" else config_lib.to_dict(settings.train), "wall_s": log["wall_s"],
-            "samples_per_s": log.get("samples_per_s"), "final_loss": log["train_loss"][-1] if log["train_loss"] else None,
-            "compile_s": log.get("compile_s"), "step_ms": log.get("step_ms"), "steps_done": log.get("steps_done"),
-            "stopped_at": log.get("stopped_at")}
+    meta = {
+        "dataset": str(data_dir),
+        "dataset_seed": dataset.manifest.get("seed"),
+        "scene": (dataset.manifest.get("config") or {}).get("scene"),  # what the model has seen
+        "train": None if name == "stable" else config_lib.to_dict(settings.train),
+        "wall_s": log["wall_s"],
+        "samples_per_s": log.get("samples_per_s"),
+        "final_loss": log["train_loss"][-1] if log["train_loss"] else None,
+        "compile_s": log.get("compile_s"),
+        "step_ms": log.get("step_ms"),
+        "steps_done": log.get("steps_done"),
+        "stopped_at": log.get("stopped_at"),
+    }
     checkpoint.save(out, model, params, meta)
     data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
     plot = None if name == "stable" else plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
     keys = ("wall_s", "samples_per_s", "final_loss", "compile_s", "step_ms", "steps_done", "stopped_at")
     extra = {"slip": log["slip"], "rms_m": log["rms_m"]} if name == "stable" else {}
-    return {"model": name, "out": str(out), "loss_curve": str(plot) if plot else None, **{k: meta[k] for k in keys}, **extra}
+    return {
+        "model": name,
+        "out": str(out),
+        "loss_curve": str(plot) if plot else None,
+        **{k: meta[k] for k in keys},
+        **extra,
+    }

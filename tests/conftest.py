@@ -32,8 +32,9 @@ def _start_background(name: str, script: str, devices: int) -> None:
     root = Path(tempfile.mkdtemp(prefix="pushjax-background-"))
     env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={devices}", JAX_PLATFORMS="cpu")
     with open(root / "stderr.txt", "w") as err:  # the child keeps its own descriptor
-        proc = subprocess.Popen([sys.executable, "-c", script, str(root / "out")], env=env,
-                                stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", script, str(root / "out")], env=env, stdout=subprocess.DEVNULL, stderr=err
+        )
     _BACKGROUND[name] = (proc, root)
 
 

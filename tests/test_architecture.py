@@ -23,7 +23,7 @@ import io
 import subprocess
 import sys
 import tokenize
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import pytest
@@ -39,9 +39,19 @@ ALLOWED_IMPORTERS = {
     "pushjax.cli": ("pushjax.cli",),
 }
 # The modules the car runs (hardware/__init__.py and hardware/README.md), with everything they import.
-CAR_SIDE = ("hardware.car", "hardware.receiver", "hardware.protocol", "hardware.keys", "hardware.limits",
-            "hardware.udp", "hardware.signals", "hardware.adapters", "hardware.sender", "hardware.simulator",
-            "hardware.fault_proxy")
+CAR_SIDE = (
+    "hardware.car",
+    "hardware.receiver",
+    "hardware.protocol",
+    "hardware.keys",
+    "hardware.limits",
+    "hardware.udp",
+    "hardware.signals",
+    "hardware.adapters",
+    "hardware.sender",
+    "hardware.simulator",
+    "hardware.fault_proxy",
+)
 # pushjax modules that import only the standard library and numpy: the car side may import these.
 LIGHT_PUSHJAX = ("pushjax", "pushjax.registry", "pushjax.cyclelog")
 LIGHT_THIRD_PARTY = ("numpy",)
@@ -66,7 +76,7 @@ def _module_name(path: Path) -> str:
     return ".".join(parts)
 
 
-@lru_cache(maxsize=None)
+@cache
 def project_modules() -> dict[str, Path]:
     return {_module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
 
@@ -99,7 +109,7 @@ class _Visitor(ast.NodeVisitor):
             package = self.module.split(".")
             if not _is_package(self.module):
                 package = package[:-1]
-            package = package[:len(package) - node.level + 1]
+            package = package[: len(package) - node.level + 1]
             base = ".".join(package + ([base] if base else []))
         self._add(base, node)
         for alias in node.names:  # `from pushjax import registry` imports the module pushjax.registry
@@ -109,13 +119,17 @@ class _Visitor(ast.NodeVisitor):
     def visit_Call(self, node):
         f = node.func
         name = f.attr if isinstance(f, ast.Attribute) else f.id if isinstance(f, ast.Name) else None
-        if (name in ("import_module", "__import__") and node.args and isinstance(node.args[0], ast.Constant)
-                and isinstance(node.args[0].value, str)):
+        if (
+            name in ("import_module", "__import__")
+            and node.args
+            and isinstance(node.args[0], ast.Constant)
+            and isinstance(node.args[0].value, str)
+        ):
             self._add(node.args[0].value, node, statement=False)
         self.generic_visit(node)
 
 
-@lru_cache(maxsize=None)
+@cache
 def imports_of(module: str) -> tuple[Import, ...]:
     visitor = _Visitor(module)
     visitor.visit(ast.parse(project_modules()[module].read_text(), str(project_modules()[module])))
@@ -164,24 +178,35 @@ def test_the_modules_are_found():
 
 
 def test_pushjax_never_imports_hardware():
-    bad = [_where(m, i) for m in project_modules() if _within(m, "pushjax")
-           for i in imports_of(m) if _within(i.target, "hardware")]
+    bad = [
+        _where(m, i)
+        for m in project_modules()
+        if _within(m, "pushjax")
+        for i in imports_of(m)
+        if _within(i.target, "hardware")
+    ]
     assert not bad, "pushjax sits below hardware:\n" + "\n".join(bad)
 
 
 @pytest.mark.parametrize("target", sorted(ALLOWED_IMPORTERS))
 def test_upper_layers_are_imported_only_from_above(target):
     allowed = ALLOWED_IMPORTERS[target]
-    bad = [_where(m, i) for m in project_modules() if not any(_within(m, a) for a in allowed)
-           for i in imports_of(m) if _within(i.target, target) and not _within(m, target)]
+    bad = [
+        _where(m, i)
+        for m in project_modules()
+        if not any(_within(m, a) for a in allowed)
+        for i in imports_of(m)
+        if _within(i.target, target) and not _within(m, target)
+    ]
     assert not bad, f"only {', '.join(allowed)} may import {target}:\n" + "\n".join(bad)
 
 
 def test_the_car_side_loads_no_jax():
     roots = [m for m in project_modules() if any(_within(m, c) for c in CAR_SIDE)]  # each adapter too
     modules, third = reach(roots, function_level=True)
-    hardware_loop = sorted(m for m in modules if m in
-                           ("hardware.control_loop", "hardware.controllers", "hardware.poses", MPC_BINDING))
+    hardware_loop = sorted(
+        m for m in modules if m in ("hardware.control_loop", "hardware.controllers", "hardware.poses", MPC_BINDING)
+    )
     assert not hardware_loop, f"the car side reaches the control loop's modules {hardware_loop}"
     heavy = sorted(m for m in modules if _within(m, "pushjax") and m not in LIGHT_PUSHJAX)
     assert not heavy, f"the car side reaches pushjax modules beyond {LIGHT_PUSHJAX}: {heavy}"
@@ -205,14 +230,20 @@ def test_hardware_loads_pushjax_jax_code_only_through_the_mpc_binding():
     heavy = sorted(m for m in modules if _within(m, "pushjax") and m not in LIGHT_PUSHJAX)
     assert not heavy, f"hardware reaches pushjax modules beyond {LIGHT_PUSHJAX} at import: {heavy}"
     assert not {"jax", "flax", "optax"} & set(third), third
-    binding = {i.target for m in project_modules() if _within(m, "hardware") for i in imports_of(m)
-               if i.in_function and _within(i.target, MPC_BINDING)}
+    binding = {
+        i.target
+        for m in project_modules()
+        if _within(m, "hardware")
+        for i in imports_of(m)
+        if i.in_function and _within(i.target, MPC_BINDING)
+    }
     assert binding == {MPC_BINDING}  # make_controller's import: the test above would pass vacuously without it
 
 
 def _commented_lines(source: str) -> set[int]:
-    return {tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(source).readline)
-            if tok.type == tokenize.COMMENT}
+    return {
+        tok.start[0] for tok in tokenize.generate_tokens(io.StringIO(source).readline) if tok.type == tokenize.COMMENT
+    }
 
 
 def test_function_level_imports_in_pushjax_say_why():
@@ -224,15 +255,22 @@ def test_function_level_imports_in_pushjax_say_why():
         for imp in imports_of(module):
             if imp.in_function and imp.statement and not comments & set(range(imp.line - 1, imp.end_line + 1)):
                 bad.append(_where(module, imp))
-    assert not bad, ("a function-level import needs a comment on its line or the line above saying why it is "
-                     "not at the top (an optional or heavy dependency):\n" + "\n".join(sorted(bad)))
+    assert not bad, (
+        "a function-level import needs a comment on its line or the line above saying why it is "
+        "not at the top (an optional or heavy dependency):\n" + "\n".join(sorted(bad))
+    )
 
 
 def test_function_level_imports_in_pushjax_are_third_party():
     """Inside pushjax a function-level import of pushjax hides a layering edge: it belongs at the top
     (or the function belongs in another layer)."""
-    bad = [_where(m, i) for m in project_modules() if _within(m, "pushjax")
-           for i in imports_of(m) if i.in_function and i.target.split(".")[0] in PACKAGES]
+    bad = [
+        _where(m, i)
+        for m in project_modules()
+        if _within(m, "pushjax")
+        for i in imports_of(m)
+        if i.in_function and i.target.split(".")[0] in PACKAGES
+    ]
     assert not bad, "\n".join(bad)
 
 
@@ -240,8 +278,13 @@ def _registry_entries():
     tree = ast.parse((ROOT / "pushjax" / "registry.py").read_text())
     specs = []
     for node in ast.walk(tree):
-        if isinstance(node, ast.Constant) and isinstance(node.value, str) and ":" in node.value \
-                and node.value.startswith("pushjax.") and " " not in node.value:
+        if (
+            isinstance(node, ast.Constant)
+            and isinstance(node.value, str)
+            and ":" in node.value
+            and node.value.startswith("pushjax.")
+            and " " not in node.value
+        ):
             specs.append(node.value)
     return specs
 
@@ -266,11 +309,12 @@ def test_hardware_mpc_names_come_from_the_registry():
     assert MPC_NAMES == tuple(f"mpc_{n}" for n in registry.CONTROLLERS)
 
 
-@pytest.mark.parametrize("module", ["pushjax.registry", "pushjax.cyclelog", "hardware.car",
-                                    "hardware.control_loop"])
+@pytest.mark.parametrize("module", ["pushjax.registry", "pushjax.cyclelog", "hardware.car", "hardware.control_loop"])
 def test_light_modules_import_without_jax(module):
-    code = (f"import sys, {module}; heavy = sorted(m for m in ('jax', 'flax', 'optax', 'mujoco') if m in sys.modules); "
-            "print(heavy)")
+    code = (
+        f"import sys, {module}; heavy = sorted(m for m in ('jax', 'flax', 'optax', 'mujoco') if m in sys.modules); "
+        "print(heavy)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", f"import {module} loads {out.stdout.strip()}"

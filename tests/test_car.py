@@ -1,10 +1,11 @@
 """Bicycle kinematics against a NumPy reference of the thesis' eq. 3.1 on the rear axle."""
 
-import numpy as np
 import jax
 import jax.numpy as jnp
+import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pushjax import car
 from pushjax.config import ConfigError
@@ -46,8 +47,13 @@ def test_euler_matches_numpy_reference():
     w = u[:, 0] * np.tan(u[:, 1]) / P.wheelbase
     vy = P.rear_to_origin * w
     th = poses[:, 2]
-    ref = np.column_stack([poses[:, 0] + (np.cos(th) * u[:, 0] - np.sin(th) * vy) * dt,
-                           poses[:, 1] + (np.sin(th) * u[:, 0] + np.cos(th) * vy) * dt, th + w * dt])
+    ref = np.column_stack(
+        [
+            poses[:, 0] + (np.cos(th) * u[:, 0] - np.sin(th) * vy) * dt,
+            poses[:, 1] + (np.sin(th) * u[:, 0] + np.cos(th) * vy) * dt,
+            th + w * dt,
+        ]
+    )
     got = np.asarray(car.step_euler(jnp.asarray(poses), jnp.asarray(u), dt))
     np.testing.assert_allclose(got[:, :2], ref[:, :2], atol=1e-5)
 

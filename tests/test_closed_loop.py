@@ -54,9 +54,15 @@ def test_a_path_that_passes_its_own_goal_is_pushed_to_its_end(loop):
 
 # One batched run varies, per loop, the start offset, both block frictions, the block mass and the
 # observation noise; loops 0 and 2 see no noise.
-VARIED = Variations(offset=[0.02, -0.01, 0.0], friction_block_ground=[0.3, 0.8, 0.5],
-                    friction_block_bumper=[0.8, 0.3, 0.5], mass_scale=[2.0, 0.5, 1.0],
-                    noise_xy=[0.0, 0.004, 0.0], noise_yaw=[0.0, 0.02, 0.0], seed=[0, 7, 0])
+VARIED = Variations(
+    offset=[0.02, -0.01, 0.0],
+    friction_block_ground=[0.3, 0.8, 0.5],
+    friction_block_bumper=[0.8, 0.3, 0.5],
+    mass_scale=[2.0, 0.5, 1.0],
+    noise_xy=[0.0, 0.004, 0.0],
+    noise_yaw=[0.0, 0.02, 0.0],
+    seed=[0, 7, 0],
+)
 VARIED_TIME = 3.0  # s
 
 
@@ -72,12 +78,22 @@ def test_batched_variations_match_single_loops(loop, varied_batch):
     assert loop._chunk_batch._cache_size() == 1  # six chunks, one trace
     for i, row in enumerate(VARIED.rows()):
         # The reference: MuJoCo compiles the changed scene from scratch; one loop at a time.
-        scene = dataclasses.replace(SETTINGS.scene, friction_block_ground=row["friction_block_ground"],
-                                    friction_block_bumper=row["friction_block_bumper"],
-                                    block_mass=SETTINGS.scene.block_mass * row["mass_scale"])
+        scene = dataclasses.replace(
+            SETTINGS.scene,
+            friction_block_ground=row["friction_block_ground"],
+            friction_block_bumper=row["friction_block_bumper"],
+            block_mass=SETTINGS.scene.block_mass * row["mass_scale"],
+        )
         model = PushEnv(scene, SETTINGS.sim).mjx_model
-        single = loop.run(ref, offset=row["offset"], max_time=VARIED_TIME, env_model=model, noise_xy=row["noise_xy"],
-                          noise_yaw=row["noise_yaw"], noise_seed=row["seed"])[0]
+        single = loop.run(
+            ref,
+            offset=row["offset"],
+            max_time=VARIED_TIME,
+            env_model=model,
+            noise_xy=row["noise_xy"],
+            noise_yaw=row["noise_yaw"],
+            noise_seed=row["seed"],
+        )[0]
         got = varied_batch[i]
         assert got["steps"] == single["steps"] == 150
         # float32 programs fused differently under vmap; MPPI's argmin amplifies the rounding a little.
@@ -94,7 +110,7 @@ def test_observation_noise_has_the_given_spread_and_zero_noise_is_exact(varied_b
     err = varied_batch[1]["observed"] - varied_batch[1]["block"]
     err[:, 2] = (err[:, 2] + np.pi) % (2 * np.pi) - np.pi
     std = np.array([0.004, 0.004, 0.02])
-    np.testing.assert_allclose(err.std(axis=0), std, rtol=0.2)   # 150 draws: sampling error ~6 %
+    np.testing.assert_allclose(err.std(axis=0), std, rtol=0.2)  # 150 draws: sampling error ~6 %
     assert np.all(np.abs(err.mean(axis=0)) < 0.3 * std)
 
 
@@ -121,7 +137,8 @@ TWO_DEVICES = textwrap.dedent(f"""
     logs = loop.run(Reference.from_points(parse({PATH_SPEC!r})), variations=Variations(**{VARIED.__dict__!r}),
                     max_time={VARIED_TIME!r})
     assert loop.last_batch == {{"loops": 3, "padded": 8, "devices": 2}}, loop.last_batch
-    np.savez(sys.argv[1] + ".npz", **{{f"{{k}}{{i}}": log[k] for i, log in enumerate(logs) for k in ("block", "observed")}})
+    arrays = {{f"{{k}}{{i}}": log[k] for i, log in enumerate(logs) for k in ("block", "observed")}}
+    np.savez(sys.argv[1] + ".npz", **arrays)
 """)
 BACKGROUND_RUNS = {"test_two_devices_shard_the_batch_and_give_the_same_loops": (TWO_DEVICES, 2)}
 
@@ -216,8 +233,11 @@ def test_per_loop_references_and_limits_are_validated(loop):
         loop.run(ref, batch_offsets=np.zeros(2), max_time=[1.0, 0.0])
     with pytest.raises(ValueError, match="sequence of them"):
         loop.run("left-turn:2")
-    for kwargs, message in (({"offset": float("nan")}, "offset=nan is outside"), ({"offset": 5.0}, "offset=5.0"),
-                            ({"heading": float("inf")}, "heading=inf")):
+    for kwargs, message in (
+        ({"offset": float("nan")}, "offset=nan is outside"),
+        ({"offset": 5.0}, "offset=5.0"),
+        ({"heading": float("inf")}, "heading=inf"),
+    ):
         with pytest.raises(ValueError, match=message):  # a single loop is checked like a batch
             loop.run(ref, max_time=0.1, **kwargs)
     # Within Variations' bounds for any bumper, but off this scene's (half of 0.225 m): refused.
@@ -283,8 +303,12 @@ def test_success_needs_the_path_followed_to_its_end():
     assert m["reached_end"] and m["success"]
     assert metrics.path_progress(driven[:70], circle) == pytest.approx(70 * 3 * 2 * np.pi / 399, abs=0.05)
     # A hairpin whose end lies 4 cm beside its start: a block that stays at the start has not pushed it.
-    hairpin = np.concatenate([np.column_stack([np.linspace(0, 1, 50), np.zeros(50)]),
-                              np.column_stack([np.linspace(1, 0, 50), np.full(50, 0.04)])])
+    hairpin = np.concatenate(
+        [
+            np.column_stack([np.linspace(0, 1, 50), np.zeros(50)]),
+            np.column_stack([np.linspace(1, 0, 50), np.full(50, 0.04)]),
+        ]
+    )
     assert not metrics.episode_metrics(np.zeros((5, 2)) + [0.0, 0.03], np.zeros(5), hairpin, False)["success"]
     # Sparse logs are credited with the path between their rows (here 1.4 m apart).
     corner = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
@@ -326,8 +350,9 @@ def test_run_command_writes_metrics_and_plot(tmp_path, capsys, monkeypatch):
     assert (tmp_path / "recover" / "push.png").exists() and (tmp_path / "recover" / "log.npz").exists()
     from pushjax.plots import animate_push
 
-    gif = animate_push(np.load(tmp_path / "log.npz"), np.array([[0.0, 0.0], [1.0, 0.0]]), tmp_path / "push.gif",
-                       frames=8)
+    gif = animate_push(
+        np.load(tmp_path / "log.npz"), np.array([[0.0, 0.0], [1.0, 0.0]]), tmp_path / "push.gif", frames=8
+    )
     from PIL import Image
 
     with Image.open(gif) as im:
@@ -339,10 +364,27 @@ def test_run_command_batched_mode_equals_the_python_batch(tmp_path, capsys, loop
     """`pushjax run --vary ...` runs the full factorial of the levels in one batch (the fields varied
     and the batch size of VARIED, so the fixture's program serves) and writes each loop's metrics,
     their aggregate and one plot."""
-    levels = {"offset": [0.02, -0.01, 0.0], "friction_block_ground": [0.3], "friction_block_bumper": [0.8],
-              "mass_scale": [2.0], "noise_xy": [0.004], "noise_yaw": [0.02], "seed": [7]}
-    args = ["run", "--controller", "stable", "--path", PATH_SPEC, "--out", str(tmp_path), "--json",
-            "--set", f"run.max_time={VARIED_TIME}"] + [a for o in OVERRIDES for a in ("--set", o)]
+    levels = {
+        "offset": [0.02, -0.01, 0.0],
+        "friction_block_ground": [0.3],
+        "friction_block_bumper": [0.8],
+        "mass_scale": [2.0],
+        "noise_xy": [0.004],
+        "noise_yaw": [0.02],
+        "seed": [7],
+    }
+    args = [
+        "run",
+        "--controller",
+        "stable",
+        "--path",
+        PATH_SPEC,
+        "--out",
+        str(tmp_path),
+        "--json",
+        "--set",
+        f"run.max_time={VARIED_TIME}",
+    ] + [a for o in OVERRIDES for a in ("--set", o)]
     args += [a for k, v in levels.items() for a in ("--vary", f"{k}={','.join(map(str, v))}")]
     assert main(args) == 0
     result = json.loads(capsys.readouterr().out)
@@ -361,16 +403,31 @@ def test_run_command_batched_mode_equals_the_python_batch(tmp_path, capsys, loop
 
 def test_run_command_batched_mode_refuses_bad_levels_before_any_work(tmp_path, capsys):
     base = ["run", "--path", "straight:1", "--out", str(tmp_path / "out")]
-    for vary, message in (("spin=1,2", "FIELD one of offset"), ("offset=a,b", "numbers separated by commas"),
-                          ("offset=", "no values"), ("offset=0.5", "offset"), ("mass_scale=0", "mass_scale")):
+    for vary, message in (
+        ("spin=1,2", "FIELD one of offset"),
+        ("offset=a,b", "numbers separated by commas"),
+        ("offset=", "no values"),
+        ("offset=0.5", "offset"),
+        ("mass_scale=0", "mass_scale"),
+    ):
         assert main(base + ["--vary", vary]) == 2
         assert message in capsys.readouterr().err
     assert main(base + ["--vary", "offset=0", "--vary", "offset=0.01"]) == 2
     assert "given twice" in capsys.readouterr().err
     assert main(base + ["--vary", "offset=0", "--set", "run.recover=1"]) == 2
     assert "run.recover applies to a single run" in capsys.readouterr().err
-    assert main(base + ["--vary", "seed=" + ",".join(map(str, range(70))), "--vary", "offset=" +
-                        ",".join(str(0.001 * i) for i in range(70))]) == 2
+    assert (
+        main(
+            base
+            + [
+                "--vary",
+                "seed=" + ",".join(map(str, range(70))),
+                "--vary",
+                "offset=" + ",".join(str(0.001 * i) for i in range(70)),
+            ]
+        )
+        == 2
+    )
     assert "at most 4096" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
 
@@ -392,8 +449,11 @@ def test_hardware_binding_returns_finite_commands():
     assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left
     assert ctrl.status == "push"
     # the push ends, with a stop, at the goal (run.goal_tolerance, 3 cm), past it, or with the block lost
-    ends = {"goal": ((1.75, 0.49, 0.0), (2.02, 0.5, 0.0)), "passed": ((2.0, 0.6, 0.0), (2.3, 0.6, 0.0)),
-            "lost": ((0.0, 0.0, 0.0), (0.1, 0.4, 0.0))}
+    ends = {
+        "goal": ((1.75, 0.49, 0.0), (2.02, 0.5, 0.0)),
+        "passed": ((2.0, 0.6, 0.0), (2.3, 0.6, 0.0)),
+        "lost": ((0.0, 0.0, 0.0), (0.1, 0.4, 0.0)),
+    }
     for status, (car, block) in ends.items():
         assert ctrl(Observation(0.1, car, block, (2.0, 0.5))) == (0.0, 0.0) and ctrl.status == status
     with pytest.raises(ValueError, match="mpc_stable.goal_tolerance"):
@@ -414,8 +474,9 @@ def test_shipped_lstm_checkpoint_drives_the_mpc():
     assert (SHIPPED["lstm"] / "model.json").exists()
     mpc = build_mpc(config_lib.override(SETTINGS, ["mpc.samples=16"]), "lstm")
     n = mpc.model.history_size
-    hist = History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
-                               np.array([-0.27, 0.0, 0.0]), size=n)
+    hist = History.from_arrays(
+        np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)), np.array([-0.27, 0.0, 0.0]), size=n
+    )
     u, _, info = mpc.step(mpc.init(), hist, Reference.from_points(parse("straight:2")))
     assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.1 and not bool(info.stopped)
     assert np.isfinite(np.asarray(info.predicted_block)).all()
@@ -433,10 +494,27 @@ def test_cycle_logs_of_the_control_loop_are_scored(tmp_path, suffix):
     log = CycleLog(path)
     for k in range(11):  # the car pushes the block 1 m along x with the block 1 cm left of centre
         x = 0.1 * k
-        log.write({"t": 0.02 * k, "cycle": k, "car_x": x - 0.27, "car_y": 0.0, "car_theta": 0.0,
-                   "block_x": x, "block_y": 0.01, "block_theta": 0.0, "goal_x": 1.0, "goal_y": 0.0,
-                   "pose_age": 0.001, "speed": 0.5, "steer": 0.0, "cycle_time": 0.004, "lateness": 0.0,
-                   "overrun": k == 3, "status": "goal" if k == 10 else "push"})
+        log.write(
+            {
+                "t": 0.02 * k,
+                "cycle": k,
+                "car_x": x - 0.27,
+                "car_y": 0.0,
+                "car_theta": 0.0,
+                "block_x": x,
+                "block_y": 0.01,
+                "block_theta": 0.0,
+                "goal_x": 1.0,
+                "goal_y": 0.0,
+                "pose_age": 0.001,
+                "speed": 0.5,
+                "steer": 0.0,
+                "cycle_time": 0.004,
+                "lateness": 0.0,
+                "overrun": k == 3,
+                "status": "goal" if k == 10 else "push",
+            }
+        )
     log.write({"t": 0.3, "cycle": 11, "status": "no_pose"})
     log.close()
     m = metrics.score_cycle_log(path, reference=np.array([[0.0, 0.0], [1.0, 0.0]]))
@@ -455,8 +533,11 @@ def test_streamed_lstm_history_runs_in_the_scan_and_starts_like_the_windowed_mpc
     from pushjax.models.lstm import LSTMConfig
     from pushjax.models.registry import build
 
-    model = build("lstm", LSTMConfig(hidden=8, history=30, pose_features=(8,), control_features=(8,),
-                                     head_features=(8,)), dt=SETTINGS.sim.control_dt)
+    model = build(
+        "lstm",
+        LSTMConfig(hidden=8, history=30, pose_features=(8,), control_features=(8,), head_features=(8,)),
+        dt=SETTINGS.sim.control_dt,
+    )
     checkpoint.save(tmp_path / "lstm", model, model.init_params(jax.random.PRNGKey(5)))
     mpcs = {}
     for stream in ("false", "true"):
@@ -468,7 +549,8 @@ def test_streamed_lstm_history_runs_in_the_scan_and_starts_like_the_windowed_mpc
     log = streamed.run(ref, max_time=0.4)[0]
     assert log["steps"] == 20 and np.isfinite(log["command"]).all()
     start = loop.env.reset(0.0)
-    first = History.from_arrays(np.asarray(start.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(start.obs.car),
-                                size=model.history_size)
+    first = History.from_arrays(
+        np.asarray(start.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(start.obs.car), size=model.history_size
+    )
     u, _, _ = mpcs["false"].step(mpcs["false"].init(), first, ref)
     np.testing.assert_allclose(log["command"][0], np.asarray(u), atol=1e-5)

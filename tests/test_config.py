@@ -24,9 +24,17 @@ def test_defaults_follow_the_thesis():
 
 
 def test_override_nested_fields_and_types():
-    s = config_lib.override(Settings(), ["scene.block_mass=0.9", "scene.car.wheelbase=0.3",
-                                         "data.policy_weights=[1, 0, 2]", "scene.block_support=box",
-                                         "scene.feet_circle_radius=0.03", "sim.max_steps=200"])
+    s = config_lib.override(
+        Settings(),
+        [
+            "scene.block_mass=0.9",
+            "scene.car.wheelbase=0.3",
+            "data.policy_weights=[1, 0, 2]",
+            "scene.block_support=box",
+            "scene.feet_circle_radius=0.03",
+            "sim.max_steps=200",
+        ],
+    )
     assert s.scene.block_mass == 0.9 and isinstance(s.scene.block_mass, float)
     assert s.scene.car.wheelbase == 0.3
     assert s.data.policy_weights == (1.0, 0.0, 2.0)
@@ -35,20 +43,23 @@ def test_override_nested_fields_and_types():
     assert Settings().scene.block_mass == 0.5  # defaults untouched
 
 
-@pytest.mark.parametrize("item, field", [
-    ("scene.block_mas=1", "scene.block_mas"),
-    ("scene.block_mass=heavy", "block_mass"),
-    ("scene.block_mass=-1", "block_mass"),
-    ("scene.friction_block_ground=-0.2", "friction_block_ground"),
-    ("scene.block_support=sponge", "block_support"),
-    ("sim.max_steps=1.5", "max_steps"),
-    ("data.trajectories=true", "trajectories"),
-    ("scene.block_side=0.3", "block_side"),        # wider than the bumper
-    ("data.speed_min=2.0", "speed_min"),             # above speed_max
-    ("scene.car.max_steer=nan", "max_steer"),
-    ("scene=3", "scene"),
-    ("scene.block_mass", "field.sub=value"),
-])
+@pytest.mark.parametrize(
+    "item, field",
+    [
+        ("scene.block_mas=1", "scene.block_mas"),
+        ("scene.block_mass=heavy", "block_mass"),
+        ("scene.block_mass=-1", "block_mass"),
+        ("scene.friction_block_ground=-0.2", "friction_block_ground"),
+        ("scene.block_support=sponge", "block_support"),
+        ("sim.max_steps=1.5", "max_steps"),
+        ("data.trajectories=true", "trajectories"),
+        ("scene.block_side=0.3", "block_side"),  # wider than the bumper
+        ("data.speed_min=2.0", "speed_min"),  # above speed_max
+        ("scene.car.max_steer=nan", "max_steer"),
+        ("scene=3", "scene"),
+        ("scene.block_mass", "field.sub=value"),
+    ],
+)
 def test_bad_overrides_name_the_field(item, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
         config_lib.override(Settings(), [item])
@@ -138,8 +149,12 @@ def test_output_paths_are_checked_before_the_work(tmp_path, monkeypatch, capsys)
 
 
 def test_console_script_entry_point():
-    out = subprocess.run([sys.executable, "-m", "pushjax.cli", "config", "show", "--set", "sim.gap=0.02"],
-                         capture_output=True, text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-m", "pushjax.cli", "config", "show", "--set", "sim.gap=0.02"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout)["sim"]["gap"] == 0.02
 

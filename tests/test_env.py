@@ -8,9 +8,9 @@ steering), block position relative to the car 10 mm. The bounds below leave abou
 gap comes from float32 against float64 at the moment of impact, as the car closes the 4 cm gap.
 """
 
+import jax.numpy as jnp
 import mujoco
 import numpy as np
-import jax.numpy as jnp
 import pytest
 
 from pushjax.sim.env import LOST_BEHIND, LOST_NO_REACH, LOST_NONE, LOST_SLIDE, LOST_TIMEOUT, PushEnv
@@ -38,17 +38,20 @@ def cpu_ctrl(model: str, qpos: np.ndarray, u: np.ndarray) -> np.ndarray:
         t = np.tan(steer)
         return np.array([np.arctan(L * t / (L - TRACK / 2 * t)), np.arctan(L * t / (L + TRACK / 2 * t)), speed])
     yaw, omega = qpos[2], speed * np.tan(steer) / L
-    return np.array([np.cos(yaw) * speed - np.sin(yaw) * B * omega,
-                     np.sin(yaw) * speed + np.cos(yaw) * B * omega, omega])
+    return np.array(
+        [np.cos(yaw) * speed - np.sin(yaw) * B * omega, np.sin(yaw) * speed + np.cos(yaw) * B * omega, omega]
+    )
 
 
 def cpu_poses(m, d, env):
     """(car, block) poses from CPU MuJoCo data, read with NumPy."""
+
     def yaw(q):
         return np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+
     if env.wheeled:
         a = m.joint("car").qposadr[0]
-        car = np.array([d.qpos[a], d.qpos[a + 1], yaw(d.qpos[a + 3:a + 7])])
+        car = np.array([d.qpos[a], d.qpos[a + 1], yaw(d.qpos[a + 3 : a + 7])])
     else:
         car = np.array([d.qpos[m.joint(n).qposadr[0]] for n in ("car_x", "car_y", "car_yaw")])
     block = np.array([d.qpos[m.joint(n).qposadr[0]] for n in ("block_x", "block_y", "block_yaw")])
@@ -81,9 +84,15 @@ def test_mjx_matches_cpu_mujoco(env, name):
         state = env.step(state, u)
         car, block = cpu_poses(m, d, env)
         obs = state.obs
-        gaps = np.maximum(gaps, [np.linalg.norm(car[:2] - obs.car[:2]), np.linalg.norm(block[:2] - obs.block[:2]),
-                                 max(abs(wrap(car[2] - obs.car[2])), abs(wrap(block[2] - obs.block[2]))),
-                                 np.linalg.norm(rel(car, block) - np.asarray(obs.block_rel[:2]))])
+        gaps = np.maximum(
+            gaps,
+            [
+                np.linalg.norm(car[:2] - obs.car[:2]),
+                np.linalg.norm(block[:2] - obs.block[:2]),
+                max(abs(wrap(car[2] - obs.car[2])), abs(wrap(block[2] - obs.block[2]))),
+                np.linalg.norm(rel(car, block) - np.asarray(obs.block_rel[:2])),
+            ],
+        )
     assert gaps[0] < 0.006, f"car position gap {gaps[0]:.4f} m"
     assert gaps[1] < 0.02, f"block position gap {gaps[1]:.4f} m"
     assert gaps[2] < 0.045, f"yaw gap {gaps[2]:.4f} rad"
@@ -107,7 +116,7 @@ def test_contact_loss_by_timeout_when_reversing(env):
     s = env.reset(0.0)
     while not bool(s.obs.contact):  # close the reset gap first
         s = env.step(s, np.array([0.5, 0.0]))
-    for k in range(80):
+    for _k in range(80):
         s = env.step(s, np.array([-0.5, 0.0]))
         if bool(s.done):
             break
@@ -123,7 +132,7 @@ def test_a_car_that_never_reaches_the_block_is_lost_at_the_approach_limit(env):
     """Before the first touch only sim.approach_timeout applies, so a slow approach over a long gap
     is not lost after contact_timeout."""
     s = env.reset(0.0)
-    for k in range(int(env.sim.approach_timeout / env.sim.control_dt) + 5):
+    for _k in range(int(env.sim.approach_timeout / env.sim.control_dt) + 5):
         s = env.step(s, np.array([-0.2, 0.0]))
         if bool(s.done):
             break
@@ -137,8 +146,13 @@ def test_bumper_gap_matches_sampled_distances():
     env = PushEnv(SceneConfig(car_model="planar"))
     h, half, face = 0.5 * env.scene.block_side, 0.5 * env.scene.bumper_length, env.scene.bumper_offset
     u = np.linspace(-1.0, 1.0, 401)
-    outline = np.concatenate([np.stack([u, np.full_like(u, s)], 1) for s in (-1, 1)]
-                             + [np.stack([np.full_like(u, s), u], 1) for s in (-1, 1)]) * h
+    outline = (
+        np.concatenate(
+            [np.stack([u, np.full_like(u, s)], 1) for s in (-1, 1)]
+            + [np.stack([np.full_like(u, s), u], 1) for s in (-1, 1)]
+        )
+        * h
+    )
     bumper = np.stack([np.full_like(u, face), u * half], 1)
     rng = np.random.default_rng(0)
     for _ in range(25):

@@ -15,8 +15,11 @@ import experiments
 from experiments import _common, thesis, thesis_report
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = sorted(m.name for m in pkgutil.iter_modules(experiments.__path__) if not m.name.startswith("_")
-                 and m.name != "thesis_report")  # thesis_report: the tables of experiments.thesis, no script
+SCRIPTS = sorted(
+    m.name
+    for m in pkgutil.iter_modules(experiments.__path__)
+    if not m.name.startswith("_") and m.name != "thesis_report"
+)  # thesis_report: the tables of experiments.thesis, no script
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -32,23 +35,33 @@ def test_every_script_is_a_module_of_the_package_with_a_help(name, capsys):
 
 
 def test_a_script_runs_with_python_dash_m_from_the_repository_root():
-    run = subprocess.run([sys.executable, "-m", "experiments.bench_planner", "--help"], cwd=ROOT,
-                         capture_output=True, text=True, timeout=120)
+    run = subprocess.run(
+        [sys.executable, "-m", "experiments.bench_planner", "--help"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert run.returncode == 0, run.stderr
     assert "usage: bench_planner.py" in run.stdout
 
 
 def _eval(single, m05, m4):
     group = lambda m, n: {"n": n, "mean_cm": m, "sd_cm": m / 4, "final_cm": 2 * m, "median_cm": m}  # noqa: E731
-    return {"single_step_cm": single, "single_step_median_cm": single, "single_step_n": 10,
-            "multi_step": {"0.5": group(m05, 4), "4": group(9.0, 3), "4+": group(m4, 2)}}
+    return {
+        "single_step_cm": single,
+        "single_step_median_cm": single,
+        "single_step_n": 10,
+        "multi_step": {"0.5": group(m05, 4), "4": group(9.0, 3), "4+": group(m4, 2)},
+    }
 
 
 def _metrics(payload):
     """Every closed-loop number of a thesis.json, without wall times."""
     keep = ("path", "offset_cm", "success", "pte_m", "dfc_m", "goal_error_m", "steps", "lost_reason")
-    return [(r["controller"], r["experiment"], [{k: run[k] for k in keep} for run in r["runs"]])
-            for r in payload["rows"]]
+    return [
+        (r["controller"], r["experiment"], [{k: run[k] for k in keep} for run in r["runs"]]) for r in payload["rows"]
+    ]
 
 
 def test_find_evals_reads_nested_reports():
@@ -110,8 +123,9 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
     pc = json.loads((c / "thesis.json").read_text())
     assert pc["batch"] == "all" and payload["batch"] == "path"
     for ra, rc in zip(payload["rows"], pc["rows"]):
-        assert [(r["path"], r["offset_cm"], r["success"]) for r in ra["runs"]] == \
-            [(r["path"], r["offset_cm"], r["success"]) for r in rc["runs"]]
+        assert [(r["path"], r["offset_cm"], r["success"]) for r in ra["runs"]] == [
+            (r["path"], r["offset_cm"], r["success"]) for r in rc["runs"]
+        ]
         for x, y in zip(ra["runs"], rc["runs"]):
             assert abs(x["pte_m"] - y["pte_m"]) < 2e-3 and abs(x["dfc_m"] - y["dfc_m"]) < 2e-3
 
@@ -132,8 +146,10 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
     # --merge with --model-eval: the model errors come from the file, not from the runs.
     assert thesis.main(["--merge", str(b), "--out", str(m), "--model-eval", str(evals)]) == 0
     merged = json.loads((m / "thesis.json").read_text())
-    assert merged["model_eval"]["source"] == "files" and merged["tables"]["5.2"]["columns"]["GP (ours)"][
-        "multi_4_mean_cm"] == 17.0
+    assert (
+        merged["model_eval"]["source"] == "files"
+        and merged["tables"]["5.2"]["columns"]["GP (ours)"]["multi_4_mean_cm"] == 17.0
+    )
     with pytest.raises(SystemExit, match="does not exist"):
         thesis.main(["--merge", str(tmp_path / "nowhere"), "--out", str(m)])
 
@@ -141,8 +157,12 @@ def test_thesis_quick_writes_tables_json_plots_and_is_deterministic(tmp_path):
 def test_creep_study_straight_push_holds_and_turns_slide_outward(tmp_path):
     from experiments import creep_study
 
-    assert creep_study.main(["--out", str(tmp_path), "--variants", "default,noslip 10", "--distance", "0.6",
-                             "--semicircles", "2"]) == 0
+    assert (
+        creep_study.main(
+            ["--out", str(tmp_path), "--variants", "default,noslip 10", "--distance", "0.6", "--semicircles", "2"]
+        )
+        == 0
+    )
     payload = json.loads((tmp_path / "creep.json").read_text())
     rows = {(r["contact"], r["steer_rad"], r["speed_m_s"], r["jitter_rad"]): r for r in payload["rows"]}
     assert abs(rows[("default", 0.0, 0.5, 0.0)]["slide_cm"]) < 0.01  # straight: no slip
@@ -178,20 +198,30 @@ def test_goals_say_when_no_displacement_run_was_made():
     text, js = thesis_report.goals(rows + [{"controller": "gp", "experiment": "3", "runs": offsets}], ["gp"])
     assert "all tried succeed, 3 runs skipped" in text and not js["gp"]["offsets"]["pass"]  # not all were tried
     one_side = [{**run, "path": "left turn", "offset_cm": o} for o in (-3.0, -1.0, 1.0, 3.0, 5.0)]
-    text, js = thesis_report.goals([{**rows[0], "skipped": 0}, {"controller": "gp", "experiment": "3",
-                                                                  "runs": one_side}], ["gp"])
+    text, js = thesis_report.goals(
+        [{**rows[0], "skipped": 0}, {"controller": "gp", "experiment": "3", "runs": one_side}], ["gp"]
+    )
     assert "tried -3 to +5 cm" in text and not js["gp"]["offsets"]["pass"]  # -5 cm never tried
 
 
 def test_merge_refuses_what_is_not_a_report_of_the_same_setting(tmp_path):
     good = {"mode": "quick", "car_model": "planar", "rows": [], "ran": []}
-    cases = {"broken": "{not json", "list": "[]", "no-rows": json.dumps({"mode": "quick"}),
-             "bad-rows": json.dumps({**good, "rows": [{"controller": "stable"}]}),
-             "other-car": json.dumps({**good, "car_model": "wheeled"})}
+    cases = {
+        "broken": "{not json",
+        "list": "[]",
+        "no-rows": json.dumps({"mode": "quick"}),
+        "bad-rows": json.dumps({**good, "rows": [{"controller": "stable"}]}),
+        "other-car": json.dumps({**good, "car_model": "wheeled"}),
+    }
     (tmp_path / "good").mkdir()
     (tmp_path / "good" / "thesis.json").write_text(json.dumps(good))
-    messages = {"broken": "cannot be read", "list": "not a thesis.py report", "no-rows": "not a thesis.py report",
-                "bad-rows": "not a thesis.py report", "other-car": "do not belong in one table"}
+    messages = {
+        "broken": "cannot be read",
+        "list": "not a thesis.py report",
+        "no-rows": "not a thesis.py report",
+        "bad-rows": "not a thesis.py report",
+        "other-car": "do not belong in one table",
+    }
     for name, text in cases.items():
         (tmp_path / name).mkdir()
         (tmp_path / name / "thesis.json").write_text(text)

@@ -2,7 +2,8 @@
 
 import jax
 import numpy as np
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pushjax.fastmath import sincos
 
@@ -10,8 +11,16 @@ from pushjax.fastmath import sincos
 def test_sincos_matches_numpy_over_angles_and_multiples_of_quarter_turns():
     rng = np.random.default_rng(0)
     quarters = np.arange(-400, 401) * (np.pi / 2)  # the quadrant edges, where the swap happens
-    x = np.concatenate([rng.uniform(-1e3, 1e3, 200_000), rng.uniform(-4, 4, 200_000), quarters,
-                        np.nextafter(quarters, np.inf), np.nextafter(quarters, -np.inf), [0.0, -0.0]]).astype(np.float32)
+    x = np.concatenate(
+        [
+            rng.uniform(-1e3, 1e3, 200_000),
+            rng.uniform(-4, 4, 200_000),
+            quarters,
+            np.nextafter(quarters, np.inf),
+            np.nextafter(quarters, -np.inf),
+            [0.0, -0.0],
+        ]
+    ).astype(np.float32)
     s, c = (np.asarray(a, np.float64) for a in jax.jit(sincos)(x))
     xd = x.astype(np.float64)
     assert np.abs(s - np.sin(xd)).max() < 1.2e-7 and np.abs(c - np.cos(xd)).max() < 1.2e-7

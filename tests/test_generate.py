@@ -20,8 +20,13 @@ from pushjax.sim import generate as gen
 from pushjax.sim.policies import DataConfig, episode_specs, halton
 
 # Planar car, 0.8 s episodes (40 controls), 5 trajectories in shards of 2: small enough for a 2-core CPU.
-OVERRIDES = ["scene.car_model=planar", "sim.max_steps=400", "data.trajectories=5", "data.shard_size=2",
-             "data.chunk_steps=20"]
+OVERRIDES = [
+    "scene.car_model=planar",
+    "sim.max_steps=400",
+    "data.trajectories=5",
+    "data.shard_size=2",
+    "data.chunk_steps=20",
+]
 SETTINGS = config_lib.override(Settings(), OVERRIDES)
 
 
@@ -168,10 +173,16 @@ def test_resume_may_change_pacing_and_warns_of_other_versions(dataset, tmp_path)
     with pytest.warns(UserWarning, match="mujoco"):
         manifest = gen.prepare_output(out, faster)
     assert manifest["config"]["data"]["chunk_steps"] == 7
-    assert all(rec["packages"]["mujoco"] == data_lib.package_versions()["mujoco"]
-               and rec["config_sha256"] == gen.config_hash(faster) for rec in manifest["shards"])
-    assert gen.config_hash(faster) == gen.config_hash(SETTINGS) != gen.config_hash(
-        config_lib.override(SETTINGS, ["scene.block_mass=0.3"]))
+    assert all(
+        rec["packages"]["mujoco"] == data_lib.package_versions()["mujoco"]
+        and rec["config_sha256"] == gen.config_hash(faster)
+        for rec in manifest["shards"]
+    )
+    assert (
+        gen.config_hash(faster)
+        == gen.config_hash(SETTINGS)
+        != gen.config_hash(config_lib.override(SETTINGS, ["scene.block_mass=0.3"]))
+    )
 
 
 def test_damaged_shard_is_detected(dataset, tmp_path):
@@ -202,21 +213,30 @@ def _shards(edit):
     return lambda m: {**m, "shards": edit(m["shards"])}
 
 
-@pytest.mark.parametrize("name, edit, message", [
-    ("list", lambda m: [], "JSON object"),
-    ("no-dt", lambda m: {k: v for k, v in m.items() if k != "dt"}, "dt=None"),
-    ("nan-dt", _with("dt", float("nan")), "dt=nan"),
-    ("neg-dt", _with("dt", -1), "dt=-1"),
-    ("no-split", _with("split", None), "split"),
-    ("shared-index", lambda m: {**m, "split": {"train": m["split"]["train"] + m["split"]["test"][:1],
-                                               "test": m["split"]["test"]}}, "distinct"),
-    ("shards-dict", _with("shards", {}), "shards must be a list"),
-    ("twice", _shards(lambda s: s + s[:1]), "overlap"),
-    ("dropped", _shards(lambda s: s[1:]), "marked complete"),
-    ("outside", _shards(lambda s: [{**s[0], "file": "../elsewhere.npz"}] + s[1:]), "inside the dataset"),
-    ("no-hash", _shards(lambda s: [{k: v for k, v in s[0].items() if k != "sha256"}] + s[1:]), "sha256"),
-    ("count", _shards(lambda s: [{**s[0], "count": 99}] + s[1:]), "overlap|holds trajectories"),
-])
+@pytest.mark.parametrize(
+    "name, edit, message",
+    [
+        ("list", lambda m: [], "JSON object"),
+        ("no-dt", lambda m: {k: v for k, v in m.items() if k != "dt"}, "dt=None"),
+        ("nan-dt", _with("dt", float("nan")), "dt=nan"),
+        ("neg-dt", _with("dt", -1), "dt=-1"),
+        ("no-split", _with("split", None), "split"),
+        (
+            "shared-index",
+            lambda m: {
+                **m,
+                "split": {"train": m["split"]["train"] + m["split"]["test"][:1], "test": m["split"]["test"]},
+            },
+            "distinct",
+        ),
+        ("shards-dict", _with("shards", {}), "shards must be a list"),
+        ("twice", _shards(lambda s: s + s[:1]), "overlap"),
+        ("dropped", _shards(lambda s: s[1:]), "marked complete"),
+        ("outside", _shards(lambda s: [{**s[0], "file": "../elsewhere.npz"}] + s[1:]), "inside the dataset"),
+        ("no-hash", _shards(lambda s: [{k: v for k, v in s[0].items() if k != "sha256"}] + s[1:]), "sha256"),
+        ("count", _shards(lambda s: [{**s[0], "count": 99}] + s[1:]), "overlap|holds trajectories"),
+    ],
+)
 def test_inconsistent_manifests_are_refused(dataset, tmp_path, name, edit, message):
     with pytest.raises(data_lib.DatasetError, match=message):
         data_lib.load(_tampered(dataset, tmp_path, name, edit))
@@ -233,7 +253,10 @@ def test_unreadable_manifests_and_bad_shard_contents_are_refused(dataset, tmp_pa
     shard.mkdir()
     with pytest.raises(data_lib.DatasetError, match="not a file"):
         data_lib.load(folder)
-    for field, damage in (("car_pose", lambda a: a[:, :2]), ("block_pose", lambda a: np.where(a == a.max(), np.nan, a))):
+    for field, damage in (
+        ("car_pose", lambda a: a[:, :2]),
+        ("block_pose", lambda a: np.where(a == a.max(), np.nan, a)),
+    ):
         copy = _tampered(dataset, tmp_path, f"bad-{field}", lambda m: m)
         manifest = json.loads((copy / "manifest.json").read_text())
         path = copy / manifest["shards"][0]["file"]
@@ -249,8 +272,19 @@ def test_unreadable_manifests_and_bad_shard_contents_are_refused(dataset, tmp_pa
 
 def test_generate_command_json_summary(tmp_path, capsys, dataset):
     out = tmp_path / "cli"
-    args = ["generate", "--trajectories", "5", "--out", str(out), "--seed", "0", "--json", "--quiet",
-            "--plot", str(tmp_path / "p.png")]
+    args = [
+        "generate",
+        "--trajectories",
+        "5",
+        "--out",
+        str(out),
+        "--seed",
+        "0",
+        "--json",
+        "--quiet",
+        "--plot",
+        str(tmp_path / "p.png"),
+    ]
     for o in OVERRIDES[:2] + OVERRIDES[3:]:
         args += ["--set", o]
     assert main(args) == 0
@@ -312,8 +346,14 @@ def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset
     shutil.copytree(out, leftover)
     for other in (["data.seed=7"], ["data.trajectories=4"]):
         with pytest.raises(data_lib.DatasetError, match="shard of another dataset"):
-            gen.generate(leftover, config_lib.override(SETTINGS, other), progress=False, process_index=0,
-                         process_count=2, barrier=lambda name: None)
+            gen.generate(
+                leftover,
+                config_lib.override(SETTINGS, other),
+                progress=False,
+                process_index=0,
+                process_count=2,
+                barrier=lambda name: None,
+            )
     assert sorted(p.name for p in leftover.iterdir()) == ["shard-00001.json", "shard-00001.npz"]
     summary = gen.generate(out, SETTINGS, progress=False, process_index=0, process_count=2, barrier=lambda name: None)
     assert summary["complete"] and summary["shards_written"] == 2
@@ -328,8 +368,13 @@ def test_processes_split_the_shards_and_process_zero_writes_the_manifest(dataset
 
 def test_each_process_removes_only_the_stale_temp_files_it_would_write(tmp_path):
     """A write in flight by another process of a multi-host run must survive this one's start."""
-    names = [".shard-00000.npz.a1.tmp", ".shard-00001.npz.b2.tmp", ".shard-00001.json.c3.tmp",
-             ".shard-00002.npz.d4.tmp", ".manifest.json.e5.tmp"]
+    names = [
+        ".shard-00000.npz.a1.tmp",
+        ".shard-00001.npz.b2.tmp",
+        ".shard-00001.json.c3.tmp",
+        ".shard-00002.npz.d4.tmp",
+        ".manifest.json.e5.tmp",
+    ]
     for name in names:
         (tmp_path / name).write_bytes(b"partial")
     gen._remove_stale_temps(tmp_path, index=1, count=2)
@@ -338,7 +383,9 @@ def test_each_process_removes_only_the_stale_temp_files_it_would_write(tmp_path)
     assert not list(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize("given", ["", "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_enable_fast_math=false"])
+@pytest.mark.parametrize(
+    "given", ["", "--xla_cpu_enable_concurrency_optimized_scheduler=true --xla_cpu_enable_fast_math=false"]
+)
 def test_importing_pushjax_turns_off_the_cpu_scheduler_that_deadlocked_large_batches(given):
     """The workaround is in XLA_FLAGS before any backend starts, and a user's own setting stands."""
     env = dict(os.environ, XLA_FLAGS=given)

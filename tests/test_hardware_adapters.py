@@ -20,24 +20,42 @@ from hardware.keys import KeyConfigError, load_key
 from hardware.mujoco_sim import MujocoSim, ackermann
 from hardware.testing import RecordingAdapter
 
-CAR_SIDE = ["hardware", "hardware.protocol", "hardware.keys", "hardware.limits", "hardware.receiver",
-            "hardware.car", "hardware.sender", "hardware.fault_proxy", "hardware.simulator",
-            "hardware.mujoco_sim", "hardware.adapters", "hardware.adapters.log", "hardware.adapters.mushr",
-            "hardware.adapters.sim", "hardware.testing"]
+CAR_SIDE = [
+    "hardware",
+    "hardware.protocol",
+    "hardware.keys",
+    "hardware.limits",
+    "hardware.receiver",
+    "hardware.car",
+    "hardware.sender",
+    "hardware.fault_proxy",
+    "hardware.simulator",
+    "hardware.mujoco_sim",
+    "hardware.adapters",
+    "hardware.adapters.log",
+    "hardware.adapters.mushr",
+    "hardware.adapters.sim",
+    "hardware.testing",
+]
 
 
 def test_car_side_imports_no_jax_and_no_pushjax():
-    code = ("import sys\n" + "".join(f"import {m}\n" for m in CAR_SIDE) +
-            "bad = sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'pushjax', 'flax')))\n"
-            "assert 'jax' not in sys.modules, bad\nassert not bad, bad\nprint('clean')")
+    code = (
+        "import sys\n"
+        + "".join(f"import {m}\n" for m in CAR_SIDE)
+        + "bad = sorted(m for m in sys.modules if m == 'jax' or m.startswith(('jax.', 'pushjax', 'flax')))\n"
+        "assert 'jax' not in sys.modules, bad\nassert not bad, bad\nprint('clean')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "clean" in out.stdout, out.stderr
 
 
 def test_control_loop_with_baseline_imports_no_jax():
-    code = ("import sys\nimport hardware.control_loop, hardware.controllers\n"
-            "hardware.controllers.make_controller('pure_pursuit')\n"
-            "assert 'jax' not in sys.modules\nprint('clean')")
+    code = (
+        "import sys\nimport hardware.control_loop, hardware.controllers\n"
+        "hardware.controllers.make_controller('pure_pursuit')\n"
+        "assert 'jax' not in sys.modules\nprint('clean')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "clean" in out.stdout, out.stderr
 
@@ -97,8 +115,11 @@ def test_car_config_errors_name_the_field():
     # ticks too slow for the watchdog: the output would lag the commands by most of their lifetime
     with pytest.raises(ConfigError, match="tick_hz.*at least 10 Hz"):
         from_dict(CarConfig, {"tick_hz": 5, "receiver": {"timeout": 0.2}})
-    for spec in ({"kind": "mushr", "bridge_port": 70000}, {"kind": "sim_link", "port": -1},
-                 {"kind": "mujoco", "mjcf": "x.xml", "mocap_port": 1 << 16}):
+    for spec in (
+        {"kind": "mushr", "bridge_port": 70000},
+        {"kind": "sim_link", "port": -1},
+        {"kind": "mujoco", "mjcf": "x.xml", "mocap_port": 1 << 16},
+    ):
         with pytest.raises(ValueError, match="port.*0, 65535"):
             make_adapter(spec)
 
@@ -106,8 +127,9 @@ def test_car_config_errors_name_the_field():
 def test_car_cli_reports_config_errors(tmp_path):
     cfg = tmp_path / "car.json"
     cfg.write_text(json.dumps({"tick_hz": 0}))
-    out = subprocess.run([sys.executable, "-m", "hardware.car", "--config", str(cfg)],
-                         capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "hardware.car", "--config", str(cfg)], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 2 and "tick_hz" in out.stderr
 
 
@@ -119,8 +141,10 @@ def test_car_setup_failures_are_one_line_errors(tmp_path, capsys):
     key = tmp_path / "key"
     key.write_text("k" * 32)
     key.chmod(0o000)
-    cases = {"cannot listen": {"port": taken.getsockname()[1], "adapter": {"kind": "log", "path": str(tmp_path / "a")}},
-             "Is a directory": {"adapter": {"kind": "log", "path": str(tmp_path)}}}
+    cases = {
+        "cannot listen": {"port": taken.getsockname()[1], "adapter": {"kind": "log", "path": str(tmp_path / "a")}},
+        "Is a directory": {"adapter": {"kind": "log", "path": str(tmp_path)}},
+    }
     if os.geteuid() != 0:  # root reads any file
         cases["cannot read"] = {"key_file": str(key)}
     try:
@@ -151,13 +175,21 @@ def test_mushr_mapping_matches_the_vesc_config():
     assert trimmed.erpm(0.01) == 0.0 and trimmed.erpm(0.5) == -1450.0  # nor does a trim reverse it
 
 
-@pytest.mark.parametrize("mapping, field", [
-    ({"speed_to_erpm_gain": math.nan}, "speed_to_erpm_gain"), ({"steer_to_servo_offset": math.nan}, "offset"),
-    ({"steer_to_servo_gain": 0.0}, "steer_to_servo_gain"), ({"servo_min": 0.9, "servo_max": 0.1}, "servo_min"),
-    ({"servo_max": 1.5}, "servo_max"), ({"steer_to_servo_offset": 0.95}, "steer_to_servo_offset"),
-    ({"speed_to_erpm_offset": math.inf}, "speed_to_erpm_offset"), ({"servo_gain": 1.0}, "servo_gain"),
-    ({"speed_to_erpm_offset": 3000.0}, "speed_to_erpm_offset"),
-    ({"servo_min": "low"}, "servo_min")])
+@pytest.mark.parametrize(
+    "mapping, field",
+    [
+        ({"speed_to_erpm_gain": math.nan}, "speed_to_erpm_gain"),
+        ({"steer_to_servo_offset": math.nan}, "offset"),
+        ({"steer_to_servo_gain": 0.0}, "steer_to_servo_gain"),
+        ({"servo_min": 0.9, "servo_max": 0.1}, "servo_min"),
+        ({"servo_max": 1.5}, "servo_max"),
+        ({"steer_to_servo_offset": 0.95}, "steer_to_servo_offset"),
+        ({"speed_to_erpm_offset": math.inf}, "speed_to_erpm_offset"),
+        ({"servo_gain": 1.0}, "servo_gain"),
+        ({"speed_to_erpm_offset": 3000.0}, "speed_to_erpm_offset"),
+        ({"servo_min": "low"}, "servo_min"),
+    ],
+)
 def test_mushr_mapping_refuses_values_that_could_reach_the_vesc(mapping, field):
     with pytest.raises(ConfigError, match=field):
         make_adapter({"kind": "mushr", "mapping": mapping})
@@ -261,8 +293,14 @@ def test_mujoco_adapter_publishes_poses_and_follows_commands(scenes):
     from hardware import protocol
 
     mocap = udp.bind_udp(udp.LOOPBACK, 0)
-    adapter = make_adapter({"kind": "mujoco", "mjcf": str(scenes["wheeled"]),
-                            "mocap_port": mocap.getsockname()[1], "car_pose": [0.0, 1.0, 0.0]})
+    adapter = make_adapter(
+        {
+            "kind": "mujoco",
+            "mjcf": str(scenes["wheeled"]),
+            "mocap_port": mocap.getsockname()[1],
+            "car_pose": [0.0, 1.0, 0.0],
+        }
+    )
     try:
         poses = []
         end = time.monotonic() + 10

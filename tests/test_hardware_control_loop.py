@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 
 from hardware import protocol, udp
-from hardware.control_loop import ControlLoop, ControlLoopConfig
-from hardware.controllers import (Observation, PurePursuitPush,
-                                  block_in_car_frame, make_controller)
 from hardware.confio import ConfigError, from_dict
-from pushjax.cyclelog import COLUMNS, CycleLog, read_log
+from hardware.control_loop import ControlLoop, ControlLoopConfig
+from hardware.controllers import Observation, PurePursuitPush, block_in_car_frame, make_controller
 from hardware.poses import MocapSource, PoseSample
 from hardware.sender import PoseSender
 from hardware.testing import Proc
+from pushjax.cyclelog import COLUMNS, CycleLog, read_log
 
 
 class FakeSource:
@@ -154,8 +153,9 @@ def test_loop_ends_when_the_push_is_over_and_logs_numpy_commands(tmp_path, statu
     assert stats["cycles"] == 4 and stats["final_status"] == status and stats["reached_goal"] == (status == "goal")
     assert [r["status"] for r in rows] == ["push"] * 3 + [status] and rows[0]["speed"] == pytest.approx(0.3)
     assert sink.sent[-1] == (0.0, 0.0) and sink.stops == 1
-    stats = ControlLoop(FakeSource(), FakeSink(), Ending(3, status), None, rate_hz=200.0,
-                        stop_at_goal=False).run(duration_s=5.0, max_cycles=6)
+    stats = ControlLoop(FakeSource(), FakeSink(), Ending(3, status), None, rate_hz=200.0, stop_at_goal=False).run(
+        duration_s=5.0, max_cycles=6
+    )
     assert stats["cycles"] == 6  # told not to stop: it runs on, commanding zero speed
 
 
@@ -197,8 +197,9 @@ def test_missing_pose_commands_zero_speed_and_non_finite_output_is_refused():
 def test_cycle_log_round_trip(tmp_path, suffix):
     path = tmp_path / f"log{suffix}"
     log = CycleLog(path)
-    log.write({"t": 1.5, "cycle": 0, "car_x": 0.1, "speed": 0.2, "overrun": False, "status": "push",
-               "pose_age": math.nan})
+    log.write(
+        {"t": 1.5, "cycle": 0, "car_x": 0.1, "speed": 0.2, "overrun": False, "status": "push", "pose_age": math.nan}
+    )
     log.write({"t": 1.6, "cycle": 1, "overrun": True, "status": "no_pose"})
     log.close()
     rows = read_log(path)
@@ -227,11 +228,13 @@ def test_mocap_source_keeps_newest_authentic_fresh_pose():
         addr = (udp.LOOPBACK, src.port)
         now = time.time()
         good = protocol.Pose(10, now, (1.0, 2.0, 0.1), (1.3, 2.0, 0.1))
-        for data in (protocol.encode_pose(good, key),
-                     protocol.encode_pose(protocol.Pose(9, now, (9, 9, 9), (9, 9, 9)), key),   # older
-                     protocol.encode_pose(protocol.Pose(11, now, (8, 8, 8), (8, 8, 8))),        # unsigned
-                     protocol.encode_pose(protocol.Pose(12, now, (math.nan, 0, 0), (0, 0, 0)), key),
-                     b"junk"):
+        for data in (
+            protocol.encode_pose(good, key),
+            protocol.encode_pose(protocol.Pose(9, now, (9, 9, 9), (9, 9, 9)), key),  # older
+            protocol.encode_pose(protocol.Pose(11, now, (8, 8, 8), (8, 8, 8))),  # unsigned
+            protocol.encode_pose(protocol.Pose(12, now, (math.nan, 0, 0), (0, 0, 0)), key),
+            b"junk",
+        ):
             tx.sendto(data, addr)
         end = time.monotonic() + 5
         while sum(src.counts.values()) < 5 and time.monotonic() < end:
@@ -247,15 +250,23 @@ def test_mocap_source_keeps_newest_authentic_fresh_pose():
 
 
 def test_sim_source_lockstep_pushes_the_block(tmp_path):
-    from pushjax.sim.scene import SceneConfig, build_mjcf
     from hardware.control_loop import run_config
+    from pushjax.sim.scene import SceneConfig, build_mjcf
 
     scene = tmp_path / "scene.xml"
     scene.write_text(build_mjcf(SceneConfig()))
-    cfg = from_dict(ControlLoopConfig, {
-        "rate_hz": 100, "max_cycles": 100, "duration_s": 10, "goal": [1.0, 0.0],
-        "source": {"kind": "sim", "mjcf": str(scene)}, "sink": {"kind": "sim"},
-        "log": {"path": str(tmp_path / "loop.jsonl")}})
+    cfg = from_dict(
+        ControlLoopConfig,
+        {
+            "rate_hz": 100,
+            "max_cycles": 100,
+            "duration_s": 10,
+            "goal": [1.0, 0.0],
+            "source": {"kind": "sim", "mjcf": str(scene)},
+            "sink": {"kind": "sim"},
+            "log": {"path": str(tmp_path / "loop.jsonl")},
+        },
+    )
     stats = run_config(cfg, emit=lambda e: None)
     assert stats["cycles"] == 100 and stats["block"][0] > 0.05
     rows = read_log(tmp_path / "loop.jsonl")
@@ -268,10 +279,19 @@ def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path, sig):
     session, its last packets are stops."""
     car = udp.bind_udp(udp.LOOPBACK, 0)
     cfg = tmp_path / "loop.json"
-    cfg.write_text(json.dumps({
-        "rate_hz": 50, "duration_s": 20, "goal": [1.0, 0.0], "pose_wait_s": 5,
-        "source": {"kind": "mocap", "port": 0}, "sink": {"kind": "udp", "port": car.getsockname()[1]},
-        "log": {"path": str(tmp_path / "loop.jsonl")}}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "rate_hz": 50,
+                "duration_s": 20,
+                "goal": [1.0, 0.0],
+                "pose_wait_s": 5,
+                "source": {"kind": "mocap", "port": 0},
+                "sink": {"kind": "udp", "port": car.getsockname()[1]},
+                "log": {"path": str(tmp_path / "loop.jsonl")},
+            }
+        )
+    )
     proc = Proc(["-m", "hardware.control_loop", "--config", str(cfg)])
     got = []
     try:

@@ -8,8 +8,8 @@ import socket
 
 import pytest
 
-from pushjax.cyclelog import read_log
 from hardware.testing import Proc
+from pushjax.cyclelog import read_log
 
 GOAL = (0.7, 0.1)  # the block starts at the origin, the car 4 cm behind it
 
@@ -35,22 +35,61 @@ def test_control_loop_car_and_simulator_push_block_to_goal(tmp_path, scene):
     key_env = {"PUSHJAX_TEST_LINK_KEY": "e2e-shared-key-0123456789"}
     procs = []
     try:
-        sim = Proc(["-m", "hardware.simulator", "--config", _write(tmp_path / "sim.json", {
-            "mjcf": str(scene), "mocap_port": mocap_port, "publish_hz": 100, "duration_s": 40})])
+        sim = Proc(
+            [
+                "-m",
+                "hardware.simulator",
+                "--config",
+                _write(
+                    tmp_path / "sim.json",
+                    {"mjcf": str(scene), "mocap_port": mocap_port, "publish_hz": 100, "duration_s": 40},
+                ),
+            ]
+        )
         procs.append(sim)
         act_port = sim.wait_event("listening", 30)["port"]
-        car = Proc(["-m", "hardware.car", "--config", _write(tmp_path / "car.json", {
-            "port": 0, "key_env": "PUSHJAX_TEST_LINK_KEY", "duration_s": 40,
-            "adapter": {"kind": "sim_link", "port": act_port}})], env=key_env)
+        car = Proc(
+            [
+                "-m",
+                "hardware.car",
+                "--config",
+                _write(
+                    tmp_path / "car.json",
+                    {
+                        "port": 0,
+                        "key_env": "PUSHJAX_TEST_LINK_KEY",
+                        "duration_s": 40,
+                        "adapter": {"kind": "sim_link", "port": act_port},
+                    },
+                ),
+            ],
+            env=key_env,
+        )
         procs.append(car)
         car_port = car.wait_event("listening", 30)["port"]
         log_path = tmp_path / "loop.csv"
-        loop = Proc(["-m", "hardware.control_loop", "--config", _write(tmp_path / "loop.json", {
-            "rate_hz": 50, "duration_s": 10, "goal": list(GOAL), "pose_wait_s": 10,
-            "source": {"kind": "mocap", "fd": mocap.fileno()},
-            "sink": {"kind": "udp", "port": car_port, "key_env": "PUSHJAX_TEST_LINK_KEY"},
-            "controller": {"name": "pure_pursuit", "params": {"speed": 0.45}},
-            "log": {"path": str(log_path)}})], env=key_env, pass_fds=(mocap.fileno(),))
+        loop = Proc(
+            [
+                "-m",
+                "hardware.control_loop",
+                "--config",
+                _write(
+                    tmp_path / "loop.json",
+                    {
+                        "rate_hz": 50,
+                        "duration_s": 10,
+                        "goal": list(GOAL),
+                        "pose_wait_s": 10,
+                        "source": {"kind": "mocap", "fd": mocap.fileno()},
+                        "sink": {"kind": "udp", "port": car_port, "key_env": "PUSHJAX_TEST_LINK_KEY"},
+                        "controller": {"name": "pure_pursuit", "params": {"speed": 0.45}},
+                        "log": {"path": str(log_path)},
+                    },
+                ),
+            ],
+            env=key_env,
+            pass_fds=(mocap.fileno(),),
+        )
         procs.append(loop)
         final = loop.wait_event("final", 40)
         assert loop.popen.wait(10) == 0

@@ -12,7 +12,7 @@ import pytest
 
 from hardware import udp
 from hardware.car import CarServer
-from hardware.fault_proxy import Faults, FaultProxy
+from hardware.fault_proxy import FaultProxy, Faults
 from hardware.protocol import FLAG_ARM, Command, encode_command
 from hardware.receiver import Receiver, ReceiverConfig
 from hardware.sender import CommandSender
@@ -116,8 +116,9 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
                 captured.append(data)
                 udp.send(sender._sock, data, proxy.address)
                 if i % 10 == 5:  # attacks: forged, unsigned, replayed, authentic-but-NaN/inf
-                    forged = encode_command(Command(sender.seq + 1, time.time(), 0.9, 0.3, FLAG_ARM),
-                                            b"attacker-key-0123456789")
+                    forged = encode_command(
+                        Command(sender.seq + 1, time.time(), 0.9, 0.3, FLAG_ARM), b"attacker-key-0123456789"
+                    )
                     unsigned = encode_command(Command(sender.seq + 1, time.time(), 0.9, 0.3, FLAG_ARM))
                     replay = captured[max(0, len(captured) - 40)]
                     sender.seq += 1
@@ -139,7 +140,10 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
     assert seqs == sorted(set(seqs)), "accepted sequence numbers must rise strictly"
     wrong = [s for s, v, st in rx.accepted if s not in sent or (v, st) != sent[s]]
     assert wrong == []
-    assert len(seqs) > 0.4 * len(sent), (dict(rx.counts), dict(proxy.counts))  # loss, corruption, reordering and jitter cost the rest
+    assert len(seqs) > 0.4 * len(sent), (
+        dict(rx.counts),
+        dict(proxy.counts),
+    )  # loss, corruption, reordering and jitter cost the rest
     assert car.adapter.non_finite == 0
     check_outputs(car.adapter, rx.config.limits)
     for reason in ("old_seq", "auth_bad", "auth_missing", "non_finite"):
@@ -248,8 +252,10 @@ def test_nan_and_inf_commands_never_reach_the_adapter(car):
                 sender.send(0.4, 0.1)
             time.sleep(0.002)
         # loopback UDP may still drop datagrams when the machine is overloaded: wait for most of them
-        assert wait_until(lambda: sum(car.receiver.counts.values()) == 200, 5.0) or \
-            car.receiver.counts["non_finite"] >= n_bad // 2, dict(car.receiver.counts)
+        assert (
+            wait_until(lambda: sum(car.receiver.counts.values()) == 200, 5.0)
+            or car.receiver.counts["non_finite"] >= n_bad // 2
+        ), dict(car.receiver.counts)
         assert wait_until(lambda: car.receiver.state == "tripped", 10.0)
     finally:
         sock.close()
@@ -278,16 +284,39 @@ def test_sender_killed_with_sigkill_car_stops_within_timeout(tmp_path):
     applies a stop within the 0.2 s watchdog timeout plus STOP_MARGIN, and stays stopped."""
     log = tmp_path / "car.jsonl"
     cfg = tmp_path / "car.json"
-    cfg.write_text(json.dumps({"port": 0, "key_env": "PUSHJAX_TEST_KEY", "duration_s": 30,
-                               "receiver": {"timeout": TIMEOUT},
-                               "adapter": {"kind": "log", "path": str(log)}}))
+    cfg.write_text(
+        json.dumps(
+            {
+                "port": 0,
+                "key_env": "PUSHJAX_TEST_KEY",
+                "duration_s": 30,
+                "receiver": {"timeout": TIMEOUT},
+                "adapter": {"kind": "log", "path": str(log)},
+            }
+        )
+    )
     env = {"PUSHJAX_TEST_KEY": "sigkill-test-key-0123456789"}
     car_proc = Proc(["-m", "hardware.car", "--config", str(cfg)], env=env)
     sender = None
     try:
         port = car_proc.wait_event("listening", 20)["port"]
-        sender = Proc(["-m", "hardware.sender", "--port", str(port), "--speed", "0.5", "--rate", "50",
-                       "--duration", "30", "--key-env", "PUSHJAX_TEST_KEY"], env=env)
+        sender = Proc(
+            [
+                "-m",
+                "hardware.sender",
+                "--port",
+                str(port),
+                "--speed",
+                "0.5",
+                "--rate",
+                "50",
+                "--duration",
+                "30",
+                "--key-env",
+                "PUSHJAX_TEST_KEY",
+            ],
+            env=env,
+        )
         moving = lambda: any(r["speed"] > 0.4 and not r["stopped"] for r in _read_jsonl(log))  # noqa: E731
         assert wait_until(moving, 20.0), car_proc.stderr()
         time.sleep(0.3)
@@ -318,7 +347,10 @@ def test_link_benchmark_runs_end_to_end(tmp_path):
 
     from experiments import bench_hardware
 
-    assert bench_hardware.main(["--rates", "50", "--duration", "0.5", "--packets", "300", "--out", str(tmp_path)]) in (0, None)
+    assert bench_hardware.main(["--rates", "50", "--duration", "0.5", "--packets", "300", "--out", str(tmp_path)]) in (
+        0,
+        None,
+    )
     out = json.loads((tmp_path / "bench_hardware.json").read_text())
     assert out["control_loop"][0]["cycles"] > 0 and out["control_loop"][0]["car_accepted"] > 0
     assert all(row["accepted"] == row["sent"] for row in out["socket"])  # every queued packet accepted

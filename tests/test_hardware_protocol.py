@@ -5,7 +5,8 @@ import random
 import struct
 
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hardware import protocol
 from hardware.protocol import Command, Pose, decode_command, decode_pose, encode_command, encode_pose
@@ -40,15 +41,18 @@ def test_nan_is_encoded_as_is_for_the_receiver_to_reject():
     assert d.ok and math.isnan(d.packet.speed) and math.isinf(d.packet.steer)
 
 
-@pytest.mark.parametrize("mutate, reason", [
-    (lambda b: b[:-1], "bad_length"),
-    (lambda b: b + b"x", "bad_length"),
-    (lambda b: b"", "bad_length"),
-    (lambda b: b"XXXX" + b[4:], "bad_magic"),
-    (lambda b: b[:4] + bytes([9]) + b[5:], "bad_version"),
-    (lambda b: b[:6] + b"\x01\x00" + b[8:], "bad_reserved"),
-    (lambda b: b[:5] + bytes([0x80]) + b[6:], "bad_flags"),
-])
+@pytest.mark.parametrize(
+    "mutate, reason",
+    [
+        (lambda b: b[:-1], "bad_length"),
+        (lambda b: b + b"x", "bad_length"),
+        (lambda b: b"", "bad_length"),
+        (lambda b: b"XXXX" + b[4:], "bad_magic"),
+        (lambda b: b[:4] + bytes([9]) + b[5:], "bad_version"),
+        (lambda b: b[:6] + b"\x01\x00" + b[8:], "bad_reserved"),
+        (lambda b: b[:5] + bytes([0x80]) + b[6:], "bad_flags"),
+    ],
+)
 def test_structural_rejections(mutate, reason):
     data = encode_command(Command(1, 2.0, 0.1, 0.1))
     assert decode_command(mutate(data)).reason == reason
@@ -112,7 +116,7 @@ def test_encode_rejects_bad_fields():
     with pytest.raises(ValueError, match="seq"):
         encode_command(Command(-1, 0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="seq"):
-        encode_command(Command(2 ** 64, 0.0, 0.0, 0.0))
+        encode_command(Command(2**64, 0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="flags"):
         encode_command(Command(1, 0.0, 0.0, 0.0, flags=0x40))
     with pytest.raises(ValueError, match="key"):

@@ -5,6 +5,8 @@ import math
 import random
 
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from hardware.limits import Limits, clamp, slew
 from hardware.protocol import FLAG_ARM, FLAG_STOP, Command, encode_command
@@ -142,12 +144,18 @@ def test_stop_flag_latches_a_stop():
     assert rx.tick(0.09).stopped
 
 
-@pytest.mark.parametrize("config", [ReceiverConfig(timeout=math.nan), ReceiverConfig(max_age=-1.0),
-                                    ReceiverConfig(limits=Limits(max_speed=math.nan)),
-                                    ReceiverConfig(limits=Limits(max_accel=math.inf)),
-                                    ReceiverConfig(timeout=0.2, max_age=0.2),  # would expire on arrival
-                                    ReceiverConfig(max_future=0.1),  # a skewed sender would outlast the timeout
-                                    ReceiverConfig(limits=Limits(min_steer=0.2, max_steer=0.1))])
+@pytest.mark.parametrize(
+    "config",
+    [
+        ReceiverConfig(timeout=math.nan),
+        ReceiverConfig(max_age=-1.0),
+        ReceiverConfig(limits=Limits(max_speed=math.nan)),
+        ReceiverConfig(limits=Limits(max_accel=math.inf)),
+        ReceiverConfig(timeout=0.2, max_age=0.2),  # would expire on arrival
+        ReceiverConfig(max_future=0.1),  # a skewed sender would outlast the timeout
+        ReceiverConfig(limits=Limits(min_steer=0.2, max_steer=0.1)),
+    ],
+)
 def test_receiver_built_in_python_checks_its_config(config):
     from hardware.confio import ConfigError
 
@@ -245,14 +253,17 @@ def test_stress_100000_packets_zero_wrong_commands():
         if v.accepted:
             accepted += 1
             s = v.command.seq
-            ok = (s in sent and s > last_accepted_seq and
-                  (rx.target_speed, rx.target_steer) == (sent[s][1], sent[s][2]))
+            ok = s in sent and s > last_accepted_seq and (rx.target_speed, rx.target_steer) == (sent[s][1], sent[s][2])
             wrong += not ok
             last_accepted_seq = s
         if i % 5 == 0:
             out = rx.tick(t)
-            ok = (math.isfinite(out.speed) and math.isfinite(out.steer)
-                  and abs(out.speed) <= lim.max_speed and lim.min_steer <= out.steer <= lim.max_steer)
+            ok = (
+                math.isfinite(out.speed)
+                and math.isfinite(out.steer)
+                and abs(out.speed) <= lim.max_speed
+                and lim.min_steer <= out.steer <= lim.max_steer
+            )
             if prev is not None:
                 # a forced stop drops the speed at once by design; otherwise both are slew limited
                 ok = ok and (out.stopped or abs(out.speed - prev.speed) <= lim.max_accel * 0.005 + 1e-9)
@@ -267,11 +278,15 @@ def test_stress_100000_packets_zero_wrong_commands():
         assert rx.counts[reason] > 0, reason
 
 
-from hypothesis import given, settings, strategies as st  # noqa: E402
-
 _values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.floats(-2.0, 2.0))
-_event = st.tuples(st.sampled_from(["pkt", "pkt", "tick", "garbage", "rearm"]), _values, _values,
-                   st.integers(0, 7), st.floats(0.0, 0.3), st.booleans())
+_event = st.tuples(
+    st.sampled_from(["pkt", "pkt", "tick", "garbage", "rearm"]),
+    _values,
+    _values,
+    st.integers(0, 7),
+    st.floats(0.0, 0.3),
+    st.booleans(),
+)
 
 
 @settings(max_examples=200, deadline=None)
@@ -284,8 +299,7 @@ def test_any_event_sequence_keeps_outputs_finite_and_within_limits(events):
         t += dt
         if kind == "pkt":
             seq += 1
-            rx.handle(pkt(seq, t, speed, steer, flags & (FLAG_ARM | FLAG_STOP), KEY if signed else None),
-                      t, WALL0 + t)
+            rx.handle(pkt(seq, t, speed, steer, flags & (FLAG_ARM | FLAG_STOP), KEY if signed else None), t, WALL0 + t)
         elif kind == "garbage":
             rx.handle(bytes([flags]) * int(speed) if math.isfinite(speed) and 0 <= speed < 2 else b"", t, WALL0 + t)
         elif kind == "rearm":

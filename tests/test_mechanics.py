@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pushjax import mechanics as m
 
@@ -61,10 +62,10 @@ def test_limit_surface_twist_wrench_inverse(vx, vy, w, c):
     np.testing.assert_allclose(np.asarray(back), expect, atol=1e-5)
 
 
-@pytest.mark.parametrize("mu,r_e,d_e,r_s,d_s", [
-    (0.142, 2.887, 0.1001, 3.289, 0.0879),
-    (0.214, 1.916, 0.1502, 2.200, 0.1311),
-    (0.5, 0.820, 0.3399, 0.970, 0.2905)])
+@pytest.mark.parametrize(
+    "mu,r_e,d_e,r_s,d_s",
+    [(0.142, 2.887, 0.1001, 3.289, 0.0879), (0.214, 1.916, 0.1502, 2.200, 0.1311), (0.5, 0.820, 0.3399, 0.970, 0.2905)],
+)
 def test_reference_section_4(mu, r_e, d_e, r_s, d_s):
     out = m.stable_push_set(mu, A, D, L)
     e, s = out["ellipsoid"], out["stable"]
@@ -93,9 +94,11 @@ def test_vmap_over_friction_and_stable_is_conservative():
     mus = jnp.linspace(0.1, 1.5, 15)
     out = jax.vmap(lambda mu: m.stable_push_set(mu, A, D, L))(mus)
     assert np.all(np.asarray(out["stable"]["r_min"]) >= np.asarray(out["ellipsoid"]["r_min"]) - 1e-6)
-    np.testing.assert_allclose(np.asarray(out["ellipsoid"]["r_min"]),
-                               [max((D + A / 2) / mu, D + A / 2 + 2 * float(m.c_square(A)) ** 2 / A) for mu in mus],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(out["ellipsoid"]["r_min"]),
+        [max((D + A / 2) / mu, D + A / 2 + 2 * float(m.c_square(A)) ** 2 / A) for mu in mus],
+        rtol=1e-5,
+    )
 
 
 def _cone_membership_reference(w, x_face, y_lo, y_hi, mu):
@@ -162,11 +165,15 @@ def _centred_loads(rng, side, depth, n):
     return out
 
 
-@pytest.mark.parametrize("mu,side,offset,bumper", [
-    (0.5, 0.1, 0.1, 0.225),     # the thesis block overhanging the bumper by 3.75 cm
-    (1.0, 0.2, 0.05, 0.3),      # the original work's block
-    (0.3, 0.1, -0.08, 0.2),     # overhanging on the right
-    (0.5, 0.1, 0.0, 0.225)])    # full face: the closed form binds
+@pytest.mark.parametrize(
+    "mu,side,offset,bumper",
+    [
+        (0.5, 0.1, 0.1, 0.225),  # the thesis block overhanging the bumper by 3.75 cm
+        (1.0, 0.2, 0.05, 0.3),  # the original work's block
+        (0.3, 0.1, -0.08, 0.2),  # overhanging on the right
+        (0.5, 0.1, 0.0, 0.225),
+    ],
+)  # full face: the closed form binds
 def test_stable_set_holds_for_every_centred_pressure(mu, side, offset, bumper):
     """Inside the STABLE interval every pressure centred on the block sticks (random 3-point loads
     against the hand-derived cone test); just beyond it some load, centred or a single point, does not."""
@@ -174,19 +181,26 @@ def test_stable_set_holds_for_every_centred_pressure(mu, side, offset, bumper):
     assert ok and k_lo < 0 < k_hi
     y_lo, y_hi = max(-bumper / 2 - offset, -side / 2), min(bumper / 2 - offset, side / 2)
     x_face, axle_x = -side / 2, -side / 2 - D
-    sticks = lambda pts, w, k: _cone_membership_reference(_bumper_wrench(pts, w, k, axle_x, offset),  # noqa: E731
-                                                          x_face, y_lo, y_hi, mu)
+    sticks = lambda pts, w, k: _cone_membership_reference(
+        _bumper_wrench(pts, w, k, axle_x, offset),  # noqa: E731
+        x_face,
+        y_lo,
+        y_hi,
+        mu,
+    )
     loads = _centred_loads(np.random.default_rng(1), side, side, 400)
     for k in (0.98 * k_lo, 0.98 * k_hi, 0.5 * k_hi):
         assert all(sticks(pts, w, k) for pts, w in loads), k
     # The centre load alone bounds right turns in closed form.
     assert -k_lo <= y_hi / ((D + side / 2) * side / 2 - y_hi * offset) + 1e-9 or y_hi >= side / 2
+
     # Beyond: either the closed form for point loads anywhere binds (far inside corner, checked in
     # NumPy), or some centred load on a 5 x 5 footprint grid (every centred triangle) fails.
     def closed_form(sign):
         y_end = y_lo if sign > 0 else y_hi
         slope = min(mu, (side / 2 - sign * y_end) / side)
         return sign * slope / (side / 2 - axle_x + slope * (side / 2 + sign * offset))
+
     g = np.linspace(-0.5, 0.5, 5) * side
     grid = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
     tris = [grid[[i, j, q]] for i in range(25) for j in range(i + 1, 25) for q in range(j + 1, 25)]

@@ -7,8 +7,14 @@ from pushjax import config as config_lib
 from pushjax import data as data_lib
 
 # Planar car, 4 s episodes (200 controls at 50 Hz), 12 trajectories: ~1 min on a 2-core CPU, once.
-DATA_OVERRIDES = ["scene.car_model=planar", "sim.max_steps=2000", "data.trajectories=12", "data.shard_size=12",
-                  "data.chunk_steps=50", "data.test_fraction=0.25"]
+DATA_OVERRIDES = [
+    "scene.car_model=planar",
+    "sim.max_steps=2000",
+    "data.trajectories=12",
+    "data.shard_size=12",
+    "data.chunk_steps=50",
+    "data.test_fraction=0.25",
+]
 
 
 def shared_dataset(tmp_path_factory):
@@ -36,10 +42,10 @@ def test_teacher_windows_are_slices_of_trajectories(dataset):
     assert poses.shape == (32, 21, 3) and controls.shape == (32, 20, 2) and mask.all()
     rel = [t.block_rel for t in trajs]
     for p, u in zip(poses, controls):
-        hits = [(i, s) for i, r in enumerate(rel) for s in range(len(r) - 20) if np.array_equal(r[s:s + 21], p)]
+        hits = [(i, s) for i, r in enumerate(rel) for s in range(len(r) - 20) if np.array_equal(r[s : s + 21], p)]
         assert hits, "a window is not a slice of a trajectory"
         i, s = hits[0]
-        np.testing.assert_array_equal(trajs[i].control[s:s + 20], u)
+        np.testing.assert_array_equal(trajs[i].control[s : s + 20], u)
     # Windows longer than a trajectory are masked past its end.
     long = flat.teacher_batch(np.random.default_rng(1), 8, max(len(t.control) for t in trajs) + 5)[2]
     assert not long.all() and long[:, 0].all()
@@ -54,9 +60,14 @@ def test_rollout_batches_match_evaluation_histories(dataset):
     hr, hc, n, u, target, mask = flat.rollout_batch(np.random.default_rng(2), 16, 10, 5)
     for k in range(16):
         # Find the (trajectory, row) this sample came from and rebuild its history the evaluation way.
-        cands = [(i, t) for i, tr in enumerate(trajs) for t in range(len(tr.control))
-                 if np.array_equal(tr.block_rel[t], hr[k, -1]) and min(t + 1, 10) == n[k]
-                 and np.array_equal(tr.control[t:t + 5][:int(mask[k].sum())], u[k][:int(mask[k].sum())])]
+        cands = [
+            (i, t)
+            for i, tr in enumerate(trajs)
+            for t in range(len(tr.control))
+            if np.array_equal(tr.block_rel[t], hr[k, -1])
+            and min(t + 1, 10) == n[k]
+            and np.array_equal(tr.control[t : t + 5][: int(mask[k].sum())], u[k][: int(mask[k].sum())])
+        ]
         assert cands
         h = batch_history(trajs, np.asarray(cands[:1]), 10)
         np.testing.assert_array_equal(np.asarray(h.block_rel[0]), hr[k])

@@ -16,8 +16,9 @@ JITTER = 1e-10
 
 def sklearn_gp(x, y, ls, sf2, sn2, optimizer=None, restarts=0):
     kernel = ConstantKernel(sf2) * RBF(length_scale=np.asarray(ls)) + WhiteKernel(sn2)
-    return GaussianProcessRegressor(kernel, alpha=JITTER, optimizer=optimizer, normalize_y=False,
-                                    n_restarts_optimizer=restarts, random_state=0).fit(x, y)
+    return GaussianProcessRegressor(
+        kernel, alpha=JITTER, optimizer=optimizer, normalize_y=False, n_restarts_optimizer=restarts, random_state=0
+    ).fit(x, y)
 
 
 def test_predictions_and_likelihood_equal_sklearn():
@@ -33,14 +34,22 @@ def test_predictions_and_likelihood_equal_sklearn():
         alpha = gp.solve_alpha(jnp.asarray(x), jnp.asarray(y), *h, JITTER)
         mean = gp.predict_mean(jnp.asarray(x), alpha, jnp.asarray(xs), h[0], h[1])
         # The model's own (per-output) prediction path, with all three outputs the same GP.
-        params = {"x": jnp.asarray(x), "alpha": jnp.stack([alpha] * 3), "log_ls": jnp.stack([h[0]] * 3),
-                  "log_sf2": jnp.full(3, h[1]), "log_sn2": jnp.full(3, h[2])}
+        params = {
+            "x": jnp.asarray(x),
+            "alpha": jnp.stack([alpha] * 3),
+            "log_ls": jnp.stack([h[0]] * 3),
+            "log_sf2": jnp.full(3, h[1]),
+            "log_sn2": jnp.full(3, h[2]),
+        }
         per_out = jax.vmap(lambda q: gp.GPModel._mean(params, q))(jnp.asarray(xs))
-        value, grad = gp.lml_and_grad(jnp.asarray(x), jnp.asarray(y), {"log_ls": h[0], "log_sf2": h[1],
-                                                                       "log_sn2": h[2]}, JITTER)
-        auto = jax.grad(lambda hh: gp.log_marginal_likelihood(jnp.asarray(x), jnp.asarray(y), hh["log_ls"],
-                                                              hh["log_sf2"], hh["log_sn2"], JITTER))(
-            {"log_ls": h[0], "log_sf2": jnp.asarray(h[1]), "log_sn2": jnp.asarray(h[2])})
+        value, grad = gp.lml_and_grad(
+            jnp.asarray(x), jnp.asarray(y), {"log_ls": h[0], "log_sf2": h[1], "log_sn2": h[2]}, JITTER
+        )
+        auto = jax.grad(
+            lambda hh: gp.log_marginal_likelihood(
+                jnp.asarray(x), jnp.asarray(y), hh["log_ls"], hh["log_sf2"], hh["log_sn2"], JITTER
+            )
+        )({"log_ls": h[0], "log_sf2": jnp.asarray(h[1]), "log_sn2": jnp.asarray(h[2])})
     np.testing.assert_allclose(float(lml), ref.log_marginal_likelihood_value_, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(float(value), ref.log_marginal_likelihood_value_, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(mean), ref.predict(xs), rtol=1e-5, atol=1e-5)
@@ -52,7 +61,9 @@ def test_predictions_and_likelihood_equal_sklearn():
 def test_fitted_likelihood_reaches_sklearn_optimum():
     rng = np.random.default_rng(1)
     x = rng.normal(size=(120, 5))
-    y = np.stack([np.sin(1.5 * x[:, 0]) + 0.5 * x[:, 3], np.tanh(x[:, 1] * x[:, 2])], 1) + 0.05 * rng.normal(size=(120, 2))
+    y = np.stack([np.sin(1.5 * x[:, 0]) + 0.5 * x[:, 3], np.tanh(x[:, 1] * x[:, 2])], 1) + 0.05 * rng.normal(
+        size=(120, 2)
+    )
     cfg = gp.GPConfig(points=120, fit_points=120, restarts=6, fit_steps=500, lr=0.25, noise_min=1e-5, jitter=JITTER)
     with jax.enable_x64(True):
         _, _, _, lml, _ = gp.fit_hyperparameters(jnp.asarray(x), jnp.asarray(y), cfg, jax.random.key(0))
@@ -69,8 +80,12 @@ def test_an_integer_history_starts_a_float_carry():
 
     rows = np.array([[1, 0, 0], [2, 1, 0]])
     ints = History(block_rel=rows, control=np.zeros((2, 2), int), length=np.int32(2), car=np.zeros(3, int))
-    floats = History(block_rel=rows.astype(np.float32), control=np.zeros((2, 2), np.float32), length=np.int32(2),
-                     car=np.zeros(3, np.float32))
+    floats = History(
+        block_rel=rows.astype(np.float32),
+        control=np.zeros((2, 2), np.float32),
+        length=np.int32(2),
+        car=np.zeros(3, np.float32),
+    )
     model = GPModel(config=gp.GPConfig(velocity_input=True))
     a, b = model.init(None, ints), model.init(None, floats)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):

@@ -1,7 +1,6 @@
 """LSTM model: NumPy reference of the cell, encoders and chained heads; masking of padded history;
 teacher forcing equals init + step; vmap over candidates; brief training beats the baselines."""
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,9 +16,14 @@ CFG = LSTMConfig(pose_features=(8, 6), control_features=(5,), hidden=7, head_fea
 def random_params(model, seed=0):
     params = model.init_params(jax.random.key(seed))
     rng = np.random.default_rng(seed)
-    stats = {"pose_mean": rng.normal(size=3) * 0.1, "pose_std": rng.uniform(0.5, 2, 3),
-             "ctrl_mean": rng.normal(size=2) * 0.1, "ctrl_std": rng.uniform(0.5, 2, 2),
-             "delta_mean": rng.normal(size=3) * 0.01, "delta_std": rng.uniform(0.01, 0.1, 3)}
+    stats = {
+        "pose_mean": rng.normal(size=3) * 0.1,
+        "pose_std": rng.uniform(0.5, 2, 3),
+        "ctrl_mean": rng.normal(size=2) * 0.1,
+        "ctrl_std": rng.uniform(0.5, 2, 2),
+        "delta_mean": rng.normal(size=3) * 0.01,
+        "delta_std": rng.uniform(0.01, 0.1, 3),
+    }
     params["norm"] = {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}
     return params
 
@@ -37,8 +41,12 @@ def np_step(params, state, pose, control):
     """The LSTM step written from the equations, in float64."""
     net, s = params["net"], {k: np.asarray(v, np.float64) for k, v in params["norm"].items()}
     sig = lambda z: 1 / (1 + np.exp(-z))  # noqa: E731
-    x = np.concatenate([np_mlp(net["pose_enc"], (pose - s["pose_mean"]) / s["pose_std"], True),
-                        np_mlp(net["ctrl_enc"], (control - s["ctrl_mean"]) / s["ctrl_std"], True)])
+    x = np.concatenate(
+        [
+            np_mlp(net["pose_enc"], (pose - s["pose_mean"]) / s["pose_std"], True),
+            np_mlp(net["ctrl_enc"], (control - s["ctrl_mean"]) / s["ctrl_std"], True),
+        ]
+    )
     c, h = state
     g = net["cell"]["gates"]
     z = np.concatenate([x, h]) @ np.asarray(g["kernel"]) + np.asarray(g["bias"])
@@ -96,8 +104,10 @@ def test_vmap_over_candidates_equals_loop():
     model = LSTMModel(config=CFG)
     params = random_params(model, 4)
     rng = np.random.default_rng(5)
-    carry = model.init(params, History.from_arrays(rng.normal(size=(8, 3)) * 0.05, rng.normal(size=(7, 2)),
-                                                   np.zeros(3), size=CFG.history))
+    carry = model.init(
+        params,
+        History.from_arrays(rng.normal(size=(8, 3)) * 0.05, rng.normal(size=(7, 2)), np.zeros(3), size=CFG.history),
+    )
     controls = jnp.asarray(rng.normal(size=(5, 6, 2)) * 0.3, jnp.float32)
     car = jnp.asarray([1.0, 2.0, 0.5])
     cars, rels = jax.jit(jax.vmap(model.rollout_world, (None, None, None, 0)))(params, carry, car, controls)
@@ -116,7 +126,7 @@ def test_streaming_advance_equals_the_window_until_it_fills():
     ctl = rng.normal(size=(CFG.history + 3, 2)) * 0.3
 
     def window(t):  # the history at period t: rows 0..t
-        return History.from_arrays(rel[:t + 1], ctl[:t], rng.normal(size=3), size=CFG.history)
+        return History.from_arrays(rel[: t + 1], ctl[:t], rng.normal(size=3), size=CFG.history)
 
     advance = jax.jit(model.advance)
     carry = model.init(params, window(0))
@@ -136,13 +146,17 @@ def test_streaming_advance_equals_the_window_until_it_fills():
     np.testing.assert_array_equal(np.asarray(fresh.h), 0.0)
 
 
-KERNEL_CFGS = [CFG, LSTMConfig(hidden=20, head_features=(6, 5), history=4),
-               LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(), history=4)]
+KERNEL_CFGS = [
+    CFG,
+    LSTMConfig(hidden=20, head_features=(6, 5), history=4),
+    LSTMConfig(hidden=9, pose_features=(3,), control_features=(17,), head_features=(), history=4),
+]
 
 
 # Chunked products once, at hidden 20 (two chunks of 16): the interpreter is slow.
-@pytest.mark.parametrize("cfg,hoist,chunk", [(c, h, None) for c in KERNEL_CFGS for h in (False, True)]
-                         + [(KERNEL_CFGS[1], True, 16)])
+@pytest.mark.parametrize(
+    "cfg,hoist,chunk", [(c, h, None) for c in KERNEL_CFGS for h in (False, True)] + [(KERNEL_CFGS[1], True, 16)]
+)
 def test_fused_kernel_equals_the_xla_rollout(cfg, hoist, chunk):
     """The Pallas kernel (interpreted on the CPU) against the vmapped rollout: odd widths, deeper and
     single-layer heads, K not a multiple of the block; with the control encoder in the kernel or
@@ -151,8 +165,12 @@ def test_fused_kernel_equals_the_xla_rollout(cfg, hoist, chunk):
     params = random_params(model, 8)
     rng = np.random.default_rng(9)
     k, t = 21, 6
-    carry = model.init(params, History.from_arrays(rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)) * 0.3,
-                                                   np.zeros(3), size=cfg.history))
+    carry = model.init(
+        params,
+        History.from_arrays(
+            rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)) * 0.3, np.zeros(3), size=cfg.history
+        ),
+    )
     controls = jnp.asarray(rng.normal(size=(k, t, 2)) * 0.3, jnp.float32)
     car = jnp.asarray([0.4, -1.0, 2.0])
     want_cars, want = model.rollout_batch(params, carry, car, controls)
@@ -174,7 +192,12 @@ def test_fused_kernel_launch_defaults_follow_the_padded_width():
         fused = model.fused_params(random_params(model, 1), "bf16")["fused"]
         want = lstm_kernel.launch_defaults(hp)
         assert (fused.hp, fused.block, fused.num_warps, fused.hoist_controls, fused.chunk) == (
-            hp, want["block"], want["num_warps"], want["hoist_controls"], hp)
+            hp,
+            want["block"],
+            want["num_warps"],
+            want["hoist_controls"],
+            hp,
+        )
     assert lstm_kernel.launch_defaults(256)["block"] < lstm_kernel.launch_defaults(128)["block"]  # spills
     with pytest.raises(ValueError, match="power of two"):
         model.fused_params(random_params(model, 1), "bf16", block=24)
@@ -207,8 +230,9 @@ def test_brief_training_beats_baselines(tmp_path, tmp_path_factory):
     settings = config_lib.override(Settings(), train_lib.small_overrides("lstm") + ["train.steps=300"])
     summary = train_lib.train("lstm", data, tmp_path / "lstm", settings, progress=False)
     assert (tmp_path / "lstm" / "loss_curve.png").exists() and summary["samples_per_s"] > 0
-    report = evaluate_dir(tmp_path / "lstm", data, distances=(0.5,), samples=500, starts=6,
-                          plot=tmp_path / "lstm" / "rollouts.png")
+    report = evaluate_dir(
+        tmp_path / "lstm", data, distances=(0.5,), samples=500, starts=6, plot=tmp_path / "lstm" / "rollouts.png"
+    )
     m = report["models"]
     print({k: (v["single_step_cm"], v["multi_step"]["0.5"]["final_cm"]) for k, v in m.items()})
     assert m["lstm"]["single_step_cm"] < m["stable"]["single_step_cm"]

@@ -13,8 +13,10 @@ from pushjax.models.gp import GPConfig
 from pushjax.models.lstm import LSTMConfig
 from pushjax.models.transformer import TransformerConfig
 
-SMALL = {"lstm": LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,), history=6),
-         "transformer": TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,), history=6)}
+SMALL = {
+    "lstm": LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,), history=6),
+    "transformer": TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,), history=6),
+}
 
 
 def test_build_every_name_and_reject_unknown():
@@ -40,8 +42,11 @@ def test_network_checkpoint_round_trip(tmp_path, name):
     rng = np.random.default_rng(0)
     h = History.from_arrays(rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)), np.zeros(3), size=6)
     u = jnp.asarray(rng.normal(size=(5, 2)), jnp.float32)
-    np.testing.assert_allclose(loaded.rollout(p2, loaded.init(p2, h), h.car, u),
-                               model.rollout(params, model.init(params, h), h.car, u), atol=1e-7)
+    np.testing.assert_allclose(
+        loaded.rollout(p2, loaded.init(p2, h), h.car, u),
+        model.rollout(params, model.init(params, h), h.car, u),
+        atol=1e-7,
+    )
 
 
 @pytest.mark.parametrize("name", ["lstm", "transformer", "transformer-recompute"])
@@ -76,9 +81,21 @@ def test_param_free_and_gp_checkpoints(tmp_path):
     model = registry.build("gp", GPConfig(points=20, fit_points=20, restarts=1, fit_steps=5))
     rng = np.random.default_rng(1)
     rel = rng.normal(size=(40, 3)) * 0.01
-    params, _ = model.fit(rel, rng.normal(size=(40, 2)), rel + 0.001, {
-        "pose_mean": jnp.zeros(3), "pose_std": jnp.ones(3), "ctrl_mean": jnp.zeros(2), "ctrl_std": jnp.ones(2),
-        "delta_mean": jnp.zeros(3), "delta_std": jnp.full(3, 0.01)}, jax.random.key(0), last_delta=rel * 0)
+    params, _ = model.fit(
+        rel,
+        rng.normal(size=(40, 2)),
+        rel + 0.001,
+        {
+            "pose_mean": jnp.zeros(3),
+            "pose_std": jnp.ones(3),
+            "ctrl_mean": jnp.zeros(2),
+            "ctrl_std": jnp.ones(2),
+            "delta_mean": jnp.zeros(3),
+            "delta_std": jnp.full(3, 0.01),
+        },
+        jax.random.key(0),
+        last_delta=rel * 0,
+    )
     checkpoint.save(tmp_path / "g", model, params)
     _, p2, _ = checkpoint.load(tmp_path / "g")
     for k in ("x", "alpha", "log_ls"):
@@ -86,7 +103,9 @@ def test_param_free_and_gp_checkpoints(tmp_path):
     # A GP relabelled with another input set, and a stable model given params, are refused by shape.
     spec_path = tmp_path / "g" / "model.json"
     spec = json.loads(spec_path.read_text())
-    spec_path.write_text(json.dumps({**spec, "config": {**spec["config"], "velocity_input": not spec["config"]["velocity_input"]}}))
+    spec_path.write_text(
+        json.dumps({**spec, "config": {**spec["config"], "velocity_input": not spec["config"]["velocity_input"]}})
+    )
     with pytest.raises(checkpoint.CheckpointError, match="do not match the model's config"):
         checkpoint.load(tmp_path / "g")
     spec_path.write_text(json.dumps({**spec, "name": "stable", "config": None}))
@@ -118,7 +137,13 @@ def test_a_save_killed_midway_leaves_the_earlier_model(tmp_path, monkeypatch):
 
 
 def test_version_one_gp_without_velocity_input_loads_first_order():
-    old = {"checkpoint_version": 1, "name": "gp", "config": {"points": 50, "fit_points": 40}, "dt": 0.02, "car_params": {}}
+    old = {
+        "checkpoint_version": 1,
+        "name": "gp",
+        "config": {"points": 50, "fit_points": 40},
+        "dt": 0.02,
+        "car_params": {},
+    }
     model = checkpoint.model_from_spec(old)
     assert model.config.velocity_input is False and model.history_size == 1
     new = {**old, "config": {**old["config"], "velocity_input": True}}
@@ -152,7 +177,7 @@ def test_baselines_and_error_definitions(tmp_path_factory):
     np.testing.assert_allclose(r["single_step_cm"], 100 * expect, rtol=1e-4)
     # Each 0.5 m rollout ends where the recorded block has first travelled 0.5 m.
     for i, t0, t1 in plan.rollouts[0.5]:
-        s = np.cumsum(np.linalg.norm(np.diff(test[i].block_pose[t0:t1 + 1, :2], axis=0), axis=-1))
+        s = np.cumsum(np.linalg.norm(np.diff(test[i].block_pose[t0 : t1 + 1, :2], axis=0), axis=-1))
         assert s[-1] >= 0.5 and (len(s) == 1 or s[-2] < 0.5)
     picks = plan.rollouts[0.5]
     expect = np.mean([np.linalg.norm(test[i].block_rel[t1, :2] - test[i].block_rel[t0, :2]) for i, t0, t1 in picks])
@@ -181,13 +206,16 @@ def _shipped_copy(tmp_path, name, edit=None):
     return copy
 
 
-@pytest.mark.parametrize("name, edit, message", [
-    ("hidden", lambda s: {**s, "config": {**s["config"], "hidden": 128}}, "do not match the model's config"),
-    ("no-params", lambda s: {**s, "has_params": False}, "needs params"),
-    ("inf-dt", lambda s: {**s, "dt": float("inf")}, "dt=inf"),
-    ("no-dt", lambda s: {k: v for k, v in s.items() if k != "dt"}, "dt=None"),
-    ("list", lambda s: [s], "JSON object"),
-])
+@pytest.mark.parametrize(
+    "name, edit, message",
+    [
+        ("hidden", lambda s: {**s, "config": {**s["config"], "hidden": 128}}, "do not match the model's config"),
+        ("no-params", lambda s: {**s, "has_params": False}, "needs params"),
+        ("inf-dt", lambda s: {**s, "dt": float("inf")}, "dt=inf"),
+        ("no-dt", lambda s: {k: v for k, v in s.items() if k != "dt"}, "dt=None"),
+        ("list", lambda s: [s], "JSON object"),
+    ],
+)
 def test_damaged_model_directories_are_refused_at_load(tmp_path, name, edit, message):
     with pytest.raises(checkpoint.CheckpointError, match=message):
         checkpoint.load(_shipped_copy(tmp_path, name, edit))

@@ -26,13 +26,13 @@ def numpy_slides(y0, controls, slip, dt):
     c1, c2, c3 = slip
     out, y = [], y0
     for v, d in controls:
-        y = y - (c1 * d + c2 * d * abs(d) + c3 * d ** 3) * v * dt
+        y = y - (c1 * d + c2 * d * abs(d) + c3 * d**3) * v * dt
         out.append(y)
     return np.array(out)
 
 
 @settings(max_examples=15, deadline=None)
-@given(seed=st.integers(0, 2 ** 16), horizon=st.sampled_from([1, 7, 20]))  # few shapes: each compiles
+@given(seed=st.integers(0, 2**16), horizon=st.sampled_from([1, 7, 20]))  # few shapes: each compiles
 def test_slip_rollout_matches_numpy_and_the_stepwise_scan(seed, horizon):
     rng = np.random.default_rng(seed)
     controls = np.stack([rng.uniform(-0.5, 1.0, horizon), rng.uniform(-0.38, 0.38, horizon)], -1).astype(np.float32)
@@ -57,8 +57,9 @@ def test_slip_direction_and_the_glued_default():
     slide = np.asarray(slipping.rollout(None, carry, np.zeros(3), left_turn))[:, 1]
     assert np.all(np.diff(slide) < 0)  # a left turn slides the block to the car's right
     right_turn = left_turn * np.array([1.0, -1.0], np.float32)
-    np.testing.assert_allclose(np.asarray(slipping.rollout(None, carry, np.zeros(3), right_turn))[:, 1], -slide,
-                               atol=1e-7)
+    np.testing.assert_allclose(
+        np.asarray(slipping.rollout(None, carry, np.zeros(3), right_turn))[:, 1], -slide, atol=1e-7
+    )
     # Only the glued model is the one the fused GPU kernels compute.
     assert glued.fused_cost and not slipping.fused_cost
 
@@ -74,8 +75,18 @@ def _synthetic(rng, slip, n=6, steps=300, dt=0.02, noise=1e-6):
         for j in np.flatnonzero(~contact):
             y[j:] += rng.normal(0, 0.05)
         block = np.stack([np.full(steps + 1, 0.27), y, np.zeros(steps + 1)], -1)
-        trajs.append(Trajectory(index=i, policy=2, lost=0, dt=dt, car_pose=np.zeros((steps + 1, 3)),
-                                block_pose=block, contact=contact, control=control))
+        trajs.append(
+            Trajectory(
+                index=i,
+                policy=2,
+                lost=0,
+                dt=dt,
+                car_pose=np.zeros((steps + 1, 3)),
+                block_pose=block,
+                contact=contact,
+                control=control,
+            )
+        )
     return trajs
 
 
@@ -105,15 +116,35 @@ def test_cli_fits_the_slip_and_the_controller_and_evaluation_use_it(tmp_path, tm
     said = capsys.readouterr()
     assert "model.stable.slip=[" in said.out and "--steps apply to the networks only" in said.err
     settings_ = config_lib.override(Settings(), ["mpc.samples=32", "mpc.horizon=4"])
-    with pytest.warns(UserWarning, match=r"another scene than this run's: car_model \('planar' on disk, 'wheeled' now\)"):
+    with pytest.warns(
+        UserWarning, match=r"another scene than this run's: car_model \('planar' on disk, 'wheeled' now\)"
+    ):
         mpc = build_mpc(settings_, "stable", model_dir=str(out))  # trained on the planar car's data
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the data's own scene: no warning
         build_mpc(config_lib.override(settings_, ["scene.car_model=planar"]), "stable", model_dir=str(out))
     assert mpc.model.config.slip == pytest.approx(tuple(summary["slip"]))
     assert mpc.model.dt == settings_.mpc.step_dt  # the law is per metre: the controller's own step
-    assert main(["evaluate", "--model", str(out), "--data", str(data), "--json", "--distances", "0.5",
-                 "--samples", "100", "--starts", "1", "--full-min"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(out),
+                "--data",
+                str(data),
+                "--json",
+                "--distances",
+                "0.5",
+                "--samples",
+                "100",
+                "--starts",
+                "1",
+                "--full-min",
+            ]
+        )
+        == 0
+    )
     report = json.loads(capsys.readouterr().out)
     assert set(report["models"]) == {"stable-fitted", "stable", "constant_velocity"}
     lstm_dir = tmp_path / "nothing"

@@ -21,8 +21,13 @@ def params_for(model, seed=0):
     p["norm"] = dict(p["norm"], delta_std=jnp.full(3, 0.05))
     # Random relative-position biases (they start at zero), so the tests see them.
     p["net"] = jax.tree_util.tree_map_with_path(
-        lambda path, a: a + 0.5 * jax.random.normal(jax.random.key(seed + 7), a.shape)
-        if "rel_bias" in jax.tree_util.keystr(path) else a, p["net"])
+        lambda path, a: (
+            a + 0.5 * jax.random.normal(jax.random.key(seed + 7), a.shape)
+            if "rel_bias" in jax.tree_util.keystr(path)
+            else a
+        ),
+        p["net"],
+    )
     return p
 
 
@@ -51,8 +56,8 @@ def test_cached_attention_window_and_receptive_field():
     seq = jax.jit(model.sequence_deltas)
     a = seq(params, rel, ctl)
     b = seq(params, rel.at[3].set(5.0), ctl.at[3].set(-4.0))
-    np.testing.assert_allclose(a[10:], b[10:], atol=1e-5)   # row 10 reaches back to row 4 only
-    assert not np.allclose(a[9], b[9], atol=1e-4)           # row 9 reaches row 3
+    np.testing.assert_allclose(a[10:], b[10:], atol=1e-5)  # row 10 reaches back to row 4 only
+    assert not np.allclose(a[9], b[9], atol=1e-4)  # row 9 reaches row 3
 
 
 @pytest.mark.parametrize("cfg", [CFG, LEGACY], ids=["cached", "recompute"])
@@ -64,11 +69,15 @@ def test_step_on_a_short_or_full_window_equals_teacher_forcing(cfg):
     ctl = rng.normal(size=(12, 2)) * 0.3
     init, step, seq = jax.jit(model.init), jax.jit(model.step), jax.jit(model.sequence_deltas)
     for rows in (1, 3, 8, 12):  # history shorter than, equal to and longer than the window
-        carry = init(params, History.from_arrays(rel[:rows], ctl[:rows - 1], np.zeros(3), size=cfg.history))
+        carry = init(params, History.from_arrays(rel[:rows], ctl[: rows - 1], np.zeros(3), size=cfg.history))
         _, nxt = step(params, carry, jnp.zeros(3), jnp.asarray(ctl[rows - 1], jnp.float32))
         n = min(rows, cfg.history)
-        out = seq(params, jnp.asarray(rel[rows - n:rows], jnp.float32), jnp.asarray(ctl[rows - n:rows], jnp.float32))
-        expect = common.apply_delta(jnp.asarray(rel[rows - 1], jnp.float32), common.denorm_delta(params["norm"], out[-1]))
+        out = seq(
+            params, jnp.asarray(rel[rows - n : rows], jnp.float32), jnp.asarray(ctl[rows - n : rows], jnp.float32)
+        )
+        expect = common.apply_delta(
+            jnp.asarray(rel[rows - 1], jnp.float32), common.denorm_delta(params["norm"], out[-1])
+        )
         np.testing.assert_allclose(nxt, expect, atol=1e-5)
 
 
@@ -81,14 +90,16 @@ def test_cached_rollout_equals_teacher_forcing_on_its_own_predictions():
     ctl = rng.normal(size=(20, 2)) * 0.3
     hist = History.from_arrays(rel, ctl[:4], np.zeros(3), size=CFG.history)
     controls = jnp.asarray(np.stack([ctl[4:19], ctl[5:20], ctl[4:19][::-1]]), jnp.float32)
-    out = jax.jit(jax.vmap(model.rollout, (None, None, None, 0)))(params, model.init(params, hist), jnp.zeros(3),
-                                                                 controls)
+    out = jax.jit(jax.vmap(model.rollout, (None, None, None, 0)))(
+        params, model.init(params, hist), jnp.zeros(3), controls
+    )
     assert out.shape == (3, 15, 3) and np.all(np.isfinite(out))
     sequence = jax.jit(model.sequence_deltas)
     for k in range(3):
         poses = np.concatenate([rel, np.asarray(out[k, :-1])])
-        seq = sequence(params, jnp.asarray(poses, jnp.float32),
-                       jnp.asarray(np.concatenate([ctl[:4], controls[k]]), jnp.float32))
+        seq = sequence(
+            params, jnp.asarray(poses, jnp.float32), jnp.asarray(np.concatenate([ctl[:4], controls[k]]), jnp.float32)
+        )
         expect = common.apply_delta(jnp.asarray(poses[4:], jnp.float32), common.denorm_delta(params["norm"], seq[4:]))
         np.testing.assert_allclose(out[k], expect, atol=1e-5)
 
@@ -97,8 +108,10 @@ def test_recompute_rollout_slides_the_window_and_vmaps():
     model = TransformerModel(config=LEGACY)
     params = params_for(model, 2)
     rng = np.random.default_rng(2)
-    carry = model.init(params, History.from_arrays(rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)),
-                                                   np.zeros(3), size=LEGACY.history))
+    carry = model.init(
+        params,
+        History.from_arrays(rng.normal(size=(4, 3)) * 0.05, rng.normal(size=(3, 2)), np.zeros(3), size=LEGACY.history),
+    )
     controls = jnp.asarray(rng.normal(size=(3, 10, 2)) * 0.3, jnp.float32)  # 10 steps: the window fills up
     rels = jax.jit(jax.vmap(model.rollout, (None, None, None, 0)))(params, carry, jnp.zeros(3), controls)
     assert rels.shape == (3, 10, 3) and np.all(np.isfinite(rels))
@@ -126,8 +139,11 @@ def test_version_1_checkpoint_loads_as_the_recomputed_window(tmp_path):
     assert loaded.config.attention == "recompute" and loaded == model
     h = History.from_arrays(np.full((3, 3), 0.1), np.full((2, 2), 0.5), np.zeros(3), size=8)
     u = jnp.full((4, 2), 0.5)
-    np.testing.assert_allclose(loaded.rollout(p2, loaded.init(p2, h), h.car, u),
-                               model.rollout(params, model.init(params, h), h.car, u), atol=1e-7)
+    np.testing.assert_allclose(
+        loaded.rollout(p2, loaded.init(p2, h), h.car, u),
+        model.rollout(params, model.init(params, h), h.car, u),
+        atol=1e-7,
+    )
 
 
 def test_brief_training_beats_baselines(tmp_path, tmp_path_factory):

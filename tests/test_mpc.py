@@ -7,13 +7,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
 from pushjax.models.base import MarkovCarry, PushModel
+from pushjax.mpc import MPC, CEMConfig, CostConfig, LatticeConfig, MPCConfig, lattice_library, steer_bounds
 from pushjax.mpc import checks as mpc_checks
-from pushjax.mpc import CEMConfig, CostConfig, LatticeConfig, MPC, MPCConfig, lattice_library, steer_bounds
 from pushjax.paths import Reference, s_turn, semicircle, straight
 
 REL = np.array([0.27, 0.0, 0.0])
@@ -27,7 +28,7 @@ def history(rel=REL, car=CAR):
 def test_lattice_library_is_the_original_one():
     cfg = MPCConfig(scheme="lattice")
     lib = lattice_library(cfg, (-0.38, 0.38))
-    assert lib.shape == (9 ** 3 + 1, 12, 2)  # 729 sequences plus a stop
+    assert lib.shape == (9**3 + 1, 12, 2)  # 729 sequences plus a stop
     assert np.allclose(lib[:-1, :, 0], 0.5) and np.allclose(lib[-1], 0)
     blocks = lib[:-1, :, 1].reshape(729, 3, 4)
     assert np.all(np.ptp(blocks, axis=2) == 0)  # constant steering within each block of 4 steps
@@ -37,7 +38,10 @@ def test_lattice_library_is_the_original_one():
     assert len({tuple(r.ravel()) for r in pruned.round(5)}) == 31  # dispersion keeps distinct ones
     single = lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(steer_levels=1)), (-0.38, 0.38))
     assert single.shape == (2, 12, 2) and np.all(single[0, :, 1] == 0)  # one level: straight, not -max
-    assert np.all(lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(steer_levels=1)), (0.1, 0.3))[0, :, 1] == np.float32(0.1))
+    assert np.all(
+        lattice_library(dataclasses.replace(cfg, lattice=LatticeConfig(steer_levels=1)), (0.1, 0.3))[0, :, 1]
+        == np.float32(0.1)
+    )
 
 
 def test_stable_steering_set_comes_from_the_mechanics():
@@ -85,7 +89,7 @@ def test_each_scheme_steers_towards_the_path_without_recompiling(scheme):
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     state = mpc.init()
     line = Reference.from_points(straight(4.0))
-    below, above = CAR + [0, -0.3, 0], CAR + [0, 0.3, 0]   # the path lies to the car's left / right
+    below, above = CAR + [0, -0.3, 0], CAR + [0, 0.3, 0]  # the path lies to the car's left / right
     u, state, info = mpc.step(state, history(car=below), line)
     assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.2
     assert float(u[1]) > 0.02, "a path on the left needs left steering"
@@ -133,8 +137,9 @@ def _replayed(mpc, info, hist, ref):
 def test_cem_sends_a_finite_rollout_and_reports_the_plan_it_sends(samples, elites):
     """Elites are finite rollouts only, and the command is the better of the final mean and the warm
     start: never a plan whose rollout was discarded. ``info`` describes the plan that is sent."""
-    cfg = MPCConfig(scheme="cem", samples=samples, horizon=6, cem=CEMConfig(elites=elites, iterations=2),
-                    donate_state=False)
+    cfg = MPCConfig(
+        scheme="cem", samples=samples, horizon=6, cem=CEMConfig(elites=elites, iterations=2), donate_state=False
+    )
     ref = Reference.from_points(semicircle(2.0))  # turns left, where the model below blows up
     for model, params in ((NaNModel(dt=cfg.step_dt), jnp.asarray(False)), (StableModel(dt=cfg.step_dt), None)):
         mpc = MPC(cfg, model, params=params)
@@ -212,12 +217,13 @@ def test_references_built_by_hand_are_checked_once_each():
     state = mpc.init()
     good = Reference.from_points(straight(2.0))
     f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    bad = {"at least two points": Reference(points=f32(np.zeros((1, 3))), s=f32(np.zeros(1)), length=f32(0.0)),
-           "expected \\(5,\\) and \\(\\)": Reference(points=f32(np.zeros((5, 3))), s=f32(np.zeros(4)),
-                                                   length=f32(1.0)),
-           "NaN or inf": good.replace(points=good.points.at[3, 0].set(jnp.nan)),
-           "positive length": good.replace(length=f32(0.0)),
-           "do not increase": good.replace(s=jnp.zeros_like(good.s))}
+    bad = {
+        "at least two points": Reference(points=f32(np.zeros((1, 3))), s=f32(np.zeros(1)), length=f32(0.0)),
+        "expected \\(5,\\) and \\(\\)": Reference(points=f32(np.zeros((5, 3))), s=f32(np.zeros(4)), length=f32(1.0)),
+        "NaN or inf": good.replace(points=good.points.at[3, 0].set(jnp.nan)),
+        "positive length": good.replace(length=f32(0.0)),
+        "do not increase": good.replace(s=jnp.zeros_like(good.s)),
+    }
     for message, ref in bad.items():
         with pytest.raises(ValueError, match=message):
             mpc.step(state, history(), ref)
@@ -235,10 +241,12 @@ def test_learned_models_without_or_with_foreign_params_are_refused_at_constructi
 
     with pytest.raises(ValueError, match="gp model needs its params"):
         MPC(MPCConfig(samples=8), registry.build("gp"))
-    lstm = registry.build("lstm", LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,),
-                                             history=6))
-    other = registry.build("transformer", TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,),
-                                                           history=6))
+    lstm = registry.build(
+        "lstm", LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,), history=6)
+    )
+    other = registry.build(
+        "transformer", TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,), history=6)
+    )
     with pytest.raises(ValueError, match="params do not match the model's config"):
         MPC(MPCConfig(samples=8), lstm, other.init_params(jax.random.key(0)))
     assert MPC(MPCConfig(samples=8), lstm, lstm.init_params(jax.random.key(0))).params is not None
@@ -249,22 +257,25 @@ def test_malformed_histories_are_refused_not_misread():
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
     ref = Reference.from_points(straight(2.0))
     car = np.array([-0.27, 0.0, 0.0])
-    bad_arrays = {"block_rel has shape": (np.zeros((0, 3)), np.zeros((0, 2)), car, 1),
-                  "block_rel has shape ": (np.zeros(6), np.zeros((1, 2)), car, 2),
-                  "control has shape": (np.zeros((2, 3)), np.zeros(3), car, 2),
-                  "controls between them": (np.zeros((3, 3)), np.zeros((0, 2)), car, 3),
-                  "size=0": (np.zeros((1, 3)), np.zeros((0, 2)), car, 0),
-                  "car has shape": (np.zeros((1, 3)), np.zeros((0, 2)), car[:2], 1)}
+    bad_arrays = {
+        "block_rel has shape": (np.zeros((0, 3)), np.zeros((0, 2)), car, 1),
+        "block_rel has shape ": (np.zeros(6), np.zeros((1, 2)), car, 2),
+        "control has shape": (np.zeros((2, 3)), np.zeros(3), car, 2),
+        "controls between them": (np.zeros((3, 3)), np.zeros((0, 2)), car, 3),
+        "size=0": (np.zeros((1, 3)), np.zeros((0, 2)), car, 0),
+        "car has shape": (np.zeros((1, 3)), np.zeros((0, 2)), car[:2], 1),
+    }
     for message, (rel, ctl, c, size) in bad_arrays.items():
         with pytest.raises(ValueError, match=message.strip()):
             History.from_arrays(rel, ctl, c, size=size)
     kept = History.from_arrays(np.tile(REL, (2, 1)), np.ones((5, 2)), car, size=2)  # older controls ignored
     assert kept.control.shape == (2, 2) and int(kept.length) == 2
     rows = lambda n: np.tile(REL, (n, 1)).astype(np.float32)  # noqa: E731
-    for message, hist in {"3 pose rows and 2 control rows": History(rows(3), np.zeros((2, 2), np.float32),
-                                                                    np.asarray(3), car),
-                          "length=0": History(rows(1), np.zeros((1, 2), np.float32), np.asarray(0), car),
-                          "length=9": History(rows(2), np.zeros((2, 2), np.float32), np.asarray(9), car)}.items():
+    for message, hist in {
+        "3 pose rows and 2 control rows": History(rows(3), np.zeros((2, 2), np.float32), np.asarray(3), car),
+        "length=0": History(rows(1), np.zeros((1, 2), np.float32), np.asarray(0), car),
+        "length=9": History(rows(2), np.zeros((2, 2), np.float32), np.asarray(9), car),
+    }.items():
         with pytest.raises(ValueError, match=message):
             mpc.step(mpc.init(), hist, ref)
 
@@ -307,8 +318,9 @@ def test_reference_resampling_and_distance():
     from pushjax.metrics import distance_to_path
 
     q = np.random.default_rng(1).uniform(-1, 4, (50, 2))
-    np.testing.assert_allclose(np.asarray(ref.distance(jnp.asarray(q))), distance_to_path(q, np.asarray(ref.points)),
-                               atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(ref.distance(jnp.asarray(q))), distance_to_path(q, np.asarray(ref.points)), atol=1e-5
+    )
     # Exact check against the circle itself (the polyline sags by at most r (1 - cos(dphi/2))).
     circle = np.abs(np.hypot(q[:, 0], q[:, 1] - 3.0) - 3.0)
     upper = q[:, 1] >= 0  # points whose nearest circle point lies on the drawn half
@@ -380,8 +392,9 @@ def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
     from pushjax.models.lstm import LSTMConfig
     from pushjax.models.registry import build
 
-    model = build("lstm", LSTMConfig(hidden=8, history=4, pose_features=(8,), control_features=(8,),
-                                     head_features=(8,)), dt=0.02)
+    model = build(
+        "lstm", LSTMConfig(hidden=8, history=4, pose_features=(8,), control_features=(8,), head_features=(8,)), dt=0.02
+    )
     params = model.init_params(jax.random.PRNGKey(1))
     cfg = MPCConfig(samples=32, horizon=5, step_dt=0.02, stream_history=True)
     kept, donated = (MPC(dataclasses.replace(cfg, donate_state=d), model, params) for d in (False, True))
@@ -393,7 +406,7 @@ def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
     states = [m.init(key, history=first) for m in (kept, donated)]
     kept_outputs = []
     for t in range(1, 6):  # the same chain through both; the histories alternate host and device
-        hist = History.from_arrays(rows[max(0, t - 3):t + 1], np.full((min(t, 3), 2), [0.5, 0.02]), CAR, size=4)
+        hist = History.from_arrays(rows[max(0, t - 3) : t + 1], np.full((min(t, 3), 2), [0.5, 0.02]), CAR, size=4)
         hist = jax.device_put(hist) if t % 2 else hist
         (u0, states[0], i0), (u1, new, i1) = (m.step(s, hist, ref) for m, s in zip((kept, donated), states))
         np.testing.assert_allclose(np.asarray(u0), np.asarray(u1), atol=1e-6)
@@ -424,8 +437,10 @@ def test_packed_host_history_gives_the_same_step():
 def test_pinned_host_memory_options_give_the_same_step(option):
     ref = Reference.from_points(semicircle(2.0))
     cfg = MPCConfig(samples=64)
-    plain, host = MPC(cfg, StableModel(dt=cfg.step_dt)), MPC(dataclasses.replace(cfg, **{option: True}),
-                                                               StableModel(dt=cfg.step_dt))
+    plain, host = (
+        MPC(cfg, StableModel(dt=cfg.step_dt)),
+        MPC(dataclasses.replace(cfg, **{option: True}), StableModel(dt=cfg.step_dt)),
+    )
     sp, sh = plain.init(), host.init()
     for k in range(3):
         h = history(REL + [0, 0.005 * k, 0])
@@ -457,10 +472,12 @@ def test_obstacle_cost_steers_around_an_occupied_cell():
 
     occupied = np.zeros((40, 60))
     occupied[18:22, 8:14] = 1.0  # a wall ahead of the block, 0.4-0.7 m along x, |y| < 0.1 m
-    obstacles = ObstacleMap(occupied=jnp.asarray(occupied), origin=jnp.asarray([0.0, -1.0]),
-                            resolution=jnp.asarray(0.05))
-    np.testing.assert_array_equal(np.asarray(obstacles.lookup(jnp.array([[0.5, 0.0], [0.5, 0.5], [-1.0, 0.0]]))),
-                                  [1.0, 0.0, 0.0])
+    obstacles = ObstacleMap(
+        occupied=jnp.asarray(occupied), origin=jnp.asarray([0.0, -1.0]), resolution=jnp.asarray(0.05)
+    )
+    np.testing.assert_array_equal(
+        np.asarray(obstacles.lookup(jnp.array([[0.5, 0.0], [0.5, 0.5], [-1.0, 0.0]]))), [1.0, 0.0, 0.0]
+    )
     cfg = MPCConfig(scheme="lattice", cost=CostConfig(w_obstacle=50.0, q_x=0.1, q_y=0.1))
     ref = Reference.from_points(straight(3.0))
     free = MPC(cfg, StableModel(dt=cfg.step_dt))
@@ -501,7 +518,6 @@ def test_candidates_split_over_four_devices_give_the_same_command():
     assert "same" in res.stdout
 
 
-
 def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
     """The stable model's cost by a plain per-step loop in float64: the car's body twist integrated
     exactly over each step (sin/cos differences), the block glued to the bumper."""
@@ -522,8 +538,11 @@ def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
                 x, y = x + dt * (vx * np.cos(th) - vy * np.sin(th)), y + dt * (vx * np.sin(th) + vy * np.cos(th))
             bx = x + np.cos(th) * rel[0] - np.sin(th) * rel[1]
             by = y + np.sin(th) * rel[0] + np.cos(th) * rel[1]
-            track = (cfg.q_x * abs(bx - ref[t, 0]) + cfg.q_y * abs(by - ref[t, 1])
-                     + cfg.q_theta * abs(wrap(th + rel[2] - ref[t, 2])))
+            track = (
+                cfg.q_x * abs(bx - ref[t, 0])
+                + cfg.q_y * abs(by - ref[t, 1])
+                + cfg.q_theta * abs(wrap(th + rel[2] - ref[t, 2]))
+            )
             cost += track + cfg.w_slide * abs(rel[1])
             if t:
                 cost += cfg.w_smooth * abs(phi - seq[t - 1, 1])
@@ -533,7 +552,7 @@ def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
 
 @pytest.mark.parametrize("impl", ["kernel", "loop"])
 @settings(max_examples=6, deadline=None)
-@given(k=st.integers(1, 300), h=st.integers(1, 20), seed=st.integers(0, 2 ** 31 - 1))
+@given(k=st.integers(1, 300), h=st.integers(1, 20), seed=st.integers(0, 2**31 - 1))
 def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
     """The GPU kernel (interpreted here) and the CPU loop give the float64 per-step cost."""
     from pushjax.car import CarParams
@@ -541,8 +560,9 @@ def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
     from pushjax.mpc.evaluators import fused_cpu, fused_gpu
 
     rng = np.random.default_rng(seed)
-    cfg = CostConfig(q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2),
-                     w_smooth=rng.uniform(0, 1))
+    cfg = CostConfig(
+        q_theta=rng.uniform(0, 1), w_slide=rng.uniform(0, 3), w_terminal=rng.uniform(0, 2), w_smooth=rng.uniform(0, 1)
+    )
     car_params = CarParams(wheelbase=rng.uniform(0.2, 0.5), rear_to_origin=rng.uniform(0.0, 0.2))
     car = np.array([*rng.normal(size=2), rng.uniform(-np.pi, np.pi)])
     rel = np.array([0.27, rng.normal() * 0.03, rng.normal() * 0.1])
@@ -552,8 +572,16 @@ def test_fused_stable_cost_matches_numpy(impl, k, h, seed):
     terms = CostTerms(**{f: getattr(cfg, f) for f in ("q_x", "q_y", "q_theta", "w_slide", "w_terminal", "w_smooth")})
     extra = {"block": 64} if impl == "kernel" else {}
     rollout_cost = (fused_gpu if impl == "kernel" else fused_cpu).rollout_cost
-    got = rollout_cost(jnp.asarray(car, jnp.float32), jnp.asarray(rel, jnp.float32), jnp.asarray(controls),
-                       jnp.asarray(ref), terms, 0.12, car_params, **extra)
+    got = rollout_cost(
+        jnp.asarray(car, jnp.float32),
+        jnp.asarray(rel, jnp.float32),
+        jnp.asarray(controls),
+        jnp.asarray(ref),
+        terms,
+        0.12,
+        car_params,
+        **extra,
+    )
     want = numpy_stable_cost(car, rel, controls, ref, 0.12, cfg, car_params)
     np.testing.assert_allclose(np.asarray(got), want, rtol=2e-5, atol=2e-4 * h)
 
@@ -566,8 +594,16 @@ def test_fused_stable_cost_kernel_gives_the_same_step():
     modes = ("off", "ieee", "auto")
     for mode in modes:
         for scheme in ("mppi", "lattice", "cem"):
-            cfg = MPCConfig(scheme=scheme, samples=96, horizon=6, lattice=LatticeConfig(steer_levels=4, blocks=2),
-                            cem=CEMConfig(elites=8), fused_kernel=mode, cost=CostConfig(w_smooth=0.3), step_dt=0.12)
+            cfg = MPCConfig(
+                scheme=scheme,
+                samples=96,
+                horizon=6,
+                lattice=LatticeConfig(steer_levels=4, blocks=2),
+                cem=CEMConfig(elites=8),
+                fused_kernel=mode,
+                cost=CostConfig(w_smooth=0.3),
+                step_dt=0.12,
+            )
             mpc = MPC(cfg, StableModel(dt=0.04))
             fused_on_gpu = mode == "ieee" or (mode == "auto" and jax.default_backend() == "gpu")
             assert (mpc.evaluator.name == "fused_gpu") == fused_on_gpu
@@ -598,8 +634,9 @@ def test_a_non_finite_heading_on_the_device_stops_every_path():
             observations.append(jax.device_put(history(rel=poses[0], car=poses[1])))  # skips the host check
     for mode in ("off", "ieee", "auto"):
         for scheme in ("mppi", "lattice"):
-            cfg = MPCConfig(scheme=scheme, samples=16, horizon=3, lattice=LatticeConfig(steer_levels=3, blocks=1),
-                            fused_kernel=mode)
+            cfg = MPCConfig(
+                scheme=scheme, samples=16, horizon=3, lattice=LatticeConfig(steer_levels=3, blocks=1), fused_kernel=mode
+            )
             mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
             for obs in observations:
                 u, _, info = mpc.step(mpc.init(), obs, ref)
@@ -615,7 +652,7 @@ def test_fused_stable_step_under_vmap_equals_the_xla_path():
     out = {}
     for mode in ("off", "ieee", "auto"):
         mpc = MPC(MPCConfig(samples=40, horizon=5, fused_kernel=mode), StableModel(dt=0.12))
-        states = jax.vmap(lambda k: mpc.init(k))(jax.random.split(jax.random.PRNGKey(0), 3))
+        states = jax.vmap(mpc.init)(jax.random.split(jax.random.PRNGKey(0), 3))
         u, _, info = jax.jit(jax.vmap(mpc._step_impl, in_axes=(None, 0, 0, None)))(None, states, batch, ref)
         out[mode] = (np.asarray(u), np.asarray(info.predicted_block))
     for mode in ("ieee", "auto"):

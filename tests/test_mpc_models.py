@@ -17,14 +17,18 @@ REF = Reference.from_points(straight(2.0))
 
 
 def history(n):
-    return History.from_arrays(np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)),
-                               np.array([-0.27, 0.0, 0.0]), size=n)
+    return History.from_arrays(
+        np.tile([0.27, 0.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n - 1, 1)), np.array([-0.27, 0.0, 0.0]), size=n
+    )
 
 
-@pytest.mark.parametrize("name, config", [("lstm", LSTMConfig(hidden=16, history=8, pose_features=(8,),
-                                                                control_features=(8,), head_features=(8,))),
-                                          ("transformer", TransformerConfig(d_model=16, heads=2, layers=1, mlp=16,
-                                                                            history=8, head_features=(8,)))])
+@pytest.mark.parametrize(
+    "name, config",
+    [
+        ("lstm", LSTMConfig(hidden=16, history=8, pose_features=(8,), control_features=(8,), head_features=(8,))),
+        ("transformer", TransformerConfig(d_model=16, heads=2, layers=1, mlp=16, history=8, head_features=(8,))),
+    ],
+)
 def test_learned_models_plug_into_the_mpc(name, config):
     model = build(name, config, dt=0.02)
     params = model.init_params(jax.random.PRNGKey(0))
@@ -66,7 +70,7 @@ def test_streamed_history_gives_the_windowed_commands_until_the_window_fills():
     first = History.from_arrays(rel[:1], ctl[:0], car, size=cfg.history)
     sw, ss = window.init(), stream.init(history=first)
     for t in range(cfg.history):
-        h = History.from_arrays(rel[:t + 1], ctl[:t], car, size=cfg.history)
+        h = History.from_arrays(rel[: t + 1], ctl[:t], car, size=cfg.history)
         uw, sw, iw = window.step(sw, h, REF)
         us, ss, is_ = stream.step(ss, h, REF)
         np.testing.assert_allclose(us, uw, rtol=1e-4, atol=1e-5)
@@ -77,7 +81,7 @@ def test_streamed_history_gives_the_windowed_commands_until_the_window_fills():
     fresh = MPC(dataclasses.replace(mpc_cfg, stream_history=True), model, params)
     s = fresh.init()
     for t in range(3):
-        _, s, _ = fresh.step(s, History.from_arrays(rel[:t + 1], ctl[:t], car, size=cfg.history), REF)
+        _, s, _ = fresh.step(s, History.from_arrays(rel[: t + 1], ctl[:t], car, size=cfg.history), REF)
     assert fresh._step_packed._cache_size() == 2
 
 
@@ -91,8 +95,9 @@ def test_mjx_oracle_model_plugs_into_the_mpc():
     model = MjxModel(env=env, dt=env.sim.control_dt)
     mpc = MPC(MPCConfig(samples=8, horizon=3, step_dt=0.02), model, env.mjx_model)
     sim = env.reset(0.0)
-    h = History.from_arrays(np.asarray(sim.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(sim.obs.car),
-                            sim_state=sim)
+    h = History.from_arrays(
+        np.asarray(sim.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(sim.obs.car), sim_state=sim
+    )
     u, _, info = mpc.step(mpc.init(), h, REF)
     assert np.isfinite(np.asarray(u)).all() and float(u[0]) > 0.0
     # The oracle's prediction is the simulator itself: replaying the plan reproduces it.

@@ -54,8 +54,18 @@ def test_the_kernel_draws_the_xla_candidates():
     nominal = jnp.tile(jnp.asarray([0.5, 0.05], jnp.float32), (h, 1))
     sampling = noise.Sampling(0.1, 0.12, (0.0, 1.0), (-0.38, 0.38))
     seed = noise.seed_words(jax.random.PRNGKey(1))
-    _, cands_t = fused_gpu.sample_rollout_cost(jnp.zeros(3), jnp.asarray([0.27, 0.0, 0.0]), nominal, seed, k,
-                                               sampling, jnp.zeros((h, 3)), CostTerms(), 0.12, block=32)
+    _, cands_t = fused_gpu.sample_rollout_cost(
+        jnp.zeros(3),
+        jnp.asarray([0.27, 0.0, 0.0]),
+        nominal,
+        seed,
+        k,
+        sampling,
+        jnp.zeros((h, 3)),
+        CostTerms(),
+        0.12,
+        block=32,
+    )
     want = np.asarray(noise.sample(nominal, seed, k, sampling))
     np.testing.assert_allclose(np.asarray(cands_t[:, :, :k]).transpose(2, 0, 1), want, atol=1e-6)
 
@@ -79,8 +89,12 @@ def test_the_cpu_draws_sums_and_single_candidates_are_the_sampled_ones():
     v, phi = noise.step_candidates(nominal, seed, 4, k, sampling, fastmath.sincos)
     np.testing.assert_array_equal(np.stack([np.asarray(v), np.asarray(phi)], -1), fast[:, 4])
     w = rng.uniform(0, 1, k).astype(np.float32)
-    np.testing.assert_allclose(np.asarray(noise.weighted_sum(nominal, seed, jnp.asarray(w), sampling, fastmath.sincos)),
-                               np.einsum("k,khc->hc", w.astype(np.float64), fast), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(noise.weighted_sum(nominal, seed, jnp.asarray(w), sampling, fastmath.sincos)),
+        np.einsum("k,khc->hc", w.astype(np.float64), fast),
+        rtol=1e-5,
+        atol=1e-5,
+    )
     car, rel, ref = jnp.asarray([0.1, -0.2, 0.3]), jnp.asarray([0.27, 0.01, 0.0]), jnp.asarray(rng.normal(size=(h, 3)))
     drawn = fused_cpu.sample_rollout_cost(car, rel, nominal, seed, k, sampling, ref, CostTerms(w_smooth=0.2), 0.12)
     given = fused_cpu.rollout_cost(car, rel, jnp.asarray(fast), ref, CostTerms(w_smooth=0.2), 0.12)

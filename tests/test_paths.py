@@ -29,11 +29,20 @@ def test_file_paths_load_points_and_refuse_anything_else(tmp_path):
     good = tmp_path / "path.json"
     good.write_text(json.dumps([[0, 0], [1, 0.5], [2, 1.0]]))
     np.testing.assert_array_equal(parse(f"file:{good}"), [[0, 0], [1, 0.5], [2, 1.0]])
-    cases = {"object.json": json.dumps({"points": [[0, 0], [1, 0]]}), "ragged.json": "[[0, 0], [1]]",
-             "flat.json": "[0, 1, 2]", "wide.json": "[[0, 0, 0, 0]]", "broken.json": "[[0, 0],",
-             "null.json": "[[0, null], [1, 0]]", "nan.json": "[[0, NaN], [1, 0]]", "huge.json": "[[0, 1e400], [1, 0]]",
-             "strings.json": '[["0", "0"], ["1", "0"]]', "bools.json": "[[true, false], [1, 0]]",
-             "one.json": "[[0, 0]]", "empty.json": "[]"}
+    cases = {
+        "object.json": json.dumps({"points": [[0, 0], [1, 0]]}),
+        "ragged.json": "[[0, 0], [1]]",
+        "flat.json": "[0, 1, 2]",
+        "wide.json": "[[0, 0, 0, 0]]",
+        "broken.json": "[[0, 0],",
+        "null.json": "[[0, null], [1, 0]]",
+        "nan.json": "[[0, NaN], [1, 0]]",
+        "huge.json": "[[0, 1e400], [1, 0]]",
+        "strings.json": '[["0", "0"], ["1", "0"]]',
+        "bools.json": "[[true, false], [1, 0]]",
+        "one.json": "[[0, 0]]",
+        "empty.json": "[]",
+    }
     for name, text in cases.items():
         (tmp_path / name).write_text(text)
         with pytest.raises(ValueError, match=name):
@@ -43,9 +52,17 @@ def test_file_paths_load_points_and_refuse_anything_else(tmp_path):
             parse(f"file:{missing}")
 
 
-@pytest.mark.parametrize("spec, message", [("semicircle", "needs its radius"), ("wiggle:3", "unknown shape"),
-                                           ("straight:abc", "must be a number"), ("s-turn:-1", "positive"),
-                                           ("left-turn:inf", "positive"), ("semicircle:nan", "positive")])
+@pytest.mark.parametrize(
+    "spec, message",
+    [
+        ("semicircle", "needs its radius"),
+        ("wiggle:3", "unknown shape"),
+        ("straight:abc", "must be a number"),
+        ("s-turn:-1", "positive"),
+        ("left-turn:inf", "positive"),
+        ("semicircle:nan", "positive"),
+    ],
+)
 def test_bad_specs_say_what_is_wrong(spec, message):
     with pytest.raises(ValueError, match=message):
         parse(spec)
@@ -75,8 +92,14 @@ def test_reference_refuses_what_it_cannot_represent():
 def test_shape_builders_refuse_what_parse_refuses():
     from pushjax.paths import arc, left_turn, s_turn, semicircle, straight
 
-    for build, arg in ((semicircle, -3.0), (semicircle, 0.0), (straight, -2.0), (s_turn, -3.0),
-                       (left_turn, float("nan")), (straight, None)):
+    for build, arg in (
+        (semicircle, -3.0),
+        (semicircle, 0.0),
+        (straight, -2.0),
+        (s_turn, -3.0),
+        (left_turn, float("nan")),
+        (straight, None),
+    ):
         with pytest.raises(ValueError, match="must be"):
             build(arg)
     with pytest.raises(ValueError, match="angle"):
@@ -118,6 +141,8 @@ def test_metrics_refuse_paths_of_one_point_and_empty_logs():
     np.testing.assert_allclose(metrics.distance_to_path([[0.5, 1.0]], [[0.0, 0.0], [1.0, 0.0]]), [1.0])
     rng = np.random.default_rng(0)  # chunks of points give what one pass gives
     pts, path = rng.normal(size=(600, 2)), np.cumsum(rng.normal(size=(40, 2)), axis=0)
-    np.testing.assert_array_equal(metrics.distance_to_path(pts, path, chunk=7), metrics.distance_to_path(pts, path, 10**4))
+    np.testing.assert_array_equal(
+        metrics.distance_to_path(pts, path, chunk=7), metrics.distance_to_path(pts, path, 10**4)
+    )
     with pytest.raises(ValueError, match="T >= 1"):
         metrics.episode_metrics(np.zeros((0, 2)), np.zeros(0), [[0.0, 0.0], [1.0, 0.0]], False)

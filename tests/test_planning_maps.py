@@ -29,15 +29,18 @@ def test_map_server_thresholds_and_negate(tmp_path):
     assert occupancy.load_yaml(tmp_path / "b.yaml").occupied.tolist() == [[False, True, True]]
 
 
-@pytest.mark.parametrize("text,match", [
-    ("image: g.png\norigin: [0, 0, 0]\n", "resolution"),
-    ("image: g.png\nresolution: -1\norigin: [0, 0, 0]\n", "resolution"),
-    ("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n", "does not exist"),
-    ("image: g.png\nresolution: 0.05\norigin: [0, 0, 0.5]\n", "yaw"),
-    ("image: g.png\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 3\n", "occupied_thresh"),
-    ("image: [g.png\n", "YAML"),
-    ("image: 5\nresolution: 0.05\norigin: [0, 0, 0]\n", "image file's path"),
-])
+@pytest.mark.parametrize(
+    "text,match",
+    [
+        ("image: g.png\norigin: [0, 0, 0]\n", "resolution"),
+        ("image: g.png\nresolution: -1\norigin: [0, 0, 0]\n", "resolution"),
+        ("image: missing.png\nresolution: 0.05\norigin: [0, 0, 0]\n", "does not exist"),
+        ("image: g.png\nresolution: 0.05\norigin: [0, 0, 0.5]\n", "yaw"),
+        ("image: g.png\nresolution: 0.05\norigin: [0, 0, 0]\noccupied_thresh: 3\n", "occupied_thresh"),
+        ("image: [g.png\n", "YAML"),
+        ("image: 5\nresolution: 0.05\norigin: [0, 0, 0]\n", "image file's path"),
+    ],
+)
 def test_malformed_map_files(tmp_path, text, match):
     Image.fromarray(np.zeros((2, 2), np.uint8)).save(tmp_path / "g.png")
     (tmp_path / "m.yaml").write_text(text)

@@ -132,16 +132,19 @@ def test_reads_a_file_laid_out_like_sbpl(tmp_path):
     assert ps.primitives[2].length == pytest.approx(0.3)
 
 
-@pytest.mark.parametrize("old,new,match", [
-    ("numberofangles: 4", "numberofangles: four", "numberofangles"),
-    ("endpose_c: 2 0 0", "endpose_c: 2 0", "endpose_c"),
-    ("endpose_c: 2 0 0", "endpose_c: 5 0 0", "endpose_c"),
-    ("intermediateposes: 3\n0.0000 0.0000 0.0000", "intermediateposes: 3\n0.0000 zero 0.0000", "intermediate pose"),
-    ("totalnumberofprimitives: 3", "totalnumberofprimitives: 4", "file ends"),
-    ("startangle_c: 1", "startangle_c: 7", "startangle_c"),
-    ("0.2000 0.0000 0.0000", "0.2000 0.0000 1.0000", "last intermediate pose has theta=1.0000"),
-    ("0.0000 0.0000 1.5708\n0.0000 0.1000", "0.0000 0.0000 0.0000\n0.0000 0.1000", "first intermediate pose"),
-])
+@pytest.mark.parametrize(
+    "old,new,match",
+    [
+        ("numberofangles: 4", "numberofangles: four", "numberofangles"),
+        ("endpose_c: 2 0 0", "endpose_c: 2 0", "endpose_c"),
+        ("endpose_c: 2 0 0", "endpose_c: 5 0 0", "endpose_c"),
+        ("intermediateposes: 3\n0.0000 0.0000 0.0000", "intermediateposes: 3\n0.0000 zero 0.0000", "intermediate pose"),
+        ("totalnumberofprimitives: 3", "totalnumberofprimitives: 4", "file ends"),
+        ("startangle_c: 1", "startangle_c: 7", "startangle_c"),
+        ("0.2000 0.0000 0.0000", "0.2000 0.0000 1.0000", "last intermediate pose has theta=1.0000"),
+        ("0.0000 0.0000 1.5708\n0.0000 0.1000", "0.0000 0.0000 0.0000\n0.0000 0.1000", "first intermediate pose"),
+    ],
+)
 def test_malformed_mprim_names_the_problem(tmp_path, old, new, match):
     f = tmp_path / "bad.mprim"
     f.write_text(SBPL_STYLE.replace(old, new, 1))

@@ -10,13 +10,11 @@ import pytest
 from pushjax.cli import main
 from pushjax.planning import occupancy
 from pushjax.planning.config import PlannerConfig
-
 from pushjax.planning.planner import Planner, resample
 from pushjax.planning.primitives import PushGeometry, generate
 
 RES, N, H, W = 0.1, 8, 18, 22
-CFG = PlannerConfig(resolution=RES, num_headings=N, primitive_length=0.4, reconfiguration=True,
-                    goal_tolerance=0.03)
+CFG = PlannerConfig(resolution=RES, num_headings=N, primitive_length=0.4, reconfiguration=True, goal_tolerance=0.03)
 
 
 @pytest.fixture(scope="module")
@@ -32,8 +30,9 @@ def _graph(planner):
     for k, p in enumerate(planner.prims.primitives):
         for j in range(H):
             for i in range(W):
-                ok = all(0 <= j + dj < H and 0 <= i + di < W and not blocked[b, j + dj, i + di]
-                         for b, di, dj in lat.swept[k])
+                ok = all(
+                    0 <= j + dj < H and 0 <= i + di < W and not blocked[b, j + dj, i + di] for b, di, dj in lat.swept[k]
+                )
                 if ok:
                     g.add_edge((p.start_angle, j, i), (p.end_angle, j + p.dy, i + p.dx), weight=int(lat.cost[k]))
     return g
@@ -116,9 +115,29 @@ def test_plan_cli_json_and_plot(tmp_path, capsys):
     occ[30:50, 45:50] = True  # a wall between start and goal
     yaml_path = occupancy.save_yaml(tmp_path / "map.yaml", occupancy.from_array(occ, 0.05))
     png = tmp_path / "plan.png"
-    code = main(["plan", "--start", "0.525", "2.025", "0", "--goal", "4.5", "2.01", "--map", str(yaml_path),
-                 "--json", "--plot", str(png), "--set", "planner.num_headings=8",
-                 "--set", "planner.primitive_length=0.6", "--set", "planner.steer_source=stable"])
+    code = main(
+        [
+            "plan",
+            "--start",
+            "0.525",
+            "2.025",
+            "0",
+            "--goal",
+            "4.5",
+            "2.01",
+            "--map",
+            str(yaml_path),
+            "--json",
+            "--plot",
+            str(png),
+            "--set",
+            "planner.num_headings=8",
+            "--set",
+            "planner.primitive_length=0.6",
+            "--set",
+            "planner.steer_source=stable",
+        ]
+    )
     out = json.loads(capsys.readouterr().out)
     assert code == 0 and out["found"] and png.stat().st_size > 0
     path = np.array(out["block_path"])
@@ -138,8 +157,23 @@ def test_plan_cli_errors(tmp_path, capsys):
 
 
 def test_stable_cli(capsys):
-    assert main(["stable", "--mu-pusher", "0.142", "--side", "0.1", "--axle-to-face", "0.36",
-                 "--wheelbase", "0.29", "--json"]) == 0
+    assert (
+        main(
+            [
+                "stable",
+                "--mu-pusher",
+                "0.142",
+                "--side",
+                "0.1",
+                "--axle-to-face",
+                "0.36",
+                "--wheelbase",
+                "0.29",
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["c_m"] == pytest.approx(0.0382598, abs=1e-6)
     assert out["ellipsoid"]["r_min_m"] == pytest.approx(2.887, abs=1e-3)
@@ -197,7 +231,9 @@ def test_wavefront_and_capacity_fallback_match_the_frontier(prims):
             found += 1
             assert a.cost == pytest.approx(w.cost, abs=1e-9) and a.cost == pytest.approx(t.cost, abs=1e-9)
             for r in (w, t):
-                assert sum(fast.lattice.cost[k] for k, _ in r.moves) * fast.lattice.unit == pytest.approx(r.cost, abs=1e-9)
+                assert sum(fast.lattice.cost[k] for k, _ in r.moves) * fast.lattice.unit == pytest.approx(
+                    r.cost, abs=1e-9
+                )
     assert found >= 2
 
 
@@ -207,8 +243,9 @@ def test_dear_primitives_keep_exact_costs():
     from pushjax.planning.lattice import INF, primitive_cost_m
 
     geom = PushGeometry(axle_to_centre=0.428, kappa_max=math.tan(0.3) / 0.2965)
-    dear = PlannerConfig(resolution=0.1, num_headings=8, primitive_length=0.4, reconfiguration=True,
-                         reconfig_cost_mult=1000)
+    dear = PlannerConfig(
+        resolution=0.1, num_headings=8, primitive_length=0.4, reconfiguration=True, reconfig_cost_mult=1000
+    )
     prims = generate(dear, geom)
     planner = Planner(prims, occupancy.empty((0.0, 1.0, 0.0, 2.0), 0.1), dear, footprint=None)
     assert planner.lattice.cost.max() < INF // 1000 and planner.lattice.max_cost_m > 1000.0

@@ -27,9 +27,9 @@ def test_dubins_paths_reach_their_goal_and_the_shortest_matches_closed_forms():
             assert abs((end[2] - goal[2] + math.pi) % (2 * math.pi) - math.pi) < 1e-6
             assert sum(lengths) * 0.8 >= np.hypot(*(goal[:2] - start[:2])) - 1e-9
     shortest = lambda s, g: min(sum(lv) for _, lv in dubins_words(s, g, 1.0))
-    assert np.isclose(shortest((0, 0, 0), (3, 0, 0)), 3.0)               # straight ahead
+    assert np.isclose(shortest((0, 0, 0), (3, 0, 0)), 3.0)  # straight ahead
     assert np.isclose(shortest((0, 0, 0), (1, 1, math.pi / 2)), math.pi / 2)  # a quarter circle left
-    assert np.isclose(shortest((0, 0, 0), (0, -2, math.pi)), math.pi)     # a half circle right
+    assert np.isclose(shortest((0, 0, 0), (0, -2, math.pi)), math.pi)  # a half circle right
 
 
 def test_push_heading_picks_the_face_towards_the_goal():
@@ -58,8 +58,12 @@ def _stand_in_recovery(monkeypatch, run, replanned, attempts=3):
 
     from pushjax import recovery
 
-    loop = SimpleNamespace(env=SimpleNamespace(scene=SETTINGS.scene, sim=SETTINGS.sim), tol=0.03,
-                           mpc=SimpleNamespace(config=SETTINGS.mpc), run=run)
+    loop = SimpleNamespace(
+        env=SimpleNamespace(scene=SETTINGS.scene, sim=SETTINGS.sim),
+        tol=0.03,
+        mpc=SimpleNamespace(config=SETTINGS.mpc),
+        run=run,
+    )
     rec = recovery.Recovery(loop, SETTINGS, RecoveryConfig(max_attempts=attempts))
     monkeypatch.setattr(recovery, "score", lambda *a: {})
     if replanned is not None:
@@ -130,8 +134,9 @@ def test_lost_block_is_recovered_and_reaches_the_goal(tmp_path):
     car0 = phases[1]["log"]["car"][-1]
     block0 = phases[1]["log"]["block"][-1]
     c, s = math.cos(car0[2]), math.sin(car0[2])
-    rel = np.array([c * (block0[0] - car0[0]) + s * (block0[1] - car0[1]),
-                    -s * (block0[0] - car0[0]) + c * (block0[1] - car0[1])])
+    rel = np.array(
+        [c * (block0[0] - car0[0]) + s * (block0[1] - car0[1]), -s * (block0[0] - car0[0]) + c * (block0[1] - car0[1])]
+    )
     standback = SETTINGS.scene.bumper_offset + SETTINGS.sim.gap + 0.5 * SETTINGS.scene.block_side
     assert abs(rel[0] - standback) < 0.04 and abs(rel[1]) < 0.03
     face = (block0[2] - car0[2] + math.pi / 4) % (math.pi / 2) - math.pi / 4

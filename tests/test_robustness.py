@@ -28,7 +28,11 @@ def test_conditions_cover_the_issue_ranges():
     assert min(c["mu_ground"] for c in full) == 0.3 and max(c["mu_bumper"] for c in full) == 0.8
     v = robustness.variations(full, seed=3)
     assert v.size == len(full) and len(set(v.seed)) == len(full)
-    assert [c["name"] for c in robustness.conditions(settings, small=True)][:3] == ["nominal", "offset=-6cm", "offset=+6cm"]
+    assert [c["name"] for c in robustness.conditions(settings, small=True)][:3] == [
+        "nominal",
+        "offset=-6cm",
+        "offset=+6cm",
+    ]
 
 
 @pytest.mark.slow
@@ -44,8 +48,11 @@ def test_small_suite_writes_tables_and_matches_single_loops(tmp_path):
     settings = config_lib.override(Settings(), ["scene.car_model=planar"] + OVERRIDES[1:])
     loop = ClosedLoop(PushEnv(settings.scene, settings.sim), build_mpc(settings, "stable"), chunk=25)
     path = parse("left-turn:2")
-    for name, kwargs in (("nominal", {}), ("offset=+6cm", {"offset": 0.06}),
-                         ("noise=0.5cm/0.02rad", {"noise_xy": 0.005, "noise_yaw": 0.02, "noise_seed": 3})):
+    for name, kwargs in (
+        ("nominal", {}),
+        ("offset=+6cm", {"offset": 0.06}),
+        ("noise=0.5cm/0.02rad", {"noise_xy": 0.005, "noise_yaw": 0.02, "noise_seed": 3}),
+    ):
         m = score(loop.run(Reference.from_points(path), max_time=3.0, **kwargs)[0], path)
         for k in ("pte_m", "dfc_m", "goal_error_m"):
             assert abs(runs[name][k] - m[k]) < 2e-3, (name, k, runs[name][k], m[k])
@@ -67,7 +74,11 @@ def test_every_path_and_condition_run_in_one_batch(tmp_path):
     assert robustness.main(base + ["--paths", "left-turn:2,straight:1", "--out", str(tmp_path / "both")]) == 0
     both = json.loads((tmp_path / "both" / "robustness.json").read_text())["runs"]
     assert [(r["path"], r["condition"]) for r in both] == [
-        ("left-turn:2", "nominal"), ("left-turn:2", "offset=+6cm"), ("straight:1", "nominal"), ("straight:1", "offset=+6cm")]
+        ("left-turn:2", "nominal"),
+        ("left-turn:2", "offset=+6cm"),
+        ("straight:1", "nominal"),
+        ("straight:1", "offset=+6cm"),
+    ]
     assert robustness.main(base + ["--paths", "straight:1", "--out", str(tmp_path / "one")]) == 0
     one = json.loads((tmp_path / "one" / "robustness.json").read_text())["runs"]
     for a, b in zip(both[2:], one):

@@ -15,10 +15,17 @@ def load(cfg):
     return mujoco.MjModel.from_xml_string(build_mjcf(cfg))
 
 
-@pytest.mark.parametrize("cfg", [SceneConfig(), preset("original"), SceneConfig(car_model="planar"),
-                                 SceneConfig(block_support="box", block_joints="free"),
-                                 SceneConfig(feet_count=4, feet_circle_radius=0.03),
-                                 SceneConfig(physics=PhysicsConfig(integrator="euler", solver="cg"))])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        SceneConfig(),
+        preset("original"),
+        SceneConfig(car_model="planar"),
+        SceneConfig(block_support="box", block_joints="free"),
+        SceneConfig(feet_count=4, feet_circle_radius=0.03),
+        SceneConfig(physics=PhysicsConfig(integrator="euler", solver="cg")),
+    ],
+)
 def test_scene_loads_and_steps_in_cpu_mujoco(cfg):
     m = load(cfg)
     assert m.opt.integrator == getattr(mujoco.mjtIntegrator, f"mjINT_{cfg.physics.integrator.upper()}")
@@ -50,8 +57,10 @@ def test_geometry_and_masses_follow_the_config():
 def test_friction_is_set_per_pair():
     cfg = SceneConfig(friction_block_ground=0.3, friction_block_bumper=0.7)
     m = load(cfg)
-    names = lambda i: {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom1[i]),
-                       mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom2[i])}
+    names = lambda i: {
+        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom1[i]),
+        mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, m.pair_geom2[i]),
+    }
     bumper = [i for i in range(m.npair) if names(i) == {"block", "bumper"}]
     ground = [i for i in range(m.npair) if "floor" in names(i) and any("block" in n for n in names(i))]
     assert len(bumper) == 1 and len(ground) == cfg.feet_count
@@ -76,14 +85,17 @@ def test_original_preset():
         preset("nope")
 
 
-@pytest.mark.parametrize("kwargs, field", [
-    (dict(friction_block_ground=-0.1), "friction_block_ground"),
-    (dict(block_side=0.3), "block_side"),
-    (dict(block_support="sand"), "block_support"),
-    (dict(feet_circle_radius=0.08), "feet_circle_radius"),
-    (dict(chassis_size=(0.4, -0.1, 0.05)), "chassis_size"),
-    (dict(block_mass=float("nan")), "block_mass"),
-])
+@pytest.mark.parametrize(
+    "kwargs, field",
+    [
+        (dict(friction_block_ground=-0.1), "friction_block_ground"),
+        (dict(block_side=0.3), "block_side"),
+        (dict(block_support="sand"), "block_support"),
+        (dict(feet_circle_radius=0.08), "feet_circle_radius"),
+        (dict(chassis_size=(0.4, -0.1, 0.05)), "chassis_size"),
+        (dict(block_mass=float("nan")), "block_mass"),
+    ],
+)
 def test_bad_scene_input_names_the_field(kwargs, field):
     with pytest.raises(ConfigError, match=field):
         SceneConfig(**kwargs)
@@ -96,8 +108,22 @@ def test_scene_command_writes_loadable_mjcf(tmp_path, capsys):
     assert math.isclose(m.body("block").mass[0], 1.2)
     np.testing.assert_allclose(m.geom("block").size, [0.1] * 3)
     # A value given on top of the preset stands even where it equals the thesis default.
-    assert main(["scene", "--preset", "original", "--out", str(out), "--set", "scene.block_side=0.1",
-                 "--set", "scene.block_support=feet"]) == 0
+    assert (
+        main(
+            [
+                "scene",
+                "--preset",
+                "original",
+                "--out",
+                str(out),
+                "--set",
+                "scene.block_side=0.1",
+                "--set",
+                "scene.block_support=feet",
+            ]
+        )
+        == 0
+    )
     m = mujoco.MjModel.from_xml_path(str(out))
     np.testing.assert_allclose(m.geom("block").size, [0.05] * 3)
     assert m.geom("block_foot0").type == mujoco.mjtGeom.mjGEOM_SPHERE

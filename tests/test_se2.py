@@ -1,8 +1,9 @@
 """SE(2) kernels against a NumPy reference built from 3x3 homogeneous matrices."""
 
-import numpy as np
 import jax.numpy as jnp
-from hypothesis import given, settings, strategies as st
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from pushjax import se2
 

@@ -17,14 +17,50 @@ from pushjax.settings import Settings
 def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
     data = shared_dataset(tmp_path_factory)
     out = tmp_path / "m"
-    assert main(["train", "lstm", "--data", str(data), "--out", str(out), "--small", "--steps", "40", "--quiet",
-                 "--json", "--set", "model.lstm.hidden=16"]) == 0
+    assert (
+        main(
+            [
+                "train",
+                "lstm",
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--small",
+                "--steps",
+                "40",
+                "--quiet",
+                "--json",
+                "--set",
+                "model.lstm.hidden=16",
+            ]
+        )
+        == 0
+    )
     summary = json.loads(capsys.readouterr().out)
     assert summary["model"] == "lstm" and (out / "loss_curve.png").exists() and (out / "train_state").is_dir()
     model, _, meta = checkpoint.load(out)
     assert model.config.hidden == 16 and meta["train"]["steps"] == 40
-    assert main(["evaluate", "--model", str(out), "--data", str(data), "--json", "--distances", "0.5", "1.0",
-                 "--samples", "200", "--starts", "2"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--model",
+                str(out),
+                "--data",
+                str(data),
+                "--json",
+                "--distances",
+                "0.5",
+                "1.0",
+                "--samples",
+                "200",
+                "--starts",
+                "2",
+            ]
+        )
+        == 0
+    )
     report = json.loads(capsys.readouterr().out)
     assert set(report["models"]) == {"lstm", "stable", "constant_velocity"}
     for r in report["models"].values():
@@ -32,8 +68,12 @@ def test_cli_train_and_evaluate(tmp_path, tmp_path_factory, capsys):
         assert r["multi_step"]["0.5"]["mean_cm"] <= r["multi_step"]["0.5"]["final_cm"] * 10
     assert (out / "rollouts.png").exists() and (out / "evaluation.json").exists()
     evaluate = ["evaluate", "--model", str(out), "--data", str(data)]
-    for bad, message in ((["--out", str(tmp_path)], "is a directory"), (["--samples", "0"], "at least 1"),
-                         (["--starts", "-1"], "at least 1"), (["--distances", "0"], "positive metres")):
+    for bad, message in (
+        (["--out", str(tmp_path)], "is a directory"),
+        (["--samples", "0"], "at least 1"),
+        (["--starts", "-1"], "at least 1"),
+        (["--distances", "0"], "positive metres"),
+    ):
         assert main(evaluate + bad) == 2  # refused before any evaluation
         assert message in capsys.readouterr().err
     assert main(["evaluate", "--model", str(tmp_path / "typo"), "--data", str(data)]) == 2
@@ -79,8 +119,9 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory, monkeypatch):
         train_lib.train("transformer", moved, tmp_path / "b", settings, progress=False)
     for change in ("train.lr=0.05", "train.seed=7", "train.batch=4"):  # the optimiser's own settings
         with pytest.raises(ValueError, match=f"other train settings: {change.split('=')[0][6:]}"):
-            train_lib.train("transformer", data, tmp_path / "b", config_lib.override(settings, [change]),
-                            progress=False)
+            train_lib.train(
+                "transformer", data, tmp_path / "b", config_lib.override(settings, [change]), progress=False
+            )
     train_lib.train("transformer", data, tmp_path / "b", settings, progress=False)
     _, pa, _ = checkpoint.load(tmp_path / "a")
     _, pb, _ = checkpoint.load(tmp_path / "b")
@@ -95,8 +136,12 @@ def test_resume_continues_exactly(tmp_path, tmp_path_factory, monkeypatch):
 def test_diverged_or_mismatched_training_saves_nothing(tmp_path, tmp_path_factory):
     data = shared_dataset(tmp_path_factory)
     # The settings of test_cli_train_and_evaluate's model (its training program, compiled once).
-    small = train_lib.small_overrides("lstm") + ["model.lstm.hidden=16", "train.steps=40", "train.log_every=2",
-                                                   "train.checkpoint_every=2"]
+    small = train_lib.small_overrides("lstm") + [
+        "model.lstm.hidden=16",
+        "train.steps=40",
+        "train.log_every=2",
+        "train.checkpoint_every=2",
+    ]
     wild = config_lib.override(Settings(), small + ["train.lr=1e30", "train.clip_norm=1e30", "train.steps=4"])
     with pytest.raises(ValueError, match="diverged"):
         train_lib.train("lstm", data, tmp_path / "nan", wild, progress=False)

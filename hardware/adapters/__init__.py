@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 from hardware.adapters.base import Adapter, guarded_apply
 from hardware.confio import ConfigError
@@ -39,8 +40,11 @@ def make_adapter(spec: Mapping[str, Any], path: str = "adapter") -> Adapter:
         if key not in params or key == "self":
             allowed = ", ".join(p for p in params if p != "self")
             raise ConfigError(f"{path}.{key}: unknown field for adapter '{kind}'; expected one of {allowed}")
-    missing = [p.name for p in params.values()
-               if p.name != "self" and p.default is inspect.Parameter.empty and p.name not in spec]
+    missing = [
+        p.name
+        for p in params.values()
+        if p.name != "self" and p.default is inspect.Parameter.empty and p.name not in spec
+    ]
     if missing:
         raise ConfigError(f"{path}.{missing[0]}: required for adapter '{kind}'")
     return cls(**spec)

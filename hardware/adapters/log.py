@@ -27,8 +27,7 @@ class LogAdapter(Adapter):
         if not self._every_tick and now == self._last:
             return
         self._last = now
-        row = {"wall": time.time(), "mono": time.monotonic(), "speed": speed, "steer": steer,
-               "stopped": stopped}
+        row = {"wall": time.time(), "mono": time.monotonic(), "speed": speed, "steer": steer, "stopped": stopped}
         self._file.write(json.dumps(row) + "\n")
         self._file.flush()
 

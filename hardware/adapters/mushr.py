@@ -17,7 +17,6 @@ import dataclasses
 import json
 import math
 import time
-from typing import Optional
 
 from hardware import udp
 from hardware.adapters.base import Adapter
@@ -66,8 +65,9 @@ class MushrMapping:
 
     def servo(self, steer: float) -> float:
         """Servo position for ``steer`` rad, clipped (raises on non-finite input)."""
-        return clamp(self.steer_to_servo_gain * float(steer) + self.steer_to_servo_offset,
-                     self.servo_min, self.servo_max)
+        return clamp(
+            self.steer_to_servo_gain * float(steer) + self.steer_to_servo_offset, self.servo_min, self.servo_max
+        )
 
     def steer_range(self) -> tuple[float, float]:
         """Steering angles (rad) at the servo clip limits."""
@@ -82,15 +82,14 @@ class MushrAdapter(Adapter):
 
     name = "mushr"
 
-    def __init__(self, bridge_host: str = udp.LOOPBACK, bridge_port: int = 47020,
-                 mapping: Optional[dict] = None):
+    def __init__(self, bridge_host: str = udp.LOOPBACK, bridge_port: int = 47020, mapping: dict | None = None):
         if mapping is not None and not isinstance(mapping, dict):
             raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
         udp.check_port("adapter.bridge_port", bridge_port)
         self.mapping = from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
         self._addr = (bridge_host, int(bridge_port))
         self._sock = udp.sender_socket()
-        self.last: Optional[tuple[float, float]] = None
+        self.last: tuple[float, float] | None = None
 
     def apply(self, speed: float, steer: float, stopped: bool) -> None:
         erpm = self.mapping.erpm(0.0 if stopped else speed)

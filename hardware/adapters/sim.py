@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Optional, Sequence
+from collections.abc import Sequence
 
 from hardware import udp
 from hardware.adapters.base import Adapter
@@ -37,10 +37,17 @@ class MujocoAdapter(Adapter):
 
     name = "mujoco"
 
-    def __init__(self, mjcf: str, mocap_host: str = udp.LOOPBACK, mocap_port: Optional[int] = None,
-                 mocap_key_file: Optional[str] = None, mocap_key_env: Optional[str] = None,
-                 publish_hz: float = 100.0, car_pose: Optional[Sequence[float]] = None,
-                 block_pose: Optional[Sequence[float]] = None):
+    def __init__(
+        self,
+        mjcf: str,
+        mocap_host: str = udp.LOOPBACK,
+        mocap_port: int | None = None,
+        mocap_key_file: str | None = None,
+        mocap_key_env: str | None = None,
+        publish_hz: float = 100.0,
+        car_pose: Sequence[float] | None = None,
+        block_pose: Sequence[float] | None = None,
+    ):
         from hardware.mujoco_sim import MujocoSim
         from hardware.simulator import RealtimeSim
 

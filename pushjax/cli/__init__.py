@@ -29,8 +29,13 @@ COMMAND_MODULES = (config_command, sim, planning, models, run)
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--config", metavar="FILE.json", help="load a config file (see `pushjax config show`)")
-    common.add_argument("--set", metavar="FIELD=VALUE", action="append", default=[],
-                        help="override one config field, e.g. --set scene.block_mass=0.9 (repeatable)")
+    common.add_argument(
+        "--set",
+        metavar="FIELD=VALUE",
+        action="append",
+        default=[],
+        help="override one config field, e.g. --set scene.block_mass=0.9 (repeatable)",
+    )
     parser = argparse.ArgumentParser(prog="pushjax", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     for module in COMMAND_MODULES:

@@ -25,24 +25,29 @@ def _train(args) -> int:
     ignored = [o for o in args.set or [] if o.startswith("train.") and not o.startswith(kept or ())]
     ignored += ["--steps"] if args.steps is not None else []
     if kept is not None and ignored:
-        print(f"pushjax train {args.model}: note: {', '.join(ignored)} apply to the networks only; "
-              f"the {args.model} model ignores them" + (" (its fit: model.gp.fit_steps)" if args.model == "gp" else ""),
-              file=sys.stderr)
+        print(
+            f"pushjax train {args.model}: note: {', '.join(ignored)} apply to the networks only; "
+            f"the {args.model} model ignores them" + (" (its fit: model.gp.fit_steps)" if args.model == "gp" else ""),
+            file=sys.stderr,
+        )
     settings = config_lib.load(Settings, args.config, overrides)
-    summary = train_lib.train(args.model, args.data, args.out, settings, resume=not args.fresh,
-                              progress=not args.quiet)
+    summary = train_lib.train(args.model, args.data, args.out, settings, resume=not args.fresh, progress=not args.quiet)
     if args.json:
         print(json.dumps(summary, indent=2))
     elif args.model == "stable":
         slip = ",".join(f"{c:.6g}" for c in summary["slip"])
-        print(f"fitted the stable model's slip law in {summary['wall_s']:.1f} s: slip = [{slip}], residual "
-              f"{100 * summary['rms_m']:.4g} cm per period; model in {summary['out']}. Use it with "
-              f"--set run.model_dir={summary['out']} or --set model.stable.slip=[{slip}]")
+        print(
+            f"fitted the stable model's slip law in {summary['wall_s']:.1f} s: slip = [{slip}], residual "
+            f"{100 * summary['rms_m']:.4g} cm per period; model in {summary['out']}. Use it with "
+            f"--set run.model_dir={summary['out']} or --set model.stable.slip=[{slip}]"
+        )
     else:
         sps = summary["samples_per_s"]
-        print(f"trained {summary['model']} in {summary['wall_s']:.1f} s"
-              f"{f' ({sps:,.0f} samples/s)' if sps else ''}; final loss {summary['final_loss']:.4g}; "
-              f"model in {summary['out']}, loss curve {summary['loss_curve']}")
+        print(
+            f"trained {summary['model']} in {summary['wall_s']:.1f} s"
+            f"{f' ({sps:,.0f} samples/s)' if sps else ''}; final loss {summary['final_loss']:.4g}; "
+            f"model in {summary['out']}, loss curve {summary['loss_curve']}"
+        )
     return 0
 
 
@@ -55,8 +60,16 @@ def _evaluate(args) -> int:
         raise ValueError(f"--distances {args.distances} and --full-min {args.full_min} must be positive metres")
     plot = str(check_out_file(args.plot if args.plot is not None else Path(args.model) / "rollouts.png", "--plot"))
     out = check_out_file(args.out if args.out else Path(args.model) / "evaluation.json")
-    report = evaluate.evaluate_dir(args.model, args.data, tuple(args.distances), args.samples, args.starts, args.seed,
-                          plot=plot, full_min=tuple(args.full_min))
+    report = evaluate.evaluate_dir(
+        args.model,
+        args.data,
+        tuple(args.distances),
+        args.samples,
+        args.starts,
+        args.seed,
+        plot=plot,
+        full_min=tuple(args.full_min),
+    )
     out.write_text(json.dumps(report, indent=2))
     if args.json:
         print(json.dumps(report, indent=2))
@@ -71,8 +84,9 @@ def _evaluate(args) -> int:
 
 
 def register(sub, common) -> None:
-    p = sub.add_parser("train", parents=[common], help="train a pushing dynamics model on a dataset "
-                                                       "(stable: fit its slip law)")
+    p = sub.add_parser(
+        "train", parents=[common], help="train a pushing dynamics model on a dataset (stable: fit its slip law)"
+    )
     p.add_argument("model", choices=registry.TRAINABLE)
     p.add_argument("--data", required=True, metavar="DIR", help="dataset from `pushjax generate`")
     p.add_argument("--out", required=True, metavar="DIR", help="model directory (resumes if it holds a run)")
@@ -87,8 +101,14 @@ def register(sub, common) -> None:
     p.add_argument("--model", required=True, metavar="DIR", help="model directory from `pushjax train`")
     p.add_argument("--data", required=True, metavar="DIR", help="dataset (its test split is used)")
     p.add_argument("--distances", type=float, nargs="+", default=[0.5, 4.0], help="rollout lengths, m of block travel")
-    p.add_argument("--full-min", type=float, nargs="*", default=[4.0], metavar="M",
-                   help="also roll out every whole test trajectory at least M m long (key 'M+'; thesis Table 5.2)")
+    p.add_argument(
+        "--full-min",
+        type=float,
+        nargs="*",
+        default=[4.0],
+        metavar="M",
+        help="also roll out every whole test trajectory at least M m long (key 'M+'; thesis Table 5.2)",
+    )
     p.add_argument("--samples", type=int, default=2000, help="single-step samples")
     p.add_argument("--starts", type=int, default=8, help="rollout starts per test trajectory and distance")
     p.add_argument("--seed", type=int, default=0)

@@ -22,8 +22,9 @@ from pushjax.recovery import Recovery, RecoveryConfig
 from pushjax.sim.env import PushEnv
 
 
-def plot_run(log: dict, path: np.ndarray, out: Path, title: str, bumper_half: float,
-             steer_limits=None, control_dt: float = 0.02) -> Path:
+def plot_run(
+    log: dict, path: np.ndarray, out: Path, title: str, bumper_half: float, steer_limits=None, control_dt: float = 0.02
+) -> Path:
     """Reference, block and car paths; DFC and steering against time (``control_dt`` s per logged
     row). Returns the PNG path."""
     plt = _pyplot()
@@ -75,8 +76,9 @@ def _path_axes(ax, path: np.ndarray, title: str) -> None:
     ax.set_title(title, fontsize=9)
 
 
-def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True,
-                   animate: bool = False) -> dict:
+def run_experiment(
+    settings, path_points: np.ndarray, out: Path, label: str, progress: bool = True, animate: bool = False
+) -> dict:
     """Runs ``settings.run.controller`` along ``path_points`` in MJX; writes metrics.json and push.png
     (and push.gif, a top-down animation, with ``animate``)."""
     out = make_out_dir(out)  # before the loop: a bad --out must not cost the run
@@ -85,7 +87,8 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
     t0 = time.perf_counter()
     if run.recover:
         recovered = Recovery(loop, settings, RecoveryConfig(max_attempts=run.recover)).run(
-            np.asarray(path_points), offset=run.offset, max_time=run.max_time)  # None: each push its own
+            np.asarray(path_points), offset=run.offset, max_time=run.max_time
+        )  # None: each push its own
         log = recovered["log"]
         bar.update(log["steps"] if "steps" in log else len(log["block"]))
     else:
@@ -97,23 +100,37 @@ def run_experiment(settings, path_points: np.ndarray, out: Path, label: str, pro
         result.setdefault("lost_reason", "recovered" if result.get("success") else "not recovered")
     else:
         result = score(log, np.asarray(path_points), run.goal_tolerance)
-    result.update(controller=run.controller, path=label, offset_m=run.offset, wall_s=round(wall, 2),
-                  sim_time_s=round(len(log["block"]) * settings.sim.control_dt, 2), mpc_candidates=mpc.num_candidates,
-                  horizon=settings.mpc.horizon, scheme=settings.mpc.scheme)
+    result.update(
+        controller=run.controller,
+        path=label,
+        offset_m=run.offset,
+        wall_s=round(wall, 2),
+        sim_time_s=round(len(log["block"]) * settings.sim.control_dt, 2),
+        mpc_candidates=mpc.num_candidates,
+        horizon=settings.mpc.horizon,
+        scheme=settings.mpc.scheme,
+    )
     # The run's numbers first: a plot that fails (a display backend, a full disk) must not lose them.
     np.savez(out / "log.npz", **{k: v for k, v in log.items() if isinstance(v, np.ndarray)})
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
-    plot = plot_run(log, np.asarray(path_points), out / "push.png",
-                    f"{run.controller} MPC on {label}: success={result['success']}, "
-                    f"PTE {100 * result['pte_m']:.1f} cm, DFC {100 * result['dfc_m']:.1f} cm",
-                    0.5 * settings.scene.bumper_length, mpc.bounds, settings.sim.control_dt)
+    plot = plot_run(
+        log,
+        np.asarray(path_points),
+        out / "push.png",
+        f"{run.controller} MPC on {label}: success={result['success']}, "
+        f"PTE {100 * result['pte_m']:.1f} cm, DFC {100 * result['dfc_m']:.1f} cm",
+        0.5 * settings.scene.bumper_length,
+        mpc.bounds,
+        settings.sim.control_dt,
+    )
     result["plot"] = str(plot)
     stale = out / "push.gif"
     if not animate and stale.exists():  # an earlier run's animation must not pass for this run's
         stale.unlink()
     if animate:
-        result["animation"] = str(animate_push(log, np.asarray(path_points), out / "push.gif", settings.scene,
-                                               settings.sim.control_dt))
+        result["animation"] = str(
+            animate_push(log, np.asarray(path_points), out / "push.gif", settings.scene, settings.sim.control_dt)
+        )
     (out / "metrics.json").write_text(json.dumps(result, indent=2))  # now with the plots' paths
     return result
 
@@ -126,7 +143,9 @@ def parse_vary(items) -> dict:
         name, sep, values = item.partition("=")
         name = name.strip()
         if not sep or name not in VARIATION_FIELDS:
-            raise ValueError(f"--vary {item!r}: expected FIELD=V1,V2,... with FIELD one of {', '.join(VARIATION_FIELDS)}")
+            raise ValueError(
+                f"--vary {item!r}: expected FIELD=V1,V2,... with FIELD one of {', '.join(VARIATION_FIELDS)}"
+            )
         if name in levels:
             raise ValueError(f"--vary {name} is given twice; list all its values in one --vary")
         try:
@@ -142,8 +161,9 @@ def parse_vary(items) -> dict:
 MAX_BATCH = 4096  # loops of one batched `pushjax run`
 
 
-def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: str, levels: dict,
-                         progress: bool = True) -> dict:
+def run_batch_experiment(
+    settings, path_points: np.ndarray, out: Path, label: str, levels: dict, progress: bool = True
+) -> dict:
     """``settings.run.controller`` along ``path_points`` once per combination of ``levels`` (the full
     factorial, :meth:`Variations.grid`), all loops in one batched run; writes metrics.json (each loop's
     metrics with its conditions, and their aggregate), log.npz and push.png (every block path)."""
@@ -162,17 +182,36 @@ def run_batch_experiment(settings, path_points: np.ndarray, out: Path, label: st
     logs = loop.run(reference, variations=variations, max_time=max_time, progress=bar.update)
     bar.close()
     wall = time.perf_counter() - t0
-    runs = [{**conditions, **score(log, np.asarray(path_points), run.goal_tolerance)}
-            for conditions, log in zip(variations.rows(), logs)]
-    result = {"controller": run.controller, "path": label, "loops": count, "varied": sorted(levels),
-              "aggregate": metrics.aggregate(runs), "runs": runs, "wall_s": round(wall, 2),
-              "mpc_candidates": mpc.num_candidates, "horizon": settings.mpc.horizon, "scheme": settings.mpc.scheme}
-    np.savez(out / "log.npz", **{f"loop{i}_{k}": v for i, log in enumerate(logs) for k, v in log.items()
-                                 if isinstance(v, np.ndarray)})
+    runs = [
+        {**conditions, **score(log, np.asarray(path_points), run.goal_tolerance)}
+        for conditions, log in zip(variations.rows(), logs)
+    ]
+    result = {
+        "controller": run.controller,
+        "path": label,
+        "loops": count,
+        "varied": sorted(levels),
+        "aggregate": metrics.aggregate(runs),
+        "runs": runs,
+        "wall_s": round(wall, 2),
+        "mpc_candidates": mpc.num_candidates,
+        "horizon": settings.mpc.horizon,
+        "scheme": settings.mpc.scheme,
+    }
+    np.savez(
+        out / "log.npz",
+        **{f"loop{i}_{k}": v for i, log in enumerate(logs) for k, v in log.items() if isinstance(v, np.ndarray)},
+    )
     (out / "metrics.json").write_text(json.dumps(result, indent=2))  # before the plot: a failing plot loses nothing
-    result["plot"] = str(plot_batch(logs, runs, np.asarray(path_points), out / "push.png",
-                                    f"{run.controller} MPC on {label}: {result['aggregate']['successes']}/{count} "
-                                    f"succeed"))
+    result["plot"] = str(
+        plot_batch(
+            logs,
+            runs,
+            np.asarray(path_points),
+            out / "push.png",
+            f"{run.controller} MPC on {label}: {result['aggregate']['successes']}/{count} succeed",
+        )
+    )
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -183,8 +222,14 @@ def plot_batch(logs: list, runs: list, path: np.ndarray, out: Path, title: str) 
     fig, ax = plt.subplots(figsize=(7, 6))
     _path_axes(ax, path, title)
     for log, r in zip(logs, runs):
-        ax.plot(log["block"][:, 0], log["block"][:, 1], "-", lw=1, alpha=0.7,
-                color="tab:green" if r["success"] else "tab:red")
+        ax.plot(
+            log["block"][:, 0],
+            log["block"][:, 1],
+            "-",
+            lw=1,
+            alpha=0.7,
+            color="tab:green" if r["success"] else "tab:red",
+        )
     ax.plot([], [], "-", color="tab:green", label="block (success)")
     ax.plot([], [], "-", color="tab:red", label="block (failure)")
     ax.legend(fontsize=8)
@@ -197,23 +242,29 @@ def _print_batch(result: dict, as_json: bool) -> None:
         return
     for r in result["runs"]:
         cond = " ".join(f"{k}={r[k]:g}" for k in result["varied"])
-        print(f"{cond}: success={r['success']} PTE={100 * r['pte_m']:.2f} cm DFC={100 * r['dfc_m']:.2f} cm "
-              f"goal error={100 * r['goal_error_m']:.2f} cm ({r['lost_reason']})")
+        print(
+            f"{cond}: success={r['success']} PTE={100 * r['pte_m']:.2f} cm DFC={100 * r['dfc_m']:.2f} cm "
+            f"goal error={100 * r['goal_error_m']:.2f} cm ({r['lost_reason']})"
+        )
     a = result["aggregate"]
-    print(f"{result['controller']} on {result['path']}: {a['successes']}/{a['runs']} succeed, PTE "
-          f"{100 * a['pte_m']['mean']:.2f}+-{100 * a['pte_m']['std']:.2f} cm, DFC {100 * a['dfc_m']['mean']:.2f}"
-          f"+-{100 * a['dfc_m']['std']:.2f} cm over loops; wrote {result['plot']}")
+    print(
+        f"{result['controller']} on {result['path']}: {a['successes']}/{a['runs']} succeed, PTE "
+        f"{100 * a['pte_m']['mean']:.2f}+-{100 * a['pte_m']['std']:.2f} cm, DFC {100 * a['dfc_m']['mean']:.2f}"
+        f"+-{100 * a['dfc_m']['std']:.2f} cm over loops; wrote {result['plot']}"
+    )
 
 
 def _print(result: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{result['controller']} on {result['path']}: success={result['success']} "
-              f"PTE={100 * result['pte_m']:.2f}+-{100 * result['pte_std_m']:.2f} cm "
-              f"DFC={100 * result['dfc_m']:.2f}+-{100 * result['dfc_std_m']:.2f} cm "
-              f"goal error={100 * result['goal_error_m']:.2f} cm ({result['lost_reason']}); "
-              f"wrote {result['plot']}")
+        print(
+            f"{result['controller']} on {result['path']}: success={result['success']} "
+            f"PTE={100 * result['pte_m']:.2f}+-{100 * result['pte_std_m']:.2f} cm "
+            f"DFC={100 * result['dfc_m']:.2f}+-{100 * result['dfc_std_m']:.2f} cm "
+            f"goal error={100 * result['goal_error_m']:.2f} cm ({result['lost_reason']}); "
+            f"wrote {result['plot']}"
+        )
 
 
 def _run(args) -> int:
@@ -228,12 +279,14 @@ def _run(args) -> int:
         if args.animate:
             raise ValueError("--animate draws a single run; leave it out with --vary")
         levels = parse_vary(args.vary)
-        result = run_batch_experiment(settings, parse(run.path), Path(args.out), run.path, levels,
-                                      progress=not args.json)
+        result = run_batch_experiment(
+            settings, parse(run.path), Path(args.out), run.path, levels, progress=not args.json
+        )
         _print_batch(result, args.json)
         return 0
-    result = run_experiment(settings, parse(run.path), Path(args.out), run.path, progress=not args.json,
-                            animate=args.animate)
+    result = run_experiment(
+        settings, parse(run.path), Path(args.out), run.path, progress=not args.json, animate=args.animate
+    )
     _print(result, args.json)
     return 0
 
@@ -248,11 +301,14 @@ def _demo(args) -> int:
         print(f"pushjax demo: the planner found no path to {goal}: {plan.message}")
         return 1
     if not plan.moves:
-        print(f"pushjax demo: nothing to push to {goal}: {plan.message} (the block starts at the origin; "
-              f"planner.resolution {settings.planner.resolution} m, goal_tolerance {settings.planner.goal_tolerance} m)")
+        print(
+            f"pushjax demo: nothing to push to {goal}: {plan.message} (the block starts at the origin; "
+            f"planner.resolution {settings.planner.resolution} m, goal_tolerance {settings.planner.goal_tolerance} m)"
+        )
         return 1
-    result = run_experiment(settings, plan.block_path, out, f"planned path to ({goal[0]}, {goal[1]})",
-                            animate=not args.no_animation)
+    result = run_experiment(
+        settings, plan.block_path, out, f"planned path to ({goal[0]}, {goal[1]})", animate=not args.no_animation
+    )
     result.update(plan_cost_m=plan.cost, plan_time_s=plan.plan_time_s, goal=list(goal))
     (out / "metrics.json").write_text(json.dumps(result, indent=2))
     _print(result, args.json)
@@ -261,17 +317,26 @@ def _demo(args) -> int:
 
 def register(sub, common) -> None:
     p = sub.add_parser("run", parents=[common], help="run one MPC controller on a reference path in MJX")
-    p.add_argument("--controller", choices=registry.CONTROLLERS, default=None,
-                   help=f"default: run.controller ({registry.DEFAULT_CONTROLLER})")
+    p.add_argument(
+        "--controller",
+        choices=registry.CONTROLLERS,
+        default=None,
+        help=f"default: run.controller ({registry.DEFAULT_CONTROLLER})",
+    )
     p.add_argument("--path", default=None, help="straight:L | semicircle:R | s-turn:R | left-turn:R | file:PATH.json")
     p.add_argument("--out", required=True, metavar="DIR")
     p.add_argument("--json", action="store_true")
     p.add_argument("--animate", action="store_true", help="also write push.gif, a top-down animation")
-    p.add_argument("--vary", action="append", default=[], metavar="FIELD=V1,V2,...",
-                   help="batched mode: one closed loop per combination of the values given (repeat --vary for "
-                        "more fields; the full factorial), all in one batched run. FIELD: offset (m), heading "
-                        "(rad), friction_block_ground, friction_block_bumper, mass_scale, noise_xy (m), "
-                        "noise_yaw (rad), seed")
+    p.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="FIELD=V1,V2,...",
+        help="batched mode: one closed loop per combination of the values given (repeat --vary for "
+        "more fields; the full factorial), all in one batched run. FIELD: offset (m), heading "
+        "(rad), friction_block_ground, friction_block_bumper, mass_scale, noise_xy (m), "
+        "noise_yaw (rad), seed",
+    )
     p.set_defaults(handler=_run)
 
     p = sub.add_parser("demo", parents=[common], help="plan a push and execute it with the MPC in MJX")

@@ -42,30 +42,43 @@ def _generate(args) -> int:
     if args.seed is not None:
         data = dataclasses.replace(data, seed=args.seed)
     settings = dataclasses.replace(settings, data=data)
-    stray = [flag for flag, value in (("--coordinator", args.coordinator), ("--num-processes", args.num_processes),
-                                      ("--process-id", args.process_id)) if value is not None]
+    stray = [
+        flag
+        for flag, value in (
+            ("--coordinator", args.coordinator),
+            ("--num-processes", args.num_processes),
+            ("--process-id", args.process_id),
+        )
+        if value is not None
+    ]
     if stray and not args.distributed:  # else every host would write every shard on its own
         raise ValueError(f"{', '.join(stray)} need --distributed")
     if args.distributed:
         # Explicit flags, or what the cluster (SLURM, Open MPI, ...) tells jax when they are omitted.
-        jax.distributed.initialize(coordinator_address=args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+        jax.distributed.initialize(
+            coordinator_address=args.coordinator, num_processes=args.num_processes, process_id=args.process_id
+        )
     if args.plot:
         check_out_file(args.plot, "--plot")  # before the work: a bad --plot must not cost the dataset
     summary = generate(args.out, settings, progress=not args.quiet)
     if args.plot:
         summary["plot"] = str(plot_trajectories(data_lib.load(args.out).trajectories, args.plot))
     if summary["test"] == 0:  # said now, not first by `pushjax evaluate`
-        print(f"pushjax generate: warning: the test split is empty ({summary['trajectories']} trajectories at "
-              f"data.test_fraction={settings.data.test_fraction}); evaluation needs at least one", file=sys.stderr)
+        print(
+            f"pushjax generate: warning: the test split is empty ({summary['trajectories']} trajectories at "
+            f"data.test_fraction={settings.data.test_fraction}); evaluation needs at least one",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         p = summary["block_path_m"]
-        print(f"{summary['trajectories']} trajectories ({summary['train']} train / {summary['test']} test) "
-              f"in {summary['shards']} shards at {summary['out']}; {summary['control_steps']} control steps; "
-              f"block paths {p['min']:.2f}-{p['max']:.2f} m (mean {p['mean']:.2f}); "
-              f"{summary['shards_written']} shards written in {summary['wall_s']:.1f} s")
+        print(
+            f"{summary['trajectories']} trajectories ({summary['train']} train / {summary['test']} test) "
+            f"in {summary['shards']} shards at {summary['out']}; {summary['control_steps']} control steps; "
+            f"block paths {p['min']:.2f}-{p['max']:.2f} m (mean {p['mean']:.2f}); "
+            f"{summary['shards_written']} shards written in {summary['wall_s']:.1f} s"
+        )
     return 0
 
 
@@ -90,8 +103,11 @@ def register(sub, common) -> None:
     p.add_argument("--plot", metavar="FILE.png", default=None, help="also plot the first trajectories")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.add_argument("--distributed", action="store_true",
-                   help="one of several processes (hosts) writing one dataset: jax.distributed.initialize")
+    p.add_argument(
+        "--distributed",
+        action="store_true",
+        help="one of several processes (hosts) writing one dataset: jax.distributed.initialize",
+    )
     p.add_argument("--coordinator", metavar="HOST:PORT", default=None, help="with --distributed: process 0's address")
     p.add_argument("--num-processes", type=int, default=None, help="with --distributed")
     p.add_argument("--process-id", type=int, default=None, help="with --distributed")

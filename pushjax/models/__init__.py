@@ -5,12 +5,23 @@ from pushjax.models.stable import StableModel
 
 __all__ = ["MAX_HISTORY", "History", "MarkovCarry", "PushModel", "StableModel", "block_world"]
 
+from pushjax.models import checkpoint
 from pushjax.models.baselines import ConstantVelocityModel
 from pushjax.models.gp import GPConfig, GPModel
 from pushjax.models.lstm import LSTMConfig, LSTMModel
 from pushjax.models.registry import NAMES, ModelConfig, build
 from pushjax.models.transformer import TransformerConfig, TransformerModel
-from pushjax.models import checkpoint
 
-__all__ += ["ConstantVelocityModel", "GPConfig", "GPModel", "LSTMConfig", "LSTMModel", "ModelConfig", "NAMES",
-            "TransformerConfig", "TransformerModel", "build", "checkpoint"]
+__all__ += [
+    "ConstantVelocityModel",
+    "GPConfig",
+    "GPModel",
+    "LSTMConfig",
+    "LSTMModel",
+    "ModelConfig",
+    "NAMES",
+    "TransformerConfig",
+    "TransformerModel",
+    "build",
+    "checkpoint",
+]

@@ -41,14 +41,14 @@ class History(struct.PyTreeNode):
     Row ``N - 1`` is the current state. Rows before ``N - length`` are padding (ignored).
     """
 
-    block_rel: jax.Array   # (N, 3) block pose in the car frame, oldest first; last row = now
-    control: jax.Array     # (N, 2) control applied after each row's pose; the last row is unused
-    length: jax.Array      # () int, number of valid rows (>= 1)
-    car: jax.Array         # (3,) current car pose in the world
+    block_rel: jax.Array  # (N, 3) block pose in the car frame, oldest first; last row = now
+    control: jax.Array  # (N, 2) control applied after each row's pose; the last row is unused
+    length: jax.Array  # () int, number of valid rows (>= 1)
+    car: jax.Array  # (3,) current car pose in the world
     sim_state: Any = None  # the MJX environment State, for the MJX model only
 
     @classmethod
-    def from_arrays(cls, block_rel, control, car, size: int = 1, sim_state=None) -> "History":
+    def from_arrays(cls, block_rel, control, car, size: int = 1, sim_state=None) -> History:
         """Right-aligns the last ``size`` poses of ``block_rel (T+1, 3)`` and the ``T`` controls
         between them (``control (T, 2)``) into a History of ``size`` rows.
 
@@ -77,10 +77,10 @@ class History(struct.PyTreeNode):
         if control.shape[0] < n - 1:
             raise ValueError(f"{n} poses need the {n - 1} controls between them; got {control.shape[0]}")
         rel = np.zeros((size, 3), np.float32)
-        rel[size - n:] = block_rel[-n:]
+        rel[size - n :] = block_rel[-n:]
         ctl = np.zeros((size, 2), np.float32)
         if n > 1:
-            ctl[size - n:size - 1] = control[-(n - 1):]
+            ctl[size - n : size - 1] = control[-(n - 1) :]
         return cls(block_rel=rel, control=ctl, length=np.asarray(n, np.int32), car=car, sim_state=sim_state)
 
     @property
@@ -155,4 +155,4 @@ class MarkovCarry(struct.PyTreeNode):
     """Carry of first-order models: the current relative block pose and the car pose."""
 
     block_rel: jax.Array  # (3,)
-    car: jax.Array        # (3,)
+    car: jax.Array  # (3,)

@@ -20,8 +20,8 @@ from pushjax.models.base import History, PushModel
 
 class VelocityCarry(struct.PyTreeNode):
     block_rel: jax.Array  # (3,)
-    delta: jax.Array      # (3,) change per control period
-    car: jax.Array        # (3,)
+    delta: jax.Array  # (3,) change per control period
+    car: jax.Array  # (3,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -30,8 +30,11 @@ class ConstantVelocityModel(PushModel):
     history_size: int = 2
 
     def init(self, params, history: History) -> VelocityCarry:
-        delta = common.pose_delta(history.block_rel[-2], history.block_rel[-1]) if history.block_rel.shape[0] > 1 \
+        delta = (
+            common.pose_delta(history.block_rel[-2], history.block_rel[-1])
+            if history.block_rel.shape[0] > 1
             else jnp.zeros(3)
+        )
         delta = jnp.where(history.length > 1, delta, 0.0)
         return VelocityCarry(block_rel=history.current, delta=delta, car=jnp.asarray(history.car, jnp.float32))
 

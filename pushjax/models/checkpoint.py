@@ -49,9 +49,13 @@ class CheckpointError(ValueError):
 def model_spec(model: PushModel) -> dict:
     """JSON-ready description from which :func:`model_from_spec` rebuilds ``model``."""
     cfg = getattr(model, "config", None)
-    return {"checkpoint_version": CHECKPOINT_VERSION, "name": model.name,
-            "config": config_lib.to_dict(cfg) if cfg is not None else None,
-            "dt": model.dt, "car_params": config_lib.to_dict(model.car_params)}
+    return {
+        "checkpoint_version": CHECKPOINT_VERSION,
+        "name": model.name,
+        "config": config_lib.to_dict(cfg) if cfg is not None else None,
+        "dt": model.dt,
+        "car_params": config_lib.to_dict(model.car_params),
+    }
 
 
 def _upgrade(spec: dict) -> dict:
@@ -59,8 +63,10 @@ def _upgrade(spec: dict) -> dict:
     version = spec.get("checkpoint_version")
     if version not in READABLE_VERSIONS:
         readable = " or ".join(str(v) for v in READABLE_VERSIONS)
-        raise CheckpointError(f"model checkpoint_version is {version!r}; this pushjax reads {readable}. "
-                              "Retrain the model or use the pushjax version that wrote it.")
+        raise CheckpointError(
+            f"model checkpoint_version is {version!r}; this pushjax reads {readable}. "
+            "Retrain the model or use the pushjax version that wrote it."
+        )
     spec = dict(spec)
     if version in (1, 2):
         spec.setdefault("params_dir", LEGACY_PARAMS_DIR)
@@ -177,14 +183,17 @@ def check_params(directory, model: PushModel, params: Any, against: str = f"the 
         want_shapes = jax.tree.map(lambda a: tuple(a.shape), want)
     else:
         x = params.get("x") if isinstance(params, dict) else None
-        want_shapes = jax.tree.map(tuple, gp_shapes(int(np.shape(x)[0]) if np.ndim(x) == 2 else 0),
-                                   is_leaf=lambda v: isinstance(v, tuple))
+        want_shapes = jax.tree.map(
+            tuple, gp_shapes(int(np.shape(x)[0]) if np.ndim(x) == 2 else 0), is_leaf=lambda v: isinstance(v, tuple)
+        )
     if jax.tree.structure(got_shapes) != jax.tree.structure(want_shapes) or got_shapes != want_shapes:
         flat_got = dict(_flat_shapes(got_shapes))
-        diffs = [f"{k}: {flat_got.get(k)} (config says {v})" for k, v in _flat_shapes(want_shapes)
-                 if flat_got.get(k) != v]
-        raise CheckpointError(f"{directory}: params do not match {against}: "
-                              + ("; ".join(diffs[:3]) or "different parameter trees"))
+        diffs = [
+            f"{k}: {flat_got.get(k)} (config says {v})" for k, v in _flat_shapes(want_shapes) if flat_got.get(k) != v
+        ]
+        raise CheckpointError(
+            f"{directory}: params do not match {against}: " + ("; ".join(diffs[:3]) or "different parameter trees")
+        )
 
 
 def _flat_shapes(tree) -> list[tuple[str, tuple]]:

@@ -7,7 +7,7 @@ statistics that travel inside ``params["norm"]`` (so a checkpoint carries its ow
 
 from __future__ import annotations
 
-from typing import Iterable, Sequence
+from collections.abc import Iterable, Sequence
 
 import flax.linen as nn
 import jax
@@ -136,7 +136,7 @@ def dense_apply(p, x):
     multiply-and-sum: XLA then fuses it with its neighbours instead of launching a GEMM for it."""
     k, b = p["kernel"], p["bias"]
     if k.shape[0] <= 4:
-        return sum(x[..., i:i + 1] * k[i] for i in range(k.shape[0])) + b
+        return sum(x[..., i : i + 1] * k[i] for i in range(k.shape[0])) + b
     if k.shape[1] == 1:
         return jnp.sum(x * k[:, 0], -1, keepdims=True) + b
     return x @ k + b

@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -73,8 +73,14 @@ def _travel(t: Trajectory) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(t.block_pose[:, :2], axis=0), axis=-1))])
 
 
-def make_plan(trajs: Sequence[Trajectory], distances=(0.5, 4.0), samples: int = 2000,
-              starts_per_traj: int = 8, seed: int = 0, full_min=(4.0,)) -> EvalPlan:
+def make_plan(
+    trajs: Sequence[Trajectory],
+    distances=(0.5, 4.0),
+    samples: int = 2000,
+    starts_per_traj: int = 8,
+    seed: int = 0,
+    full_min=(4.0,),
+) -> EvalPlan:
     """Random evaluation rows (reproducible from ``seed``); see the module docstring.
 
     ``distances``: window rollouts of exactly D m of block travel; ``full_min``: whole-trajectory
@@ -83,8 +89,9 @@ def make_plan(trajs: Sequence[Trajectory], distances=(0.5, 4.0), samples: int = 
     if not trajs:
         raise ValueError("evaluation needs at least one test trajectory")
     rng = np.random.default_rng(seed)
-    rows = np.concatenate([np.stack([np.full(len(t.control), i), np.arange(len(t.control))], 1)
-                           for i, t in enumerate(trajs)])
+    rows = np.concatenate(
+        [np.stack([np.full(len(t.control), i), np.arange(len(t.control))], 1) for i, t in enumerate(trajs)]
+    )
     single = rows[rng.choice(len(rows), size=min(samples, len(rows)), replace=False)]
     travel = [_travel(t) for t in trajs]
     rollouts = {}
@@ -104,8 +111,9 @@ def make_plan(trajs: Sequence[Trajectory], distances=(0.5, 4.0), samples: int = 
     for d in full_min:
         if not d > 0:
             raise ValueError(f"full_min distances must be positive (m), got {d}")
-        picks = [(i, 0, len(t.control)) for i, (t, s) in enumerate(zip(trajs, travel))
-                 if s[-1] >= d and len(t.control) > 0]
+        picks = [
+            (i, 0, len(t.control)) for i, (t, s) in enumerate(zip(trajs, travel)) if s[-1] >= d and len(t.control) > 0
+        ]
         full[float(d)] = np.asarray(picks, np.int64).reshape(-1, 3)
     return EvalPlan(single=single, rollouts=rollouts, full=full)
 
@@ -122,13 +130,14 @@ def batch_history(trajs: Sequence[Trajectory], points: np.ndarray, size: int) ->
         if i not in cache:
             cache[i] = trajs[i].block_rel
         n = min(size, t + 1)
-        rel[k, size - n:] = cache[i][t + 1 - n:t + 1]
+        rel[k, size - n :] = cache[i][t + 1 - n : t + 1]
         if n > 1:
-            ctl[k, size - n:size - 1] = trajs[i].control[t + 1 - n:t]
+            ctl[k, size - n : size - 1] = trajs[i].control[t + 1 - n : t]
         length[k] = n
         car[k] = trajs[i].car_pose[t]
-    return History(block_rel=jnp.asarray(rel), control=jnp.asarray(ctl), length=jnp.asarray(length),
-                   car=jnp.asarray(car))
+    return History(
+        block_rel=jnp.asarray(rel), control=jnp.asarray(ctl), length=jnp.asarray(length), car=jnp.asarray(car)
+    )
 
 
 @functools.lru_cache(maxsize=32)
@@ -158,8 +167,8 @@ def predict_rollouts(model: PushModel, params, trajs, starts: np.ndarray, horizo
             pts = np.concatenate([pts, np.repeat(pts[-1:], chunk - len(pts), 0)])
         ctl = np.zeros((len(pts), horizon, 2), np.float32)
         for k, (i, t) in enumerate(pts):
-            seg = trajs[i].control[t:t + horizon]
-            ctl[k, :len(seg)] = seg
+            seg = trajs[i].control[t : t + horizon]
+            ctl[k, : len(seg)] = seg
         c, r = fn(params, batch_history(trajs, pts, max(model.history_size, 1)), jnp.asarray(ctl))
         cars.append(np.asarray(c))
         rels.append(np.asarray(r))
@@ -187,28 +196,41 @@ def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) ->
     world_blocks = np.asarray(se2.compose(jnp.asarray(cars), jnp.asarray(rels)))
     recorded_cars = np.zeros_like(cars[:keep])
     for k, (i, t0, t1) in enumerate(picks[:keep]):
-        recorded_cars[k, :t1 - t0] = trajs[i].car_pose[t0 + 1:t1 + 1]
+        recorded_cars[k, : t1 - t0] = trajs[i].car_pose[t0 + 1 : t1 + 1]
     placed_blocks = np.asarray(se2.compose(jnp.asarray(recorded_cars), jnp.asarray(rels[:keep])))
     mean, final, wmean, wfinal, metres, paths = [], [], [], [], [], []
     for k, (i, t0, t1) in enumerate(picks):
         h = t1 - t0
-        true_rel = trajs[i].block_rel[t0 + 1:t1 + 1]
+        true_rel = trajs[i].block_rel[t0 + 1 : t1 + 1]
         err = np.linalg.norm(rels[k, :h, :2] - true_rel[:, :2], axis=-1)
         mean.append(err.mean())
         final.append(err[-1])
-        werr = np.linalg.norm(world_blocks[k, :h, :2] - trajs[i].block_pose[t0 + 1:t1 + 1, :2], axis=-1)
+        werr = np.linalg.norm(world_blocks[k, :h, :2] - trajs[i].block_pose[t0 + 1 : t1 + 1, :2], axis=-1)
         wmean.append(werr.mean())
         wfinal.append(werr[-1])
         s = _travel(trajs[i])
         metres.append(s[t1] - s[t0])
         if k < keep:
-            paths.append({"traj": int(i), "t0": int(t0), "true": trajs[i].block_pose[t0:t1 + 1, :2],
-                          "pred": np.concatenate([trajs[i].block_pose[t0:t0 + 1, :2], placed_blocks[k, :h, :2]])})
+            paths.append(
+                {
+                    "traj": int(i),
+                    "t0": int(t0),
+                    "true": trajs[i].block_pose[t0 : t1 + 1, :2],
+                    "pred": np.concatenate([trajs[i].block_pose[t0 : t0 + 1, :2], placed_blocks[k, :h, :2]]),
+                }
+            )
     cm = 100.0
-    out = {"n": len(picks), "mean_cm": float(np.mean(mean) * cm), "sd_cm": float(np.std(mean) * cm),
-           "final_cm": float(np.mean(final) * cm), "median_cm": float(np.median(final) * cm),
-           "world_mean_cm": float(np.mean(wmean) * cm), "world_final_cm": float(np.mean(wfinal) * cm),
-           "steps": float(np.mean(picks[:, 2] - picks[:, 1])), "metres": float(np.mean(metres))}
+    out = {
+        "n": len(picks),
+        "mean_cm": float(np.mean(mean) * cm),
+        "sd_cm": float(np.std(mean) * cm),
+        "final_cm": float(np.mean(final) * cm),
+        "median_cm": float(np.median(final) * cm),
+        "world_mean_cm": float(np.mean(wmean) * cm),
+        "world_final_cm": float(np.mean(wfinal) * cm),
+        "steps": float(np.mean(picks[:, 2] - picks[:, 1])),
+        "metres": float(np.mean(metres)),
+    }
     if keep:
         out["paths"] = paths
     return out
@@ -224,8 +246,12 @@ def evaluate(model: PushModel, params, trajs: Sequence[Trajectory], plan: EvalPl
         if abs(t.dt - model.dt) > 1e-9:
             raise ValueError(f"dataset dt={t.dt} s differs from the model's dt={model.dt} s (control period)")
     e = single_step_errors(model, params, trajs, plan.single) * 100.0
-    out = {"single_step_cm": float(e.mean()), "single_step_median_cm": float(np.median(e)), "single_step_n": len(e),
-           "multi_step": {}}
+    out = {
+        "single_step_cm": float(e.mean()),
+        "single_step_median_cm": float(np.median(e)),
+        "single_step_n": len(e),
+        "multi_step": {},
+    }
     groups = plan.groups()
     nonempty = [k for k, v in groups.items() if len(v)]
     plotted = max(nonempty, key=lambda k: float(np.mean(groups[k][:, 2] - groups[k][:, 1]))) if nonempty else None
@@ -288,8 +314,18 @@ def plot_rollouts(results: dict[str, dict], path, max_panels: int = 6) -> Path |
     return save_figure(fig, path)
 
 
-def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts=8, seed=0,
-                 baselines=("stable", "constant_velocity"), plot=None, keep_paths=6, full_min=(4.0,)) -> dict:
+def evaluate_dir(
+    model_dir,
+    data_dir,
+    distances=(0.5, 4.0),
+    samples=2000,
+    starts=8,
+    seed=0,
+    baselines=("stable", "constant_velocity"),
+    plot=None,
+    keep_paths=6,
+    full_min=(4.0,),
+) -> dict:
     """Evaluates the model saved in ``model_dir`` and the baselines on the test split of ``data_dir``.
 
     Returns ``{"models": {name: metrics}, "plot": path or None, ...}`` (see
@@ -306,6 +342,13 @@ def evaluate_dir(model_dir, data_dir, distances=(0.5, 4.0), samples=2000, starts
         base = registry.build(name, dt=model.dt, car_params=model.car_params)
         results[name] = evaluate(base, None, test, plan, keep_paths)
     path = plot_rollouts(results, plot) if plot else None
-    return {"model_dir": str(model_dir), "data": str(data_dir), "test_trajectories": len(test),
-            "distances_m": list(distances), "full_min_m": list(full_min), "definitions": __doc__.split("\n\n", 1)[1].strip(),
-            "models": strip_paths(results), "plot": str(path) if path else None}
+    return {
+        "model_dir": str(model_dir),
+        "data": str(data_dir),
+        "test_trajectories": len(test),
+        "distances_m": list(distances),
+        "full_min_m": list(full_min),
+        "definitions": __doc__.split("\n\n", 1)[1].strip(),
+        "models": strip_paths(results),
+        "plot": str(path) if path else None,
+    }

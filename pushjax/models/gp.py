@@ -3,8 +3,8 @@
 Inputs ``x = (p_t, u_t)`` (relative pose (3,) + control (2,)), plus the last change ``p_t - p_{t-1}``
 (3,) when ``velocity_input`` (the default: the block's velocity relative to the car is not a function
 of the pose, and the first-order GP of the thesis cannot beat a constant-velocity guess one step
-ahead), standardised with the dataset statistics; outputs the standardised change ``p_{t+1} - p_t`` (3,), one independent GP per output
-dimension with the kernel
+ahead), standardised with the dataset statistics; outputs the standardised change ``p_{t+1} - p_t``
+(3,), one independent GP per output dimension with the kernel
 
     k(x, x') = sf2 * exp(-0.5 * sum_i ((x_i - x'_i) / l_i)^2) + (sn2 + jitter) * [x == x']
 
@@ -20,17 +20,16 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Callable, Optional
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
+from flax import struct
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax.models import common
-from flax import struct
-
 from pushjax.models.base import History, PushModel
 
 OUT_DIM = 3
@@ -46,8 +45,9 @@ class GPConfig(Validated):
     lr: float = param(0.25, lo=0.0, lo_open=True, doc="Adam learning rate on log-hyperparameters")
     noise_min: float = param(1e-4, lo=1e-8, hi=1.0, doc="lower bound of the white-noise variance (standardised units)")
     jitter: float = param(1e-8, lo=0.0, hi=1.0, doc="added to the kernel diagonal besides the noise")
-    velocity_input: bool = param(True, doc="also condition on the last change p_t - p_{t-1} (second order); "
-                                           "false: the thesis' first-order GP")
+    velocity_input: bool = param(
+        True, doc="also condition on the last change p_t - p_{t-1} (second order); false: the thesis' first-order GP"
+    )
 
     def _check(self):
         if self.fit_points > self.points:
@@ -117,7 +117,7 @@ def predict_mean(x_train, alpha, x, log_ls, log_sf2):
     return rbf(x, x_train, log_ls, log_sf2) @ alpha
 
 
-def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[int], None]] = None):
+def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Callable[[int], None] | None = None):
     """Maximises the log marginal likelihood of each output column of ``y (N, O)`` on ``x (N, D)``.
 
     Returns ``(log_ls (O, D), log_sf2 (O,), log_sn2 (O,), lml (O,), curve (fit_steps,))`` where
@@ -130,17 +130,28 @@ def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[i
     r = cfg.restarts
     # Restart 0 starts from unit length scales, signal variance 1, noise 1e-2; others are random.
     init = {
-        "log_ls": jnp.concatenate([jnp.zeros((1, n_out, d)), jax.random.uniform(k1, (r - 1, n_out, d), minval=-1.5, maxval=2.0)]),
-        "log_sf2": jnp.concatenate([jnp.zeros((1, n_out)), jax.random.uniform(k2, (r - 1, n_out), minval=-1.0, maxval=1.0)]),
-        "log_sn2": jnp.concatenate([jnp.full((1, n_out), math.log(1e-2)),
-                                    jax.random.uniform(k3, (r - 1, n_out), minval=math.log(1e-4), maxval=math.log(1e-1))]),
+        "log_ls": jnp.concatenate(
+            [jnp.zeros((1, n_out, d)), jax.random.uniform(k1, (r - 1, n_out, d), minval=-1.5, maxval=2.0)]
+        ),
+        "log_sf2": jnp.concatenate(
+            [jnp.zeros((1, n_out)), jax.random.uniform(k2, (r - 1, n_out), minval=-1.0, maxval=1.0)]
+        ),
+        "log_sn2": jnp.concatenate(
+            [
+                jnp.full((1, n_out), math.log(1e-2)),
+                jax.random.uniform(k3, (r - 1, n_out), minval=math.log(1e-4), maxval=math.log(1e-1)),
+            ]
+        ),
     }
     init = jax.tree.map(lambda a: a.astype(dtype), init)
     lo_noise = math.log(max(cfg.noise_min, 1e-12))
 
     def clip(h):
-        return {"log_ls": jnp.clip(h["log_ls"], *LOG_BOUNDS), "log_sf2": jnp.clip(h["log_sf2"], *LOG_BOUNDS),
-                "log_sn2": jnp.clip(h["log_sn2"], max(lo_noise, LOG_BOUNDS[0]), LOG_BOUNDS[1])}
+        return {
+            "log_ls": jnp.clip(h["log_ls"], *LOG_BOUNDS),
+            "log_sf2": jnp.clip(h["log_sf2"], *LOG_BOUNDS),
+            "log_sn2": jnp.clip(h["log_sn2"], max(lo_noise, LOG_BOUNDS[0]), LOG_BOUNDS[1]),
+        }
 
     def nll(h, yy):
         return -log_marginal_likelihood(x, yy, h["log_ls"], h["log_sf2"], h["log_sn2"], cfg.jitter)
@@ -164,16 +175,16 @@ def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[i
     h = clip(init)
     state = opt.init(h)
     values = []
-    for i in range(cfg.fit_steps):
+    for _i in range(cfg.fit_steps):
         h, state, value = update(h, state)
         values.append(value)
         if progress is not None:
             progress(1)
-    final = jax.jit(jax.vmap(jax.vmap(nll, (0, 0)), (0, None)))(h, y.T)      # (R, O)
+    final = jax.jit(jax.vmap(jax.vmap(nll, (0, 0)), (0, None)))(h, y.T)  # (R, O)
     final = jnp.where(jnp.isfinite(final), final, jnp.inf)
-    best = jnp.argmin(final, axis=0)                                          # (O,)
+    best = jnp.argmin(final, axis=0)  # (O,)
     pick = jax.tree.map(lambda a: a[best, jnp.arange(n_out)], h)
-    curve = jnp.stack(values)[:, best, jnp.arange(n_out)]                     # (steps, O)
+    curve = jnp.stack(values)[:, best, jnp.arange(n_out)]  # (steps, O)
     curve = np.asarray(jnp.mean(curve, axis=1)) / x.shape[0]
     lml = -final[best, jnp.arange(n_out)]
     return pick["log_ls"], pick["log_sf2"], pick["log_sn2"], lml, curve
@@ -181,8 +192,8 @@ def fit_hyperparameters(x, y, cfg: GPConfig, key, progress: Optional[Callable[[i
 
 class GPCarry(struct.PyTreeNode):
     block_rel: jax.Array  # (3,) current relative pose
-    delta: jax.Array      # (3,) last change of it (p_t - p_{t-1}; zero without history)
-    car: jax.Array        # (3,)
+    delta: jax.Array  # (3,) last change of it (p_t - p_{t-1}; zero without history)
+    car: jax.Array  # (3,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,8 +209,14 @@ class GPModel(PushModel):
         stats, inputs ``x (M, D)``, one ``alpha (M,)`` and set of hyperparameters per output."""
         d = 8 if self.config.velocity_input else 5
         norm = {f"{k}_{s}": (n,) for k, n in (("pose", 3), ("ctrl", 2), ("delta", 3)) for s in ("mean", "std")}
-        return {"norm": norm, "x": (points, d), "alpha": (3, points), "log_ls": (3, d), "log_sf2": (3,),
-                "log_sn2": (3,)}
+        return {
+            "norm": norm,
+            "x": (points, d),
+            "alpha": (3, points),
+            "log_ls": (3, d),
+            "log_sf2": (3,),
+            "log_sn2": (3,),
+        }
 
     def inputs(self, stats, block_rel, control, last_delta):
         """Standardised GP inputs ``(..., D)``."""
@@ -227,17 +244,30 @@ class GPModel(PushModel):
             last_delta = np.zeros_like(block_rel)
         with jax.enable_x64(True):
             s64 = {k: jnp.asarray(v, jnp.float64) for k, v in stats.items()}
-            x = self.inputs(s64, jnp.asarray(block_rel[idx], jnp.float64), jnp.asarray(control[idx], jnp.float64),
-                            jnp.asarray(last_delta[idx], jnp.float64))
-            y = common.norm_delta(s64, common.pose_delta(jnp.asarray(block_rel[idx], jnp.float64),
-                                                          jnp.asarray(next_rel[idx], jnp.float64)))
+            x = self.inputs(
+                s64,
+                jnp.asarray(block_rel[idx], jnp.float64),
+                jnp.asarray(control[idx], jnp.float64),
+                jnp.asarray(last_delta[idx], jnp.float64),
+            )
+            y = common.norm_delta(
+                s64,
+                common.pose_delta(jnp.asarray(block_rel[idx], jnp.float64), jnp.asarray(next_rel[idx], jnp.float64)),
+            )
             f = min(self.config.fit_points, m)
             log_ls, log_sf2, log_sn2, lml, curve = fit_hyperparameters(x[:f], y[:f], self.config, k_fit, progress)
             alpha = jax.jit(jax.vmap(lambda ls, sf, sn, yy: solve_alpha(x, yy, ls, sf, sn, self.config.jitter)))(
-                log_ls, log_sf2, log_sn2, y.T)
+                log_ls, log_sf2, log_sn2, y.T
+            )
             to32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)  # noqa: E731
-            params = {"norm": {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()}, "x": to32(x),
-                      "alpha": to32(alpha), "log_ls": to32(log_ls), "log_sf2": to32(log_sf2), "log_sn2": to32(log_sn2)}
+            params = {
+                "norm": {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()},
+                "x": to32(x),
+                "alpha": to32(alpha),
+                "log_ls": to32(log_ls),
+                "log_sf2": to32(log_sf2),
+                "log_sn2": to32(log_sn2),
+            }
             info = {"lml": np.asarray(lml).tolist(), "curve": np.asarray(curve)}
         return params, info
 
@@ -250,8 +280,8 @@ class GPModel(PushModel):
     @staticmethod
     def _mean(params, x):
         """Standardised posterior mean (3,) at one standardised input ``x (5,)``."""
-        ls = jnp.exp(params["log_ls"])                               # (3, 5)
-        diff = (params["x"][None, :, :] - x[None, None, :]) / ls[:, None, :]   # (3, M, 5)
+        ls = jnp.exp(params["log_ls"])  # (3, 5)
+        diff = (params["x"][None, :, :] - x[None, None, :]) / ls[:, None, :]  # (3, M, 5)
         k = jnp.exp(params["log_sf2"])[:, None] * _gauss(jnp.sum(diff * diff, -1))
         return jnp.sum(k * params["alpha"], -1)
 
@@ -261,8 +291,9 @@ class GPModel(PushModel):
             delta = jnp.where(history.length > 1, common.pose_delta(rows[-2], rows[-1]), 0.0)
         else:
             delta = jnp.zeros(3, jnp.float32)
-        return GPCarry(block_rel=jnp.asarray(history.current, jnp.float32), delta=delta,
-                       car=jnp.asarray(history.car, jnp.float32))
+        return GPCarry(
+            block_rel=jnp.asarray(history.current, jnp.float32), delta=delta, car=jnp.asarray(history.car, jnp.float32)
+        )
 
     def step(self, params, carry: GPCarry, car_pose, control):
         delta = self.predict_delta(params, carry.block_rel, control, carry.delta)

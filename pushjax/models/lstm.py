@@ -24,8 +24,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from pushjax.config import ConfigError, Validated, param
 from pushjax import car as car_lib
+from pushjax.config import ConfigError, Validated, param
 from pushjax.models import common, lstm_kernel
 from pushjax.models.base import MAX_HISTORY, History, PushModel
 
@@ -112,20 +112,28 @@ class _FastWeights(struct.PyTreeNode):
     pose_enc: dict
     ctrl_enc: dict
     heads: dict
-    w_pose: jax.Array       # (P, 4 H) gate rows of the pose features
-    w_ctrl: jax.Array       # (C, 4 H) gate rows of the control features
-    hidden: jax.Array       # (H, 4 H) gate rows of the hidden state
+    w_pose: jax.Array  # (P, 4 H) gate rows of the pose features
+    w_ctrl: jax.Array  # (C, 4 H) gate rows of the control features
+    hidden: jax.Array  # (H, 4 H) gate rows of the hidden state
     pose_hidden: jax.Array  # (P + H, 4 H) pose and hidden rows together (one product per step)
-    bias: jax.Array         # (4 H,)
+    bias: jax.Array  # (4 H,)
 
     @classmethod
-    def of(cls, params, cfg: LSTMConfig) -> "_FastWeights":
+    def of(cls, params, cfg: LSTMConfig) -> _FastWeights:
         net = params["net"]
         kernel, bias = net["cell"]["gates"]["kernel"], net["cell"]["gates"]["bias"]
         p, c = cfg.pose_features[-1], cfg.control_features[-1]
-        return cls(norm=params["norm"], pose_enc=net["pose_enc"], ctrl_enc=net["ctrl_enc"], heads=net["heads"],
-                   w_pose=kernel[:p], w_ctrl=kernel[p:p + c], hidden=kernel[p + c:],
-                   pose_hidden=jnp.concatenate([kernel[:p], kernel[p + c:]], 0), bias=bias)
+        return cls(
+            norm=params["norm"],
+            pose_enc=net["pose_enc"],
+            ctrl_enc=net["ctrl_enc"],
+            heads=net["heads"],
+            w_pose=kernel[:p],
+            w_ctrl=kernel[p : p + c],
+            hidden=kernel[p + c :],
+            pose_hidden=jnp.concatenate([kernel[:p], kernel[p + c :]], 0),
+            bias=bias,
+        )
 
     def control_gates(self, control):
         """``ctrl_features(control) @ W_ctrl + b``: (..., 2) -> (..., 4 H)."""
@@ -133,15 +141,16 @@ class _FastWeights(struct.PyTreeNode):
 
     def input_gates(self, pose, control):
         """Gate pre-activations of true inputs, without the hidden-state part: (..., 4 H)."""
-        return (common.mlp_apply(self.pose_enc, common.norm_pose(self.norm, pose)) @ self.w_pose
-                + self.control_gates(control))
+        return common.mlp_apply(self.pose_enc, common.norm_pose(self.norm, pose)) @ self.w_pose + self.control_gates(
+            control
+        )
 
 
 class LSTMCarry(struct.PyTreeNode):
-    c: jax.Array          # (hidden,)
-    h: jax.Array          # (hidden,)
+    c: jax.Array  # (hidden,)
+    h: jax.Array  # (hidden,)
     block_rel: jax.Array  # (3,) current block pose in the car frame
-    car: jax.Array        # (3,)
+    car: jax.Array  # (3,)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -176,7 +185,7 @@ class LSTMModel(PushModel):
         of the gate product see true poses and controls, so they run on all rows at once; only
         ``h @ W_h`` is sequential (unrolled: each loop iteration costs a host round trip on a GPU).
         A longer history is cut to the last ``config.history`` rows, the window the model was trained on."""
-        rel, ctl = history.block_rel[-self.config.history:], history.control[-self.config.history:]
+        rel, ctl = history.block_rel[-self.config.history :], history.control[-self.config.history :]
         n = rel.shape[0]
         valid = jnp.arange(n - 1) >= n - jnp.minimum(history.length, n)
         w = _FastWeights.of(params, self.config)
@@ -188,8 +197,9 @@ class LSTMModel(PushModel):
             return jax.tree.map(lambda a, b: jnp.where(ok, a, b), new, state), None
 
         (c, h), _ = jax.lax.scan(body, self.zero_state(), (pre, valid), unroll=_unroll(n - 1))
-        return LSTMCarry(c=c, h=h, block_rel=jnp.asarray(history.current, jnp.float32),
-                         car=jnp.asarray(history.car, jnp.float32))
+        return LSTMCarry(
+            c=c, h=h, block_rel=jnp.asarray(history.current, jnp.float32), car=jnp.asarray(history.car, jnp.float32)
+        )
 
     def advance(self, params, carry: LSTMCarry, history: History) -> LSTMCarry:
         """Streaming update: one cell on the row before the current one, ``(block_rel[-2],
@@ -201,9 +211,12 @@ class LSTMModel(PushModel):
         pre = w.input_gates(history.block_rel[-2], history.control[-2])
         c, h = _gates(pre + carry.h @ w.hidden, carry.c)
         fresh = history.length < 2
-        return LSTMCarry(c=jnp.where(fresh, 0.0, c), h=jnp.where(fresh, 0.0, h),
-                         block_rel=jnp.asarray(history.current, jnp.float32),
-                         car=jnp.asarray(history.car, jnp.float32))
+        return LSTMCarry(
+            c=jnp.where(fresh, 0.0, c),
+            h=jnp.where(fresh, 0.0, h),
+            block_rel=jnp.asarray(history.current, jnp.float32),
+            car=jnp.asarray(history.car, jnp.float32),
+        )
 
     def fused_params(self, params, precision: str = "bf16", **launch):
         """``params`` plus the weights of the fused rollout kernel (:mod:`pushjax.models.lstm_kernel`):
@@ -217,8 +230,9 @@ class LSTMModel(PushModel):
         if "fused" not in params:
             return super().rollout_batch(params, carry, car_pose, controls)
         cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
-        rels = lstm_kernel.rollout(params["fused"], carry.c, carry.h, jnp.asarray(carry.block_rel, jnp.float32),
-                                   controls)
+        rels = lstm_kernel.rollout(
+            params["fused"], carry.c, carry.h, jnp.asarray(carry.block_rel, jnp.float32), controls
+        )
         return cars, rels
 
     def step(self, params, carry: LSTMCarry, car_pose, control):

@@ -44,7 +44,7 @@ def _pow2(n: int, least: int = 16) -> int:
 def _pad(a, rows: int, cols: int):
     a = np.asarray(a, np.float32).reshape(-1, np.shape(a)[-1]) if np.ndim(a) > 1 else np.asarray(a, np.float32)[None]
     out = np.zeros((rows, cols), np.float32)
-    out[:a.shape[0], :a.shape[1]] = a
+    out[: a.shape[0], : a.shape[1]] = a
     return out
 
 
@@ -64,13 +64,13 @@ class FusedLSTM(struct.PyTreeNode):
 
     weights: dict[str, Any]
     hidden: int = struct.field(pytree_node=False)
-    hp: int = struct.field(pytree_node=False)         # hidden padded to a power of two
+    hp: int = struct.field(pytree_node=False)  # hidden padded to a power of two
     precision: str = struct.field(pytree_node=False)  # tf32 | ieee | bf16
-    block: int = struct.field(pytree_node=False, default=32)     # candidates per program
+    block: int = struct.field(pytree_node=False, default=32)  # candidates per program
     num_warps: int = struct.field(pytree_node=False, default=8)
     interpret: bool = struct.field(pytree_node=False, default=False)
     hoist_controls: bool = struct.field(pytree_node=False, default=False)
-    chunk: int = struct.field(pytree_node=False, default=0)   # hidden units per product (divides hp; 0: hp)
+    chunk: int = struct.field(pytree_node=False, default=0)  # hidden units per product (divides hp; 0: hp)
 
 
 def launch_defaults(hp: int) -> dict:
@@ -85,8 +85,16 @@ def launch_defaults(hp: int) -> dict:
     return {"block": 16, "num_warps": 8, "hoist_controls": True, "chunk": hp}
 
 
-def prepare(params: dict, config, precision: str = "bf16", block: int | None = None, num_warps: int | None = None,
-            interpret: bool | None = None, hoist_controls: bool | None = None, chunk: int | None = None) -> FusedLSTM:
+def prepare(
+    params: dict,
+    config,
+    precision: str = "bf16",
+    block: int | None = None,
+    num_warps: int | None = None,
+    interpret: bool | None = None,
+    hoist_controls: bool | None = None,
+    chunk: int | None = None,
+) -> FusedLSTM:
     """The LSTM's weights padded and split for :func:`rollout`. ``interpret`` defaults to True off GPUs;
     ``block``, ``num_warps``, ``hoist_controls`` and ``chunk`` left None take :func:`launch_defaults`.
 
@@ -116,18 +124,18 @@ def prepare(params: dict, config, precision: str = "bf16", block: int | None = N
     kernel = np.asarray(net["cell"]["gates"]["kernel"])
     bias = np.asarray(net["cell"]["gates"]["bias"])
     p, c = config.pose_features[-1], config.control_features[-1]
-    rows = {"pose": kernel[:p], "ctrl": kernel[p:p + c], "hidden": kernel[p + c:]}
+    rows = {"pose": kernel[:p], "ctrl": kernel[p : p + c], "hidden": kernel[p + c :]}
     widths = {"pose": pose[-1][0].shape[1], "ctrl": ctrl[-1][0].shape[1], "hidden": hp}
     gates = {}
     for name, w in rows.items():  # (in, 4, hp): gate g's columns padded to hp
         g = np.zeros((widths[name], 4, hp), np.float32)
-        g[:w.shape[0], :, :hid] = w.reshape(w.shape[0], 4, hid)
+        g[: w.shape[0], :, :hid] = w.reshape(w.shape[0], 4, hid)
         gates[name] = g.reshape(widths[name], 4 * hp)
     gb = np.zeros((1, 4, hp), np.float32)
     gb[0, :, :hid] = bias.reshape(4, hid)
     gb[0, 1, :hid] += 1.0  # the forget gate's constant +1
     heads = []
-    for j, name in enumerate(("head_x", "head_y", "head_theta")):
+    for _j, name in enumerate(("head_x", "head_y", "head_theta")):
         d0 = net["heads"][name]["dense0"]
         k0 = np.asarray(d0["kernel"])
         f = _pow2(k0.shape[1])
@@ -149,16 +157,34 @@ def prepare(params: dict, config, precision: str = "bf16", block: int | None = N
     as_v = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
     # Pose statistics padded to POSE_IN columns (means 0, deviations 1 beyond the pose's three).
     stats = {k: as_v(_pad(norm[k], 1, POSE_IN)) for k in ("pose_mean", "delta_mean")}
-    stats.update({k: as_v(_pad(np.concatenate([np.asarray(norm[k], np.float32), np.ones(POSE_IN - 3, np.float32)]),
-                               1, POSE_IN)) for k in ("pose_std", "delta_std")})
+    stats.update(
+        {
+            k: as_v(
+                _pad(np.concatenate([np.asarray(norm[k], np.float32), np.ones(POSE_IN - 3, np.float32)]), 1, POSE_IN)
+            )
+            for k in ("pose_std", "delta_std")
+        }
+    )
     stats["ctrl_mean"], stats["ctrl_std"] = as_v(norm["ctrl_mean"]), as_v(norm["ctrl_std"])
-    weights = {"pose": [(as_w(k), as_v(b)) for k, b in pose], "ctrl": [(as_w(k), as_v(b)) for k, b in ctrl],
-               "gates": {k: as_w(v) for k, v in gates.items()}, "gate_bias": as_v(gb.reshape(1, 4 * hp)),
-               "heads": [[tuple(as_w(a) if a.shape[0] > 2 else as_v(a) for a in layer) for layer in head]
-                         for head in heads],
-               "stats": stats}
-    return FusedLSTM(weights=weights, hidden=hid, hp=hp, precision=precision, block=block, num_warps=num_warps,
-                     interpret=default_interpret(interpret), hoist_controls=bool(hoist_controls), chunk=chunk)
+    weights = {
+        "pose": [(as_w(k), as_v(b)) for k, b in pose],
+        "ctrl": [(as_w(k), as_v(b)) for k, b in ctrl],
+        "gates": {k: as_w(v) for k, v in gates.items()},
+        "gate_bias": as_v(gb.reshape(1, 4 * hp)),
+        "heads": [[tuple(as_w(a) if a.shape[0] > 2 else as_v(a) for a in layer) for layer in head] for head in heads],
+        "stats": stats,
+    }
+    return FusedLSTM(
+        weights=weights,
+        hidden=hid,
+        hp=hp,
+        precision=precision,
+        block=block,
+        num_warps=num_warps,
+        interpret=default_interpret(interpret),
+        hoist_controls=bool(hoist_controls),
+        chunk=chunk,
+    )
 
 
 def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
@@ -206,10 +232,12 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
         # The cell and hidden state as n_chunks pieces of (block, chunk): every product over them is a
         # sum of chunk-row products, so no weight tile is wider than chunk x chunk (at 256, whole products
         # spilled registers).
-        c = tuple(jnp.broadcast_to(start_ref[pl.ds(0, 1), pl.ds(j * chunk, chunk)], (block, chunk))
-                  for j in range(n_chunks))
-        h = tuple(jnp.broadcast_to(start_ref[pl.ds(1, 1), pl.ds(j * chunk, chunk)], (block, chunk))
-                  for j in range(n_chunks))
+        c = tuple(
+            jnp.broadcast_to(start_ref[pl.ds(0, 1), pl.ds(j * chunk, chunk)], (block, chunk)) for j in range(n_chunks)
+        )
+        h = tuple(
+            jnp.broadcast_to(start_ref[pl.ds(1, 1), pl.ds(j * chunk, chunk)], (block, chunk)) for j in range(n_chunks)
+        )
         rel = jnp.broadcast_to(start_ref[pl.ds(2, 1), pl.ds(0, POSE_IN)], (block, POSE_IN))
 
         def over_hidden(hh, w_ref, cols):
@@ -236,8 +264,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
 
             def gate(g, j):  # gate g's pre-activation for hidden units j * chunk .. (j + 1) * chunk
                 sl = pl.ds(g * hp + j * chunk, chunk)
-                inputs = (u_ref[i, :, sl].astype(jnp.float32) if hoist
-                          else dot(cf, gw["ctrl"][:, sl]) + gb[:, sl])
+                inputs = u_ref[i, :, sl].astype(jnp.float32) if hoist else dot(cf, gw["ctrl"][:, sl]) + gb[:, sl]
                 return dot(pf, gw["pose"][:, sl]) + over_hidden(h, gw["hidden"], sl) + inputs
 
             sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))  # noqa: E731
@@ -258,7 +285,14 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
     full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)  # noqa: E731
     width = u.shape[-1]  # 16 controls, or 4 hp hoisted pre-activations
     in_specs = [pl.BlockSpec((t, block, width), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
-    call = launch(kernel, (kp // block,), in_specs, pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
-                  jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32), fused.num_warps, fused.interpret)
+    call = launch(
+        kernel,
+        (kp // block,),
+        in_specs,
+        pl.BlockSpec((t, block, POSE_IN), lambda j: (0, j, 0)),
+        jax.ShapeDtypeStruct((t, kp, POSE_IN), jnp.float32),
+        fused.num_warps,
+        fused.interpret,
+    )
     out = call(u, start, *leaves)
     return jnp.swapaxes(out[:, :k, :3], 0, 1)

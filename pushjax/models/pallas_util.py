@@ -22,8 +22,9 @@ def launch(kernel, grid, in_specs, out_specs, out_shape, num_warps: int, interpr
         from jax.experimental.pallas import triton as plgpu  # GPU only: Triton's lowering
 
         kwargs["compiler_params"] = plgpu.CompilerParams(num_warps=num_warps, num_stages=1)
-    return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
-                          interpret=interpret, **kwargs)
+    return pl.pallas_call(
+        kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs, interpret=interpret, **kwargs
+    )
 
 
 def wrap_angle(theta):

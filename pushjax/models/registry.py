@@ -55,8 +55,9 @@ def model_config(name: str, config: Any = None):
     return config
 
 
-def build(name: str, config: Any = None, *, dt: float = 0.02,
-          car_params: car_lib.CarParams = car_lib.CarParams(), env=None) -> PushModel:
+def build(
+    name: str, config: Any = None, *, dt: float = 0.02, car_params: car_lib.CarParams = car_lib.CarParams(), env=None
+) -> PushModel:
     """A model by name. ``dt``: control period (s) of the data; ``car_params``: the car's kinematics."""
     if name not in NAMES:
         raise ValueError(f"model name {name!r} is unknown; expected one of {', '.join(NAMES)}")

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import jax.numpy as jnp
 import numpy as np
@@ -34,8 +34,10 @@ class StableConfig(Validated):
     """The stable model's slip law (``--set model.stable.slip=[c1,c2,c3]``)."""
 
     slip: tuple[float, float, float] = param(
-        (0.0, 0.0, 0.0), doc="(c1, c2, c3): slide along the bumper per metre driven is -(c1 d + c2 d|d| + c3 d^3) "
-                             "for steering d rad; zeros: the glued block of the thesis (fit: pushjax train stable)")
+        (0.0, 0.0, 0.0),
+        doc="(c1, c2, c3): slide along the bumper per metre driven is -(c1 d + c2 d|d| + c3 d^3) "
+        "for steering d rad; zeros: the glued block of the thesis (fit: pushjax train stable)",
+    )
 
     def _check(self):
         if not all(math.isfinite(c) for c in self.slip):
@@ -45,7 +47,7 @@ class StableConfig(Validated):
 def slide_per_metre(steer, slip):
     """The block's slide (m) along the bumper per metre driven at steering ``steer`` rad (any shape)."""
     c1, c2, c3 = slip
-    return -(c1 * steer + c2 * steer * jnp.abs(steer) + c3 * steer ** 3)
+    return -(c1 * steer + c2 * steer * jnp.abs(steer) + c3 * steer**3)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -64,8 +66,9 @@ class StableModel(PushModel):
         return slide_per_metre(controls[..., 1], self.config.slip) * controls[..., 0] * self.dt
 
     def init(self, params, history: History) -> MarkovCarry:
-        return MarkovCarry(block_rel=jnp.asarray(history.current, jnp.float32),
-                           car=jnp.asarray(history.car, jnp.float32))
+        return MarkovCarry(
+            block_rel=jnp.asarray(history.current, jnp.float32), car=jnp.asarray(history.car, jnp.float32)
+        )
 
     def step(self, params, carry: MarkovCarry, car_pose, control):
         car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)
@@ -92,7 +95,7 @@ def slip_regression(trajectories: Sequence) -> tuple[np.ndarray, np.ndarray]:
         control = np.asarray(t.control, np.float64)
         keep = np.asarray(t.contact[:-1], bool) & np.asarray(t.contact[1:], bool)
         steer, dist = control[:, 1], control[:, 0] * t.dt
-        terms = -np.stack([steer, steer * np.abs(steer), steer ** 3], axis=1) * dist[:, None]
+        terms = -np.stack([steer, steer * np.abs(steer), steer**3], axis=1) * dist[:, None]
         rows.append(terms[keep])
         target.append(np.diff(rel[:, 1])[keep])
     return np.concatenate(rows), np.concatenate(target)

@@ -45,10 +45,17 @@ class TransformerConfig(Validated):
     mlp: int = param(128, lo=1, hi=16384, doc="feed-forward width")
     head_features: tuple[int, ...] = param((64,), doc="hidden widths of each chained head")
     history: int = param(64, lo=1, hi=MAX_HISTORY, doc="history rows read by init (also the training window)")
-    window: int = param(0, lo=0, hi=MAX_HISTORY, doc="cached: rows each layer attends to (0: the largest "
-                                                      "whose receptive field fits in history)")
-    attention: str = param("cached", choices=("cached", "recompute"),
-                           doc="cached: sliding window, relative positions, KV cache; recompute: checkpoint v1")
+    window: int = param(
+        0,
+        lo=0,
+        hi=MAX_HISTORY,
+        doc="cached: rows each layer attends to (0: the largest whose receptive field fits in history)",
+    )
+    attention: str = param(
+        "cached",
+        choices=("cached", "recompute"),
+        doc="cached: sliding window, relative positions, KV cache; recompute: checkpoint v1",
+    )
 
     def _check(self):
         if self.d_model % self.heads:
@@ -156,11 +163,11 @@ class CachedNet(nn.Module):
 
 
 class CachedCarry(struct.PyTreeNode):
-    k: jax.Array          # (layers, w - 1, heads, d / heads) keys of the last w - 1 tokens, oldest first
-    v: jax.Array          # same shape: their values
-    filled: jax.Array     # () int, cache slots holding real tokens (the last ``filled`` ones)
+    k: jax.Array  # (layers, w - 1, heads, d / heads) keys of the last w - 1 tokens, oldest first
+    v: jax.Array  # same shape: their values
+    filled: jax.Array  # () int, cache slots holding real tokens (the last ``filled`` ones)
     block_rel: jax.Array  # (3,) current block pose in the car frame
-    car: jax.Array        # (3,)
+    car: jax.Array  # (3,)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -173,8 +180,9 @@ class Block(nn.Module):
     @nn.compact
     def __call__(self, x, mask):
         y = nn.LayerNorm(name="ln1")(x)
-        y = nn.MultiHeadDotProductAttention(num_heads=self.cfg.heads, qkv_features=self.cfg.d_model,
-                                            name="attn")(y, y, mask=mask)
+        y = nn.MultiHeadDotProductAttention(num_heads=self.cfg.heads, qkv_features=self.cfg.d_model, name="attn")(
+            y, y, mask=mask
+        )
         x = x + y
         y = nn.LayerNorm(name="ln2")(x)
         y = nn.Dense(self.cfg.d_model, name="mlp_out")(nn.gelu(nn.Dense(self.cfg.mlp, name="mlp_in")(y)))
@@ -192,9 +200,11 @@ class TransformerNet(nn.Module):
         d = self.cfg.d_model
         idx = jnp.arange(w)
         pos = jnp.clip(idx - start, 0, self.cfg.history - 1)
-        x = (common.MLP((d, d), activate_last=False, name="pose_enc")(pose_n)
-             + common.MLP((d, d), activate_last=False, name="ctrl_enc")(ctrl_n)
-             + nn.Embed(self.cfg.history, d, name="pos")(pos))
+        x = (
+            common.MLP((d, d), activate_last=False, name="pose_enc")(pose_n)
+            + common.MLP((d, d), activate_last=False, name="ctrl_enc")(ctrl_n)
+            + nn.Embed(self.cfg.history, d, name="pos")(pos)
+        )
         valid = idx >= start
         mask = (idx[:, None] >= idx[None, :]) & valid[None, :] & valid[:, None]
         mask = mask | (idx[:, None] == idx[None, :])  # padding rows attend to themselves: no empty softmax
@@ -206,9 +216,9 @@ class TransformerNet(nn.Module):
 
 class TransformerCarry(struct.PyTreeNode):
     block_rel: jax.Array  # (N, 3) window of relative poses, last row = now
-    control: jax.Array    # (N, 2) controls after each row (last row: filled by step)
-    length: jax.Array     # () int, valid rows
-    car: jax.Array        # (3,)
+    control: jax.Array  # (N, 2) controls after each row (last row: filled by step)
+    length: jax.Array  # () int, valid rows
+    car: jax.Array  # (3,)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -232,13 +242,20 @@ class TransformerModel(PushModel):
 
     def init_params(self, key, stats=None):
         n = self.config.history
-        net = jax.jit(lambda k: self.net.init(k, jnp.zeros((n, 3)), jnp.zeros((n, 2)), 0))(key)["params"]  # as the LSTM's
+        net = jax.jit(lambda k: self.net.init(k, jnp.zeros((n, 3)), jnp.zeros((n, 2)), 0))(key)[
+            "params"
+        ]  # as the LSTM's
         return {"norm": stats if stats is not None else common.identity_stats(), "net": net}
 
     def _apply(self, params, block_rel, control, start, method=None):
         s = params["norm"]
-        return self.net.apply({"params": params["net"]}, common.norm_pose(s, block_rel),
-                              common.norm_ctrl(s, control), start, method=method)
+        return self.net.apply(
+            {"params": params["net"]},
+            common.norm_pose(s, block_rel),
+            common.norm_ctrl(s, control),
+            start,
+            method=method,
+        )
 
     def _window(self, history: History):
         """The last ``history`` rows of ``history``, zeros in front of its valid rows: (rel (N, 3),
@@ -246,11 +263,11 @@ class TransformerModel(PushModel):
         n, m = self.config.history, history.block_rel.shape[0]
         length = jnp.minimum(history.length, n).astype(jnp.int32)
         if m >= n:
-            rel = jnp.asarray(history.block_rel[m - n:], jnp.float32)
-            ctl = jnp.asarray(history.control[m - n:], jnp.float32)
+            rel = jnp.asarray(history.block_rel[m - n :], jnp.float32)
+            ctl = jnp.asarray(history.control[m - n :], jnp.float32)
         else:
-            rel = jnp.zeros((n, 3), jnp.float32).at[n - m:].set(history.block_rel)
-            ctl = jnp.zeros((n, 2), jnp.float32).at[n - m:].set(history.control)
+            rel = jnp.zeros((n, 3), jnp.float32).at[n - m :].set(history.block_rel)
+            ctl = jnp.zeros((n, 2), jnp.float32).at[n - m :].set(history.control)
         # Padding rows are zeroed: masked attention gives them weight 0, but 0 x NaN is still NaN.
         valid = (jnp.arange(n) >= n - length)[:, None]
         return jnp.where(valid, rel, 0.0), jnp.where(valid, ctl, 0.0), length
@@ -268,8 +285,8 @@ class TransformerModel(PushModel):
             # Tokens 0 .. n-2 are the past rows with their controls; row n-1 is now (its control: step).
             _, ks, vs = self._apply(params, rel[:-1], ctl[:-1], n - length, method=CachedNet.sequence)
             take = min(c, n - 1)
-            k = k.at[:, c - take:].set(ks[:, n - 1 - take:])
-            v = v.at[:, c - take:].set(vs[:, n - 1 - take:])
+            k = k.at[:, c - take :].set(ks[:, n - 1 - take :])
+            v = v.at[:, c - take :].set(vs[:, n - 1 - take :])
         filled = jnp.clip(length - 1, 0, c).astype(jnp.int32)
         return CachedCarry(k=k, v=v, filled=filled, block_rel=rel[-1], car=car)
 
@@ -280,8 +297,15 @@ class TransformerModel(PushModel):
         c = self.config.band - 1
         s = params["norm"]
         ok = jnp.arange(c) >= c - carry.filled
-        delta_n, k, v = self.net.apply({"params": params["net"]}, common.norm_pose(s, carry.block_rel),
-                                       common.norm_ctrl(s, control), carry.k, carry.v, ok, method=CachedNet.step)
+        delta_n, k, v = self.net.apply(
+            {"params": params["net"]},
+            common.norm_pose(s, carry.block_rel),
+            common.norm_ctrl(s, control),
+            carry.k,
+            carry.v,
+            ok,
+            method=CachedNet.step,
+        )
         rel = common.apply_delta(carry.block_rel, common.denorm_delta(s, delta_n))
         if c > 0:
             kc = jnp.concatenate([carry.k[:, 1:], k[:, None]], 1)
@@ -297,8 +321,7 @@ class TransformerModel(PushModel):
         rel = common.apply_delta(carry.block_rel[-1], common.denorm_delta(params["norm"], delta_n))
         window = jnp.concatenate([carry.block_rel[1:], rel[None]], 0)
         ctl = jnp.concatenate([ctl[1:], jnp.zeros((1, 2), ctl.dtype)], 0)
-        return TransformerCarry(block_rel=window, control=ctl, length=jnp.minimum(carry.length + 1, n),
-                                car=car), rel
+        return TransformerCarry(block_rel=window, control=ctl, length=jnp.minimum(carry.length + 1, n), car=car), rel
 
     def sequence_deltas(self, params, block_rel, control):
         """Teacher forcing: normalised deltas ``(W, 3)`` for a window ``block_rel (W, 3)``, ``control (W, 2)``

@@ -35,12 +35,34 @@ The package, in the order a step uses it:
 from pushjax.mpc import cost, evaluators, schemes
 from pushjax.mpc.checks import check_history, check_model_params, check_not_consumed, check_reference
 from pushjax.mpc.config import CostConfig, MPCConfig
-from pushjax.mpc.controller import MPC, MPCInfo, MPCState, init, step, steer_bounds
+from pushjax.mpc.controller import MPC, MPCInfo, MPCState, init, steer_bounds, step
 from pushjax.mpc.cost import CostTerms, ObstacleMap
 from pushjax.mpc.observation import pack_history, pinned_host_shardings, unpack_history
 from pushjax.mpc.schemes import CEMConfig, LatticeConfig, MPPIConfig, lattice_library
 
-__all__ = ["CEMConfig", "CostConfig", "CostTerms", "LatticeConfig", "MPC", "MPCConfig", "MPCInfo", "MPCState",
-           "MPPIConfig", "ObstacleMap", "check_history", "check_model_params", "check_not_consumed",
-           "check_reference", "cost", "evaluators", "init", "lattice_library", "pack_history",
-           "pinned_host_shardings", "schemes", "steer_bounds", "step", "unpack_history"]
+__all__ = [
+    "CEMConfig",
+    "CostConfig",
+    "CostTerms",
+    "LatticeConfig",
+    "MPC",
+    "MPCConfig",
+    "MPCInfo",
+    "MPCState",
+    "MPPIConfig",
+    "ObstacleMap",
+    "check_history",
+    "check_model_params",
+    "check_not_consumed",
+    "check_reference",
+    "cost",
+    "evaluators",
+    "init",
+    "lattice_library",
+    "pack_history",
+    "pinned_host_shardings",
+    "schemes",
+    "steer_bounds",
+    "step",
+    "unpack_history",
+]

@@ -23,8 +23,9 @@ def check_model_params(model: PushModel, params) -> None:
     if model.name not in registry.LEARNED:
         return
     if params is None:
-        raise ValueError(f"the {model.name} model needs its params (from init_params, fit, or "
-                         f"pushjax.models.checkpoint.load)")
+        raise ValueError(
+            f"the {model.name} model needs its params (from init_params, fit, or pushjax.models.checkpoint.load)"
+        )
     if isinstance(params, dict) and "fused" in params:  # a rollout kernel set up by fused_params
         params = {k: v for k, v in params.items() if k != "fused"}
     checkpoint.check_params("MPC", model, params, against="the model's config")
@@ -36,19 +37,24 @@ def check_history(history: History) -> None:
     checking their values would copy them to the host at every call. Non-finite device values make
     every rollout non-finite, so the step stops the car (``info.stopped``)."""
     if not isinstance(history, History):
-        raise ValueError(f"the observation must be a pushjax.models.base.History (History.from_arrays builds one "
-                         f"from arrays), got {type(history).__name__}")
+        raise ValueError(
+            f"the observation must be a pushjax.models.base.History (History.from_arrays builds one "
+            f"from arrays), got {type(history).__name__}"
+        )
     for name, ndim, want in _HISTORY_FIELDS:  # runs at every call: kept lean
         value = getattr(history, name)
         if isinstance(value, jax.core.Tracer):
             return
         if isinstance(value, (list, tuple)):
-            raise ValueError(f"observation field {name} is a {type(value).__name__}; build the history with "
-                             f"History.from_arrays, which takes lists")
+            raise ValueError(
+                f"observation field {name} is a {type(value).__name__}; build the history with "
+                f"History.from_arrays, which takes lists"
+            )
         shape = tuple(np.shape(value))
         if len(shape) != ndim or shape[-1] != want:
-            raise ValueError(f"observation field {name} has shape {shape}; expected "
-                             f"{'(3,)' if name == 'car' else f'(N, {want})'}")
+            raise ValueError(
+                f"observation field {name} has shape {shape}; expected {'(3,)' if name == 'car' else f'(N, {want})'}"
+            )
         if isinstance(value, jax.Array):
             continue
         if not (isinstance(value, np.ndarray) and value.dtype.kind == "f"):
@@ -57,8 +63,10 @@ def check_history(history: History) -> None:
             raise ValueError(f"observation field {name} holds NaN or inf")
     rows, controls = np.shape(history.block_rel)[0], np.shape(history.control)[0]
     if rows < 1 or controls != rows:
-        raise ValueError(f"observation has {rows} pose rows and {controls} control rows; expected the same "
-                         f"number, at least one (History.from_arrays pads them)")
+        raise ValueError(
+            f"observation has {rows} pose rows and {controls} control rows; expected the same "
+            f"number, at least one (History.from_arrays pads them)"
+        )
     length = history.length
     if not isinstance(length, (jax.Array, jax.core.Tracer)):
         value = np.asarray(length)
@@ -66,8 +74,10 @@ def check_history(history: History) -> None:
             raise ValueError(f"observation length={length!r} must be a whole number of valid rows")
         n = int(value)
         if not 1 <= n <= rows:
-            raise ValueError(f"observation length={n} must count the valid rows, 1 to {rows}: a history "
-                             f"without a current pose cannot be controlled")
+            raise ValueError(
+                f"observation length={n} must count the valid rows, 1 to {rows}: a history "
+                f"without a current pose cannot be controlled"
+            )
 
 
 def check_not_consumed(state) -> None:
@@ -75,9 +85,11 @@ def check_not_consumed(state) -> None:
     to an earlier step (``donate_state``)."""
     for leaf in jax.tree_util.tree_leaves(state):
         if isinstance(leaf, jax.Array) and not isinstance(leaf, jax.core.Tracer) and leaf.is_deleted():
-            raise ValueError("this MPCState was consumed by an earlier mpc.step (mpc.donate_state=true reuses its "
-                             "buffers): pass the state that step returned, or set mpc.donate_state=false to keep "
-                             "every state usable")
+            raise ValueError(
+                "this MPCState was consumed by an earlier mpc.step (mpc.donate_state=true reuses its "
+                "buffers): pass the state that step returned, or set mpc.donate_state=false to keep "
+                "every state usable"
+            )
 
 
 def check_reference(reference: Reference) -> None:
@@ -86,16 +98,22 @@ def check_reference(reference: Reference) -> None:
     length. Its values are read from the device, so :meth:`MPC.step` checks each new Reference once."""
     shape, s_shape = tuple(np.shape(reference.points)), tuple(np.shape(reference.s))
     if len(shape) != 2 or shape[1] != 3 or shape[0] < 2:
-        raise ValueError(f"reference points have shape {shape}; expected (M, 3) with at least two points "
-                         f"(Reference.from_points builds them)")
+        raise ValueError(
+            f"reference points have shape {shape}; expected (M, 3) with at least two points "
+            f"(Reference.from_points builds them)"
+        )
     if s_shape != shape[:1] or np.shape(reference.length) != ():
-        raise ValueError(f"reference arc lengths have shape {s_shape} and its length {np.shape(reference.length)}; "
-                         f"expected ({shape[0]},) and ()")
+        raise ValueError(
+            f"reference arc lengths have shape {s_shape} and its length {np.shape(reference.length)}; "
+            f"expected ({shape[0]},) and ()"
+        )
     if any(isinstance(v, jax.core.Tracer) for v in (reference.points, reference.s, reference.length)):
         return
     points, s, length = (np.asarray(v, np.float64) for v in (reference.points, reference.s, reference.length))
     if not (np.isfinite(points).all() and np.isfinite(s).all() and np.isfinite(length)):
         raise ValueError("reference holds NaN or inf")
     if not length > 0 or np.any(np.diff(s) <= 0):
-        raise ValueError(f"reference has length {float(length):g} m and arc lengths that do not increase: "
-                         f"it must be a path of positive length (Reference.from_points builds one)")
+        raise ValueError(
+            f"reference has length {float(length):g} m and arc lengths that do not increase: "
+            f"it must be a path of positive length (Reference.from_points builds one)"
+        )

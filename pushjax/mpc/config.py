@@ -11,7 +11,6 @@ the common fields (:meth:`pushjax.mpc.schemes.Scheme.check`).
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax.mpc import schemes
@@ -26,8 +25,11 @@ class CostConfig(Validated):
 
     lookahead: float = param(0.6, lo=0.0, hi=10.0, doc="m")
     reference_mode: str = param("timed", choices=("lookahead", "timed"), doc="lookahead: the thesis' single waypoint")
-    extend_reference: bool = param(True, doc="waypoints past the path's end continue along the goal's "
-                                   "heading (False: they stop at the goal, as in the thesis)")
+    extend_reference: bool = param(
+        True,
+        doc="waypoints past the path's end continue along the goal's "
+        "heading (False: they stop at the goal, as in the thesis)",
+    )
     q_x: float = param(1.0, lo=0.0, doc="weight of |x error| (m) of the block against its reference")
     q_y: float = param(1.0, lo=0.0, doc="weight of |y error| (m)")
     q_theta: float = param(0.0, lo=0.0, doc="weight of |heading error| (rad)")
@@ -41,18 +43,31 @@ class CostConfig(Validated):
 class MPCConfig(Validated):
     """Controller settings; defaults follow the original work's controller where it had one."""
 
-    scheme: str = param("mppi", doc="how candidates are chosen: a scheme of pushjax.mpc.schemes "
-                                     "(lattice, mppi, cem), set up by its own section below")
+    scheme: str = param(
+        "mppi",
+        doc="how candidates are chosen: a scheme of pushjax.mpc.schemes "
+        "(lattice, mppi, cem), set up by its own section below",
+    )
     samples: int = param(1024, lo=1, hi=1 << 20, doc="K for mppi and cem (lattice: the library size)")
     horizon: int = param(12, lo=1, hi=1000, doc="H, horizon steps")
-    step_dt: float = param(0.12, lo=1e-3, hi=2.0, doc="s per horizon step, a whole number of model steps (original: 0.125)")
-    control_dt: float = param(0.02, lo=1e-3, hi=2.0, doc="s between calls (warm starts shift by this); in a closed "
-                              "loop a whole multiple of sim.control_dt holds each command that long")
+    step_dt: float = param(
+        0.12, lo=1e-3, hi=2.0, doc="s per horizon step, a whole number of model steps (original: 0.125)"
+    )
+    control_dt: float = param(
+        0.02,
+        lo=1e-3,
+        hi=2.0,
+        doc="s between calls (warm starts shift by this); in a closed "
+        "loop a whole multiple of sim.control_dt holds each command that long",
+    )
     speed: float = param(0.5, lo=0.0, hi=10.0, doc="nominal speed, m/s (lattice: the speed of every sequence)")
     speed_min: float = param(0.0, lo=-10.0, hi=10.0, doc="m/s")
     speed_max: float = param(1.0, lo=0.0, hi=10.0, doc="m/s")
-    steer_set: str = param("car", choices=("car", "ellipsoid", "stable"),
-                           doc="steering bounds: the car's limit, or the stable push set of the mechanics")
+    steer_set: str = param(
+        "car",
+        choices=("car", "ellipsoid", "stable"),
+        doc="steering bounds: the car's limit, or the stable push set of the mechanics",
+    )
     max_steer: float = param(0.38, lo=0.0, hi=1.2, lo_open=True, doc="rad, for steer_set='car'")
     seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits: larger seeds would collide)")
     cost: CostConfig = param(CostConfig())
@@ -60,46 +75,86 @@ class MPCConfig(Validated):
     mppi: MPPIConfig = param(MPPIConfig())
     cem: CEMConfig = param(CEMConfig())
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
-    fused_kernel: str = param("auto", choices=("auto", "off", "bf16", "tf32", "ieee"),
-                              doc="fused evaluators (pushjax.mpc.evaluators). auto: on a GPU the stable model's "
-                                  "rollouts and cost run as one exact float32 kernel, the LSTM stays on XLA; on a "
-                                  "CPU the stable model's run as one XLA loop over the horizon. bf16, tf32, "
-                                  "ieee: the LSTM's rollout kernel in that precision too (H100: bf16 halves its "
-                                  "time; tf32 and ieee are slower than XLA). off: vectorised XLA only. Off GPUs "
-                                  "explicit modes run the kernels in Pallas' interpreter (slow, for tests)")
-    command_on_host: bool = param(False, doc="the step writes the command (2,) into pinned host memory, so reading it "
-                                              "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)")
-    donate_state: bool = param(True, doc="the step reuses the buffers of the state passed in for the state it "
-                                          "returns, so the state passed in is consumed: keep using the returned "
-                                          "one (a consumed state gets a clear error). On a GPU this saves re-pointing "
-                                          "the step's CUDA graph at new buffers every call; false keeps every state "
-                                          "usable")
-    pinned_observation: bool = param(False, doc="a host (NumPy) history is put in pinned host memory and copied to "
-                                               "the device inside the step, instead of by a transfer call of its own "
-                                               "(where the device offers pinned host memory)")
-    stream_history: bool = param(False, doc="carry the model's encoded history between calls and feed only the "
-                                             "newest row (LSTM: one cell per call, not the window; each call "
-                                             "must see the history one control period after the last)")
-    oracle_timestep: Optional[float] = param(None, lo=1e-5, hi=0.05,
-                                             doc="physics step (s) of the MJX controller's own rollouts; None: the "
-                                                 "scene's. Coarser steps trade the oracle's accuracy for speed "
-                                                 "(sim.control_dt must be a whole multiple of it)")
+    fused_kernel: str = param(
+        "auto",
+        choices=("auto", "off", "bf16", "tf32", "ieee"),
+        doc="fused evaluators (pushjax.mpc.evaluators). auto: on a GPU the stable model's "
+        "rollouts and cost run as one exact float32 kernel, the LSTM stays on XLA; on a "
+        "CPU the stable model's run as one XLA loop over the horizon. bf16, tf32, "
+        "ieee: the LSTM's rollout kernel in that precision too (H100: bf16 halves its "
+        "time; tf32 and ieee are slower than XLA). off: vectorised XLA only. Off GPUs "
+        "explicit modes run the kernels in Pallas' interpreter (slow, for tests)",
+    )
+    command_on_host: bool = param(
+        False,
+        doc="the step writes the command (2,) into pinned host memory, so reading it "
+        "on the host is cheap (H100: 0.13 ms against 0.8 ms from device memory)",
+    )
+    donate_state: bool = param(
+        True,
+        doc="the step reuses the buffers of the state passed in for the state it "
+        "returns, so the state passed in is consumed: keep using the returned "
+        "one (a consumed state gets a clear error). On a GPU this saves re-pointing "
+        "the step's CUDA graph at new buffers every call; false keeps every state "
+        "usable",
+    )
+    pinned_observation: bool = param(
+        False,
+        doc="a host (NumPy) history is put in pinned host memory and copied to "
+        "the device inside the step, instead of by a transfer call of its own "
+        "(where the device offers pinned host memory)",
+    )
+    stream_history: bool = param(
+        False,
+        doc="carry the model's encoded history between calls and feed only the "
+        "newest row (LSTM: one cell per call, not the window; each call "
+        "must see the history one control period after the last)",
+    )
+    oracle_timestep: float | None = param(
+        None,
+        lo=1e-5,
+        hi=0.05,
+        doc="physics step (s) of the MJX controller's own rollouts; None: the "
+        "scene's. Coarser steps trade the oracle's accuracy for speed "
+        "(sim.control_dt must be a whole multiple of it)",
+    )
 
     # Fields of the flat config before its sections: an old name gets an error naming the new one.
-    _moved = {**{f: f"cost.{f}" for f in ("lookahead", "reference_mode", "extend_reference", "q_x", "q_y", "q_theta",
-                                          "w_slide", "w_terminal", "w_smooth", "w_obstacle")},
-              "temperature": "mppi.temperature", "speed_std": "mppi.speed_std (or cem.speed_std)",
-              "steer_std": "mppi.steer_std (or cem.steer_std)", "cem_iterations": "cem.iterations",
-              "cem_elites": "cem.elites", "steer_levels": "lattice.steer_levels", "lattice_blocks": "lattice.blocks",
-              "lattice_keep": "lattice.keep"}
+    _moved = {
+        **{
+            f: f"cost.{f}"
+            for f in (
+                "lookahead",
+                "reference_mode",
+                "extend_reference",
+                "q_x",
+                "q_y",
+                "q_theta",
+                "w_slide",
+                "w_terminal",
+                "w_smooth",
+                "w_obstacle",
+            )
+        },
+        "temperature": "mppi.temperature",
+        "speed_std": "mppi.speed_std (or cem.speed_std)",
+        "steer_std": "mppi.steer_std (or cem.steer_std)",
+        "cem_iterations": "cem.iterations",
+        "cem_elites": "cem.elites",
+        "steer_levels": "lattice.steer_levels",
+        "lattice_blocks": "lattice.blocks",
+        "lattice_keep": "lattice.keep",
+    }
 
     def _check(self):
         if self.scheme not in schemes.names():
-            raise ConfigError(f"scheme={self.scheme!r} is not allowed; expected one of "
-                              + ", ".join(repr(n) for n in schemes.names()))
+            raise ConfigError(
+                f"scheme={self.scheme!r} is not allowed; expected one of " + ", ".join(repr(n) for n in schemes.names())
+            )
         if self.speed_min > self.speed_max:
             raise ConfigError(f"speed_min={self.speed_min} exceeds speed_max={self.speed_max}")
         if not self.speed_min <= self.speed <= self.speed_max:
-            raise ConfigError(f"speed={self.speed} must lie in [speed_min, speed_max] = "
-                              f"[{self.speed_min}, {self.speed_max}]")
+            raise ConfigError(
+                f"speed={self.speed} must lie in [speed_min, speed_max] = [{self.speed_min}, {self.speed_max}]"
+            )
         schemes.get(self.scheme).check(self)

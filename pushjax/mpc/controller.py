@@ -15,7 +15,7 @@ finite rollout the command is a stop (``info.stopped``).
 from __future__ import annotations
 
 import warnings
-from typing import Any, Optional
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -38,8 +38,8 @@ from pushjax.sim.scene import SceneConfig
 class MPCState(struct.PyTreeNode):
     """What the controller carries between calls."""
 
-    nominal: jax.Array   # (H, 2) warm-start plan: speed m/s, steer rad per horizon step
-    key: jax.Array       # PRNG key
+    nominal: jax.Array  # (H, 2) warm-start plan: speed m/s, steer rad per horizon step
+    key: jax.Array  # PRNG key
     progress: jax.Array  # () m along the reference reached so far (never decreases)
     model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
     # The MPC that made this state (static: part of the tree's structure, so never traced), for step().
@@ -49,27 +49,31 @@ class MPCState(struct.PyTreeNode):
 class MPCInfo(struct.PyTreeNode):
     """What one step found, beside its command."""
 
-    best_cost: jax.Array       # ()
-    num_valid: jax.Array       # () candidates with finite cost (cem: of the final mean and warm start)
-    stopped: jax.Array         # () bool: no finite rollout, so the command is a stop
-    waypoint: jax.Array        # (3,) first horizon step's reference pose
+    best_cost: jax.Array  # ()
+    num_valid: jax.Array  # () candidates with finite cost (cem: of the final mean and warm start)
+    stopped: jax.Array  # () bool: no finite rollout, so the command is a stop
+    waypoint: jax.Array  # (3,) first horizon step's reference pose
     predicted_block: jax.Array  # (H, 3) best candidate's block poses in the world
-    predicted_car: jax.Array   # (H, 3) best candidate's car poses
-    plan: jax.Array            # (H, 2) the plan sent: best (lattice; cem: the better of the final mean
+    predicted_car: jax.Array  # (H, 3) best candidate's car poses
+    plan: jax.Array  # (H, 2) the plan sent: best (lattice; cem: the better of the final mean
     #                            and the warm start) or MPPI-weighted control sequence
-    progress: jax.Array        # () m along the reference
+    progress: jax.Array  # () m along the reference
 
 
-def steer_bounds(config: MPCConfig, scene: Optional[SceneConfig] = None) -> tuple[float, float]:
+def steer_bounds(config: MPCConfig, scene: SceneConfig | None = None) -> tuple[float, float]:
     """(min, max) steering in rad: ``max_steer``, capped by ``scene``'s car limit where a scene is
     given (planning beyond what the car can steer wastes candidates), or the stable push set."""
     if config.steer_set == "car":
         lim = config.max_steer if scene is None else min(config.max_steer, scene.car.max_steer)
         return -lim, lim
     scene = scene or SceneConfig()
-    out = mechanics.stable_push_set(scene.friction_block_bumper, scene.block_side,
-                                    scene.car.rear_to_origin + scene.bumper_offset, scene.car.wheelbase,
-                                    bumper_length=scene.bumper_length)[config.steer_set]
+    out = mechanics.stable_push_set(
+        scene.friction_block_bumper,
+        scene.block_side,
+        scene.car.rear_to_origin + scene.bumper_offset,
+        scene.car.wheelbase,
+        bumper_length=scene.bumper_length,
+    )[config.steer_set]
     lo, hi = float(out["delta_min"]), float(out["delta_max"])
     lim = scene.car.max_steer
     return max(lo, -lim), min(hi, lim)
@@ -84,12 +88,17 @@ class MPC:
     ``scheme`` and ``evaluator`` say how its steps choose and score candidates.
     """
 
-    def __init__(self, config: MPCConfig, model: PushModel, params: Any = None, scene=None,
-                 obstacles: Optional[ObstacleMap] = None):
+    def __init__(
+        self,
+        config: MPCConfig,
+        model: PushModel,
+        params: Any = None,
+        scene=None,
+        obstacles: ObstacleMap | None = None,
+    ):
         repeat = whole_ratio(config.step_dt, model.dt)
         if repeat is None:
-            raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's "
-                              f"dt={model.dt} s")
+            raise ConfigError(f"mpc.step_dt={config.step_dt} must be a whole multiple of the model's dt={model.dt} s")
         self.config, self.model = config, model
         check_model_params(model, params)
         self.params = self.prepare_params(params)
@@ -112,7 +121,7 @@ class MPC:
         self._checked_reference = None  # the last Reference that check_reference passed
 
     @property
-    def library(self) -> Optional[jax.Array]:
+    def library(self) -> jax.Array | None:
         """The lattice scheme's fixed library ``(K - 1, H, 2)``; None for the sampling schemes."""
         return getattr(self.scheme, "library", None)
 
@@ -144,8 +153,7 @@ class MPC:
         self._observation_sharding = shardings if self.config.pinned_observation and shardings else None
         if self._single_device_host_output and shardings is not None:
             on_dev, on_host = shardings
-            return jax.jit(self._step_packed_impl, donate_argnums=self._donate,
-                           out_shardings=(on_host, on_dev, on_dev))
+            return jax.jit(self._step_packed_impl, donate_argnums=self._donate, out_shardings=(on_host, on_dev, on_dev))
         return jax.jit(self._step_packed_impl, donate_argnums=self._donate)
 
     def prepare_params(self, params):
@@ -155,7 +163,7 @@ class MPC:
             return params
         return self.model.fused_params(params, mode)
 
-    def init(self, key: Optional[jax.Array] = None, history: Optional[History] = None, params=None) -> MPCState:
+    def init(self, key: jax.Array | None = None, history: History | None = None, params=None) -> MPCState:
         """A fresh state. When streaming, ``history`` (the first call's) encodes the carry now, so
         every call, the first included, runs the same program (as in a scan); without it the
         first call encodes its whole window and later calls compile once more."""
@@ -164,12 +172,15 @@ class MPC:
         key = jax.random.PRNGKey(c.seed) if key is None else key
         carry = None
         if self.streaming and history is not None:
-            prev = history.replace(block_rel=jnp.roll(jnp.asarray(history.block_rel), 1, axis=0),
-                                   control=jnp.roll(jnp.asarray(history.control), 1, axis=0),
-                                   length=jnp.maximum(jnp.asarray(history.length) - 1, 1))
+            prev = history.replace(
+                block_rel=jnp.roll(jnp.asarray(history.block_rel), 1, axis=0),
+                control=jnp.roll(jnp.asarray(history.control), 1, axis=0),
+                length=jnp.maximum(jnp.asarray(history.length) - 1, 1),
+            )
             carry = self.model.init(self.params if params is None else params, prev)
-        state = MPCState(nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry,
-                         controller=self)
+        state = MPCState(
+            nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry, controller=self
+        )
         if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
             state = jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), state)
         if self._single_device_host_output or self._observation_sharding is not None:
@@ -213,7 +224,9 @@ class MPC:
         car_pose = history.car
         block_now = se2.compose(car_pose, history.current)
         s_near = reference.nearest(block_now[:2], state.progress - 0.25, state.progress + 1.0)
-        progress = jnp.where(jnp.isfinite(s_near), jnp.maximum(state.progress, s_near), state.progress)  # NaN pose: stay
+        progress = jnp.where(
+            jnp.isfinite(s_near), jnp.maximum(state.progress, s_near), state.progress
+        )  # NaN pose: stay
         ref = self.waypoints(reference, progress)
         if self.streaming and state.model_carry is not None:
             carry = self.model.advance(params, state.model_carry, history)
@@ -228,10 +241,26 @@ class MPC:
         command = plan[0]
         nominal = jnp.where(stopped, jnp.tile(jnp.array([c.speed, 0.0]), (c.horizon, 1)), self.shift(plan))
         car_best, block_best = pick(best)
-        info = MPCInfo(best_cost=costs[best], num_valid=num_valid, stopped=stopped, waypoint=ref[0],
-                       predicted_block=block_best, predicted_car=car_best, plan=plan, progress=progress)
-        return command, state.replace(nominal=nominal.astype(jnp.float32), key=key, progress=progress,
-                                      model_carry=carry if self.streaming else None), info
+        info = MPCInfo(
+            best_cost=costs[best],
+            num_valid=num_valid,
+            stopped=stopped,
+            waypoint=ref[0],
+            predicted_block=block_best,
+            predicted_car=car_best,
+            plan=plan,
+            progress=progress,
+        )
+        return (
+            command,
+            state.replace(
+                nominal=nominal.astype(jnp.float32),
+                key=key,
+                progress=progress,
+                model_carry=carry if self.streaming else None,
+            ),
+            info,
+        )
 
     def step(self, state: MPCState, history: History, reference: Reference, params=None):
         """One control step: ``(command (2,) = (speed m/s, steer rad), new state, info)``. With
@@ -240,21 +269,26 @@ class MPC:
         if self.config.donate_state:
             check_not_consumed(state)
         if np.shape(state.nominal) != (self.config.horizon, 2):
-            raise ValueError(f"state plans {np.shape(state.nominal)[0]} steps but this MPC's horizon is "
-                             f"{self.config.horizon}: pass the state this MPC's init() made")
+            raise ValueError(
+                f"state plans {np.shape(state.nominal)[0]} steps but this MPC's horizon is "
+                f"{self.config.horizon}: pass the state this MPC's init() made"
+            )
         rows = np.shape(history.block_rel)[0]
         if rows != max(1, self.model.history_size):
-            raise ValueError(f"observation has {rows} rows; the {self.model.name} model reads "
-                             f"{max(1, self.model.history_size)} (History.from_arrays(..., size="
-                             f"model.history_size) pads or trims to that)")
+            raise ValueError(
+                f"observation has {rows} rows; the {self.model.name} model reads "
+                f"{max(1, self.model.history_size)} (History.from_arrays(..., size="
+                f"model.history_size) pads or trims to that)"
+            )
         if not isinstance(reference, Reference):
             reference = Reference.from_points(reference)
         elif reference is not self._checked_reference:  # reads the device once per new Reference
             check_reference(reference)
             self._checked_reference = reference
         params = self.params if params is None else self.prepare_params(params)
-        if history.sim_state is None and all(isinstance(getattr(history, f), np.ndarray)
-                                             for f in ("block_rel", "control", "length", "car")):
+        if history.sim_state is None and all(
+            isinstance(getattr(history, f), np.ndarray) for f in ("block_rel", "control", "length", "car")
+        ):
             # A history from the host travels as one buffer: one transfer instead of four.
             packed = pack_history(history)
             if self._observation_sharding is not None:
@@ -271,8 +305,11 @@ class MPC:
         try:
             out = self._step_packed(params, state, packed, reference)
         except Exception as e:  # noqa: BLE001  (any compile refusal of the memory kind)
-            warnings.warn(f"mpc.command_on_host / mpc.pinned_observation: this backend refused pinned host memory "
-                          f"({type(e).__name__}: {str(e)[:200]}); the step uses device memory only", stacklevel=3)
+            warnings.warn(
+                f"mpc.command_on_host / mpc.pinned_observation: this backend refused pinned host memory "
+                f"({type(e).__name__}: {str(e)[:200]}); the step uses device memory only",
+                stacklevel=3,
+            )
             self._observation_sharding = None
             self._step_packed = jax.jit(self._step_packed_impl, donate_argnums=self._donate)
             out = self._step_packed(params, state, np.asarray(packed), reference)
@@ -285,9 +322,16 @@ class MPC:
         return self._step_impl(params, state, unpack_history(packed), reference)
 
 
-def init(config: MPCConfig, model: PushModel, params: Any = None, scene=None,
-         obstacles: Optional[ObstacleMap] = None, *, key: Optional[jax.Array] = None,
-         history: Optional[History] = None) -> MPCState:
+def init(
+    config: MPCConfig,
+    model: PushModel,
+    params: Any = None,
+    scene=None,
+    obstacles: ObstacleMap | None = None,
+    *,
+    key: jax.Array | None = None,
+    history: History | None = None,
+) -> MPCState:
     """Functional form of ``MPC(config, model, params, scene, obstacles).init(key, history)``: the first
     state of a new controller, which the state carries (``state.controller``) for :func:`step`. Build
     it once: each call compiles a new controller; its steps never recompile."""
@@ -298,6 +342,8 @@ def step(state: MPCState, observation: History, reference, params=None):
     """Functional form of ``state.controller.step(state, observation, reference)``: ``(command (2,) =
     (speed m/s, steer rad), new state, info)``; ``reference`` is a :class:`Reference` or path points."""
     if not isinstance(state, MPCState) or not isinstance(state.controller, MPC):
-        raise ValueError("pushjax.mpc.step needs a state made by pushjax.mpc.init or MPC.init (and then "
-                         "returned by step), which carries its controller")
+        raise ValueError(
+            "pushjax.mpc.step needs a state made by pushjax.mpc.init or MPC.init (and then "
+            "returned by step), which carries its controller"
+        )
     return state.controller.step(state, observation, reference, params)

@@ -37,7 +37,7 @@ class CostTerms:
     w_smooth: float = 0.0
 
     @classmethod
-    def from_config(cls, cost) -> "CostTerms":
+    def from_config(cls, cost) -> CostTerms:
         """The weights of a :class:`~pushjax.mpc.CostConfig`."""
         return cls(**{f.name: getattr(cost, f.name) for f in dataclasses.fields(cls)})
 
@@ -71,8 +71,17 @@ def trajectory_cost(terms: CostTerms, block, rel, controls, ref):
     steer = controls[..., 1]
     prev = jnp.concatenate([steer[..., :1], steer[..., :-1]], axis=-1)
     first = jnp.arange(steer.shape[-1]) == 0
-    stage, track = stage_cost(terms, block[..., 0], block[..., 1], block[..., 2], rel[..., 1],
-                              (ref[:, 0], ref[:, 1], ref[:, 2]), steer, prev, first)
+    stage, track = stage_cost(
+        terms,
+        block[..., 0],
+        block[..., 1],
+        block[..., 2],
+        rel[..., 1],
+        (ref[:, 0], ref[:, 1], ref[:, 2]),
+        steer,
+        prev,
+        first,
+    )
     return total_cost(terms, jnp.sum(stage, axis=-1), track[..., -1])
 
 
@@ -86,10 +95,13 @@ class ObstacleMap(struct.PyTreeNode):
     resolution: jax.Array
 
     @classmethod
-    def from_grid(cls, grid) -> "ObstacleMap":
+    def from_grid(cls, grid) -> ObstacleMap:
         """From a :class:`pushjax.planning.occupancy.OccupancyMap`."""
-        return cls(occupied=jnp.asarray(grid.occupied, jnp.float32), origin=jnp.asarray(grid.origin, jnp.float32),
-                   resolution=jnp.asarray(grid.resolution, jnp.float32))
+        return cls(
+            occupied=jnp.asarray(grid.occupied, jnp.float32),
+            origin=jnp.asarray(grid.origin, jnp.float32),
+            resolution=jnp.asarray(grid.resolution, jnp.float32),
+        )
 
     def lookup(self, xy):
         """1.0 where points ``xy (..., 2)`` fall in an occupied cell, else 0.0."""

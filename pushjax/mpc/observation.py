@@ -27,14 +27,22 @@ def pinned_host_shardings():
 
 def pack_history(history: History) -> np.ndarray:
     """A host-side History of N rows as one float32 vector ``(5 N + 4,)``: rows, controls, car, length."""
-    return np.concatenate([np.asarray(history.block_rel, np.float32).ravel(),
-                           np.asarray(history.control, np.float32).ravel(),
-                           np.asarray(history.car, np.float32).ravel(),
-                           np.asarray(history.length, np.float32).reshape(1)])
+    return np.concatenate(
+        [
+            np.asarray(history.block_rel, np.float32).ravel(),
+            np.asarray(history.control, np.float32).ravel(),
+            np.asarray(history.car, np.float32).ravel(),
+            np.asarray(history.length, np.float32).reshape(1),
+        ]
+    )
 
 
 def unpack_history(packed) -> History:
     """Inverse of :func:`pack_history` (traceable: N follows from the static size)."""
     n = (packed.shape[0] - 4) // 5
-    return History(block_rel=packed[:3 * n].reshape(n, 3), control=packed[3 * n:5 * n].reshape(n, 2),
-                   car=packed[5 * n:5 * n + 3], length=packed[-1].astype(jnp.int32))
+    return History(
+        block_rel=packed[: 3 * n].reshape(n, 3),
+        control=packed[3 * n : 5 * n].reshape(n, 2),
+        car=packed[5 * n : 5 * n + 3],
+        length=packed[-1].astype(jnp.int32),
+    )

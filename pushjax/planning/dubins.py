@@ -62,8 +62,9 @@ def arc_step(pose, kappa: float, length: float):
     if abs(kappa) < 1e-12:
         return np.array([x + length * math.cos(th), y + length * math.sin(th), th])
     dth = kappa * length
-    return np.array([x + (math.sin(th + dth) - math.sin(th)) / kappa,
-                     y - (math.cos(th + dth) - math.cos(th)) / kappa, th + dth])
+    return np.array(
+        [x + (math.sin(th + dth) - math.sin(th)) / kappa, y - (math.cos(th + dth) - math.cos(th)) / kappa, th + dth]
+    )
 
 
 def sample(start, segments, spacing: float) -> np.ndarray:

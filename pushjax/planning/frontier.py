@@ -56,9 +56,18 @@ def lattice_key(lat) -> tuple:
     """Everything the compiled queries and the heuristic table depend on: planners with equal keys
     share them (compiled once per process, not once per planner)."""
     swept = tuple(tuple(map(tuple, c.tolist())) for c in lat.swept)
-    return (lat.prims.num_headings, lat.prims.resolution, lat.shape, tuple(lat.start.tolist()),
-            tuple(lat.end.tolist()), tuple(lat.dx.tolist()), tuple(lat.dy.tolist()), tuple(lat.cost.tolist()),
-            swept, lat.min_cost_per_m)
+    return (
+        lat.prims.num_headings,
+        lat.prims.resolution,
+        lat.shape,
+        tuple(lat.start.tolist()),
+        tuple(lat.end.tolist()),
+        tuple(lat.dx.tolist()),
+        tuple(lat.dy.tolist()),
+        tuple(lat.cost.tolist()),
+        swept,
+        lat.min_cost_per_m,
+    )
 
 
 def cached(kind, lat, *params, build):
@@ -77,8 +86,13 @@ def _cumsum(x):
 
 def cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Array:
     """The table of :func:`build_cost_to_go_table`, computed once per lattice and goal radius."""
-    return cached("table", lat, float(radius_cells), int(max_sweeps),
-                  build=lambda: build_cost_to_go_table(lat, radius_cells, max_sweeps))
+    return cached(
+        "table",
+        lat,
+        float(radius_cells),
+        int(max_sweeps),
+        build=lambda: build_cost_to_go_table(lat, radius_cells, max_sweeps),
+    )
 
 
 def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> jax.Array:
@@ -95,11 +109,12 @@ def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> ja
     h, w = lat.shape
     bh, bw = 2 * h - 1, 2 * w - 1
     m = int(max(np.abs(lat.dx).max(), np.abs(lat.dy).max()))
-    jj, ii = np.mgrid[-(h - 1): h, -(w - 1): w]
+    jj, ii = np.mgrid[-(h - 1) : h, -(w - 1) : w]
     dist = np.hypot(ii, jj)
     goal = dist <= radius_cells
-    euclid = np.minimum(np.floor(np.maximum(dist - radius_cells, 0.0) * lat.prims.resolution * lat.min_cost_per_m
-                                 * (1 - 1e-9)), INF).astype(np.int32)
+    euclid = np.minimum(
+        np.floor(np.maximum(dist - radius_cells, 0.0) * lat.prims.resolution * lat.min_cost_per_m * (1 - 1e-9)), INF
+    ).astype(np.int32)
     euclid[goal] = 0
     # start cells of each primitive whose swept cells stay inside the box, per (heading, slot)
     tab = Tables(lat)
@@ -109,9 +124,16 @@ def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> ja
             if k < 0:
                 continue
             cells = lat.swept[k]
-            rows[b, slot] = (lat.end[k], lat.dy[k], lat.dx[k], lat.cost[k],
-                             max(0, -cells[:, 2].min()), bh - max(0, cells[:, 2].max()),
-                             max(0, -cells[:, 1].min()), bw - max(0, cells[:, 1].max()))
+            rows[b, slot] = (
+                lat.end[k],
+                lat.dy[k],
+                lat.dx[k],
+                lat.cost[k],
+                max(0, -cells[:, 2].min()),
+                bh - max(0, cells[:, 2].max()),
+                max(0, -cells[:, 1].min()),
+                bw - max(0, cells[:, 1].max()),
+            )
     rows_dev = jnp.asarray(rows)
     goal_dev = jnp.asarray(goal)
     jj = lax.broadcasted_iota(jnp.int32, (bh, bw), 0)
@@ -140,8 +162,9 @@ def build_cost_to_go_table(lat, radius_cells: float, max_sweeps: int = 40) -> ja
             new = sweep(t)
             return new, jnp.any(new != t), it + 1
 
-        t, _, _ = lax.while_loop(lambda s: s[1] & (s[2] < max_sweeps), body,
-                                 (t0, jnp.asarray(True), jnp.asarray(0, jnp.int32)))
+        t, _, _ = lax.while_loop(
+            lambda s: s[1] & (s[2] < max_sweeps), body, (t0, jnp.asarray(True), jnp.asarray(0, jnp.int32))
+        )
         return t
 
     return build(jnp.asarray(np.broadcast_to(euclid, (n, bh, bw)).copy()))
@@ -161,8 +184,8 @@ class Tables:
         self.out_k = np.full((n, self.S), -1, np.int64)
         self.in_k = np.full((n, self.R), -1, np.int64)
         for b in range(n):
-            self.out_k[b, :len(outs[b])] = outs[b]
-            self.in_k[b, :len(ins[b])] = ins[b]
+            self.out_k[b, : len(outs[b])] = outs[b]
+            self.in_k[b, : len(ins[b])] = ins[b]
         # flat index change of each primitive (start state -> end state); never wraps for a move that
         # starts and ends inside the map
         self.offset = ((lat.end - lat.start) * hw + lat.dy * w + lat.dx).astype(np.int64)
@@ -181,7 +204,7 @@ class Tables:
                 dx, dy = int(lat.dx[k]), int(lat.dy[k])
                 j0, j1, i0, i1 = max(0, -dy), min(h, h - dy), max(0, -dx), min(w, w - dx)
                 if j0 < j1 and i0 < i1:
-                    out[b, j0:j1, i0:i1, s] = costs[k, j0 + dy: j1 + dy, i0 + dx: i1 + dx]
+                    out[b, j0:j1, i0:i1, s] = costs[k, j0 + dy : j1 + dy, i0 + dx : i1 + dx]
         return out.reshape(n * h * w, self.S)
 
 
@@ -190,12 +213,27 @@ def _unpack(q, n, h, w, r):
     return q[0], q[1], q[2], q[3], q[4], win
 
 
-def make_frontier_query(lat, tables: Tables, r: int, batch: int = 128, capacity: int = 65536,
-                        window: int | None = None, max_steps: int = 4096):
+def make_frontier_query(
+    lat,
+    tables: Tables,
+    r: int,
+    batch: int = 128,
+    capacity: int = 65536,
+    window: int | None = None,
+    max_steps: int = 4096,
+):
     """``query(start_costs (N, S), table, q) -> answer``, jitted (see the module docstring); one per
     lattice and parameters in this process."""
-    return cached("frontier", lat, r, batch, capacity, window, max_steps,
-                  build=lambda: _frontier_query(lat, tables, r, batch, capacity, window, max_steps))
+    return cached(
+        "frontier",
+        lat,
+        r,
+        batch,
+        capacity,
+        window,
+        max_steps,
+        build=lambda: _frontier_query(lat, tables, r, batch, capacity, window, max_steps),
+    )
 
 
 def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
@@ -244,8 +282,7 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
             def refill(args):
                 A, cnt_a, Pq, cnt_p, thr, pmin, best, G = args
                 seg = Pq[:, :size]
-                live = ((jnp.arange(size) < cnt_p) & (seg[2] < best)
-                        & ((G[jnp.minimum(seg[0], N)] >> 1) == seg[1]))
+                live = (jnp.arange(size) < cnt_p) & (seg[2] < best) & ((G[jnp.minimum(seg[0], N)] >> 1) == seg[1])
                 f = jnp.where(live, seg[2], INF)
                 thr = jnp.min(f) + window
                 to_a = live & (f < thr)
@@ -254,6 +291,7 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
                 A = A.at[:, jnp.where(to_a, rk[0], C)].set(seg[:2], mode="drop")
                 Pq = Pq.at[:, jnp.where(stay, rk[1], C)].set(seg, mode="drop")
                 return A, rk[0, -1] + 1, Pq, rk[1, -1] + 1, thr, jnp.min(jnp.where(stay, f, INF)), best, G
+
             return refill
 
         sizes = [s for s in (1024, 8192) if s < C] + [C]
@@ -271,7 +309,8 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
             G, stamp, A, cnt_a, Pq, cnt_p, pmin, best, thr, it, flags, prev_t, prev_g, nexp, bstate = st
             G = G.at[prev_t].set(2 * prev_g, mode="drop")  # last iteration's improvements are final now
             A, cnt_a, Pq, cnt_p, thr, pmin, _, _ = lax.cond(
-                cnt_a == 0, refill, lambda a: a, (A, cnt_a, Pq, cnt_p, thr, pmin, best, G))
+                cnt_a == 0, refill, lambda a: a, (A, cnt_a, Pq, cnt_p, thr, pmin, best, G)
+            )
             first = jnp.maximum(cnt_a - K, 0)
             blk = lax.dynamic_slice(A, (0, first), (2, K))
             s, gs = jnp.minimum(blk[0], N - 1), blk[1]
@@ -307,8 +346,23 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
             cnt_p = cnt_p + rk[1, -1] + 1
             flags = flags | jnp.where((cnt_a > C) | (cnt_p > C), FLAG_CAPACITY, 0)
             pmin = jnp.minimum(pmin, jnp.min(jnp.where(to_p, nf, INF)))
-            return (G, stamp, A, cnt_a, Pq, cnt_p, pmin, best, thr, it + 1, flags, prev_t, prev_g,
-                    nexp + jnp.sum(valid), bstate)
+            return (
+                G,
+                stamp,
+                A,
+                cnt_a,
+                Pq,
+                cnt_p,
+                pmin,
+                best,
+                thr,
+                it + 1,
+                flags,
+                prev_t,
+                prev_g,
+                nexp + jnp.sum(valid),
+                bstate,
+            )
 
         zero = jnp.asarray(0, jnp.int32)
         G = jnp.full((N + 1,), 2 * INF, jnp.int32).at[s0].set(0)
@@ -316,9 +370,23 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
         A = jnp.full((2, C), N, jnp.int32).at[:, 0].set(jnp.stack([s0, zero]))
         Pq = jnp.full((3, C), INF, jnp.int32)
         best0 = jnp.where(goal(s0), 0, INF).astype(jnp.int32)
-        st = (G, stamp, A, jnp.asarray(1, jnp.int32), Pq, zero, jnp.asarray(INF, jnp.int32), best0,
-              heur(s0) + window, zero, zero, jnp.full((KS,), N, jnp.int32), jnp.zeros((KS,), jnp.int32),
-              zero, s0)
+        st = (
+            G,
+            stamp,
+            A,
+            jnp.asarray(1, jnp.int32),
+            Pq,
+            zero,
+            jnp.asarray(INF, jnp.int32),
+            best0,
+            heur(s0) + window,
+            zero,
+            zero,
+            jnp.full((KS,), N, jnp.int32),
+            jnp.zeros((KS,), jnp.int32),
+            zero,
+            s0,
+        )
         st = lax.while_loop(cond, body, st)
         stamp, best, iters, flags, nexp, bstate = st[1], st[7], st[9], st[10], st[13], st[14]
         offs = jnp.asarray(offset)
@@ -332,8 +400,7 @@ def _frontier_query(lat, tables, r, batch, capacity, window, max_steps):
             u = stamp[t]
             p = u % P
             bad = u < 0
-            return (jnp.where(bad, t, t - offs[p]), k + 1, ks.at[k].set(p),
-                    jnp.where(bad, FLAG_PATH, 0))
+            return (jnp.where(bad, t, t - offs[p]), k + 1, ks.at[k].set(p), jnp.where(bad, FLAG_PATH, 0))
 
         t_end = jnp.where(best < INF, bstate, s0)
         t, k, ks, fl = lax.while_loop(wcond, wbody, (t_end, zero, jnp.full((L,), -1, jnp.int32), zero))
@@ -363,7 +430,7 @@ def wavefront(lat, costs, s0, goal_mask, heur):
             best = g[b]
             for k in groups[b]:
                 sj, si = m - int(lat.dy[k]), m - int(lat.dx[k])
-                best = jnp.minimum(best, gp[int(lat.start[k]), sj: sj + h, si: si + w] + costs[k])
+                best = jnp.minimum(best, gp[int(lat.start[k]), sj : sj + h, si : si + w] + costs[k])
             rows.append(best)
         return jnp.stack(rows)
 
@@ -397,7 +464,7 @@ def _wavefront_query(lat, tables, r, max_steps):
     def query(costs, table, q):
         b0, j0, i0, gj, gi, win = _unpack(q, n, h, w, r)
         heur = lax.dynamic_slice(table, (0, h - 1 - gj, w - 1 - gi), (n, h, w))
-        mask = lax.dynamic_update_slice(jnp.zeros((h + 2 * r, w + 2 * r), bool), win, (gj, gi))[r: r + h, r: r + w]
+        mask = lax.dynamic_update_slice(jnp.zeros((h + 2 * r, w + 2 * r), bool), win, (gj, gi))[r : r + h, r : r + w]
         g, best, iters = wavefront(lat, costs, (b0, j0, i0), mask, heur)
         flat = jnp.argmin(jnp.where(mask[None], g, INF))
         ik, iok, ist, idx, idy = (jnp.asarray(a) for a in (in_k, in_ok, in_start, in_dx, in_dy))
@@ -415,8 +482,14 @@ def _wavefront_query(lat, tables, r, max_steps):
             match = inside & (c < INF) & (gs + c == g[b, j, i])
             r_ = jnp.argmax(match)
             found = match[r_]
-            return (jnp.where(found, sb[r_], b), jnp.where(found, sj[r_], j), jnp.where(found, si[r_], i),
-                    k + 1, ks.at[k].set(ik[b][r_]), jnp.where(found, 0, FLAG_PATH))
+            return (
+                jnp.where(found, sb[r_], b),
+                jnp.where(found, sj[r_], j),
+                jnp.where(found, si[r_], i),
+                k + 1,
+                ks.at[k].set(ik[b][r_]),
+                jnp.where(found, 0, FLAG_PATH),
+            )
 
         zero = jnp.asarray(0, jnp.int32)
         bg, jg, ig = jnp.unravel_index(flat, (n, h, w))

@@ -3,13 +3,14 @@
 :meth:`Lattice.search` is a dense wavefront: every iteration relaxes all primitives from all states
 at once (``g[end] = min(g[end], g[start] + cost)``, one shifted slice per primitive), inside a
 ``lax.while_loop``. (:mod:`pushjax.planning.frontier` has the planner's queries: an A* over
-fixed-capacity arrays and this wavefront, both with the path read back on the device.) An admissible Euclidean heuristic ``h`` bounds what can still matter: the loop
-stops as soon as no state improved with ``g + h`` below the best goal cost found. Then every state on
-an optimal path is exact (its predecessor would otherwise have improved with ``g + h <= f* < best``),
-so the result is optimal. Costs are integers, as SBPL keeps them: sums are exact, and the path is read
-back by matching ``g[end] == g[start] + cost``. The unit is a micrometre, coarser where a primitive
-costs more than ``MAX_PRIMITIVE_UNITS`` micrometres, so that any plan of up to ~1000 of the dearest
-primitives stays below ``INF`` in int32.
+fixed-capacity arrays and this wavefront, both with the path read back on the device.) An admissible
+Euclidean heuristic ``h`` bounds what can still matter: the loop stops as soon as no state improved
+with ``g + h`` below the best goal cost found. Then every state on an optimal path is exact (its
+predecessor would otherwise have improved with ``g + h <= f* < best``), so the result is optimal.
+Costs are integers, as SBPL keeps them: sums are exact, and the path is read back by matching
+``g[end] == g[start] + cost``. The unit is a micrometre, coarser where a primitive costs more than
+``MAX_PRIMITIVE_UNITS`` micrometres, so that any plan of up to ~1000 of the dearest primitives stays
+below ``INF`` in int32.
 
 Shapes: ``n`` heading bins, map ``(H, W)``, ``P`` primitives. Costs ``(P, H, W)`` int32 are indexed by
 the primitive's end cell (``INF`` where the move is blocked or starts outside the map).
@@ -62,7 +63,7 @@ class Lattice:
     unit: float = COST_UNIT  # m per cost unit
 
     @classmethod
-    def build(cls, prims: PrimitiveSet, shape, rotate_cost_m_per_rad: float = 1.0) -> "Lattice":
+    def build(cls, prims: PrimitiveSet, shape, rotate_cost_m_per_rad: float = 1.0) -> Lattice:
         n, res = prims.num_headings, prims.resolution
         if not prims.primitives:
             raise ValueError("the primitive set is empty")
@@ -78,8 +79,14 @@ class Lattice:
         cost = np.array([math.ceil(c / unit - 1e-6) for c in cost_m], dtype=np.int64)
         swept = []
         for p in prims.primitives:
-            cells = np.stack([np.mod(np.round(p.poses[:, 2] / step), n),
-                              np.round(p.poses[:, 0] / res), np.round(p.poses[:, 1] / res)], axis=-1)
+            cells = np.stack(
+                [
+                    np.mod(np.round(p.poses[:, 2] / step), n),
+                    np.round(p.poses[:, 0] / res),
+                    np.round(p.poses[:, 1] / res),
+                ],
+                axis=-1,
+            )
             swept.append(np.unique(cells.astype(int), axis=0))
         moving = (dx != 0) | (dy != 0)
         disp = res * np.hypot(dx, dy)
@@ -115,7 +122,7 @@ class Lattice:
             ok = np.ones((h, w), dtype=bool)
             for b, di, dj in cells:  # relative to the end cell: (di - dx, dj - dy)
                 oi, oj = m + di - self.dx[k], m + dj - self.dy[k]
-                ok &= free[b, oj: oj + h, oi: oi + w]
+                ok &= free[b, oj : oj + h, oi : oi + w]
             out[k][ok] = self.cost[k]
         return out
 

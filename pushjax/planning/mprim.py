@@ -32,8 +32,11 @@ class MprimError(ValueError):
 
 def write(path, prims: PrimitiveSet) -> Path:
     """Writes ``prims`` to ``path`` in the SBPL layout; returns the path."""
-    lines = [f"resolution_m: {prims.resolution:.6f}", f"numberofangles: {prims.num_headings}",
-             f"totalnumberofprimitives: {len(prims.primitives)}"]
+    lines = [
+        f"resolution_m: {prims.resolution:.6f}",
+        f"numberofangles: {prims.num_headings}",
+        f"totalnumberofprimitives: {len(prims.primitives)}",
+    ]
     by_angle = sorted(range(len(prims.primitives)), key=lambda i: prims.primitives[i].start_angle)
     prim_id = {}
     for i in by_angle:
@@ -41,9 +44,13 @@ def write(path, prims: PrimitiveSet) -> Path:
         prim_id[i] = sum(1 for j in prim_id if prims.primitives[j].start_angle == a)
     for i in by_angle:
         p = prims.primitives[i]
-        lines += [f"primID: {prim_id[i]}", f"startangle_c: {p.start_angle}",
-                  f"endpose_c: {p.dx} {p.dy} {p.end_angle}", f"additionalactioncostmult: {p.cost_mult}",
-                  f"intermediateposes: {len(p.poses)}"]
+        lines += [
+            f"primID: {prim_id[i]}",
+            f"startangle_c: {p.start_angle}",
+            f"endpose_c: {p.dx} {p.dy} {p.end_angle}",
+            f"additionalactioncostmult: {p.cost_mult}",
+            f"intermediateposes: {len(p.poses)}",
+        ]
         lines += [f"{x:.6f} {y:.6f} {t:.6f}" for x, y, t in p.poses]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -131,16 +138,22 @@ def read(path) -> PrimitiveSet:
         poses = np.asarray(poses)
         tol = 0.5 * res + 1e-6
         if np.hypot(*poses[0, :2]) > tol or np.hypot(poses[-1, 0] - dx * res, poses[-1, 1] - dy * res) > tol:
-            raise src.error(f"intermediate poses run from ({poses[0, 0]:.4f}, {poses[0, 1]:.4f}) to "
-                            f"({poses[-1, 0]:.4f}, {poses[-1, 1]:.4f}) m, but endpose_c is ({dx}, {dy}) cells "
-                            f"of {res} m from the start cell", ln_end)
+            raise src.error(
+                f"intermediate poses run from ({poses[0, 0]:.4f}, {poses[0, 1]:.4f}) to "
+                f"({poses[-1, 0]:.4f}, {poses[-1, 1]:.4f}) m, but endpose_c is ({dx}, {dy}) cells "
+                f"of {res} m from the start cell",
+                ln_end,
+            )
         step = 2 * math.pi / n
         for pose, bin_, which in ((poses[0], start, "first"), (poses[-1], end, "last")):
             # the search bins swept cells by pose heading: a pose off its bin would be checked wrongly
             off = (pose[2] - bin_ * step + math.pi) % (2 * math.pi) - math.pi
             if abs(off) > 0.5 * step + 1e-6:
-                raise src.error(f"the {which} intermediate pose has theta={pose[2]:.4f} rad, outside heading bin "
-                                f"{bin_ % n} of {n} ({bin_ % n * step:.4f} rad)", ln_end)
+                raise src.error(
+                    f"the {which} intermediate pose has theta={pose[2]:.4f} rad, outside heading bin "
+                    f"{bin_ % n} of {n} ({bin_ % n * step:.4f} rad)",
+                    ln_end,
+                )
         prims.append(Primitive(start, dx, dy, end % n, mult, poses))
     if src.pos < len(src.lines):
         lineno, text = src.lines[src.pos]

@@ -39,13 +39,17 @@ class OccupancyMap:
 
     def cell_of(self, x: float, y: float) -> tuple[int, int]:
         """(column i, row j) of the cell holding point (x, y) m; may lie outside the grid."""
-        return (int(math.floor((x - self.origin[0]) / self.resolution)),
-                int(math.floor((y - self.origin[1]) / self.resolution)))
+        return (
+            int(math.floor((x - self.origin[0]) / self.resolution)),
+            int(math.floor((y - self.origin[1]) / self.resolution)),
+        )
 
     def centre_of(self, i, j):
         """World (x, y) m of the centre of cell (column i, row j); works on arrays."""
-        return (self.origin[0] + (np.asarray(i) + 0.5) * self.resolution,
-                self.origin[1] + (np.asarray(j) + 0.5) * self.resolution)
+        return (
+            self.origin[0] + (np.asarray(i) + 0.5) * self.resolution,
+            self.origin[1] + (np.asarray(j) + 0.5) * self.resolution,
+        )
 
     def contains(self, x: float, y: float) -> bool:
         x0, x1, y0, y1 = self.extent
@@ -88,9 +92,11 @@ def empty(extent, resolution: float) -> OccupancyMap:
     w = max(1, int(math.ceil((x1 - x0) / resolution - 1e-9)))
     h = max(1, int(math.ceil((y1 - y0) / resolution - 1e-9)))
     if w * h > MAX_EMPTY_CELLS:
-        raise MapError(f"an empty map over x [{x0:g}, {x1:g}], y [{y0:g}, {y1:g}] m at {resolution} m cells "
-                       f"would have {float(w) * h:.3g} cells, over the {MAX_EMPTY_CELLS:,} allowed; use a coarser "
-                       f"resolution or a map file")
+        raise MapError(
+            f"an empty map over x [{x0:g}, {x1:g}], y [{y0:g}, {y1:g}] m at {resolution} m cells "
+            f"would have {float(w) * h:.3g} cells, over the {MAX_EMPTY_CELLS:,} allowed; use a coarser "
+            f"resolution or a map file"
+        )
     return from_array(np.zeros((h, w), dtype=bool), resolution, (x0, y0))
 
 
@@ -117,8 +123,11 @@ def load_yaml(path) -> OccupancyMap:
     if isinstance(res, bool) or not isinstance(res, (int, float)) or not res > 0:
         raise MapError(f"{path}: resolution={res!r} must be a number > 0 (m per cell)")
     origin = meta["origin"]
-    if (not isinstance(origin, (list, tuple)) or len(origin) not in (2, 3)
-            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin)):
+    if (
+        not isinstance(origin, (list, tuple))
+        or len(origin) not in (2, 3)
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in origin)
+    ):
         raise MapError(f"{path}: origin={origin!r} must be [x, y, yaw] (m, m, rad)")
     if len(origin) == 3 and abs(origin[2]) > 1e-9:
         raise MapError(f"{path}: origin yaw={origin[2]} is not supported; only 0")
@@ -156,14 +165,17 @@ def save_yaml(path, grid: OccupancyMap) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     png = path.with_suffix(".png")
     Image.fromarray(np.where(grid.occupied[::-1], 0, 254).astype(np.uint8)).save(png)
-    path.write_text(f"image: {png.name}\nresolution: {grid.resolution}\n"
-                    f"origin: [{grid.origin[0]}, {grid.origin[1]}, 0.0]\nnegate: 0\n"
-                    f"occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    path.write_text(
+        f"image: {png.name}\nresolution: {grid.resolution}\n"
+        f"origin: [{grid.origin[0]}, {grid.origin[1]}, 0.0]\nnegate: 0\n"
+        f"occupied_thresh: 0.65\nfree_thresh: 0.196\n"
+    )
     return path
 
 
 # --------------------------------------------------------------------------------------------------
 # Inflation: configuration-space obstacles of the block centre, one layer per heading bin.
+
 
 def footprint_rectangles(scene) -> list[tuple[float, float, float, float]]:
     """Outline of block + bumper + car as rectangles (x0, x1, y0, y1) m in the block frame.
@@ -179,10 +191,12 @@ def footprint_rectangles(scene) -> list[tuple[float, float, float, float]]:
     rear_axle = origin_x - car.rear_to_origin
     front_axle = rear_axle + car.wheelbase
     r = car.wheel_radius
-    return [(-0.5 * a, 0.5 * a, -0.5 * a, 0.5 * a),
-            (face - scene.bumper_thickness, face, -0.5 * scene.bumper_length, 0.5 * scene.bumper_length),
-            (origin_x - 0.5 * length, origin_x + 0.5 * length, -0.5 * width, 0.5 * width),
-            (rear_axle - r, front_axle + r, -0.5 * car.track - 0.02, 0.5 * car.track + 0.02)]
+    return [
+        (-0.5 * a, 0.5 * a, -0.5 * a, 0.5 * a),
+        (face - scene.bumper_thickness, face, -0.5 * scene.bumper_length, 0.5 * scene.bumper_length),
+        (origin_x - 0.5 * length, origin_x + 0.5 * length, -0.5 * width, 0.5 * width),
+        (rear_axle - r, front_axle + r, -0.5 * car.track - 0.02, 0.5 * car.track + 0.02),
+    ]
 
 
 def footprint_kernels(rectangles, resolution: float, num_headings: int) -> list[np.ndarray]:
@@ -226,5 +240,5 @@ def inflate(grid: OccupancyMap, kernels) -> np.ndarray:
     for b, kernel in enumerate(kernels):
         layer = out[b]
         for di, dj in kernel:
-            layer |= padded[m + dj: m + dj + h, m + di: m + di + w]
+            layer |= padded[m + dj : m + dj + h, m + di : m + di + w]
     return out

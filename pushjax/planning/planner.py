@@ -43,12 +43,21 @@ class PlanResult:
     iterations: int = 0
 
     def to_json(self) -> dict:
-        out = {"found": self.found, "message": self.message, "cost": self.cost,
-               "plan_time_s": self.plan_time_s, "iterations": self.iterations}
+        out = {
+            "found": self.found,
+            "message": self.message,
+            "cost": self.cost,
+            "plan_time_s": self.plan_time_s,
+            "iterations": self.iterations,
+        }
         if self.found:
-            out.update(goal_error_m=self.goal_error, reconfigurations=self.reconfigurations,
-                       primitives=len(self.moves), block_path=np.round(self.block_path, 5).tolist(),
-                       car_path=np.round(self.car_path, 5).tolist())
+            out.update(
+                goal_error_m=self.goal_error,
+                reconfigurations=self.reconfigurations,
+                primitives=len(self.moves),
+                block_path=np.round(self.block_path, 5).tolist(),
+                car_path=np.round(self.car_path, 5).tolist(),
+            )
         return out
 
 
@@ -87,11 +96,18 @@ class Planner:
     sweeps of the heuristic table (any number keeps it admissible; more make it tighter).
     """
 
-    def __init__(self, prims: PrimitiveSet, grid: occupancy.OccupancyMap, config: PlannerConfig,
-                 footprint=None, car_offset: float = 0.27, search: str = "auto", heuristic_sweeps: int = 40):
+    def __init__(
+        self,
+        prims: PrimitiveSet,
+        grid: occupancy.OccupancyMap,
+        config: PlannerConfig,
+        footprint=None,
+        car_offset: float = 0.27,
+        search: str = "auto",
+        heuristic_sweeps: int = 40,
+    ):
         if abs(prims.resolution - grid.resolution) > 1e-9:
-            raise ValueError(f"primitive resolution {prims.resolution} m does not match the map's "
-                             f"{grid.resolution} m")
+            raise ValueError(f"primitive resolution {prims.resolution} m does not match the map's {grid.resolution} m")
         if search not in ("auto", "frontier", "wavefront"):
             raise ValueError(f"search={search!r} must be 'auto', 'frontier' or 'wavefront'")
         if search == "auto":
@@ -108,8 +124,7 @@ class Planner:
         tol_cells = config.goal_tolerance / grid.resolution
         self._goal_r = int(math.floor(frontier.goal_radius_cells(tol_cells)))
         self.tables = frontier.Tables(self.lattice)
-        self.table = frontier.cost_to_go_table(self.lattice, frontier.goal_radius_cells(tol_cells),
-                                               heuristic_sweeps)
+        self.table = frontier.cost_to_go_table(self.lattice, frontier.goal_radius_cells(tol_cells), heuristic_sweeps)
         if search == "frontier":
             self._query_costs = jnp.asarray(self.tables.start_costs(self.lattice, self.costs))
             self._query = frontier.make_frontier_query(self.lattice, self.tables, self._goal_r)
@@ -151,7 +166,7 @@ class Planner:
         gi = (goal_xy[0] - self.grid.origin[0]) / res - 0.5
         gj = (goal_xy[1] - self.grid.origin[1]) / res - 0.5
         ci, cj = int(math.floor(gi + 0.5)), int(math.floor(gj + 0.5))
-        jj, ii = np.mgrid[cj - r: cj + r + 1, ci - r: ci + r + 1]
+        jj, ii = np.mgrid[cj - r : cj + r + 1, ci - r : ci + r + 1]
         dist = np.where((jj >= 0) & (jj < h) & (ii >= 0) & (ii < w), np.hypot(ii - gi, jj - gj) * res, np.inf)
         mask = dist <= self.config.goal_tolerance + 1e-12
         if not mask.any():
@@ -163,21 +178,27 @@ class Planner:
         check_start_goal(start, goal_xy)
         x0, x1, y0, y1 = self.grid.extent
         if not self.grid.contains(start[0], start[1]):
-            raise ValueError(f"start ({start[0]}, {start[1]}) m is outside the map "
-                             f"x in [{x0}, {x1}), y in [{y0}, {y1})")
+            raise ValueError(
+                f"start ({start[0]}, {start[1]}) m is outside the map x in [{x0}, {x1}), y in [{y0}, {y1})"
+            )
         if not self.grid.contains(goal_xy[0], goal_xy[1]):
-            raise ValueError(f"goal ({goal_xy[0]}, {goal_xy[1]}) m is outside the map "
-                             f"x in [{x0}, {x1}), y in [{y0}, {y1})")
+            raise ValueError(
+                f"goal ({goal_xy[0]}, {goal_xy[1]}) m is outside the map x in [{x0}, {x1}), y in [{y0}, {y1})"
+            )
         reach = math.hypot(goal_xy[0] - start[0], goal_xy[1] - start[1]) - self.config.goal_tolerance
         if reach * self.lattice.min_cost_per_m >= INF:
-            raise ValueError(f"the goal is {reach:.1f} m away, and plans dearer than {self.lattice.max_cost_m:.0f} m "
-                             f"cannot be represented with these primitives; use a coarser resolution or longer "
-                             f"primitives")
+            raise ValueError(
+                f"the goal is {reach:.1f} m away, and plans dearer than {self.lattice.max_cost_m:.0f} m "
+                f"cannot be represented with these primitives; use a coarser resolution or longer "
+                f"primitives"
+            )
         b, j, i = self.snap(start)
         if self.blocked[b, j, i]:
-            raise ValueError(f"start ({start[0]}, {start[1]}, {start[2]}) is in collision: the "
-                             f"{'block centre' if len(self.kernels[0]) == 1 else 'car and block'} "
-                             f"overlap an obstacle or the map edge there")
+            raise ValueError(
+                f"start ({start[0]}, {start[1]}, {start[2]}) is in collision: the "
+                f"{'block centre' if len(self.kernels[0]) == 1 else 'car and block'} "
+                f"overlap an obstacle or the map edge there"
+            )
 
     def plan(self, start, goal_xy, spacing: float | None = None) -> PlanResult:
         """Plans from block pose ``start`` (x, y, theta) to block position ``goal_xy`` (x, y)."""
@@ -194,17 +215,21 @@ class Planner:
         if flags:  # frontier capacity or path length exceeded: the dense search, read back on the host
             mask, goal_c = self.goal_cells(goal_xy)
             heur = self.lattice.heuristic(goal_c, self.config.goal_tolerance / self.grid.resolution)
-            g, best, iters = self.lattice.search(self._costs_dev, jnp.asarray([b, j, i], jnp.int32),
-                                                 jnp.asarray(mask), jnp.asarray(heur))
+            g, best, iters = self.lattice.search(
+                self._costs_dev, jnp.asarray([b, j, i], jnp.int32), jnp.asarray(mask), jnp.asarray(heur)
+            )
             best, iters = int(best), int(iters)
             steps = self.lattice.extract(np.asarray(g), self.costs, mask) if best < INF else []
         else:
-            steps = self._steps((b, j, i), out[frontier.HEADER: frontier.HEADER + nsteps][::-1])
+            steps = self._steps((b, j, i), out[frontier.HEADER : frontier.HEADER + nsteps][::-1])
         elapsed = time.perf_counter() - t0
         if best >= INF:
             mask, _ = self.goal_cells(goal_xy)
-            why = ("the goal is in collision at every heading" if self.blocked[:, mask].all()
-                   else "the goal cannot be reached from the start with these primitives")
+            why = (
+                "the goal is in collision at every heading"
+                if self.blocked[:, mask].all()
+                else "the goal cannot be reached from the start with these primitives"
+            )
             return PlanResult(False, f"no path: {why}", plan_time_s=elapsed, iterations=iters)
         return self._result(steps, (b, j, i), best, goal_xy, spacing, elapsed, iters)
 
@@ -251,8 +276,9 @@ def check_start_goal(start, goal_xy) -> None:
         raise ValueError(f"goal={list(goal_xy)} must be two finite numbers x y (m)")
 
 
-def planner_from_settings(settings, grid=None, prims=None, footprint: str | None = None,
-                          extent=None, search: str = "auto") -> Planner:
+def planner_from_settings(
+    settings, grid=None, prims=None, footprint: str | None = None, extent=None, search: str = "auto"
+) -> Planner:
     """A :class:`Planner` for ``settings`` (``settings.planner`` and the scene's car and block).
 
     ``grid`` defaults to an empty map over ``extent``; ``prims`` to primitives generated from the
@@ -269,8 +295,7 @@ def planner_from_settings(settings, grid=None, prims=None, footprint: str | None
         raise ValueError(f"footprint={footprint!r} must be 'car+block' or 'point'")
     rects = occupancy.footprint_rectangles(settings.scene) if footprint == "car+block" else None
     scene = settings.scene
-    return Planner(prims, grid, cfg, rects, car_offset=scene.bumper_offset + 0.5 * scene.block_side,
-                   search=search)
+    return Planner(prims, grid, cfg, rects, car_offset=scene.bumper_offset + 0.5 * scene.block_side, search=search)
 
 
 def extent_around(start_xy, goal_xy, resolution: float, margin: float = 2.0) -> tuple[float, ...]:

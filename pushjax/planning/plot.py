@@ -15,10 +15,17 @@ def plot_plan(planner, result, path, start=None, goal=None) -> Path:
     grid = planner.grid
     x0, x1, y0, y1 = grid.extent
     fig, ax = plt.subplots(figsize=(7, 7 * (y1 - y0) / max(x1 - x0, 1e-9) + 0.5))
-    ax.imshow(planner.blocked.all(axis=0), origin="lower", extent=(x0, x1, y0, y1), cmap="Blues",
-              alpha=0.25, vmin=0, vmax=1)
-    ax.imshow(np.ma.masked_where(~grid.occupied, grid.occupied), origin="lower", extent=(x0, x1, y0, y1),
-              cmap="gray_r", vmin=0, vmax=1)
+    ax.imshow(
+        planner.blocked.all(axis=0), origin="lower", extent=(x0, x1, y0, y1), cmap="Blues", alpha=0.25, vmin=0, vmax=1
+    )
+    ax.imshow(
+        np.ma.masked_where(~grid.occupied, grid.occupied),
+        origin="lower",
+        extent=(x0, x1, y0, y1),
+        cmap="gray_r",
+        vmin=0,
+        vmax=1,
+    )
     if result.found:
         for k, (cx, cy, _) in result.moves:
             p = planner.prims.primitives[k]
@@ -32,7 +39,13 @@ def plot_plan(planner, result, path, start=None, goal=None) -> Path:
         ax.plot(start[0], start[1], "g^", ms=9, label="start")
     if goal is not None:
         ax.plot(goal[0], goal[1], "r*", ms=12, label="goal")
-    ax.set(xlim=(x0, x1), ylim=(y0, y1), xlabel="x (m)", ylabel="y (m)", aspect="equal",
-           title=(f"cost {result.cost:.3f} m, {len(result.moves)} primitives" if result.found else result.message))
+    ax.set(
+        xlim=(x0, x1),
+        ylim=(y0, y1),
+        xlabel="x (m)",
+        ylabel="y (m)",
+        aspect="equal",
+        title=(f"cost {result.cost:.3f} m, {len(result.moves)} primitives" if result.found else result.message),
+    )
     ax.legend(loc="best", fontsize=8)
     return save_figure(fig, path)

@@ -67,7 +67,7 @@ class PushGeometry:
     kappa_max: float  # largest |curvature| of the rear axle, 1/m
 
     @classmethod
-    def from_settings(cls, settings, planner: PlannerConfig | None = None) -> "PushGeometry":
+    def from_settings(cls, settings, planner: PlannerConfig | None = None) -> PushGeometry:
         """Geometry of ``settings.scene`` with the steering limit chosen by ``planner.steer_source``."""
         planner = planner or settings.planner
         scene = settings.scene
@@ -78,8 +78,13 @@ class PushGeometry:
         elif planner.steer_source == "fixed":
             delta = planner.steer_limit
         else:
-            res = mechanics.stable_push_set(scene.friction_block_bumper, scene.block_side, axle_to_face,
-                                            car.wheelbase, bumper_length=scene.bumper_length)
+            res = mechanics.stable_push_set(
+                scene.friction_block_bumper,
+                scene.block_side,
+                axle_to_face,
+                car.wheelbase,
+                bumper_length=scene.bumper_length,
+            )
             r = res[planner.steer_source]
             delta = float(min(r["delta_max"], -r["delta_min"]))
         delta = min(delta, car.max_steer)
@@ -133,15 +138,18 @@ def _push_primitive(start_angle, end_angle, res, n, geom, target, spacing, mult)
 
 def generate(config: PlannerConfig, geom: PushGeometry) -> PrimitiveSet:
     """Primitives for every heading bin: straight and turns of ``turn_steps`` bins, short straights
-    (``short_length`` and the shortest), and optional reconfigurations; duplicates (same end cell and heading) are dropped."""
+    (``short_length`` and the shortest), and optional reconfigurations; duplicates (same end cell and
+    heading) are dropped."""
     n, res = config.num_headings, config.resolution
     spacing = res / config.samples_per_cell
     prims: list[Primitive] = []
     for a in range(n):
         specs = [(0, config.primitive_length, 1)]
         for s in config.turn_steps:
-            specs += [(s, config.primitive_length, config.turn_cost_mult),
-                      (-s, config.primitive_length, config.turn_cost_mult)]
+            specs += [
+                (s, config.primitive_length, config.turn_cost_mult),
+                (-s, config.primitive_length, config.turn_cost_mult),
+            ]
         if config.short_primitives:
             # the short_length straight, and the shortest one: with the long straight alone, goals
             # some cells ahead (0.5 m at 5 cm cells: 10 = 20a + 3b has no solution) are unreachable

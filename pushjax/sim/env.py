@@ -12,24 +12,27 @@ closing over it makes XLA fold the model into the program and compiles run for m
 from __future__ import annotations
 
 import dataclasses
-from typing import Optional
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 from flax import struct
-from pushjax._mjx import mjx
 
 from pushjax import car as car_lib
 from pushjax import se2
+from pushjax._mjx import mjx
 from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.sim.scene import SceneConfig, block_rest_height, build_mjcf
 
 LOST_NONE, LOST_TIMEOUT, LOST_SLIDE, LOST_BEHIND, LOST_NO_REACH = 0, 1, 2, 3, 4
-LOST_REASONS = {LOST_NONE: "none", LOST_TIMEOUT: "no bumper contact for contact_timeout",
-                LOST_SLIDE: "block slid past the end of the bumper", LOST_BEHIND: "block behind the bumper",
-                LOST_NO_REACH: "the bumper did not reach the block within approach_timeout"}
+LOST_REASONS = {
+    LOST_NONE: "none",
+    LOST_TIMEOUT: "no bumper contact for contact_timeout",
+    LOST_SLIDE: "block slid past the end of the bumper",
+    LOST_BEHIND: "block behind the bumper",
+    LOST_NO_REACH: "the bumper did not reach the block within approach_timeout",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,24 +41,30 @@ class SimConfig(Validated):
 
     control_dt: float = param(0.02, lo=1e-4, hi=1.0, doc="control period, s (50 Hz)")
     gap: float = param(0.04, lo=0.0, hi=1.0, doc="bumper face to block face at reset, m")
-    contact_timeout: float = param(0.5, lo=0.0, lo_open=True,
-                                   doc="lost after this long without bumper contact once the bumper has touched the block, s")
-    approach_timeout: float = param(5.0, lo=0.0, lo_open=True,
-                                    doc="lost when the bumper has not yet touched the block this long after reset, s")
+    contact_timeout: float = param(
+        0.5,
+        lo=0.0,
+        lo_open=True,
+        doc="lost after this long without bumper contact once the bumper has touched the block, s",
+    )
+    approach_timeout: float = param(
+        5.0, lo=0.0, lo_open=True, doc="lost when the bumper has not yet touched the block this long after reset, s"
+    )
     contact_distance: float = param(0.001, lo=0.0, hi=0.05, doc="a bumper contact counts below this distance, m")
-    slide_limit: Optional[float] = param(None, lo=0.0, lo_open=True,
-                                         doc="lost when |slide| exceeds this, m; None: half the bumper length")
+    slide_limit: float | None = param(
+        None, lo=0.0, lo_open=True, doc="lost when |slide| exceeds this, m; None: half the bumper length"
+    )
     max_steps: int = param(10000, lo=1, doc="episode limit in physics steps")
 
 
 class Observation(struct.PyTreeNode):
     """What the environment reports after each control period (leading batch axes allowed)."""
 
-    car: jax.Array        # (3,) car origin pose in the world (x m, y m, theta rad)
-    block: jax.Array      # (3,) block centre pose in the world
+    car: jax.Array  # (3,) car origin pose in the world (x m, y m, theta rad)
+    block: jax.Array  # (3,) block centre pose in the world
     block_rel: jax.Array  # (3,) block pose in the car frame (thesis p^{b->c})
-    contact: jax.Array    # () bool: block touches the bumper
-    slide: jax.Array      # () block centre offset along the bumper from its centre, m (+ = car's left)
+    contact: jax.Array  # () bool: block touches the bumper
+    slide: jax.Array  # () block centre offset along the bumper from its centre, m (+ = car's left)
 
 
 class State(struct.PyTreeNode):
@@ -63,12 +72,12 @@ class State(struct.PyTreeNode):
 
     data: mjx.Data
     obs: Observation
-    time: jax.Array          # () s since reset
+    time: jax.Array  # () s since reset
     last_contact: jax.Array  # () s, time of the last bumper contact; 0 until the first one
-    steps: jax.Array         # () int, physics steps taken
-    done: jax.Array          # () bool: lost, or the step limit reached
-    lost: jax.Array          # () int, one of LOST_* (why the block was lost)
-    action: jax.Array        # (2,) last applied (speed, steer) after clipping
+    steps: jax.Array  # () int, physics steps taken
+    done: jax.Array  # () bool: lost, or the step limit reached
+    lost: jax.Array  # () int, one of LOST_* (why the block was lost)
+    action: jax.Array  # (2,) last applied (speed, steer) after clipping
 
 
 def yaw_from_quat(q):
@@ -79,8 +88,9 @@ def yaw_from_quat(q):
 
 def yaw_quat(theta):
     """Quaternion (w, x, y, z) of a rotation by ``theta`` about z."""
-    return jnp.stack([jnp.cos(0.5 * theta), jnp.zeros_like(theta), jnp.zeros_like(theta),
-                      jnp.sin(0.5 * theta)], axis=-1)
+    return jnp.stack(
+        [jnp.cos(0.5 * theta), jnp.zeros_like(theta), jnp.zeros_like(theta), jnp.sin(0.5 * theta)], axis=-1
+    )
 
 
 def check_action(action, shape=None) -> None:
@@ -103,8 +113,9 @@ def _check_start(values: dict, batched: bool = False) -> None:
     for name, v in values.items():
         a = np.asarray(v, dtype=np.float64)
         if not batched and a.ndim != 0:
-            raise ValueError(f"{name} must be a number for one environment, got shape {a.shape}; "
-                             "use reset_batch for several")
+            raise ValueError(
+                f"{name} must be a number for one environment, got shape {a.shape}; use reset_batch for several"
+            )
         if batched:
             if a.ndim != 1:
                 raise ValueError(f"{name} must have shape (B,) for reset_batch, got {a.shape}")
@@ -121,8 +132,10 @@ class PushEnv:
     def __init__(self, scene: SceneConfig = SceneConfig(), sim: SimConfig = SimConfig()):
         substeps = whole_ratio(sim.control_dt, scene.physics.timestep)
         if substeps is None:
-            raise ConfigError(f"sim.control_dt={sim.control_dt} must be a whole multiple of "
-                              f"scene.physics.timestep={scene.physics.timestep}")
+            raise ConfigError(
+                f"sim.control_dt={sim.control_dt} must be a whole multiple of "
+                f"scene.physics.timestep={scene.physics.timestep}"
+            )
         self.scene, self.sim = scene, sim
         self.substeps = substeps
         self.xml = build_mjcf(scene)
@@ -151,13 +164,13 @@ class PushEnv:
         q = data.qpos
         a = self._car_qadr
         if self.wheeled:
-            return jnp.stack([q[a], q[a + 1], yaw_from_quat(q[a + 3:a + 7])])
+            return jnp.stack([q[a], q[a + 1], yaw_from_quat(q[a + 3 : a + 7])])
         return jnp.stack([q[a], q[a + 1], se2.wrap_angle(q[a + 2])])
 
     def block_pose(self, data) -> jax.Array:
         """Block centre pose (3,) from MJX or MuJoCo data."""
         q, a = data.qpos, self._block_qadr
-        yaw = yaw_from_quat(q[a + 3:a + 7]) if self.block_free else se2.wrap_angle(q[a + 3])
+        yaw = yaw_from_quat(q[a + 3 : a + 7]) if self.block_free else se2.wrap_angle(q[a + 3])
         return jnp.stack([q[a], q[a + 1], yaw])
 
     def observe(self, data) -> Observation:
@@ -206,14 +219,14 @@ class PushEnv:
         car = se2.compose(nominal, jnp.stack([-ahead, -offset, 0.0]))
         a = self._car_qadr
         if self.wheeled:
-            q = q.at[a:a + 3].set(jnp.stack([car[0], car[1], self._car_z]))
-            q = q.at[a + 3:a + 7].set(yaw_quat(car[2]))
+            q = q.at[a : a + 3].set(jnp.stack([car[0], car[1], self._car_z]))
+            q = q.at[a + 3 : a + 7].set(yaw_quat(car[2]))
         else:
-            q = q.at[a:a + 3].set(car)
+            q = q.at[a : a + 3].set(car)
         b = self._block_qadr
-        q = q.at[b:b + 3].set(jnp.stack([0.0, 0.0, self._block_z]))
+        q = q.at[b : b + 3].set(jnp.stack([0.0, 0.0, self._block_z]))
         if self.block_free:
-            q = q.at[b + 3:b + 7].set(yaw_quat(heading + yaw_offset))
+            q = q.at[b + 3 : b + 7].set(yaw_quat(heading + yaw_offset))
         else:
             q = q.at[b + 3].set(heading + yaw_offset)
         return q
@@ -227,8 +240,16 @@ class PushEnv:
         rel = se2.relative(car, block)
         obs = Observation(car=car, block=block, block_rel=rel, contact=jnp.zeros((), bool), slide=rel[1])
         zero = jnp.zeros((), jnp.float32)
-        return State(data=data, obs=obs, time=zero, last_contact=zero, steps=jnp.zeros((), jnp.int32),
-                     done=jnp.zeros((), bool), lost=jnp.zeros((), jnp.int32), action=jnp.zeros(2, jnp.float32))
+        return State(
+            data=data,
+            obs=obs,
+            time=zero,
+            last_contact=zero,
+            steps=jnp.zeros((), jnp.int32),
+            done=jnp.zeros((), bool),
+            lost=jnp.zeros((), jnp.int32),
+            action=jnp.zeros(2, jnp.float32),
+        )
 
     def reset(self, heading=0.0, offset=0.0, yaw_offset=0.0) -> State:
         """One environment: block at the origin, car ``gap`` m behind it, heading ``heading`` rad."""
@@ -246,8 +267,9 @@ class PushEnv:
     # ----- step -------------------------------------------------------------------------------
     def clip_action(self, action):
         c = self.scene.car
-        return jnp.stack([jnp.clip(action[0], -c.max_speed, c.max_speed),
-                          jnp.clip(action[1], -c.max_steer, c.max_steer)])
+        return jnp.stack(
+            [jnp.clip(action[0], -c.max_speed, c.max_speed), jnp.clip(action[1], -c.max_steer, c.max_steer)]
+        )
 
     def _ctrl(self, data, action):
         """Actuator controls for the (clipped) action at the current state."""
@@ -278,12 +300,24 @@ class PushEnv:
         touched = last_contact > 0.0
         timeout = touched & (time - last_contact > self.sim.contact_timeout)
         unreached = ~touched & (time > self.sim.approach_timeout)
-        lost = jnp.where(behind, LOST_BEHIND, jnp.where(slid, LOST_SLIDE, jnp.where(
-            timeout, LOST_TIMEOUT, jnp.where(unreached, LOST_NO_REACH, LOST_NONE))))
+        lost = jnp.where(
+            behind,
+            LOST_BEHIND,
+            jnp.where(
+                slid, LOST_SLIDE, jnp.where(timeout, LOST_TIMEOUT, jnp.where(unreached, LOST_NO_REACH, LOST_NONE))
+            ),
+        )
         steps = state.steps + self.substeps
-        new = State(data=data, obs=obs, time=time, last_contact=last_contact, steps=steps,
-                    done=(lost != LOST_NONE) | (steps >= self.sim.max_steps), lost=lost.astype(jnp.int32),
-                    action=action)
+        new = State(
+            data=data,
+            obs=obs,
+            time=time,
+            last_contact=last_contact,
+            steps=steps,
+            done=(lost != LOST_NONE) | (steps >= self.sim.max_steps),
+            lost=lost.astype(jnp.int32),
+            action=action,
+        )
         # A finished episode stays frozen, so batches can run in lockstep.
         return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
 
@@ -314,4 +348,5 @@ def commit_edits(tree):
         return tree
     device = next(iter(devices))
     return jax.tree_util.tree_map(
-        lambda x: x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device), tree)
+        lambda x: x if isinstance(x, jax.Array) and x.committed else jax.device_put(x, device), tree
+    )

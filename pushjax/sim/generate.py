@@ -18,8 +18,8 @@ import json
 import re
 import time
 import warnings
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable, Optional
 
 import jax
 import jax.numpy as jnp
@@ -50,7 +50,7 @@ class BatchRunner:
     """Runs batches of episodes in the MJX environment; compiled once per (env, batch size).
     ``cached_runner`` keeps one per settings for the process."""
 
-    def __init__(self, env: PushEnv, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None):
+    def __init__(self, env: PushEnv, redraw_every: int, chunk_steps: int, mesh: Mesh | None = None):
         self.env, self.redraw_every, self.chunk_steps = env, redraw_every, chunk_steps
         self.mesh = mesh if mesh is not None else batch_mesh()
         self._shard = NamedSharding(self.mesh, PartitionSpec("batch"))
@@ -69,8 +69,7 @@ class BatchRunner:
 
         return jax.lax.scan(body, state, None, length=self.chunk_steps)
 
-    def run(self, spec: EpisodeSpec, progress: Optional[Callable[[int], None]] = None,
-            batch: int = 0) -> list[dict]:
+    def run(self, spec: EpisodeSpec, progress: Callable[[int], None] | None = None, batch: int = 0) -> list[dict]:
         """Simulates every episode of ``spec`` until it is done; returns per-trajectory dicts.
 
         The batch is padded (with copies of the last episode) to at least ``batch`` rows and to a
@@ -96,20 +95,23 @@ class BatchRunner:
             taken += self.chunk_steps
             if rec[4][-1, :n].all():
                 break
-        car, block, contact, action, done, lost = (np.concatenate(parts, axis=0)
-                                                    for parts in zip(*chunks))
+        car, block, contact, action, done, lost = (np.concatenate(parts, axis=0) for parts in zip(*chunks))
         out = []
         for i in range(n):
             ended = np.flatnonzero(done[:, i])
             t_len = int(ended[0]) + 1 if len(ended) else len(done)
-            out.append({
-                "index": int(spec.index[i]), "policy": int(spec.policy[i]),
-                "lost": int(lost[t_len - 1, i]), "length": t_len,
-                "car_pose": np.concatenate([first[0][i:i + 1], car[:t_len, i]]),
-                "block_pose": np.concatenate([first[1][i:i + 1], block[:t_len, i]]),
-                "contact": np.concatenate([first[2][i:i + 1], contact[:t_len, i]]),
-                "control": action[:t_len, i],
-            })
+            out.append(
+                {
+                    "index": int(spec.index[i]),
+                    "policy": int(spec.policy[i]),
+                    "lost": int(lost[t_len - 1, i]),
+                    "length": t_len,
+                    "car_pose": np.concatenate([first[0][i : i + 1], car[:t_len, i]]),
+                    "block_pose": np.concatenate([first[1][i : i + 1], block[:t_len, i]]),
+                    "contact": np.concatenate([first[2][i : i + 1], contact[:t_len, i]]),
+                    "control": action[:t_len, i],
+                }
+            )
         return out
 
 
@@ -119,8 +121,11 @@ _PACING = ("chunk_steps",)
 
 def _config_record(settings) -> dict:
     """The parts of the settings that define a dataset (a resume must match them)."""
-    return {"scene": config_lib.to_dict(settings.scene), "sim": config_lib.to_dict(settings.sim),
-            "data": config_lib.to_dict(settings.data)}
+    return {
+        "scene": config_lib.to_dict(settings.scene),
+        "sim": config_lib.to_dict(settings.sim),
+        "data": config_lib.to_dict(settings.data),
+    }
 
 
 def _defining(record) -> dict:
@@ -153,23 +158,38 @@ def prepare_output(out: Path, settings) -> dict:
         # Shards and sidecars of other processes of the same run may already be there.
         others = [p.name for p in out.iterdir() if not p.name.startswith(".") and not _SHARD_FILE.match(p.name)]
         if others:
-            raise data_lib.DatasetError(f"--out {out} holds files that are not a pushjax dataset "
-                                        f"({', '.join(sorted(others)[:3])}...); use an empty or new directory")
-        train, test = data_lib.split_indices(settings.data.trajectories, settings.data.test_fraction,
-                                             settings.data.seed)
-        return {"schema_version": data_lib.SCHEMA_VERSION, "complete": False,
-                "seed": settings.data.seed, "dt": settings.sim.control_dt,
-                "physics_dt": settings.scene.physics.timestep, "config": record,
-                "packages": data_lib.package_versions(),
-                "split": {"train": train.tolist(), "test": test.tolist()}, "shards": []}
+            raise data_lib.DatasetError(
+                f"--out {out} holds files that are not a pushjax dataset "
+                f"({', '.join(sorted(others)[:3])}...); use an empty or new directory"
+            )
+        train, test = data_lib.split_indices(
+            settings.data.trajectories, settings.data.test_fraction, settings.data.seed
+        )
+        return {
+            "schema_version": data_lib.SCHEMA_VERSION,
+            "complete": False,
+            "seed": settings.data.seed,
+            "dt": settings.sim.control_dt,
+            "physics_dt": settings.scene.physics.timestep,
+            "config": record,
+            "packages": data_lib.package_versions(),
+            "split": {"train": train.tolist(), "test": test.tolist()},
+            "shards": [],
+        }
     diffs = list(config_lib.differences(_defining(manifest.get("config")), _defining(record)))
     if diffs:
-        raise data_lib.DatasetError(f"--out {out} holds a dataset made with another config: "
-                                    + "; ".join(diffs[:5]) + ". Use another directory.")
+        raise data_lib.DatasetError(
+            f"--out {out} holds a dataset made with another config: "
+            + "; ".join(diffs[:5])
+            + ". Use another directory."
+        )
     versions = list(config_lib.differences(manifest.get("packages"), data_lib.package_versions()))
     if versions:
-        warnings.warn(f"--out {out} was started with other package versions: {'; '.join(versions)}. "
-                      "The shards written now record the versions that wrote them.", stacklevel=2)
+        warnings.warn(
+            f"--out {out} was started with other package versions: {'; '.join(versions)}. "
+            "The shards written now record the versions that wrote them.",
+            stacklevel=2,
+        )
     manifest["config"] = record  # the pacing settings of this run
     return manifest
 
@@ -199,14 +219,17 @@ def _finished_shards(out: Path, manifest: dict, settings, digest: str) -> dict[i
 
     def laid_out(rec) -> bool:
         k = rec["shard"]
-        return (rec.get("first") == k * cfg.shard_size
-                and rec.get("count") == min(cfg.shard_size, cfg.trajectories - k * cfg.shard_size))
+        return rec.get("first") == k * cfg.shard_size and rec.get("count") == min(
+            cfg.shard_size, cfg.trajectories - k * cfg.shard_size
+        )
 
     records = {}
     for k, rec in enumerate(manifest["shards"]):
         if not _is_shard_record(rec):
-            raise data_lib.DatasetError(f"--out {out}: manifest shards[{k}] is not a shard record of "
-                                        "`pushjax generate` (shard, file, sha256); use another directory")
+            raise data_lib.DatasetError(
+                f"--out {out}: manifest shards[{k}] is not a shard record of "
+                "`pushjax generate` (shard, file, sha256); use another directory"
+            )
         records[rec["shard"]] = rec  # the manifest's config was checked against this run's
     for side in out.glob("shard-*.json"):
         try:
@@ -218,16 +241,25 @@ def _finished_shards(out: Path, manifest: dict, settings, digest: str) -> dict[i
         if rec.get("config_sha256") != digest:
             raise data_lib.DatasetError(
                 f"--out {out}: {side.name} records a shard of another dataset (other settings or seed, "
-                "or an older pushjax); use another directory, or delete that run's shard files")
+                "or an older pushjax); use another directory, or delete that run's shard files"
+            )
         records.setdefault(rec["shard"], rec)
-    return {k: r for k, r in records.items()
-            if laid_out(r) and (out / r["file"]).exists() and data_lib.sha256(out / r["file"]) == r["sha256"]}
+    return {
+        k: r
+        for k, r in records.items()
+        if laid_out(r) and (out / r["file"]).exists() and data_lib.sha256(out / r["file"]) == r["sha256"]
+    }
 
 
 def _is_shard_record(rec) -> bool:
-    return (isinstance(rec, dict) and isinstance(rec.get("shard"), int) and not isinstance(rec["shard"], bool)
-            and isinstance(rec.get("file"), str) and _SHARD_FILE.match(rec["file"]) is not None
-            and isinstance(rec.get("sha256"), str))
+    return (
+        isinstance(rec, dict)
+        and isinstance(rec.get("shard"), int)
+        and not isinstance(rec["shard"], bool)
+        and isinstance(rec.get("file"), str)
+        and _SHARD_FILE.match(rec["file"]) is not None
+        and isinstance(rec.get("sha256"), str)
+    )
 
 
 def _global_barrier(name: str) -> None:
@@ -241,7 +273,7 @@ _RUNNERS: dict = {}  # (scene, sim, redraw_every, chunk_steps, device ids) -> Ba
 _MAX_RUNNERS = 4
 
 
-def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Optional[Mesh] = None) -> BatchRunner:
+def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Mesh | None = None) -> BatchRunner:
     """The BatchRunner of these settings, built once per process: later ``generate`` calls with equal
     settings (a resumed run, the next dataset of a sweep) reuse its traced programs instead of
     tracing MJX again (seconds per call on a CPU)."""
@@ -254,9 +286,15 @@ def cached_runner(scene, sim, redraw_every: int, chunk_steps: int, mesh: Optiona
     return _RUNNERS[key]
 
 
-def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Mesh] = None,
-             process_index: Optional[int] = None, process_count: Optional[int] = None,
-             barrier: Optional[Callable[[str], None]] = None) -> dict:
+def generate(
+    out: str | Path,
+    settings,
+    progress: bool = True,
+    mesh: Mesh | None = None,
+    process_index: int | None = None,
+    process_count: int | None = None,
+    barrier: Callable[[str], None] | None = None,
+) -> dict:
     """Writes (or resumes) a dataset in ``out``; returns a summary dict.
 
     Shards are written atomically and the manifest is updated after each one, so a killed run
@@ -274,10 +312,12 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
         raise ValueError(f"process_index={index} must lie in [0, process_count={count})")
     barrier = _global_barrier if barrier is None else barrier
     if settings.sim.gap / cfg.speed_min > settings.sim.approach_timeout:
-        warnings.warn(f"at data.speed_min={cfg.speed_min} m/s the car needs {settings.sim.gap / cfg.speed_min:.1f} s "
-                      f"to close sim.gap={settings.sim.gap} m, longer than sim.approach_timeout="
-                      f"{settings.sim.approach_timeout} s: the slowest episodes end before they touch the block",
-                      stacklevel=2)
+        warnings.warn(
+            f"at data.speed_min={cfg.speed_min} m/s the car needs {settings.sim.gap / cfg.speed_min:.1f} s "
+            f"to close sim.gap={settings.sim.gap} m, longer than sim.approach_timeout="
+            f"{settings.sim.approach_timeout} s: the slowest episodes end before they touch the block",
+            stacklevel=2,
+        )
     manifest = prepare_output(out, settings)
     _remove_stale_temps(out, index, count)
     digest, versions = config_hash(settings), data_lib.package_versions()
@@ -289,8 +329,13 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
     limit = -(-settings.sim.max_steps // env.substeps)
     t0 = time.perf_counter()
     physics_steps = 0
-    bar = tqdm(total=len(todo) * limit, unit="step", desc="generate", disable=not progress,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} control steps [{elapsed}<{remaining}]")
+    bar = tqdm(
+        total=len(todo) * limit,
+        unit="step",
+        desc="generate",
+        disable=not progress,
+        bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} control steps [{elapsed}<{remaining}]",
+    )
 
     def publish():
         manifest["shards"] = [done[i] for i in sorted(done)]
@@ -306,9 +351,16 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
         physics_steps += sum(t["length"] for t in trajs) * env.substeps
         name = f"shard-{k:05d}.npz"
         data_lib.atomic_write_bytes(out / name, data_lib.pack_shard(trajs))
-        done[k] = {"shard": k, "file": name, "first": lo, "count": hi - lo,
-                   "sha256": data_lib.sha256(out / name), "steps": int(sum(t["length"] for t in trajs)),
-                   "config_sha256": digest, "packages": versions}
+        done[k] = {
+            "shard": k,
+            "file": name,
+            "first": lo,
+            "count": hi - lo,
+            "sha256": data_lib.sha256(out / name),
+            "steps": int(sum(t["length"] for t in trajs)),
+            "config_sha256": digest,
+            "packages": versions,
+        }
         if count > 1:
             data_lib.atomic_write_bytes(_sidecar(out, k), json.dumps(done[k]).encode())
         if index == 0:
@@ -327,8 +379,14 @@ def generate(out: str | Path, settings, progress: bool = True, mesh: Optional[Me
         barrier("pushjax-generate-manifest")
     if index != 0 and data_lib.read_manifest(out) is None:
         # Only without a real barrier (process 0 has not run yet): report this process's part.
-        return {"out": str(out), "process_index": index, "complete": False, "shards_written": len(todo),
-                "wall_s": round(wall, 3), "devices": [str(d) for d in jax.local_devices()]}
+        return {
+            "out": str(out),
+            "process_index": index,
+            "complete": False,
+            "shards_written": len(todo),
+            "wall_s": round(wall, 3),
+            "devices": [str(d) for d in jax.local_devices()],
+        }
     return summarize(out, shards_written=len(todo), wall_s=wall, physics_steps=physics_steps)
 
 
@@ -338,14 +396,19 @@ def summarize(out: Path, shards_written: int = 0, wall_s: float = 0.0, physics_s
     lengths = np.array([t.path_length for t in ds.trajectories]) if ds.trajectories else np.zeros(1)
     steps = sum(len(t.control) for t in ds.trajectories)
     return {
-        "out": str(out), "complete": bool(ds.manifest["complete"]),
-        "trajectories": len(ds.trajectories), "control_steps": int(steps),
-        "train": len(ds.manifest["split"]["train"]), "test": len(ds.manifest["split"]["test"]),
-        "shards": len(ds.manifest["shards"]), "shards_written": shards_written,
+        "out": str(out),
+        "complete": bool(ds.manifest["complete"]),
+        "trajectories": len(ds.trajectories),
+        "control_steps": int(steps),
+        "train": len(ds.manifest["split"]["train"]),
+        "test": len(ds.manifest["split"]["test"]),
+        "shards": len(ds.manifest["shards"]),
+        "shards_written": shards_written,
         "block_path_m": {"min": float(lengths.min()), "mean": float(lengths.mean()), "max": float(lengths.max())},
         "policies": {p: sum(t.policy == i for t in ds.trajectories) for i, p in enumerate(POLICIES)},
-        "ended_by": {LOST_REASONS[k] if k else "step limit": sum(t.lost == k for t in ds.trajectories)
-                     for k in LOST_REASONS},
+        "ended_by": {
+            LOST_REASONS[k] if k else "step limit": sum(t.lost == k for t in ds.trajectories) for k in LOST_REASONS
+        },
         "wall_s": round(wall_s, 3),
         "physics_steps_per_s": round(physics_steps / wall_s, 1) if wall_s > 0 else None,
         "devices": [str(d) for d in jax.local_devices()],

@@ -62,12 +62,12 @@ def halton(index: np.ndarray, base: int = 2) -> np.ndarray:
 class EpisodeSpec:
     """Start pose and control table of a batch of episodes (numpy arrays, leading axis B)."""
 
-    index: np.ndarray      # (B,) trajectory index in the dataset
-    policy: np.ndarray     # (B,) int, index into POLICIES
-    heading: np.ndarray    # (B,) car heading at reset, rad (Halton over 2 pi)
-    offset: np.ndarray     # (B,) block offset along the bumper, m
+    index: np.ndarray  # (B,) trajectory index in the dataset
+    policy: np.ndarray  # (B,) int, index into POLICIES
+    heading: np.ndarray  # (B,) car heading at reset, rad (Halton over 2 pi)
+    offset: np.ndarray  # (B,) block offset along the bumper, m
     yaw_offset: np.ndarray  # (B,) block yaw relative to the car, rad
-    segments: np.ndarray   # (B, S, 2) (speed m/s, steer rad), segment j holds from physics step j * redraw_every
+    segments: np.ndarray  # (B, S, 2) (speed m/s, steer rad), segment j holds from physics step j * redraw_every
 
 
 def episode_specs(cfg: DataConfig, indices, max_steps: int) -> EpisodeSpec:
@@ -96,5 +96,4 @@ def episode_specs(cfg: DataConfig, indices, max_steps: int) -> EpisodeSpec:
             segments[row, :, 1] = rng.uniform(cfg.steer_min, cfg.steer_max, n_seg)
     heading = 2.0 * np.pi * halton(indices + 1)
     heading = (heading + np.pi) % (2.0 * np.pi) - np.pi
-    return EpisodeSpec(index=indices, policy=policy, heading=heading, offset=offset,
-                       yaw_offset=yaw, segments=segments)
+    return EpisodeSpec(index=indices, policy=policy, heading=heading, offset=offset, yaw_offset=yaw, segments=segments)

@@ -30,7 +30,7 @@ def rollouts(model, params, carry, car_pose, controls, repeat: int):
     block (K, H, 3), block relative to the car (K, H, 3)) at the end of each horizon step."""
     fine = jnp.repeat(controls, repeat, axis=1)
     cars, rels = model.rollout_batch(params, carry, car_pose, fine)
-    cars, rels = cars[:, repeat - 1::repeat], rels[:, repeat - 1::repeat]
+    cars, rels = cars[:, repeat - 1 :: repeat], rels[:, repeat - 1 :: repeat]
     return cars, se2.compose(cars, rels), rels
 
 
@@ -63,8 +63,9 @@ class Evaluator:
 
     def poses(self, controls):
         """World (car (H, 3), block (H, 3)) poses of one candidate ``controls (H, 2)``, through XLA."""
-        cars, block, _ = rollouts(self.mpc.model, self.params, self.carry, self.car_pose, controls[None],
-                                  self.mpc.repeat)
+        cars, block, _ = rollouts(
+            self.mpc.model, self.params, self.carry, self.car_pose, controls[None], self.mpc.repeat
+        )
         return cars[0], block[0]
 
 
@@ -72,8 +73,12 @@ def fusable(mpc) -> bool:
     """Whether ``mpc``'s rollouts and cost may run fused: a model the fused evaluators model
     (``model.fused_cost``), ``fused_kernel`` not off, candidates on one device, no obstacle term."""
     c = mpc.config
-    return bool(mpc.model.fused_cost and c.fused_kernel != "off" and mpc.candidate_sharding is None
-                and (mpc.obstacles is None or c.cost.w_obstacle == 0))
+    return bool(
+        mpc.model.fused_cost
+        and c.fused_kernel != "off"
+        and mpc.candidate_sharding is None
+        and (mpc.obstacles is None or c.cost.w_obstacle == 0)
+    )
 
 
 def on_backend(name: str) -> bool:

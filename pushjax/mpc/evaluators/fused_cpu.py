@@ -43,8 +43,9 @@ def _loop(car_pose, block_rel, ref, terms: CostTerms, dt, car_params, k: int, h:
     return final_cost(carry, terms)
 
 
-def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float,
-                 car_params: car_lib.CarParams = car_lib.CarParams()):
+def rollout_cost(
+    car_pose, block_rel, controls, ref, terms: CostTerms, dt: float, car_params: car_lib.CarParams = car_lib.CarParams()
+):
     """Cost ``(K,)`` of each of ``controls (K, H, 2)`` (speed m/s, steer rad, each held ``dt`` s)
     for the car at ``car_pose (3,)`` pushing the block at ``block_rel (3,)`` (relative to the car),
     against the reference poses ``ref (H, 3)``; as :func:`.fused_gpu.rollout_cost`. Non-finite
@@ -54,14 +55,33 @@ def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float
     return _loop(car_pose, block_rel, ref, terms, dt, car_params, k, h, lambda t: (u[t, 0], u[t, 1]))
 
 
-def sample_rollout_cost(car_pose, block_rel, nominal, seed, k: int, sampling: noise.Sampling, ref,
-                        terms: CostTerms, dt: float, car_params: car_lib.CarParams = car_lib.CarParams()):
+def sample_rollout_cost(
+    car_pose,
+    block_rel,
+    nominal,
+    seed,
+    k: int,
+    sampling: noise.Sampling,
+    ref,
+    terms: CostTerms,
+    dt: float,
+    car_params: car_lib.CarParams = car_lib.CarParams(),
+):
     """:func:`rollout_cost` of the K candidates ``noise.sample(nominal, seed, k, sampling,
     sincos=fastmath.sincos)`` would give around ``nominal (H, 2)`` (candidate 0 the nominal itself),
     drawn a step at a time inside the loop. ``seed = (seed0, seed1)``, uint32 scalars. Costs ``(K,)``."""
     nominal = jnp.asarray(nominal, jnp.float32)
-    return _loop(car_pose, block_rel, ref, terms, dt, car_params, k, nominal.shape[0],
-                 lambda t: noise.step_candidates(nominal, seed, t, k, sampling, sincos))
+    return _loop(
+        car_pose,
+        block_rel,
+        ref,
+        terms,
+        dt,
+        car_params,
+        k,
+        nominal.shape[0],
+        lambda t: noise.step_candidates(nominal, seed, t, k, sampling, sincos),
+    )
 
 
 class FusedCPU(Evaluator):
@@ -75,13 +95,33 @@ class FusedCPU(Evaluator):
 
     def costs(self, controls):
         mpc = self.mpc
-        costs = rollout_cost(self.car_pose, self.carry.block_rel, controls, self.ref, self.terms,
-                             mpc.config.step_dt, mpc.model.car_params)
+        costs = rollout_cost(
+            self.car_pose,
+            self.carry.block_rel,
+            controls,
+            self.ref,
+            self.terms,
+            mpc.config.step_dt,
+            mpc.model.car_params,
+        )
         return costs, lambda i: self.poses(controls[i])
 
     def sample_costs(self, nominal, seed, k, sampling):
         mpc = self.mpc
-        costs = sample_rollout_cost(self.car_pose, self.carry.block_rel, nominal, seed, k, sampling, self.ref,
-                                    self.terms, mpc.config.step_dt, mpc.model.car_params)
-        return (costs, lambda i: self.poses(noise.candidate(nominal, seed, i, sampling, sincos)),
-                lambda w: noise.weighted_sum(nominal, seed, w, sampling, sincos))
+        costs = sample_rollout_cost(
+            self.car_pose,
+            self.carry.block_rel,
+            nominal,
+            seed,
+            k,
+            sampling,
+            self.ref,
+            self.terms,
+            mpc.config.step_dt,
+            mpc.model.car_params,
+        )
+        return (
+            costs,
+            lambda i: self.poses(noise.candidate(nominal, seed, i, sampling, sincos)),
+            lambda w: noise.weighted_sum(nominal, seed, w, sampling, sincos),
+        )

@@ -33,8 +33,13 @@ from pushjax.noise import Sampling, draw
 
 
 def _start(car_pose, block_rel):
-    return jnp.concatenate([jnp.asarray(car_pose, jnp.float32).reshape(3),
-                            jnp.asarray(block_rel, jnp.float32).reshape(3), jnp.zeros(2, jnp.float32)])
+    return jnp.concatenate(
+        [
+            jnp.asarray(car_pose, jnp.float32).reshape(3),
+            jnp.asarray(block_rel, jnp.float32).reshape(3),
+            jnp.zeros(2, jnp.float32),
+        ]
+    )
 
 
 def _check_block(block: int):
@@ -81,9 +86,19 @@ def _cost_kernel(h, block, terms: CostTerms, dt, car_params, controls_at, unroll
     return kernel
 
 
-def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float,
-                 car_params: car_lib.CarParams = car_lib.CarParams(), block: int = 128, num_warps: int = 4,
-                 unroll: int | None = None, interpret: bool | None = None):
+def rollout_cost(
+    car_pose,
+    block_rel,
+    controls,
+    ref,
+    terms: CostTerms,
+    dt: float,
+    car_params: car_lib.CarParams = car_lib.CarParams(),
+    block: int = 128,
+    num_warps: int = 4,
+    unroll: int | None = None,
+    interpret: bool | None = None,
+):
     """Cost ``(K,)`` of each of ``controls (K, H, 2)`` (speed m/s, steer rad, each held ``dt`` s)
     for the car at ``car_pose (3,)`` pushing the block at ``block_rel (3,)`` (relative to the car),
     against the reference poses ``ref (H, 3)``. Non-finite costs come back as ``inf``.
@@ -100,17 +115,38 @@ def rollout_cost(car_pose, block_rel, controls, ref, terms: CostTerms, dt: float
     kp = -(-k // block) * block
     u = jnp.pad(jnp.transpose(jnp.asarray(controls, jnp.float32), (1, 2, 0)), ((0, 0), (0, 0), (0, kp - k)))
     kernel = _cost_kernel(h, block, terms, dt, car_params, lambda refs, t, _: (refs[2][t, 0], refs[2][t, 1]), unroll)
-    call = _launch(kernel, (kp // block,),
-                   [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((h, 3), lambda j: (0, 0)),
-                    pl.BlockSpec((h, 2, block), lambda j: (0, 0, j))],
-                   pl.BlockSpec((block,), lambda j: (j,)), jax.ShapeDtypeStruct((kp,), jnp.float32), num_warps,
-                   interpret)
+    call = _launch(
+        kernel,
+        (kp // block,),
+        [
+            pl.BlockSpec((8,), lambda j: (0,)),
+            pl.BlockSpec((h, 3), lambda j: (0, 0)),
+            pl.BlockSpec((h, 2, block), lambda j: (0, 0, j)),
+        ],
+        pl.BlockSpec((block,), lambda j: (j,)),
+        jax.ShapeDtypeStruct((kp,), jnp.float32),
+        num_warps,
+        interpret,
+    )
     return call(_start(car_pose, block_rel), jnp.asarray(ref, jnp.float32).reshape(h, 3), u)[:k]
 
 
-def sample_rollout_cost(car_pose, block_rel, nominal, seed, k: int, sampling: Sampling, ref, terms: CostTerms,
-                        dt: float, car_params: car_lib.CarParams = car_lib.CarParams(), block: int = 128,
-                        num_warps: int = 4, unroll: int | None = None, interpret: bool | None = None):
+def sample_rollout_cost(
+    car_pose,
+    block_rel,
+    nominal,
+    seed,
+    k: int,
+    sampling: Sampling,
+    ref,
+    terms: CostTerms,
+    dt: float,
+    car_params: car_lib.CarParams = car_lib.CarParams(),
+    block: int = 128,
+    num_warps: int = 4,
+    unroll: int | None = None,
+    interpret: bool | None = None,
+):
     """:func:`rollout_cost` of the K candidates :func:`pushjax.noise.sample` would draw around ``nominal (H, 2)``
     with ``seed = (seed0, seed1)`` (uint32 scalars), drawn inside the kernel. Returns (costs (K,),
     candidates ``(H, 2, Kp)``, K padded to a multiple of ``block``; columns past K are padding)."""
@@ -132,19 +168,39 @@ def sample_rollout_cost(car_pose, block_rel, nominal, seed, k: int, sampling: Sa
 
     kernel = _cost_kernel(h, block, terms, dt, car_params, controls_at, unroll)
     seeds = jnp.stack([jnp.asarray(seed[0], jnp.uint32), jnp.asarray(seed[1], jnp.uint32)])
-    call = _launch(lambda *refs: kernel(*refs[:4], refs[5], refs[4]), (kp // block,),
-                   [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((h, 3), lambda j: (0, 0)),
-                    pl.BlockSpec((h, 2), lambda j: (0, 0)), pl.BlockSpec((2,), lambda j: (0,))],
-                   [pl.BlockSpec((block,), lambda j: (j,)), pl.BlockSpec((h, 2, block), lambda j: (0, 0, j))],
-                   (jax.ShapeDtypeStruct((kp,), jnp.float32), jax.ShapeDtypeStruct((h, 2, kp), jnp.float32)),
-                   num_warps, interpret)
-    costs, cands = call(_start(car_pose, block_rel), jnp.asarray(ref, jnp.float32).reshape(h, 3),
-                        jnp.asarray(nominal, jnp.float32), seeds)
+    call = _launch(
+        lambda *refs: kernel(*refs[:4], refs[5], refs[4]),
+        (kp // block,),
+        [
+            pl.BlockSpec((8,), lambda j: (0,)),
+            pl.BlockSpec((h, 3), lambda j: (0, 0)),
+            pl.BlockSpec((h, 2), lambda j: (0, 0)),
+            pl.BlockSpec((2,), lambda j: (0,)),
+        ],
+        [pl.BlockSpec((block,), lambda j: (j,)), pl.BlockSpec((h, 2, block), lambda j: (0, 0, j))],
+        (jax.ShapeDtypeStruct((kp,), jnp.float32), jax.ShapeDtypeStruct((h, 2, kp), jnp.float32)),
+        num_warps,
+        interpret,
+    )
+    costs, cands = call(
+        _start(car_pose, block_rel),
+        jnp.asarray(ref, jnp.float32).reshape(h, 3),
+        jnp.asarray(nominal, jnp.float32),
+        seeds,
+    )
     return costs[:k], cands
 
 
-def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_lib.CarParams = car_lib.CarParams(),
-                 unroll: int | None = None, interpret: bool | None = None):
+def best_rollout(
+    car_pose,
+    block_rel,
+    cands_t,
+    best,
+    dt: float,
+    car_params: car_lib.CarParams = car_lib.CarParams(),
+    unroll: int | None = None,
+    interpret: bool | None = None,
+):
     """World (car (H, 3), block (H, 3)) poses of candidate ``best`` (int scalar) of ``cands_t
     (H, 2, K)``, in one single-program kernel (XLA's version is several small kernels)."""
     from jax.experimental import pallas as pl  # Pallas loads only where a kernel is built
@@ -168,9 +224,19 @@ def best_rollout(car_pose, block_rel, cands_t, best, dt: float, car_params: car_
         th0 = start_ref[2]
         _steps(body, h, (start_ref[0], start_ref[1], jnp.cos(th0), jnp.sin(th0), th0), unroll)
 
-    call = _launch(kernel, (1,), [pl.BlockSpec((8,), lambda j: (0,)), pl.BlockSpec((1,), lambda j: (0,)),
-                                  pl.BlockSpec(cands_t.shape, lambda j: (0, 0, 0))],
-                   pl.BlockSpec((h, 8), lambda j: (0, 0)), jax.ShapeDtypeStruct((h, 8), jnp.float32), 1, interpret)
+    call = _launch(
+        kernel,
+        (1,),
+        [
+            pl.BlockSpec((8,), lambda j: (0,)),
+            pl.BlockSpec((1,), lambda j: (0,)),
+            pl.BlockSpec(cands_t.shape, lambda j: (0, 0, 0)),
+        ],
+        pl.BlockSpec((h, 8), lambda j: (0, 0)),
+        jax.ShapeDtypeStruct((h, 8), jnp.float32),
+        1,
+        interpret,
+    )
     out = call(_start(car_pose, block_rel), jnp.asarray(best, jnp.int32).reshape(1), cands_t)
     return out[:, :3], out[:, 3:6]
 
@@ -196,10 +262,10 @@ class FusedGPU(Evaluator):
 
     def sample_costs(self, nominal, seed, k, sampling):
         mpc = self.mpc
-        costs, cands_t = sample_rollout_cost(*self._args(), nominal, seed, k, sampling, self.ref, self.terms,
-                                             mpc.config.step_dt, mpc.model.car_params)
-        return (costs, lambda i: self._best(cands_t, i),
-                lambda w: jnp.tensordot(cands_t[:, :, :k], w, axes=(2, 0)))
+        costs, cands_t = sample_rollout_cost(
+            *self._args(), nominal, seed, k, sampling, self.ref, self.terms, mpc.config.step_dt, mpc.model.car_params
+        )
+        return (costs, lambda i: self._best(cands_t, i), lambda w: jnp.tensordot(cands_t[:, :, :k], w, axes=(2, 0)))
 
     def _best(self, cands_t, i):
         """(car (H, 3), block (H, 3)) of candidate ``i`` of ``cands_t (H, 2, K)``."""

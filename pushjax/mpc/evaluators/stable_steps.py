@@ -49,8 +49,16 @@ def start_carry(car_pose, zero):
     """:func:`cost_step`'s carry before the first step, for the car at ``car_pose (3,)``; ``zero``
     is a zero vector shaped like the candidates' controls."""
     th0 = car_pose[2]
-    return (zero + car_pose[0], zero + car_pose[1], zero + jnp.cos(th0), zero + jnp.sin(th0), zero + th0,
-            zero, zero, zero)
+    return (
+        zero + car_pose[0],
+        zero + car_pose[1],
+        zero + jnp.cos(th0),
+        zero + jnp.sin(th0),
+        zero + th0,
+        zero,
+        zero,
+        zero,
+    )
 
 
 def final_cost(carry, terms: CostTerms):

@@ -8,9 +8,21 @@ See :mod:`pushjax.mpc.schemes.base` for what a scheme writes and how a new one r
 """
 
 from pushjax.mpc.schemes.base import Plan, Scheme, get, names, register
+from pushjax.mpc.schemes.cem import CEM, CEMConfig
 from pushjax.mpc.schemes.lattice import Lattice, LatticeConfig, lattice_library
 from pushjax.mpc.schemes.mppi import MPPI, MPPIConfig
-from pushjax.mpc.schemes.cem import CEM, CEMConfig
 
-__all__ = ["CEM", "CEMConfig", "Lattice", "LatticeConfig", "MPPI", "MPPIConfig", "Plan", "Scheme", "get",
-           "lattice_library", "names", "register"]
+__all__ = [
+    "CEM",
+    "CEMConfig",
+    "Lattice",
+    "LatticeConfig",
+    "MPPI",
+    "MPPIConfig",
+    "Plan",
+    "Scheme",
+    "get",
+    "lattice_library",
+    "names",
+    "register",
+]

@@ -11,7 +11,8 @@ config section of :class:`~pushjax.mpc.MPCConfig` named like the scheme.
 
 from __future__ import annotations
 
-from typing import Any, Callable, ClassVar, NamedTuple
+from collections.abc import Callable
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -59,8 +60,10 @@ class Scheme:
     def clip(self, u: jax.Array) -> jax.Array:
         """Controls ``u (..., 2)`` clipped to the speed range and the steering bounds."""
         c = self.config
-        return jnp.stack([jnp.clip(u[..., 0], c.speed_min, c.speed_max),
-                          jnp.clip(u[..., 1], self.bounds[0], self.bounds[1])], axis=-1)
+        return jnp.stack(
+            [jnp.clip(u[..., 0], c.speed_min, c.speed_max), jnp.clip(u[..., 1], self.bounds[0], self.bounds[1])],
+            axis=-1,
+        )
 
 
 _SCHEMES: dict[str, type[Scheme]] = {}
@@ -79,8 +82,9 @@ def get(name: str) -> type[Scheme]:
     try:
         return _SCHEMES[name]
     except KeyError:
-        raise ValueError(f"mpc.scheme={name!r} is not a registered scheme; expected one of "
-                         + ", ".join(repr(n) for n in names())) from None
+        raise ValueError(
+            f"mpc.scheme={name!r} is not a registered scheme; expected one of " + ", ".join(repr(n) for n in names())
+        ) from None
 
 
 def names() -> tuple[str, ...]:

@@ -45,10 +45,12 @@ class Lattice(Scheme):
         s = config.lattice
         if config.horizon % s.blocks:
             raise ConfigError(f"horizon={config.horizon} must be a multiple of lattice.blocks={s.blocks}")
-        if s.steer_levels ** s.blocks > MAX_LATTICE:
-            raise ConfigError(f"lattice.steer_levels={s.steer_levels} ** lattice.blocks={s.blocks} = "
-                              f"{float(s.steer_levels) ** s.blocks:.3g} sequences; at most {MAX_LATTICE:,} "
-                              f"(the cap of mpc.samples)")
+        if s.steer_levels**s.blocks > MAX_LATTICE:
+            raise ConfigError(
+                f"lattice.steer_levels={s.steer_levels} ** lattice.blocks={s.blocks} = "
+                f"{float(s.steer_levels) ** s.blocks:.3g} sequences; at most {MAX_LATTICE:,} "
+                f"(the cap of mpc.samples)"
+            )
 
     @property
     def num_candidates(self) -> int:

@@ -36,12 +36,17 @@ class MPPI(Scheme):
     @property
     def sampling(self) -> noise.Sampling:
         c, s = self.config, self.settings
-        return noise.Sampling(speed_std=s.speed_std, steer_std=s.steer_std, speed_bounds=(c.speed_min, c.speed_max),
-                              steer_bounds=tuple(self.bounds))
+        return noise.Sampling(
+            speed_std=s.speed_std,
+            steer_std=s.steer_std,
+            speed_bounds=(c.speed_min, c.speed_max),
+            steer_bounds=tuple(self.bounds),
+        )
 
     def update(self, evaluator, nominal, key) -> Plan:
-        costs, pick, weighted_sum = evaluator.sample_costs(nominal, noise.seed_words(key), self.config.samples,
-                                                           self.sampling)
+        costs, pick, weighted_sum = evaluator.sample_costs(
+            nominal, noise.seed_words(key), self.config.samples, self.sampling
+        )
         best = jnp.argmin(costs)
         finite = jnp.isfinite(costs)
         spread = jnp.maximum(jnp.std(jnp.where(finite, costs, costs[best])), 1e-6)
