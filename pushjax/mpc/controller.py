@@ -85,7 +85,9 @@ class MPC:
     ``config``: :class:`~pushjax.mpc.MPCConfig`; ``params``: the model's (None for the stable and
     MJX models); ``scene``: the :class:`~pushjax.sim.scene.SceneConfig` whose car and mechanics bound
     the steering; ``obstacles``: an :class:`~pushjax.mpc.ObstacleMap` for the obstacle term.
-    ``scheme`` and ``evaluator`` say how its steps choose and score candidates.
+    ``scheme`` (a :class:`~pushjax.mpc.schemes.Scheme`) chooses each step's plan; ``evaluator``
+    (an :class:`~pushjax.mpc.evaluators.Evaluator` class, which each step instantiates with what
+    its rollouts share) rolls out and scores the candidates.
     """
 
     def __init__(
