@@ -7,6 +7,8 @@ Per horizon step (thesis eq. 4.6 and the terms added to it), for the block's wor
     stage_t = track_t + w_slide |slide_t| + w_smooth |steer_t - steer_{t-1}|   (no smoothness at t = 0)
     cost    = sum_t stage_t + w_terminal track_{H-1}          (inf where it is not finite)
 
+:func:`stage_cost` gives a step's three terms; :func:`add_stage` and :func:`total_cost` add them up.
+
 ``slide`` is the block's offset along the bumper (m, its y in the car frame). The functions work
 elementwise on arrays of any shape: ``(K, H)`` arrays in XLA (:func:`trajectory_cost`), ``(K,)``
 vectors inside a loop over the horizon, or a Pallas kernel's registers. The optional obstacle term
@@ -21,6 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from pushjax import se2
 from pushjax.models.pallas_util import wrap_angle  # written with floor, which Triton lowers too
 
 
@@ -42,36 +45,47 @@ class CostTerms:
         return cls(**{f.name: getattr(cost, f.name) for f in dataclasses.fields(cls)})
 
 
-def stage_cost(terms: CostTerms, block_x, block_y, block_theta, slide, ref_t, steer, prev_steer, first):
-    """``(stage, track)`` of one horizon step, elementwise: the block's world pose ``block_x,
-    block_y`` m and ``block_theta`` rad, its ``slide`` m along the bumper, the step's reference
-    ``ref_t = (x, y, theta)``, this step's and the previous step's ``steer`` rad, and ``first``
-    (bool, broadcastable) where the step is the first (no smoothness term)."""
+def stage_cost(terms: CostTerms, block_x, block_y, block_theta, slide, ref_t, steer, prev_steer, wrap=wrap_angle):
+    """``(track, slide_cost, smooth_cost)`` of one horizon step, elementwise: the block's world pose
+    ``block_x, block_y`` m and ``block_theta`` rad, its ``slide`` m along the bumper, the step's
+    reference ``ref_t = (x, y, theta)``, this step's and the previous step's ``steer`` rad.
+    ``smooth_cost`` is None without a smoothness weight (the first step has none either: its
+    caller skips it). ``wrap`` wraps the heading error to [-pi, pi) (:func:`pushjax.se2.wrap_angle`
+    in XLA; the default, written with ``floor``, also lowers to Triton).
+
+    Callers add the terms as :func:`add_stage` does, in that order, so every evaluator sums the
+    same floats."""
     track = terms.q_x * jnp.abs(block_x - ref_t[0]) + terms.q_y * jnp.abs(block_y - ref_t[1])
     if terms.q_theta:
-        track = track + terms.q_theta * jnp.abs(wrap_angle(block_theta - ref_t[2]))
+        track = track + terms.q_theta * jnp.abs(wrap(block_theta - ref_t[2]))
     else:  # weighted by 0, but a non-finite block heading still discards the rollout
         track = track + 0.0 * block_theta
-    stage = track + terms.w_slide * jnp.abs(slide)
-    if terms.w_smooth:
-        stage = stage + jnp.where(first, 0.0, terms.w_smooth * jnp.abs(steer - prev_steer))
-    return stage, track
+    smooth = terms.w_smooth * jnp.abs(steer - prev_steer) if terms.w_smooth else None
+    return track, terms.w_slide * jnp.abs(slide), smooth
+
+
+def add_stage(cost, track, slide_cost, smooth_cost=None):
+    """``cost`` plus one step's terms of :func:`stage_cost` (its smoothness where given)."""
+    cost = cost + track + slide_cost
+    return cost if smooth_cost is None else cost + smooth_cost
 
 
 def total_cost(terms: CostTerms, stage_sum, last_track):
-    """The cost from the stages' sum and the last step's tracking error; ``inf`` where not finite
-    (written without ``isfinite``, which Triton does not lower)."""
-    cost = stage_sum + terms.w_terminal * last_track
+    """The cost from the stages' sum and the last step's tracking error; ``inf`` where not finite."""
+    return finite_or_inf(stage_sum + terms.w_terminal * last_track)
+
+
+def finite_or_inf(cost):
+    """``cost`` where finite, else ``inf`` (written without ``isfinite``, which Triton does not lower)."""
     return jnp.where((cost == cost) & (jnp.abs(cost) < jnp.inf), cost, jnp.inf)
 
 
 def trajectory_cost(terms: CostTerms, block, rel, controls, ref):
     """Cost ``(K,)`` of world block poses ``block (K, H, 3)``, block poses relative to the car
-    ``rel (K, H, 3)`` and the candidates ``controls (K, H, 2)``, against ``ref (H, 3)``."""
+    ``rel (K, H, 3)`` and the candidates ``controls (K, H, 2)``, against ``ref (H, 3)``: the sum
+    over the horizon of :func:`stage_cost`, vectorised."""
     steer = controls[..., 1]
-    prev = jnp.concatenate([steer[..., :1], steer[..., :-1]], axis=-1)
-    first = jnp.arange(steer.shape[-1]) == 0
-    stage, track = stage_cost(
+    track, slide, _ = stage_cost(
         terms,
         block[..., 0],
         block[..., 1],
@@ -79,10 +93,13 @@ def trajectory_cost(terms: CostTerms, block, rel, controls, ref):
         rel[..., 1],
         (ref[:, 0], ref[:, 1], ref[:, 2]),
         steer,
-        prev,
-        first,
+        steer,
+        wrap=se2.wrap_angle,
     )
-    return total_cost(terms, jnp.sum(stage, axis=-1), track[..., -1])
+    cost = jnp.sum(track + slide, axis=-1) + terms.w_terminal * track[..., -1]
+    if terms.w_smooth:  # stage_cost's |steer change| over steps 1 .. H-1, summed, then weighted
+        cost = cost + terms.w_smooth * jnp.sum(jnp.abs(jnp.diff(steer, axis=-1)), axis=-1)
+    return finite_or_inf(cost)
 
 
 class ObstacleMap(struct.PyTreeNode):

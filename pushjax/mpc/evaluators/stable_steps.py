@@ -12,7 +12,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from pushjax.fastmath import jnp_sincos
-from pushjax.mpc.cost import CostTerms, stage_cost, total_cost
+from pushjax.mpc.cost import CostTerms, add_stage, stage_cost, total_cost
 from pushjax.se2 import _SMALL_ANGLE  # Taylor series of the arc below this |dtheta|, as se2.exp
 
 
@@ -41,8 +41,10 @@ def cost_step(carry, v, phi, ref_t, t, rel, terms: CostTerms, dt, car_params, si
     rx, ry, rth = rel
     x, y, c, s, th = arc_step(x, y, c, s, th, v, phi, dt, car_params, sincos)
     bx, by = x + c * rx - s * ry, y + s * rx + c * ry
-    stage, track = stage_cost(terms, bx, by, th + rth, ry, ref_t, phi, prev_steer, t == 0)
-    return x, y, c, s, th, cost + stage, phi, track
+    track, slide, smooth = stage_cost(terms, bx, by, th + rth, ry, ref_t, phi, prev_steer)
+    if smooth is not None:  # none at the first step
+        smooth = jnp.where(t > 0, smooth, 0.0)
+    return x, y, c, s, th, add_stage(cost, track, slide, smooth), phi, track
 
 
 def start_carry(car_pose, zero):
