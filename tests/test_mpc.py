@@ -659,3 +659,38 @@ def test_fused_stable_step_under_vmap_equals_the_xla_path():
         np.testing.assert_allclose(out[mode][0], out["off"][0], rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(out[mode][1], out["off"][1], atol=1e-4)
     assert len({tuple(r) for r in out["off"][0].round(6)}) == 3  # the loops really differ
+
+
+def test_schemes_are_registered_with_their_sections_and_carry_their_own_state():
+    """Every scheme module registers itself and brings its config section; a scheme's own state
+    (``Scheme.init``) travels in the MPC state from step to step without recompiling."""
+    from pushjax.mpc import schemes
+
+    assert {"lattice", "mppi", "cem"} <= set(schemes.names())
+    for name in schemes.names():
+        cls = schemes.get(name)
+        if cls.Config is not None:
+            assert isinstance(getattr(MPCConfig(), name), cls.Config)
+    with pytest.raises(ValueError, match="not a registered scheme"):
+        schemes.get("nosuch")
+
+    @schemes.register
+    class Counting(schemes.Scheme):
+        """The warm start itself, counting the steps it has taken."""
+
+        name = "counting_test"
+
+        def init(self):
+            return jnp.zeros((), jnp.int32)
+
+        def update(self, evaluator, nominal, key, state):
+            costs, pick = evaluator.costs(nominal[None])
+            return schemes.Plan(nominal, costs, jnp.int32(0), pick, state + 1)
+
+    mpc = MPC(MPCConfig(scheme="counting_test", horizon=4), StableModel(dt=0.12))
+    state = mpc.init()
+    for _ in range(3):
+        u, state, info = mpc.step(state, history(), Reference.from_points(straight(2.0)))
+    assert int(state.scheme_state) == 3 and int(info.num_valid) == 1
+    np.testing.assert_allclose(np.asarray(u), [0.5, 0.0])
+    assert mpc._step_packed._cache_size() == 1

@@ -5,7 +5,10 @@
 
 On the command line: ``--set mpc.samples=4096 --set mpc.mppi.temperature=0.1 --set mpc.cost.w_slide=2``.
 Every scheme reads its own section (``mpc.lattice``, ``mpc.mppi``, ``mpc.cem``) and checks it against
-the common fields (:meth:`pushjax.mpc.schemes.Scheme.check`).
+the common fields (:meth:`pushjax.mpc.schemes.Scheme.check`). The sections come from the scheme
+registry: :class:`MPCConfig` is :class:`MPCCommon` plus one field per registered scheme that has a
+``Config`` class, named like the scheme, so a scheme file of :mod:`pushjax.mpc.schemes` brings its
+settings along.
 """
 
 from __future__ import annotations
@@ -14,9 +17,6 @@ import dataclasses
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax.mpc import schemes
-from pushjax.mpc.schemes.cem import CEMConfig
-from pushjax.mpc.schemes.lattice import LatticeConfig
-from pushjax.mpc.schemes.mppi import MPPIConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -40,13 +40,13 @@ class CostConfig(Validated):
 
 
 @dataclasses.dataclass(frozen=True)
-class MPCConfig(Validated):
-    """Controller settings; defaults follow the original work's controller where it had one."""
+class MPCCommon(Validated):
+    """The fields every scheme shares, and the cost; :class:`MPCConfig` adds the schemes' sections."""
 
     scheme: str = param(
         "mppi",
-        doc="how candidates are chosen: a scheme of pushjax.mpc.schemes "
-        "(lattice, mppi, cem), set up by its own section below",
+        doc="how candidates are chosen: a scheme of pushjax.mpc.schemes (" + ", ".join(schemes.names()) + "), "
+        "set up by its own section",
     )
     samples: int = param(1024, lo=1, hi=1 << 20, doc="K for mppi and cem (lattice: the library size)")
     horizon: int = param(12, lo=1, hi=1000, doc="H, horizon steps")
@@ -70,10 +70,6 @@ class MPCConfig(Validated):
     )
     max_steer: float = param(0.38, lo=0.0, hi=1.2, lo_open=True, doc="rad, for steer_set='car'")
     seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits: larger seeds would collide)")
-    cost: CostConfig = param(CostConfig())
-    lattice: LatticeConfig = param(LatticeConfig())
-    mppi: MPPIConfig = param(MPPIConfig())
-    cem: CEMConfig = param(CEMConfig())
     shard_candidates: bool = param(False, doc="split the K candidates over all local devices (K must divide evenly)")
     fused_kernel: str = param(
         "auto",
@@ -119,6 +115,8 @@ class MPCConfig(Validated):
         "(sim.control_dt must be a whole multiple of it)",
     )
 
+    cost: CostConfig = param(CostConfig())
+
     # Fields of the flat config before its sections: an old name gets an error naming the new one.
     _moved = {
         **{
@@ -158,3 +156,16 @@ class MPCConfig(Validated):
                 f"speed={self.speed} must lie in [speed_min, speed_max] = [{self.speed_min}, {self.speed_max}]"
             )
         schemes.get(self.scheme).check(self)
+
+
+MPCConfig = dataclasses.make_dataclass(
+    "MPCConfig",
+    [(cls.name, cls.Config, param(cls.Config())) for cls in map(schemes.get, schemes.names()) if cls.Config],
+    bases=(MPCCommon,),
+    frozen=True,
+    namespace={
+        "__module__": __name__,
+        "__doc__": "Controller settings; defaults follow the original work's controller where it had one. "
+        "The common fields of :class:`MPCCommon`, then one section per registered scheme.",
+    },
+)

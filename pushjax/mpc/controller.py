@@ -42,6 +42,7 @@ class MPCState(struct.PyTreeNode):
     key: jax.Array  # PRNG key
     progress: jax.Array  # () m along the reference reached so far (never decreases)
     model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
+    scheme_state: Any = None  # what the scheme carries between calls (Scheme.init; None for the built-in ones)
     # The MPC that made this state (static: part of the tree's structure, so never traced), for step().
     controller: Any = struct.field(pytree_node=False, default=None)
 
@@ -181,7 +182,12 @@ class MPC:
             )
             carry = self.model.init(self.params if params is None else params, prev)
         state = MPCState(
-            nominal=nominal, key=key, progress=jnp.zeros((), jnp.float32), model_carry=carry, controller=self
+            nominal=nominal,
+            key=key,
+            progress=jnp.zeros((), jnp.float32),
+            model_carry=carry,
+            scheme_state=self.scheme.init(),
+            controller=self,
         )
         if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
             state = jax.tree_util.tree_map(lambda a: jnp.array(a, copy=True), state)
@@ -236,7 +242,7 @@ class MPC:
             carry = self.model.init(params, history)
         key, sub = jax.random.split(state.key)
         evaluator = self.evaluator(self, params, carry, car_pose, ref)
-        plan, costs, best, pick = self.scheme.update(evaluator, state.nominal, sub)
+        plan, costs, best, pick, scheme_state = self.scheme.update(evaluator, state.nominal, sub, state.scheme_state)
         num_valid = jnp.sum(jnp.isfinite(costs))
         stopped = num_valid == 0
         plan = jnp.where(stopped, jnp.zeros_like(plan), self.scheme.clip(plan))
@@ -260,6 +266,7 @@ class MPC:
                 key=key,
                 progress=progress,
                 model_carry=carry if self.streaming else None,
+                scheme_state=scheme_state,
             ),
             info,
         )

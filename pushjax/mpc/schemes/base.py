@@ -4,9 +4,13 @@ A scheme decides how one MPC step turns rolled-out candidates into the plan it s
 library searched by its best member (:mod:`~pushjax.mpc.schemes.lattice`), Gaussian samples
 weighted by their cost (:mod:`~pushjax.mpc.schemes.mppi`), or a refitted distribution
 (:mod:`~pushjax.mpc.schemes.cem`). It never rolls out a model itself: it hands candidates to an
-:class:`~pushjax.mpc.evaluators.Evaluator`, which knows how K rollouts run on this device. A new
-scheme is one file: a :class:`Scheme` subclass decorated with :func:`register`, its settings a small
-config section of :class:`~pushjax.mpc.MPCConfig` named like the scheme.
+:class:`~pushjax.mpc.evaluators.Evaluator`, which knows how K rollouts run on this device.
+
+A new scheme is one file in this package: a :class:`Scheme` subclass decorated with
+:func:`register`, with its settings as a small frozen config class (``Config``), which becomes the
+section of :class:`~pushjax.mpc.MPCConfig` named like the scheme. The package imports every module
+in it, so nothing else needs an edit. Like hydrax's algorithms, a scheme writes ``init`` (the state
+it carries from step to step; most carry none beyond the warm start) and ``update``.
 """
 
 from __future__ import annotations
@@ -22,23 +26,27 @@ class Plan(NamedTuple):
     """One step's choice. ``plan (H, 2)``: the control sequence to send (speed m/s, steer rad),
     before the controller clips it; ``costs (N,)``: the costs of the candidates it was chosen from
     (``inf`` where a rollout was not finite); ``best ()``: the index of the cheapest of them;
-    ``pick(i)``: world poses (car (H, 3), block (H, 3)) of candidate ``i``."""
+    ``pick(i)``: world poses (car (H, 3), block (H, 3)) of candidate ``i``; ``state``: the scheme's
+    state for the next step (a pytree of the structure :meth:`Scheme.init` gave)."""
 
     plan: jax.Array
     costs: jax.Array
     best: jax.Array
     pick: Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+    state: Any = None
 
 
 class Scheme:
     """A sampling scheme, built once per :class:`~pushjax.mpc.MPC` (outside the jitted step).
 
     ``config``: the MPC's :class:`~pushjax.mpc.MPCConfig`; ``bounds``: (min, max) steering, rad.
-    Subclasses set :attr:`name`, and write :meth:`update` (and :meth:`check` for settings that
+    Subclasses set :attr:`name` (and :attr:`Config`, the class of their config section), and write
+    :meth:`update` (and :meth:`init` for a state of their own, :meth:`check` for settings that
     depend on each other, :attr:`num_candidates` where it is not ``config.samples``).
     """
 
     name: ClassVar[str]
+    Config: ClassVar[type | None] = None  # its section of MPCConfig (a frozen Validated dataclass)
 
     def __init__(self, config, bounds: tuple[float, float]):
         self.config, self.bounds = config, bounds
@@ -53,8 +61,13 @@ class Scheme:
         """K, the candidates one step rolls out."""
         return self.config.samples
 
-    def update(self, evaluator, nominal: jax.Array, key: jax.Array) -> Plan:
-        """The plan for this step from the warm start ``nominal (H, 2)`` and a fresh PRNG ``key``."""
+    def init(self) -> Any:
+        """The state this scheme carries between steps (a pytree of arrays; None: nothing)."""
+        return None
+
+    def update(self, evaluator, nominal: jax.Array, key: jax.Array, state: Any) -> Plan:
+        """The plan for this step from the warm start ``nominal (H, 2)``, a fresh PRNG ``key`` and
+        the scheme's ``state`` (from :meth:`init`, then from the last step's :class:`Plan`)."""
         raise NotImplementedError
 
     def clip(self, u: jax.Array) -> jax.Array:

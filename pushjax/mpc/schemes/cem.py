@@ -31,13 +31,14 @@ class CEM(Scheme):
     """Cross-entropy method over ``samples`` candidates per iteration."""
 
     name = "cem"
+    Config = CEMConfig
 
     @classmethod
     def check(cls, config) -> None:
         if config.cem.elites > config.samples:
             raise ConfigError(f"cem.elites={config.cem.elites} exceeds samples={config.samples}")
 
-    def update(self, evaluator, nominal, key) -> Plan:
+    def update(self, evaluator, nominal, key, state) -> Plan:
         c, s = self.config, self.settings
 
         def iteration(dist, k):

@@ -35,6 +35,7 @@ class Lattice(Scheme):
     """Searches the fixed library and the warm start; sends the cheapest (its first control)."""
 
     name = "lattice"
+    Config = LatticeConfig
 
     def __init__(self, config, bounds):
         super().__init__(config, bounds)
@@ -56,7 +57,7 @@ class Lattice(Scheme):
     def num_candidates(self) -> int:
         return int(self.library.shape[0] + 1)
 
-    def update(self, evaluator, nominal, key) -> Plan:
+    def update(self, evaluator, nominal, key, state) -> Plan:
         cands = jnp.concatenate([self.library, nominal[None]], axis=0)
         costs, pick = evaluator.costs(cands)
         best = jnp.argmin(costs)

@@ -32,6 +32,7 @@ class MPPI(Scheme):
     """Model predictive path integral control over ``samples`` candidates."""
 
     name = "mppi"
+    Config = MPPIConfig
 
     @property
     def sampling(self) -> noise.Sampling:
@@ -43,7 +44,7 @@ class MPPI(Scheme):
             steer_bounds=tuple(self.bounds),
         )
 
-    def update(self, evaluator, nominal, key) -> Plan:
+    def update(self, evaluator, nominal, key, state) -> Plan:
         costs, pick, weighted_sum = evaluator.sample_costs(
             nominal, noise.seed_words(key), self.config.samples, self.sampling
         )
