@@ -15,7 +15,7 @@ from pathlib import Path
 from pushjax import registry
 
 # The models without fitted params evaluated beside the learned ones (the MJX oracle is the simulator itself).
-BASELINES: tuple[str, ...] = tuple(m for m in registry.MODELS if not registry.model(m).learned and m != "mjx")
+BASELINES: tuple[str, ...] = registry.BASELINES
 
 
 def clean_errors(name: str):
@@ -106,8 +106,8 @@ def random_lstm(hidden: int = 128, history: int = 50):
     the size of issue 5's probe, hidden 128 over a 50-row history."""
     import jax
 
+    from pushjax.models.factory import build
     from pushjax.models.lstm import LSTMConfig
-    from pushjax.models.registry import build
 
     model = build("lstm", LSTMConfig(hidden=hidden, history=history), dt=0.02)
     return model, model.init_params(jax.random.PRNGKey(0))

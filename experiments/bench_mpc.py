@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from experiments import _common
-from pushjax.models import StableModel
+from pushjax import registry
 from pushjax.mpc import MPC, LatticeConfig, MPCConfig
 from pushjax.paths import Reference, semicircle
 
@@ -50,22 +50,39 @@ FUSED = {
 }
 
 
+# The registry's models this benchmark builds without a simulator (VARIANTS names start with one).
+TIMED = tuple(m for m in registry.MODELS if not registry.model(m).needs_env)
+
+
+def _model_of(name: str) -> str | None:
+    """The registry model a benchmark name times (a VARIANTS name: its prefix's), or None."""
+    base = name.split("-")[0]
+    return base if base in TIMED else None
+
+
+def _learned(name: str) -> bool:
+    """Whether the model of benchmark name ``name`` has params (then it steps at 0.02 s and its
+    largest sizes are skipped); an unknown name counts as learned, as bench_model refuses it."""
+    base = _model_of(name)
+    return base is None or registry.model(base).learned
+
+
 def bench_model(model_name: str, step_dt: float):
     """(model, params) with random weights of the size the issue names: the stable model; the LSTM
     (hidden 128, 50-row history); the GP (the default 2000 points, velocity input); the default
     Transformer (cached keys and values)."""
-    if model_name.startswith("stable"):
-        return StableModel(dt=step_dt), None
     from pushjax.models import common
-    from pushjax.models.registry import build
+    from pushjax.models.factory import build
 
+    base = _model_of(model_name)
+    if base is None:
+        raise ValueError(f"unknown model {model_name!r}")
+    if not registry.model(base).learned:  # the stable model: no params
+        return build(base, dt=step_dt), None
     key = jax.random.PRNGKey(0)
-    if model_name.startswith("lstm"):
+    if base == "lstm":
         return _common.random_lstm()
-    if model_name == "transformer":
-        model = build("transformer", dt=0.02)
-        return model, model.init_params(key)
-    if model_name == "gp":
+    if base == "gp":
         model = build("gp", dt=0.02)
         m, d = model.config.points, 8 if model.config.velocity_input else 5
         k1, k2 = jax.random.split(key)
@@ -77,7 +94,8 @@ def bench_model(model_name: str, step_dt: float):
             "log_sf2": jnp.zeros(3),
             "log_sn2": jnp.full(3, -4.0),
         }
-    raise ValueError(f"unknown model {model_name!r}")
+    model = build(base, dt=0.02)  # the Transformer (a network of the default config)
+    return model, model.init_params(key)
 
 
 def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on_device: bool = False) -> dict:
@@ -89,7 +107,7 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
         scheme=scheme,
         samples=k,
         horizon=h,
-        step_dt=DT if model_name.startswith("stable") else 0.02,
+        step_dt=0.02 if _learned(model_name) else DT,
         control_dt=0.02,
         lattice=LatticeConfig(steer_levels=9 if blocks == 3 else 27, blocks=blocks),
         **VARIANTS.get(model_name, {}),
@@ -234,7 +252,7 @@ def main(argv=None) -> int:
     p.add_argument(
         "--models",
         default="stable,lstm,lstm-stream," + ("lstm-stream-bf16," if gpu else "") + "gp,transformer",
-        help=f"stable, lstm, gp, transformer, {', '.join(VARIANTS)}",
+        help=f"{', '.join(TIMED)}, {', '.join(VARIANTS)}",
     )
     p.add_argument("--peers", default="jax-mppi,pytorch-mppi")
     p.add_argument("--repeats", type=int, default=20)
@@ -267,7 +285,7 @@ def main(argv=None) -> int:
             record(ours("stable", 729, h, args.repeats, scheme="lattice", on_device=on_device))
         for k in (int(x) for x in args.ks.split(",")):
             for m in args.models.split(","):
-                if not m.startswith("stable") and k * h > args.lstm_max:
+                if _learned(m) and k * h > args.lstm_max:
                     continue  # the LSTM's large sizes take minutes to time; the issue asks K=4096, H=30
                 record(ours(m, k, h, args.repeats, on_device=on_device))
             for peer in args.peers.split(","):

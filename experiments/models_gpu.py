@@ -33,13 +33,17 @@ import traceback
 from pathlib import Path
 
 from experiments import _common
+from pushjax import registry
 
-# The run order: one training stage per learned model of pushjax.registry, the GP first (it fits in seconds).
-STAGES = ("data", "baselines", "gp", "lstm", "transformer")
+# The run order: one training stage per learned model of pushjax.registry, those not trained by
+# gradient steps (the GP: it fits in seconds) first.
+STAGES = ("data", "baselines") + tuple(sorted(registry.LEARNED, key=lambda m: registry.model(m).network))
 # Seconds per stage (process start, compiles and evaluation included) and for the whole run.
 BUDGETS = {"data": 110, "baselines": 35, "gp": 70, "lstm": 165, "transformer": 140}
 SMALL_BUDGETS = {"data": 240, "baselines": 90, "gp": 150, "lstm": 150, "transformer": 150}
 EVAL_RESERVE = {"gp": 0, "lstm": 40, "transformer": 40}  # of a training stage's budget, kept for evaluation
+# A learned model of the registry that these tables do not name yet: its stage's budget (either size) and reserve.
+NEW_BUDGET, NEW_RESERVE = 150, 40
 # Extra models trained in a stage after its main one: (name, overrides). The first-order GP (the
 # thesis' GP) drifts less over long rollouts than the default GP with the velocity input (CPU).
 VARIANTS = {"gp": [("gp_first_order", ["model.gp.velocity_input=false"])]}
@@ -109,7 +113,7 @@ def stage_baselines(args, work: Path, data_dir: Path) -> dict:
     from pushjax import car as car_lib
     from pushjax import config as config_lib
     from pushjax import data as data_lib
-    from pushjax.models import registry
+    from pushjax.models import factory
 
     ds = data_lib.load(data_dir)
     car = config_lib.from_dict(car_lib.CarParams, ds.manifest.get("config", {}).get("scene", {}).get("car", {}))
@@ -117,7 +121,7 @@ def stage_baselines(args, work: Path, data_dir: Path) -> dict:
     for name in _common.BASELINES:
         t = time.perf_counter()
         errors, paths[name] = _evaluate(
-            registry.build(name, dt=ds.dt, car_params=car), None, data_dir, _eval_settings(args)
+            factory.build(name, dt=ds.dt, car_params=car), None, data_dir, _eval_settings(args)
         )
         out[name] = {"errors": errors, "eval_s": time.perf_counter() - t}
         log(f"{name}: {_brief(errors)}")
@@ -136,10 +140,11 @@ def stage_model(args, work: Path, data_dir: Path, name: str, budget: float, t_st
         overrides.append(f"train.steps={steps}")
     settings = config_lib.override(Settings(), overrides)
     mdir = work / "models" / name
-    limit = budget - EVAL_RESERVE[name] - (time.time() - t_start)
+    limit = budget - EVAL_RESERVE.get(name, NEW_RESERVE) - (time.time() - t_start)
     log(f"train {name}: {overrides[-1] if steps else 'GP fit'}, time limit {limit:.0f} s")
+    network = registry.model(name).network  # a time limit stops gradient steps; the GP's fit runs whole
     summary = train_lib.train(
-        name, data_dir, mdir, settings, resume=False, progress=False, time_limit_s=limit if name != "gp" else None
+        name, data_dir, mdir, settings, resume=False, progress=False, time_limit_s=limit if network else None
     )
     timing = (
         ""
@@ -441,7 +446,7 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
 
         plt = _pyplot()
         fig, ax = plt.subplots(figsize=(7, 4.5))
-        for name in STEPS:  # the models trained by gradient steps
+        for name in registry.NETWORKS:  # the models trained by gradient steps
             f = work / "models" / name / "train_log.json"
             if f.exists():
                 lg = json.loads(f.read_text())
@@ -506,7 +511,8 @@ def main(argv=None) -> int:
             f"--budget-{s}",
             type=float,
             default=None,
-            help=f"seconds for stage {s} (default {BUDGETS[s]}; --small {SMALL_BUDGETS[s]})",
+            help=f"seconds for stage {s} (default {BUDGETS.get(s, NEW_BUDGET)}; "
+            f"--small {SMALL_BUDGETS.get(s, NEW_BUDGET)})",
         )
     p.add_argument(
         "--set",
@@ -528,7 +534,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     data_dir = Path(args.data) if args.data else work / "data"
     total = args.total_budget or (900.0 if args.small else 530.0)
-    budgets = dict(SMALL_BUDGETS if args.small else BUDGETS)
+    budgets = {s: (SMALL_BUDGETS if args.small else BUDGETS).get(s, NEW_BUDGET) for s in STAGES}
     for s in STAGES:
         if getattr(args, f"budget_{s}") is not None:
             budgets[s] = getattr(args, f"budget_{s}")

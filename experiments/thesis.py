@@ -74,6 +74,8 @@ CPU_CONTROLLER_OVERRIDES = {"mjx": ("mpc.control_dt=0.1",)}
 # In every mode: the LSTM carries its state between periods (one cell per period, not its window); on
 # held-out data the shipped model's predictions agree with the windowed ones to < 1e-5 cm (BENCHMARKS.md).
 ALWAYS_OVERRIDES = {"lstm": ("mpc.stream_history=true",)}
+# Fig. 5.2 draws the learned models' open-loop rollouts beside the model of the default controller (stable push).
+FIG_5_2_BASELINE = registry.controller(registry.DEFAULT_CONTROLLER).model
 
 
 def controller_overrides(name: str, user_set: list[str], *, cpu: bool) -> list[str]:
@@ -362,8 +364,7 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
 
     from pushjax import data as data_lib
     from pushjax import se2
-    from pushjax.models import checkpoint, evaluate
-    from pushjax.models import registry as models
+    from pushjax.models import checkpoint, evaluate, factory
     from pushjax.plots import plot_block_predictions
 
     test = data_lib.load(data_dir).split("test")
@@ -377,11 +378,12 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
         except Exception as e:  # a stale or foreign checkpoint must not sink the closed-loop experiments
             failed.append(f"{name} ({d}): {type(e).__name__}: {str(e).splitlines()[0][:200]}")
     if not loaded:
-        why = "; ".join(failed) or f"no checkpoints (lstm/, gp/, transformer/ with model.json) under {models_dir}"
+        dirs = ", ".join(f"{m}/" for m in registry.LEARNED)
+        why = "; ".join(failed) or f"no checkpoints ({dirs} with model.json) under {models_dir}"
         return {}, None, why
     ref_model = next(iter(loaded.values()))[0]
     for name in _common.BASELINES:
-        base = models.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
+        base = factory.build(name, dt=ref_model.dt, car_params=ref_model.car_params)
         results[name] = evaluate.evaluate(base, None, test, plan)
         loaded.setdefault(name, (base, None))
     # Fig. 5.2: whole held-out trajectories rolled out open loop from their first row (block poses placed
@@ -392,7 +394,7 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
         t = test[int(i)]
         h = min(len(t.control), 3000)
         paths = {"recorded": t.block_pose[: h + 1, :2]}
-        for name in [m for m in registry.LEARNED if m in loaded] + ["stable"]:
+        for name in [m for m in registry.LEARNED if m in loaded] + [FIG_5_2_BASELINE]:
             model, params = loaded[name]
             _, rel = evaluate.predict_rollouts(model, params, test, np.array([[int(i), 0]]), h, chunk=1)
             world = np.asarray(se2.compose(jnp.asarray(t.car_pose[1 : h + 1]), jnp.asarray(rel[0])))

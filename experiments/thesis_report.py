@@ -24,14 +24,9 @@ from pathlib import Path
 from experiments import _common
 from pushjax import registry
 
-# The thesis' names of the models and controllers (pushjax.registry's names otherwise), for the tables' columns.
-CONTROLLER_LABELS = {
-    "lstm": "LSTM",
-    "gp": "GP",
-    "transformer": "Transformer",
-    "stable": "Stable pushing",
-    "mjx": "MJX oracle",
-}
+# The thesis' names of the models and controllers (the registry's labels; their names otherwise), for the
+# tables' columns.
+CONTROLLER_LABELS = {n: registry.label(n) for n in registry.MODELS + registry.CONTROLLERS if registry.label(n) != n}
 
 # Thesis chapter 5 (seed/thesis.txt), (mean, sd) in cm; success as (successes, runs).
 THESIS = {

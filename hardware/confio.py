@@ -16,6 +16,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from hardware.udp import is_loopback
+
 
 class ConfigError(ValueError):
     """A config field that is unknown, of the wrong type, or out of range."""
@@ -30,8 +32,6 @@ def require(cond: bool, path: str, message: str) -> None:
 def require_key_off_loopback(path: str, bind: str, authenticated: bool, allow_unauthenticated: bool) -> None:
     """Raises :class:`ConfigError` naming ``path`` when ``bind`` is not loopback and the link has no
     key (unless ``allow_unauthenticated``): anyone on the network could otherwise send the packets."""
-    from hardware.udp import is_loopback
-
     require(
         is_loopback(bind) or authenticated or allow_unauthenticated,
         path,

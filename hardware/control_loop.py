@@ -36,6 +36,7 @@ from hardware import confio, udp
 from hardware.controllers import Observation, PushMonitor, make_controller
 from hardware.keys import load_key
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
+from hardware.sender import CommandSender
 from hardware.signals import on_stop_signals
 from pushjax.cyclelog import CycleLog
 
@@ -90,8 +91,6 @@ class UdpSink:
         key_env: str | None = None,
         arm_packets: int = 10,
     ):
-        from hardware.sender import CommandSender
-
         udp.check_port("sink.port", port)
         self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets)
 

@@ -15,6 +15,7 @@ from hardware import protocol, udp
 from hardware.confio import in_range, require_key_off_loopback
 from hardware.keys import check_key_bytes
 from hardware.limits import finite
+from hardware.mujoco_sim import MujocoSim
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,8 +94,6 @@ class SimSource:
     process): commands go straight to the simulator, which advances ``period`` s per cycle."""
 
     def __init__(self, mjcf: str, car_pose: Sequence[float] | None = None, block_pose: Sequence[float] | None = None):
-        from hardware.mujoco_sim import MujocoSim
-
         self.sim = MujocoSim(mjcf, car_pose, block_pose)
 
     def read(self, wall_now: float) -> PoseSample | None:

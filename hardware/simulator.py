@@ -23,6 +23,7 @@ import time
 from hardware import confio, protocol, udp
 from hardware.keys import load_key
 from hardware.limits import finite
+from hardware.mujoco_sim import MujocoSim
 from hardware.sender import PoseSender
 
 
@@ -98,8 +99,6 @@ class SimulatorConfig:
 
 
 def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
-    from hardware.mujoco_sim import MujocoSim
-
     sim = MujocoSim(cfg.mjcf, cfg.car_pose, cfg.block_pose)
     publisher = None
     if cfg.mocap_port is not None:

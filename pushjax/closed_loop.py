@@ -268,7 +268,9 @@ class ClosedLoop:
                 f"training data's control period), but sim.control_dt={env.sim.control_dt} s; "
                 f"set sim.control_dt={mpc.model.dt} or train on data of that period"
             )
-        self.uses_sim = getattr(mpc.model, "name", "") == "mjx"
+        # A model that rolls out the simulator (the MJX oracle) starts from the plant's own simulator state.
+        name = getattr(mpc.model, "name", "")
+        self.uses_sim = name in registry.MODELS and registry.model(name).needs_env
         self.mesh = mesh
         self._chunk = jax.jit(self._chunk_impl)
         self._chunk_batch = jax.jit(self._chunk_vmapped, static_argnums=(5,))

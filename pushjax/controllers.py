@@ -1,12 +1,14 @@
 """Builds a ready MPC for each controller of :data:`pushjax.registry.CONTROLLERS` (the thesis':
 stable, lstm, gp, transformer, mjx).
 
-``build_mpc(settings, name)`` returns an :class:`~pushjax.mpc.MPC` whose model and parameters match
-the scene: the stable-push MPC uses the stable steering set of the mechanics (as in the thesis) and
-the glued block, or the slip law of ``model.stable`` or of a ``run.model_dir`` from ``pushjax train stable``,
-the MJX oracle rolls out the simulator itself, and the learned models load a checkpoint
-(``run.model_dir``, or the small LSTM shipped with the package). The onboard loop's binding of these
-MPCs is :mod:`hardware.mpc_controller` (pushjax never imports hardware).
+``build_mpc(settings, name)`` calls the builder the controller's registry entry names
+(:func:`stable_mpc`, :func:`mjx_mpc`, :func:`learned_mpc`), which returns an :class:`~pushjax.mpc.MPC`
+whose model and parameters match the scene: the stable-push MPC uses the stable steering set of
+the mechanics (as in the thesis) and the glued block, or the slip law of ``model.stable`` or of a
+``run.model_dir`` from ``pushjax train stable``, the MJX oracle rolls out the simulator itself, and
+the learned models load a checkpoint (``run.model_dir``, or the small LSTM shipped with the
+package). The onboard loop's binding of these MPCs is :mod:`hardware.mpc_controller` (pushjax never
+imports hardware).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ from pushjax.mpc import MPC
 from pushjax.sim.env import PushEnv
 
 ASSETS = Path(__file__).resolve().parent / "assets"
-SHIPPED = {"lstm": ASSETS / "lstm_small"}
+# controller name: the checkpoint shipped with the package (the registry's ``shipped``)
+SHIPPED = {c: ASSETS / registry.controller(c).shipped for c in registry.CONTROLLERS if registry.controller(c).shipped}
 
 
 def load_learned(name: str, model_dir: str | None = None, scene=None):
@@ -61,37 +64,49 @@ def load_learned(name: str, model_dir: str | None = None, scene=None):
 
 
 def build_mpc(settings, name: str | None = None, model_dir: str | None = None) -> MPC:
-    """The MPC for controller ``name`` (default ``settings.run.controller``) on ``settings.scene``."""
+    """The MPC for controller ``name`` (default ``settings.run.controller``) on ``settings.scene``,
+    built by the function its registry entry names (``build``)."""
     name = name or settings.run.controller
     if name not in registry.CONTROLLERS:
         raise ConfigError(f"unknown controller '{name}'; expected {_names(registry.CONTROLLERS)}")
-    entry = registry.controller(name)
-    cfg = settings.mpc
-    scene = settings.scene
-    if entry.checkpoint:  # a learned model: run.model_dir or the checkpoint shipped with the package
-        model, params = load_learned(name, model_dir or settings.run.model_dir, scene)
-        return MPC(cfg, model, params, scene)
-    if entry.model == "stable":
-        if cfg.steer_set == "car":  # the thesis' stable-push MPC keeps to the stable steering set
-            cfg = dataclasses.replace(cfg, steer_set="ellipsoid")
-        stable_cfg = settings.model.stable
-        directory = model_dir or settings.run.model_dir
-        if directory:  # a slip law fitted by `pushjax train stable`
-            stable_cfg = load_learned(name, directory, scene)[0].config
-        model = StableModel(dt=cfg.step_dt, car_params=scene.car, config=stable_cfg)
-        return MPC(cfg, model, None, scene)
-    if entry.model == "mjx":
-        if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
-            if whole_ratio(settings.sim.control_dt, cfg.oracle_timestep) is None:
-                raise ConfigError(
-                    f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
-                    f"sim.control_dt={settings.sim.control_dt} s a whole number of times"
-                )
-            scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))
-        env = PushEnv(scene, settings.sim)
-        model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)
-        return MPC(cfg, model, env.mjx_model, scene)
-    raise ConfigError(f"controller '{name}' (model '{entry.model}') has no MPC builder in pushjax.controllers")
+    return registry.resolve(registry.controller(name).build)(settings, name, model_dir)
+
+
+def learned_mpc(settings, name: str, model_dir: str | None = None) -> MPC:
+    """A learned model's MPC: its params from ``model_dir``, ``run.model_dir`` or the checkpoint
+    shipped with the package."""
+    model, params = load_learned(name, model_dir or settings.run.model_dir, settings.scene)
+    return MPC(settings.mpc, model, params, settings.scene)
+
+
+def stable_mpc(settings, name: str, model_dir: str | None = None) -> MPC:
+    """The stable-push MPC, on the stable steering set, with the glued block, the slip law of
+    ``model.stable`` or one fitted by ``pushjax train stable`` (``model_dir`` or ``run.model_dir``)."""
+    cfg, scene = settings.mpc, settings.scene
+    if cfg.steer_set == "car":  # the thesis' stable-push MPC keeps to the stable steering set
+        cfg = dataclasses.replace(cfg, steer_set="ellipsoid")
+    stable_cfg = settings.model.stable
+    directory = model_dir or settings.run.model_dir
+    if directory:  # a slip law fitted by `pushjax train stable`
+        stable_cfg = load_learned(name, directory, scene)[0].config
+    model = StableModel(dt=cfg.step_dt, car_params=scene.car, config=stable_cfg)
+    return MPC(cfg, model, None, scene)
+
+
+def mjx_mpc(settings, name: str, model_dir: str | None = None) -> MPC:
+    """The MJX oracle's MPC: its rollouts run the simulator of the scene (with ``mpc.oracle_timestep``
+    its own physics step); ``model_dir`` is not read."""
+    cfg, scene = settings.mpc, settings.scene
+    if cfg.oracle_timestep is not None:  # the oracle's own physics may step coarser than the plant's
+        if whole_ratio(settings.sim.control_dt, cfg.oracle_timestep) is None:
+            raise ConfigError(
+                f"mpc.oracle_timestep={cfg.oracle_timestep} s must divide "
+                f"sim.control_dt={settings.sim.control_dt} s a whole number of times"
+            )
+        scene = dataclasses.replace(scene, physics=dataclasses.replace(scene.physics, timestep=cfg.oracle_timestep))
+    env = PushEnv(scene, settings.sim)
+    model = MjxModel(env=env, dt=settings.sim.control_dt, car_params=scene.car)
+    return MPC(cfg, model, env.mjx_model, scene)
 
 
 def _names(names) -> str:

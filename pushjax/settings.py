@@ -9,7 +9,7 @@ import dataclasses
 
 from pushjax.closed_loop import RunConfig
 from pushjax.config import ConfigError, Validated, param
-from pushjax.models.registry import ModelConfig
+from pushjax.models.factory import ModelConfig
 from pushjax.mpc import MPCConfig
 from pushjax.planning.config import PlannerConfig
 from pushjax.sim.env import SimConfig

@@ -38,9 +38,10 @@ from tqdm.auto import tqdm
 from pushjax import car as car_lib
 from pushjax import config as config_lib
 from pushjax import data as data_lib
+from pushjax import registry
 from pushjax.config import Validated, param
 from pushjax.data import Trajectory
-from pushjax.models import checkpoint, common, registry
+from pushjax.models import checkpoint, common, factory
 from pushjax.models.base import History, PushModel
 from pushjax.models.stable import StableConfig, slip_regression, solve_slip
 from pushjax.plots import _pyplot, save_figure
@@ -68,39 +69,22 @@ class TrainConfig(Validated):
     seed: int = param(0, lo=0, hi=2**32 - 1, doc="random seed (32 bits, as jax.random.key keeps)")
 
 
-# ``--small``: settings that train in seconds on a CPU (applied before the user's --set).
-SMALL_OVERRIDES = {
-    "common": [
-        "train.steps=150",
-        "train.batch=16",
-        "train.rollout_batch=8",
-        "train.rollout_steps=8",
-        "train.log_every=25",
-        "train.checkpoint_every=100",
-        "train.warmup=10",
-        "train.lr=3e-3",
-    ],
-    "lstm": [
-        "model.lstm.hidden=32",
-        "model.lstm.pose_features=[16,16,32]",
-        "model.lstm.control_features=[16,16,32]",
-        "model.lstm.head_features=[32]",
-        "model.lstm.history=16",
-    ],
-    "transformer": [
-        "model.transformer.d_model=32",
-        "model.transformer.heads=2",
-        "model.transformer.layers=1",
-        "model.transformer.mlp=64",
-        "model.transformer.head_features=[32]",
-        "model.transformer.history=16",
-    ],
-    "gp": ["model.gp.points=300", "model.gp.fit_points=150", "model.gp.restarts=2", "model.gp.fit_steps=100"],
-}
+# ``--small``: settings that train in seconds on a CPU (applied before the user's --set): these, then
+# the model's own (the ``small`` of its registry entry).
+SMALL_OVERRIDES = [
+    "train.steps=150",
+    "train.batch=16",
+    "train.rollout_batch=8",
+    "train.rollout_steps=8",
+    "train.log_every=25",
+    "train.checkpoint_every=100",
+    "train.warmup=10",
+    "train.lr=3e-3",
+]
 
 
 def small_overrides(name: str) -> list[str]:
-    return SMALL_OVERRIDES["common"] + SMALL_OVERRIDES.get(name, [])
+    return SMALL_OVERRIDES + list(registry.model(name).small if name in registry.MODELS else ())
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -233,7 +217,7 @@ def _state_manager(out: Path):
 def model_for(name: str, settings, dataset: data_lib.Dataset) -> PushModel:
     """Model ``name`` with the architecture of ``settings.model`` and the dataset's dt and car."""
     car = config_lib.from_dict(car_lib.CarParams, dataset.manifest.get("config", {}).get("scene", {}).get("car", {}))
-    return registry.build(name, settings.model, dt=dataset.dt, car_params=car)
+    return factory.build(name, settings.model, dt=dataset.dt, car_params=car)
 
 
 def all_finite(tree) -> bool:
@@ -523,10 +507,12 @@ def train(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     model = model_for(name, settings, dataset)
+    fit = registry.model(name).fit  # how it is fitted: "network", "gp" or "slip"
     spec_path = out / checkpoint.SPEC
     if resume and spec_path.exists():
         old = checkpoint.read_spec(out)
-        same_config = name == "stable" or old.get("config") == checkpoint.model_spec(model)["config"]  # refits replace
+        # A slip fit's result is the model's config: a refit replaces it.
+        same_config = fit == "slip" or old.get("config") == checkpoint.model_spec(model)["config"]
         if old.get("name") != name or not same_config:
             what = (
                 f"a {name} model of another config"
@@ -550,9 +536,9 @@ def train(
         raise ValueError(
             f"the train split of {data_dir} holds no trajectory with a control step; generate more trajectories"
         )
-    if name == "gp":
+    if fit == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
-    elif name == "stable":
+    elif fit == "slip":
         (model, log), params = train_stable(model, trn), None
     else:
         params, log = train_network(
@@ -565,7 +551,7 @@ def train(
         "dataset": str(data_dir),
         "dataset_seed": dataset.manifest.get("seed"),
         "scene": (dataset.manifest.get("config") or {}).get("scene"),  # what the model has seen
-        "train": None if name == "stable" else config_lib.to_dict(settings.train),
+        "train": None if fit == "slip" else config_lib.to_dict(settings.train),
         "wall_s": log["wall_s"],
         "samples_per_s": log.get("samples_per_s"),
         "final_loss": log["train_loss"][-1] if log["train_loss"] else None,
@@ -576,9 +562,9 @@ def train(
     }
     checkpoint.save(out, model, params, meta)
     data_lib.atomic_write_bytes(out / "train_log.json", json.dumps(log).encode())
-    plot = None if name == "stable" else plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
+    plot = None if fit == "slip" else plot_loss(log, out / "loss_curve.png", f"{name} on {Path(data_dir).name}")
     keys = ("wall_s", "samples_per_s", "final_loss", "compile_s", "step_ms", "steps_done", "stopped_at")
-    extra = {"slip": log["slip"], "rms_m": log["rms_m"]} if name == "stable" else {}
+    extra = {"slip": log["slip"], "rms_m": log["rms_m"]} if fit == "slip" else {}
     return {
         "model": name,
         "out": str(out),

@@ -1,13 +1,18 @@
-"""Imports run one way (docs: /DESIGN.md's layering), checked on the source with ``ast``.
+"""Imports run one way (docs: ARCHITECTURE.md's layering), checked on the source with ``ast``.
 
+* every pushjax module sits in exactly one layer of ARCHITECTURE.md's table "Layers, bottom to top"
+  (read from the file itself), and every import between pushjax modules goes to the same layer or a
+  lower one;
+* the module-level imports of pushjax and hardware form no cycle (within a layer imports may go
+  either way, but not round);
 * pushjax never imports hardware; nothing in pushjax outside ``pushjax/cli`` imports the CLI;
 * only the allowed importers import ``pushjax.settings`` (the root config, just below the CLI) and
   ``pushjax.train``;
 * the car side of hardware, function-level imports included, reaches only the standard library, numpy,
   mujoco and pushjax's light modules (no JAX); the rest of hardware reaches no more at module level
   (the MPC binding, ``hardware.mpc_controller``, is imported inside ``make_controller``);
-* every function-level import inside pushjax says why it is there (a comment on its line or the
-  line above);
+* every function-level import, in pushjax and hardware, says why it is there (a comment on its
+  line or the line above);
 * the registry's ``"module:attribute"`` names point at library modules that define them.
 
 Every import statement counts, at module or function level, and so do ``importlib.import_module``
@@ -20,6 +25,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import io
+import re
 import subprocess
 import sys
 import tokenize
@@ -111,10 +117,13 @@ class _Visitor(ast.NodeVisitor):
                 package = package[:-1]
             package = package[: len(package) - node.level + 1]
             base = ".".join(package + ([base] if base else []))
-        self._add(base, node)
-        for alias in node.names:  # `from pushjax import registry` imports the module pushjax.registry
-            if f"{base}.{alias.name}" in project_modules():
-                self._add(f"{base}.{alias.name}", node)
+        # `from pushjax import registry` imports the module pushjax.registry; the package counts as a
+        # target only for a name it defines itself (its __init__ runs either way: see _with_parents)
+        submodules = [f"{base}.{a.name}" for a in node.names if f"{base}.{a.name}" in project_modules()]
+        if len(submodules) < len(node.names):
+            self._add(base, node)
+        for name in submodules:
+            self._add(name, node)
 
     def visit_Call(self, node):
         f = node.func
@@ -170,11 +179,136 @@ def _where(module: str, imp: Import) -> str:
     return f"{project_modules()[module].relative_to(ROOT)}:{imp.line} imports {imp.target}"
 
 
+ARCHITECTURE = ROOT / "ARCHITECTURE.md"
+LAYERS_HEADING = "## Layers, bottom to top"
+
+
+@cache
+def layer_table() -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """((layer, its modules' names as written), ...), bottom first, from the table under
+    ARCHITECTURE.md's LAYERS_HEADING: the ``layer`` column and the backticked names of ``modules``."""
+    lines = ARCHITECTURE.read_text().splitlines()
+    assert LAYERS_HEADING in lines, f"ARCHITECTURE.md has no heading {LAYERS_HEADING!r}"
+    table = []
+    for line in lines[lines.index(LAYERS_HEADING) + 1 :]:
+        if line.startswith("|"):
+            table.append([cell.strip() for cell in line.strip().strip("|").split("|")])
+        elif table or line.startswith("#"):  # the table ends at its first other line
+            break
+    header, rule, *rows = table
+    assert set("".join(rule)) <= set("-: "), f"the layer table's second row is no rule: {rule}"
+    layer, modules = header.index("layer"), header.index("modules")
+    return tuple((row[layer], tuple(re.findall(r"`([^`]+)`", row[modules]))) for row in rows)
+
+
+def _covers(entry: str, module: str) -> bool:
+    """Whether the table's name ``entry`` covers ``module``: ``sim/`` the package pushjax.sim and its
+    submodules, ``config`` the module pushjax.config only, ``__init__`` the package pushjax itself."""
+    if entry == "__init__":
+        return module == "pushjax"
+    if entry.endswith("/"):
+        return _within(module, "pushjax." + entry[:-1].replace("/", "."))
+    return module == "pushjax." + entry
+
+
+@cache
+def layer_of(module: str) -> int | None:
+    """The index (0 the bottom) of the one layer whose row covers ``module``; None for none or more."""
+    found = [i for i, (_, entries) in enumerate(layer_table()) if any(_covers(e, module) for e in entries)]
+    return found[0] if len(found) == 1 else None
+
+
+def _project_module(target: str) -> str | None:
+    """The project module that importing ``target`` loads (an importlib string may name more)."""
+    parts = target.split(".")
+    return next((m for m in (".".join(parts[:i]) for i in range(len(parts), 0, -1)) if m in project_modules()), None)
+
+
 def test_the_modules_are_found():
     names = project_modules()
     assert {"pushjax.registry", "pushjax.cyclelog", "pushjax.cli", "hardware.car", MPC_BINDING} <= set(names)
     assert all(m in names for m in CAR_SIDE + LIGHT_PUSHJAX), "a module this test names has moved"
     assert len(names) > 60
+
+
+def test_the_layer_table_names_existing_modules():
+    table = layer_table()
+    names = [name for name, _ in table]
+    assert len(table) >= 5 and len(set(names)) == len(names), f"the layer table reads as {names}"
+    for name, entries in table:
+        assert entries, f"layer {name} lists no modules"
+        for entry in entries:
+            module = "pushjax" if entry == "__init__" else "pushjax." + entry.rstrip("/").replace("/", ".")
+            assert module in project_modules(), f"layer {name} lists `{entry}`: there is no {module}"
+            assert entry.endswith("/") == (entry != "__init__" and _is_package(module)), (
+                f"layer {name} lists `{entry}`: write a package with a slash (`sim/`), a module without"
+            )
+
+
+def test_every_pushjax_module_is_in_exactly_one_layer():
+    table = layer_table()
+    bad = []
+    for module in project_modules():
+        if _within(module, "pushjax"):
+            layers = [name for name, entries in table if any(_covers(e, module) for e in entries)]
+            if len(layers) != 1:
+                bad.append(f"{module}: {layers or 'no layer'}")
+    assert not bad, f"each pushjax module belongs in one row of {ARCHITECTURE.name}'s layer table:\n" + "\n".join(bad)
+
+
+def test_imports_run_down_the_layers():
+    """Every import between pushjax modules (function-level ones and importlib strings too) goes to
+    the importer's layer or a lower one; the packages whose ``__init__`` it runs count as well."""
+    table = layer_table()
+    bad = []
+    for module in project_modules():
+        if not _within(module, "pushjax") or layer_of(module) is None:  # the test above names it
+            continue
+        for imp in imports_of(module):
+            target = _project_module(imp.target) if _within(imp.target, "pushjax") else None
+            for loaded in _with_parents(target) if target else ():
+                if layer_of(loaded) is not None and layer_of(loaded) > layer_of(module):
+                    bad.append(
+                        f"{_where(module, imp)}: {loaded} is in layer {table[layer_of(loaded)][0]}, "
+                        f"above {module}'s {table[layer_of(module)][0]}"
+                    )
+    assert not bad, "imports that run up the layers:\n" + "\n".join(sorted(set(bad)))
+
+
+def module_graph() -> dict[str, set[str]]:
+    """{module: the project modules its module-level imports load}: each target, and the packages
+    above it whose ``__init__`` runs first, but not the importer's own packages (already running)."""
+    graph = {}
+    for module in project_modules():
+        own = set(_with_parents(module))
+        graph[module] = set()
+        for imp in imports_of(module):
+            target = _project_module(imp.target)
+            if imp.in_function or target is None:
+                continue
+            graph[module] |= {m for m in _with_parents(target) if m == target or m not in own} - {module}
+    return graph
+
+
+def test_module_level_imports_form_no_cycle():
+    graph, state, stack = module_graph(), {}, []  # state: 1 on the stack, 2 done
+
+    def visit(module):
+        state[module] = 1
+        stack.append(module)
+        for other in sorted(graph[module]):
+            if state.get(other) == 1:
+                return stack[stack.index(other) :] + [other]
+            if other not in state and (cycle := visit(other)):
+                return cycle
+        stack.pop()
+        state[module] = 2
+        return None
+
+    for module in sorted(graph):
+        if module not in state and (cycle := visit(module)):
+            raise AssertionError("module-level imports run round: " + " -> ".join(cycle))
+    assert sum(map(len, graph.values())) > 100  # the graph was read
 
 
 def test_pushjax_never_imports_hardware():
@@ -246,11 +380,9 @@ def _commented_lines(source: str) -> set[int]:
     }
 
 
-def test_function_level_imports_in_pushjax_say_why():
+def test_function_level_imports_say_why():
     bad = []
     for module, path in project_modules().items():
-        if not _within(module, "pushjax"):
-            continue
         comments = _commented_lines(path.read_text())
         for imp in imports_of(module):
             if imp.in_function and imp.statement and not comments & set(range(imp.line - 1, imp.end_line + 1)):

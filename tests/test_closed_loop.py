@@ -530,8 +530,8 @@ def test_streamed_lstm_history_runs_in_the_scan_and_starts_like_the_windowed_mpc
     import jax
 
     from pushjax.models import History, checkpoint
+    from pushjax.models.factory import build
     from pushjax.models.lstm import LSTMConfig
-    from pushjax.models.registry import build
 
     model = build(
         "lstm",

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from pushjax.models import checkpoint, registry
+from pushjax.models import checkpoint, factory
 from pushjax.models.base import History
 from pushjax.models.gp import GPConfig
 from pushjax.models.lstm import LSTMConfig
@@ -21,20 +21,20 @@ SMALL = {
 
 def test_build_every_name_and_reject_unknown():
     for name in ("lstm", "gp", "transformer", "stable", "constant_velocity"):
-        m = registry.build(name, dt=0.05)
+        m = factory.build(name, dt=0.05)
         assert m.name == name and m.dt == 0.05
-    assert registry.build("lstm", registry.ModelConfig()).config == LSTMConfig()
+    assert factory.build("lstm", factory.ModelConfig()).config == LSTMConfig()
     with pytest.raises(ValueError, match="unknown"):
-        registry.build("rnn")
+        factory.build("rnn")
     with pytest.raises(ValueError, match="env"):
-        registry.build("mjx")
+        factory.build("mjx")
     with pytest.raises(ValueError, match="LSTMConfig"):
-        registry.build("lstm", GPConfig())
+        factory.build("lstm", GPConfig())
 
 
 @pytest.mark.parametrize("name", ["lstm", "transformer"])
 def test_network_checkpoint_round_trip(tmp_path, name):
-    model = registry.build(name, SMALL[name], dt=0.04)
+    model = factory.build(name, SMALL[name], dt=0.04)
     params = model.init_params(jax.random.key(0))
     checkpoint.save(tmp_path / name, model, params, {"note": "x"})
     loaded, p2, meta = checkpoint.load(tmp_path / name)
@@ -57,7 +57,7 @@ def test_predictions_depend_only_on_the_valid_rows_of_the_window(name):
 
     arch, _, variant = name.partition("-")
     cfg = SMALL[arch] if not variant else dataclasses.replace(SMALL[arch], attention="recompute")
-    model = registry.build(arch, cfg, dt=0.02)
+    model = factory.build(arch, cfg, dt=0.02)
     params = model.init_params(jax.random.key(1))
     rng = np.random.default_rng(2)
     rel, ctl = rng.normal(size=(40, 3)) * 0.05, rng.normal(size=(39, 2))
@@ -74,11 +74,11 @@ def test_predictions_depend_only_on_the_valid_rows_of_the_window(name):
 
 
 def test_param_free_and_gp_checkpoints(tmp_path):
-    stable = registry.build("stable")
+    stable = factory.build("stable")
     checkpoint.save(tmp_path / "s", stable, None)
     m, p, _ = checkpoint.load(tmp_path / "s")
     assert m == stable and p is None
-    model = registry.build("gp", GPConfig(points=20, fit_points=20, restarts=1, fit_steps=5))
+    model = factory.build("gp", GPConfig(points=20, fit_points=20, restarts=1, fit_steps=5))
     rng = np.random.default_rng(1)
     rel = rng.normal(size=(40, 3)) * 0.01
     params, _ = model.fit(
@@ -116,7 +116,7 @@ def test_param_free_and_gp_checkpoints(tmp_path):
 def test_a_save_killed_midway_leaves_the_earlier_model(tmp_path, monkeypatch):
     """Params go to a new directory first and model.json is replaced last, so a save that dies in
     between leaves the earlier model loadable; the next save clears what the dead one left."""
-    model = registry.build("lstm", SMALL["lstm"], dt=0.04)
+    model = factory.build("lstm", SMALL["lstm"], dt=0.04)
     first, second = model.init_params(jax.random.key(0)), model.init_params(jax.random.key(1))
     checkpoint.save(tmp_path, model, first, {"n": 1})
 
@@ -151,7 +151,7 @@ def test_version_one_gp_without_velocity_input_loads_first_order():
 
 
 def test_wrong_checkpoint_version_and_missing_dir(tmp_path):
-    model = registry.build("stable")
+    model = factory.build("stable")
     checkpoint.save(tmp_path / "m", model, None)
     spec = json.loads((tmp_path / "m" / "model.json").read_text())
     spec["checkpoint_version"] = 0
@@ -170,7 +170,7 @@ def test_baselines_and_error_definitions(tmp_path_factory):
 
     test = data_lib.load(shared_dataset(tmp_path_factory)).split("test")
     plan = evaluate.make_plan(test, (0.5,), samples=200, starts_per_traj=3, seed=1)
-    stable = registry.build("stable")
+    stable = factory.build("stable")
     r = evaluate.evaluate(stable, None, test, plan)
     # Stable model's single-step error is exactly |p_{t+1} - p_t| in xy.
     expect = np.mean([np.linalg.norm(test[i].block_rel[t + 1, :2] - test[i].block_rel[t, :2]) for i, t in plan.single])
@@ -183,7 +183,7 @@ def test_baselines_and_error_definitions(tmp_path_factory):
     expect = np.mean([np.linalg.norm(test[i].block_rel[t1, :2] - test[i].block_rel[t0, :2]) for i, t0, t1 in picks])
     np.testing.assert_allclose(r["multi_step"]["0.5"]["final_cm"], 100 * expect, rtol=1e-4)
     with pytest.raises(ValueError, match="dt"):
-        evaluate.evaluate(registry.build("stable", dt=0.1), None, test, plan)
+        evaluate.evaluate(factory.build("stable", dt=0.1), None, test, plan)
 
 
 def test_lstm_params_relabelled_as_a_gp_are_refused(tmp_path):

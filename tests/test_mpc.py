@@ -235,16 +235,16 @@ def test_references_built_by_hand_are_checked_once_each():
 
 
 def test_learned_models_without_or_with_foreign_params_are_refused_at_construction():
-    from pushjax.models import registry
+    from pushjax.models import factory
     from pushjax.models.lstm import LSTMConfig
     from pushjax.models.transformer import TransformerConfig
 
     with pytest.raises(ValueError, match="gp model needs its params"):
-        MPC(MPCConfig(samples=8), registry.build("gp"))
-    lstm = registry.build(
+        MPC(MPCConfig(samples=8), factory.build("gp"))
+    lstm = factory.build(
         "lstm", LSTMConfig(pose_features=(4,), control_features=(4,), hidden=5, head_features=(3,), history=6)
     )
-    other = registry.build(
+    other = factory.build(
         "transformer", TransformerConfig(d_model=8, heads=2, layers=1, mlp=8, head_features=(3,), history=6)
     )
     with pytest.raises(ValueError, match="params do not match the model's config"):
@@ -389,8 +389,8 @@ def test_waypoints_past_the_end_follow_the_setting(extend):
 
 
 def test_donated_state_gives_the_same_steps_and_a_consumed_state_is_refused():
+    from pushjax.models.factory import build
     from pushjax.models.lstm import LSTMConfig
-    from pushjax.models.registry import build
 
     model = build(
         "lstm", LSTMConfig(hidden=8, history=4, pose_features=(8,), control_features=(8,), head_features=(8,)), dt=0.02

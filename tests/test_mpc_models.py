@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from pushjax.models import History
+from pushjax.models.factory import build
 from pushjax.models.lstm import LSTMConfig
-from pushjax.models.registry import build
 from pushjax.models.transformer import TransformerConfig
 from pushjax.mpc import MPC, MPCConfig
 from pushjax.paths import Reference, straight

@@ -9,7 +9,9 @@ from collections.abc import Sequence
 from hardware import udp
 from hardware.adapters.base import Adapter
 from hardware.keys import load_key
+from hardware.mujoco_sim import MujocoSim
 from hardware.sender import CommandSender, PoseSender
+from hardware.simulator import RealtimeSim
 
 
 class SimLinkAdapter(Adapter):
@@ -48,9 +50,6 @@ class MujocoAdapter(Adapter):
         car_pose: Sequence[float] | None = None,
         block_pose: Sequence[float] | None = None,
     ):
-        from hardware.mujoco_sim import MujocoSim
-        from hardware.simulator import RealtimeSim
-
         if mocap_port is not None:
             udp.check_port("adapter.mocap_port", mocap_port)
         sim = MujocoSim(mjcf, car_pose, block_pose)

@@ -21,25 +21,27 @@ def _train(args) -> int:
         overrides.append(f"train.steps={args.steps}")
     # The GP fits its hyperparameters (model.gp.fit_steps, train.seed) and the stable model's slip law
     # is a least-squares fit: the networks' optimiser settings do not reach them.
-    kept = None if args.model in registry.NETWORKS else {"gp": ("train.seed=",)}.get(args.model, ())
+    fit = registry.model(args.model).fit
+    kept = None if fit == "network" else {"gp": ("train.seed=",)}.get(fit, ())
     ignored = [o for o in args.set or [] if o.startswith("train.") and not o.startswith(kept or ())]
     ignored += ["--steps"] if args.steps is not None else []
     if kept is not None and ignored:
         print(
             f"pushjax train {args.model}: note: {', '.join(ignored)} apply to the networks only; "
-            f"the {args.model} model ignores them" + (" (its fit: model.gp.fit_steps)" if args.model == "gp" else ""),
+            f"the {args.model} model ignores them"
+            + (f" (its fit: model.{args.model}.fit_steps)" if fit == "gp" else ""),
             file=sys.stderr,
         )
     settings = config_lib.load(Settings, args.config, overrides)
     summary = train_lib.train(args.model, args.data, args.out, settings, resume=not args.fresh, progress=not args.quiet)
     if args.json:
         print(json.dumps(summary, indent=2))
-    elif args.model == "stable":
+    elif fit == "slip":
         slip = ",".join(f"{c:.6g}" for c in summary["slip"])
         print(
-            f"fitted the stable model's slip law in {summary['wall_s']:.1f} s: slip = [{slip}], residual "
+            f"fitted the {args.model} model's slip law in {summary['wall_s']:.1f} s: slip = [{slip}], residual "
             f"{100 * summary['rms_m']:.4g} cm per period; model in {summary['out']}. Use it with "
-            f"--set run.model_dir={summary['out']} or --set model.stable.slip=[{slip}]"
+            f"--set run.model_dir={summary['out']} or --set model.{args.model}.slip=[{slip}]"
         )
     else:
         sps = summary["samples_per_s"]

@@ -7,9 +7,9 @@ __all__ = ["MAX_HISTORY", "History", "MarkovCarry", "PushModel", "StableModel", 
 
 from pushjax.models import checkpoint
 from pushjax.models.baselines import ConstantVelocityModel
+from pushjax.models.factory import NAMES, ModelConfig, build
 from pushjax.models.gp import GPConfig, GPModel
 from pushjax.models.lstm import LSTMConfig, LSTMModel
-from pushjax.models.registry import NAMES, ModelConfig, build
 from pushjax.models.transformer import TransformerConfig, TransformerModel
 
 __all__ += [

@@ -32,8 +32,9 @@ import numpy as np
 
 from pushjax import car as car_lib
 from pushjax import config as config_lib
+from pushjax import registry
 from pushjax.data import atomic_write_bytes
-from pushjax.models import registry
+from pushjax.models import factory
 from pushjax.models.base import PushModel
 
 CHECKPOINT_VERSION = 3
@@ -81,16 +82,16 @@ def _upgrade(spec: dict) -> dict:
 def model_from_spec(spec: dict) -> PushModel:
     spec = _upgrade(spec)
     name = spec.get("name")
-    if name not in registry.NAMES:
-        raise CheckpointError(f"model name {name!r} in the checkpoint is unknown; expected one of {registry.NAMES}")
+    if name not in registry.MODELS:
+        raise CheckpointError(f"model name {name!r} in the checkpoint is unknown; expected one of {registry.MODELS}")
     cfg = spec.get("config")
     if cfg is not None:
-        cfg = config_lib.from_dict(registry.CONFIGS[name], cfg)
+        cfg = config_lib.from_dict(factory.CONFIGS[name], cfg)
     car = config_lib.from_dict(car_lib.CarParams, spec.get("car_params") or {})
     dt = spec.get("dt")
     if not (isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt) and dt > 0):
         raise CheckpointError(f"model dt={dt!r} must be a positive number of seconds")
-    return registry.build(name, cfg, dt=float(dt), car_params=car)
+    return factory.build(name, cfg, dt=float(dt), car_params=car)
 
 
 def save(directory, model: PushModel, params: Any, meta: dict | None = None) -> Path:

@@ -45,9 +45,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from pushjax import data as data_lib
-from pushjax import se2
+from pushjax import registry, se2
 from pushjax.data import Trajectory
-from pushjax.models import checkpoint, registry
+from pushjax.models import checkpoint, factory
 from pushjax.models.base import History, PushModel
 from pushjax.plots import _pyplot, save_figure
 
@@ -321,7 +321,7 @@ def evaluate_dir(
     samples=2000,
     starts=8,
     seed=0,
-    baselines=("stable", "constant_velocity"),
+    baselines=registry.BASELINES,
     plot=None,
     keep_paths=6,
     full_min=(4.0,),
@@ -339,7 +339,7 @@ def evaluate_dir(
     key = f"{model.name}-fitted" if model.name in baselines else model.name
     results = {key: evaluate(model, params, test, plan, keep_paths)}
     for name in baselines:
-        base = registry.build(name, dt=model.dt, car_params=model.car_params)
+        base = factory.build(name, dt=model.dt, car_params=model.car_params)
         results[name] = evaluate(base, None, test, plan, keep_paths)
     path = plot_rollouts(results, plot) if plot else None
     return {

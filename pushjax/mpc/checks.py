@@ -10,7 +10,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 
-from pushjax.models import checkpoint, registry
+from pushjax import registry
+from pushjax.models import checkpoint
 from pushjax.models.base import History, PushModel
 from pushjax.paths import Reference
 
