@@ -62,7 +62,7 @@ def case(hidden: int, k: int, h: int, setups, repeats: int) -> list[dict]:
         try:
             p = model.fused_params(params, precision, block=block, num_warps=warps, hoist_controls=hoist, chunk=chunk)
             timed("fused", p, precision=precision, block=block, warps=warps, hoist=hoist, chunk=p["fused"].chunk)
-        except Exception as e:  # a launch setup Triton refuses must not hide the others
+        except Exception as e:  # noqa: BLE001  (a launch setup Triton refuses must not hide the others)
             print(
                 f"fused {precision} block={block} warps={warps} hoist={hoist} chunk={chunk} failed: "
                 f"{type(e).__name__}: {str(e)[:300]}"

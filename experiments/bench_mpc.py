@@ -295,7 +295,7 @@ def main(argv=None) -> int:
                     r = {"jax-mppi": jax_mppi_peer, "pytorch-mppi": torch_mppi_peer}[peer](
                         k, h, args.repeats, on_device
                     )
-                except Exception as e:  # a peer's failure must not hide the other numbers
+                except Exception as e:  # noqa: BLE001  (a peer's failure must not hide the other numbers)
                     print(f"{peer} K={k} H={h} failed: {type(e).__name__}: {e}")
                     r = None
                     continue

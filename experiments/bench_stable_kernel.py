@@ -85,7 +85,7 @@ def case(k: int, h: int, setups, repeats: int) -> list[dict]:
 
         try:
             timed("fused", jax.jit(fused), block=block, warps=warps, unroll=unroll)
-        except Exception as e:  # a launch setup Triton refuses must not hide the others
+        except Exception as e:  # noqa: BLE001  (a launch setup Triton refuses must not hide the others)
             print(f"fused block={block} warps={warps} unroll={unroll} failed: {type(e).__name__}: {str(e)[:300]}")
     return rows
 

@@ -68,7 +68,7 @@ def measure(name: str, repeats: int) -> dict:
     impl = mpc._step_packed_impl
     programs = {"plain": jax.jit(impl), "donated": jax.jit(impl, donate_argnums=(1,))}
     if on_host is not None:
-        moved = lambda p, s, x, r: impl(p, s, jax.device_put(x, on_dev), r)  # noqa: E731
+        moved = lambda p, s, x, r: impl(p, s, jax.device_put(x, on_dev), r)
         programs["donated_pinned"] = jax.jit(moved, donate_argnums=(1,))
     observations = {"device": lambda: dev_packed, "numpy": lambda: packed, "device_put": lambda: jax.device_put(packed)}
     if on_host is not None:
@@ -88,7 +88,7 @@ def measure(name: str, repeats: int) -> dict:
             try:
                 call()
                 row[label] = _common.time_call(call, repeats=repeats, warmup=3)[0] * 1e3
-            except Exception as e:  # noqa: BLE001
+            except Exception as e:  # noqa: BLE001  (a backend that refuses one call option must not hide the others)
                 row[label] = f"failed: {type(e).__name__}: {str(e)[:80]}"
     return row
 

@@ -189,7 +189,7 @@ def stage_model(args, work: Path, data_dir: Path, name: str, budget: float, t_st
                 "overrides": extra,
             }
             record["paths"][vname] = paths
-        except Exception as e:
+        except Exception as e:  # noqa: BLE001  (one failed variant must not lose the others)
             log(f"variant {vname} failed: {type(e).__name__}: {e}")
     return record
 
@@ -218,7 +218,7 @@ def run_stage(args) -> int:
         else:
             record.update(stage_model(args, work, data_dir, args.stage, args.budget, t_start))
         record["status"] = "ok"
-    except Exception as e:  # recorded, so that the other stages' results survive
+    except Exception as e:  # noqa: BLE001  (recorded, so that the other stages' results survive)
         record["error"] = f"{type(e).__name__}: {e}"
         record["traceback"] = traceback.format_exc()[-4000:]
         log(f"stage {args.stage} failed: {record['error']}")
@@ -404,7 +404,7 @@ def write_outputs(out: Path, results: dict) -> None:
     (out / "models_gpu.json").write_text(json.dumps(public, indent=1, default=_json_default))
     try:
         (out / "models_gpu.md").write_text(table(results))
-    except Exception as e:  # a table bug must not lose the JSON
+    except Exception as e:  # noqa: BLE001  (a table bug must not lose the JSON)
         (out / "models_gpu.md").write_text(f"table failed: {e}\n")
 
 
@@ -439,7 +439,7 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
             }
             if evaluate.plot_rollouts(fake, out / "rollouts.png"):
                 made.append("rollouts.png")
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001  (a plot's failure must not lose the results)
         log(f"rollout plot failed: {e}")
     try:
         from pushjax.plots import _pyplot
@@ -467,7 +467,7 @@ def plots(out: Path, results: dict, work: Path) -> list[str]:
             fig.savefig(out / "loss_curves.png", dpi=100, bbox_inches="tight")
             made.append("loss_curves.png")
         plt.close(fig)
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001  (a plot's failure must not lose the results)
         log(f"loss plot failed: {e}")
     return made
 

@@ -220,7 +220,7 @@ def fetch_floor(repeats: int) -> dict:
         )
         np.asarray(pinned(x))
         row["pinned_host_out_ms"] = _common.time_call(lambda: np.asarray(pinned(x)), repeats=repeats, warmup=3)[0] * 1e3
-    except Exception as e:  # not every backend offers host memory kinds
+    except Exception as e:  # noqa: BLE001  (not every backend offers host memory kinds)
         row["pinned_host_out_ms"] = f"unavailable: {type(e).__name__}"
     return row
 

@@ -375,7 +375,7 @@ def compute_model_eval(models_dir, data_dir, samples, starts, seed, out: Path, l
             model, params, _ = checkpoint.load(d)
             results[name] = evaluate.evaluate(model, params, test, plan)
             loaded[name] = (model, params)
-        except Exception as e:  # a stale or foreign checkpoint must not sink the closed-loop experiments
+        except Exception as e:  # noqa: BLE001  (a stale or foreign checkpoint must not sink the closed-loop experiments)
             failed.append(f"{name} ({d}): {type(e).__name__}: {str(e).splitlines()[0][:200]}")
     if not loaded:
         dirs = ", ".join(f"{m}/" for m in registry.LEARNED)

@@ -336,7 +336,7 @@ def goals(rows: list[dict], controllers: list[str]) -> tuple[str, dict]:
         verdict = "PASS" if all(v["pass"] for v in g.values()) else "FAIL"
         g["verdict"] = verdict
         js[c] = g
-        pf = lambda b: "pass" if b else "**fail**"  # noqa: E731
+        pf = lambda b: "pass" if b else "**fail**"
         if not offset_runs:
             off_txt = "**fail**: not run"
         else:

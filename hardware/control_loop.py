@@ -297,7 +297,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError, RuntimeError) as e:  # config, key, port in use, log path, unavailable
         print(f"control_loop: error: {e}", file=sys.stderr)
         return 2
-    except Exception:  # noqa: BLE001 - the stop was sent in run_config's finally
+    except Exception:  # noqa: BLE001  (the stop was sent in run_config's finally)
         traceback.print_exc()
         return 1
     return 0

@@ -174,7 +174,7 @@ def decode_command(data, key: bytes | None = None) -> Decoded:
             return Decoded(None, reason)
         seq, send_time, speed, steer = _COMMAND_BODY.unpack(body)
         return Decoded(Command(seq, send_time, speed, steer, flags), OK)
-    except Exception:  # noqa: BLE001 - decoding must never raise on garbage
+    except Exception:  # noqa: BLE001  (decoding must never raise on garbage)
         return Decoded(None, "bad_length")
 
 
@@ -186,5 +186,5 @@ def decode_pose(data, key: bytes | None = None) -> Decoded:
             return Decoded(None, reason)
         seq, t, cx, cy, ct, bx, by, bt = _POSE_BODY.unpack(body)
         return Decoded(Pose(seq, t, (cx, cy, ct), (bx, by, bt), flags), OK)
-    except Exception:  # noqa: BLE001
+    except Exception:  # noqa: BLE001  (decoding must never raise on garbage)
         return Decoded(None, "bad_length")

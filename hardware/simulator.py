@@ -106,7 +106,7 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
     rt = RealtimeSim(sim, publisher, cfg.publish_hz)
     sock = udp.bind_udp(cfg.bind, cfg.port)
     running = [True]
-    stop = lambda *_: running.__setitem__(0, False)  # noqa: E731
+    stop = lambda *_: running.__setitem__(0, False)
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     print(json.dumps({"event": "listening", "port": sock.getsockname()[1]}), file=out, flush=True)

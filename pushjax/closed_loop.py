@@ -617,7 +617,7 @@ def default_max_time(reference: Reference, speed: float) -> float:
 def _references(reference, loops: int | None) -> list[Reference]:
     """``reference`` as a list of :class:`Reference`: one for a single loop, ``loops`` for a batch (a
     single reference or path is shared by every loop)."""
-    as_ref = lambda r: r if isinstance(r, Reference) else Reference.from_points(r)  # noqa: E731
+    as_ref = lambda r: r if isinstance(r, Reference) else Reference.from_points(r)
     if isinstance(reference, Reference) or _is_points(reference):
         return [as_ref(reference)] * (loops or 1)
     if not isinstance(reference, (list, tuple)):

@@ -123,7 +123,7 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
     try:
         with np.load(path) as z:
             cols = {k: z[k] for k in z.files}
-    except Exception as e:  # zipfile / pickle / OS errors all mean the same to a user
+    except Exception as e:  # noqa: BLE001  (zipfile / pickle / OS errors all mean the same to a user)
         raise DatasetError(f"shard {path} cannot be read ({type(e).__name__}: {e})") from None
     version = int(cols.get("schema_version", -1))
     if version != SCHEMA_VERSION:

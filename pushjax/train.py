@@ -276,7 +276,7 @@ def train_network(
                 f"it is damaged, or of another model or config than this {model.name} ({reason}); "
                 f"use another directory or --fresh"
             ) from None
-        shapes = lambda t: jax.tree.map(np.shape, t)  # noqa: E731  (orbax restores the saved shapes as they are)
+        shapes = lambda t: jax.tree.map(np.shape, t)
         if shapes(restored) != shapes(target):
             raise ValueError(mismatch)
         params, opt_state = {"norm": stats, "net": restored["net"]}, restored["opt_state"]

@@ -47,7 +47,7 @@ def test_a_script_runs_with_python_dash_m_from_the_repository_root():
 
 
 def _eval(single, m05, m4):
-    group = lambda m, n: {"n": n, "mean_cm": m, "sd_cm": m / 4, "final_cm": 2 * m, "median_cm": m}  # noqa: E731
+    group = lambda m, n: {"n": n, "mean_cm": m, "sd_cm": m / 4, "final_cm": 2 * m, "median_cm": m}
     return {
         "single_step_cm": single,
         "single_step_median_cm": single,

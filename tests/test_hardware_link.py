@@ -317,7 +317,7 @@ def test_sender_killed_with_sigkill_car_stops_within_timeout(tmp_path):
             ],
             env=env,
         )
-        moving = lambda: any(r["speed"] > 0.4 and not r["stopped"] for r in _read_jsonl(log))  # noqa: E731
+        moving = lambda: any(r["speed"] > 0.4 and not r["stopped"] for r in _read_jsonl(log))
         assert wait_until(moving, 20.0), car_proc.stderr()
         time.sleep(0.3)
         sender.popen.kill()  # SIGKILL: no stop packet can be sent

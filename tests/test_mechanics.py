@@ -182,7 +182,7 @@ def test_stable_set_holds_for_every_centred_pressure(mu, side, offset, bumper):
     y_lo, y_hi = max(-bumper / 2 - offset, -side / 2), min(bumper / 2 - offset, side / 2)
     x_face, axle_x = -side / 2, -side / 2 - D
     sticks = lambda pts, w, k: _cone_membership_reference(
-        _bumper_wrench(pts, w, k, axle_x, offset),  # noqa: E731
+        _bumper_wrench(pts, w, k, axle_x, offset),
         x_face,
         y_lo,
         y_hi,

@@ -40,7 +40,7 @@ def np_mlp(p, x, activate_last):
 def np_step(params, state, pose, control):
     """The LSTM step written from the equations, in float64."""
     net, s = params["net"], {k: np.asarray(v, np.float64) for k, v in params["norm"].items()}
-    sig = lambda z: 1 / (1 + np.exp(-z))  # noqa: E731
+    sig = lambda z: 1 / (1 + np.exp(-z))
     x = np.concatenate(
         [
             np_mlp(net["pose_enc"], (pose - s["pose_mean"]) / s["pose_std"], True),

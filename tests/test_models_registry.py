@@ -62,7 +62,7 @@ def test_predictions_depend_only_on_the_valid_rows_of_the_window(name):
     rng = np.random.default_rng(2)
     rel, ctl = rng.normal(size=(40, 3)) * 0.05, rng.normal(size=(39, 2))
     u = jnp.asarray(rng.normal(size=(4, 2)), jnp.float32)
-    roll = lambda h: np.asarray(model.rollout(params, model.init(params, h), h.car, u))  # noqa: E731
+    roll = lambda h: np.asarray(model.rollout(params, model.init(params, h), h.car, u))
     window = roll(History.from_arrays(rel, ctl, np.zeros(3), size=6))
     longer = History.from_arrays(rel, ctl, np.zeros(3), size=40)  # 34 rows before the window
     np.testing.assert_allclose(roll(longer), window, atol=1e-6)

@@ -216,7 +216,7 @@ def test_references_built_by_hand_are_checked_once_each():
     mpc = MPC(MPCConfig(samples=16, horizon=3, donate_state=False), StableModel(dt=0.12))
     state = mpc.init()
     good = Reference.from_points(straight(2.0))
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
     bad = {
         "at least two points": Reference(points=f32(np.zeros((1, 3))), s=f32(np.zeros(1)), length=f32(0.0)),
         "expected \\(5,\\) and \\(\\)": Reference(points=f32(np.zeros((5, 3))), s=f32(np.zeros(4)), length=f32(1.0)),
@@ -270,7 +270,7 @@ def test_malformed_histories_are_refused_not_misread():
             History.from_arrays(rel, ctl, c, size=size)
     kept = History.from_arrays(np.tile(REL, (2, 1)), np.ones((5, 2)), car, size=2)  # older controls ignored
     assert kept.control.shape == (2, 2) and int(kept.length) == 2
-    rows = lambda n: np.tile(REL, (n, 1)).astype(np.float32)  # noqa: E731
+    rows = lambda n: np.tile(REL, (n, 1)).astype(np.float32)
     for message, hist in {
         "3 pose rows and 2 control rows": History(rows(3), np.zeros((2, 2), np.float32), np.asarray(3), car),
         "length=0": History(rows(1), np.zeros((1, 2), np.float32), np.asarray(0), car),
@@ -521,7 +521,7 @@ def test_candidates_split_over_four_devices_give_the_same_command():
 def numpy_stable_cost(car, rel, controls, ref, dt, cfg, car_params):
     """The stable model's cost by a plain per-step loop in float64: the car's body twist integrated
     exactly over each step (sin/cos differences), the block glued to the bumper."""
-    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi  # noqa: E731
+    wrap = lambda a: (a + np.pi) % (2 * np.pi) - np.pi
     out = np.zeros(len(controls))
     for k, seq in enumerate(controls.astype(np.float64)):
         x, y, th = car

@@ -259,7 +259,7 @@ class GPModel(PushModel):
             alpha = jax.jit(jax.vmap(lambda ls, sf, sn, yy: solve_alpha(x, yy, ls, sf, sn, self.config.jitter)))(
                 log_ls, log_sf2, log_sn2, y.T
             )
-            to32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)  # noqa: E731
+            to32 = lambda a: jnp.asarray(np.asarray(a), jnp.float32)
             params = {
                 "norm": {k: jnp.asarray(v, jnp.float32) for k, v in stats.items()},
                 "x": to32(x),

@@ -153,8 +153,8 @@ def prepare(
                 width = cols
         heads.append(layers)
     wdt = jnp.bfloat16 if precision == "bf16" else jnp.float32
-    as_w = lambda a: jnp.asarray(a, wdt)  # noqa: E731  (matrices in the product dtype, vectors in f32)
-    as_v = lambda a: jnp.asarray(a, jnp.float32)  # noqa: E731
+    as_w = lambda a: jnp.asarray(a, wdt)
+    as_v = lambda a: jnp.asarray(a, jnp.float32)
     # Pose statistics padded to POSE_IN columns (means 0, deviations 1 beyond the pose's three).
     stats = {k: as_v(_pad(norm[k], 1, POSE_IN)) for k in ("pose_mean", "delta_mean")}
     stats.update(
@@ -267,7 +267,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
                 inputs = u_ref[i, :, sl].astype(jnp.float32) if hoist else dot(cf, gw["ctrl"][:, sl]) + gb[:, sl]
                 return dot(pf, gw["pose"][:, sl]) + over_hidden(h, gw["hidden"], sl) + inputs
 
-            sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))  # noqa: E731
+            sig = lambda z: 1.0 / (1.0 + jnp.exp(-z))
             c = tuple(sig(gate(1, j)) * c[j] + sig(gate(0, j)) * jnp.tanh(gate(2, j)) for j in range(n_chunks))
             h = tuple(sig(gate(3, j)) * jnp.tanh(c[j]) for j in range(n_chunks))
             x = head(h, w["heads"][0], [])
@@ -282,7 +282,7 @@ def rollout(fused: FusedLSTM, c0, h0, rel0, controls):
 
         jax.lax.fori_loop(0, t, step, (c, h, rel))
 
-    full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)  # noqa: E731
+    full = lambda a: pl.BlockSpec(a.shape, lambda j, nd=a.ndim: (0,) * nd)
     width = u.shape[-1]  # 16 controls, or 4 hp hoisted pre-activations
     in_specs = [pl.BlockSpec((t, block, width), lambda j: (0, j, 0)), full(start)] + [full(a) for a in leaves]
     call = launch(

@@ -149,7 +149,7 @@ def load_yaml(path) -> OccupancyMap:
     try:
         with Image.open(image) as im:
             grey = np.asarray(im.convert("L"), dtype=float)
-    except Exception as e:  # PIL raises several types for broken images
+    except Exception as e:  # noqa: BLE001  (PIL raises several types for broken images)
         raise MapError(f"{path}: cannot read image {image}: {e}") from None
     shade = grey / 255.0
     p_occ = shade if negate else 1.0 - shade

@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 from pushjax import config as config_lib
 from pushjax import data as data_lib
 from pushjax.sim.env import LOST_REASONS, PushEnv
-from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs  # noqa: F401 (DataConfig re-exported)
+from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs
 
 
 def batch_mesh(devices=None) -> Mesh:
