@@ -55,6 +55,32 @@ class SimConfig(Validated):
         None, lo=0.0, lo_open=True, doc="lost when |slide| exceeds this, m; None: half the bumper length"
     )
     max_steps: int = param(10000, lo=1, doc="episode limit in physics steps")
+    command_delay: float = param(
+        0.0, lo=0.0, hi=1.0, doc="s from a command to its effect at the actuators, a whole number of physics steps"
+    )
+    steer_rate: float | None = param(
+        None, lo=0.0, lo_open=True, doc="steering servo slew limit, rad/s; None: the servo follows at once"
+    )
+    speed_time_constant: float = param(
+        0.0, lo=0.0, hi=5.0, doc="s, first-order response of the commanded speed at the motor; 0: at once"
+    )
+    max_command_delay: float = param(
+        0.1,
+        lo=0.0,
+        hi=1.0,
+        doc="s, the longest command delay a batched run may give a loop (the command queue's length)",
+    )
+
+    @property
+    def ideal_actuators(self) -> bool:
+        """No delay, no servo limit, no motor lag: the actuators take each command at once."""
+        return self.command_delay == 0 and self.steer_rate is None and self.speed_time_constant == 0
+
+    def _check(self):
+        if self.command_delay > self.max_command_delay:
+            raise ConfigError(
+                f"command_delay={self.command_delay} s exceeds max_command_delay={self.max_command_delay} s"
+            )
 
 
 class Observation(struct.PyTreeNode):
@@ -65,6 +91,37 @@ class Observation(struct.PyTreeNode):
     block_rel: jax.Array  # (3,) block pose in the car frame (thesis p^{b->c})
     contact: jax.Array  # () bool: block touches the bumper
     slide: jax.Array  # () block centre offset along the bumper from its centre, m (+ = car's left)
+
+
+class Actuator(struct.PyTreeNode):
+    """The car's actuators between a command and the wheels, advanced every physics step.
+
+    A command enters ``queue`` when it is sent; ``delay`` physics steps later it becomes the target;
+    the steering servo moves toward the target steer at ``steer_rate`` rad/s at most (``inf``: at
+    once) and the motor's commanded speed follows the target speed with time constant ``speed_tau``
+    s (0: at once). ``applied`` is what the actuators hold now. The three parameters are arrays, so
+    batched runs give each loop its own without recompiling; the queue's length is static.
+    """
+
+    queue: jax.Array  # (Q, 2) commands (speed m/s, steer rad) of the last Q physics steps, newest last
+    applied: jax.Array  # (2,) speed and steer the actuators hold
+    delay: jax.Array  # () int32, physics steps from a command to its effect (0 .. Q - 1)
+    steer_rate: jax.Array  # () rad/s, servo slew limit (inf: none)
+    speed_tau: jax.Array  # () s, motor time constant (0: none)
+
+    def advance(self, command, dt: float):
+        """(the actuator one physics step of ``dt`` s later, the (speed, steer) applied in that step)
+        with ``command (2,)`` the latest sent."""
+        queue = jnp.roll(self.queue, -1, axis=0).at[-1].set(command)
+        target = queue[queue.shape[0] - 1 - self.delay]
+        step = self.steer_rate * dt
+        steer = jnp.where(
+            jnp.isinf(self.steer_rate), target[1], self.applied[1] + jnp.clip(target[1] - self.applied[1], -step, step)
+        )
+        gain = -jnp.expm1(-dt / jnp.maximum(self.speed_tau, 1e-12))  # 1 - exp(-dt / tau), exactly 1 for tau = 0
+        speed = jnp.where(self.speed_tau > 0, self.applied[0] + gain * (target[0] - self.applied[0]), target[0])
+        applied = jnp.stack([speed, steer])
+        return self.replace(queue=queue, applied=applied), applied
 
 
 class State(struct.PyTreeNode):
@@ -78,6 +135,7 @@ class State(struct.PyTreeNode):
     done: jax.Array  # () bool: lost, or the step limit reached
     lost: jax.Array  # () int, one of LOST_* (why the block was lost)
     action: jax.Array  # (2,) last applied (speed, steer) after clipping
+    actuator: Actuator | None = None  # the actuators' delay line and state (None: ideal actuators)
 
 
 def yaw_from_quat(q):
@@ -129,7 +187,7 @@ def _check_start(values: dict, batched: bool = False) -> None:
 class PushEnv:
     """The pushing scene in MJX. Build once per scene; every function jits with the model as argument."""
 
-    def __init__(self, scene: SceneConfig = SceneConfig(), sim: SimConfig = SimConfig()):
+    def __init__(self, scene: SceneConfig = SceneConfig(), sim: SimConfig = SimConfig(), actuated: bool | None = None):
         substeps = whole_ratio(sim.control_dt, scene.physics.timestep)
         if substeps is None:
             raise ConfigError(
@@ -138,6 +196,11 @@ class PushEnv:
             )
         self.scene, self.sim = scene, sim
         self.substeps = substeps
+        # Ideal actuators take the command as it comes; otherwise every state carries an Actuator
+        # (``actuated=True`` gives one even to ideal settings, for batched runs that vary them).
+        self.actuated = (not sim.ideal_actuators) if actuated is None else bool(actuated)
+        self.delay_steps = self.actuator_delay_steps(sim.command_delay)
+        self.queue_length = self.actuator_delay_steps(sim.max_command_delay, "sim.max_command_delay") + 1
         self.xml = build_mjcf(scene)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.mjx_model = mjx.put_model(self.mj_model)
@@ -157,6 +220,36 @@ class PushEnv:
         self._reset_jit = jax.jit(self._reset)
         self._step_batch_jit = jax.jit(jax.vmap(self._step, in_axes=(None, 0, 0)))
         self._reset_batch_jit = jax.jit(jax.vmap(self._reset, in_axes=(None, 0, 0, 0)))
+
+    # ----- actuators ---------------------------------------------------------------------------
+    def actuator_delay_steps(self, delay: float, field: str = "sim.command_delay") -> int:
+        """``delay`` s as a whole number of physics steps; a ConfigError naming ``field`` otherwise."""
+        dt = self.scene.physics.timestep
+        steps = round(delay / dt)
+        if abs(steps * dt - delay) > 1e-6 * max(1.0, delay):
+            raise ConfigError(
+                f"{field}={delay} s must be a whole number of physics steps of scene.physics.timestep={dt} s"
+            )
+        return steps
+
+    def actuator(self, delay=None, steer_rate=None, speed_tau=None) -> Actuator:
+        """A fresh :class:`Actuator` (the car at rest) with these parameters, or the config's where
+        None: ``delay`` in physics steps (int, may be traced), ``steer_rate`` rad/s (``inf``: none),
+        ``speed_tau`` s."""
+        sim = self.sim
+        if delay is None:
+            delay = self.delay_steps
+        if steer_rate is None:
+            steer_rate = jnp.inf if sim.steer_rate is None else sim.steer_rate
+        if speed_tau is None:
+            speed_tau = sim.speed_time_constant
+        return Actuator(
+            queue=jnp.zeros((self.queue_length, 2), jnp.float32),
+            applied=jnp.zeros(2, jnp.float32),
+            delay=jnp.clip(jnp.asarray(delay, jnp.int32), 0, self.queue_length - 1),
+            steer_rate=jnp.asarray(steer_rate, jnp.float32),
+            speed_tau=jnp.asarray(speed_tau, jnp.float32),
+        )
 
     # ----- poses -------------------------------------------------------------------------------
     def car_pose(self, data) -> jax.Array:
@@ -249,6 +342,7 @@ class PushEnv:
             done=jnp.zeros((), bool),
             lost=jnp.zeros((), jnp.int32),
             action=jnp.zeros(2, jnp.float32),
+            actuator=self.actuator() if self.actuated else None,
         )
 
     def reset(self, heading=0.0, offset=0.0, yaw_offset=0.0) -> State:
@@ -286,11 +380,21 @@ class PushEnv:
 
     def _step(self, model, state: State, action) -> State:
         action = self.clip_action(jnp.asarray(action, jnp.float32))
+        actuator = state.actuator
+        if actuator is None:  # ideal actuators: the command acts at once, for the whole period
 
-        def sub(data, _):
-            return self.physics_step(model, data, action), None
+            def sub(data, _):
+                return self.physics_step(model, data, action), None
 
-        data, _ = jax.lax.scan(sub, state.data, None, length=self.substeps)
+            data, _ = jax.lax.scan(sub, state.data, None, length=self.substeps)
+        else:  # the command enters the actuators' delay line; each physics step applies what they hold
+
+            def sub(carry, _):
+                data, act = carry
+                act, applied = act.advance(action, self.scene.physics.timestep)
+                return (self.physics_step(model, data, applied), act), None
+
+            (data, actuator), _ = jax.lax.scan(sub, (state.data, actuator), None, length=self.substeps)
         obs = self.observe(data)
         time = state.time + self.sim.control_dt
         last_contact = jnp.where(obs.contact, time, state.last_contact)
@@ -317,6 +421,7 @@ class PushEnv:
             done=(lost != LOST_NONE) | (steps >= self.sim.max_steps),
             lost=lost.astype(jnp.int32),
             action=action,
+            actuator=actuator,
         )
         # A finished episode stays frozen, so batches can run in lockstep.
         return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
