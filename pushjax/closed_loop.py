@@ -83,9 +83,18 @@ _FIELDS = {
     "noise_xy": (0.0, False, 1.0, "std of the observed block x and y, m"),
     "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
     "seed": (0, False, 2**31 - 1, "seed of the observation noise"),
+    "command_delay": (
+        0.0,
+        False,
+        1.0,
+        "s from a command to its effect, whole physics steps up to sim.max_command_delay",
+    ),
+    "steer_rate": (0.0, True, math.inf, "steering servo slew limit, rad/s (inf: none)"),
+    "speed_time_constant": (0.0, False, 5.0, "s, first-order motor response to the commanded speed (0: none)"),
 }
 VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
 PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
+ACTUATION = ("command_delay", "steer_rate", "speed_time_constant")  # the car's actuators (sim.env.Actuator)
 PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
 
 
@@ -99,7 +108,10 @@ class Variations:
     multiplier) change the simulated block only, never the controller's model; ``noise_xy`` (m) and
     ``noise_yaw`` (rad) are the standard deviations of Gaussian noise added to the block pose the
     controller observes each period, drawn from ``seed`` (per loop: a loop's noise depends on its
-    seed and the period only, not on its place in the batch).
+    seed and the period only, not on its place in the batch). ``command_delay`` (s, a whole number
+    of physics steps, at most ``sim.max_command_delay``), ``steer_rate`` (rad/s, ``inf``: none) and
+    ``speed_time_constant`` (s) set each loop's actuators (:class:`pushjax.sim.env.Actuator`; where
+    not given, ``sim``'s values).
     """
 
     offset: Sequence[float] | None = None
@@ -110,6 +122,9 @@ class Variations:
     noise_xy: Sequence[float] | None = None
     noise_yaw: Sequence[float] | None = None
     seed: Sequence[int] | None = None
+    command_delay: Sequence[float] | None = None
+    steer_rate: Sequence[float] | None = None
+    speed_time_constant: Sequence[float] | None = None
 
     def __post_init__(self):
         sizes = {}
@@ -126,7 +141,7 @@ class Variations:
                 raise ValueError(f"Variations.{name} must hold numbers ({what}), got dtype {a.dtype}")
             if name == "seed" and not (np.issubdtype(a.dtype, np.integer) or np.all(a == np.round(a))):
                 raise ValueError(f"Variations.seed must hold integers, got {a.tolist()}")
-            bad = ~np.isfinite(a) | (a < lo) | (a > hi) | ((a == lo) & lo_open)
+            bad = np.isnan(a) | (np.isinf(a) & (hi != math.inf)) | (a < lo) | (a > hi) | ((a == lo) & lo_open)
             if bad.any():
                 i = int(np.argmax(bad))
                 rng = f"{'(' if lo_open else '['}{lo}, {hi}]"
@@ -147,6 +162,10 @@ class Variations:
     @property
     def has_physics(self) -> bool:
         return any(getattr(self, f) is not None for f in PHYSICS)
+
+    @property
+    def has_actuation(self) -> bool:
+        return any(getattr(self, f) is not None for f in ACTUATION)
 
     def column(self, name: str, default) -> np.ndarray:
         """Field ``name`` as an array (B,), ``default`` where it is None."""
@@ -524,6 +543,7 @@ class ClosedLoop:
                 "and take their physics from variations"
             )
         self._check_offsets(variations.column("offset", 0.0))
+        self.actuation(variations)  # bad delays are refused before any work
         return self._run_batch(references, variations, params, limits, progress, stop)
 
     def _check_offsets(self, offsets) -> None:
@@ -563,6 +583,8 @@ class ClosedLoop:
         idx, varied = self.physics_batch(v)
         varied = jax.device_put(tuple(jnp.asarray(pad(x)) for x in varied), shard)
         envs = self.env.reset_batch(pad(v.column("heading", 0.0)), pad(v.column("offset", 0.0)), np.zeros(padded))
+        if v.has_actuation or self.env.actuated:
+            envs = envs.replace(actuator=jax.vmap(self.env.actuator)(*(jnp.asarray(pad(x)) for x in self.actuation(v))))
         # Every loop samples with the MPC's own seed, so a batched loop equals the single one.
         keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (padded, 1))
         std = np.stack([v.column("noise_xy", 0.0), v.column("noise_xy", 0.0), v.column("noise_yaw", 0.0)], 1)
@@ -592,6 +614,21 @@ class ClosedLoop:
         state, rec = self._loop(run_chunk, state, int(limits.max()), progress, stop)
         self.last_batch = {"loops": b, "padded": padded, "devices": len(used)}
         return _split_logs(rec, state, b)
+
+    def actuation(self, v: Variations) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each loop's actuators (B,): delay in physics steps (int32), steering rate rad/s (inf:
+        none) and motor time constant s; ``sim``'s values where ``v`` does not give them."""
+        sim, env = self.env.sim, self.env
+        delays = v.column("command_delay", sim.command_delay)
+        if np.any(delays > sim.max_command_delay + 1e-12):
+            i = int(np.argmax(delays > sim.max_command_delay + 1e-12))
+            raise ValueError(
+                f"command_delay[{i}]={delays[i]:g} s exceeds sim.max_command_delay={sim.max_command_delay} s "
+                f"(raise it: it sets the length of the actuators' delay line)"
+            )
+        steps = np.array([env.actuator_delay_steps(d, f"command_delay[{i}]") for i, d in enumerate(delays)], np.int32)
+        rate = v.column("steer_rate", math.inf if sim.steer_rate is None else sim.steer_rate).astype(np.float32)
+        return steps, rate, v.column("speed_time_constant", sim.speed_time_constant).astype(np.float32)
 
     def _loop(self, run_chunk, state, limit, progress, stop=None):
         records, taken = [], 0

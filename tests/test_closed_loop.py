@@ -143,6 +143,42 @@ TWO_DEVICES = textwrap.dedent(f"""
 BACKGROUND_RUNS = {"test_two_devices_shard_the_batch_and_give_the_same_loops": (TWO_DEVICES, 2)}
 
 
+# Per-loop actuators: ideal, 40 ms of command delay (two control periods), a slow servo with motor lag.
+ACTUATED = Variations(
+    command_delay=[0.0, 0.04, 0.0], steer_rate=[float("inf"), float("inf"), 3.2], speed_time_constant=[0.0, 0.0, 0.1]
+)
+
+
+@pytest.mark.slow
+def test_batched_actuator_variations_delay_the_car_exactly(loop):
+    ref = Reference.from_points(PATH)
+    logs = loop.run(ref, variations=ACTUATED, max_time=1.0)
+    nominal = loop.run(ref, max_time=1.0)[0]  # ideal actuators, no actuator state at all
+    np.testing.assert_allclose(logs[0]["car"], nominal["car"], atol=2e-3)
+    start = np.asarray(loop.env.reset().obs.car)
+    # A command sent at t acts from t + 40 ms: the car stands still for the first two periods.
+    moved = np.linalg.norm(logs[1]["car"][:, :2] - start[:2], axis=1)
+    assert moved[1] < 1e-6 < moved[2]
+    np.testing.assert_allclose(logs[1]["command"][:-2], logs[1]["command"][:-2])  # commands are logged as sent
+    assert np.linalg.norm(logs[0]["car"][1, :2] - start[:2]) > 1e-4
+    final = logs[2]["final_state"].actuator
+    assert float(final.steer_rate) == np.float32(3.2) and float(final.speed_tau) == np.float32(0.1)
+    assert np.abs(logs[2]["car"] - logs[0]["car"]).max() > 1e-3  # the slow servo and motor took effect
+
+
+def test_actuator_variations_are_validated(loop):
+    ref = Reference.from_points(PATH)
+    assert Variations(steer_rate=[float("inf"), 2.0]).size == 2
+    with pytest.raises(ValueError, match=r"command_delay\[0\]=-0.01"):
+        Variations(command_delay=[-0.01])
+    with pytest.raises(ValueError, match="steer_rate"):
+        Variations(steer_rate=[0.0])
+    with pytest.raises(ValueError, match="whole number of physics steps"):
+        loop.run(ref, variations=Variations(command_delay=[0.003]), max_time=1.0)
+    with pytest.raises(ValueError, match="exceeds sim.max_command_delay"):
+        loop.run(ref, variations=Variations(command_delay=[0.2]), max_time=1.0)
+
+
 @pytest.mark.slow
 def test_two_devices_shard_the_batch_and_give_the_same_loops(loop, varied_batch, background_run):
     returncode, stderr, out = background_run()
