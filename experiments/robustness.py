@@ -237,7 +237,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     env = PushEnv(settings.scene, settings.sim)
     mpc = build_mpc(dataclasses.replace(settings, run=dataclasses.replace(settings.run, controller=args.controller)))
-    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
+    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap)
     t0 = time.perf_counter()
     runs, records = [], []
     # One batched run for every path and condition: one reference and time limit per loop.

@@ -263,7 +263,7 @@ def run_controller(
     """Rows (one per experiment) and logs {experiment: {label: (path, [(run label, log)])}} of one
     controller. Loops that the budget stopped, or that it kept from starting, count as skipped."""
     mpc = build_mpc(settings, name)
-    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
+    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap)
     tol = settings.run.goal_tolerance
     runs = {exp: [] for exp in list(exps) + [EXP3, EXP3_EXTRA]}
     skipped = dict.fromkeys(runs, 0)

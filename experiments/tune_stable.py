@@ -64,7 +64,7 @@ def main(argv=None) -> int:
         paths = resolve_paths(args.paths.split(","), settings)
         env = PushEnv(settings.scene, settings.sim)
         mpc = build_mpc(settings, args.controller)
-        loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk)
+        loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap)
         for label, path in paths.items():
             ref = Reference.from_points(path)
             max_time = default_max_time(ref, settings.mpc.speed)

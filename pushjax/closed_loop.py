@@ -39,7 +39,9 @@ from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
+from pushjax.sim import mocap as mocap_lib
 from pushjax.sim.env import LOST_REASONS, PushEnv, State, yaw_quat
+from pushjax.sim.mocap import MocapConfig
 from pushjax.sim.scene import build_mjcf
 
 CONTROLLERS = registry.CONTROLLERS  # run.controller's choices
@@ -71,6 +73,7 @@ class RunConfig(Validated):
         hi=10,
         doc="when the block is lost: re-approach, replan and push again, at most this many times (pushjax.recovery)",
     )
+    mocap: MocapConfig = param(MocapConfig())  # the motion capture the controller sees through
 
 
 # name: (lower bound, lower bound open, upper bound, what it is)
@@ -91,10 +94,14 @@ _FIELDS = {
     ),
     "steer_rate": (0.0, True, math.inf, "steering servo slew limit, rad/s (inf: none)"),
     "speed_time_constant": (0.0, False, 5.0, "s, first-order motor response to the commanded speed (0: none)"),
+    "observation_delay": (0.0, False, 1.0, "s from a pose's capture to the controller, whole physics steps"),
+    "observation_rate": (0.0, True, math.inf, "motion-capture frames per s (inf: every physics step)"),
+    "drop_probability": (0.0, False, 0.999, "chance that a motion-capture frame is lost"),
 }
 VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
 PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
 ACTUATION = ("command_delay", "steer_rate", "speed_time_constant")  # the car's actuators (sim.env.Actuator)
+MOCAP = ("observation_delay", "observation_rate", "drop_probability")  # the controller's view (sim.mocap)
 PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
 
 
@@ -111,7 +118,11 @@ class Variations:
     seed and the period only, not on its place in the batch). ``command_delay`` (s, a whole number
     of physics steps, at most ``sim.max_command_delay``), ``steer_rate`` (rad/s, ``inf``: none) and
     ``speed_time_constant`` (s) set each loop's actuators (:class:`pushjax.sim.env.Actuator`; where
-    not given, ``sim``'s values).
+    not given, ``sim``'s values). ``observation_delay`` (s, whole physics steps, at most the
+    loop's ``mocap.max_delay``), ``observation_rate`` (frames per s, ``inf``: every physics step; at
+    least ``mocap.min_rate``) and ``drop_probability`` set the motion capture the controller sees
+    through (:mod:`pushjax.sim.mocap`; where not given, the loop's :class:`MocapConfig`); the pose
+    noise then changes per frame, not per period.
     """
 
     offset: Sequence[float] | None = None
@@ -125,6 +136,9 @@ class Variations:
     command_delay: Sequence[float] | None = None
     steer_rate: Sequence[float] | None = None
     speed_time_constant: Sequence[float] | None = None
+    observation_delay: Sequence[float] | None = None
+    observation_rate: Sequence[float] | None = None
+    drop_probability: Sequence[float] | None = None
 
     def __post_init__(self):
         sizes = {}
@@ -166,6 +180,10 @@ class Variations:
     @property
     def has_actuation(self) -> bool:
         return any(getattr(self, f) is not None for f in ACTUATION)
+
+    @property
+    def has_mocap(self) -> bool:
+        return any(getattr(self, f) is not None for f in MOCAP)
 
     def column(self, name: str, default) -> np.ndarray:
         """Field ``name`` as an array (B,), ``default`` where it is None."""
@@ -217,6 +235,7 @@ class LoopState(struct.PyTreeNode):
     limit: jax.Array  # () control periods allowed (the loop's time limit)
     noise_key: jax.Array  # (2,) PRNG key of the observation noise
     noise_std: jax.Array  # (3,) std of the observed block (x m, y m, yaw rad)
+    mocap: mocap_lib.Mocap | None = None  # the motion capture the controller sees through (None: the true pose)
 
 
 class Record(struct.PyTreeNode):
@@ -246,6 +265,13 @@ def _observe(obs, delta, std):
     return block, rel
 
 
+def _observe_frame(obs, seen: mocap_lib.Mocap, key, std):
+    """:func:`_observe` of the motion-capture frame the controller has (its noise drawn per frame)."""
+    car, block = seen.held[:3], seen.held[3:]
+    frame = obs.replace(car=car, block=block, block_rel=se2.relative(car, block))
+    return _observe(frame, observation_noise(key, seen.frame, std), std)
+
+
 def _quat_mul(a, b):
     aw, ax, ay, az = a[0], a[1], a[2], a[3]
     bw, bx, by, bz = b[0], b[1], b[2], b[3]
@@ -265,8 +291,23 @@ class ClosedLoop:
     ``mesh``: a 1-D device mesh with axis ``batch`` for batched runs (default: every local device).
     """
 
-    def __init__(self, env: PushEnv, mpc: MPC, goal_tolerance: float = 0.03, chunk: int = 50, mesh: Mesh | None = None):
+    def __init__(
+        self,
+        env: PushEnv,
+        mpc: MPC,
+        goal_tolerance: float = 0.03,
+        chunk: int = 50,
+        mesh: Mesh | None = None,
+        mocap: MocapConfig | None = None,
+    ):
         self.env, self.mpc = env, mpc
+        self.mocap = MocapConfig() if mocap is None else mocap
+        if not isinstance(self.mocap, MocapConfig):
+            raise ValueError(f"mocap must be a pushjax.sim.mocap.MocapConfig, got {type(mocap).__name__}")
+        self.trail_length = self.mocap.trail_length(env.scene.physics.timestep, env.substeps)
+        self.lookback = env.substeps + 1  # frames that can arrive in one period (at most one per physics step)
+        if not self.mocap.ideal:
+            self.mocap_params(None)  # a delay of no whole number of physics steps fails here
         self.tol, self.chunk = goal_tolerance, chunk
         self.hold = command_hold(mpc.config.control_dt, env.sim.control_dt)
         if chunk % self.hold:
@@ -297,12 +338,22 @@ class ClosedLoop:
         self._varied = None
         self.last_batch = None  # loops, padded loops and devices of the last batched run
 
-    def init(self, env_state: State, key=None, noise_std=None, noise_seed=0, limit=2**30) -> LoopState:
+    def init(
+        self, env_state: State, key=None, noise_std=None, noise_seed=0, limit=2**30, mocap_params=None
+    ) -> LoopState:
         """Loop state at ``env_state``; ``noise_std (3,)`` of the observed block (default none);
-        ``limit``: control periods after which the loop ends (its time limit)."""
+        ``limit``: control periods after which the loop ends (its time limit); ``mocap_params``:
+        (delay in physics steps, physics steps per frame, drop probability) of the motion capture
+        (default: the loop's MocapConfig, none at all where it is ideal)."""
         n = self.n_hist
         std = jnp.zeros(3, jnp.float32) if noise_std is None else jnp.asarray(noise_std, jnp.float32)
         noise_key = jax.random.PRNGKey(noise_seed)
+        if mocap_params is None and not self.mocap.ideal:
+            mocap_params = self.mocap_params(None)
+        seen = None
+        if mocap_params is not None:
+            poses = jnp.concatenate([env_state.obs.car, env_state.obs.block])
+            seen = mocap_lib.start(poses, self.trail_length, *mocap_params, jax.random.fold_in(noise_key, 0x6D6F63))
         _, rel0 = _observe(env_state.obs, observation_noise(noise_key, 0, std), std)
         rel = jnp.zeros((n, 3), jnp.float32).at[-1].set(rel0)
         ctl = jnp.zeros((n, 2), jnp.float32)
@@ -324,6 +375,7 @@ class ClosedLoop:
             limit=jnp.asarray(limit, jnp.int32),
             noise_key=noise_key,
             noise_std=std,
+            mocap=seen,
         )
 
     def _shift_block(self, state: State, delta) -> State:
@@ -343,7 +395,8 @@ class ClosedLoop:
         if self.uses_sim:
             now = observation_noise(s.noise_key, s.steps, s.noise_std)
             sim_state = jax.lax.cond(jnp.all(s.noise_std == 0), lambda: s.env, lambda: self._shift_block(s.env, now))
-        history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=s.env.obs.car, sim_state=sim_state)
+        car = s.env.obs.car if s.mocap is None else s.mocap.held[:3]  # the car as the controller sees it
+        history = History(block_rel=s.rel, control=s.ctl, length=s.length, car=car, sim_state=sim_state)
         command, mpc_state, info = self.mpc._step_impl(mpc_params, s.mpc, history, reference)
         if self.hold == 1:  # no inner loop: on a GPU each loop iteration costs a launch round trip
             new, rec = self._apply(env_model, s, command, mpc_state, info, reference)
@@ -355,10 +408,17 @@ class ClosedLoop:
     def _apply(self, env_model, s: LoopState, command, mpc_state, info, reference: Reference):
         """One control period under ``command``: simulate, observe, judge goal and loss, record."""
         # The loop's own time limit governs, not the simulator's episode step limit.
-        env_state = self.env._step(env_model, s.env.replace(done=jnp.zeros((), bool)), command)
-        observed, obs_rel = _observe(
-            env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std), s.noise_std
-        )
+        free = s.env.replace(done=jnp.zeros((), bool))
+        seen = s.mocap
+        if seen is None:  # the true pose of this moment (and noise drawn per period)
+            env_state = self.env._step(env_model, free, command)
+            observed, obs_rel = _observe(
+                env_state.obs, observation_noise(s.noise_key, s.steps + 1, s.noise_std), s.noise_std
+            )
+        else:  # the newest motion-capture frame that has arrived (and noise drawn per frame)
+            env_state, trail = self.env._step(env_model, free, command, record_poses=True)
+            seen, _ = mocap_lib.advance(seen, trail, env_state.steps, self.lookback)
+            observed, obs_rel = _observe_frame(env_state.obs, seen, s.noise_key, s.noise_std)
         ctl = jnp.roll(s.ctl.at[-1].set(command), -1, axis=0).at[-1].set(0.0)
         rel = jnp.roll(s.rel, -1, axis=0).at[-1].set(obs_rel)
         # Goal and loss are judged on the true pose, never on the noisy observation.
@@ -380,11 +440,14 @@ class ClosedLoop:
             limit=s.limit,
             noise_key=s.noise_key,
             noise_std=s.noise_std,
+            mocap=seen,
         )
         new = jax.tree_util.tree_map(lambda old, nw: jnp.where(s.done, old, nw), s, new)
-        observed = jnp.where(
-            s.done, _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std), s.noise_std)[0], observed
-        )
+        if s.mocap is None:
+            before = _observe(s.env.obs, observation_noise(s.noise_key, s.steps, s.noise_std), s.noise_std)[0]
+        else:
+            before = _observe_frame(s.env.obs, s.mocap, s.noise_key, s.noise_std)[0]
+        observed = jnp.where(s.done, before, observed)
         rec = Record(
             car=new.env.obs.car,
             block=new.env.obs.block,
@@ -543,7 +606,8 @@ class ClosedLoop:
                 "and take their physics from variations"
             )
         self._check_offsets(variations.column("offset", 0.0))
-        self.actuation(variations)  # bad delays are refused before any work
+        self.actuation(variations)  # bad delays and frame rates are refused before any work
+        self.mocap_params(variations)
         return self._run_batch(references, variations, params, limits, progress, stop)
 
     def _check_offsets(self, offsets) -> None:
@@ -585,6 +649,9 @@ class ClosedLoop:
         envs = self.env.reset_batch(pad(v.column("heading", 0.0)), pad(v.column("offset", 0.0)), np.zeros(padded))
         if v.has_actuation or self.env.actuated:
             envs = envs.replace(actuator=jax.vmap(self.env.actuator)(*(jnp.asarray(pad(x)) for x in self.actuation(v))))
+        seen = None
+        if v.has_mocap or not self.mocap.ideal:
+            seen = tuple(jnp.asarray(pad(x)) for x in self.mocap_params(v))
         # Every loop samples with the MPC's own seed, so a batched loop equals the single one.
         keys = jnp.tile(jax.random.PRNGKey(self.mpc.config.seed)[None], (padded, 1))
         std = np.stack([v.column("noise_xy", 0.0), v.column("noise_xy", 0.0), v.column("noise_yaw", 0.0)], 1)
@@ -595,6 +662,7 @@ class ClosedLoop:
             jnp.asarray(pad(std), jnp.float32),
             jnp.asarray(seeds, jnp.uint32),
             jnp.asarray(pad(limits), jnp.int32),
+            seen,
         )
         state = jax.device_put(state, shard)
         # One reference per loop (a shared one is repeated: the same program serves both cases).
@@ -629,6 +697,32 @@ class ClosedLoop:
         steps = np.array([env.actuator_delay_steps(d, f"command_delay[{i}]") for i, d in enumerate(delays)], np.int32)
         rate = v.column("steer_rate", math.inf if sim.steer_rate is None else sim.steer_rate).astype(np.float32)
         return steps, rate, v.column("speed_time_constant", sim.speed_time_constant).astype(np.float32)
+
+    def mocap_params(self, v: Variations | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each loop's motion capture (B,), or the MocapConfig's (scalars) for ``v=None``: delay in
+        physics steps (int32), physics steps per frame (float32, at least 1: no faster than the
+        physics) and the chance of losing a frame; the config's values where ``v`` does not give them."""
+        cfg, env = self.mocap, self.env
+        dt = env.scene.physics.timestep
+        rate = math.inf if cfg.rate is None else cfg.rate
+        if v is None:
+            delays, rates, drops = np.array([cfg.delay]), np.array([rate]), np.array([cfg.drop_probability])
+        else:
+            delays = v.column("observation_delay", cfg.delay)
+            rates = v.column("observation_rate", rate)
+            drops = v.column("drop_probability", cfg.drop_probability)
+        for name, bad, limit in (
+            ("observation_delay", delays > cfg.max_delay + 1e-12, f"exceeds mocap.max_delay={cfg.max_delay} s"),
+            ("observation_rate", rates < cfg.min_rate, f"is below mocap.min_rate={cfg.min_rate} Hz"),
+        ):
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                value = (delays if name == "observation_delay" else rates)[i]
+                raise ValueError(f"{name}[{i}]={value:g} {limit} (raise it: it sets the pose trail's length)")
+        steps = np.array([env.actuator_delay_steps(d, f"observation_delay[{i}]") for i, d in enumerate(delays)])
+        frame = np.maximum(1.0 / (rates * dt), 1.0)
+        out = (steps.astype(np.int32), frame.astype(np.float32), drops.astype(np.float32))
+        return tuple(x[0] for x in out) if v is None else out
 
     def _loop(self, run_chunk, state, limit, progress, stop=None):
         records, taken = [], 0

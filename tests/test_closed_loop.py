@@ -16,6 +16,7 @@ from pushjax.controllers import build_mpc
 from pushjax.paths import Reference, parse
 from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
+from pushjax.sim.mocap import MocapConfig
 
 OVERRIDES = ["scene.car_model=planar", "mpc.samples=64", "run.chunk=25"]
 SETTINGS = config_lib.override(Settings(), OVERRIDES)
@@ -149,10 +150,17 @@ ACTUATED = Variations(
 )
 
 
+@pytest.fixture(scope="module")
+def timed_loop(loop):
+    """Another loop on the same env and MPC: batches with actuators or motion capture compile programs
+    of their own, which ``loop``'s one-program checks must not count."""
+    return ClosedLoop(loop.env, loop.mpc, chunk=SETTINGS.run.chunk)
+
+
 @pytest.mark.slow
-def test_batched_actuator_variations_delay_the_car_exactly(loop):
+def test_batched_actuator_variations_delay_the_car_exactly(loop, timed_loop):
     ref = Reference.from_points(PATH)
-    logs = loop.run(ref, variations=ACTUATED, max_time=1.0)
+    logs = timed_loop.run(ref, variations=ACTUATED, max_time=1.0)
     nominal = loop.run(ref, max_time=1.0)[0]  # ideal actuators, no actuator state at all
     np.testing.assert_allclose(logs[0]["car"], nominal["car"], atol=2e-3)
     start = np.asarray(loop.env.reset().obs.car)
@@ -166,7 +174,46 @@ def test_batched_actuator_variations_delay_the_car_exactly(loop):
     assert np.abs(logs[2]["car"] - logs[0]["car"]).max() > 1e-3  # the slow servo and motor took effect
 
 
-def test_actuator_variations_are_validated(loop):
+# Per-loop motion capture: 20 ms late (one period), 25 frames/s (one frame per two periods), frames lost.
+SEEN = Variations(
+    observation_delay=[0.02, 0.0, 0.0],
+    observation_rate=[float("inf"), 25.0, float("inf")],
+    drop_probability=[0.0, 0.0, 0.999],
+)
+
+
+@pytest.mark.slow
+def test_the_controller_sees_late_framed_and_lost_poses_exactly(timed_loop):
+    loop = timed_loop
+    logs = loop.run(Reference.from_points(PATH), variations=SEEN, max_time=1.0)
+    start = np.asarray(loop.env.reset().obs.block)
+    late, framed, lost = (log["observed"] for log in logs)
+    # One period late: each period sees the true pose of the period before.
+    np.testing.assert_array_equal(late[1:], logs[0]["block"][:-1])
+    np.testing.assert_array_equal(late[0], start)
+    # 25 frames/s with periods of 20 ms: frame k is captured after period 2k and held for two periods.
+    np.testing.assert_array_equal(framed[1::2], logs[1]["block"][1::2])
+    np.testing.assert_array_equal(framed[2::2], logs[1]["block"][1:-1:2])
+    np.testing.assert_array_equal(framed[0], start)
+    # Nearly every frame lost: the pose of the few that came through is held (mostly the start's).
+    assert len({tuple(r) for r in lost}) <= 3 and np.all(lost[:5] == start)
+
+
+def test_mocap_settings_are_validated(timed_loop):
+    loop = timed_loop
+    ref = Reference.from_points(PATH)
+    with pytest.raises(ValueError, match="whole number of physics steps"):
+        loop.run(ref, variations=Variations(observation_delay=[0.003]), max_time=1.0)
+    with pytest.raises(ValueError, match="exceeds mocap.max_delay"):
+        loop.run(ref, variations=Variations(observation_delay=[0.2]), max_time=1.0)
+    with pytest.raises(ValueError, match="below mocap.min_rate"):
+        loop.run(ref, variations=Variations(observation_rate=[5.0]), max_time=1.0)
+    with pytest.raises(ConfigError, match="whole number of physics steps"):
+        ClosedLoop(loop.env, loop.mpc, chunk=25, mocap=MocapConfig(delay=0.005))
+
+
+def test_actuator_variations_are_validated(timed_loop):
+    loop = timed_loop
     ref = Reference.from_points(PATH)
     assert Variations(steer_rate=[float("inf"), 2.0]).size == 2
     with pytest.raises(ValueError, match=r"command_delay\[0\]=-0.01"):

@@ -60,7 +60,7 @@ def _loop_for(settings, path_points: np.ndarray, progress: bool, desc: str):
     mpc = build_mpc(settings)
     reference = Reference.from_points(path_points)
     max_time = run.max_time or default_max_time(reference, settings.mpc.speed)
-    loop = ClosedLoop(PushEnv(settings.scene, settings.sim), mpc, run.goal_tolerance, run.chunk)
+    loop = ClosedLoop(PushEnv(settings.scene, settings.sim), mpc, run.goal_tolerance, run.chunk, mocap=run.mocap)
     bar = tqdm(total=int(np.ceil(max_time / settings.sim.control_dt)), desc=desc, unit="step", disable=not progress)
     return loop, mpc, reference, max_time, bar
 

@@ -378,23 +378,32 @@ class PushEnv:
         """One physics step with the action applied (used by the CPU parity reference too)."""
         return mjx.step(model, data.replace(ctrl=self._ctrl(data, action).astype(data.ctrl.dtype)))
 
-    def _step(self, model, state: State, action) -> State:
+    def _step(self, model, state: State, action, record_poses: bool = False):
+        """One control period under ``action``: the new State, and with ``record_poses`` also the
+        world poses (car, block) after each physics step, ``(substeps, 6)`` (what a motion-capture
+        system could have seen)."""
         action = self.clip_action(jnp.asarray(action, jnp.float32))
         actuator = state.actuator
+
+        def poses(data):
+            return jnp.concatenate([self.car_pose(data), self.block_pose(data)]) if record_poses else None
+
         if actuator is None:  # ideal actuators: the command acts at once, for the whole period
 
             def sub(data, _):
-                return self.physics_step(model, data, action), None
+                data = self.physics_step(model, data, action)
+                return data, poses(data)
 
-            data, _ = jax.lax.scan(sub, state.data, None, length=self.substeps)
+            data, trail = jax.lax.scan(sub, state.data, None, length=self.substeps)
         else:  # the command enters the actuators' delay line; each physics step applies what they hold
 
             def sub(carry, _):
                 data, act = carry
                 act, applied = act.advance(action, self.scene.physics.timestep)
-                return (self.physics_step(model, data, applied), act), None
+                data = self.physics_step(model, data, applied)
+                return (data, act), poses(data)
 
-            (data, actuator), _ = jax.lax.scan(sub, (state.data, actuator), None, length=self.substeps)
+            (data, actuator), trail = jax.lax.scan(sub, (state.data, actuator), None, length=self.substeps)
         obs = self.observe(data)
         time = state.time + self.sim.control_dt
         last_contact = jnp.where(obs.contact, time, state.last_contact)
@@ -424,7 +433,8 @@ class PushEnv:
             actuator=actuator,
         )
         # A finished episode stays frozen, so batches can run in lockstep.
-        return jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+        new = jax.tree_util.tree_map(lambda old, nw: jnp.where(state.done, old, nw), state, new)
+        return (new, trail) if record_poses else new
 
     def step(self, state: State, action) -> State:
         """Advances one environment by one control period. ``action``: (2,) = (speed m/s, steer rad)."""
