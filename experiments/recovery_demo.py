@@ -35,7 +35,9 @@ def run_demo(settings, path_spec: str, offset: float, out: Path, attempts: int =
     """Runs the push with recovery (its first phase is the push without); writes metrics and a plot."""
     out = make_out_dir(out)  # before the run: a bad --out must not cost it
     env = PushEnv(settings.scene, settings.sim)
-    loop = ClosedLoop(env, build_mpc(settings, "stable"), settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap)
+    loop = ClosedLoop(
+        env, build_mpc(settings, "stable"), settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap
+    )
     path = parse(path_spec)
     result = Recovery(loop, settings, RecoveryConfig(max_attempts=attempts)).run(path, offset=offset)
     m = result["metrics"]
