@@ -83,6 +83,8 @@ _FIELDS = {
     "friction_block_ground": (0.0, True, 5.0, "block-floor friction"),
     "friction_block_bumper": (0.0, True, 5.0, "block-bumper friction"),
     "mass_scale": (0.0, True, 100.0, "block mass (and inertia) multiplier"),
+    "car_mass_scale": (0.0, True, 100.0, "car chassis mass multiplier"),
+    "tyre_friction": (0.0, True, 5.0, "wheel-floor friction of the wheeled car"),
     "noise_xy": (0.0, False, 1.0, "std of the observed block x and y, m"),
     "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
     "seed": (0, False, 2**31 - 1, "seed of the observation noise"),
@@ -99,9 +101,11 @@ _FIELDS = {
     "drop_probability": (0.0, False, 0.999, "chance that a motion-capture frame is lost"),
 }
 VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
-PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale")
+PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale", "car_mass_scale", "tyre_friction")
 ACTUATION = ("command_delay", "steer_rate", "speed_time_constant")  # the car's actuators (sim.env.Actuator)
 MOCAP = ("observation_delay", "observation_rate", "drop_probability")  # the controller's view (sim.mocap)
+# A probe of every physics value changed at once (value * factor + offset), to find the leaves they move.
+_PROBE, _PROBE_ADD = (0.731, 0.617, 1.37, 1.29, 0.83), (0.01, 0.02, 0.0, 0.0, 0.01)
 PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
 
 
@@ -112,7 +116,9 @@ class Variations:
 
     ``offset`` m (+ = car's left) and ``heading`` rad place the start; ``friction_block_ground``,
     ``friction_block_bumper`` (effective pair values) and ``mass_scale`` (block mass and inertia
-    multiplier) change the simulated block only, never the controller's model; ``noise_xy`` (m) and
+    multiplier) change the simulated block only, never the controller's model, and so do
+    ``car_mass_scale`` (chassis mass multiplier) and ``tyre_friction`` (wheel-floor, wheeled car) for
+    the car; ``noise_xy`` (m) and
     ``noise_yaw`` (rad) are the standard deviations of Gaussian noise added to the block pose the
     controller observes each period, drawn from ``seed`` (per loop: a loop's noise depends on its
     seed and the period only, not on its place in the batch). ``command_delay`` (s, a whole number
@@ -130,6 +136,8 @@ class Variations:
     friction_block_ground: Sequence[float] | None = None
     friction_block_bumper: Sequence[float] | None = None
     mass_scale: Sequence[float] | None = None
+    car_mass_scale: Sequence[float] | None = None
+    tyre_friction: Sequence[float] | None = None
     noise_xy: Sequence[float] | None = None
     noise_yaw: Sequence[float] | None = None
     seed: Sequence[int] | None = None
@@ -478,16 +486,25 @@ class ClosedLoop:
         return jax.vmap(one)(varied, s, references)
 
     # ----- physics variations ------------------------------------------------------------------
-    def _model_leaves(self, mu_ground: float, mu_bumper: float, mass_scale: float) -> list:
-        """Leaves of the MJX model of the scene with these block values (cached; compiled by MuJoCo,
-        so derived quantities such as inverse weights follow the new mass)."""
-        key = (mu_ground, mu_bumper, mass_scale)
+    def _physics_defaults(self) -> tuple[float, ...]:
+        """The scene's value of each of :data:`PHYSICS` (multipliers: 1)."""
+        sc = self.env.scene
+        return (sc.friction_block_ground, sc.friction_block_bumper, 1.0, 1.0, sc.wheel_friction)
+
+    def _model_leaves(self, *physics: float) -> list:
+        """Leaves of the MJX model of the scene with these values of :data:`PHYSICS` (cached;
+        compiled by MuJoCo, so derived quantities such as inverse weights follow the new masses)."""
+        key = tuple(float(v) for v in physics)
         if key not in self._models:
+            mu_ground, mu_bumper, mass_scale, car_mass_scale, tyre_friction = key
+            sc = self.env.scene
             scene = dataclasses.replace(
-                self.env.scene,
+                sc,
                 friction_block_ground=mu_ground,
                 friction_block_bumper=mu_bumper,
-                block_mass=self.env.scene.block_mass * mass_scale,
+                block_mass=sc.block_mass * mass_scale,
+                chassis_mass=sc.chassis_mass * car_mass_scale,
+                wheel_friction=tyre_friction,
             )
             model = mjx.put_model(mujoco.MjModel.from_xml_string(build_mjcf(scene)))
             leaves, treedef = jax.tree_util.tree_flatten(model)
@@ -497,36 +514,27 @@ class ClosedLoop:
         return self._models[key]
 
     def _varied_leaves(self) -> tuple[int, ...]:
-        """Indices of the MJX model leaves that block friction and mass change: found once by probing
-        a scene with all three changed. Every batched run passes exactly these leaves with a loop axis
-        (copies of the scene's values where nothing varies), so one compiled program serves them all."""
+        """Indices of the MJX model leaves that the physics variations change: found once by probing
+        a scene with all of them changed. Every batched run passes exactly these leaves with a loop
+        axis (copies of the scene's values where nothing varies), so one compiled program serves them all."""
         if self._varied is None:
-            sc = self.env.scene
-            probe = self._model_leaves(
-                sc.friction_block_ground * 0.731 + 0.01, sc.friction_block_bumper * 0.617 + 0.02, 1.37
-            )
+            probe = self._model_leaves(*(v * f + d for v, f, d in zip(self._physics_defaults(), _PROBE, _PROBE_ADD)))
             base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
             self._varied = tuple(i for i, b in enumerate(base) if not np.array_equal(probe[i], b))
         return self._varied
 
     def physics_batch(self, variations: Variations) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
-        """(indices of the MJX model leaves that vary with the block's physics, those leaves per loop,
-        stacked (B, ...)). Each distinct (friction, friction, mass) triple is one MuJoCo compile."""
-        sc = self.env.scene
+        """(indices of the MJX model leaves that vary with the physics, those leaves per loop,
+        stacked (B, ...)). Each distinct combination of :data:`PHYSICS` values is one MuJoCo compile."""
         keys = np.stack(
-            [
-                variations.column("friction_block_ground", sc.friction_block_ground),
-                variations.column("friction_block_bumper", sc.friction_block_bumper),
-                variations.column("mass_scale", 1.0),
-            ],
-            axis=1,
+            [variations.column(name, d) for name, d in zip(PHYSICS, self._physics_defaults())], axis=1
         ).astype(np.float64)
         uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
         idx = self._varied_leaves()
         base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
         per = []
         for row in uniq:
-            leaves = self._model_leaves(*(float(v) for v in row))
+            leaves = self._model_leaves(*row)
             if any(not np.array_equal(leaves[i], b) for i, b in enumerate(base) if i not in idx):
                 raise RuntimeError(
                     f"the physics variation {tuple(row)} changed MJX model leaves outside the probed set {idx}"

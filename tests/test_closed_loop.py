@@ -212,6 +212,24 @@ def test_mocap_settings_are_validated(timed_loop):
         ClosedLoop(loop.env, loop.mpc, chunk=25, mocap=MocapConfig(delay=0.005))
 
 
+@pytest.mark.slow
+def test_batched_car_mass_matches_the_rebuilt_scene(timed_loop):
+    """The car's mass (and, for the wheeled car, its tyre friction) varies per loop like the block's
+    physics: loop i equals a single loop on the scene rebuilt with its values."""
+    ref = Reference.from_points(PATH)
+    varied = Variations(car_mass_scale=[1.0, 4.0], tyre_friction=[1.0, 0.4])
+    logs = timed_loop.run(ref, variations=varied, max_time=1.0)
+    for i, row in enumerate(varied.rows()):
+        scene = dataclasses.replace(
+            SETTINGS.scene,
+            chassis_mass=SETTINGS.scene.chassis_mass * row["car_mass_scale"],
+            wheel_friction=row["tyre_friction"],
+        )
+        single = timed_loop.run(ref, max_time=1.0, env_model=PushEnv(scene, SETTINGS.sim).mjx_model)[0]
+        np.testing.assert_allclose(logs[i]["car"], single["car"], atol=2e-3)
+    assert np.abs(logs[1]["car"] - logs[0]["car"]).max() > 2e-3  # a four times heavier car moves otherwise
+
+
 def test_actuator_variations_are_validated(timed_loop):
     loop = timed_loop
     ref = Reference.from_points(PATH)
