@@ -11,6 +11,9 @@ factor level (Markdown + JSON under ``--out``) and a plot.
 
 The full grid is 7 offsets x 3 x 3 frictions x 3 masses x 2 noise levels = 378 loops per path.
 ``--small``: the planar car, 256 MPPI samples, one path and 8 one-factor-at-a-time conditions.
+``--timing`` adds the car's timing: command delays of 0, 20, 40 and 60 ms and motion capture 0, 10
+and 30 ms late at 100 frames/s (the full grid x 12; ``--small``: three more conditions), with the
+noisy level then 2 mm and 1 deg per frame.
 Deterministic for a seed (``--seed`` for the observation noise, ``--set mpc.seed=S`` for the MPC).
 """
 
@@ -38,7 +41,17 @@ from pushjax.sim.env import PushEnv
 
 # Planner references as in thesis experiment 2: block goals from the origin, heading 0.
 NOISE = (0.005, 0.02)  # the noisy level: 5 mm on x and y, 0.02 rad (1.1 deg) on yaw
-NOMINAL = {"offset_cm": 0.0, "mu_ground": None, "mu_bumper": None, "mass_scale": 1.0, "noise": False}
+TIMING_NOISE = (0.002, math.radians(1.0))  # with --timing: a motion-capture frame's noise
+MOCAP_RATE = 100.0  # frames per s of the motion capture under --timing
+NOMINAL = {
+    "offset_cm": 0.0,
+    "mu_ground": None,
+    "mu_bumper": None,
+    "mass_scale": 1.0,
+    "noise": False,
+    "cmd_delay_ms": 0.0,
+    "obs_delay_ms": 0.0,
+}
 FULL_LEVELS = {
     "offset_cm": (-6.0, -4.0, -2.0, 0.0, 2.0, 4.0, 6.0),
     "mu_ground": (0.3, 0.5, 0.8),
@@ -46,6 +59,8 @@ FULL_LEVELS = {
     "mass_scale": (0.5, 1.0, 2.0),
     "noise": (False, True),
 }
+TIMING_LEVELS = {"cmd_delay_ms": (0.0, 20.0, 40.0, 60.0), "obs_delay_ms": (0.0, 10.0, 30.0)}
+SMALL_TIMING = [{"cmd_delay_ms": 40.0}, {"obs_delay_ms": 30.0}, {"cmd_delay_ms": 40.0, "obs_delay_ms": 30.0}]
 SMALL_CONDITIONS = [
     {},
     {"offset_cm": -6.0},
@@ -58,7 +73,7 @@ SMALL_CONDITIONS = [
 ]
 
 
-def condition_name(c: dict, nominal: dict) -> str:
+def condition_name(c: dict, nominal: dict, noise=NOISE) -> str:
     """'nominal' or the factors that depart from it, e.g. 'offset=+6cm mu_b=0.3'."""
     parts = []
     if c["offset_cm"] != 0:
@@ -70,43 +85,62 @@ def condition_name(c: dict, nominal: dict) -> str:
     if c["mass_scale"] != 1.0:
         parts.append(f"mass=x{c['mass_scale']:g}")
     if c["noise"]:
-        parts.append(f"noise={100 * NOISE[0]:g}cm/{NOISE[1]:g}rad")
+        parts.append(f"noise={100 * noise[0]:g}cm/{noise[1]:.3g}rad")
+    if c.get("cmd_delay_ms"):
+        parts.append(f"cmd_delay={c['cmd_delay_ms']:g}ms")
+    if c.get("obs_delay_ms"):
+        parts.append(f"obs_delay={c['obs_delay_ms']:g}ms")
     return " ".join(parts) or "nominal"
 
 
-def one_factor_names(nominal: dict) -> list[str]:
-    """Names of the nominal condition and of every full-grid level with the other factors nominal."""
+def one_factor_names(nominal: dict, grid: dict = FULL_LEVELS, noise=NOISE) -> list[str]:
+    """Names of the nominal condition and of every ``grid`` level with the other factors nominal."""
     names = [condition_name(nominal, nominal)]
-    for factor, levels in FULL_LEVELS.items():
-        names += [condition_name(dict(nominal, **{factor: v}), nominal) for v in levels if v != nominal[factor]]
+    for factor, levels in grid.items():
+        names += [condition_name(dict(nominal, **{factor: v}), nominal, noise) for v in levels if v != nominal[factor]]
     return names
 
 
-def conditions(settings, small: bool) -> list[dict]:
-    """Every condition as a dict of the five factors (friction None resolved to the scene's)."""
+def factors(timing: bool) -> dict:
+    """The grid's factors and their levels (with ``timing``: the car's delays too)."""
+    return dict(FULL_LEVELS, **TIMING_LEVELS) if timing else dict(FULL_LEVELS)
+
+
+def conditions(settings, small: bool, timing: bool = False) -> list[dict]:
+    """Every condition as a dict of the factors (friction None resolved to the scene's)."""
     nominal = dict(
         NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
     )
     if small:
-        out = [dict(nominal, **c) for c in SMALL_CONDITIONS]
+        out = [dict(nominal, **c) for c in SMALL_CONDITIONS + (SMALL_TIMING if timing else [])]
     else:
-        names = list(FULL_LEVELS)
-        out = [dict(zip(names, combo)) for combo in itertools.product(*FULL_LEVELS.values())]
+        levels = factors(timing)
+        out = [dict(nominal, **dict(zip(levels, combo))) for combo in itertools.product(*levels.values())]
     for c in out:
-        c["name"] = condition_name(c, nominal)
+        c["name"] = condition_name(c, nominal, TIMING_NOISE if timing else NOISE)
     return out
 
 
-def variations(conds: list[dict], seed: int) -> Variations:
-    """One loop per condition; loop i draws its observation noise from seed ``(seed * 100003 + i) mod 2**31``."""
+def variations(conds: list[dict], seed: int, timing: bool = False) -> Variations:
+    """One loop per condition; loop i draws its observation noise from seed ``(seed * 100003 + i) mod 2**31``.
+    With ``timing`` every loop sees the world through motion capture at :data:`MOCAP_RATE`."""
+    noise = TIMING_NOISE if timing else NOISE
+    extra = {}
+    if timing:
+        extra = {
+            "command_delay": [c["cmd_delay_ms"] / 1000.0 for c in conds],
+            "observation_delay": [c["obs_delay_ms"] / 1000.0 for c in conds],
+            "observation_rate": [MOCAP_RATE] * len(conds),
+        }
     return Variations(
         offset=[c["offset_cm"] / 100.0 for c in conds],
         friction_block_ground=[c["mu_ground"] for c in conds],
         friction_block_bumper=[c["mu_bumper"] for c in conds],
         mass_scale=[c["mass_scale"] for c in conds],
-        noise_xy=[NOISE[0] if c["noise"] else 0.0 for c in conds],
-        noise_yaw=[NOISE[1] if c["noise"] else 0.0 for c in conds],
+        noise_xy=[noise[0] if c["noise"] else 0.0 for c in conds],
+        noise_yaw=[noise[1] if c["noise"] else 0.0 for c in conds],
         seed=[(seed * 100003 + i) % 2**31 for i in range(len(conds))],
+        **extra,
     )
 
 
@@ -212,6 +246,7 @@ def main(argv=None) -> int:
     p.add_argument("--conditions", default=None, help="comma list of condition indices to keep (default: all)")
     p.add_argument("--max-time", type=float, default=None, help="s per loop (default 2 L / v + 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise (>= 0)")
+    p.add_argument("--timing", action="store_true", help="also command delays and late motion capture")
     p.add_argument("--set", action="append", default=[])
     args = p.parse_args(argv)
     if args.seed < 0:
@@ -224,7 +259,8 @@ def main(argv=None) -> int:
         paths = {"left-turn:2": parse("left-turn:2")}
     else:
         paths = planned_paths(settings)
-    conds = conditions(settings, args.small)
+    conds = conditions(settings, args.small, args.timing)
+    grid = factors(args.timing)
     if args.conditions:
         picks = [int(i) for i in args.conditions.split(",")]
         if not all(0 <= i < len(conds) for i in picks):
@@ -232,7 +268,7 @@ def main(argv=None) -> int:
         conds = [conds[i] for i in picks]
     if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
         raise SystemExit(f"--max-time {args.max_time}: a positive number of seconds (leave it out for the default)")
-    v = variations(conds, args.seed)
+    v = variations(conds, args.seed, args.timing)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     env = PushEnv(settings.scene, settings.sim)
@@ -259,12 +295,12 @@ def main(argv=None) -> int:
     )
     for label, c, log in zip(labels, conds * len(paths), logs):
         m = score(log, paths[label], settings.run.goal_tolerance)
-        runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in FULL_LEVELS}, **m})
+        runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in grid}, **m})
         records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
     nominal_keys = dict(
         NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
     )
-    departs = lambda r: sum(r[k] != nominal_keys[k] for k in FULL_LEVELS)
+    departs = lambda r: sum(r[k] != nominal_keys[k] for k in grid)
     results = {
         "device": _common.device_info(),
         "controller": args.controller,
@@ -272,13 +308,16 @@ def main(argv=None) -> int:
         "seed": args.seed,
         "goal_tolerance": settings.run.goal_tolerance,
         "paths": list(paths),
-        "noise": {"xy_m": NOISE[0], "yaw_rad": NOISE[1]},
+        "noise": dict(zip(("xy_m", "yaw_rad"), TIMING_NOISE if args.timing else NOISE)),
+        "mocap_rate_hz": MOCAP_RATE if args.timing else None,
         "conditions": [c["name"] for c in conds],
         "one_factor": [
-            n for n in one_factor_names(nominal_keys) if n in {r["condition"] for r in runs if departs(r) <= 1}
+            n
+            for n in one_factor_names(nominal_keys, grid, TIMING_NOISE if args.timing else NOISE)
+            if n in {r["condition"] for r in runs if departs(r) <= 1}
         ],
         "per_condition": summarize(runs, lambda r: r["condition"]),
-        "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in FULL_LEVELS} if not args.small else {}),
+        "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in grid} if not args.small else {}),
         "overall": metrics.aggregate(runs),
         "runs": runs,
         "wall_s": time.perf_counter() - t0,

@@ -33,6 +33,12 @@ def test_conditions_cover_the_issue_ranges():
         "offset=-6cm",
         "offset=+6cm",
     ]
+    timed = robustness.conditions(settings, small=False, timing=True)
+    assert len(timed) == len(full) * 4 * 3 and {c["cmd_delay_ms"] for c in timed} == {0.0, 20.0, 40.0, 60.0}
+    tv = robustness.variations(timed[:30], seed=0, timing=True)
+    assert max(tv.command_delay) == 0.06 and set(tv.observation_rate) == {robustness.MOCAP_RATE}
+    small = [c["name"] for c in robustness.conditions(settings, small=True, timing=True)]
+    assert small[-3:] == ["cmd_delay=40ms", "obs_delay=30ms", "cmd_delay=40ms obs_delay=30ms"]
 
 
 @pytest.mark.slow
