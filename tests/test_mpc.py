@@ -694,3 +694,45 @@ def test_schemes_are_registered_with_their_sections_and_carry_their_own_state():
     assert int(state.scheme_state) == 3 and int(info.num_valid) == 1
     np.testing.assert_allclose(np.asarray(u), [0.5, 0.0])
     assert mpc._step_packed._cache_size() == 1
+
+
+def numpy_car_step(pose, control, dt, car_params):
+    """The car's origin after holding ``control`` for ``dt`` s: the body twist integrated exactly."""
+    x, y, th = (float(v) for v in pose)
+    v, phi = (float(u) for u in control)
+    w = v * np.tan(phi) / car_params.wheelbase
+    vx, vy = v, car_params.rear_to_origin * w
+    if abs(w) < 1e-9:
+        return np.array(
+            [x + dt * (vx * np.cos(th) - vy * np.sin(th)), y + dt * (vx * np.sin(th) + vy * np.cos(th)), th]
+        )
+    th1 = th + w * dt
+    x += (vx * (np.sin(th1) - np.sin(th)) + vy * (np.cos(th1) - np.cos(th))) / w
+    y += (vy * (np.sin(th1) - np.sin(th)) - vx * (np.cos(th1) - np.cos(th))) / w
+    return np.array([x, y, th1])
+
+
+@pytest.mark.parametrize("delay", [0.04, 0.03])
+def test_delay_compensation_plans_from_the_state_its_command_will_meet(delay):
+    """With ``command_delay`` the step equals the plain step from the car pose that the commands in
+    flight lead to (NumPy), and it queues its own command; 0.03 s takes half of the older command."""
+    from pushjax.mpc.controller import in_flight_durations
+
+    model = StableModel(dt=0.12)
+    base = dict(samples=64, horizon=6, donate_state=False)
+    late = MPC(MPCConfig(command_delay=delay, **base), model)
+    plain = MPC(MPCConfig(**base), model)
+    sent = np.array([[0.5, 0.3], [0.6, -0.2]], np.float32)
+    durations = in_flight_durations(delay, late.config.control_dt)
+    np.testing.assert_allclose(durations.sum(), delay)
+    car = CAR + [0.1, -0.05, 0.2]
+    predicted = car.copy()
+    for u, d in zip(sent, durations):
+        predicted = numpy_car_step(predicted, u, d, model.car_params)
+    ref = Reference.from_points(semicircle(2.0))
+    u_late, s_late, info_late = late.step(late.init().replace(sent=jnp.asarray(sent)), history(car=car), ref)
+    u_plain, _, info_plain = plain.step(plain.init(), history(car=predicted.astype(np.float32)), ref)
+    np.testing.assert_allclose(np.asarray(u_late), np.asarray(u_plain), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(info_late.predicted_car), np.asarray(info_plain.predicted_car), atol=2e-4)
+    np.testing.assert_array_equal(np.asarray(s_late.sent), np.stack([sent[1], np.asarray(u_late)]))
+    assert plain.init().sent is None and late.init().sent.shape == (2, 2)

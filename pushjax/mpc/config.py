@@ -114,6 +114,14 @@ class MPCCommon(Validated):
         "scene's. Coarser steps trade the oracle's accuracy for speed "
         "(sim.control_dt must be a whole multiple of it)",
     )
+    command_delay: float = param(
+        0.0,
+        lo=0.0,
+        hi=1.0,
+        doc="s from a command to its effect at the car (sim.command_delay): each step plans from the "
+        "state at which its command will act, predicted with the commands already sent in flight (the car's "
+        "kinematics, the block held on the bumper); 0: no compensation",
+    )
 
     cost: CostConfig = param(CostConfig())
 

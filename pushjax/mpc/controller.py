@@ -23,6 +23,7 @@ import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from pushjax import car as car_lib
 from pushjax import mechanics, se2
 from pushjax.config import ConfigError, whole_ratio
 from pushjax.models.base import History, PushModel
@@ -43,6 +44,7 @@ class MPCState(struct.PyTreeNode):
     progress: jax.Array  # () m along the reference reached so far (never decreases)
     model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
     scheme_state: Any = None  # what the scheme carries between calls (Scheme.init; None for the built-in ones)
+    sent: Any = None  # (D, 2) the last D commands sent, oldest first, still in flight (command_delay > 0)
     # The MPC that made this state (static: part of the tree's structure, so never traced), for step().
     controller: Any = struct.field(pytree_node=False, default=None)
 
@@ -118,6 +120,7 @@ class MPC:
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self.candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
         self.evaluator = evaluators.select(self)
+        self.in_flight = in_flight_durations(config.command_delay, config.control_dt)
         self._step = jax.jit(self._step_impl, donate_argnums=self._donate)
         self._step_packed = self._jit_packed_step()
         self._host_memory_unproven = config.command_on_host or config.pinned_observation
@@ -187,6 +190,7 @@ class MPC:
             progress=jnp.zeros((), jnp.float32),
             model_carry=carry,
             scheme_state=self.scheme.init(),
+            sent=None if self.in_flight is None else jnp.zeros((len(self.in_flight), 2), jnp.float32),
             controller=self,
         )
         if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
@@ -227,8 +231,18 @@ class MPC:
         return plan[lo] * (1.0 - f) + plan[hi] * f
 
     # ----- one call --------------------------------------------------------------------------
+    def predict_car(self, car_pose, sent):
+        """The car's pose ``(3,)`` when the next command takes effect: ``car_pose`` moved by the
+        commands ``sent (D, 2)`` still in flight, each for its share of ``command_delay`` s."""
+        for j, duration in enumerate(self.in_flight):
+            if duration > 0:
+                car_pose = car_lib.step_exact(car_pose, sent[j], float(duration), self.model.car_params)
+        return car_pose
+
     def _step_impl(self, params, state: MPCState, history: History, reference: Reference):
         c = self.config
+        if self.in_flight is not None and history.sim_state is None:  # (an MJX oracle simulates the delay itself)
+            history = history.replace(car=self.predict_car(history.car, state.sent))
         car_pose = history.car
         block_now = se2.compose(car_pose, history.current)
         s_near = reference.nearest(block_now[:2], state.progress - 0.25, state.progress + 1.0)
@@ -267,6 +281,7 @@ class MPC:
                 progress=progress,
                 model_carry=carry if self.streaming else None,
                 scheme_state=scheme_state,
+                sent=None if state.sent is None else jnp.concatenate([state.sent[1:], command[None]]),
             ),
             info,
         )
@@ -329,6 +344,17 @@ class MPC:
         if self._observation_sharding is not None:  # pinned host memory -> the device, inside the program
             packed = jax.device_put(packed, self._observation_sharding[0])
         return self._step_impl(params, state, unpack_history(packed), reference)
+
+
+def in_flight_durations(delay: float, control_dt: float) -> np.ndarray | None:
+    """Seconds of the window ``[t, t + delay]`` during which each of the last D commands acts (oldest
+    first; each sent ``control_dt`` s after the one before, the newest ``control_dt`` s before t and
+    each acting ``delay`` s after it was sent), or None without a delay. They add up to ``delay``."""
+    if delay <= 0:
+        return None
+    count = int(np.ceil(delay / control_dt - 1e-9))
+    start = delay - control_dt * (count - np.arange(count))  # when each takes effect, relative to t
+    return np.clip(np.minimum(start + control_dt, delay) - np.maximum(start, 0.0), 0.0, None)
 
 
 def init(
