@@ -28,21 +28,20 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pushjax import metrics, registry, se2
-from pushjax._mjx import mjx
 from pushjax.config import ConfigError, Validated, param, whole_ratio
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
 from pushjax.sim import mocap as mocap_lib
+from pushjax.sim import physics as physics_lib
 from pushjax.sim.env import LOST_REASONS, PushEnv, State, yaw_quat
 from pushjax.sim.mocap import MocapConfig
-from pushjax.sim.scene import build_mjcf
+from pushjax.sim.physics import ACTUATION, PHYSICS, PhysicsBatch
 
 CONTROLLERS = registry.CONTROLLERS  # run.controller's choices
 OVERSHOT = "block passed the goal"  # the log's lost_reason of a loop that missed the goal and went on
@@ -76,36 +75,21 @@ class RunConfig(Validated):
     mocap: MocapConfig = param(MocapConfig())  # the motion capture the controller sees through
 
 
-# name: (lower bound, lower bound open, upper bound, what it is)
+# name: (lower bound, lower bound open, upper bound, what it is); the physics and actuators' from sim.physics.
 _FIELDS = {
     "offset": (-0.2, False, 0.2, "initial lateral displacement of the block along the bumper, m"),
     "heading": (-10.0, False, 10.0, "initial heading of car and block, rad"),
-    "friction_block_ground": (0.0, True, 5.0, "block-floor friction"),
-    "friction_block_bumper": (0.0, True, 5.0, "block-bumper friction"),
-    "mass_scale": (0.0, True, 100.0, "block mass (and inertia) multiplier"),
-    "car_mass_scale": (0.0, True, 100.0, "car chassis mass multiplier"),
-    "tyre_friction": (0.0, True, 5.0, "wheel-floor friction of the wheeled car"),
+    **{name: physics_lib.BOUNDS[name] for name in PHYSICS},
     "noise_xy": (0.0, False, 1.0, "std of the observed block x and y, m"),
     "noise_yaw": (0.0, False, math.pi, "std of the observed block yaw, rad"),
     "seed": (0, False, 2**31 - 1, "seed of the observation noise"),
-    "command_delay": (
-        0.0,
-        False,
-        1.0,
-        "s from a command to its effect, whole physics steps up to sim.max_command_delay",
-    ),
-    "steer_rate": (0.0, True, math.inf, "steering servo slew limit, rad/s (inf: none)"),
-    "speed_time_constant": (0.0, False, 5.0, "s, first-order motor response to the commanded speed (0: none)"),
+    **{name: physics_lib.BOUNDS[name] for name in ACTUATION},
     "observation_delay": (0.0, False, 1.0, "s from a pose's capture to the controller, whole physics steps"),
     "observation_rate": (0.0, True, math.inf, "motion-capture frames per s (inf: every physics step)"),
     "drop_probability": (0.0, False, 0.999, "chance that a motion-capture frame is lost"),
 }
 VARIATION_FIELDS = tuple(_FIELDS)  # what a batched run may vary per loop (Variations' fields)
-PHYSICS = ("friction_block_ground", "friction_block_bumper", "mass_scale", "car_mass_scale", "tyre_friction")
-ACTUATION = ("command_delay", "steer_rate", "speed_time_constant")  # the car's actuators (sim.env.Actuator)
 MOCAP = ("observation_delay", "observation_rate", "drop_probability")  # the controller's view (sim.mocap)
-# A probe of every physics value changed at once (value * factor + offset), to find the leaves they move.
-_PROBE, _PROBE_ADD = (0.731, 0.617, 1.37, 1.29, 0.83), (0.01, 0.02, 0.0, 0.0, 0.01)
 PAD_PER_DEVICE = 4  # batched runs pad the batch to a multiple of this many loops per device
 
 
@@ -342,8 +326,7 @@ class ClosedLoop:
         self.mesh = mesh
         self._chunk = jax.jit(self._chunk_impl)
         self._chunk_batch = jax.jit(self._chunk_vmapped, static_argnums=(5,))
-        self._models = {}  # physics variation (mu_ground, mu_bumper, mass scale) -> MJX model leaves
-        self._varied = None
+        self.physics = PhysicsBatch(env)  # per-loop MJX model leaves of the physics variations
         self.last_batch = None  # loops, padded loops and devices of the last batched run
 
     def init(
@@ -481,67 +464,17 @@ class ClosedLoop:
         is shared."""
 
         def one(leaves, state, reference):
-            return self._chunk_impl(_with_leaves(env_model, idx, leaves), mpc_params, state, reference)
+            return self._chunk_impl(physics_lib.with_leaves(env_model, idx, leaves), mpc_params, state, reference)
 
         return jax.vmap(one)(varied, s, references)
 
     # ----- physics variations ------------------------------------------------------------------
-    def _physics_defaults(self) -> tuple[float, ...]:
-        """The scene's value of each of :data:`PHYSICS` (multipliers: 1)."""
-        sc = self.env.scene
-        return (sc.friction_block_ground, sc.friction_block_bumper, 1.0, 1.0, sc.wheel_friction)
-
-    def _model_leaves(self, *physics: float) -> list:
-        """Leaves of the MJX model of the scene with these values of :data:`PHYSICS` (cached;
-        compiled by MuJoCo, so derived quantities such as inverse weights follow the new masses)."""
-        key = tuple(float(v) for v in physics)
-        if key not in self._models:
-            mu_ground, mu_bumper, mass_scale, car_mass_scale, tyre_friction = key
-            sc = self.env.scene
-            scene = dataclasses.replace(
-                sc,
-                friction_block_ground=mu_ground,
-                friction_block_bumper=mu_bumper,
-                block_mass=sc.block_mass * mass_scale,
-                chassis_mass=sc.chassis_mass * car_mass_scale,
-                wheel_friction=tyre_friction,
-            )
-            model = mjx.put_model(mujoco.MjModel.from_xml_string(build_mjcf(scene)))
-            leaves, treedef = jax.tree_util.tree_flatten(model)
-            if treedef != jax.tree_util.tree_structure(self.env.mjx_model):
-                raise RuntimeError("a physics variation changed the structure of the MJX model")
-            self._models[key] = [np.asarray(x) for x in leaves]
-        return self._models[key]
-
-    def _varied_leaves(self) -> tuple[int, ...]:
-        """Indices of the MJX model leaves that the physics variations change: found once by probing
-        a scene with all of them changed. Every batched run passes exactly these leaves with a loop
-        axis (copies of the scene's values where nothing varies), so one compiled program serves them all."""
-        if self._varied is None:
-            probe = self._model_leaves(*(v * f + d for v, f, d in zip(self._physics_defaults(), _PROBE, _PROBE_ADD)))
-            base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
-            self._varied = tuple(i for i, b in enumerate(base) if not np.array_equal(probe[i], b))
-        return self._varied
-
     def physics_batch(self, variations: Variations) -> tuple[tuple[int, ...], tuple[np.ndarray, ...]]:
         """(indices of the MJX model leaves that vary with the physics, those leaves per loop,
-        stacked (B, ...)). Each distinct combination of :data:`PHYSICS` values is one MuJoCo compile."""
-        keys = np.stack(
-            [variations.column(name, d) for name, d in zip(PHYSICS, self._physics_defaults())], axis=1
-        ).astype(np.float64)
-        uniq, inverse = np.unique(keys, axis=0, return_inverse=True)
-        idx = self._varied_leaves()
-        base = [np.asarray(x) for x in jax.tree_util.tree_leaves(self.env.mjx_model)]
-        per = []
-        for row in uniq:
-            leaves = self._model_leaves(*row)
-            if any(not np.array_equal(leaves[i], b) for i, b in enumerate(base) if i not in idx):
-                raise RuntimeError(
-                    f"the physics variation {tuple(row)} changed MJX model leaves outside the probed set {idx}"
-                )
-            per.append(leaves)
-        inverse = np.asarray(inverse).reshape(-1)
-        return idx, tuple(np.stack([per[u][i] for u in inverse]) for i in idx)
+        stacked (B, ...)): :meth:`pushjax.sim.physics.PhysicsBatch.batch` of the loops' values of
+        :data:`PHYSICS` (the scene's where not given). Each distinct combination is one MuJoCo compile."""
+        d = self.physics.defaults
+        return self.physics.batch(np.stack([variations.column(name, v) for name, v in zip(PHYSICS, d)], axis=1))
 
     # ----- running -----------------------------------------------------------------------------
     def run(
@@ -814,16 +747,6 @@ def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):
     driving on to the time limit would only add distance to the path tracking error."""
     beyond = jnp.dot(block_xy - reference.goal[:2], reference.goal_direction)
     return (progress >= reference.s[-2]) & (beyond > tolerance)
-
-
-def _with_leaves(model, idx, leaves):
-    """``model`` with its flattened leaves at positions ``idx`` replaced by ``leaves``."""
-    if not idx:
-        return model
-    flat, treedef = jax.tree_util.tree_flatten(model)
-    for i, x in zip(idx, leaves):
-        flat[i] = x
-    return jax.tree_util.tree_unflatten(treedef, flat)
 
 
 def _time_major(out):

@@ -15,6 +15,8 @@ A shard holds, for its n trajectories with T_i controls each (all float32 unless
     block_pose (sum T_i+1, 3) block centre pose, same rows
     contact    (sum T_i+1,)   bool, bumper contact at that row
     control    (sum T_i, 2)   applied (speed m/s, steer rad), held for one control period dt
+    physics_NAME (n,) float64 optional, one per parameter that ``data.randomize`` drew (NAME one of
+                              ``pushjax.sim.physics.RANDOMIZED``): the trajectory's drawn value
 
 Row j of trajectory i's poses is the state before its control j; row j+1 the state after it.
 """
@@ -38,6 +40,7 @@ SCHEMA_VERSION = 1
 MANIFEST = "manifest.json"
 POSE_FIELDS = ("car_pose", "block_pose", "contact")
 TRAJ_FIELDS = ("index", "policy", "lost", "length")
+PHYSICS_PREFIX = "physics_"  # optional columns of the drawn physics and timing, one value per trajectory
 
 
 class DatasetError(ValueError):
@@ -56,6 +59,7 @@ class Trajectory:
     block_pose: np.ndarray  # (T+1, 3)
     contact: np.ndarray  # (T+1,) bool
     control: np.ndarray  # (T, 2)
+    physics: dict[str, float] | None = None  # drawn physics and timing (data.randomize); None: the scene's
 
     @property
     def block_rel(self) -> np.ndarray:
@@ -113,6 +117,11 @@ def pack_shard(trajs: list[dict[str, np.ndarray]]) -> bytes:
     cols["block_pose"] = np.concatenate([t["block_pose"] for t in trajs]).astype(np.float32)
     cols["contact"] = np.concatenate([t["contact"] for t in trajs]).astype(bool)
     cols["control"] = np.concatenate([t["control"] for t in trajs]).astype(np.float32).reshape(-1, 2)
+    names = [sorted(t.get("physics") or {}) for t in trajs]
+    if any(n != names[0] for n in names):
+        raise ValueError(f"the trajectories of one shard must draw the same parameters, got {names}")
+    for name in names[0]:
+        cols[PHYSICS_PREFIX + name] = np.asarray([t["physics"][name] for t in trajs], np.float64)
     buf = io.BytesIO()
     np.savez(buf, schema_version=np.int64(SCHEMA_VERSION), **cols)
     return buf.getvalue()
@@ -142,7 +151,14 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
     for name, shape in want.items():
         if cols[name].shape != shape:
             raise DatasetError(f"shard {path}: field {name} has shape {cols[name].shape}; expected {shape}")
-    for name in ("car_pose", "block_pose", "control"):
+    drawn = sorted(k for k in cols if k.startswith(PHYSICS_PREFIX))
+    for name in drawn:
+        if cols[name].shape != (len(cols["index"]),) or not np.issubdtype(cols[name].dtype, np.floating):
+            raise DatasetError(
+                f"shard {path}: field {name} has shape {cols[name].shape} ({cols[name].dtype}); "
+                f"expected {(len(cols['index']),)} floats"
+            )
+    for name in ("car_pose", "block_pose", "control", *drawn):
         if not np.all(np.isfinite(cols[name])):
             raise DatasetError(f"shard {path}: field {name} holds NaN or inf")
     if np.any(cols["length"] < 0):
@@ -159,6 +175,7 @@ def unpack_shard(path: Path, dt: float) -> list[Trajectory]:
                 block_pose=cols["block_pose"][p : p + n + 1],
                 contact=cols["contact"][p : p + n + 1],
                 control=cols["control"][c : c + n],
+                physics={k[len(PHYSICS_PREFIX) :]: float(cols[k][i]) for k in drawn} if drawn else None,
             )
         )
         p += n + 1

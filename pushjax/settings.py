@@ -32,6 +32,9 @@ class Settings(Validated):
     train: TrainConfig = param(TrainConfig())
 
     def _check(self):
+        self.data.randomize.check(
+            self.scene, self.sim
+        )  # delays within the delay line, masses within the scene's bounds
         half = 0.5 * self.scene.bumper_length
         if abs(self.run.offset) >= half:  # the block's centre would start beyond the bumper's end
             raise ConfigError(

@@ -30,6 +30,7 @@ from tqdm.auto import tqdm
 from pushjax import config as config_lib
 from pushjax import data as data_lib
 from pushjax.sim.env import LOST_REASONS, PushEnv
+from pushjax.sim.physics import ACTUATION, PHYSICS, PhysicsBatch, with_leaves
 from pushjax.sim.policies import POLICIES, DataConfig, EpisodeSpec, episode_specs
 
 
@@ -56,10 +57,26 @@ class BatchRunner:
         self._shard = NamedSharding(self.mesh, PartitionSpec("batch"))
         self._replicated = NamedSharding(self.mesh, PartitionSpec())
         self._chunk = jax.jit(self._chunk_fn)
+        self._chunk_varied = jax.jit(self._chunk_varied_fn, static_argnums=(4,))
         self._reset = jax.jit(jax.vmap(env._reset, in_axes=(None, 0, 0, 0)))
+        self._physics = None  # the PhysicsBatch of randomized runs, built at the first
+
+    @property
+    def physics(self) -> PhysicsBatch:
+        """Per-row MJX model leaves of randomized physics (one MuJoCo compile per distinct row, cached)."""
+        if self._physics is None:
+            self._physics = PhysicsBatch(self.env)
+        return self._physics
 
     def _chunk_fn(self, model, state, segments):
-        step = jax.vmap(self.env._step, in_axes=(None, 0, 0))
+        return self._scan(jax.vmap(self.env._step, in_axes=(None, 0, 0)), model, state, segments)
+
+    def _chunk_varied_fn(self, model, varied, state, segments, idx):
+        """:meth:`_chunk_fn` with the model leaves ``idx`` given per row in ``varied`` (B, ...)."""
+        step = jax.vmap(lambda leaves, s, a: self.env._step(with_leaves(model, idx, leaves), s, a))
+        return self._scan(lambda _, s, a: step(varied, s, a), model, state, segments)
+
+    def _scan(self, step, model, state, segments):
         rows = jnp.arange(segments.shape[0])
 
         def body(s, _):
@@ -82,12 +99,22 @@ class BatchRunner:
         model = jax.device_put(self.env.mjx_model, self._replicated)
         state = self._reset(model, put(spec.heading), put(spec.offset), put(spec.yaw_offset))
         segments = put(spec.segments)
+        drawn = spec.physics or {}
+        chunk = self._chunk
+        if any(name in drawn for name in PHYSICS):  # each row simulates its own MJX model leaves
+            defaults = zip(PHYSICS, self.physics.defaults)
+            values = np.stack([drawn.get(name, np.full(n, d)) for name, d in defaults], axis=1)
+            idx, varied = self.physics.batch(values)
+            varied = jax.device_put(tuple(jnp.asarray(_pad(x, b)) for x in varied), self._shard)
+            chunk = lambda model, state, segments: self._chunk_varied(model, varied, state, segments, idx)
+        if any(name in drawn for name in ACTUATION):  # each row its own actuators
+            state = state.replace(actuator=jax.device_put(self._actuators(drawn, n, b), self._shard))
         first = (np.asarray(state.obs.car), np.asarray(state.obs.block), np.asarray(state.obs.contact))
         chunks = []
         limit = -(-self.env.sim.max_steps // self.env.substeps)
         taken = 0
         while taken < limit:
-            state, rec = self._chunk(model, state, segments)
+            state, rec = chunk(model, state, segments)
             rec = jax.tree_util.tree_map(np.asarray, rec)
             chunks.append(rec)
             if progress is not None:  # the last chunk may run past the limit: count only up to it
@@ -110,9 +137,20 @@ class BatchRunner:
                     "block_pose": np.concatenate([first[1][i : i + 1], block[:t_len, i]]),
                     "contact": np.concatenate([first[2][i : i + 1], contact[:t_len, i]]),
                     "control": action[:t_len, i],
+                    **({"physics": {k: float(v[i]) for k, v in drawn.items()}} if drawn else {}),
                 }
             )
         return out
+
+    def _actuators(self, drawn: dict, n: int, b: int):
+        """Per-row :class:`~pushjax.sim.env.Actuator` (b rows, padded): the drawn timing, else ``sim``'s."""
+        env, sim = self.env, self.env.sim
+        delays = drawn.get("command_delay", np.full(n, sim.command_delay))
+        steps = np.array([env.actuator_delay_steps(float(d), "command_delay") for d in delays], np.int32)
+        rate = drawn.get("steer_rate", np.full(n, np.inf if sim.steer_rate is None else sim.steer_rate))
+        tau = drawn.get("speed_time_constant", np.full(n, sim.speed_time_constant))
+        cols = (_pad(steps, b), _pad(np.asarray(rate, np.float32), b), _pad(np.asarray(tau, np.float32), b))
+        return jax.vmap(env.actuator)(*(jnp.asarray(x) for x in cols))
 
 
 # Settings that only pace the work, not the data: a resume may change them.
@@ -129,10 +167,13 @@ def _config_record(settings) -> dict:
 
 
 def _defining(record) -> dict:
-    """``record`` without the pacing settings (what a resume and a shard's hash compare)."""
+    """``record`` without the pacing settings (what a resume and a shard's hash compare), and without
+    ``data.randomize`` where it draws nothing: such data equal those of a pushjax before domain
+    randomization, whose datasets therefore keep their hash and resume."""
     if not isinstance(record, dict) or not isinstance(record.get("data"), dict):
         return record
-    return {**record, "data": {k: v for k, v in record["data"].items() if k not in _PACING}}
+    unset = lambda k, v: k == "randomize" and isinstance(v, dict) and all(x is None for x in v.values())
+    return {**record, "data": {k: v for k, v in record["data"].items() if k not in _PACING and not unset(k, v)}}
 
 
 def config_hash(settings) -> str:
@@ -344,7 +385,7 @@ def generate(
 
     for k in todo:
         lo, hi = k * cfg.shard_size, min((k + 1) * cfg.shard_size, cfg.trajectories)
-        spec = episode_specs(cfg, np.arange(lo, hi), settings.sim.max_steps)
+        spec = episode_specs(cfg, np.arange(lo, hi), settings.sim.max_steps, settings.scene.physics.timestep)
         before = bar.n
         trajs = runner.run(spec, progress=bar.update, batch=min(cfg.shard_size, cfg.trajectories))
         bar.update(limit - (bar.n - before))

@@ -14,6 +14,8 @@ import dataclasses
 import numpy as np
 
 from pushjax.config import ConfigError, Validated, param
+from pushjax.sim.physics import RANDOMIZED, RandomizeConfig
+from pushjax.sim.physics import draw as draw_physics
 
 POLICIES = ("straight", "curved", "random")
 
@@ -35,6 +37,7 @@ class DataConfig(Validated):
     test_fraction: float = param(0.2, lo=0.0, hi=1.0, hi_open=True, doc="held-out share, by trajectory")
     shard_size: int = param(64, lo=1, doc="trajectories per shard (= simulated together)")
     chunk_steps: int = param(50, lo=1, doc="control steps per device call (stops early when all are done)")
+    randomize: RandomizeConfig = param(RandomizeConfig())  # physics and timing drawn per trajectory
 
     def _check(self):
         if self.speed_min > self.speed_max:
@@ -68,10 +71,15 @@ class EpisodeSpec:
     offset: np.ndarray  # (B,) block offset along the bumper, m
     yaw_offset: np.ndarray  # (B,) block yaw relative to the car, rad
     segments: np.ndarray  # (B, S, 2) (speed m/s, steer rad), segment j holds from physics step j * redraw_every
+    # (B,) per name of the drawn physics and timing parameters (cfg.randomize's given ranges; empty: none)
+    physics: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
-def episode_specs(cfg: DataConfig, indices, max_steps: int) -> EpisodeSpec:
-    """Policies and start poses for trajectories ``indices`` (ints), reproducible from ``cfg.seed``."""
+def episode_specs(cfg: DataConfig, indices, max_steps: int, physics_dt: float | None = None) -> EpisodeSpec:
+    """Policies and start poses for trajectories ``indices`` (ints), reproducible from ``cfg.seed``,
+    and each one's physics and timing drawn from ``cfg.randomize``'s ranges
+    (:func:`pushjax.sim.physics.draw`: a stream of its own, so the other draws never change; command
+    delays in whole physics steps of ``physics_dt`` s)."""
     indices = np.asarray(indices, dtype=np.int64)
     n_seg = -(-max_steps // cfg.redraw_every)
     weights = np.asarray(cfg.policy_weights, dtype=np.float64)
@@ -94,6 +102,12 @@ def episode_specs(cfg: DataConfig, indices, max_steps: int) -> EpisodeSpec:
         else:
             segments[row, :, 0] = rng.uniform(cfg.speed_min, cfg.speed_max, n_seg)
             segments[row, :, 1] = rng.uniform(cfg.steer_min, cfg.steer_max, n_seg)
+    drawn = [draw_physics(cfg.randomize, cfg.seed, int(idx), physics_dt) for idx in indices]
+    physics = {
+        name: np.array([d[name] for d in drawn], np.float64) for name in RANDOMIZED if name in cfg.randomize.given
+    }
     heading = 2.0 * np.pi * halton(indices + 1)
     heading = (heading + np.pi) % (2.0 * np.pi) - np.pi
-    return EpisodeSpec(index=indices, policy=policy, heading=heading, offset=offset, yaw_offset=yaw, segments=segments)
+    return EpisodeSpec(
+        index=indices, policy=policy, heading=heading, offset=offset, yaw_offset=yaw, segments=segments, physics=physics
+    )
