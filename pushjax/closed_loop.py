@@ -33,7 +33,7 @@ from flax import struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from pushjax import metrics, registry, se2
-from pushjax.config import ConfigError, Validated, param, whole_ratio
+from pushjax.config import ConfigError, Validated, any_given, param, whole_ratio
 from pushjax.models.base import History
 from pushjax.mpc import MPC, MPCState
 from pushjax.paths import Reference
@@ -167,15 +167,15 @@ class Variations:
 
     @property
     def has_physics(self) -> bool:
-        return any(getattr(self, f) is not None for f in PHYSICS)
+        return any_given(self, PHYSICS)
 
     @property
     def has_actuation(self) -> bool:
-        return any(getattr(self, f) is not None for f in ACTUATION)
+        return any_given(self, ACTUATION)
 
     @property
     def has_mocap(self) -> bool:
-        return any(getattr(self, f) is not None for f in MOCAP)
+        return any_given(self, MOCAP)
 
     def column(self, name: str, default) -> np.ndarray:
         """Field ``name`` as an array (B,), ``default`` where it is None."""
@@ -635,7 +635,7 @@ class ClosedLoop:
                 f"command_delay[{i}]={delays[i]:g} s exceeds sim.max_command_delay={sim.max_command_delay} s "
                 f"(raise it: it sets the length of the actuators' delay line)"
             )
-        steps = np.array([env.actuator_delay_steps(d, f"command_delay[{i}]") for i, d in enumerate(delays)], np.int32)
+        steps = np.array([env.whole_steps(d, f"command_delay[{i}]") for i, d in enumerate(delays)], np.int32)
         rate = v.column("steer_rate", math.inf if sim.steer_rate is None else sim.steer_rate).astype(np.float32)
         return steps, rate, v.column("speed_time_constant", sim.speed_time_constant).astype(np.float32)
 
@@ -660,7 +660,7 @@ class ClosedLoop:
                 i = int(np.argmax(bad))
                 value = (delays if name == "observation_delay" else rates)[i]
                 raise ValueError(f"{name}[{i}]={value:g} {limit} (raise it: it sets the pose trail's length)")
-        steps = np.array([env.actuator_delay_steps(d, f"observation_delay[{i}]") for i, d in enumerate(delays)])
+        steps = np.array([env.whole_steps(d, f"observation_delay[{i}]") for i, d in enumerate(delays)])
         frame = np.maximum(1.0 / (rates * dt), 1.0)
         out = (steps.astype(np.int32), frame.astype(np.float32), drops.astype(np.float32))
         return tuple(x[0] for x in out) if v is None else out

@@ -22,6 +22,11 @@ class ConfigError(ValueError):
     """A config field that does not exist, or holds a value of the wrong type or range."""
 
 
+def any_given(obj, names) -> bool:
+    """Whether any of the fields ``names`` of ``obj`` is not None (a variation or range is given)."""
+    return any(getattr(obj, name) is not None for name in names)
+
+
 def whole_ratio(longer: float, shorter: float) -> int | None:
     """``longer / shorter`` when it is a whole number >= 1 (to 1e-6, for float periods), else None."""
     ratio = longer / shorter

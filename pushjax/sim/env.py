@@ -199,8 +199,8 @@ class PushEnv:
         # Ideal actuators take the command as it comes; otherwise every state carries an Actuator
         # (``actuated=True`` gives one even to ideal settings, for batched runs that vary them).
         self.actuated = (not sim.ideal_actuators) if actuated is None else bool(actuated)
-        self.delay_steps = self.actuator_delay_steps(sim.command_delay)
-        self.queue_length = self.actuator_delay_steps(sim.max_command_delay, "sim.max_command_delay") + 1
+        self.delay_steps = self.whole_steps(sim.command_delay)
+        self.queue_length = self.whole_steps(sim.max_command_delay, "sim.max_command_delay") + 1
         self.xml = build_mjcf(scene)
         self.mj_model = mujoco.MjModel.from_xml_string(self.xml)
         self.mjx_model = mjx.put_model(self.mj_model)
@@ -222,8 +222,9 @@ class PushEnv:
         self._reset_batch_jit = jax.jit(jax.vmap(self._reset, in_axes=(None, 0, 0, 0)))
 
     # ----- actuators ---------------------------------------------------------------------------
-    def actuator_delay_steps(self, delay: float, field: str = "sim.command_delay") -> int:
-        """``delay`` s as a whole number of physics steps; a ConfigError naming ``field`` otherwise."""
+    def whole_steps(self, delay: float, field: str = "sim.command_delay") -> int:
+        """``delay`` s (a command's or an observation's) as a whole number of physics steps; a
+        ConfigError naming ``field`` otherwise."""
         dt = self.scene.physics.timestep
         steps = round(delay / dt)
         if abs(steps * dt - delay) > 1e-6 * max(1.0, delay):

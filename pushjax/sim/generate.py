@@ -146,7 +146,7 @@ class BatchRunner:
         """Per-row :class:`~pushjax.sim.env.Actuator` (b rows, padded): the drawn timing, else ``sim``'s."""
         env, sim = self.env, self.env.sim
         delays = drawn.get("command_delay", np.full(n, sim.command_delay))
-        steps = np.array([env.actuator_delay_steps(float(d), "command_delay") for d in delays], np.int32)
+        steps = np.array([env.whole_steps(float(d), "command_delay") for d in delays], np.int32)
         rate = drawn.get("steer_rate", np.full(n, np.inf if sim.steer_rate is None else sim.steer_rate))
         tau = drawn.get("speed_time_constant", np.full(n, sim.speed_time_constant))
         cols = (_pad(steps, b), _pad(np.asarray(rate, np.float32), b), _pad(np.asarray(tau, np.float32), b))

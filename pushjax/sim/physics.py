@@ -19,7 +19,7 @@ import mujoco
 import numpy as np
 
 from pushjax._mjx import mjx
-from pushjax.config import ConfigError, Validated, param
+from pushjax.config import ConfigError, Validated, any_given, param
 from pushjax.sim.scene import SceneConfig, build_mjcf
 
 # name: (lower bound, lower bound open, upper bound, what it is); the closed loop's Variations share them.
@@ -181,12 +181,12 @@ class RandomizeConfig(Validated):
     @property
     def physics(self) -> bool:
         """Whether any of :data:`PHYSICS` is drawn."""
-        return any(getattr(self, f) is not None for f in PHYSICS)
+        return any_given(self, PHYSICS)
 
     @property
     def timing(self) -> bool:
         """Whether any of :data:`ACTUATION` is drawn."""
-        return any(getattr(self, f) is not None for f in ACTUATION)
+        return any_given(self, ACTUATION)
 
     @property
     def given(self) -> tuple[str, ...]:
