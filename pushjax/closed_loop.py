@@ -240,6 +240,7 @@ class Record(struct.PyTreeNode):
     best_cost: jax.Array
     stopped: jax.Array
     done: jax.Array
+    estimate: jax.Array | None = None  # (2,) mpc.adapt's block-bumper and block-ground friction estimates
 
 
 def observation_noise(key, period, std):
@@ -449,6 +450,7 @@ class ClosedLoop:
             best_cost=info.best_cost,
             stopped=info.stopped,
             done=new.done,
+            estimate=info.estimate,
         )
         return new, rec
 
@@ -775,6 +777,7 @@ def _split_logs(rec: Record, final: LoopState, count: int | None) -> list[dict]:
                 "command": pick(rec.command)[:end],
                 "best_cost": pick(rec.best_cost)[:end],
                 "stopped": pick(rec.stopped)[:end],
+                **({} if rec.estimate is None else {"estimate": pick(rec.estimate)[:end]}),
                 "success": success,
                 "lost": lost,
                 "lost_reason": _end_reason(success, lost, overshot, bool(done.any())),

@@ -102,6 +102,9 @@ class PushModel:
     name: str = "model"
     streams: ClassVar[bool] = False  # True where ``advance`` is cheaper than ``init``
     fused_cost: ClassVar[bool] = False  # True where the MPC's fused evaluators model it (pushjax.mpc.evaluators)
+    # Physical parameters (names of pushjax.sim.physics.PHYSICS) that with_physics sets, for the MPC's
+    # robust and adaptive options; () for models that take none (the learned ones infer them).
+    physics: ClassVar[tuple[str, ...]] = ()
 
     def init(self, params, history: History):
         raise NotImplementedError
@@ -114,6 +117,11 @@ class PushModel:
 
     def step(self, params, carry, car_pose, control):
         raise NotImplementedError
+
+    def with_physics(self, params, carry, values):
+        """``(params, carry)`` under the physical ``values`` (a dict over :attr:`physics`, scalars,
+        traced ones included). Models without physics raise ValueError."""
+        raise ValueError(f"the {self.name} model takes no physical parameters (it has physics = ())")
 
     def fused_params(self, params, precision: str = "bf16", **launch):
         """``params`` prepared for a fused GPU rollout kernel, where the model has one (the LSTM);

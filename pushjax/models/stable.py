@@ -13,6 +13,15 @@ adds that slip as a fitted law: per step the block's offset along the bumper cha
 so a left turn (d > 0) slides the block toward the car's right, the outside of the turn.
 :func:`fit_slip` finds (c1, c2, c3) by least squares from recorded pushes (``pushjax train stable``).
 The default, all zeros, is the thesis' glued model.
+
+Beyond the bumper's friction cone the block slides for real: with ``StableConfig.friction`` (or a
+friction that the MPC's robust and adaptive options give the carry, :meth:`StableModel.with_physics`)
+the block's centre, which a glued block would move at ``(vx, vy) = (1 - k y, k a)`` per unit
+rear-axle speed (``k`` the rear axle's curvature 1/m, ``y`` the block's offset, ``a`` the rear axle
+to the block's centre, m), moves at most at the cone's edge ``|vy| <= mu vx`` (quasi-static, with
+the ellipsoidal limit surface the ground's friction force points along the centre's velocity, so
+the bumper's force does, and it must lie in the cone). The difference slides the block along the
+bumper, to the outside of the turn, by :func:`friction_slide` per metre driven.
 """
 
 from __future__ import annotations
@@ -21,6 +30,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -39,9 +49,36 @@ class StableConfig(Validated):
         "for steering d rad; zeros: the glued block of the thesis (fit: pushjax train stable)",
     )
 
+    friction: float | None = param(
+        None,
+        lo=0.0,
+        hi=5.0,
+        lo_open=True,
+        doc="block-bumper friction the model assumes: steering beyond its friction cone slides the "
+        "block along the bumper (quasi-static); None: the block never leaves the cone (the thesis)",
+    )
+
     def _check(self):
         if not all(math.isfinite(c) for c in self.slip):
             raise ConfigError(f"StableConfig.slip={self.slip} must be finite")
+
+
+class StableCarry(MarkovCarry):
+    """The stable model's carry: :class:`MarkovCarry` and the block-bumper friction it assumes
+    (``()``; None: glued, no friction slide)."""
+
+    friction: jax.Array | None = None
+
+
+def friction_slide(steer, offset, axle_to_centre, friction, wheelbase):
+    """Slide (m) of the block along the bumper per metre the rear axle drives, at steering ``steer``
+    rad, for a block whose centre sits ``offset`` m left of the car's axis and ``axle_to_centre`` m
+    ahead of the rear axle, with block-bumper ``friction``: 0 inside the friction cone, negative
+    (to the car's right) for a left turn beyond it. Any broadcastable shapes."""
+    kappa = jnp.tan(steer) / wheelbase
+    vx, vy = 1.0 - kappa * offset, kappa * axle_to_centre
+    reach = friction * jnp.maximum(vx, 0.0)
+    return jnp.where(jnp.isfinite(friction), jnp.clip(vy, -reach, reach) - vy, 0.0)
 
 
 def slide_per_metre(steer, slip):
@@ -54,34 +91,60 @@ def slide_per_metre(steer, slip):
 class StableModel(PushModel):
     config: StableConfig = StableConfig()
     name: str = "stable"
+    physics = ("friction_block_bumper",)  # what with_physics sets (its friction slide)
 
     @property
     def fused_cost(self) -> bool:
         """The MPC's fused kernels (:mod:`pushjax.mpc.evaluators`) compute the glued block's
-        closed-form motion; a slip law or a subclass that changes the motion must not use them."""
-        return type(self).rollout_world is StableModel.rollout_world and not any(self.config.slip)
-
-    def _slides(self, controls):
-        """Slide increments (m) along the bumper for ``controls (..., 2)``, one per control period."""
-        return slide_per_metre(controls[..., 1], self.config.slip) * controls[..., 0] * self.dt
-
-    def init(self, params, history: History) -> MarkovCarry:
-        return MarkovCarry(
-            block_rel=jnp.asarray(history.current, jnp.float32), car=jnp.asarray(history.car, jnp.float32)
+        closed-form motion; a slip law, a friction or a subclass that changes the motion must not use them."""
+        return (
+            type(self).rollout_world is StableModel.rollout_world
+            and not any(self.config.slip)
+            and self.config.friction is None
         )
 
-    def step(self, params, carry: MarkovCarry, car_pose, control):
+    def with_physics(self, params, carry: StableCarry, values):
+        """``(params, carry)`` assuming ``values["friction_block_bumper"]`` (traced values welcome)."""
+        friction = jnp.asarray(values["friction_block_bumper"], jnp.float32)
+        return params, StableCarry(block_rel=carry.block_rel, car=carry.car, friction=friction)
+
+    def _slides(self, controls, carry: StableCarry):
+        """Slide increments (m) along the bumper for ``controls (..., 2)``, one per control period:
+        the slip law's, plus the friction slide where the carry has a friction (the block's offset
+        held at its value in ``carry``: over one rollout it changes the slide by under 1 %)."""
+        steer, dist = controls[..., 1], controls[..., 0] * self.dt
+        out = slide_per_metre(steer, self.config.slip) * dist if any(self.config.slip) else None
+        friction = getattr(carry, "friction", None)  # (a plain MarkovCarry has none: glued)
+        if friction is not None:
+            rel = carry.block_rel
+            slide = friction_slide(
+                steer, rel[1], rel[0] + self.car_params.rear_to_origin, friction, self.car_params.wheelbase
+            )
+            out = slide * dist if out is None else out + slide * dist
+        return out
+
+    def init(self, params, history: History) -> StableCarry:
+        friction = self.config.friction
+        return StableCarry(
+            block_rel=jnp.asarray(history.current, jnp.float32),
+            car=jnp.asarray(history.car, jnp.float32),
+            friction=None if friction is None else jnp.asarray(friction, jnp.float32),
+        )
+
+    def step(self, params, carry: StableCarry, car_pose, control):
         car = self.move_car(jnp.asarray(car_pose, jnp.float32), control)
-        rel = carry.block_rel.at[1].add(self._slides(jnp.asarray(control, jnp.float32)))
+        slides = self._slides(jnp.asarray(control, jnp.float32), carry)
+        rel = carry.block_rel if slides is None else carry.block_rel.at[1].add(slides)
         return carry.replace(car=car, block_rel=rel), rel
 
-    def rollout_world(self, params, carry: MarkovCarry, car_pose, controls):
+    def rollout_world(self, params, carry: StableCarry, car_pose, controls):
         """(car (H, 3), block_rel (H, 3)) without a sequential loop (see :func:`pushjax.car.rollout`):
         the block rides along, sliding by the running sum of its slip."""
         cars = car_lib.rollout(car_pose, controls, self.dt, self.car_params)
         rel = jnp.broadcast_to(carry.block_rel, cars.shape)
-        if any(self.config.slip):
-            rel = rel.at[..., 1].add(jnp.cumsum(self._slides(controls), axis=-1))
+        slides = self._slides(controls, carry)
+        if slides is not None:
+            rel = rel.at[..., 1].add(jnp.cumsum(slides, axis=-1))
         return cars, rel
 
 

@@ -4,6 +4,8 @@
               cost=CostConfig(w_slide=2.0))
 
 On the command line: ``--set mpc.samples=4096 --set mpc.mppi.temperature=0.1 --set mpc.cost.w_slide=2``.
+The robust and adaptive options have sections of their own (``mpc.robust``, :mod:`pushjax.mpc.robust`;
+``mpc.adapt``, :mod:`pushjax.mpc.adaptation`).
 Every scheme reads its own section (``mpc.lattice``, ``mpc.mppi``, ``mpc.cem``) and checks it against
 the common fields (:meth:`pushjax.mpc.schemes.Scheme.check`). The sections come from the scheme
 registry: :class:`MPCConfig` is :class:`MPCCommon` plus one field per registered scheme that has a
@@ -17,6 +19,8 @@ import dataclasses
 
 from pushjax.config import ConfigError, Validated, param
 from pushjax.mpc import schemes
+from pushjax.mpc.adaptation import AdaptConfig
+from pushjax.mpc.robust import RobustConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +128,8 @@ class MPCCommon(Validated):
     )
 
     cost: CostConfig = param(CostConfig())
+    robust: RobustConfig = param(RobustConfig())
+    adapt: AdaptConfig = param(AdaptConfig())
 
     # Fields of the flat config before its sections: an old name gets an error naming the new one.
     _moved = {

@@ -27,7 +27,8 @@ from pushjax import car as car_lib
 from pushjax import mechanics, se2
 from pushjax.config import ConfigError, whole_ratio
 from pushjax.models.base import History, PushModel
-from pushjax.mpc import evaluators, schemes
+from pushjax.mpc import adaptation, evaluators, schemes
+from pushjax.mpc import robust as robust_lib
 from pushjax.mpc.checks import check_history, check_model_params, check_not_consumed, check_reference
 from pushjax.mpc.config import MPCConfig
 from pushjax.mpc.cost import CostTerms, ObstacleMap, trajectory_cost
@@ -45,6 +46,7 @@ class MPCState(struct.PyTreeNode):
     model_carry: Any = None  # stream_history: the model's carry of the last call (None: encode afresh)
     scheme_state: Any = None  # what the scheme carries between calls (Scheme.init; None for the built-in ones)
     sent: Any = None  # (D, 2) the last D commands sent, oldest first, still in flight (command_delay > 0)
+    estimate: Any = None  # mpc.adapt: the friction estimate (pushjax.mpc.adaptation.FrictionEstimate)
     # The MPC that made this state (static: part of the tree's structure, so never traced), for step().
     controller: Any = struct.field(pytree_node=False, default=None)
 
@@ -61,6 +63,7 @@ class MPCInfo(struct.PyTreeNode):
     plan: jax.Array  # (H, 2) the plan sent: best (lattice; cem: the better of the final mean
     #                            and the warm start) or MPPI-weighted control sequence
     progress: jax.Array  # () m along the reference
+    estimate: Any = None  # mpc.adapt: (2,) the block-bumper and block-ground friction estimates
 
 
 def steer_bounds(config: MPCConfig, scene: SceneConfig | None = None) -> tuple[float, float]:
@@ -119,12 +122,42 @@ class MPC:
                 raise ConfigError(f"mpc.samples={self.num_candidates} candidates do not split evenly over {n} devices")
             mesh = Mesh(np.asarray(jax.local_devices()), ("k",))
             self.candidate_sharding = NamedSharding(mesh, PartitionSpec("k"))
+        self._setup_robust_and_adapt()
         self.evaluator = evaluators.select(self)
         self.in_flight = in_flight_durations(config.command_delay, config.control_dt)
         self._step = jax.jit(self._step_impl, donate_argnums=self._donate)
         self._step_packed = self._jit_packed_step()
         self._host_memory_unproven = config.command_on_host or config.pinned_observation
         self._checked_reference = None  # the last Reference that check_reference passed
+
+    def _setup_robust_and_adapt(self) -> None:
+        """The physics the adaptive option estimates for this model (``adapted``) and the robust
+        option's fixed worlds (``_robust_physics``, ``_robust_slip``); ConfigError where they cannot apply."""
+        c, model = self.config, self.model
+        self.adapted = ()
+        if c.adapt.enabled:
+            self.adapted = tuple(n for n in adaptation.ESTIMATED if n in model.physics)
+            if not self.adapted:
+                raise ConfigError(
+                    f"mpc.adapt.enabled: the {model.name} model takes no friction to adapt "
+                    f"(it has physics = {model.physics}); the stable model does"
+                )
+        c.robust.check_model(model, self.adapted)
+        if c.robust.enabled:
+            fixed = tuple(n for n in c.robust.sampled(model) if n not in self.adapted)
+            self._robust_physics = robust_lib.physics_samples(c.robust, fixed)
+            self._robust_slip = robust_lib.slip_scenarios(c.robust)
+            # Strata of the posterior for adapted physics, paired with the others by a permutation.
+            rng = np.random.default_rng(c.robust.seed + 2)
+            self._robust_quantiles = {n: rng.permutation(robust_lib.strata(c.robust.samples)) for n in self.adapted}
+
+    def robust_worlds(self, estimate=None):
+        """``(physics {name: (M,)}, slip (M,))``: the robust option's worlds; adapted physics at
+        quantiles of ``estimate``'s posterior."""
+        physics = {n: jnp.asarray(v) for n, v in self._robust_physics.items()}
+        for n, q in self._robust_quantiles.items():
+            physics[n] = adaptation.quantiles(self.config.adapt, adaptation.log_posterior(estimate, n), q)
+        return physics, jnp.asarray(self._robust_slip)
 
     @property
     def library(self) -> jax.Array | None:
@@ -191,6 +224,7 @@ class MPC:
             model_carry=carry,
             scheme_state=self.scheme.init(),
             sent=None if self.in_flight is None else jnp.zeros((len(self.in_flight), 2), jnp.float32),
+            estimate=adaptation.start(c.adapt) if self.adapted else None,
             controller=self,
         )
         if c.donate_state:  # its own buffers: the first step consumes them, not the caller's key or history
@@ -241,6 +275,12 @@ class MPC:
 
     def _step_impl(self, params, state: MPCState, history: History, reference: Reference):
         c = self.config
+        estimate = state.estimate
+        if estimate is not None:  # from what the car sees, before any prediction of the delay
+            car = self.model.car_params
+            estimate = adaptation.update(
+                c.adapt, estimate, history.current, history.car, c.control_dt, car.rear_to_origin, car.wheelbase
+            )
         if self.in_flight is not None and history.sim_state is None:  # (an MJX oracle simulates the delay itself)
             history = history.replace(car=self.predict_car(history.car, state.sent))
         car_pose = history.car
@@ -254,8 +294,12 @@ class MPC:
             carry = self.model.advance(params, state.model_carry, history)
         else:
             carry = self.model.init(params, history)
+        physics = None
+        if estimate is not None:
+            physics = adaptation.estimates(c.adapt, estimate)
+            params, carry = self.model.with_physics(params, carry, {n: physics[n] for n in self.adapted})
         key, sub = jax.random.split(state.key)
-        evaluator = self.evaluator(self, params, carry, car_pose, ref)
+        evaluator = self.evaluator(self, params, carry, car_pose, ref, estimate)
         plan, costs, best, pick, scheme_state = self.scheme.update(evaluator, state.nominal, sub, state.scheme_state)
         num_valid = jnp.sum(jnp.isfinite(costs))
         stopped = num_valid == 0
@@ -272,6 +316,7 @@ class MPC:
             predicted_car=car_best,
             plan=plan,
             progress=progress,
+            estimate=None if physics is None else jnp.stack([physics[n] for n in adaptation.ESTIMATED]),
         )
         return (
             command,
@@ -282,6 +327,7 @@ class MPC:
                 model_carry=carry if self.streaming else None,
                 scheme_state=scheme_state,
                 sent=None if state.sent is None else jnp.concatenate([state.sent[1:], command[None]]),
+                estimate=None if estimate is None else adaptation.sent(estimate, command),
             ),
             info,
         )

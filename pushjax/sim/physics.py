@@ -142,6 +142,24 @@ class PhysicsBatch:
 Range = tuple[float, float] | None
 
 
+def check_ranges(obj, names) -> None:
+    """ConfigError unless every field ``names`` of ``obj`` is None or a finite ``[lo, hi]`` inside its
+    :data:`BOUNDS`."""
+    for name in names:
+        r = getattr(obj, name)
+        if r is None:
+            continue
+        lo, hi = r
+        b_lo, lo_open, b_hi, what = BOUNDS[name]
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ConfigError(f"{name}={list(r)} must be finite ({what})")
+        if lo > hi:
+            raise ConfigError(f"{name}={list(r)}: lo={lo} exceeds hi={hi}")
+        if lo < b_lo or (lo_open and lo == b_lo) or hi > b_hi:
+            allowed = f"{'(' if lo_open else '['}{b_lo}, {b_hi}]"
+            raise ConfigError(f"{name}={list(r)} is outside {allowed} ({what})")
+
+
 def _range(name: str):
     lo, lo_open, hi, what = BOUNDS[name]
     within = f"{'(' if lo_open else '['}{lo:g}, {hi:g}]"
@@ -164,19 +182,7 @@ class RandomizeConfig(Validated):
     speed_time_constant: Range = _range("speed_time_constant")
 
     def _check(self):
-        for name in RANDOMIZED:
-            r = getattr(self, name)
-            if r is None:
-                continue
-            lo, hi = r
-            b_lo, lo_open, b_hi, what = BOUNDS[name]
-            if not (math.isfinite(lo) and math.isfinite(hi)):
-                raise ConfigError(f"{name}={list(r)} must be finite ({what})")
-            if lo > hi:
-                raise ConfigError(f"{name}={list(r)}: lo={lo} exceeds hi={hi}")
-            if lo < b_lo or (lo_open and lo == b_lo) or hi > b_hi:
-                allowed = f"{'(' if lo_open else '['}{b_lo}, {b_hi}]"
-                raise ConfigError(f"{name}={list(r)} is outside {allowed} ({what})")
+        check_ranges(self, RANDOMIZED)
 
     @property
     def physics(self) -> bool:

@@ -1,5 +1,6 @@
 """How an MPC step's K candidates are rolled out and scored, independent of the scheme.
 
+* :class:`Robust` (``robust``): ``mpc.robust`` on: any model in M worlds, scored by a risk.
 * :class:`XLA` (``xla``): any model, vectorised with ``vmap``; obstacles and split candidates.
 * :class:`FusedGPU` (``fused_gpu``): the stable model's rollouts and cost in one Pallas kernel.
 * :class:`FusedCPU` (``fused_cpu``): the same as one XLA loop over the horizon, for CPUs.
@@ -11,9 +12,10 @@
 from pushjax.mpc.evaluators.base import Evaluator, rollouts
 from pushjax.mpc.evaluators.fused_cpu import FusedCPU
 from pushjax.mpc.evaluators.fused_gpu import FusedGPU
+from pushjax.mpc.evaluators.robust import Robust
 from pushjax.mpc.evaluators.xla import XLA
 
-EVALUATORS: tuple[type[Evaluator], ...] = (FusedGPU, FusedCPU, XLA)  # in order of preference
+EVALUATORS: tuple[type[Evaluator], ...] = (Robust, FusedGPU, FusedCPU, XLA)  # in order of preference
 
 
 def select(mpc) -> type[Evaluator]:
@@ -21,4 +23,4 @@ def select(mpc) -> type[Evaluator]:
     return next(e for e in EVALUATORS if e.applies(mpc))
 
 
-__all__ = ["EVALUATORS", "Evaluator", "FusedCPU", "FusedGPU", "XLA", "rollouts", "select"]
+__all__ = ["EVALUATORS", "Evaluator", "FusedCPU", "FusedGPU", "Robust", "XLA", "rollouts", "select"]

@@ -37,12 +37,14 @@ def rollouts(model, params, carry, car_pose, controls, repeat: int):
 class Evaluator:
     """Rolls out and scores one step's candidates. ``mpc``: the :class:`~pushjax.mpc.MPC`;
     ``params``, ``carry``: the model's params and encoded history; ``car_pose (3,)`` m, m, rad;
-    ``ref (H, 3)``: the reference pose of each horizon step."""
+    ``ref (H, 3)``: the reference pose of each horizon step; ``estimate``: the adaptive option's
+    friction estimate (:mod:`pushjax.mpc.adaptation`; None without it)."""
 
     name: ClassVar[str]
 
-    def __init__(self, mpc, params, carry, car_pose, ref):
+    def __init__(self, mpc, params, carry, car_pose, ref, estimate=None):
         self.mpc, self.params, self.carry, self.car_pose, self.ref = mpc, params, carry, car_pose, ref
+        self.estimate = estimate
         self.terms = mpc.cost_terms
 
     @classmethod
@@ -71,10 +73,12 @@ class Evaluator:
 
 def fusable(mpc) -> bool:
     """Whether ``mpc``'s rollouts and cost may run fused: a model the fused evaluators model
-    (``model.fused_cost``), ``fused_kernel`` not off, candidates on one device, no obstacle term."""
+    (``model.fused_cost``), ``fused_kernel`` not off, candidates on one device, no obstacle term, no
+    adapted physics (which change the model's motion)."""
     c = mpc.config
     return bool(
         mpc.model.fused_cost
+        and not mpc.adapted
         and c.fused_kernel != "off"
         and mpc.candidate_sharding is None
         and (mpc.obstacles is None or c.cost.w_obstacle == 0)
