@@ -45,6 +45,7 @@ from pushjax.models import checkpoint, common, factory
 from pushjax.models.base import History, PushModel
 from pushjax.models.stable import StableConfig, slip_regression, solve_slip
 from pushjax.plots import _pyplot, save_figure
+from pushjax.sim.scene import SceneConfig
 
 
 @dataclasses.dataclass(frozen=True)
@@ -410,19 +411,34 @@ def train_gp(model, train: Sequence[Trajectory], seed: int = 0, progress: bool =
     }
 
 
-def train_stable(model, train: Sequence[Trajectory]):
+def train_stable(model, train: Sequence[Trajectory], reference: tuple[float, float] | None = None):
     """Fits the stable model's slip law (:func:`pushjax.models.stable.fit_slip`); returns ``(model, log)``
-    with ``log["slip"]`` the coefficients and ``log["rms_m"]`` the residual per control period in contact."""
+    with ``log["slip"]`` the coefficients and ``log["rms_m"]`` the residual per control period in contact.
+
+    Where the trajectories drew their frictions (``data.randomize``), the law's dependence on them is
+    fitted too (``slip_bumper``, ``slip_ground``), around ``reference`` = (block-bumper, block-ground)
+    friction of the data's scene (default: the model's ``slip_reference``)."""
     t = time.perf_counter()
-    x, y = slip_regression(train)  # once: the fit and its residual share the rows
-    slip = solve_slip(x, y)
-    rms = float(np.sqrt(np.mean((x @ np.asarray(slip) - y) ** 2)))
-    return dataclasses.replace(model, config=StableConfig(slip=slip)), {
+    randomized = any(
+        t.physics and ("friction_block_bumper" in t.physics or "friction_block_ground" in t.physics) for t in train
+    )
+    reference = tuple(reference or model.config.slip_reference) if randomized else None
+    x, y = slip_regression(train, reference)  # once: the fit and its residual share the rows
+    coef = solve_slip(x, y)
+    rms = float(np.sqrt(np.mean((x @ np.asarray(coef) - y) ** 2)))
+    slip = tuple(coef[:3])
+    config = StableConfig(slip=slip)
+    if reference is not None:
+        config = StableConfig(
+            slip=slip, slip_bumper=tuple(coef[3:6]), slip_ground=tuple(coef[6:9]), slip_reference=reference
+        )
+    return dataclasses.replace(model, config=config), {
         "steps": [1],
         "train_loss": [rms],
         "val_loss": [None],
         "wall_s": time.perf_counter() - t,
         "slip": list(slip),
+        **({} if reference is None else {"slip_bumper": list(coef[3:6]), "slip_ground": list(coef[6:9])}),
         "rms_m": rms,
         "transitions": int(len(y)),
     }
@@ -539,7 +555,13 @@ def train(
     if fit == "gp":
         params, log = train_gp(model, trn, seed=settings.train.seed, progress=progress)
     elif fit == "slip":
-        (model, log), params = train_stable(model, trn), None
+        scene = dataset.manifest.get("config", {}).get("scene", {})  # the frictions the slip law is fitted around
+        nominal = SceneConfig()
+        reference = (
+            scene.get("friction_block_bumper", nominal.friction_block_bumper),
+            scene.get("friction_block_ground", nominal.friction_block_ground),
+        )
+        (model, log), params = train_stable(model, trn, reference), None
     else:
         params, log = train_network(
             model, trn, tst, settings.train, out, resume=resume, progress=progress, time_limit_s=time_limit_s

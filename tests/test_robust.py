@@ -194,23 +194,28 @@ def test_the_bumper_friction_estimate_converges_on_synthetic_pushes(mu):
     """Steering up to 0.38 rad needs a friction of up to 0.57 (k a = tan(0.38) / L * 0.428 m): below
     it the estimate converges to the truth, above it the posterior keeps to frictions above that."""
     cfg = AdaptConfig(enabled=True, slide_noise=0.0015, forgetting=1.0)
-    update = jax.jit(lambda est, rel, car: adaptation.update(cfg, est, rel, car, 0.02, R2O, L))
+    update = jax.jit(lambda est, rel, car: adaptation.update(cfg, est, rel, car, 0.02, StableModel()))
     est = adaptation.start(cfg)
     observations, commands = synthetic_pushes(mu, 400, np.random.default_rng(7))
     for (rel, car), command in zip(observations, commands):
         est = adaptation.sent(update(est, rel, car), command)
     needed = math.tan(0.38) / L * (0.27 + R2O)
     if mu < needed:
-        assert float(adaptation.value(cfg, est.log_bumper)) == pytest.approx(mu, abs=0.03)
+        assert float(adaptation.value(cfg, adaptation.log_posterior(est, "friction_block_bumper"))) == pytest.approx(
+            mu, abs=0.03
+        )
     else:
-        assert float(adaptation.quantiles(cfg, est.log_bumper, 0.05)) > needed - 0.05
+        assert (
+            float(adaptation.quantiles(cfg, adaptation.log_posterior(est, "friction_block_bumper"), 0.05))
+            > needed - 0.05
+        )
     assert int(est.informative[0]) > 300 and int(est.informative[1]) == 0  # never free of the bumper
 
 
 def test_the_ground_friction_estimate_converges_on_a_free_slide():
     """A block pushed, then released: it slides ahead of the car and stops under mu g."""
     cfg = AdaptConfig(enabled=True, travel_noise=0.0005, forgetting=1.0)
-    update = jax.jit(lambda est, rel, car: adaptation.update(cfg, est, rel, car, 0.02, R2O, L))
+    update = jax.jit(lambda est, rel, car: adaptation.update(cfg, est, rel, car, 0.02, StableModel()))
     rng, mu_g, dt = np.random.default_rng(3), 0.45, 0.02
     est = adaptation.start(cfg)
     for _release in range(3):
@@ -220,16 +225,62 @@ def test_the_ground_friction_estimate_converges_on_a_free_slide():
             rel = np.array([x + rng.normal(0, 0.0002), rng.normal(0, 0.0002), 0.0])
             est = adaptation.sent(update(est, rel, car), np.zeros(2))
             x, v = x + max(v * dt - 0.5 * mu_g * 9.81 * dt**2, 0.0), max(v - mu_g * 9.81 * dt, 0.0)
-    assert float(adaptation.value(cfg, est.log_ground)) == pytest.approx(mu_g, abs=0.05)
+    assert float(adaptation.value(cfg, adaptation.log_posterior(est, "friction_block_ground"))) == pytest.approx(
+        mu_g, abs=0.05
+    )
     assert int(est.informative[1]) >= 10
 
 
 def test_the_adaptive_mpc_reports_and_uses_its_estimate():
     cfg = MPCConfig(samples=32, steer_set="ellipsoid", adapt=AdaptConfig(enabled=True))
     mpc = MPC(cfg, StableModel(dt=cfg.step_dt))
-    assert mpc.evaluator is XLA and mpc.adapted == ("friction_block_bumper",)
+    assert mpc.evaluator is XLA and mpc.adapted == ("friction_block_bumper", "friction_block_ground")
     state = mpc.init()
     _, state, info = mpc.step(state, HISTORY, REF)
     prior_mean = float(np.mean(AdaptConfig().grid))
     np.testing.assert_allclose(np.asarray(info.estimate), [prior_mean, prior_mean], rtol=1e-5)
     assert int(state.estimate.seen) == 1
+
+
+def test_the_slip_law_fitted_on_randomized_data_recovers_its_friction_dependence():
+    """Trajectories whose slip law depends on their drawn frictions (1/mu terms): train_stable finds
+    the nine coefficients, and the fitted model's slide rate equals the law at any friction."""
+    from pushjax.data import Trajectory
+    from pushjax.train import train_stable
+
+    base, gain_b, gain_g, ref = (0.05, -0.2, 3.6), (0.02, 0.1, 1.0), (0.01, -0.05, 0.5), (0.5, 0.5)
+    rng, dt, trajs = np.random.default_rng(4), 0.1, []
+    for i in range(30):
+        mu_b, mu_g = rng.uniform(0.3, 0.8, 2)
+        c = [b + gb * (1 / mu_b - 1 / ref[0]) + gg * (1 / mu_g - 1 / ref[1]) for b, gb, gg in zip(base, gain_b, gain_g)]
+        control = np.stack([rng.uniform(0.2, 1.0, 80), rng.uniform(-0.35, 0.35, 80)], -1)
+        steer = control[:, 1]
+        slide = -(c[0] * steer + c[1] * steer * np.abs(steer) + c[2] * steer**3) * control[:, 0] * dt
+        y = np.concatenate([[0.0], np.cumsum(slide)]) + rng.normal(0, 1e-5, 81)
+        block = np.stack([np.full(81, 0.27), y, np.zeros(81)], -1)
+        trajs.append(
+            Trajectory(
+                index=i,
+                policy=2,
+                lost=0,
+                dt=dt,
+                car_pose=np.zeros((81, 3)),
+                block_pose=block,
+                contact=np.ones(81, bool),
+                control=control,
+                physics={"friction_block_bumper": float(mu_b), "friction_block_ground": float(mu_g)},
+            )
+        )
+    model, log = train_stable(StableModel(dt=dt), trajs, ref)
+    for got, want in (
+        (model.config.slip, base),
+        (model.config.slip_bumper, gain_b),
+        (model.config.slip_ground, gain_g),
+    ):
+        np.testing.assert_allclose(got, want, rtol=0.05, atol=5e-3)
+    assert "slip_bumper" in log and model.config.slip_reference == ref and not model.fused_cost
+    steer = jnp.linspace(-0.3, 0.3, 7)
+    rate = np.asarray(model.slide_rate(steer, jnp.array([0.27, 0.0, 0.0]), None, 0.35))  # no friction slide
+    c = [b + gg * (1 / 0.35 - 1 / ref[1]) for b, gg in zip(model.config.slip, model.config.slip_ground)]
+    s = np.asarray(steer)
+    np.testing.assert_allclose(rate, -(c[0] * s + c[1] * s * np.abs(s) + c[2] * s**3), rtol=1e-5, atol=1e-7)

@@ -49,25 +49,63 @@ class StableConfig(Validated):
         "for steering d rad; zeros: the glued block of the thesis (fit: pushjax train stable)",
     )
 
+    slip_bumper: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0),
+        doc="how (c1, c2, c3) grow per unit of 1/mu_b - 1/mu_b0 (block-bumper friction mu_b; fit: "
+        "pushjax train stable on randomized data)",
+    )
+    slip_ground: tuple[float, float, float] = param(
+        (0.0, 0.0, 0.0), doc="how (c1, c2, c3) grow per unit of 1/mu_g - 1/mu_g0 (block-ground friction mu_g)"
+    )
+    slip_reference: tuple[float, float] = param(
+        (0.5, 0.5), doc="(mu_b0, mu_g0): the frictions at which `slip` holds (the scene's of the fit)"
+    )
     friction: float | None = param(
         None,
         lo=0.0,
         hi=5.0,
         lo_open=True,
         doc="block-bumper friction the model assumes: steering beyond its friction cone slides the "
-        "block along the bumper (quasi-static); None: the block never leaves the cone (the thesis)",
+        "block along the bumper (quasi-static), and the slip law takes it; None: the block never "
+        "leaves the cone (the thesis) and the slip law holds at slip_reference",
+    )
+    ground_friction: float | None = param(
+        None, lo=0.0, hi=5.0, lo_open=True, doc="block-ground friction the slip law takes; None: slip_reference's"
     )
 
     def _check(self):
-        if not all(math.isfinite(c) for c in self.slip):
-            raise ConfigError(f"StableConfig.slip={self.slip} must be finite")
+        for name in ("slip", "slip_bumper", "slip_ground"):
+            if not all(math.isfinite(c) for c in getattr(self, name)):
+                raise ConfigError(f"StableConfig.{name}={getattr(self, name)} must be finite")
+        if not all(math.isfinite(m) and m > 0 for m in self.slip_reference):
+            raise ConfigError(f"StableConfig.slip_reference={self.slip_reference} must be two frictions > 0")
+
+    @property
+    def friction_slip(self) -> bool:
+        """Whether the slip law depends on the frictions."""
+        return any(self.slip_bumper) or any(self.slip_ground)
 
 
 class StableCarry(MarkovCarry):
-    """The stable model's carry: :class:`MarkovCarry` and the block-bumper friction it assumes
-    (``()``; None: glued, no friction slide)."""
+    """The stable model's carry: :class:`MarkovCarry` and the frictions it assumes (``()`` each; None:
+    block-bumper: glued, no friction slide; either: the slip law at ``slip_reference``)."""
 
-    friction: jax.Array | None = None
+    friction: jax.Array | None = None  # block-bumper
+    ground: jax.Array | None = None  # block-ground
+
+
+def slip_coefficients(config: StableConfig, friction=None, ground=None):
+    """(c1, c2, c3) of the slip law at block-bumper ``friction`` and block-ground ``ground`` (None:
+    the reference's), each an array of their broadcast shape."""
+    out = [jnp.asarray(c, jnp.float32) for c in config.slip]
+    for mu, mu0, gain in (
+        (friction, config.slip_reference[0], config.slip_bumper),
+        (ground, config.slip_reference[1], config.slip_ground),
+    ):
+        if mu is not None and any(gain):
+            inv = 1.0 / jnp.asarray(mu, jnp.float32) - 1.0 / mu0
+            out = [c + g * inv for c, g in zip(out, gain)]
+    return tuple(out)
 
 
 def friction_slide(steer, offset, axle_to_centre, friction, wheelbase):
@@ -91,7 +129,7 @@ def slide_per_metre(steer, slip):
 class StableModel(PushModel):
     config: StableConfig = StableConfig()
     name: str = "stable"
-    physics = ("friction_block_bumper",)  # what with_physics sets (its friction slide)
+    physics = ("friction_block_bumper", "friction_block_ground")  # what with_physics sets
 
     @property
     def fused_cost(self) -> bool:
@@ -101,34 +139,51 @@ class StableModel(PushModel):
             type(self).rollout_world is StableModel.rollout_world
             and not any(self.config.slip)
             and self.config.friction is None
+            and not self.config.friction_slip
         )
 
     def with_physics(self, params, carry: StableCarry, values):
-        """``(params, carry)`` assuming ``values["friction_block_bumper"]`` (traced values welcome)."""
-        friction = jnp.asarray(values["friction_block_bumper"], jnp.float32)
-        return params, StableCarry(block_rel=carry.block_rel, car=carry.car, friction=friction)
+        """``(params, carry)`` assuming the frictions of ``values`` (either key may be missing: the
+        carry's stays; traced values welcome)."""
+        friction, ground = getattr(carry, "friction", None), getattr(carry, "ground", None)
+        if "friction_block_bumper" in values:
+            friction = jnp.asarray(values["friction_block_bumper"], jnp.float32)
+        if "friction_block_ground" in values:
+            ground = jnp.asarray(values["friction_block_ground"], jnp.float32)
+        return params, StableCarry(block_rel=carry.block_rel, car=carry.car, friction=friction, ground=ground)
 
-    def _slides(self, controls, carry: StableCarry):
-        """Slide increments (m) along the bumper for ``controls (..., 2)``, one per control period:
-        the slip law's, plus the friction slide where the carry has a friction (the block's offset
-        held at its value in ``carry``: over one rollout it changes the slide by under 1 %)."""
-        steer, dist = controls[..., 1], controls[..., 0] * self.dt
-        out = slide_per_metre(steer, self.config.slip) * dist if any(self.config.slip) else None
-        friction = getattr(carry, "friction", None)  # (a plain MarkovCarry has none: glued)
+    def slide_rate(self, steer, rel, friction=None, ground=None):
+        """Slide (m) along the bumper per metre driven at steering ``steer`` rad with the block at
+        ``rel (3,)`` in the car frame, under the frictions (None: glued / the slip law's reference):
+        the slip law plus the friction slide; None where both are zero. Broadcasts over all inputs."""
+        cfg = self.config
+        out = None
+        if any(cfg.slip) or cfg.friction_slip:
+            out = slide_per_metre(steer, slip_coefficients(cfg, friction, ground))
         if friction is not None:
-            rel = carry.block_rel
             slide = friction_slide(
                 steer, rel[1], rel[0] + self.car_params.rear_to_origin, friction, self.car_params.wheelbase
             )
-            out = slide * dist if out is None else out + slide * dist
+            out = slide if out is None else out + slide
         return out
 
+    def _slides(self, controls, carry: StableCarry):
+        """Slide increments (m) along the bumper for ``controls (..., 2)``, one per control period
+        (the block's offset held at its value in ``carry``: over one rollout it changes the friction
+        slide by under 1 %); None where the block stays glued."""
+        # (a plain MarkovCarry has no frictions: glued, the slip law at its reference)
+        rate = self.slide_rate(
+            controls[..., 1], carry.block_rel, getattr(carry, "friction", None), getattr(carry, "ground", None)
+        )
+        return None if rate is None else rate * controls[..., 0] * self.dt
+
     def init(self, params, history: History) -> StableCarry:
-        friction = self.config.friction
+        cfg = self.config
         return StableCarry(
             block_rel=jnp.asarray(history.current, jnp.float32),
             car=jnp.asarray(history.car, jnp.float32),
-            friction=None if friction is None else jnp.asarray(friction, jnp.float32),
+            friction=None if cfg.friction is None else jnp.asarray(cfg.friction, jnp.float32),
+            ground=None if cfg.ground_friction is None else jnp.asarray(cfg.ground_friction, jnp.float32),
         )
 
     def step(self, params, carry: StableCarry, car_pose, control):
@@ -148,17 +203,30 @@ class StableModel(PushModel):
         return cars, rel
 
 
-def slip_regression(trajectories: Sequence) -> tuple[np.ndarray, np.ndarray]:
+def slip_regression(
+    trajectories: Sequence, reference: tuple[float, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """``(x (N, 3), y (N,))``: the slip law's three terms times the signed distance driven ``v dt``, and
     the change of the block's offset along the bumper (m), for every control period of
-    ``trajectories`` (:class:`pushjax.data.Trajectory`) that starts and ends in bumper contact."""
-    rows, target = [np.zeros((0, 3))], [np.zeros(0)]
+    ``trajectories`` (:class:`pushjax.data.Trajectory`) that starts and ends in bumper contact.
+
+    With ``reference = (mu_b0, mu_g0)``, ``x`` is ``(N, 9)``: the three terms, then each times
+    ``1/mu_b - 1/mu_b0`` and times ``1/mu_g - 1/mu_g0`` of the trajectory's drawn frictions
+    (``Trajectory.physics``; the reference's where a trajectory has none): the rows of the
+    friction-dependent law (``slip``, ``slip_bumper``, ``slip_ground`` of :class:`StableConfig`)."""
+    width = 3 if reference is None else 9
+    rows, target = [np.zeros((0, width))], [np.zeros(0)]
     for t in trajectories:
         rel = np.asarray(t.block_rel, np.float64)
         control = np.asarray(t.control, np.float64)
         keep = np.asarray(t.contact[:-1], bool) & np.asarray(t.contact[1:], bool)
         steer, dist = control[:, 1], control[:, 0] * t.dt
         terms = -np.stack([steer, steer * np.abs(steer), steer**3], axis=1) * dist[:, None]
+        if reference is not None:
+            drawn = t.physics or {}
+            inv_b = 1.0 / drawn.get("friction_block_bumper", reference[0]) - 1.0 / reference[0]
+            inv_g = 1.0 / drawn.get("friction_block_ground", reference[1]) - 1.0 / reference[1]
+            terms = np.concatenate([terms, terms * inv_b, terms * inv_g], axis=1)
         rows.append(terms[keep])
         target.append(np.diff(rel[:, 1])[keep])
     return np.concatenate(rows), np.concatenate(target)
@@ -172,8 +240,8 @@ def fit_slip(trajectories: Sequence, min_transitions: int = 10) -> tuple[float, 
     return solve_slip(*slip_regression(trajectories), min_transitions=min_transitions)
 
 
-def solve_slip(x: np.ndarray, y: np.ndarray, min_transitions: int = 10) -> tuple[float, float, float]:
-    """The least-squares (c1, c2, c3) for the rows ``x (N, 3)``, ``y (N,)`` of :func:`slip_regression`."""
+def solve_slip(x: np.ndarray, y: np.ndarray, min_transitions: int = 10) -> tuple[float, ...]:
+    """The least-squares coefficients for the rows ``x (N, 3 or 9)``, ``y (N,)`` of :func:`slip_regression`."""
     if len(y) < min_transitions:
         raise ValueError(f"fit_slip needs at least {min_transitions} control periods in contact, got {len(y)}")
     coef, *_ = np.linalg.lstsq(x, y, rcond=None)

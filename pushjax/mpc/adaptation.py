@@ -6,31 +6,35 @@ the previous call's observation and this one's (the command of the previous call
 changes; the MPC then gives the estimate to its model (:meth:`pushjax.models.base.PushModel.with_physics`)
 and, with ``mpc.robust`` on, draws its worlds from the posterior.
 
-* Block-bumper friction, while the block rides the bumper and the car moves: the block's observed
-  slide along the bumper against the quasi-static slide each friction predicts
-  (:func:`pushjax.models.stable.friction_slide`; none inside the friction cone, so a friction above
-  what the steering needed is only bounded from below).
+* Both, while the block rides the bumper and the car moves: the block's observed slide along the
+  bumper against the slide the model predicts under each pair of frictions
+  (:meth:`pushjax.models.stable.StableModel.slide_rate`: its slip law, which a fit on randomized
+  data makes depend on both frictions, and the quasi-static friction slide beyond the bumper's
+  friction cone, none inside it, so a block-bumper friction above what the steering needed is only
+  bounded from below).
 * Block-ground friction, while the block slides free ahead of the bumper (more than ``FREE_GAP``
   ahead of the nearest it has been seen to the car, as when the car brakes harder than the ground
   friction can stop it): the block's travel in a period against its travel in the period before
   minus the deceleration ``mu g``.
 
 Both likelihoods are Gaussian in the observed length (``slide_noise``, ``travel_noise`` m), so a
-transition without information (no slide predicted by any friction, no free slide) adds nothing.
-Everything is a few ``(G,)`` vectors per loop, so a batch of loops estimates in the same jitted step.
+transition without information (the same slide predicted by every friction, no free slide) adds
+nothing. The posterior is joint, on a ``(G, G)`` grid (block-bumper x block-ground), a few kB per
+loop, so a batch of loops estimates in the same jitted step.
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
 import jax.numpy as jnp
+import jax.scipy.special
 import numpy as np
 from flax import struct
 
 from pushjax import se2
 from pushjax.config import ConfigError, Validated, param
-from pushjax.models.stable import friction_slide
 
 GRAVITY = 9.81  # m/s^2
 CONTACT_DRIFT = 0.005  # m: the block moved less than this along the push in one period: still on the bumper
@@ -79,8 +83,7 @@ class AdaptConfig(Validated):
 class FrictionEstimate(struct.PyTreeNode):
     """The estimator's state in :class:`pushjax.mpc.MPCState` (``estimate``)."""
 
-    log_bumper: jnp.ndarray  # (G,) log-posterior of the block-bumper friction, up to a constant
-    log_ground: jnp.ndarray  # (G,) log-posterior of the block-ground friction
+    log_joint: jnp.ndarray  # (G, G) log-posterior of (block-bumper, block-ground) friction, up to a constant
     rel: jnp.ndarray  # (3,) the previous call's observed block pose in the car frame
     block: jnp.ndarray  # (3,) the previous call's block pose in the world
     travel: jnp.ndarray  # () m the block moved in the world in the period before that call
@@ -94,8 +97,7 @@ def start(config: AdaptConfig) -> FrictionEstimate:
     """The flat prior, before any observation."""
     g = config.grid_points
     return FrictionEstimate(
-        log_bumper=jnp.zeros(g, jnp.float32),
-        log_ground=jnp.zeros(g, jnp.float32),
+        log_joint=jnp.zeros((g, g), jnp.float32),
         rel=jnp.zeros(3, jnp.float32),
         block=jnp.zeros(3, jnp.float32),
         travel=jnp.zeros((), jnp.float32),
@@ -110,12 +112,11 @@ def _gauss(observed, predicted, std):
     return -0.5 * ((observed - predicted) / std) ** 2
 
 
-def update(
-    config: AdaptConfig, est: FrictionEstimate, rel, car, dt: float, rear_to_origin: float, wheelbase: float
-) -> FrictionEstimate:
+def update(config: AdaptConfig, est: FrictionEstimate, rel, car, dt: float, model) -> FrictionEstimate:
     """The estimate after observing the block at ``rel (3,)`` in the car frame of the car at ``car (3,)``
-    (world), ``dt`` s after the previous call, whose command ``est.command`` acted in between (a car of
-    ``wheelbase`` m whose pose is ``rear_to_origin`` m ahead of its rear axle). Non-finite poses add nothing."""
+    (world), ``dt`` s after the previous call, whose command ``est.command`` acted in between;
+    ``model`` (a :class:`~pushjax.models.stable.StableModel`) predicts the slide along the bumper
+    under each pair of frictions. Non-finite poses add nothing."""
     grid = jnp.asarray(config.grid)
     rel = jnp.asarray(rel, jnp.float32)
     block = se2.compose(jnp.asarray(car, jnp.float32), rel)
@@ -127,18 +128,16 @@ def update(
     gap, gap_before = rel[0] - contact_x, est.rel[0] - contact_x
     # Bumper: the observed slide against each friction's (the car moved by the command).
     on_bumper = ok & (jnp.abs(drift) < CONTACT_DRIFT) & (gap < FREE_GAP) & (speed > config.min_speed)
-    predicted = friction_slide(steer, est.rel[1], est.rel[0] + rear_to_origin, grid, wheelbase) * speed * dt
+    predicted = model.slide_rate(steer, est.rel, grid[:, None], grid[None, :]) * speed * dt  # (G, G)
     bumper = jnp.where(on_bumper, _gauss(rel[1] - est.rel[1], predicted, config.slide_noise), 0.0)
     # Ground: a free slide's travel shrinks by mu g dt^2 per period (down to rest).
     travel = jnp.linalg.norm(block[:2] - est.block[:2])
     free = ok & (gap > FREE_GAP) & (gap_before > FREE_GAP) & (est.travel > MOVING)
     expected = jnp.maximum(est.travel - grid * GRAVITY * dt**2, 0.0)
-    ground = jnp.where(free, _gauss(travel, expected, config.travel_noise), 0.0)
-    f = config.forgetting
-    log_b, log_g = f * est.log_bumper + bumper, f * est.log_ground + ground
+    ground = jnp.where(free, _gauss(travel, expected, config.travel_noise), 0.0)[None, :]
+    log_p = config.forgetting * est.log_joint + bumper + ground
     return est.replace(
-        log_bumper=log_b - jnp.max(log_b),
-        log_ground=log_g - jnp.max(log_g),
+        log_joint=log_p - jnp.max(log_p),
         rel=jnp.where(jnp.isfinite(rel), rel, est.rel),
         block=jnp.where(jnp.isfinite(block), block, est.block),
         travel=jnp.where(ok, travel, 0.0),
@@ -177,12 +176,10 @@ def value(config: AdaptConfig, log_p):
 
 def estimates(config: AdaptConfig, est: FrictionEstimate) -> dict:
     """``{name: ()}`` of both frictions (names of :data:`ESTIMATED`)."""
-    return {
-        "friction_block_bumper": value(config, est.log_bumper),
-        "friction_block_ground": value(config, est.log_ground),
-    }
+    return {name: value(config, log_posterior(est, name)) for name in ESTIMATED}
 
 
 def log_posterior(est: FrictionEstimate, name: str):
-    """The estimate's (G,) log-posterior of friction ``name``."""
-    return est.log_bumper if name == "friction_block_bumper" else est.log_ground
+    """The estimate's (G,) marginal log-posterior of friction ``name`` (one of :data:`ESTIMATED`)."""
+    axis = 1 if name == "friction_block_bumper" else 0  # (the other friction summed out)
+    return jax.scipy.special.logsumexp(est.log_joint, axis=axis)

@@ -137,7 +137,7 @@ class MPC:
         self.adapted = ()
         if c.adapt.enabled:
             self.adapted = tuple(n for n in adaptation.ESTIMATED if n in model.physics)
-            if not self.adapted:
+            if not self.adapted or not hasattr(model, "slide_rate"):
                 raise ConfigError(
                     f"mpc.adapt.enabled: the {model.name} model takes no friction to adapt "
                     f"(it has physics = {model.physics}); the stable model does"
@@ -277,10 +277,7 @@ class MPC:
         c = self.config
         estimate = state.estimate
         if estimate is not None:  # from what the car sees, before any prediction of the delay
-            car = self.model.car_params
-            estimate = adaptation.update(
-                c.adapt, estimate, history.current, history.car, c.control_dt, car.rear_to_origin, car.wheelbase
-            )
+            estimate = adaptation.update(c.adapt, estimate, history.current, history.car, c.control_dt, self.model)
         if self.in_flight is not None and history.sim_state is None:  # (an MJX oracle simulates the delay itself)
             history = history.replace(car=self.predict_car(history.car, state.sent))
         car_pose = history.car
