@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import platform
 import statistics
 import sys
@@ -85,6 +86,16 @@ def write_json(out: str | Path, name: str, payload: dict, quiet: bool = False) -
     if not quiet:
         print(f"wrote {path}")
     return path
+
+
+def episode_metrics_job(job: tuple) -> dict:
+    """:func:`pushjax.metrics.episode_metrics` of ``job`` (its arguments), for a worker process: this
+    module imports no JAX, and the worker's JAX (the metrics import it) sees the CPU only, so it never
+    takes an accelerator's memory. Not for the main process (it sets ``JAX_PLATFORMS``)."""
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    from pushjax import metrics  # after JAX_PLATFORMS: the worker's first job imports it
+
+    return metrics.episode_metrics(*job)
 
 
 def pushing_history(n: int = 1):

@@ -797,12 +797,18 @@ def _end_reason(success: bool, lost: int, overshot: bool, finished: bool) -> str
 
 
 def score(log: dict, path: np.ndarray, tolerance: float = 0.03) -> dict:
-    """Thesis metrics of one log (see :mod:`pushjax.metrics`)."""
+    """Thesis metrics of one log (see :mod:`pushjax.metrics`) and :func:`log_fields`."""
     m = metrics.episode_metrics(log["block"][:, :2], log["slide"], path, log["lost"] != 0, tolerance)
-    m.update(
-        steps=log["steps"],
-        lost_reason=log["lost_reason"],
-        reached_goal=log["success"],
-        stopped_commands=int(np.sum(log["stopped"])),
-    )
+    m.update(log_fields(log))
     return m
+
+
+def log_fields(log: dict) -> dict:
+    """What :func:`score` adds to the metrics from the log itself: its length, why it ended, whether the
+    loop judged the goal reached, and how many of its commands the MPC stopped."""
+    return {
+        "steps": log["steps"],
+        "lost_reason": log["lost_reason"],
+        "reached_goal": log["success"],
+        "stopped_commands": int(np.sum(log["stopped"])),
+    }

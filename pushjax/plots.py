@@ -150,6 +150,56 @@ def plot_block_predictions(panels, path: str | Path, title: str = "multi-step bl
     return save_figure(fig, path)
 
 
+def plot_heatmaps(panels, path: str | Path, title: str = "success rate per cell", mark: float | None = 0.8) -> Path:
+    """Success rates (0-1) of a grid of conditions as heat maps, the value written in each cell.
+
+    ``panels``: rows of panels, each a dict with ``values (R, C)`` (NaN: no loops), ``counts`` and
+    ``successes (R, C)`` (written under the rate), ``row_labels``, ``col_labels``, ``ylabel``,
+    ``xlabel`` and ``title``. Cells below ``mark`` get a thick black outline and bold text. One
+    colour scale (red 0 to green 1) for every panel.
+    """
+    plt = _pyplot()
+    rows, cols = len(panels), max(len(r) for r in panels)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(3.6 * cols + 1, 3.0 * rows + 0.6), squeeze=False, layout="constrained"
+    )
+    image = None
+    for i, row in enumerate(panels):
+        for j in range(cols):
+            ax = axes[i][j]
+            if j >= len(row):
+                ax.axis("off")
+                continue
+            p = row[j]
+            values = np.asarray(p["values"], float)
+            image = ax.imshow(values, cmap="RdYlGn", vmin=0.0, vmax=1.0, aspect="auto")
+            for r, c in np.ndindex(values.shape):
+                if not np.isfinite(values[r, c]):
+                    ax.text(c, r, "-", ha="center", va="center", fontsize=7, color="0.4")
+                    continue
+                low = mark is not None and values[r, c] < mark
+                ax.text(
+                    c,
+                    r,
+                    f"{100 * values[r, c]:.0f}%\n{int(p['successes'][r][c])}/{int(p['counts'][r][c])}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    fontweight="bold" if low else "normal",
+                )
+                if low:
+                    ax.add_patch(plt.Rectangle((c - 0.5, r - 0.5), 1, 1, fill=False, ec="k", lw=2.2))
+            ax.set_xticks(range(values.shape[1]), p["col_labels"], fontsize=7)
+            ax.set_yticks(range(values.shape[0]), p["row_labels"], fontsize=7)
+            ax.set_xlabel(p["xlabel"], fontsize=8)
+            ax.set_ylabel(p["ylabel"], fontsize=8)
+            ax.set_title(p["title"], fontsize=8)
+    if image is not None:
+        fig.colorbar(image, ax=axes.ravel().tolist(), shrink=0.6, label="success rate")
+    fig.suptitle(title, fontsize=10)
+    return save_figure(fig, path, tight=False)
+
+
 def _box(center_pose, forward: float, back: float, half_width: float):
     """Corners (5, 2) of a rectangle reaching ``forward`` m ahead and ``back`` m behind the pose."""
     x, y, th = center_pose
