@@ -1,55 +1,18 @@
 """The fast searches of pushjax.metrics (pruned distance to a polyline, progress in runs) against
-brute force and the point-by-point definition: random paths and points, self-approaching paths
-(U-turns, loops), points far from the path, zero-length segments and the dense arcs of real paths."""
+brute force and the point-by-point definition (experiments.bench_scoring, which times them): random
+paths and points, self-approaching paths (U-turns, loops), points far from the path, zero-length
+segments and the dense arcs of real paths."""
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from experiments.bench_scoring import brute_distance, serial_progress  # the definitions: the code before
 from pushjax import metrics
 from pushjax.paths import parse
 
 TOL = 1e-9  # m: what the fast searches may differ by (they give the same numbers to the bit)
-
-
-def brute_distance(points, path):
-    """Distance of each point to every segment of the polyline, the minimum: the definition."""
-    p = np.asarray(points, float)[:, None, :]
-    a, b = path[:-1, :2], path[1:, :2]
-    ab = b - a
-    t = np.clip(np.sum((p - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-12), 0.0, 1.0)
-    return np.min(np.linalg.norm(p - (a + t[..., None] * ab), axis=-1), axis=1)
-
-
-def serial_progress(points, path):
-    """metrics.path_progress point by point, as it was written before the runs (the definition)."""
-    path = np.asarray(path, float)[:, :2]
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=-1))])
-    if cum[-1] > 0 and len(path) > cum[-1] / metrics.TRACK_SPACING:
-        grid = np.linspace(0.0, cum[-1], int(np.ceil(cum[-1] / metrics.TRACK_SPACING)) + 1)
-        path = np.column_stack([np.interp(grid, cum, path[:, 0]), np.interp(grid, cum, path[:, 1])])
-    a, ab = path[:-1], np.diff(path, axis=0)
-    seg = np.linalg.norm(ab, axis=-1)
-    start = np.concatenate([[0.0], np.cumsum(seg)])[:-1]
-    ab2 = np.maximum(seg**2, 1e-12)
-    pts = np.asarray(points, float).reshape(-1, 2)
-    pts = pts[np.isfinite(pts).all(axis=1)]
-    progress, last = 0.0, None
-    for k, p in enumerate(pts):
-        step = 0.0 if last is None else float(np.hypot(*(p - last)))
-        if last is not None and step < metrics.TRACK_SPACING and k < len(pts) - 1:
-            continue
-        ahead = metrics.TRACK_AHEAD + step
-        last = p
-        lo = max(int(np.searchsorted(start, progress - metrics.TRACK_BACK, side="right")) - 1, 0)
-        hi = int(np.searchsorted(start, progress + ahead, side="right"))
-        t = np.clip(np.sum((p - a[lo:hi]) * ab[lo:hi], -1) / ab2[lo:hi], 0.0, 1.0)
-        d = np.linalg.norm(p - (a[lo:hi] + t[:, None] * ab[lo:hi]), axis=-1)
-        i = int(np.argmin(d))
-        s = np.clip(start[lo + i] + t[i] * seg[lo + i], progress - metrics.TRACK_BACK, progress + ahead)
-        progress = max(progress, float(s))
-    return progress
 
 
 def shape(kind: str, rng, n: int) -> np.ndarray:
