@@ -1,26 +1,60 @@
-"""Robustness suite beyond the thesis: initial displacements up to +-6 cm, block friction 0.3 to 0.8,
-block mass x0.5 to x2 and noise on the observed block pose, in ONE batched closed loop (every
-reference and condition; each loop follows its own reference).
+"""Robustness suite and issue 26's harness: controller variants on one grid of start, block and timing conditions.
 
-Each loop is one condition (a :class:`pushjax.closed_loop.Variations` row); the simulated block
-changes, the controller's model does not. Reports success rate, PTE and DFC per condition and per
-factor level (Markdown + JSON under ``--out``) and a plot.
+Initial displacements, block friction, block mass, pose noise and the car's timing, in ONE batched
+closed loop per controller variant (every reference and condition; each loop follows its own
+reference).
+
+Each loop is one condition (a :class:`pushjax.closed_loop.Variations` row); the simulated block and
+car change, the controller's model does not. Reports success rate, PTE, DFC and goal error overall,
+per path, per factor level and per cell of two factors (Markdown + JSON under ``--out``), heat maps
+of the cells' success and a plot of the block paths.
 
     python -m experiments.robustness --out results/robustness           # GPU: full factorial, 3 planner paths
     python -m experiments.robustness --small --out results/robustness_small   # 2-core CPU, a few minutes
+    python -m experiments.robustness --grid issue26 --paths thesis --variant base= \
+        --variant k512=mpc.samples=512 --out results/issue26             # GPU: issue 26's harness
 
-The full grid is 7 offsets x 3 x 3 frictions x 3 masses x 2 noise levels = 378 loops per path.
-``--small``: the planar car, 256 MPPI samples, one path and 8 one-factor-at-a-time conditions.
-``--timing`` adds the car's timing: command delays of 0, 20, 40 and 60 ms and motion capture 0, 10
-and 30 ms late at 100 frames/s (the full grid x 12; ``--small``: three more conditions), with the
-noisy level then 2 mm and 1 deg per frame.
-Deterministic for a seed (``--seed`` for the observation noise, ``--set mpc.seed=S`` for the MPC).
+Grids (``--grid``):
+
+* ``full`` (default): 7 offsets (+-6 cm) x 3 x 3 frictions x 3 masses x 2 noise levels = 378 loops
+  per path. ``--small``: the planar car, 256 MPPI samples, one path and 8 one-factor-at-a-time
+  conditions.
+* ``timing`` (or ``--timing``): also command delays of 0, 20, 40 and 60 ms and motion capture 0, 10
+  and 30 ms late at 100 frames/s (the full grid x 12; ``--small``: three more conditions), with the
+  noisy level then 2 mm and 1 deg per frame.
+* ``issue26``: offsets -5, -2.5, 0, 2.5, 5 cm; block-bumper and block-ground friction 0.3, 0.55, 0.8;
+  mass x0.5, x1, x2; command delay 0, 20, 40, 60 ms; observation delay 0, 10, 30 ms, motion capture
+  at 100 frames/s with 2 mm / 1 deg noise per frame on every loop (1620 combinations). Sampled:
+  ``--loops N`` conditions per path (default: 600 loops over the paths, per path rounded up to a
+  multiple of 60), balanced (:func:`experiments.grid.balanced_sample`: each level, and each cell of
+  the heat-map pairs, equally often), the same conditions on every path and for every variant.
+
+``--loops N`` samples any grid so; ``--conditions I,J,...`` keeps those indices of the conditions.
+
+Paths (``--paths``, a comma list): path specs (``semicircle:4``, ``s-turn:1.5``, ...),
+``planner:NAME`` (the planner's references of thesis experiment 2: straight, s-turn, left-turn),
+``planned`` (those three), ``thesis`` (one reference per thesis experiment plus issue 26's two:
+``semicircle:3`` for experiment 1, the semicircles; ``planner:s-turn`` for experiment 2, the planner
+references; ``planner:left-turn`` for experiment 3, which pushes the experiment-2 references from
+displaced starts, as the grid's offsets do; then ``semicircle:4`` and ``s-turn:1.5``) and
+``thesis-all`` (all six thesis references, R=3, 5, 7 m and the three planner paths, plus the two;
+a batch runs until its longest loop ends, and R=7 m's time limit is 1.7 times semicircle:4's).
+Default: ``thesis`` for ``issue26``, the planner's three otherwise, ``left-turn:2`` with ``--small``.
+
+Variants (``--variant NAME=KEY=VALUE[,KEY=VALUE...]``, repeatable): each runs the same loops (same
+conditions, same seeds), one after the other in this process, with ``--set`` style overrides on top
+of the run's settings (any setting: ``mpc.samples=512``, ``run.controller=lstm``,
+``run.model_dir=DIR``; thesis.py's per-controller overrides apply where a variant names none of
+their fields), and its MPC step is timed on this machine after its loops (``--step-calls``, median
+ms). Default: one variant, ``base``, of ``--controller`` and ``--set``.
+
+Deterministic for a seed (``--seed`` for the observation noise, ``--sample-seed`` for the sample,
+``--set mpc.seed=S`` for the MPC).
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import itertools
 import math
 import sys
@@ -29,15 +63,10 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments import _common
-from experiments.thesis import planned_paths  # the same references as experiment 2
-from pushjax import config as config_lib
+from experiments import _common, grid
 from pushjax import metrics, registry
-from pushjax.closed_loop import ClosedLoop, Variations, default_max_time, score
-from pushjax.controllers import build_mpc
-from pushjax.paths import Reference, parse
-from pushjax.settings import Settings
-from pushjax.sim.env import PushEnv
+from pushjax.closed_loop import Variations, default_max_time
+from pushjax.paths import Reference
 
 # Planner references as in thesis experiment 2: block goals from the origin, heading 0.
 NOISE = (0.005, 0.02)  # the noisy level: 5 mm on x and y, 0.02 rad (1.1 deg) on yaw
@@ -77,7 +106,7 @@ def condition_name(c: dict, nominal: dict, noise=NOISE) -> str:
     """'nominal' or the factors that depart from it, e.g. 'offset=+6cm mu_b=0.3'."""
     parts = []
     if c["offset_cm"] != 0:
-        parts.append(f"offset={c['offset_cm']:+.0f}cm")
+        parts.append(f"offset={c['offset_cm']:+g}cm")
     if c["mu_ground"] != nominal["mu_ground"]:
         parts.append(f"mu_g={c['mu_ground']:g}")
     if c["mu_bumper"] != nominal["mu_bumper"]:
@@ -101,23 +130,46 @@ def one_factor_names(nominal: dict, grid: dict = FULL_LEVELS, noise=NOISE) -> li
     return names
 
 
-def factors(timing: bool) -> dict:
-    """The grid's factors and their levels (with ``timing``: the car's delays too)."""
-    return dict(FULL_LEVELS, **TIMING_LEVELS) if timing else dict(FULL_LEVELS)
+GRIDS = ("full", "timing", "issue26")
 
 
-def conditions(settings, small: bool, timing: bool = False) -> list[dict]:
-    """Every condition as a dict of the factors (friction None resolved to the scene's)."""
+def factors(timing: bool | str) -> dict:
+    """The factors of a grid and their levels: ``timing`` a grid name of :data:`GRIDS`, or a bool
+    (True: ``timing``, the car's delays too; False: ``full``)."""
+    name = timing if isinstance(timing, str) else ("timing" if timing else "full")
+    if name == "issue26":
+        return dict(grid.ISSUE26_LEVELS, noise=(True,))  # every loop sees 2 mm / 1 deg per frame
+    if name not in GRIDS:
+        raise ValueError(f"grid {name!r}: one of {', '.join(GRIDS)}")
+    return dict(FULL_LEVELS, **TIMING_LEVELS) if name == "timing" else dict(FULL_LEVELS)
+
+
+def timed(name: str) -> bool:
+    """Whether grid ``name`` runs through the motion capture, with the car's delays (timing noise)."""
+    return name in ("timing", "issue26")
+
+
+def conditions(
+    settings, small: bool, timing: bool = False, *, grid_name: str | None = None, loops=None, seed=0, pairs=()
+) -> list[dict]:
+    """Every condition as a dict of the factors (friction None resolved to the scene's): the grid
+    ``grid_name`` (default by ``timing``), its full factorial, or with ``loops`` a balanced sample
+    of that many (:func:`experiments.grid.balanced_sample` from ``seed``, ``pairs`` balanced), or
+    with ``small`` the one-factor-at-a-time conditions."""
+    name = grid_name or ("timing" if timing else "full")
     nominal = dict(
         NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
     )
-    if small:
-        out = [dict(nominal, **c) for c in SMALL_CONDITIONS + (SMALL_TIMING if timing else [])]
+    if small and loops is None and name != "issue26":
+        out = [dict(nominal, **c) for c in SMALL_CONDITIONS + (SMALL_TIMING if timed(name) else [])]
     else:
-        levels = factors(timing)
-        out = [dict(nominal, **dict(zip(levels, combo))) for combo in itertools.product(*levels.values())]
+        levels = factors(name)
+        if loops is None:
+            out = [dict(nominal, **dict(zip(levels, combo))) for combo in itertools.product(*levels.values())]
+        else:
+            out = [dict(nominal, **c) for c in grid.balanced_sample(levels, loops, seed, pairs)]
     for c in out:
-        c["name"] = condition_name(c, nominal, TIMING_NOISE if timing else NOISE)
+        c["name"] = condition_name(c, nominal, TIMING_NOISE if timed(name) else NOISE)
     return out
 
 
@@ -153,56 +205,66 @@ def summarize(runs: list[dict], key) -> list[dict]:
 
 
 def markdown(results: dict) -> str:
+    """The report: the variants' tables (:func:`experiments.grid.markdown`), then per condition
+    (every condition where there are at most 40, else the one-factor-at-a-time ones that were run)."""
+    variants = results["variants"]
     lines = [
         "# Robustness suite (pushjax)",
         "",
-        f"controller: {results['controller']}, settings overrides: "
-        f"{results['overrides']}, noise seed {results['seed']}, device {results['device']['device']}",
+        f"grid `{results['grid']}`, {len(results['conditions'])} conditions x {len(results['paths'])} paths "
+        f"({', '.join(results['paths'])}), one batched closed loop per variant; settings overrides "
+        f"`{' '.join(results['overrides']) or '-'}`, noise seed {results['seed']}, sample seed "
+        f"{results['sample_seed']}, device {results['device']['device']} ({results['device']['backend']}). "
+        f"Success = block within {100 * results['goal_tolerance']:.0f} cm of the goal without losing "
+        "contact. PTE = mean distance of the block to the path, DFC = mean |offset along the bumper| "
+        "(it counts the start offset). Bold: success below "
+        f"{100 * grid.SUCCESS_MARK:.0f}%.",
         "",
-        f"{len(results['conditions'])} conditions x {len(results['paths'])} paths "
-        f"({', '.join(results['paths'])}), one batched closed loop per path. Success = block within "
-        f"{100 * results['goal_tolerance']:.0f} cm of the goal without losing contact.",
-        "",
-        "## Per condition (over paths)"
-        + (" - one factor at a time; every condition is in the JSON" if len(results["conditions"]) > 40 else ""),
-        "",
-        "| condition | success | PTE (cm) | DFC (cm) |",
-        "|---|---|---|---|",
+        grid.markdown(variants, results["pairs"]),
     ]
-    rows = results["per_condition"]
-    if len(rows) > 40:
-        by_name = {r["group"]: r for r in rows}
-        rows = [by_name[n] for n in results["one_factor"]]
-    for row in rows:
-        lines.append(
-            f"| {row['group']} | {row['successes']}/{row['runs']} | {100 * row['pte_m']['mean']:.2f} | "
-            f"{100 * row['dfc_m']['mean']:.2f} |"
-        )
-    if results["per_level"]:
+    names = {r["group"] for r in variants[0]["per_condition"]}
+    shown = [c for c in results["conditions"] if c in names] if len(names) <= 40 else results["one_factor"]
+    if shown:
+        by_variant = [{r["group"]: r for r in v["per_condition"]} for v in variants]
+        head = " | ".join(v["name"] for v in variants)
         lines += [
+            "## Per condition (over paths; success; PTE / DFC mean, cm)"
+            + (" - one factor at a time; every condition is in the JSON" if len(names) > 40 else ""),
             "",
-            "## Per factor level (over every other factor and path)",
-            "",
-            "| factor | level | success rate | PTE (cm) | DFC (cm) |",
-            "|---|---|---|---|---|",
+            f"| condition | {head} |",
+            "|---" * (len(variants) + 1) + "|",
         ]
-        for factor, rows in results["per_level"].items():
-            for row in rows:
-                lines.append(
-                    f"| {factor} | {row['group']} | {100 * row['success_rate']:.0f}% ({row['successes']}/"
-                    f"{row['runs']}) | {100 * row['pte_m']['mean']:.2f} | {100 * row['dfc_m']['mean']:.2f} |"
-                )
-    lines += ["", f"Wall time {results['wall_s']:.0f} s."]
+        for name in shown:
+            cells = [
+                f"{r['successes']}/{r['runs']}; {100 * r['pte_m']['mean']:.2f} / {100 * r['dfc_m']['mean']:.2f}"
+                for r in (b[name] for b in by_variant)
+            ]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
+    walls = ", ".join(
+        f"{v['name']} {v['timings']['loop_s']:.0f} s loops + {v['timings']['score_s']:.0f} s scoring" for v in variants
+    )
+    lines += [f"Wall time {results['wall_s']:.0f} s ({walls})."]
     return "\n".join(lines) + "\n"
 
 
 def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
-    """Left: success rate and PTE per condition. Right: block trajectories of every loop, by path."""
+    """Left: success rate, PTE and DFC of the first variant per condition (at most 40 of a full
+    factorial; else the one-factor-at-a-time ones), or per factor level (a sampled grid, or no
+    one-factor conditions). Right: its block trajectories of every loop, by path."""
     from pushjax.plots import _pyplot
 
     plt = _pyplot()
     rows = results["per_condition"]
-    shown = rows if len(rows) <= 40 else [{r["group"]: r for r in rows}[n] for n in results["one_factor"]]
+    if not results["sampled"] and len(rows) <= 40:
+        shown, what = rows, "per condition"
+    elif not results["sampled"] and len(results["one_factor"]) >= 3:
+        by_name = {r["group"]: r for r in rows}
+        shown, what = [by_name[n] for n in results["one_factor"]], "per condition (one factor at a time)"
+    else:
+        levels = results["variants"][0]["tables"]["per_level"]
+        shown = [{**r, "group": f"{f}={grid.level_text(r[f])}"} for f, rs in levels.items() for r in rs]
+        what = "per factor level"
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(14, 5), gridspec_kw={"width_ratios": [1.3, 1]})
     x = np.arange(len(shown))
     ax.bar(x, [100 * r["success_rate"] for r in shown], color="tab:green", alpha=0.6, label="success (%)")
@@ -214,10 +276,10 @@ def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
     twin.plot(x, [100 * r["dfc_m"]["mean"] for r in shown], "s--", color="tab:orange", label="DFC (cm)")
     twin.set_ylabel("cm")
     twin.legend(loc="upper right", fontsize=7)
-    ax.set_title("per condition" + (" (one factor at a time)" if shown is not rows else ""), fontsize=9)
+    ax.set_title(f"{results['variants'][0]['name']}: {what}", fontsize=9)
     for _name, pts in path_points.items():
         ax2.plot(pts[:, 0], pts[:, 1], "k--", lw=1)
-    for r in runs:
+    for r in runs[:: max(1, len(runs) // 400)]:  # at most ~400 lines: a 3000-loop grid draws in seconds
         ax2.plot(
             r["block_xy"][:, 0],
             r["block_xy"][:, 1],
@@ -234,97 +296,151 @@ def plot(results: dict, runs: list[dict], path_points: dict, out: Path) -> Path:
     return out
 
 
-@_common.clean_errors("robustness")
-def main(argv=None) -> int:
+def build_parser():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="results/robustness")
     p.add_argument("--small", action="store_true", help="planar car, 256 samples, one path, 8 conditions (CPU)")
-    p.add_argument("--controller", default=registry.DEFAULT_CONTROLLER)
     p.add_argument(
-        "--paths", default=None, help="comma list of path specs (default: the planner's 3; --small: left-turn:2)"
+        "--controller", default=None, help=f"default run.controller ({registry.DEFAULT_CONTROLLER} unless --set)"
+    )
+    p.add_argument("--grid", choices=GRIDS, default=None, help="the factors and levels (default full)")
+    p.add_argument("--timing", action="store_true", help="--grid timing: also command delays and late motion capture")
+    p.add_argument("--paths", default=None, help="comma list of path specs and sets (see the docstring)")
+    p.add_argument("--loops", type=int, default=None, help="a balanced sample of this many conditions per path")
+    p.add_argument("--sample-seed", type=int, default=0, help="seed of --loops' sample (>= 0)")
+    p.add_argument(
+        "--pairs",
+        default=None,
+        help="heat-map pairs ROWS:COLUMNS,... (default mu_bumper:offset_cm,cmd_delay_ms:obs_delay_ms)",
     )
     p.add_argument("--conditions", default=None, help="comma list of condition indices to keep (default: all)")
     p.add_argument("--max-time", type=float, default=None, help="s per loop (default 2 L / v + 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of the observation noise (>= 0)")
-    p.add_argument("--timing", action="store_true", help="also command delays and late motion capture")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="NAME=KEY=VALUE[,KEY=VALUE...]",
+        help="a controller variant: --set overrides on top of the run's (repeatable; default one, base)",
+    )
+    p.add_argument("--step-calls", type=int, default=50, help="timed MPC steps per variant (0: none)")
+    p.add_argument("--workers", type=int, default=None, help="scoring processes (default: half the cores, <= 8)")
     p.add_argument("--set", action="append", default=[])
-    args = p.parse_args(argv)
-    if args.seed < 0:
-        raise ValueError(f"--seed {args.seed}: a whole number >= 0")
+    return p
+
+
+@_common.clean_errors("robustness")
+def main(argv=None) -> int:
+    import jax
+
+    args = build_parser().parse_args(argv)
+    if args.seed < 0 or args.sample_seed < 0:
+        raise ValueError(f"--seed {args.seed} and --sample-seed {args.sample_seed}: whole numbers >= 0")
+    if args.grid and args.timing and args.grid != "timing":
+        raise ValueError(f"--timing is --grid timing; it does not combine with --grid {args.grid}")
+    if args.loops is not None and args.loops < 1:
+        raise ValueError(f"--loops {args.loops}: a whole number >= 1")
+    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
+        raise SystemExit(f"--max-time {args.max_time}: a positive number of seconds (leave it out for the default)")
+    grid_name = args.grid or ("timing" if args.timing else "full")
+    variants = grid.parse_variants(args.variant)
     overrides = (["scene.car_model=planar", "mpc.samples=256"] if args.small else []) + args.set
-    settings = config_lib.override(Settings(), overrides)
-    if args.paths:
-        paths = {spec: parse(spec) for spec in args.paths.split(",")}
-    elif args.small:
-        paths = {"left-turn:2": parse("left-turn:2")}
-    else:
-        paths = planned_paths(settings)
-    conds = conditions(settings, args.small, args.timing)
-    grid = factors(args.timing)
+    cpu = jax.default_backend() == "cpu"
+    # Every variant's settings first: a bad override fails before any loop runs.
+    built = [(name, vo, *grid.variant_settings(overrides, args.controller, vo, cpu)) for name, vo in variants]
+    settings = built[0][2]
+    default_paths = "left-turn:2" if args.small else ("thesis" if grid_name == "issue26" else "planned")
+    paths = grid.resolve_paths(args.paths or default_paths, settings)
+    levels = factors(grid_name)
+    pairs = grid.parse_pairs(args.pairs, levels)
+    loops = args.loops
+    if grid_name == "issue26" and loops is None:
+        loops = 12 if args.small else grid.expected_loops(levels, pairs, len(paths))
+    conds = conditions(settings, args.small, grid_name=grid_name, loops=loops, seed=args.sample_seed, pairs=pairs)
     if args.conditions:
         picks = [int(i) for i in args.conditions.split(",")]
         if not all(0 <= i < len(conds) for i in picks):
             raise SystemExit(f"--conditions {args.conditions}: indices must lie in [0, {len(conds) - 1}]")
         conds = [conds[i] for i in picks]
-    if args.max_time is not None and not (math.isfinite(args.max_time) and args.max_time > 0):
-        raise SystemExit(f"--max-time {args.max_time}: a positive number of seconds (leave it out for the default)")
-    v = variations(conds, args.seed, args.timing)
+    v = variations(conds, args.seed, timed(grid_name))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    env = PushEnv(settings.scene, settings.sim)
-    mpc = build_mpc(dataclasses.replace(settings, run=dataclasses.replace(settings.run, controller=args.controller)))
-    loop = ClosedLoop(env, mpc, settings.run.goal_tolerance, settings.run.chunk, mocap=settings.run.mocap)
-    t0 = time.perf_counter()
-    runs, records = [], []
-    # One batched run for every path and condition: one reference and time limit per loop.
+    t_start = time.perf_counter()
     refs = {label: Reference.from_points(pts) for label, pts in paths.items()}
-    limits = {
-        label: args.max_time if args.max_time is not None else default_max_time(ref, settings.mpc.speed)
-        for label, ref in refs.items()
-    }
+    # One reference and time limit per loop, every path and condition in one batch.
     labels = [label for label in paths for _ in conds]
-    logs = loop.run(
-        [refs[label] for label in labels],
-        max_time=[limits[label] for label in labels],
-        variations=Variations.from_rows(v.rows() * len(paths)),
-    )
-    print(
-        f"{len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in {time.perf_counter() - t0:.1f} s "
-        f"({loop.last_batch['devices']} device(s))",
-        flush=True,
-    )
-    for label, c, log in zip(labels, conds * len(paths), logs):
-        m = score(log, paths[label], settings.run.goal_tolerance)
-        runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in grid}, **m})
-        records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
-    nominal_keys = dict(
+    batch = Variations.from_rows(v.rows() * len(paths))
+    nominal = dict(
         NOMINAL, mu_ground=settings.scene.friction_block_ground, mu_bumper=settings.scene.friction_block_bumper
     )
-    departs = lambda r: sum(r[k] != nominal_keys[k] for k in grid)
+    noise = TIMING_NOISE if timed(grid_name) else NOISE
     results = {
         "device": _common.device_info(),
-        "controller": args.controller,
+        "grid": grid_name,
         "overrides": overrides,
         "seed": args.seed,
+        "sample_seed": args.sample_seed,
+        "loops_per_path": len(conds),
         "goal_tolerance": settings.run.goal_tolerance,
         "paths": list(paths),
-        "noise": dict(zip(("xy_m", "yaw_rad"), TIMING_NOISE if args.timing else NOISE)),
-        "mocap_rate_hz": MOCAP_RATE if args.timing else None,
+        "noise": dict(zip(("xy_m", "yaw_rad"), noise)),
+        "mocap_rate_hz": MOCAP_RATE if timed(grid_name) else None,
+        "factors": {k: list(vals) for k, vals in levels.items()},
+        "pairs": pairs,
         "conditions": [c["name"] for c in conds],
-        "one_factor": [
-            n
-            for n in one_factor_names(nominal_keys, grid, TIMING_NOISE if args.timing else NOISE)
-            if n in {r["condition"] for r in runs if departs(r) <= 1}
-        ],
-        "per_condition": summarize(runs, lambda r: r["condition"]),
-        "per_level": ({k: summarize(runs, lambda r, k=k: str(r[k])) for k in grid} if not args.small else {}),
-        "overall": metrics.aggregate(runs),
-        "runs": runs,
-        "wall_s": time.perf_counter() - t0,
+        "sampled": loops is not None,
+        "variants": [],
     }
-    (out / "robustness.md").write_text(markdown(results))
-    _common.write_json(out, "robustness", results)
+    records = []
+    for name, vo, vs, extra in built:
+        limits = {
+            label: args.max_time if args.max_time is not None else default_max_time(ref, vs.mpc.speed)
+            for label, ref in refs.items()
+        }
+        runs, logs, step, timings = grid.run_variant(
+            vs, labels, conds, refs, limits, batch, paths, list(levels), args.step_calls, args.workers
+        )
+        print(
+            f"variant {name}: {len(logs)} loops ({len(paths)} paths x {len(conds)} conditions) in "
+            f"{timings['loop_s']:.1f} s ({timings['devices']} device(s)), scored in {timings['score_s']:.1f} s"
+            + (f", MPC step {step['median']:.2f} ms (median of {step['calls']})" if step else ""),
+            flush=True,
+        )
+        if not records:
+            records = [{"success": r["success"], "block_xy": lg["block"][:, :2]} for r, lg in zip(runs, logs)]
+        results["variants"].append(
+            {
+                "name": name,
+                "controller": vs.run.controller,
+                "overrides": vo,
+                "controller_overrides": extra,
+                "step_ms": step,
+                "timings": timings,
+                "tables": grid.variant_tables(runs, levels, pairs, list(paths)),
+                "per_condition": summarize(runs, lambda r: r["condition"]),
+                "runs": runs,
+            }
+        )
+        # The report so far, after every variant: a run cut short keeps the variants it finished.
+        first = results["variants"][0]
+        departs = lambda r: sum(r[k] != nominal[k] for k in levels)
+        results.update(  # the first variant's, as the report had them before variants
+            controller=first["controller"],
+            one_factor=[
+                n
+                for n in one_factor_names(nominal, levels, noise)
+                if n in {r["condition"] for r in first["runs"] if departs(r) <= 1}
+            ],
+            per_condition=first["per_condition"],
+            per_level={} if args.small else {k: summarize(first["runs"], lambda r, k=k: str(r[k])) for k in levels},
+            overall=metrics.aggregate(first["runs"]),
+            runs=first["runs"],
+            wall_s=time.perf_counter() - t_start,
+        )
+        (out / "robustness.md").write_text(markdown(results))
+        _common.write_json(out, "robustness", results, quiet=True)
     plot(results, records, paths, out / "robustness.png")
+    grid.plot_heatmaps(results["variants"], levels, pairs, list(paths), out)
     print(markdown(results))
     return 0
 

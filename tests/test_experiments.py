@@ -1,5 +1,6 @@
 """The experiments package: every script a module of it (``python -m experiments.NAME``); experiments.thesis
-end to end on a tiny configuration: tables, JSON, plots, goals, determinism."""
+end to end on a tiny configuration: tables, JSON, plots, goals, determinism; the harness of issue 26
+(experiments.grid): the balanced sample, the per-cell tables, the variants, and one tiny run."""
 
 import importlib
 import json
@@ -9,17 +10,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import experiments
-from experiments import _common, thesis, thesis_report
+from experiments import _common, grid, robustness, thesis, thesis_report
+from pushjax import config as config_lib
+from pushjax.settings import Settings
 
 ROOT = Path(__file__).resolve().parents[1]
+HELPERS = ("thesis_report", "grid")  # the tables of experiments.thesis; the harness of experiments.robustness
 SCRIPTS = sorted(
-    m.name
-    for m in pkgutil.iter_modules(experiments.__path__)
-    if not m.name.startswith("_") and m.name != "thesis_report"
-)  # thesis_report: the tables of experiments.thesis, no script
+    m.name for m in pkgutil.iter_modules(experiments.__path__) if not m.name.startswith("_") and m.name not in HELPERS
+)
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -238,3 +241,202 @@ def test_merge_refuses_what_is_not_a_report_of_the_same_setting(tmp_path):
 def test_print_table_of_no_rows_prints_the_header(capsys):
     _common.print_table([], ["contact", "slide_cm"])
     assert capsys.readouterr().out.split("\n")[0].split() == ["contact", "slide_cm"]
+
+
+# ----- the harness of issue 26 (experiments.grid, experiments.robustness --grid issue26) ---------------------
+
+
+def _counts(sample, keys):
+    from collections import Counter
+
+    return Counter(tuple(c[k] for k in keys) for c in sample)
+
+
+def test_balanced_sample_gives_every_level_and_cell_equally_often_and_is_deterministic():
+    levels = robustness.factors("issue26")
+    pairs = grid.HEATMAP_PAIRS
+    assert math.prod(len(v) for v in levels.values()) == 1620 and grid.expected_loops(levels, pairs, 5) == 120
+    for n in (60, 120, 600):  # multiples of 60: exactly equal
+        sample = grid.balanced_sample(levels, n, seed=3, pairs=pairs)
+        assert len(sample) == n and len({tuple(c.values()) for c in sample}) == n  # no condition twice
+        for f, lv in levels.items():
+            assert set(_counts(sample, [f]).values()) == {n // len(lv)}, f
+        for a, b in pairs:
+            cells = _counts(sample, [a, b])
+            assert len(cells) == len(levels[a]) * len(levels[b]) and len(set(cells.values())) == 1
+    odd = grid.balanced_sample(levels, 77, seed=3, pairs=pairs)  # not a multiple: equal to one
+    for keys in [[f] for f in levels] + [list(p) for p in pairs]:
+        counts = _counts(odd, keys).values()
+        assert max(counts) - min(counts) <= 1, keys
+    assert grid.balanced_sample(levels, 77, seed=3, pairs=pairs) == odd
+    assert grid.balanced_sample(levels, 77, seed=4, pairs=pairs) != odd
+    whole = grid.balanced_sample(levels, 1621, seed=0, pairs=pairs)  # past the grid's size: all of it, then one
+    assert len({tuple(c.values()) for c in whole}) == 1620
+    assert grid.factor_groups(list(levels), pairs) == [
+        ("offset_cm", "mu_bumper"),
+        ("mu_ground",),
+        ("mass_scale",),
+        ("cmd_delay_ms", "obs_delay_ms"),
+        ("noise",),
+    ]
+    with pytest.raises(ValueError, match="loops"):
+        grid.balanced_sample(levels, 0)
+    settings = config_lib.override(Settings(), ["scene.car_model=planar"])
+    conds = robustness.conditions(settings, False, grid_name="issue26", loops=60, pairs=pairs)
+    assert all(c["noise"] for c in conds) and {c["offset_cm"] for c in conds} == {-5.0, -2.5, 0.0, 2.5, 5.0}
+    v = robustness.variations(conds, seed=0, timing=True)
+    assert set(v.observation_rate) == {100.0} and max(v.command_delay) == 0.06 and max(v.observation_delay) == 0.03
+    assert v.noise_xy[0] == 0.002 and math.isclose(v.noise_yaw[0], math.radians(1))
+    assert grid.parse_pairs("mass_scale:mu_ground", levels) == [("mass_scale", "mu_ground")]
+    assert grid.parse_pairs(None, robustness.factors("full")) == [("mu_bumper", "offset_cm")]  # no delays there
+    for bad in ("mass_scale", "mass_scale:mass_scale", "mass:offset_cm"):
+        with pytest.raises(ValueError, match="--pairs"):
+            grid.parse_pairs(bad, levels)
+
+
+def _synthetic_runs():
+    """Two paths x 2 frictions x 2 offsets, 3 loops per cell: success fails only at friction 0.3 and
+    offset -5 on path b (1 of 3), PTE = 1 cm + offset/100."""
+    runs = []
+    for path in ("a", "b"):
+        for mu in (0.3, 0.8):
+            for off in (-5.0, 5.0):
+                for k in range(3):
+                    fail = path == "b" and mu == 0.3 and off == -5.0 and k > 0
+                    runs.append(
+                        {
+                            "path": path,
+                            "mu_bumper": mu,
+                            "offset_cm": off,
+                            "success": not fail,
+                            "pte_m": 0.01 + off / 1e4,
+                            "dfc_m": 0.02 + k / 100,
+                            "goal_error_m": 0.01 * (k + 1) + (0.5 if fail else 0.0),
+                        }
+                    )
+    return runs
+
+
+def test_variant_tables_per_cell_level_and_path_on_a_synthetic_results_list(tmp_path):
+    levels = {"mu_bumper": (0.3, 0.8), "offset_cm": (-5.0, 5.0), "noise": (True,)}
+    pairs = [("mu_bumper", "offset_cm")]
+    t = grid.variant_tables(_synthetic_runs(), levels, pairs, ["a", "b"])
+    o = t["overall"]
+    assert (o["runs"], o["successes"]) == (24, 22) and o["success_rate"] == pytest.approx(22 / 24)
+    assert o["pte_m"]["mean"] == pytest.approx(0.01) and o["pte_m"]["median"] == pytest.approx(0.01)
+    assert o["dfc_m"]["median"] == pytest.approx(0.03)
+    goal = o["goal_error_m"]
+    assert goal["max_success"] == pytest.approx(0.03) and goal["median"] == pytest.approx(0.02)
+    assert [(r["path"], r["successes"], r["runs"]) for r in t["per_path"]] == [("a", 12, 12), ("b", 10, 12)]
+    assert set(t["per_level"]) == {"mu_bumper", "offset_cm"}  # one level of noise: no table of it
+    assert [(r["offset_cm"], r["successes"]) for r in t["per_level"]["offset_cm"]] == [(-5.0, 10), (5.0, 12)]
+    cells = t["cells"]["mu_bumper:offset_cm"]
+    assert len(cells) == 2 * 4 + 4 and [c["path"] for c in cells[-4:]] == ["all"] * 4
+    assert [(c["path"], c["mu_bumper"], c["offset_cm"]) for c in cells[:4]] == [
+        ("a", 0.3, -5.0),
+        ("a", 0.3, 5.0),
+        ("a", 0.8, -5.0),
+        ("a", 0.8, 5.0),
+    ]
+    pooled = {(c["mu_bumper"], c["offset_cm"]): c for c in cells if c["path"] == "all"}
+    assert pooled[(0.3, -5.0)]["successes"] == 4 and pooled[(0.3, -5.0)]["runs"] == 6
+    w = t["worst_cell"]
+    assert (w["pair"], w["path"], w["mu_bumper"], w["offset_cm"]) == ("mu_bumper:offset_cm", "b", 0.3, -5.0)
+    assert w["successes"] == 1
+    variant = {"name": "base", "controller": "stable", "overrides": [], "step_ms": {"median": 1.5}, "tables": t}
+    md = grid.markdown([variant, {**variant, "name": "k32", "step_ms": None}], pairs)
+    assert "| base | stable | `-` | 1.50 | 92% (22/24) |" in md and "| k32 | stable | `-` | - |" in md
+    cell = "**33% (1/3)**; 0.95 / 3.00 / 52.00"  # below 80%: bold; PTE / DFC / median goal error, cm
+    assert f"| b | 0.3 | -5 | {cell} | {cell} |" in md
+    assert "* base: b, mu_bumper=0.3, offset_cm=-5: **33% (1/3)**" in md
+    panel = grid.heatmap_panel(cells, "mu_bumper", "offset_cm", levels, "b")
+    np.testing.assert_allclose(panel["values"], [[1 / 3, 1.0], [1.0, 1.0]])
+    assert panel["row_labels"] == ["0.3", "0.8"] and panel["col_labels"] == ["-5", "5"]
+    files = grid.plot_heatmaps([variant], levels, pairs, ["a", "b"], tmp_path)
+    assert [f.name for f in files] == ["heatmap.png", "heatmap_paths.png"]
+    assert all(f.stat().st_size > 5000 for f in files)
+
+
+def test_variants_parse_and_pass_their_overrides_through():
+    assert grid.parse_variant("base=") == ("base", [])
+    assert grid.parse_variant("robust=mpc.robust.samples=8") == ("robust", ["mpc.robust.samples=8"])
+    assert grid.parse_variant("k32=mpc.samples=32, mpc.horizon=10") == ("k32", ["mpc.samples=32", "mpc.horizon=10"])
+    # A comma inside a value (a list) stays in it; a new override starts only at KEY=.
+    assert grid.parse_variant("slip=model.stable.slip=[0.05,-0.2,3.6],mpc.samples=32") == (
+        "slip",
+        ["model.stable.slip=[0.05,-0.2,3.6]", "mpc.samples=32"],
+    )
+    assert grid.parse_variants([]) == [("base", [])]
+    for bad in ("nameonly", "=mpc.samples=3", "a b=mpc.samples=3", "x=mpc.samples"):
+        with pytest.raises(ValueError, match="--variant"):
+            grid.parse_variant(bad)
+    with pytest.raises(ValueError, match="twice"):
+        grid.parse_variants(["a=", "a=mpc.samples=32"])
+    base = ["scene.car_model=planar", "mpc.samples=64"]
+    s64, _ = grid.variant_settings(base, None, [], cpu=True)
+    s32, extra = grid.variant_settings(base, None, ["mpc.samples=32"], cpu=True)
+    assert (s64.mpc.samples, s32.mpc.samples, extra) == (64, 32, [])
+    assert s32.scene.car_model == "planar" and s32.run.controller == "stable"
+    lstm, extra = grid.variant_settings(base, "stable", ["run.controller=lstm", "run.model_dir=somewhere"], cpu=True)
+    assert (lstm.run.controller, lstm.run.model_dir) == ("lstm", "somewhere")
+    assert extra == ["mpc.stream_history=true"] and lstm.mpc.stream_history  # thesis.py's, where none is named
+    with pytest.raises(ValueError, match="nonsense"):
+        grid.variant_settings(base, None, ["mpc.nonsense=1"], cpu=True)
+    assert robustness.main(["--variant", "a=mpc.nonsense=1", "--out", "/nonexistent/never"]) == 2  # before any loop
+
+
+def test_path_lists_expand_sets_and_name_the_planner_references():
+    settings = config_lib.override(Settings(), ["scene.car_model=planar"])
+    assert list(grid.resolve_paths("semicircle:4, s-turn:1.5,semicircle:4", settings)) == ["semicircle:4", "s-turn:1.5"]
+    thesis_set = grid.PATH_SETS["thesis"]  # one reference per thesis experiment, then issue 26's two
+    assert thesis_set[0] == "semicircle:3" and thesis_set[-2:] == ("semicircle:4", "s-turn:1.5")
+    assert {p.split(":")[1] for p in thesis_set[1:3]} <= {n.replace(" ", "-") for n in thesis.PLANNED_GOALS}
+    assert set(thesis_set) < set(grid.PATH_SETS["thesis-all"])
+    with pytest.raises(ValueError, match="known: planner:straight, planner:s-turn, planner:left-turn"):
+        grid.resolve_paths("planner:nowhere", settings)
+    with pytest.raises(ValueError, match="no path"):
+        grid.resolve_paths(" , ", settings)
+
+
+@pytest.mark.slow
+def test_issue26_grid_runs_two_variants_on_the_same_loops_and_writes_the_report(tmp_path):
+    args = ["--grid", "issue26", "--paths", "straight:1,left-turn:2", "--loops", "2", "--max-time", "0.5"]
+    args += ["--set", "scene.car_model=planar", "--set", "mpc.samples=64", "--set", "run.chunk=25"]
+    args += ["--variant", "base=", "--variant", "k32=mpc.samples=32", "--step-calls", "3", "--out", str(tmp_path)]
+    assert robustness.main(args) == 0
+    res = json.loads((tmp_path / "robustness.json").read_text())
+    assert res["grid"] == "issue26" and res["paths"] == ["straight:1", "left-turn:2"] and res["loops_per_path"] == 2
+    assert [v["name"] for v in res["variants"]] == ["base", "k32"]
+    assert res["variants"][1]["overrides"] == ["mpc.samples=32"]
+    a, b = (v["runs"] for v in res["variants"])
+    keys = ("path", "condition", "offset_cm", "mu_bumper", "mu_ground", "mass_scale", "cmd_delay_ms", "obs_delay_ms")
+    assert len(a) == 4 and [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]  # the same loops
+    for v in res["variants"]:
+        assert v["step_ms"]["median"] > 0 and v["step_ms"]["calls"] == 3
+        assert v["tables"]["overall"]["runs"] == 4 and v["tables"]["worst_cell"] is not None
+        assert set(v["tables"]["cells"]) == {"mu_bumper:offset_cm", "cmd_delay_ms:obs_delay_ms"}
+    md = (tmp_path / "robustness.md").read_text()
+    assert "## Variants" in md and "| k32 | stable | `mpc.samples=32` |" in md and "## Worst cell per variant" in md
+    for png in ("heatmap.png", "heatmap_paths.png", "robustness.png"):
+        assert (tmp_path / png).stat().st_size > 5000, png
+
+
+def test_scoring_in_worker_processes_gives_the_scores_of_one_process(monkeypatch):
+    """Two spawned workers (each imports JAX: a few seconds) score as this process does."""
+    from experiments.bench_scoring import pushed_log
+    from pushjax.closed_loop import score
+    from pushjax.paths import parse
+
+    rng, path = np.random.default_rng(0), parse("s-turn:1.5")
+    logs = []
+    for k in range(4):
+        xy, slide = pushed_log(path, rng)
+        n = len(xy)
+        block = np.column_stack([xy, np.zeros(n)])
+        logs.append(
+            {"block": block, "slide": slide, "lost": k % 2, "steps": n, "lost_reason": "none", "success": True}
+            | {"stopped": np.zeros(n, bool)}
+        )
+    monkeypatch.setattr(grid, "PARALLEL_FROM", 1)
+    serial = grid.score_all(logs, [path] * 4, 0.03, workers=1)
+    assert grid.score_all(logs, [path] * 4, 0.03, workers=2) == serial == [score(lg, path) for lg in logs]
