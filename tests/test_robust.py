@@ -284,3 +284,26 @@ def test_the_slip_law_fitted_on_randomized_data_recovers_its_friction_dependence
     c = [b + gg * (1 / 0.35 - 1 / ref[1]) for b, gg in zip(model.config.slip, model.config.slip_ground)]
     s = np.asarray(steer)
     np.testing.assert_allclose(rate, -(c[0] * s + c[1] * s * np.abs(s) + c[2] * s**3), rtol=1e-5, atol=1e-7)
+
+
+def test_a_slow_creep_in_two_millimetres_of_pose_noise_reveals_the_bumper_friction():
+    """The slip law scaled by mu_b0 / mu_b (creep grows as the bumper friction falls): steering inside
+    the friction cone (no friction slide), a creep of about 0.1 mm per period under 2 mm of pose
+    noise; the per-pair Kalman filters find the friction over a few metres of pushing."""
+    slip = (0.0526, -0.1997, 3.601)
+    config = StableConfig(slip=slip, slip_bumper=tuple(0.5 * c for c in slip))  # c(mu_b) = slip * 0.5 / mu_b
+    model = StableModel(dt=0.02, config=config)
+    cfg = AdaptConfig(enabled=True, slide_noise=0.002, slide_process=0.0002, forgetting=1.0)
+    update = jax.jit(lambda est, rel, car: adaptation.update(cfg, est, rel, car, 0.02, model))
+    for mu in (0.3, 1.0):
+        rng, est = np.random.default_rng(11), adaptation.start(cfg)
+        y, car = 0.0, np.zeros(3)
+        for t in range(600):  # 6 m
+            command = np.array([0.5, 0.15 * math.sin(0.02 * t)])
+            rel = np.array([0.27, y + rng.normal(0, 0.002), 0.0])
+            est = adaptation.sent(update(est, rel, car), command)
+            rate = float(model.slide_rate(command[1], jnp.array([0.27, y, 0.0]), mu, None))
+            y += rate * command[0] * 0.02 + rng.normal(0, 0.0001)
+        assert float(adaptation.value(cfg, adaptation.log_posterior(est, "friction_block_bumper"))) == pytest.approx(
+            mu, abs=0.05
+        )

@@ -17,10 +17,12 @@ and, with ``mpc.robust`` on, draws its worlds from the posterior.
   friction can stop it): the block's travel in a period against its travel in the period before
   minus the deceleration ``mu g``.
 
-Both likelihoods are Gaussian in the observed length (``slide_noise``, ``travel_noise`` m), so a
-transition without information (the same slide predicted by every friction, no free slide) adds
-nothing. The posterior is joint, on a ``(G, G)`` grid (block-bumper x block-ground), a few kB per
-loop, so a batch of loops estimates in the same jitted step.
+On the bumper, each pair of frictions runs its own scalar Kalman filter of the block's offset (pose
+noise ``slide_noise``, unexplained slide ``slide_process`` per period) and is scored by its
+innovations, so a slow creep shows over a long stretch; the free slide is Gaussian in the observed
+travel (``travel_noise``). A transition without information (the same slide predicted by every
+friction, no free slide) adds nothing. The posterior is joint, on a ``(G, G)`` grid (block-bumper
+x block-ground), a few kB per loop, so a batch of loops estimates in the same jitted step.
 """
 
 from __future__ import annotations
@@ -55,7 +57,14 @@ class AdaptConfig(Validated):
         0.995, lo=0.0, hi=1.0, lo_open=True, doc="per call, of the log-likelihood so far (1: never forget)"
     )
     slide_noise: float = param(
-        0.002, lo=0.0, lo_open=True, hi=1.0, doc="m, std of an observed slide along the bumper in one period"
+        0.002, lo=0.0, lo_open=True, hi=1.0, doc="m, std of the observed offset along the bumper (the pose's noise)"
+    )
+    slide_process: float = param(
+        0.0003,
+        lo=0.0,
+        lo_open=True,
+        hi=1.0,
+        doc="m, std per period of the slide along the bumper that no friction explains (the model's error)",
     )
     travel_noise: float = param(
         0.003, lo=0.0, lo_open=True, hi=1.0, doc="m, std of the block's observed free travel in one period"
@@ -84,6 +93,8 @@ class FrictionEstimate(struct.PyTreeNode):
     """The estimator's state in :class:`pushjax.mpc.MPCState` (``estimate``)."""
 
     log_joint: jnp.ndarray  # (G, G) log-posterior of (block-bumper, block-ground) friction, up to a constant
+    offset: jnp.ndarray  # (G, G) m the block's offset along the bumper, filtered under each pair of frictions
+    offset_var: jnp.ndarray  # () m^2 its variance (the same for every pair)
     rel: jnp.ndarray  # (3,) the previous call's observed block pose in the car frame
     block: jnp.ndarray  # (3,) the previous call's block pose in the world
     travel: jnp.ndarray  # () m the block moved in the world in the period before that call
@@ -98,6 +109,8 @@ def start(config: AdaptConfig) -> FrictionEstimate:
     g = config.grid_points
     return FrictionEstimate(
         log_joint=jnp.zeros((g, g), jnp.float32),
+        offset=jnp.zeros((g, g), jnp.float32),
+        offset_var=jnp.full((), config.slide_noise**2, jnp.float32),
         rel=jnp.zeros(3, jnp.float32),
         block=jnp.zeros(3, jnp.float32),
         travel=jnp.zeros((), jnp.float32),
@@ -128,8 +141,18 @@ def update(config: AdaptConfig, est: FrictionEstimate, rel, car, dt: float, mode
     gap, gap_before = rel[0] - contact_x, est.rel[0] - contact_x
     # Bumper: the observed slide against each friction's (the car moved by the command).
     on_bumper = ok & (jnp.abs(drift) < CONTACT_DRIFT) & (gap < FREE_GAP) & (speed > config.min_speed)
-    predicted = model.slide_rate(steer, est.rel, grid[:, None], grid[None, :]) * speed * dt  # (G, G)
-    bumper = jnp.where(on_bumper, _gauss(rel[1] - est.rel[1], predicted, config.slide_noise), 0.0)
+    # One scalar Kalman filter of the offset per pair of frictions: the observed offset's noise does
+    # not add up over periods, so the slide a friction predicts is judged over the whole stretch on
+    # the bumper, not period by period (which would drown a creep of 0.1 mm per period in 2 mm of noise).
+    predicted = est.offset + model.slide_rate(steer, est.rel, grid[:, None], grid[None, :]) * speed * dt  # (G, G)
+    var = est.offset_var + config.slide_process**2
+    innovation_var = var + config.slide_noise**2
+    bumper = jnp.where(on_bumper, -0.5 * (rel[1] - predicted) ** 2 / innovation_var, 0.0)
+    gain = var / innovation_var
+    offset = jnp.where(
+        on_bumper, predicted + gain * (rel[1] - predicted), jnp.where(jnp.isfinite(rel[1]), rel[1], est.offset)
+    )
+    offset_var = jnp.where(on_bumper, var * (1.0 - gain), config.slide_noise**2)
     # Ground: a free slide's travel shrinks by mu g dt^2 per period (down to rest).
     travel = jnp.linalg.norm(block[:2] - est.block[:2])
     free = ok & (gap > FREE_GAP) & (gap_before > FREE_GAP) & (est.travel > MOVING)
@@ -138,6 +161,8 @@ def update(config: AdaptConfig, est: FrictionEstimate, rel, car, dt: float, mode
     log_p = config.forgetting * est.log_joint + bumper + ground
     return est.replace(
         log_joint=log_p - jnp.max(log_p),
+        offset=offset.astype(jnp.float32),
+        offset_var=offset_var.astype(jnp.float32),
         rel=jnp.where(jnp.isfinite(rel), rel, est.rel),
         block=jnp.where(jnp.isfinite(block), block, est.block),
         travel=jnp.where(ok, travel, 0.0),
