@@ -2,11 +2,13 @@
 
 Each control period: build the model's :class:`~pushjax.models.base.History` from ring buffers,
 call the MPC (one jitted step), apply the command in the simulator for ``sim.control_dt`` s, record.
-A loop ends at the goal (block within ``goal_tolerance`` of the path's end), when the simulator
-reports lost contact, when the block has passed the goal without reaching it (``lost_reason``
-``OVERSHOT``), or at the time limit. Loops run in jitted chunks of ``chunk`` periods. The MPC runs
-every period, or, when ``mpc.control_dt`` is a multiple N of ``sim.control_dt``, every N periods with
-its command held in between (:func:`command_hold`).
+A loop ends at the goal (block within ``goal_tolerance`` of the path's end; with ``mpc.landing``
+only once car and block have stopped there, slower than ``mpc.landing.stop_speed``), when the
+simulator reports lost contact, when the block has passed the goal without reaching it
+(``lost_reason`` ``OVERSHOT``), with landing when the car has stopped at the path's end with the
+block outside the tolerance (``STOPPED_OFF_GOAL``), or at the time limit. Loops run in jitted
+chunks of ``chunk`` periods. The MPC runs every period, or, when ``mpc.control_dt`` is a multiple N
+of ``sim.control_dt``, every N periods with its command held in between (:func:`command_hold`).
 
 A batch of loops is one ``vmap`` of the same program. Per loop it may vary (see :class:`Variations`)
 the start (lateral offset, heading), the block's physics (block-floor and block-bumper friction,
@@ -46,6 +48,7 @@ from pushjax.sim.physics import ACTUATION, PHYSICS, PhysicsBatch
 CONTROLLERS = registry.CONTROLLERS  # run.controller's choices
 OVERSHOT = "block passed the goal"  # the log's lost_reason of a loop that missed the goal and went on
 TIME_LIMIT = "time limit"  # lost_reason of a loop that kept the block but ran out of time short of the goal
+STOPPED_OFF_GOAL = "stopped off the goal"  # lost_reason of a landing loop that came to rest outside the tolerance
 UNFINISHED = "stopped before its end"  # lost_reason of a loop that ``stop`` ended while it was still going
 
 
@@ -223,6 +226,7 @@ class LoopState(struct.PyTreeNode):
     done: jax.Array  # ()
     success: jax.Array  # ()
     overshot: jax.Array  # () ended because the block passed the goal without reaching it
+    stalled: jax.Array  # () landing: ended at rest at the path's end, the block outside the tolerance
     steps: jax.Array  # () control periods taken
     limit: jax.Array  # () control periods allowed (the loop's time limit)
     noise_key: jax.Array  # (2,) PRNG key of the observation noise
@@ -301,6 +305,7 @@ class ClosedLoop:
         if not self.mocap.ideal:
             self.mocap_params(None)  # a delay of no whole number of physics steps fails here
         self.tol, self.chunk = goal_tolerance, chunk
+        self.landing = mpc.config.landing if mpc.config.landing.enabled else None  # stop at the goal
         self.hold = command_hold(mpc.config.control_dt, env.sim.control_dt)
         if chunk % self.hold:
             raise ValueError(
@@ -362,6 +367,7 @@ class ClosedLoop:
             done=jnp.zeros((), bool),
             success=jnp.zeros((), bool),
             overshot=jnp.zeros((), bool),
+            stalled=jnp.zeros((), bool),
             steps=jnp.zeros((), jnp.int32),
             limit=jnp.asarray(limit, jnp.int32),
             noise_key=noise_key,
@@ -416,6 +422,11 @@ class ClosedLoop:
         at_goal = (jnp.linalg.norm(env_state.obs.block[:2] - reference.goal[:2]) <= self.tol) & reference.near_end(
             mpc_state.progress, self.tol
         )  # not where the path passes its own end
+        stalled = jnp.zeros((), bool)
+        if self.landing is not None:  # the push is over once the car has stopped
+            at_rest = _moved(s.env.obs, env_state.obs) <= self.landing.stop_speed * self.env.sim.control_dt
+            stalled = at_rest & ~at_goal & (mpc_state.progress >= reference.length - self.tol)
+            at_goal = at_goal & at_rest
         lost = env_state.lost != 0
         overshot = _passed_goal(reference, mpc_state.progress, env_state.obs.block[:2], self.tol) & ~at_goal
         new = LoopState(
@@ -424,9 +435,10 @@ class ClosedLoop:
             rel=rel,
             ctl=ctl,
             length=jnp.minimum(s.length + 1, self.n_hist),
-            done=at_goal | lost | overshot | (s.steps + 1 >= s.limit),
+            done=at_goal | lost | overshot | stalled | (s.steps + 1 >= s.limit),
             success=at_goal & ~lost,
             overshot=overshot & ~lost,
+            stalled=stalled & ~lost & ~overshot,
             steps=s.steps + 1,
             limit=s.limit,
             noise_key=s.noise_key,
@@ -749,6 +761,12 @@ def _passed_goal(reference: Reference, progress, block_xy, tolerance: float):
     return (progress >= reference.s[-2]) & (beyond > tolerance)
 
 
+def _moved(before, after):
+    """The larger distance (m) that the car's and the block's centres moved between two observations."""
+    car = jnp.linalg.norm(after.car[:2] - before.car[:2])
+    return jnp.maximum(car, jnp.linalg.norm(after.block[:2] - before.block[:2]))
+
+
 def _time_major(out):
     state, rec = out
     return state, jax.tree_util.tree_map(lambda x: jnp.swapaxes(x, 0, 1), rec)
@@ -764,6 +782,7 @@ def _split_logs(rec: Record, final: LoopState, count: int | None) -> list[dict]:
         end = int(np.argmax(done)) + 1 if done.any() else len(done)
         lost = int(final.env.lost[i] if batched else final.env.lost)
         overshot = bool(final.overshot[i] if batched else final.overshot)
+        stalled = bool(final.stalled[i] if batched else final.stalled)
         success = bool(final.success[i] if batched else final.success)
         logs.append(
             {
@@ -777,7 +796,7 @@ def _split_logs(rec: Record, final: LoopState, count: int | None) -> list[dict]:
                 "stopped": pick(rec.stopped)[:end],
                 "success": success,
                 "lost": lost,
-                "lost_reason": _end_reason(success, lost, overshot, bool(done.any())),
+                "lost_reason": _end_reason(success, lost, overshot, bool(done.any()), stalled),
                 "steps": end,
                 "finished": bool(done.any()),
                 "final_state": jax.tree_util.tree_map(lambda x, i=i: x[i], final.env) if batched else final.env,
@@ -786,13 +805,16 @@ def _split_logs(rec: Record, final: LoopState, count: int | None) -> list[dict]:
     return logs
 
 
-def _end_reason(success: bool, lost: int, overshot: bool, finished: bool) -> str:
+def _end_reason(success: bool, lost: int, overshot: bool, finished: bool, stalled: bool = False) -> str:
     """Why a loop ended: "none" at the goal, else the simulator's lost reason, :data:`OVERSHOT`,
-    :data:`TIME_LIMIT` (block kept but the goal not reached in time) or :data:`UNFINISHED`."""
+    :data:`STOPPED_OFF_GOAL` (landing: at rest at the end, outside the tolerance), :data:`TIME_LIMIT`
+    (block kept but the goal not reached in time) or :data:`UNFINISHED`."""
     if lost or success:
         return LOST_REASONS[lost]  # "none" at the goal
     if overshot:
         return OVERSHOT
+    if stalled:
+        return STOPPED_OFF_GOAL
     return TIME_LIMIT if finished else UNFINISHED
 
 

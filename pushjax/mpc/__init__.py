@@ -28,13 +28,16 @@ The package, in the order a step uses it:
   reference (``reference_mode="lookahead"``, the thesis), or one waypoint per horizon step, where
   the block would be at the nominal speed (``"timed"``, default: it tracks a semicircle of 3 m with
   a third of the thesis' error in the kinematic model).
+* :mod:`~pushjax.mpc.landing`: with ``landing.enabled``, the stopping profile along the reference
+  (cruise at ``speed``, brake at ``landing.deceleration``, stop at the goal): the timed waypoints
+  follow it and it caps each horizon step's planned speed.
 * :mod:`~pushjax.mpc.controller`: :class:`MPC`, :func:`init` and :func:`step`; input checks in
   :mod:`~pushjax.mpc.checks`, the host-to-device path of observations in :mod:`~pushjax.mpc.observation`.
 """
 
 from pushjax.mpc import cost, evaluators, schemes
 from pushjax.mpc.checks import check_history, check_model_params, check_not_consumed, check_reference
-from pushjax.mpc.config import CostConfig, MPCConfig
+from pushjax.mpc.config import CostConfig, LandingConfig, MPCConfig
 from pushjax.mpc.controller import MPC, MPCInfo, MPCState, init, steer_bounds, step
 from pushjax.mpc.cost import CostTerms, ObstacleMap
 from pushjax.mpc.observation import pack_history, pinned_host_shardings, unpack_history
@@ -44,6 +47,7 @@ __all__ = [
     "CEMConfig",
     "CostConfig",
     "CostTerms",
+    "LandingConfig",
     "LatticeConfig",
     "MPC",
     "MPCConfig",

@@ -28,7 +28,7 @@ class CostConfig(Validated):
     extend_reference: bool = param(
         True,
         doc="waypoints past the path's end continue along the goal's "
-        "heading (False: they stop at the goal, as in the thesis)",
+        "heading (False: they stop at the goal, as in the thesis; mpc.landing stops them there too)",
     )
     q_x: float = param(1.0, lo=0.0, doc="weight of |x error| (m) of the block against its reference")
     q_y: float = param(1.0, lo=0.0, doc="weight of |y error| (m)")
@@ -37,6 +37,37 @@ class CostConfig(Validated):
     w_terminal: float = param(0.0, lo=0.0, doc="extra weight on the last step's tracking error")
     w_smooth: float = param(0.0, lo=0.0, doc="weight of |steer change| between horizon steps")
     w_obstacle: float = param(10.0, lo=0.0, doc="cost per horizon step with block or car centre in an occupied cell")
+
+
+@dataclasses.dataclass(frozen=True)
+class LandingConfig(Validated):
+    """Slowing down to stop with the block on the goal (:mod:`pushjax.mpc.landing`): the block's
+    speed along the reference follows ``min(speed, sqrt(2 a (L - s)))``, the timed waypoints stop at
+    the goal and every planned speed is capped by the profile."""
+
+    enabled: bool = param(
+        False,
+        doc="slow down and stop at the path's end: waypoints follow the stopping profile (not past the "
+        "goal) and planned speeds are capped by it; a closed loop then reaches the goal only once stopped "
+        "there (False: the nominal speed to the end and past it)",
+    )
+    deceleration: float = param(
+        1.0,
+        lo=0.0,
+        hi=20.0,
+        lo_open=True,
+        doc="m/s^2, a: the most braking the plan asks for. Keep it below the block's friction on the floor "
+        "(mu_g * g, 2.9 m/s^2 at mu_g = 0.3), or the block slides on ahead of the braking car; braking "
+        "from speed takes speed^2 / (2 a) m (0.125 m from 0.5 m/s at 1 m/s^2)",
+    )
+    stop_speed: float = param(
+        0.02,
+        lo=0.0,
+        hi=1.0,
+        lo_open=True,
+        doc="m/s: a closed loop with landing ends at the goal once car and block move slower than this "
+        "(over a control period) with the block within run.goal_tolerance of the goal",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -124,6 +155,7 @@ class MPCCommon(Validated):
     )
 
     cost: CostConfig = param(CostConfig())
+    landing: LandingConfig = param(LandingConfig())
 
     # Fields of the flat config before its sections: an old name gets an error naming the new one.
     _moved = {
@@ -162,6 +194,11 @@ class MPCCommon(Validated):
         if not self.speed_min <= self.speed <= self.speed_max:
             raise ConfigError(
                 f"speed={self.speed} must lie in [speed_min, speed_max] = [{self.speed_min}, {self.speed_max}]"
+            )
+        if self.landing.enabled and self.speed_min > 0:
+            raise ConfigError(
+                f"landing.enabled stops the car at the goal, below speed_min={self.speed_min} m/s: "
+                "set speed_min <= 0 or landing.enabled=false"
             )
         schemes.get(self.scheme).check(self)
 

@@ -5,10 +5,12 @@
     command, state, info = mpc.step(state, history, reference)   # one jitted call, never recompiles
 
 Each step: the block's progress along the reference, the reference pose of each horizon step
-(:meth:`MPC.waypoints`), the model's history encoded once (``model.init``, or advanced by one row
-when streaming), then the scheme (:mod:`pushjax.mpc.schemes`) chooses a plan from candidates that
-the evaluator (:mod:`pushjax.mpc.evaluators`) rolls out and scores. The first control of the
-clipped plan is the command; the plan, shifted by ``control_dt``, is the next warm start. With no
+(:meth:`MPC.waypoints`) and, with ``landing``, each step's speed cap (:meth:`MPC.speed_cap`, which
+caps the warm start, the candidates a scheme builds and the plan sent), the model's history
+encoded once (``model.init``, or advanced by one row when streaming), then the scheme
+(:mod:`pushjax.mpc.schemes`) chooses a plan from candidates that the evaluator
+(:mod:`pushjax.mpc.evaluators`) rolls out and scores. The first control of the clipped plan is the
+command; the plan, shifted by ``control_dt``, is the next warm start. With no
 finite rollout the command is a stop (``info.stopped``).
 """
 
@@ -27,7 +29,7 @@ from pushjax import car as car_lib
 from pushjax import mechanics, se2
 from pushjax.config import ConfigError, whole_ratio
 from pushjax.models.base import History, PushModel
-from pushjax.mpc import evaluators, schemes
+from pushjax.mpc import evaluators, landing, schemes
 from pushjax.mpc.checks import check_history, check_model_params, check_not_consumed, check_reference
 from pushjax.mpc.config import MPCConfig
 from pushjax.mpc.cost import CostTerms, ObstacleMap, trajectory_cost
@@ -212,13 +214,35 @@ class MPC:
         return trajectory_cost(self.cost_terms, block, rel, controls, ref)
 
     def waypoints(self, reference: Reference, progress):
-        """(H, 3) reference poses for the horizon steps."""
+        """(H, 3) reference poses for the horizon steps. With ``landing`` they stop at the goal:
+        the timed ones follow the stopping profile (:func:`pushjax.mpc.landing.arc_lengths`)."""
         c, cost = self.config, self.config.cost
+        extend = cost.extend_reference and not c.landing.enabled
         if cost.reference_mode == "lookahead":
-            return jnp.tile(reference.at(progress + cost.lookahead, extend=cost.extend_reference), (c.horizon, 1))
+            return jnp.tile(reference.at(progress + cost.lookahead, extend=extend), (c.horizon, 1))
         # One waypoint per step, where the block should be at the nominal speed (beyond the thesis).
         t = jnp.arange(1, c.horizon + 1) * c.step_dt
-        return reference.at(progress + c.speed * t, extend=cost.extend_reference)
+        if c.landing.enabled:
+            return reference.at(landing.arc_lengths(progress, reference.length, c.speed, c.landing.deceleration, t))
+        return reference.at(progress + c.speed * t, extend=extend)
+
+    def speed_cap(self, reference: Reference, progress):
+        """(H,) the most speed (m/s) each horizon step may plan with ``landing`` (the stopping
+        profile's mean speed over the step, :func:`pushjax.mpc.landing.speed_caps`); None without."""
+        c = self.config
+        if not c.landing.enabled:
+            return None
+        return landing.speed_caps(progress, reference.length, c.speed, c.landing.deceleration, c.step_dt, c.horizon)
+
+    def warm_start(self, nominal, cap):
+        """The warm start ``nominal (H, 2)`` under the speed ``cap (H,)`` (None: as it is): each
+        step's speed at most the cap; a scheme of :attr:`~pushjax.mpc.schemes.Scheme.fixed_speed`
+        drives at the cap itself, so its speed follows the block's progress up as well as down."""
+        if cap is None:
+            return nominal
+        if self.scheme.fixed_speed:
+            return nominal.at[:, 0].set(cap)
+        return self.scheme.cap_speeds(nominal, cap)
 
     def shift(self, plan):
         """The plan advanced by ``control_dt`` (linear interpolation, last value held). The sample
@@ -250,16 +274,18 @@ class MPC:
             jnp.isfinite(s_near), jnp.maximum(state.progress, s_near), state.progress
         )  # NaN pose: stay
         ref = self.waypoints(reference, progress)
+        cap = self.speed_cap(reference, progress)
         if self.streaming and state.model_carry is not None:
             carry = self.model.advance(params, state.model_carry, history)
         else:
             carry = self.model.init(params, history)
         key, sub = jax.random.split(state.key)
-        evaluator = self.evaluator(self, params, carry, car_pose, ref)
-        plan, costs, best, pick, scheme_state = self.scheme.update(evaluator, state.nominal, sub, state.scheme_state)
+        evaluator = self.evaluator(self, params, carry, car_pose, ref, speed_cap=cap)
+        nominal = self.warm_start(state.nominal, cap)
+        plan, costs, best, pick, scheme_state = self.scheme.update(evaluator, nominal, sub, state.scheme_state)
         num_valid = jnp.sum(jnp.isfinite(costs))
         stopped = num_valid == 0
-        plan = jnp.where(stopped, jnp.zeros_like(plan), self.scheme.clip(plan))
+        plan = jnp.where(stopped, jnp.zeros_like(plan), self.scheme.cap_speeds(self.scheme.clip(plan), cap))
         command = plan[0]
         nominal = jnp.where(stopped, jnp.tile(jnp.array([c.speed, 0.0]), (c.horizon, 1)), self.shift(plan))
         car_best, block_best = pick(best)

@@ -37,12 +37,15 @@ def rollouts(model, params, carry, car_pose, controls, repeat: int):
 class Evaluator:
     """Rolls out and scores one step's candidates. ``mpc``: the :class:`~pushjax.mpc.MPC`;
     ``params``, ``carry``: the model's params and encoded history; ``car_pose (3,)`` m, m, rad;
-    ``ref (H, 3)``: the reference pose of each horizon step."""
+    ``ref (H, 3)``: the reference pose of each horizon step; ``speed_cap (H,)`` m/s: the most speed
+    each horizon step may plan (``mpc.landing``'s profile; None without landing), which schemes that
+    build their own candidates apply to them (:meth:`~pushjax.mpc.schemes.Scheme.cap_speeds`)."""
 
     name: ClassVar[str]
 
-    def __init__(self, mpc, params, carry, car_pose, ref):
+    def __init__(self, mpc, params, carry, car_pose, ref, speed_cap=None):
         self.mpc, self.params, self.carry, self.car_pose, self.ref = mpc, params, carry, car_pose, ref
+        self.speed_cap = speed_cap
         self.terms = mpc.cost_terms
 
     @classmethod

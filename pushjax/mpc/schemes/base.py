@@ -70,6 +70,20 @@ class Scheme:
         the scheme's ``state`` (from :meth:`init`, then from the last step's :class:`Plan`)."""
         raise NotImplementedError
 
+    @property
+    def fixed_speed(self) -> bool:
+        """Whether this scheme never changes the warm start's speeds itself (no speed noise): with
+        ``mpc.landing`` its warm start then drives at the landing profile's speeds, which follow the
+        block's progress (rather than at the last plan's, which would only ever slow down)."""
+        return False
+
+    @staticmethod
+    def cap_speeds(u: jax.Array, cap: jax.Array | None) -> jax.Array:
+        """Controls ``u (..., H, 2)`` with each step's speed at most ``cap (H,)`` m/s (``mpc.landing``'s
+        profile, :attr:`pushjax.mpc.evaluators.Evaluator.speed_cap`); ``u`` itself where ``cap`` is None.
+        A scheme that builds its own candidates applies it to them."""
+        return u if cap is None else u.at[..., 0].set(jnp.minimum(u[..., 0], cap))
+
     def clip(self, u: jax.Array) -> jax.Array:
         """Controls ``u (..., 2)`` clipped to the speed range and the steering bounds."""
         c = self.config

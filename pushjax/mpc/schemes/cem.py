@@ -38,12 +38,18 @@ class CEM(Scheme):
         if config.cem.elites > config.samples:
             raise ConfigError(f"cem.elites={config.cem.elites} exceeds samples={config.samples}")
 
+    @property
+    def fixed_speed(self) -> bool:
+        return self.settings.speed_std == 0
+
     def update(self, evaluator, nominal, key, state) -> Plan:
         c, s = self.config, self.settings
+        cap = evaluator.speed_cap
 
         def iteration(dist, k):
             mean, std = dist
-            cands = self.clip(mean[None] + std[None] * jax.random.normal(k, (c.samples, c.horizon, 2)))
+            noisy = mean[None] + std[None] * jax.random.normal(k, (c.samples, c.horizon, 2))
+            cands = self.cap_speeds(self.clip(noisy), cap)
             cands = cands.at[0].set(mean)
             costs, _ = evaluator.costs(cands)
             order = jnp.argsort(costs)[: s.elites]

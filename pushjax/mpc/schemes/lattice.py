@@ -58,7 +58,8 @@ class Lattice(Scheme):
         return int(self.library.shape[0] + 1)
 
     def update(self, evaluator, nominal, key, state) -> Plan:
-        cands = jnp.concatenate([self.library, nominal[None]], axis=0)
+        # With mpc.landing the library's speeds slow down with the profile too.
+        cands = self.cap_speeds(jnp.concatenate([self.library, nominal[None]], axis=0), evaluator.speed_cap)
         costs, pick = evaluator.costs(cands)
         best = jnp.argmin(costs)
         return Plan(cands[best], costs, best, pick)

@@ -2,7 +2,10 @@
 
 Candidate 0 is the warm start itself; the others are ``clip(nominal + N(0, diag(std)))``, drawn
 from the counter-based noise of :mod:`pushjax.noise` (the same numbers in XLA and inside the fused
-kernels, which may draw them themselves: :meth:`Evaluator.sample_costs`). ``lambda`` is
+kernels, which may draw them themselves: :meth:`Evaluator.sample_costs`). With ``mpc.landing`` the
+warm start's speeds are capped by the landing profile, so with ``speed_std = 0`` (the default) every
+candidate drives at the capped speeds; with speed noise a candidate may exceed the cap, and the
+plan sent is capped. ``lambda`` is
 ``temperature`` times the spread (standard deviation) of the finite costs, so one setting holds
 across cost scales.
 """
@@ -33,6 +36,10 @@ class MPPI(Scheme):
 
     name = "mppi"
     Config = MPPIConfig
+
+    @property
+    def fixed_speed(self) -> bool:
+        return self.settings.speed_std == 0
 
     @property
     def sampling(self) -> noise.Sampling:
