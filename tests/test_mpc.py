@@ -13,7 +13,16 @@ from hypothesis import strategies as st
 from pushjax.config import ConfigError
 from pushjax.models import History, StableModel
 from pushjax.models.base import MarkovCarry, PushModel
-from pushjax.mpc import MPC, CEMConfig, CostConfig, LatticeConfig, MPCConfig, lattice_library, steer_bounds
+from pushjax.mpc import (
+    MPC,
+    CEMConfig,
+    CostConfig,
+    LandingConfig,
+    LatticeConfig,
+    MPCConfig,
+    lattice_library,
+    steer_bounds,
+)
 from pushjax.mpc import checks as mpc_checks
 from pushjax.paths import Reference, s_turn, semicircle, straight
 
@@ -378,13 +387,20 @@ def test_reference_lookup_interpolates_like_numpy():
     assert np.any(beyond > 0.1)  # the draw reaches past the end
 
 
-@pytest.mark.parametrize("extend", [False, True])
-def test_waypoints_past_the_end_follow_the_setting(extend):
+@pytest.mark.parametrize("extend, land", [(False, False), (True, False), (True, True)])
+def test_waypoints_past_the_end_follow_the_setting(extend, land):
     ref = Reference.from_points(straight(1.0))
-    mpc = MPC(MPCConfig(samples=8, horizon=5, cost=CostConfig(extend_reference=extend)), StableModel(dt=0.12))
+    cfg = MPCConfig(samples=8, horizon=5, cost=CostConfig(extend_reference=extend), landing=LandingConfig(enabled=land))
+    mpc = MPC(cfg, StableModel(dt=0.12))
     way = np.asarray(mpc.waypoints(ref, jnp.float32(0.9)))
-    expected_x = 0.9 + 0.5 * 0.12 * np.arange(1, 6)  # timed: speed x step_dt per horizon step
-    np.testing.assert_allclose(way[:, 0], expected_x if extend else np.minimum(expected_x, 1.0), atol=1e-5)
+    t = 0.12 * np.arange(1, 6)
+    expected_x = 0.9 + 0.5 * t  # timed: speed x step_dt per horizon step
+    if land:  # braking at 1 m/s^2 from 0.5 m/s within the last 0.125 m: stopped at the goal
+        v0 = np.sqrt(2 * 1.0 * 0.1)
+        expected_x = 1.0 - np.maximum(v0 - t, 0.0) ** 2 / 2
+    elif not extend:
+        expected_x = np.minimum(expected_x, 1.0)
+    np.testing.assert_allclose(way[:, 0], expected_x, atol=1e-5)
     np.testing.assert_allclose(way[:, 1:], 0.0, atol=1e-6)
 
 

@@ -27,25 +27,36 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 
+def _braking(progress, length, speed: float, deceleration: float):
+    """(distance to go m, time at which braking starts s, speed then m/s) from ``progress``."""
+    togo = jnp.maximum(jnp.asarray(length, jnp.float32) - jnp.asarray(progress, jnp.float32), 0.0)
+    braking = speed * speed / (2.0 * deceleration)  # m from the goal at which braking starts
+    t_brake = jnp.maximum(togo - braking, 0.0) / speed
+    v_brake = jnp.sqrt(2.0 * jnp.float32(deceleration) * jnp.minimum(togo, braking))  # <= speed
+    return togo, t_brake, v_brake
+
+
 def arc_lengths(progress, length, speed: float, deceleration: float, times):
     """Arc lengths ``s(t)`` m at ``times (...)`` s >= 0 of a block that starts at ``progress`` m along
     a reference ``length`` m long and follows the stopping profile (module docstring): cruise at
     ``speed`` m/s, brake at ``deceleration`` m/s^2, stop at ``length``. Never beyond ``length``."""
-    a = jnp.float32(deceleration)
     t = jnp.asarray(times, jnp.float32)
-    togo = jnp.maximum(jnp.asarray(length, jnp.float32) - jnp.asarray(progress, jnp.float32), 0.0)
+    length = jnp.asarray(length, jnp.float32)
     if speed <= 0:  # nowhere to go at no speed
-        return jnp.broadcast_to(jnp.asarray(length, jnp.float32) - togo, t.shape)
-    braking = speed * speed / (2.0 * deceleration)  # m from the goal at which braking starts
-    t_brake = jnp.maximum(togo - braking, 0.0) / speed
-    v_brake = jnp.sqrt(2.0 * a * jnp.minimum(togo, braking))  # the speed when braking starts (<= speed)
+        return jnp.broadcast_to(jnp.minimum(jnp.asarray(progress, jnp.float32), length), t.shape)
+    togo, t_brake, v_brake = _braking(progress, length, speed, deceleration)
+    a = jnp.float32(deceleration)
     left = jnp.where(t < t_brake, togo - speed * t, jnp.maximum(v_brake - a * (t - t_brake), 0.0) ** 2 / (2.0 * a))
-    return jnp.asarray(length, jnp.float32) - jnp.clip(left, 0.0, togo)
+    return length - jnp.clip(left, 0.0, togo)
 
 
 def speed_caps(progress, length, speed: float, deceleration: float, step_dt: float, horizon: int):
     """The most speed (m/s) each of ``horizon`` steps of ``step_dt`` s may plan: the profile's mean
     speed over the step, ``(s(t_k+1) - s(t_k)) / step_dt`` with ``t_k = k step_dt`` (``(H,)``, at most
-    ``speed``, 0 once the block is at the goal)."""
-    s = arc_lengths(progress, length, speed, deceleration, jnp.arange(horizon + 1, dtype=jnp.float32) * step_dt)
-    return jnp.clip(jnp.diff(s) / step_dt, 0.0, speed)
+    ``speed``, exactly ``speed`` for a step before braking starts, 0 once the block is at the goal)."""
+    t = jnp.arange(horizon + 1, dtype=jnp.float32) * step_dt
+    mean = jnp.clip(jnp.diff(arc_lengths(progress, length, speed, deceleration, t)) / step_dt, 0.0, speed)
+    if speed <= 0:
+        return mean
+    _, t_brake, _ = _braking(progress, length, speed, deceleration)
+    return jnp.where(t[1:] <= t_brake, jnp.float32(speed), mean)
