@@ -144,6 +144,13 @@ def variations(conds: list[dict], seed: int, timing: bool = False) -> Variations
     )
 
 
+def end_speed(car: np.ndarray, dt: float) -> float:
+    """The car's speed (m/s) over a loop's last control period of ``dt`` s, from its poses ``car (T, 3)``
+    (0 for a loop of one period): at rest where the push landed (``mpc.landing``), full speed where
+    the loop ended as the block entered the goal tolerance."""
+    return float(np.linalg.norm(car[-1, :2] - car[-2, :2]) / dt) if len(car) > 1 else 0.0
+
+
 def summarize(runs: list[dict], key) -> list[dict]:
     """Aggregates (success rate, PTE, DFC) of ``runs`` grouped by ``key(run)``, in first-seen order."""
     groups: dict = {}
@@ -295,6 +302,7 @@ def main(argv=None) -> int:
     )
     for label, c, log in zip(labels, conds * len(paths), logs):
         m = score(log, paths[label], settings.run.goal_tolerance)
+        m["end_speed_m_s"] = end_speed(log["car"], settings.sim.control_dt)
         runs.append({"path": label, "condition": c["name"], **{k: c[k] for k in grid}, **m})
         records.append({"success": m["success"], "block_xy": log["block"][:, :2]})
     nominal_keys = dict(

@@ -50,6 +50,7 @@ def test_small_suite_writes_tables_and_matches_single_loops(tmp_path):
     assert "| offset=+6cm |" in md and "| noise=0.5cm/0.02rad |" in md
     runs = {r["condition"]: r for r in res["runs"]}
     assert list(runs) == ["nominal", "offset=+6cm", "mu_b=0.3", "noise=0.5cm/0.02rad"]
+    assert all(0.0 <= r["end_speed_m_s"] <= 1.0 for r in res["runs"])
     # Independent reference: the same conditions run as single loops.
     settings = config_lib.override(Settings(), ["scene.car_model=planar"] + OVERRIDES[1:])
     loop = ClosedLoop(PushEnv(settings.scene, settings.sim), build_mpc(settings, "stable"), chunk=25)
