@@ -273,11 +273,14 @@ def test_a_batch_runs_one_reference_and_time_limit_per_loop(loop, varied_batch):
 
 @pytest.mark.slow
 def test_a_loop_that_passes_the_goal_ends_there(loop):
-    """A goal 30 cm to the side of a 0.4 m push cannot be reached: the loop ends once the block is
-    past it along the path's final heading, not at the time limit."""
+    """A goal 30 cm to the side of a 0.4 m push cannot be reached: without landing (which stops
+    abreast of it, tests/test_landing.py) the loop ends once the block is past it along the path's
+    final heading, not at the time limit."""
     from pushjax.closed_loop import OVERSHOT
 
     side = np.array([[0.0, 0.3], [0.4, 0.3]])
+    unlanded = config_lib.override(SETTINGS, ["mpc.landing.enabled=false"])
+    loop = ClosedLoop(loop.env, build_mpc(unlanded, "stable"), chunk=SETTINGS.run.chunk)
     log = loop.run(side, max_time=6.0)[0]
     assert log["finished"] and not log["success"] and log["lost"] == 0
     assert log["lost_reason"] == OVERSHOT

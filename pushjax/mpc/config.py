@@ -46,10 +46,11 @@ class LandingConfig(Validated):
     the goal and every planned speed is capped by the profile."""
 
     enabled: bool = param(
-        False,
+        True,
         doc="slow down and stop at the path's end: waypoints follow the stopping profile (not past the "
         "goal) and planned speeds are capped by it; a closed loop then reaches the goal only once stopped "
-        "there (False: the nominal speed to the end and past it)",
+        "there (False: the nominal speed to the end and past it, the loop ending where the block enters "
+        "run.goal_tolerance)",
     )
     deceleration: float = param(
         1.0,
