@@ -196,6 +196,13 @@ def variations(conds: list[dict], seed: int, timing: bool = False) -> Variations
     )
 
 
+def end_speed(car: np.ndarray, dt: float) -> float:
+    """The car's speed (m/s) over a loop's last control period of ``dt`` s, from its poses ``car (T, 3)``
+    (0 for a loop of one period): at rest where the push landed (``mpc.landing``), full speed where
+    the loop ended as the block entered the goal tolerance."""
+    return float(np.linalg.norm(car[-1, :2] - car[-2, :2]) / dt) if len(car) > 1 else 0.0
+
+
 def summarize(runs: list[dict], key) -> list[dict]:
     """Aggregates (success rate, PTE, DFC) of ``runs`` grouped by ``key(run)``, in first-seen order."""
     groups: dict = {}
@@ -406,6 +413,8 @@ def main(argv=None) -> int:
             + (f", MPC step {step['median']:.2f} ms (median of {step['calls']})" if step else ""),
             flush=True,
         )
+        for r, lg in zip(runs, logs):
+            r["end_speed_m_s"] = end_speed(lg["car"], vs.sim.control_dt)
         if not records:
             records = [{"success": r["success"], "block_xy": lg["block"][:, :2]} for r, lg in zip(runs, logs)]
         results["variants"].append(

@@ -440,3 +440,28 @@ def test_scoring_in_worker_processes_gives_the_scores_of_one_process(monkeypatch
     monkeypatch.setattr(grid, "PARALLEL_FROM", 1)
     serial = grid.score_all(logs, [path] * 4, 0.03, workers=1)
     assert grid.score_all(logs, [path] * 4, 0.03, workers=2) == serial == [score(lg, path) for lg in logs]
+
+
+def test_creep_friction_fits_a_law_that_grows_as_the_bumper_friction_falls(tmp_path):
+    from experiments import creep_friction
+    from pushjax.models import checkpoint
+
+    args = ["--out", str(tmp_path), "--distance", "0.6", "--frictions", "0.3,0.8", "--steers", "0.05,0.1,0.15"]
+    assert creep_friction.main([*args, "--save", str(tmp_path / "model")]) == 0
+    payload = json.loads((tmp_path / "creep_friction.json").read_text())
+    rows = {(r["mu_bumper"], r["mu_ground"], r["steer_rad"]): r for r in payload["rows"]}
+    # Left turns slide the block outward, more on a slippery bumper.
+    assert rows[(0.3, 0.8, 0.1)]["slide_cm_per_m"] < rows[(0.8, 0.8, 0.1)]["slide_cm_per_m"] < 0
+    model, _, _ = checkpoint.load(tmp_path / "model")
+    cfg = model.config
+    assert tuple(cfg.slip) == tuple(payload["fit"]["slip"]) and cfg.slip_reference == (0.5, 0.5)
+    # The saved law at each kept push's frictions gives the fit's prediction for it.
+    from pushjax.models.stable import slide_per_metre, slip_coefficients
+
+    kept = [r for r in payload["rows"] if not r["lost"]]
+    assert len(kept) >= 9
+    for r in kept:
+        coef = slip_coefficients(cfg, r["mu_bumper"], r["mu_ground"])
+        assert 100 * float(slide_per_metre(r["steer_rad"], coef)) == pytest.approx(r["fit_cm_per_m"], abs=1e-4)
+    with pytest.raises(SystemExit):  # one level fits no dependence on the friction
+        creep_friction.main([*args[:2], "--frictions", "0.5"])
