@@ -69,6 +69,8 @@ def main(argv=None) -> int:
     train, test = dataset.split("train"), dataset.split("test")
     if not any(t.physics and "friction_block_bumper" in t.physics for t in train):
         raise ValueError(f"{args.data} has no drawn block-bumper friction: generate it with data.randomize")
+    if not test:
+        raise ValueError(f"{args.data} has no held-out trajectory to judge the fits on: generate more trajectories")
     scene = dataset.manifest.get("config", {}).get("scene", {})
     nominal = SceneConfig()
     ref = (

@@ -189,3 +189,23 @@ def test_generate_command_with_randomized_mass(tmp_path, capsys, randomized):
         np.testing.assert_array_equal(a.block_pose, b.block_pose)
     assert main(["generate", "--out", str(tmp_path / "bad"), "--set", "data.randomize.mass_scale=[2,1]"]) == 2
     assert "mass_scale" in capsys.readouterr().err
+
+
+def test_randomized_slip_compares_the_fits_on_held_out_physics(randomized, tmp_path):
+    """experiments.randomized_slip on the randomized shards: the three laws, a report per friction bin,
+    the randomized fit saved as a stable model that the MPC builder loads."""
+    from experiments import randomized_slip
+    from pushjax.controllers import build_mpc
+
+    out, ds = randomized
+    if not ds.split("test") or not ds.split("train"):
+        pytest.skip("the fixture's split holds no held-out trajectory")
+    assert randomized_slip.main(["--data", str(out), "--out", str(tmp_path), "--save", str(tmp_path / "m")]) == 0
+    payload = json.loads((tmp_path / "slip.json").read_text())
+    assert [r["model"] for r in payload["rows"]] == ["glued", "nominal law", "randomized law"]
+    assert len(payload["fits"]["randomized law"]) == 9 and all(
+        np.isfinite(r["period rms (mm)"]) for r in payload["rows"]
+    )
+    settings = config_lib.override(PLAIN, [f"run.model_dir={tmp_path / 'm'}", "mpc.samples=16"])
+    mpc = build_mpc(settings, "stable")
+    assert tuple(mpc.model.config.slip_bumper) == tuple(payload["fits"]["randomized law"][3:6])
