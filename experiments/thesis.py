@@ -103,6 +103,16 @@ PRESETS: dict[str, tuple[str, ...]] = {
     # The stable model with the slip law fitted to the default dataset (wheeled car, default scene) by
     # `pushjax train stable --data DATA --out DIR`; refit it for another scene. Only the stable MPC reads it.
     "slip": ("model.stable.slip=[0.0526,-0.1997,3.601]",),
+    # The slip law growing as the block-bumper friction falls (c = slip (1 + 0.75 (1/mu_b - 1/0.5))), with
+    # the friction estimated online and a cautious quantile of the estimate (issue 26; BENCHMARKS).
+    "adaptive": (
+        "model.stable.slip=[0.0526,-0.1997,3.601]",
+        "model.stable.slip_bumper=[0.03945,-0.1498,2.701]",
+        "mpc.adapt.enabled=true",
+        "mpc.adapt.quantile=0.25",
+        "mpc.adapt.grid_lo=0.2",
+        "mpc.adapt.grid_hi=1.0",
+    ),
 }
 
 
