@@ -32,15 +32,16 @@ from pushjax.sim.scene import SceneConfig
 BINS = (0.3, 0.45, 0.65, 0.81)  # friction bins of the drawn values (low, mid, high)
 
 
-def window_errors(trajectory, coef: np.ndarray, reference, window: float) -> list[float]:
-    """|predicted - observed| slide (m) at the end of each window of ``window`` m driven in contact."""
+def held_out_rows(trajectory, reference) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(x (N, 9), y (N,), dist (N,))``: a trajectory's rows of :func:`slip_regression` and the
+    distance (m) driven in each of those periods."""
     x, y = slip_regression([trajectory], reference)
-    if len(y) == 0:
-        return []
-    pred = x @ coef if len(coef) == x.shape[1] else x[:, :3] @ coef
-    control = np.asarray(trajectory.control)
     keep = np.asarray(trajectory.contact[:-1], bool) & np.asarray(trajectory.contact[1:], bool)
-    dist = np.abs(control[keep, 0]) * trajectory.dt
+    return x, y, np.abs(np.asarray(trajectory.control)[keep, 0]) * trajectory.dt
+
+
+def window_errors(pred: np.ndarray, y: np.ndarray, dist: np.ndarray, window: float) -> list[float]:
+    """|predicted - observed| slide (m) at the end of each window of ``window`` m driven in contact."""
     out, acc, err_pred, err_obs = [], 0.0, 0.0, 0.0
     for d, p, o in zip(dist, pred, y):
         acc, err_pred, err_obs = acc + d, err_pred + p, err_obs + o
@@ -48,6 +49,11 @@ def window_errors(trajectory, coef: np.ndarray, reference, window: float) -> lis
             out.append(abs(err_pred - err_obs))
             acc, err_pred, err_obs = 0.0, 0.0, 0.0
     return out
+
+
+def as_nine(coef: np.ndarray) -> np.ndarray:
+    """A law's coefficients as the nine of the friction-dependent law (zeros for the missing terms)."""
+    return np.concatenate([coef, np.zeros(9 - len(coef))])
 
 
 def friction_bin(value: float) -> str:
@@ -82,15 +88,17 @@ def main(argv=None) -> int:
         "nominal law": np.asarray(solve_slip(*slip_regression(train))),
         "randomized law": np.asarray(solve_slip(*slip_regression(train, ref))),
     }
+    held_out = [held_out_rows(t, ref) for t in test]  # once: every fit is judged on the same rows
+    x, y = np.concatenate([h[0] for h in held_out]), np.concatenate([h[1] for h in held_out])
     rows = []
     for name, coef in fits.items():
-        x, y = slip_regression(test, ref)
-        pred = x @ coef if len(coef) == 9 else x[:, :3] @ coef
-        row = {"model": name, "period rms (mm)": 1e3 * float(np.sqrt(np.mean((pred - y) ** 2)))}
+        coef9 = as_nine(coef)
+        row = {"model": name, "period rms (mm)": 1e3 * float(np.sqrt(np.mean((x @ coef9 - y) ** 2)))}
+        errors = [window_errors(hx @ coef9, hy, hd, args.window) for hx, hy, hd in held_out]
         for factor, label in (("friction_block_bumper", "mu_b"), ("friction_block_ground", "mu_g")):
             per_bin: dict[str, list[float]] = {}
-            for t in test:
-                per_bin.setdefault(friction_bin(t.physics[factor]), []).extend(window_errors(t, coef, ref, args.window))
+            for t, errs in zip(test, errors):
+                per_bin.setdefault(friction_bin(t.physics[factor]), []).extend(errs)
             for b, errs in sorted(per_bin.items()):
                 row[f"{label} {b} (cm)"] = 100 * float(np.mean(errs)) if errs else None
         rows.append(row)
