@@ -9,6 +9,7 @@ import pytest
 
 from pushjax import config as config_lib
 from pushjax import data as data_lib
+from pushjax import registry
 from pushjax.cli import main
 from pushjax.config import ConfigError
 from pushjax.settings import Settings
@@ -209,3 +210,37 @@ def test_randomized_slip_compares_the_fits_on_held_out_physics(randomized, tmp_p
     settings = config_lib.override(PLAIN, [f"run.model_dir={tmp_path / 'm'}", "mpc.samples=16"])
     mpc = build_mpc(settings, "stable")
     assert tuple(mpc.model.config.slip_bumper) == tuple(payload["fits"]["randomized law"][3:6])
+
+
+def test_randomized_models_bins_the_held_out_errors_by_the_drawn_physics(randomized, tmp_path):
+    """experiments.randomized_models: its overall rows equal pushjax.models.evaluate's on the same plan,
+    every bin holds the rollouts of its trajectories (n adds up), and bad arguments name the option."""
+    from experiments import randomized_models as rm
+    from pushjax.models import evaluate, factory
+
+    out, ds = randomized
+    test = ds.split("test") or ds.split("train")  # the fixture may hold out none: then judge the train split
+    args = rm.build_parser().parse_args(["--data", f"x={out}", "--baselines", "--samples", "40", "--starts", "2"])
+    models = {"stable": (factory.build("stable", dt=test[0].dt), None)}
+    res = rm.evaluate_set(models, test, args)
+    plan = evaluate.make_plan(test, (0.5, 4.0), 40, 2, 0)
+    ref = evaluate.evaluate(models["stable"][0], None, test, plan)
+    got = res["overall"]["stable"]
+    assert got["single_cm"] == pytest.approx(ref["single_step_cm"], rel=1e-6)
+    for g in ("0.5", "4+"):
+        m = ref["multi_step"][g]
+        assert got[f"{g}m_n"] == m["n"]
+        assert got[f"{g}m_cm"] == (None if m["n"] == 0 else pytest.approx(m["mean_cm"], rel=1e-6))
+    assert sorted(res["bins"]) == sorted(rm.BINS)  # the fixture draws all three
+    for bins in res["bins"].values():
+        assert sum(b["trajectories"] for b in bins.values()) == len(test)
+        assert sum(b["stable"]["0.5m_n"] for b in bins.values()) == got["0.5m_n"]
+    assert rm.bin_label((0.3, 0.45, 0.65, 0.8), 0.2) == "0.3-0.45" and rm.bin_label((0.3, 0.45, 0.8), 0.9) == "0.45-0.8"
+    assert rm.main(["--data", f"x={out}", "--baselines", "--samples", "40", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "randomized_models.json").read_text())
+    assert sorted(report["sets"]["x"]["overall"]) == sorted(registry.BASELINES)
+    assert "by friction_block_bumper" in (tmp_path / "randomized_models.md").read_text()
+    with pytest.raises(SystemExit, match="NAME=PATH"):
+        rm.main(["--data", str(out), "--baselines"])
+    with pytest.raises(SystemExit, match="nothing to evaluate"):
+        rm.main(["--data", f"x={out}"])

@@ -182,6 +182,21 @@ def single_step_errors(model, params, trajs, points) -> np.ndarray:
     return np.linalg.norm(rel[:, 0, :2] - true[:, :2], axis=-1)
 
 
+def rollout_errors(model, params, trajs, picks: np.ndarray) -> np.ndarray:
+    """Mean relative-frame block position error (m) ``(n,)`` of each open-loop rollout ``picks (n, 3)``
+    (traj, t0, t1), averaged over its predicted rows ``t0 + 1 .. t1`` (``mean_cm`` of
+    :func:`multi_step_errors` is their mean, in cm)."""
+    if len(picks) == 0:
+        return np.zeros(0)
+    _, rels = predict_rollouts(model, params, trajs, picks[:, :2], int((picks[:, 2] - picks[:, 1]).max()))
+    return np.array([_rel_error(rels[k], trajs[i], t0, t1).mean() for k, (i, t0, t1) in enumerate(picks)])
+
+
+def _rel_error(rel: np.ndarray, traj: Trajectory, t0: int, t1: int) -> np.ndarray:
+    """Per-row errors (m) ``(t1 - t0,)`` of one rollout's predicted relative poses ``rel (H, 3)``."""
+    return np.linalg.norm(rel[: t1 - t0, :2] - traj.block_rel[t0 + 1 : t1 + 1, :2], axis=-1)
+
+
 def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) -> dict:
     """Errors of rollouts ``picks (n, 3)`` (traj, t0, t1); see the module docstring. ``keep`` = number of
     rollouts whose predicted world block paths are returned under ``"paths"`` (for plots)."""
@@ -201,8 +216,7 @@ def multi_step_errors(model, params, trajs, picks: np.ndarray, keep: int = 0) ->
     mean, final, wmean, wfinal, metres, paths = [], [], [], [], [], []
     for k, (i, t0, t1) in enumerate(picks):
         h = t1 - t0
-        true_rel = trajs[i].block_rel[t0 + 1 : t1 + 1]
-        err = np.linalg.norm(rels[k, :h, :2] - true_rel[:, :2], axis=-1)
+        err = _rel_error(rels[k], trajs[i], t0, t1)
         mean.append(err.mean())
         final.append(err[-1])
         werr = np.linalg.norm(world_blocks[k, :h, :2] - trajs[i].block_pose[t0 + 1 : t1 + 1, :2], axis=-1)
