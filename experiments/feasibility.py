@@ -37,29 +37,28 @@ from pushjax.settings import Settings
 FRICTIONS = (0.3, 0.55, 0.8)  # block-bumper friction levels of the issue-26 grid
 OFFSETS = (-0.05, -0.025, 0.0, 0.025, 0.05)  # block offsets on the bumper (m), left positive
 SPACING = 0.02  # m between resampled path points
-SMOOTH = 0.15  # m: curvature averaged over this length (the planner's and the MPC's scale, not the polyline's)
+SMOOTH = 0.15  # m: the heading's rate taken over this length (the bumper's scale, not the polyline's)
 
 
 def path_curvature(points: np.ndarray, spacing: float = SPACING, smooth: float = SMOOTH) -> np.ndarray:
-    """Signed curvature (1/m, left positive) ``(M,)`` of the block path ``points (N, >=2)``, resampled
-    every ``spacing`` m: the circle through the points ``smooth / 2`` m (at least five input segments)
-    behind and ahead of each one (Menger curvature: exact for points on a circle, blind to a
-    polyline's kinks between them)."""
-    xy = np.asarray(points, float)[:, :2]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    """Signed curvature (1/m, left positive) ``(M,)`` of the block path ``points (N, 2 or 3)`` every
+    ``spacing`` m of its length: the rate of its heading along the arc, over ``smooth`` m centred on
+    each point. The heading is the third column where given (a plan's block heading: its positions
+    kink by millimetres where the lattice's primitives join, its heading does not), else the
+    tangent of each segment, taken at the segment's middle."""
+    pts = np.asarray(points, float)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts[:, :2], axis=0), axis=1))])
+    if pts.shape[1] >= 3:
+        at, heading = s, np.unwrap(pts[:, 2])
+    else:
+        d = np.diff(pts[:, :2], axis=0)
+        at, heading = 0.5 * (s[1:] + s[:-1]), np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
     u = np.arange(0.0, s[-1] + 0.5 * spacing, spacing)
-    res = np.stack([np.interp(u, s, xy[:, 0]), np.interp(u, s, xy[:, 1])], 1)
-    # Half a window, and at least five input segments: the resampled points lie on chords, up to c^2 / 8R
-    # inside the circle, which against the window's own sagitta h^2 / 2R errs by (c / 2h)^2 <= 1%.
-    seg = float(np.max(np.diff(s))) if len(s) > 1 else 0.0
-    w = max(1, int(round(max(0.5 * smooth, 5.0 * seg) / spacing)))
-    if len(res) < 2 * w + 1:
-        return np.zeros(len(res))
-    p0, p1, p2 = res[: -2 * w], res[w:-w], res[2 * w :]
-    a, b = p1 - p0, p2 - p1
-    cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-    den = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1) * np.linalg.norm(p2 - p0, axis=1)
-    k = 2.0 * cross / np.maximum(den, 1e-30)
+    theta = np.interp(u, at, heading)
+    w = max(1, int(round(0.5 * smooth / spacing)))
+    if len(u) < 2 * w + 1:
+        return np.zeros(len(u))
+    k = (theta[2 * w :] - theta[: -2 * w]) / (u[2 * w :] - u[: -2 * w])
     return np.concatenate([np.full(w, k[0]), k, np.full(w, k[-1])])
 
 

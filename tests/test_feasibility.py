@@ -21,9 +21,14 @@ def circle(radius, turn=math.pi, left=True, n=400):
 
 @pytest.mark.parametrize("radius,left", [(1.5, True), (3.0, False), (7.0, True)])
 def test_path_curvature_of_a_circle_is_its_inverse_radius_with_the_turns_sign(radius, left):
-    k = fz.path_curvature(circle(radius, left=left))
-    inner = k
-    np.testing.assert_allclose(inner, (1 if left else -1) / radius, rtol=1e-2)  # resampled points lie on chords
+    pts = circle(radius, left=left)
+    k = fz.path_curvature(pts)
+    tangent = np.arctan2(*np.gradient(pts, axis=0).T[::-1])
+    with_heading = fz.path_curvature(np.column_stack([pts, tangent]))
+    inner = slice(8, -8)  # beyond half a window (and a segment) from either end: the heading is clamped there
+    np.testing.assert_allclose(with_heading[inner], k[inner], rtol=1e-3)
+    inner = k[inner]
+    np.testing.assert_allclose(inner, (1 if left else -1) / radius, rtol=1e-3)
     assert np.all(np.abs(fz.path_curvature(np.array([[0.0, 0.0], [5.0, 0.0]]))) < 1e-9)
 
 
