@@ -55,7 +55,8 @@ class PushMonitor:
     (``bumper_offset`` m ahead of the origin) or more than ``lost_lateral`` m beside the car's axis.
     Every controller of the onboard loop stops on these; :data:`TERMINAL` lists them."""
 
-    TERMINAL = ("goal", "passed", "lost")
+    # "stopped_off_goal": a landing MPC at rest at its path's end, the block outside the tolerance
+    TERMINAL = ("goal", "passed", "lost", "stopped_off_goal")
 
     def __init__(
         self,

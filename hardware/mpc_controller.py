@@ -7,6 +7,8 @@ never imports hardware.
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 
 from hardware.controllers import PushMonitor
@@ -28,6 +30,13 @@ class HardwareMPC:
     tolerance and the scene's bumper offset) ends the push: once the block is at the goal, past it,
     or lost, the command is a stop and ``status`` says which (``goal``, ``passed``, ``lost``);
     while pushing it is ``push``, or ``no_finite_rollout`` when the MPC found no finite candidate.
+
+    With the MPC's goal landing (``mpc.landing``, on by default) the block inside the tolerance does
+    not stop the car at once (a car stopped from full speed lets the block slide on by centimetres):
+    the MPC brakes onto the goal, and the push ends (``goal``) once car and block are at rest (each
+    moved slower than ``mpc.landing.stop_speed`` since the last cycle) or the MPC plans to stop
+    there. At rest at the path's end with the block outside the tolerance, it ends
+    ``stopped_off_goal``.
     """
 
     def __init__(self, mpc: MPC, path: np.ndarray | None = None, monitor=None):
@@ -39,6 +48,7 @@ class HardwareMPC:
         self.reference = None
         self.state = None
         self.status = "idle"
+        self._last = None  # (t s, car xy, block xy) of the previous cycle: landing's rest test
 
     def reset(self, obs) -> None:
         block = np.asarray(obs.block, dtype=float)
@@ -49,6 +59,7 @@ class HardwareMPC:
         far = np.linalg.norm(pts[:, :2] - goal, axis=1) > 1e-9
         self.approach_from = tuple(pts[np.flatnonzero(far)[-1], :2]) if far.any() else tuple(block[:2])
         self.state = self.mpc.init()
+        self._last = None
         self.rel = _relative(np.asarray(obs.car, float), block)[None]
         self.ctl = np.zeros((0, 2))
         self.status = "reset"
@@ -59,6 +70,11 @@ class HardwareMPC:
         ended = self.monitor.check(obs.car, obs.block, obs.goal, self.approach_from)
         if ended in ("goal", "passed") and self.path is not None and not self._near_end():
             ended = None  # the path passes near its goal earlier on (a loop, a U-turn): push on
+        landing = self.mpc.config.landing
+        at_rest = self._at_rest(obs, landing.stop_speed)
+        arrived = ended == "goal"
+        if arrived and landing.enabled and not at_rest:
+            ended = None  # landing: brake onto the goal rather than stop from speed
         if ended is not None:
             self.status = ended
             return 0.0, 0.0
@@ -70,9 +86,23 @@ class HardwareMPC:
         history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
         command, self.state, info = self.mpc.step(self.state, history, self.reference)
         command = np.asarray(command, dtype=float)
+        stopping = landing.enabled and abs(command[0]) <= landing.stop_speed
+        if stopping and (arrived or (at_rest and self._near_end())):
+            self.status = "goal" if arrived else "stopped_off_goal"
+            return 0.0, 0.0
         # Only a stop can mean "no finite rollout": read that flag from the device only then.
         self.status = "no_finite_rollout" if command[0] == 0.0 and bool(info.stopped) else "push"
         return float(command[0]), float(command[1])
+
+    def _at_rest(self, obs, stop_speed: float) -> bool:
+        """Whether car and block each moved slower than ``stop_speed`` m/s since the previous cycle
+        (False on the first cycle, or when no time passed); remembers this cycle's poses."""
+        now = (float(obs.t), np.asarray(obs.car, float)[:2], np.asarray(obs.block, float)[:2])
+        last, self._last = self._last, now
+        if last is None or not now[0] > last[0]:
+            return False
+        limit = stop_speed * (now[0] - last[0])
+        return bool(np.linalg.norm(now[1] - last[1]) <= limit and np.linalg.norm(now[2] - last[2]) <= limit)
 
     def _near_end(self) -> bool:
         """Whether the MPC's progress along the path has come near its end (read from the device
@@ -95,7 +125,8 @@ def hardware_controller(name: str, params: dict):
     given = params.pop("set", {})
     # "set": {"mpc.samples": 64} or the CLI's ["mpc.samples=64"]
     if isinstance(given, dict):
-        given = [f"{k}={v}" for k, v in given.items()]
+        # JSON's spelling of non-strings (true, [0.3, 0.8], null): what the settings parser reads
+        given = [f"{k}={v if isinstance(v, str) else json.dumps(v)}" for k, v in given.items()]
     elif not (isinstance(given, (list, tuple)) and all(isinstance(o, str) for o in given)):
         raise ConfigError(
             f"controller params 'set' must map fields to values ({{\"mpc.samples\": 64}}) or list "

@@ -552,7 +552,9 @@ def test_hardware_binding_returns_finite_commands():
     speed, steer = ctrl(obs)
     assert np.isfinite([speed, steer]).all() and speed > 0.1 and steer > 0.0  # goal is up and to the left
     assert ctrl.status == "push"
-    # the push ends, with a stop, at the goal (run.goal_tolerance, 3 cm), past it, or with the block lost
+    # the push ends, with a stop, at the goal (run.goal_tolerance, 3 cm; landing: once car and block
+    # rest there, so the goal pose comes twice), past it, or with the block lost
+    ctrl(Observation(0.05, (1.75, 0.49, 0.0), (2.02, 0.5, 0.0), (2.0, 0.5)))
     ends = {
         "goal": ((1.75, 0.49, 0.0), (2.02, 0.5, 0.0)),
         "passed": ((2.0, 0.6, 0.0), (2.3, 0.6, 0.0)),
@@ -562,6 +564,11 @@ def test_hardware_binding_returns_finite_commands():
         assert ctrl(Observation(0.1, car, block, (2.0, 0.5))) == (0.0, 0.0) and ctrl.status == status
     with pytest.raises(ValueError, match="mpc_stable.goal_tolerance"):
         make_controller("mpc_stable", {"goal_tolerance": -1.0})
+    # without landing the block entering the tolerance stops the car at once, moving or not
+    plain = make_controller("mpc_stable", {"set": {"mpc.samples": 32, "mpc.landing.enabled": False}})
+    plain.reset(obs)
+    assert plain(Observation(0.1, (1.75, 0.49, 0.0), (2.02, 0.5, 0.0), (2.0, 0.5))) == (0.0, 0.0)
+    assert plain.status == "goal"
     with pytest.raises(ConfigError, match="unknown controller params"):
         make_controller("mpc_stable", {"tolerance": 0.1})
     listed = make_controller("mpc_stable", {"set": ["mpc.samples=32"]})  # the CLI's form works too
@@ -569,6 +576,35 @@ def test_hardware_binding_returns_finite_commands():
     for bad in ("mpc.samples=32", {"mpc.nosuch": 1}, [32]):
         with pytest.raises(ConfigError):
             make_controller("mpc_stable", {"set": bad})
+
+
+def test_hardware_landing_brakes_inside_the_tolerance_and_ends_at_rest():
+    """The onboard MPC with landing: the block arriving at speed is not stopped at once (the MPC
+    brakes it onto the goal); at rest inside the tolerance the push ends ``goal``, at rest at the
+    path's end outside it ``stopped_off_goal`` (terminal: the loop does not wait for its time limit)."""
+    import jax.numpy as jnp
+
+    from hardware.controllers import Observation, PushMonitor, make_controller
+
+    ctrl = make_controller("mpc_stable", {"set": {"mpc.samples": 32}, "path": [[0.0, 0.0], [2.0, 0.0]]})
+    goal = (2.0, 0.0)
+    ctrl.reset(Observation(0.0, (-0.27, 0.0, 0.0), (0.0, 0.0, 0.0), goal))
+    ctrl(Observation(0.0, (-0.27, 0.0, 0.0), (0.0, 0.0, 0.0), goal))
+    ctrl.state = ctrl.state.replace(
+        progress=jnp.array(float(ctrl.reference.length))
+    )  # at the path's end (a new buffer: the step donates its state)
+    car, block = (1.71, 0.0, 0.0), (1.98, 0.0, 0.0)  # the block 2 cm short of the goal
+    moving = ctrl(Observation(0.02, car, block, goal))  # it moved 1.98 m in 20 ms: not at rest
+    assert ctrl.status in ("push", "goal") and (ctrl.status == "goal") == (moving == (0.0, 0.0))
+    assert ctrl(Observation(0.04, car, block, goal)) == (0.0, 0.0) and ctrl.status == "goal"
+    # the same at rest 10 cm short of the goal: the MPC plans no more speed there, and the push ends
+    ctrl.reset(Observation(0.1, (-0.27, 0.0, 0.0), (0.0, 0.0, 0.0), goal))
+    ctrl(Observation(0.1, (-0.27, 0.0, 0.0), (0.0, 0.0, 0.0), goal))
+    ctrl.state = ctrl.state.replace(progress=jnp.array(float(ctrl.reference.length)))
+    short_car, short_block = (1.63, 0.0, 0.0), (1.90, 0.0, 0.0)
+    ctrl(Observation(0.12, short_car, short_block, goal))
+    assert ctrl(Observation(0.14, short_car, short_block, goal)) == (0.0, 0.0)
+    assert ctrl.status == "stopped_off_goal" and ctrl.status in PushMonitor.TERMINAL
 
 
 def test_shipped_lstm_checkpoint_drives_the_mpc():
