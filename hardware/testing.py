@@ -43,15 +43,16 @@ class RecordingAdapter(Adapter):
 
 
 class Proc:
-    """A child Python process (``python -m module ...``) whose stdout JSON lines are collected by a
-    reader thread. Always ended by :meth:`kill` (use it in ``finally``)."""
+    """A child Python process (``python -m module ...``; ``python``: the interpreter, this one by
+    default) whose stdout JSON lines are collected by a reader thread. Always ended by :meth:`kill`
+    (use it in ``finally``)."""
 
-    def __init__(self, args: list[str], env: dict | None = None, pass_fds=()):
+    def __init__(self, args: list[str], env: dict | None = None, pass_fds=(), python: str = sys.executable):
         env = {**os.environ, **(env or {})}
         # the child finds this checkout's hardware package even when it is not installed
         env["PYTHONPATH"] = os.pathsep.join(p for p in (_ROOT, env.get("PYTHONPATH")) if p)
         self.popen = subprocess.Popen(
-            [sys.executable, *args],
+            [python, *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

@@ -9,8 +9,10 @@
 * only the allowed importers import ``pushjax.settings`` (the root config, just below the CLI) and
   ``pushjax.train``;
 * the car side of hardware, function-level imports included, reaches only the standard library, numpy,
-  mujoco and pushjax's light modules (no JAX); the rest of hardware reaches no more at module level
-  (the MPC binding, ``hardware.mpc_controller``, is imported inside ``make_controller``);
+  mujoco and pushjax's light modules (no JAX), and its ROS node only the standard library
+  and the ROS 1 Python packages (it runs under the ROS interpreter); the rest of hardware reaches no
+  more at module level (the MPC binding, ``hardware.mpc_controller``, is imported inside
+  ``make_controller``);
 * every function-level import, in pushjax and hardware, says why it is there (a comment on its
   line or the line above);
 * the registry's ``"module:attribute"`` names point at library modules that define them.
@@ -57,11 +59,15 @@ CAR_SIDE = (
     "hardware.sender",
     "hardware.simulator",
     "hardware.fault_proxy",
+    "hardware.ros",
 )
 # pushjax modules that import only the standard library and numpy: the car side may import these.
 LIGHT_PUSHJAX = ("pushjax", "pushjax.registry", "pushjax.cyclelog")
 LIGHT_THIRD_PARTY = ("numpy",)
 CAR_THIRD_PARTY = ("numpy", "mujoco")  # mujoco: the `mujoco` adapter and the simulator
+# The ROS node (hardware.ros, started by the `ros` adapter under the ROS interpreter) and what it imports.
+ROS_NODE = "hardware.ros"
+ROS_THIRD_PARTY = ("rospy", "rosgraph", "std_msgs", "genmsg", "genpy")
 # The one hardware module that may load JAX, and only when an ``mpc_*`` controller is asked for.
 MPC_BINDING = "hardware.mpc_controller"
 
@@ -337,7 +343,8 @@ def test_upper_layers_are_imported_only_from_above(target):
 
 def test_the_car_side_loads_no_jax():
     roots = [m for m in project_modules() if any(_within(m, c) for c in CAR_SIDE)]  # each adapter too
-    modules, third = reach(roots, function_level=True)
+    modules, third = reach([m for m in roots if not _within(m, ROS_NODE)], function_level=True)
+    assert not any(_within(m, ROS_NODE) for m in modules), "the car process imports the ROS node's modules"
     hardware_loop = sorted(
         m for m in modules if m in ("hardware.control_loop", "hardware.controllers", "hardware.poses", MPC_BINDING)
     )
@@ -346,6 +353,11 @@ def test_the_car_side_loads_no_jax():
     assert not heavy, f"the car side reaches pushjax modules beyond {LIGHT_PUSHJAX}: {heavy}"
     extra = {name: by for name, by in third.items() if name not in CAR_THIRD_PARTY}
     assert not extra, f"the car side imports third-party packages beyond {CAR_THIRD_PARTY}: {extra}"
+    node_modules, node_third = reach([m for m in roots if _within(m, ROS_NODE)], function_level=True)
+    assert {m for m in node_modules if _within(m, "hardware")} <= {"hardware", "hardware.silence"} | {
+        m for m in node_modules if _within(m, ROS_NODE)
+    }, f"the ROS node reaches {sorted(node_modules)}"
+    assert set(node_third) == set(ROS_THIRD_PARTY), f"the ROS node imports {node_third}"
 
 
 def test_the_light_pushjax_modules_import_only_the_standard_library_and_numpy():

@@ -1,9 +1,12 @@
 """Car-side pieces: import isolation (no JAX), keys, config errors, MuSHR mapping, log adapter, the
-finite guard, Ackermann steering and the CPU MuJoCo adapters."""
+finite guard, the actuators' silence guard, the ROS adapter's config, Ackermann steering and the CPU
+MuJoCo adapters."""
 
+import ast
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -18,7 +21,10 @@ from hardware.car import CarConfig
 from hardware.confio import ConfigError, from_dict
 from hardware.keys import KeyConfigError, load_key
 from hardware.mujoco_sim import MujocoSim, ackermann
+from hardware.silence import SilenceGuard
 from hardware.testing import RecordingAdapter
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 CAR_SIDE = [
     "hardware",
@@ -35,6 +41,8 @@ CAR_SIDE = [
     "hardware.adapters.log",
     "hardware.adapters.mushr",
     "hardware.adapters.sim",
+    "hardware.adapters.ros",
+    "hardware.silence",
     "hardware.testing",
 ]
 
@@ -221,6 +229,53 @@ def test_guard_replaces_non_finite_with_a_stop():
         assert not guarded_apply(rec, 0.1, bad, False)
     assert rec.non_finite == 0
     assert all(c[1:] == (0.0, 0.0, True) for c in rec.calls[1:])
+
+
+def test_silence_guard_trips_once_and_holds_until_a_stop():
+    g = SilenceGuard(0.2)
+    assert g.deadline() is None and not g.expired(100.0)  # nothing commanded yet: nothing to stop
+    assert g.command(0.0, moving=True) and g.deadline() == pytest.approx(0.2)
+    assert not g.expired(0.2)  # exactly at the timeout: still fresh
+    assert g.expired(0.2001) and g.tripped and g.trips == 1
+    assert not g.expired(5.0) and g.deadline() is None  # once
+    assert not g.command(5.0, moving=True) and g.tripped  # a moving command stays stopped
+    assert g.command(5.01, moving=False) and not g.tripped  # a stop re-arms
+    assert g.command(5.02, moving=True)
+    g.trip()
+    assert g.tripped and g.trips == 2 and not g.command(5.03, moving=True)
+    with pytest.raises(ValueError, match="timeout"):
+        SilenceGuard(0.0)
+
+
+@pytest.mark.parametrize(
+    "spec, field",
+    [
+        ({"publish": "mqtt"}, "adapter.publish"),
+        ({"speed_topic": "/car/vesc commands"}, "adapter.speed_topic"),
+        ({"servo_topic": "/car//servo"}, "adapter.servo_topic"),
+        ({"ackermann_topic": ""}, "adapter.ackermann_topic"),
+        ({"frame_id": 3}, "adapter.frame_id"),
+        ({"timeout": 0.0}, "adapter.timeout"),
+        ({"timeout": math.nan}, "adapter.timeout"),
+        ({"start_timeout": 0}, "adapter.start_timeout"),
+        ({"python": "/nonexistent/python3"}, "adapter.python"),
+        ({"node_name": "a/b"}, "adapter.node_name"),
+        ({"mapping": {"servo_max": 2.0}}, "adapter.mapping.servo_max"),
+        ({"rate": 50}, "adapter.rate"),
+    ],
+)
+def test_ros_adapter_refuses_bad_fields_before_starting_a_node(spec, field):
+    with pytest.raises(ConfigError, match=re.escape(field)):
+        make_adapter({"kind": "ros", **spec})
+
+
+def test_ros_node_modules_keep_to_python_3_8_syntax():
+    """ROS Noetic's Python is 3.8: what the ROS interpreter imports must parse there (ruff checks
+    the same files with target py38)."""
+    files = [os.path.join(ROOT, "hardware", "ros", f) for f in ("__init__.py", "messages.py", "node.py")]
+    for path in [*files, os.path.join(ROOT, "hardware", "silence.py"), os.path.join(ROOT, "hardware", "__init__.py")]:
+        with open(path) as f:
+            ast.parse(f.read(), path, feature_version=(3, 8))
 
 
 def test_log_adapter_writes_json_lines(tmp_path):

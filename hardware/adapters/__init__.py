@@ -2,8 +2,9 @@
 
 ``{"kind": "log", "path": ...}``, ``{"kind": "mushr", "bridge_host": ..., "bridge_port": ...,
 "mapping": {...}}``, ``{"kind": "sim_link", "host": ..., "port": ...}``,
-``{"kind": "mujoco", "mjcf": ..., "mocap_port": ...}``. The modules are imported on demand, so the
-log and MuSHR adapters never load MuJoCo.
+``{"kind": "mujoco", "mjcf": ..., "mocap_port": ...}``, ``{"kind": "ros", "publish": "vesc", ...}``
+(ROS 1 topics through the actuator node). The modules are imported on demand, so the log and MuSHR
+adapters never load MuJoCo.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ KINDS = {
     "mushr": ("hardware.adapters.mushr", "MushrAdapter"),
     "sim_link": ("hardware.adapters.sim", "SimLinkAdapter"),
     "mujoco": ("hardware.adapters.sim", "MujocoAdapter"),
+    "ros": ("hardware.adapters.ros", "RosAdapter"),
 }
 
 __all__ = ["Adapter", "KINDS", "guarded_apply", "make_adapter"]

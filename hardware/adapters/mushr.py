@@ -76,6 +76,13 @@ class MushrMapping:
         return (min(a, b), max(a, b))
 
 
+def load_mapping(mapping: dict | None) -> MushrMapping:
+    """The mapping from a config's ``adapter.mapping`` object (None: the defaults), checked."""
+    if mapping is not None and not isinstance(mapping, dict):
+        raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
+    return from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
+
+
 class MushrAdapter(Adapter):
     """Sends the mapped values to the VESC bridge at ``bridge_host:bridge_port`` (UDP JSON), and keeps
     the last values in ``last`` (``(erpm, servo)``) for inspection."""
@@ -83,10 +90,8 @@ class MushrAdapter(Adapter):
     name = "mushr"
 
     def __init__(self, bridge_host: str = udp.LOOPBACK, bridge_port: int = 47020, mapping: dict | None = None):
-        if mapping is not None and not isinstance(mapping, dict):
-            raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
         udp.check_port("adapter.bridge_port", bridge_port)
-        self.mapping = from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
+        self.mapping = load_mapping(mapping)
         self._addr = (bridge_host, int(bridge_port))
         self._sock = udp.sender_socket()
         self.last: tuple[float, float] | None = None

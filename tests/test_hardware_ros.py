@@ -1,0 +1,387 @@
+"""The ``ros`` adapter against a real ROS 1 master (Debian's ``ros-core``, ``python3-rospy``).
+
+A ``roscore`` on a free loopback port, the adapter's actuator node under the system Python, and an
+independent recorder (rospy, written here, sharing no code with the adapter) that logs every
+``std_msgs/Float64`` on the VESC topics and every ``AckermannDriveStamped`` as raw bytes with the
+publisher's connection header (type and MD5 sum as they travel). Each recorded value is checked
+against the gains computed here, along with the servo clip, the node's stop on silence (motor 0
+within ``timeout`` + margin, steering held, held until a stop), and the stop when the car process
+hangs or is killed. ``.ci/run`` installs the packages; without them these tests skip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import time
+import xmlrpc.client
+from pathlib import Path
+
+import pytest
+
+from hardware.adapters import guarded_apply, make_adapter
+from hardware.sender import CommandSender
+from hardware.testing import Proc
+
+ROS_PYTHON = "/usr/bin/python3"
+ROOT = Path(__file__).resolve().parents[1]
+INSTALL = "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg"
+
+
+def _ros_missing() -> str | None:
+    if shutil.which("roscore") is None or not os.path.exists(ROS_PYTHON):
+        return f"ROS 1 not installed: {INSTALL}"
+    probe = subprocess.run(
+        [ROS_PYTHON, "-c", "import rospy, genpy, genmsg, std_msgs.msg"], capture_output=True, timeout=60
+    )
+    return None if probe.returncode == 0 else f"ROS 1 Python not importable by {ROS_PYTHON}: {INSTALL}"
+
+
+MISSING = _ros_missing()
+pytestmark = pytest.mark.skipif(MISSING is not None, reason=MISSING or "")
+
+SPEED, SERVO = "/car/vesc/commands/motor/speed", "/car/vesc/commands/servo/position"
+DRIVE = "/car/mux/ackermann_cmd_mux/input/navigation"
+STAMPED_MD5 = "1fd5d7f58889cefd44d29f6653240d0c"
+
+# The recorder: its own rospy node. Float64 through std_msgs (rospy checks its MD5 on connecting);
+# the Ackermann topic as rospy.AnyMsg, decoded by hand from the wire format (header: uint32 seq,
+# uint32 secs, uint32 nsecs, uint32 length + frame_id; then five little-endian float32).
+RECORDER = r"""
+import json, struct, sys, threading, time
+import rospy
+from std_msgs.msg import Float64
+
+topics = sys.argv[1:4]
+lock = threading.Lock()
+
+def out(**row):
+    with lock:
+        sys.stdout.write(json.dumps(row) + "\n")
+        sys.stdout.flush()
+
+def on_float(topic):
+    return lambda m: out(topic=topic, t=time.monotonic(), data=m.data)
+
+def on_drive(m):
+    b, h = m._buff, m._connection_header
+    seq, secs, nsecs, n = struct.unpack_from("<4I", b, 0)
+    drive = struct.unpack_from("<5f", b, 16 + n)
+    out(topic=topics[2], t=time.monotonic(), md5=h["md5sum"], type=h["type"], seq=seq,
+        stamp=secs + 1e-9 * nsecs, frame=b[16:16 + n].decode(), drive=list(drive), size=len(b))
+
+rospy.init_node("pushjax_test_recorder", anonymous=True, disable_signals=True)
+subs = [rospy.Subscriber(topics[0], Float64, on_float(topics[0])),
+        rospy.Subscriber(topics[1], Float64, on_float(topics[1])),
+        rospy.Subscriber(topics[2], rospy.AnyMsg, on_drive)]
+last = None
+while True:
+    now = [s.get_num_connections() for s in subs]
+    if now != last:
+        out(event="connections", n=now)
+        last = now
+    time.sleep(0.02)
+"""
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def master(tmp_path_factory):
+    """A roscore on a free loopback port; yields the environment that points ROS nodes at it."""
+    home = tmp_path_factory.mktemp("ros_home")
+    port = _free_port()
+    env = {"ROS_MASTER_URI": f"http://127.0.0.1:{port}/", "ROS_IP": "127.0.0.1", "ROS_HOME": str(home)}
+    full = {k: v for k, v in os.environ.items() if k != "ROS_HOSTNAME"} | env
+    with open(home / "roscore.log", "w") as log:
+        core = subprocess.Popen(
+            ["roscore", "-p", str(port)], env=full, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+    try:
+        proxy, end = xmlrpc.client.ServerProxy(env["ROS_MASTER_URI"]), time.monotonic() + 60
+        while True:
+            try:
+                proxy.getPid("/pushjax_test")
+                break
+            except OSError:
+                if time.monotonic() > end or core.poll() is not None:
+                    pytest.fail(f"roscore did not come up: {(home / 'roscore.log').read_text()[-2000:]}")
+                time.sleep(0.1)
+        yield env
+    finally:
+        os.killpg(core.pid, signal.SIGINT)  # roscore's own group: the master and rosout with it
+        try:
+            core.wait(15)
+        except subprocess.TimeoutExpired:
+            os.killpg(core.pid, signal.SIGKILL)
+            core.wait(5)
+
+
+@pytest.fixture
+def ros_env(master, monkeypatch):
+    for k, v in master.items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("ROS_HOSTNAME", raising=False)
+    return master
+
+
+class Recorder:
+    """The recorder process; ``rows(topic)`` its messages so far."""
+
+    def __init__(self, env: dict):
+        self.proc = Proc(["-c", RECORDER, SPEED, SERVO, DRIVE], env=env, python=ROS_PYTHON)
+
+    def wait_connected(self, which: list[int], timeout: float = 30.0) -> None:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            counts = [e["n"] for e in list(self.proc.events) if e.get("event") == "connections"]
+            if counts and all(counts[-1][i] >= 1 for i in which):
+                return
+            time.sleep(0.05)
+        raise TimeoutError(f"recorder never connected to topics {which}: {counts[-1:]} {self.proc.stderr()}")
+
+    def rows(self, topic: str) -> list[dict]:
+        return [e for e in list(self.proc.events) if e.get("topic") == topic]
+
+    def wait_rows(self, topic: str, n: int, timeout: float = 10.0) -> list[dict]:
+        end = time.monotonic() + timeout
+        while len(self.rows(topic)) < n and time.monotonic() < end:
+            time.sleep(0.02)
+        return self.rows(topic)
+
+
+# The stock MuSHR (racecar-mit) VESC gains: a negative servo gain, a servo range that clips steering
+# to about -0.263..+0.313 rad, so both clip ends are reached within the car's +-0.38 rad.
+GAINS = {
+    "speed_to_erpm_gain": 4614.0,
+    "speed_to_erpm_offset": 0.0,
+    "steer_to_servo_gain": -1.2135,
+    "steer_to_servo_offset": 0.5304,
+    "servo_min": 0.15,
+    "servo_max": 0.85,
+}
+
+
+def expected_erpm(speed: float, gains=GAINS) -> float:
+    return gains["speed_to_erpm_gain"] * speed + (gains["speed_to_erpm_offset"] if speed else 0.0)
+
+
+def expected_servo(steer: float, gains=GAINS) -> float:
+    raw = gains["steer_to_servo_gain"] * steer + gains["steer_to_servo_offset"]
+    return min(gains["servo_max"], max(gains["servo_min"], raw))
+
+
+def f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
+def _drive(adapter, speed, steer, stopped=False, ticks=8, hz=100.0):
+    """Applies one command for ``ticks`` ticks, through the car's guard, as CarServer does."""
+    for _ in range(ticks):
+        assert guarded_apply(adapter, speed, steer, stopped)
+        time.sleep(1.0 / hz)
+
+
+def test_ros_adapter_publishes_mapped_commands_and_stops_on_silence(ros_env):
+    recorder = Recorder(ros_env)
+    adapter = None
+    timeout = 0.3
+    try:
+        recorder.proc.wait_event("connections", 30)
+        adapter = make_adapter(
+            {"kind": "ros", "publish": "both", "frame_id": "base_link", "timeout": timeout, "mapping": GAINS}
+        )
+        assert adapter.ready["event"] == "ready"
+        recorder.wait_connected([0, 1, 2])
+        commands = [(0.3, 0.0), (0.5, 0.2), (-0.4, -0.1), (0.6, 0.38), (0.6, -0.38), (0.25, 0.31), (0.7, -0.26)]
+        for speed, steer in commands:
+            _drive(adapter, speed, steer)
+        _drive(adapter, 0.2, 0.1, stopped=True, ticks=3)  # a stop holds the steering, speed 0
+        _drive(adapter, 0.45, 0.15)
+        t_last = time.monotonic()  # silence from here: the node must stop by itself
+        time.sleep(timeout + 0.5)
+        t_latched = time.monotonic()
+        _drive(adapter, 0.6, -0.2, ticks=5)  # after a trip, moving commands stay stopped
+        _drive(adapter, 0.0, -0.2, stopped=True, ticks=2)  # a stop re-arms the node
+        t_rearmed = time.monotonic()
+        _drive(adapter, 0.35, 0.05, ticks=5)
+        adapter.close()
+        adapter = None
+        n = len(recorder.rows(DRIVE))
+        speeds = recorder.wait_rows(SPEED, n)
+        servos = recorder.wait_rows(SERVO, n)
+        drives = recorder.rows(DRIVE)
+    finally:
+        if adapter is not None:
+            adapter.close()
+        recorder.proc.kill()
+
+    # every output carries every command, in order: one message per command on each topic
+    assert len(speeds) == len(servos) == len(drives) > 50
+    for d in drives:
+        assert d["md5"] == STAMPED_MD5 and d["type"] == "ackermann_msgs/AckermannDriveStamped"
+        assert d["frame"] == "base_link" and d["size"] == 16 + len("base_link") + 20
+        assert d["drive"][1:2] == [0.0] and d["drive"][3:] == [0.0, 0.0]  # no limits requested
+    assert [d["seq"] for d in drives] == sorted(d["seq"] for d in drives)
+    stamps = [d["stamp"] for d in drives]
+    assert stamps == sorted(stamps) and abs(stamps[-1] - time.time()) < 60
+    for e, s, d in zip(speeds, servos, drives):
+        steer, speed = d["drive"][0], d["drive"][2]
+        assert e["data"] == pytest.approx(expected_erpm(speed), rel=1e-6, abs=1e-6)
+        assert s["data"] == pytest.approx(expected_servo(steer), abs=1e-6)
+    pairs = {(round(d["drive"][2], 6), round(d["drive"][0], 6)) for d in drives}
+    for speed, steer in commands:
+        assert (round(f32(speed), 6), round(f32(steer), 6)) in pairs
+    values = [s["data"] for s in servos]
+    assert min(values) == GAINS["servo_min"] and max(values) == GAINS["servo_max"]  # clipped both ways
+    assert expected_servo(-0.26) < GAINS["servo_max"] and expected_servo(-0.26) in values  # just inside
+
+    rows = list(zip(speeds, servos, drives))
+    before = [r for r in rows if r[0]["t"] <= t_last]
+    last_erpm, last_servo = before[-1][0]["data"], before[-1][1]["data"]
+    assert last_erpm == pytest.approx(expected_erpm(0.45)) and last_servo == pytest.approx(expected_servo(0.15))
+    stop = [r for r in rows if t_last < r[0]["t"] < t_latched]
+    assert len(stop) == 1, "the watchdog publishes its stop once"
+    e, s, d = stop[0]
+    assert e["data"] == 0.0 and s["data"] == last_servo and d["drive"][2] == 0.0
+    assert d["drive"][0] == pytest.approx(0.15)  # steering held
+    assert timeout - 0.02 <= e["t"] - t_last <= timeout + 0.25
+    latched = [r for r in rows if t_latched <= r[0]["t"] < t_rearmed]
+    assert len(latched) == 7 and all(r[0]["data"] == 0.0 for r in latched)
+    assert [r[1]["data"] for r in latched] == pytest.approx([last_servo] * 5 + [expected_servo(-0.2)] * 2)
+    after = [r for r in rows if r[0]["t"] >= t_rearmed]
+    assert [r[0]["data"] for r in after[:5]] == pytest.approx([expected_erpm(0.35)] * 5)
+    assert after[-1][0]["data"] == 0.0 and after[-1][2]["drive"][2] == 0.0  # close() leaves it stopped
+    assert after[-1][1]["data"] == pytest.approx(expected_servo(0.05))
+
+
+def _node_pids(name: str) -> list[int]:
+    """The pids of processes whose command line mentions ``name`` (the node of this test only)."""
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != os.getpid():
+            try:
+                cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if name.encode() in cmdline and b"hardware.ros.node" in cmdline:
+                pids.append(int(entry))
+    return pids
+
+
+def test_car_process_through_the_ros_node_stops_when_the_car_hangs_or_dies(ros_env, tmp_path):
+    """The path of the field: sender -> car (receiver, watchdog) -> ros adapter -> node -> ROS. A
+    SIGSTOPped car (no receiver can act) is stopped by the node within its timeout; a SIGKILLed one
+    at once."""
+    node_name = f"pushjax_actuator_test_{os.getpid()}"
+    timeout = 0.25
+    cfg = tmp_path / "car.json"
+    cfg.write_text(
+        json.dumps(
+            {
+                "port": 0,
+                "adapter": {"kind": "ros", "publish": "vesc", "timeout": timeout, "node_name": node_name},
+            }
+        )
+    )
+    recorder = Recorder(ros_env)
+    car = sender = None
+    try:
+        recorder.proc.wait_event("connections", 30)
+        car = Proc(["-m", "hardware.car", "--config", str(cfg)], env=ros_env)
+        port = car.wait_event("listening", 60)["port"]
+        recorder.wait_connected([0, 1])
+
+        def send_for(sender, seconds, speed=0.5, steer=0.1):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                sender.send(speed, steer)
+                time.sleep(0.02)
+
+        def erpm_rows(since):
+            return [r for r in recorder.rows(SPEED) if r["t"] >= since]
+
+        sender = CommandSender("127.0.0.1", port)
+        send_for(sender, 0.6)
+        driving = [r["data"] for r in recorder.rows(SPEED)]
+        assert driving and driving[-1] == pytest.approx(-3500.0 * 0.5)  # the project's default gains
+
+        os.kill(car.popen.pid, signal.SIGSTOP)  # the car hangs: neither its watchdog nor close() run
+        t_hang = time.monotonic()
+        try:
+            send_for(sender, timeout + 0.4)
+            zero = [r for r in erpm_rows(t_hang) if r["data"] == 0.0]
+            assert zero, "the node never stopped the motor of a hung car"
+            assert zero[0]["t"] - t_hang <= timeout + 0.25
+            moving = [r for r in recorder.rows(SPEED) if r["t"] < zero[0]["t"] and r["data"] != 0.0]
+            assert zero[0]["t"] - moving[-1]["t"] >= timeout - 0.03  # not before the timeout
+        finally:
+            os.kill(car.popen.pid, signal.SIGCONT)
+        t_cont = time.monotonic()
+        send_for(sender, 0.5)  # the same session: the car's receiver has tripped and stays stopped
+        assert all(r["data"] == 0.0 for r in erpm_rows(t_cont))
+
+        sender.close()
+        sender = CommandSender("127.0.0.1", port)  # a new session re-arms the car, the node follows
+        send_for(sender, 0.6, speed=0.3)
+        assert erpm_rows(t_cont)[-1]["data"] == pytest.approx(-3500.0 * 0.3)
+        assert _node_pids(node_name)
+
+        t_kill = time.monotonic()
+        car.popen.kill()  # SIGKILL mid-drive: the node sees its input close
+        car.popen.wait(10)
+        end = time.monotonic() + 5
+        while _node_pids(node_name) and time.monotonic() < end:
+            time.sleep(0.05)
+        assert not _node_pids(node_name), "the node outlived its car"
+        last = erpm_rows(t_kill)
+        assert last and last[-1]["data"] == 0.0 and last[-1]["t"] - t_kill < 0.5
+        assert recorder.rows(SERVO)[-1]["data"] == pytest.approx(0.55 + 0.95 * 0.1)  # steering held
+    finally:
+        if sender is not None:
+            sender.close()
+        if car is not None:
+            car.kill()
+        for pid in _node_pids(node_name):
+            os.kill(pid, signal.SIGKILL)
+        recorder.proc.kill()
+
+
+def test_ros_adapter_reports_a_missing_master(monkeypatch, capfd):
+    monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{_free_port()}/")
+    monkeypatch.setenv("ROS_IP", "127.0.0.1")
+    with pytest.raises(OSError, match="exited with status 4"):
+        make_adapter({"kind": "ros", "start_timeout": 30})
+    assert "no ROS master at http://127.0.0.1:" in capfd.readouterr().err
+
+
+def test_ackermann_md5_sums_are_upstreams():
+    """genmsg computes the sums from the shipped .msg files as catkin would: they must be the known
+    upstream values, and the generated classes must carry them. Comments never count."""
+    code = (
+        "import json, re\n"
+        "from hardware.ros import messages as m\n"
+        "c = m.classes()\n"
+        "bare = {k: re.sub(r'#.*', '', m.definition(k)) for k in (m.DRIVE, m.STAMPED)}\n"
+        "print(json.dumps({'md5': m.md5sums(), 'classes': {k: v._md5sum for k, v in c.items()},\n"
+        "                  'bare': m.md5sums(bare), 'types': {k: v._type for k, v in c.items()}}))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([ROS_PYTHON, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert out.returncode == 0, out.stderr
+    got = json.loads(out.stdout)
+    upstream = {
+        "ackermann_msgs/AckermannDrive": "3512e91b48d69674a0e86fadf1ea8231",
+        "ackermann_msgs/AckermannDriveStamped": STAMPED_MD5,
+    }
+    assert got["md5"] == got["classes"] == got["bare"] == upstream
+    assert got["types"] == {k: k for k in upstream}
