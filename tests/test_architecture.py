@@ -9,7 +9,7 @@
 * only the allowed importers import ``pushjax.settings`` (the root config, just below the CLI) and
   ``pushjax.train``;
 * the car side of hardware, function-level imports included, reaches only the standard library, numpy,
-  mujoco and pushjax's light modules (no JAX), and its ROS node only the standard library
+  mujoco, pyserial and pushjax's light modules (no JAX), and its ROS node only the standard library
   and the ROS 1 Python packages (it runs under the ROS interpreter); the rest of hardware reaches no
   more at module level (the MPC binding, ``hardware.mpc_controller``, is imported inside
   ``make_controller``);
@@ -64,7 +64,8 @@ CAR_SIDE = (
 # pushjax modules that import only the standard library and numpy: the car side may import these.
 LIGHT_PUSHJAX = ("pushjax", "pushjax.registry", "pushjax.cyclelog")
 LIGHT_THIRD_PARTY = ("numpy",)
-CAR_THIRD_PARTY = ("numpy", "mujoco")  # mujoco: the `mujoco` adapter and the simulator
+# mujoco: the `mujoco` adapter and the simulator; serial (pyserial): the `vesc_serial` adapter
+CAR_THIRD_PARTY = ("numpy", "mujoco", "serial")
 # The ROS node (hardware.ros, started by the `ros` adapter under the ROS interpreter) and what it imports.
 ROS_NODE = "hardware.ros"
 ROS_THIRD_PARTY = ("rospy", "rosgraph", "std_msgs", "genmsg", "genpy")

@@ -42,6 +42,8 @@ CAR_SIDE = [
     "hardware.adapters.mushr",
     "hardware.adapters.sim",
     "hardware.adapters.ros",
+    "hardware.adapters.vesc_serial",
+    "hardware.vesc_uart",
     "hardware.silence",
     "hardware.testing",
 ]

@@ -3,8 +3,9 @@
 ``{"kind": "log", "path": ...}``, ``{"kind": "mushr", "bridge_host": ..., "bridge_port": ...,
 "mapping": {...}}``, ``{"kind": "sim_link", "host": ..., "port": ...}``,
 ``{"kind": "mujoco", "mjcf": ..., "mocap_port": ...}``, ``{"kind": "ros", "publish": "vesc", ...}``
-(ROS 1 topics through the actuator node). The modules are imported on demand, so the log and MuSHR
-adapters never load MuJoCo.
+(ROS 1 topics through the actuator node), ``{"kind": "vesc_serial", "port": "/dev/ttyACM0", ...}``
+(the VESC's serial line, no ROS). The modules are imported on demand, so the log and MuSHR adapters
+never load MuJoCo, and only ``vesc_serial`` needs pyserial.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ KINDS = {
     "sim_link": ("hardware.adapters.sim", "SimLinkAdapter"),
     "mujoco": ("hardware.adapters.sim", "MujocoAdapter"),
     "ros": ("hardware.adapters.ros", "RosAdapter"),
+    "vesc_serial": ("hardware.adapters.vesc_serial", "VescSerialAdapter"),
 }
 
 __all__ = ["Adapter", "KINDS", "guarded_apply", "make_adapter"]
