@@ -40,7 +40,8 @@ class CarConfig:
     """``bind``/``port``: UDP address of the command stream (port 0: any free port, reported on
     stdout); ``key_file``/``key_env``: the shared HMAC key (unset: unauthenticated); ``tick_hz``: output
     and watchdog rate, Hz; ``duration_s``: stop after this long (None: run until signalled);
-    ``adapter``: which actuators (see :mod:`hardware.adapters`). The tick period may be at most half
+    ``adapter``: which actuators (see :mod:`hardware.adapters`: ``log``, ``mushr``, ``sim_link``,
+    ``mujoco``, and on the real car ``ros`` or ``vesc_serial``). The tick period may be at most half
     the watchdog ``receiver.timeout``, so the output follows commands well within their lifetime."""
 
     bind: str = udp.LOOPBACK

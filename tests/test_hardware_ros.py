@@ -152,12 +152,6 @@ class Recorder:
     def rows(self, topic: str) -> list[dict]:
         return [e for e in list(self.proc.events) if e.get("topic") == topic]
 
-    def wait_rows(self, topic: str, n: int, timeout: float = 10.0) -> list[dict]:
-        end = time.monotonic() + timeout
-        while len(self.rows(topic)) < n and time.monotonic() < end:
-            time.sleep(0.02)
-        return self.rows(topic)
-
 
 # The stock MuSHR (racecar-mit) VESC gains: a negative servo gain, a servo range that clips steering
 # to about -0.263..+0.313 rad, so both clip ends are reached within the car's +-0.38 rad.
@@ -191,6 +185,15 @@ def _drive(adapter, speed, steer, stopped=False, ticks=8, hz=100.0):
         time.sleep(1.0 / hz)
 
 
+PRIME = 0.01  # rad: the steering of the priming stops, unlike any command of the test
+
+
+def _unprimed(rows: list[dict], primed) -> list[dict]:
+    """``rows`` from the first that is not a priming stop."""
+    first = next((i for i, r in enumerate(rows) if not primed(r)), len(rows))
+    return rows[first:]
+
+
 def test_ros_adapter_publishes_mapped_commands_and_stops_on_silence(ros_env):
     recorder = Recorder(ros_env)
     adapter = None
@@ -202,6 +205,11 @@ def test_ros_adapter_publishes_mapped_commands_and_stops_on_silence(ros_env):
         )
         assert adapter.ready["event"] == "ready"
         recorder.wait_connected([0, 1, 2])
+        # a connection counts on the recorder's side a moment before the node sends on it: prime
+        # with a distinct stop until every topic delivered, and drop those rows below
+        end = time.monotonic() + 20
+        while not all(recorder.rows(t) for t in (SPEED, SERVO, DRIVE)) and time.monotonic() < end:
+            _drive(adapter, 0.0, PRIME, stopped=True, ticks=1, hz=20)
         commands = [(0.3, 0.0), (0.5, 0.2), (-0.4, -0.1), (0.6, 0.38), (0.6, -0.38), (0.25, 0.31), (0.7, -0.26)]
         for speed, steer in commands:
             _drive(adapter, speed, steer)
@@ -216,10 +224,10 @@ def test_ros_adapter_publishes_mapped_commands_and_stops_on_silence(ros_env):
         _drive(adapter, 0.35, 0.05, ticks=5)
         adapter.close()
         adapter = None
-        n = len(recorder.rows(DRIVE))
-        speeds = recorder.wait_rows(SPEED, n)
-        servos = recorder.wait_rows(SERVO, n)
-        drives = recorder.rows(DRIVE)
+        time.sleep(0.3)  # the last messages in flight
+        speeds = _unprimed(recorder.rows(SPEED), lambda r: r["data"] == 0.0)
+        servos = _unprimed(recorder.rows(SERVO), lambda r: r["data"] == expected_servo(PRIME))
+        drives = _unprimed(recorder.rows(DRIVE), lambda r: r["drive"][0] == f32(PRIME) and r["drive"][2] == 0)
     finally:
         if adapter is not None:
             adapter.close()
@@ -354,6 +362,16 @@ def test_car_process_through_the_ros_node_stops_when_the_car_hangs_or_dies(ros_e
         for pid in _node_pids(node_name):
             os.kill(pid, signal.SIGKILL)
         recorder.proc.kill()
+
+
+def test_the_example_config_starts_its_node(ros_env):
+    spec = json.loads((ROOT / "hardware" / "examples" / "car_ros.json").read_text())["adapter"]
+    adapter = make_adapter({**spec, "node_name": f"pushjax_example_{os.getpid()}"})
+    try:
+        assert adapter.ready["event"] == "ready" and adapter.ready["master"] == ros_env["ROS_MASTER_URI"]
+        assert adapter.publish == "vesc" and adapter.mapping.steer_range()[1] == pytest.approx(0.316, abs=1e-3)
+    finally:
+        adapter.close()
 
 
 def test_ros_adapter_reports_a_missing_master(monkeypatch, capfd):

@@ -20,6 +20,7 @@ import sys
 import threading
 import time
 import tty
+from pathlib import Path
 
 import pytest
 
@@ -269,6 +270,17 @@ def test_car_process_drives_the_vesc_over_serial(vesc, tmp_path):
     assert all(v == 0 for t, v in after if t >= zero[0])
     assert [v for _, v in vesc.of("servo")][-1] == expected_servo(0.1)
     assert vesc.of("alive")
+
+
+def test_the_example_config_opens_the_port(vesc):
+    spec = json.loads((Path(__file__).resolve().parents[1] / "hardware/examples/car_vesc_serial.json").read_text())
+    assert spec["adapter"]["port"] == "/dev/ttyACM0"
+    adapter = make_adapter({**spec["adapter"], "port": vesc.path})
+    vesc.release_slave()
+    adapter.apply(0.5, 0.1, False)
+    adapter.close()
+    assert vesc.closed.wait(5.0)
+    assert [v for _, v in vesc.of("rpm")] == [expected_rpm(0.5), 0] and vesc.rejected == []
 
 
 def test_vesc_serial_config_errors(vesc, monkeypatch):
