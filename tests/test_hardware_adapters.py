@@ -16,7 +16,7 @@ import pytest
 from hardware import udp
 from hardware.adapters import guarded_apply, make_adapter
 from hardware.adapters.log import LogAdapter
-from hardware.adapters.mushr import MushrAdapter, MushrMapping
+from hardware.adapters.mushr import MushrAdapter, MushrMapping, load_mapping
 from hardware.car import CarConfig
 from hardware.confio import ConfigError, from_dict
 from hardware.keys import KeyConfigError, load_key
@@ -385,4 +385,22 @@ def test_example_configs_load():
     files = sorted(examples.glob("*.json"))
     assert len(files) >= 5
     for f in files:
-        load_json(kinds[f.stem.split("_")[0]], f)
+        cfg = load_json(kinds[f.stem.split("_")[0]], f)
+        adapter = getattr(cfg, "adapter", None)
+        if isinstance(adapter, dict) and adapter.get("kind") in ("mushr", "ros", "vesc_serial"):
+            # the receiver's steering limits lie inside what the servo's clip lets through
+            lo, hi = load_mapping(adapter.get("mapping")).steer_range()
+            limits = cfg.receiver.limits
+            assert lo - 1e-3 <= limits.min_steer and limits.max_steer <= hi + 1e-3, f.name  # 0.06 deg: rounding
+
+
+def test_mapping_presets_give_the_named_vesc_configs():
+    noetic = load_mapping({"preset": "mushr_noetic"})
+    assert noetic.erpm(1.0) == 4614.0 and noetic.servo(0.0) == pytest.approx(0.5304)
+    assert noetic.servo(0.1) == pytest.approx(0.5304 - 0.12135)
+    lo, hi = noetic.steer_range()
+    assert lo == pytest.approx((0.5304 - 0.85) / 1.2135) and hi == pytest.approx((0.5304 - 0.15) / 1.2135)
+    assert load_mapping({"preset": "thesis"}) == MushrMapping() == load_mapping(None)
+    assert load_mapping({"preset": "mushr_noetic", "servo_max": 0.8}).servo_max == 0.8  # a field beside it wins
+    with pytest.raises(ConfigError, match="preset='mit'.*mushr_noetic"):
+        load_mapping({"preset": "mit"})

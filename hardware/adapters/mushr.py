@@ -2,9 +2,10 @@
 
 Mapping (MuSHR VESC config): ``erpm = gain * speed + offset`` with gain -3500
 ERPM per m/s and offset 0; ``servo = gain * steer + offset`` with gain 0.95 per rad and offset 0.55,
-clipped to [0.15, 0.85] (about -0.42..+0.32 rad). The VESC itself has no command timeout: the stop on
-link loss comes from the receiver. Note the motor controller bumps non-zero speeds below about
-0.26 m/s up; this adapter does not hide that.
+clipped to [0.15, 0.85] (about -0.42..+0.32 rad); ``adapter.mapping.preset = "mushr_noetic"`` gives the
+stock ROS Noetic car's (gain 4614, servo gain -1.2135, offset 0.5304). The VESC itself has no
+command timeout: the stop on link loss comes from the receiver. Note the motor controller bumps
+non-zero speeds below about 0.26 m/s up; this adapter does not hide that.
 
 The values go to a bridge that owns the VESC (for example a ROS node publishing
 ``/vesc/commands/motor/speed`` and ``/vesc/commands/servo/position``) as one JSON datagram per tick:
@@ -76,11 +77,33 @@ class MushrMapping:
         return (min(a, b), max(a, b))
 
 
+# Named mappings for ``adapter.mapping.preset``; fields given beside a preset override it.
+PRESETS = {
+    # The thesis-era MuSHR VESC config (the defaults above; the project's car limits follow from it).
+    "thesis": {},
+    # The stock MuSHR car on ROS Noetic (its vesc driver's config): the servo's clip then limits the
+    # steering to about -0.263..+0.313 rad, so narrow the receiver's limits to match.
+    "mushr_noetic": {
+        "speed_to_erpm_gain": 4614.0,
+        "speed_to_erpm_offset": 0.0,
+        "steer_to_servo_gain": -1.2135,
+        "steer_to_servo_offset": 0.5304,
+        "servo_min": 0.15,
+        "servo_max": 0.85,
+    },
+}
+
+
 def load_mapping(mapping: dict | None) -> MushrMapping:
-    """The mapping from a config's ``adapter.mapping`` object (None: the defaults), checked."""
+    """The mapping from a config's ``adapter.mapping`` object (None: the defaults), checked. A
+    ``preset`` field (one of :data:`PRESETS`) starts from that named mapping."""
     if mapping is not None and not isinstance(mapping, dict):
         raise ConfigError(f"adapter.mapping: expected an object, got {type(mapping).__name__}")
-    return from_dict(MushrMapping, mapping or {}, "adapter.mapping.")
+    fields = dict(mapping or {})
+    preset = fields.pop("preset", "thesis")
+    if preset not in PRESETS:
+        raise ConfigError(f"adapter.mapping.preset={preset!r}: expected one of {', '.join(PRESETS)}")
+    return from_dict(MushrMapping, {**PRESETS[preset], **fields}, "adapter.mapping.")
 
 
 class MushrAdapter(Adapter):
