@@ -13,11 +13,16 @@
 stepped in lockstep; then ``sink.kind`` must be ``sim``). ``sink.kind``: ``udp`` (the car process),
 ``sim`` or ``none``.
 
-Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends after the next slot.
-An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
-catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
-On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
-latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts).
+Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns (misses its deadline) when it ends
+after the next slot. An overrun is counted and logged (``overrun``), and the schedule skips to the
+next future slot (no burst of catch-up cycles); the next cycle's row counts the slots skipped
+(``skipped``, also when the loop fell behind after a cycle ended in time). Without a fresh pose
+the loop commands speed 0 (and keeps the car's watchdog fed). An MPC controller's planner
+(``controller.params.planner``, :class:`hardware.planner.PlannerConfig`) may run on a thread of its
+own, so that no cycle waits for the MPC; the rows then carry the age of the plan sent (``plan_age``)
+and ``final`` the planner's counts (``planner``). On exit, by signal, by ``duration_s`` /
+``max_cycles``, at the goal, or on any exception (a failed planner thread's too), it sends a latched
+stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts).
 """
 
 from __future__ import annotations
@@ -166,6 +171,7 @@ class ControlLoop:
         self.last_obs: Observation | None = None
         self._reset_done = False
         self._prev = (0.0, 0.0)
+        self._skipped_before = 0  # slots skipped since the last cycle: logged with the next one
 
     def _cycle(self, k: int, slot: float) -> dict:
         start_mono, start_wall = time.monotonic(), time.time()
@@ -201,8 +207,16 @@ class ControlLoop:
         cycle_time = end - start_mono
         overrun = end > slot + self.period
         row.update(
-            speed=speed, steer=steer, cycle_time=cycle_time, lateness=start_mono - slot, overrun=overrun, status=status
+            speed=speed,
+            steer=steer,
+            cycle_time=cycle_time,
+            lateness=start_mono - slot,
+            overrun=overrun,
+            status=status,
+            plan_age=getattr(self.controller, "plan_age", None) if pose is not None else None,
+            skipped=self._skipped_before,
         )
+        self._skipped_before = 0
         self.cycle_times.append(cycle_time)
         self.lateness.append(start_mono - slot)
         if overrun:
@@ -238,6 +252,7 @@ class ControlLoop:
                 if t0 + k * self.period < now:  # overran: skip to the next future slot
                     nxt = math.ceil((now - t0) / self.period)
                     self.skipped += nxt - k
+                    self._skipped_before = nxt - k
                     k = nxt
         finally:
             self.sink.stop()
@@ -245,6 +260,7 @@ class ControlLoop:
 
     def stats(self) -> dict:
         obs = self.last_obs
+        planner = getattr(self.controller, "stats", None)  # an MPC's planner: plans, latency, stale cycles
         return {
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -255,13 +271,15 @@ class ControlLoop:
             "final_status": self.final_status,
             "block": list(obs.block) if obs else None,
             "car": list(obs.car) if obs else None,
+            **({"planner": planner()} if callable(planner) else {}),
         }
 
 
 def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush=True)) -> dict:
     """Builds everything from ``cfg``, runs, and always leaves the car commanded to stop."""
-    controller = make_controller(cfg.controller["name"], cfg.controller.get("params"))
+    controller = make_controller(cfg.controller["name"], cfg.controller.get("params"), cfg.rate_hz)
     with contextlib.ExitStack() as cleanup:  # runs every step below even if one of them raises
+        cleanup.callback(getattr(controller, "close", lambda: None))  # an MPC's planner thread
         source = build_source(cfg.source)
         cleanup.callback(source.close)
         sink = build_sink(cfg.sink, source)

@@ -198,8 +198,9 @@ class ControllerUnavailable(RuntimeError):
     """The controller is known by name but cannot be built here: pushjax's dependencies are missing."""
 
 
-def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Controller:
-    """Builds controller ``name`` with keyword ``params``.
+def make_controller(name: str, params: Mapping[str, Any] | None = None, rate_hz: float | None = None) -> Controller:
+    """Builds controller ``name`` with keyword ``params``; ``rate_hz``, the loop's rate where known,
+    goes to the MPC controllers (their warm start and history follow it).
 
     Baselines: ``pure_pursuit``, ``stop``. MPC names (:data:`MPC_NAMES`) are delegated to
     ``hardware.mpc_controller.hardware_controller(name, params)``, which returns an object with ``reset``
@@ -223,7 +224,7 @@ def make_controller(name: str, params: Mapping[str, Any] | None = None) -> Contr
                 f"controller.name='{name}' needs pushjax's dependencies ({e.name} is not installed); "
                 f"available now: {', '.join(BASELINES)}"
             ) from e
-        return hardware_controller(name, params)
+        return hardware_controller(name, params, rate_hz)
     raise ValueError(
         f"controller.name='{name}' is unknown; expected one of {', '.join(list(BASELINES) + list(MPC_NAMES))}"
     )

@@ -7,18 +7,31 @@ never imports hardware.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import jax
 import numpy as np
 
+from hardware import confio
 from hardware.controllers import PushMonitor
+from hardware.planner import InlinePlanner, Plan, PlannerConfig, PlannerThread
 from pushjax import config as config_lib
 from pushjax.config import ConfigError
 from pushjax.controllers import build_mpc
 from pushjax.models.base import History
 from pushjax.mpc import MPC
-from pushjax.paths import Reference
+from pushjax.paths import END_LAG, Reference
 from pushjax.settings import Settings
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanInfo:
+    """What the loop reads of a plan made away from its thread, on the host: ``stopped`` (no finite
+    rollout) and ``progress`` (m along the reference)."""
+
+    stopped: bool
+    progress: float
 
 
 class HardwareMPC:
@@ -37,35 +50,98 @@ class HardwareMPC:
     moved slower than ``mpc.landing.stop_speed`` since the last cycle) or the MPC plans to stop
     there. At rest at the path's end with the block outside the tolerance, it ends
     ``stopped_off_goal``.
+
+    ``planner`` (:class:`~hardware.planner.PlannerConfig`) says when and where the MPC runs: by
+    default every cycle on the loop's thread, the loop waiting for it; with ``every`` N, every N
+    cycles, the loop sending the newest plan's command for the cycle's time in between; with
+    ``mode="async"`` on a thread of its own (:class:`~hardware.planner.PlannerThread`), so a cycle
+    never waits for the MPC. Until the first plan, and when the newest plan is older than
+    ``max_age`` s (or ends), the command is a stop (``status`` ``planning`` / ``plan_stale``);
+    ``plan_age`` is the age (s) of the plan whose command went out. Plan times are the poses' (``obs.t``).
+
+    ``warmup``: compile the MPC's step now, with a history and reference of the shapes the loop
+    will hand it, rather than in the loop's first cycle.
     """
 
-    def __init__(self, mpc: MPC, path: np.ndarray | None = None, monitor=None):
+    def __init__(self, mpc: MPC, path: np.ndarray | None = None, monitor=None, planner=None, warmup: bool = True):
         if path is not None:
             Reference.from_points(path)  # a bad path fails here, not at the loop's first cycle
         self.mpc, self.path = mpc, path
         self.monitor = monitor or PushMonitor(goal_tolerance=0.03)
+        self.planner_config = planner or PlannerConfig()
         self.n = max(1, mpc.model.history_size)
         self.reference = None
+        self.reference_length = 0.0
         self.state = None
         self.status = "idle"
+        self.planner = None
+        self.plan_age: float | None = None
+        self.stale_cycles = self.planning_cycles = 0
+        self._since = 0  # cycles since the last plan request
+        self._steer = 0.0  # the last steering sent: held by the stops of a missing or stale plan
         self._last = None  # (t s, car xy, block xy) of the previous cycle: landing's rest test
+        if warmup:
+            self.warm_up()
+
+    @property
+    def _sends_first_command(self) -> bool:
+        """The MPC every cycle on the loop's thread: each plan is used at once, by its first command
+        (read alone, from the host memory of ``mpc.command_on_host``)."""
+        return self.planner_config.mode == "inline" and self.planner_config.every == 1
+
+    def warm_up(self) -> None:
+        """One step on a straight push, with the history and reference shapes of the loop's calls,
+        so that the loop's first cycle does not compile."""
+        pts = self.path if self.path is not None else np.array([[0.0, 0.0], [1.0, 0.0]])
+        n = self.n
+        history = History.from_arrays(
+            np.tile([0.27, 0.0, 0.0], (n, 1)), np.zeros((n - 1, 2)), np.array([-0.27, 0.0, 0.0]), size=n
+        )
+        command, _, info = self.mpc.step(self.mpc.init(), history, Reference.from_points(pts))
+        jax.block_until_ready((command, info))
 
     def reset(self, obs) -> None:
         block = np.asarray(obs.block, dtype=float)
         goal = np.asarray(obs.goal, dtype=float)[:2]
         pts = self.path if self.path is not None else np.stack([block[:2], goal])
-        self.reference = Reference.from_points(pts)
+        if self.planner is not None:
+            self.planner.close()  # its plans belong to the push before
+        self.points = pts
+        self.reference = None  # built from the points at the first plan, on the planner's thread
         # Where the block approaches the goal from: the path's last point short of the goal.
         far = np.linalg.norm(pts[:, :2] - goal, axis=1) > 1e-9
         self.approach_from = tuple(pts[np.flatnonzero(far)[-1], :2]) if far.any() else tuple(block[:2])
-        self.state = self.mpc.init()
+        self.state = None  # a fresh one at the first plan, on the planner's thread
         self._last = None
         self.rel = _relative(np.asarray(obs.car, float), block)[None]
         self.ctl = np.zeros((0, 2))
         self.status = "reset"
+        self.plan_age = None
+        self._since = 0
+        self.planner = (PlannerThread if self.planner_config.mode == "async" else InlinePlanner)(self._make_plan)
+
+    def _make_plan(self, request) -> Plan:
+        """One MPC step from ``request = (history, t_obs s)``, on the planner's thread (the only
+        place the MPC's state is used once the loop runs)."""
+        history, t_obs = request
+        if self.reference is None:
+            self.reference = Reference.from_points(self.points)
+            self.reference_length = float(self.reference.length)  # m, on the host for the loop's thread
+        if self.state is None:
+            self.state = self.mpc.init()
+        command, self.state, info = self.mpc.step(self.state, history, self.reference)
+        c = self.mpc.config
+        if self._sends_first_command:  # the rest of info is read from the device only when needed
+            commands = np.asarray(command, float)[None]
+        else:
+            commands, stopped, progress = jax.device_get((info.plan, info.stopped, info.progress))
+            commands = np.asarray(commands, float)
+            # Host values: a read of a device array on the loop's thread would wait for the running plan.
+            info = PlanInfo(stopped=bool(stopped), progress=float(progress))
+        return Plan(t0=t_obs + c.command_delay, step_dt=c.step_dt, commands=commands, t_obs=t_obs, info=info)
 
     def __call__(self, obs) -> tuple[float, float]:
-        if self.state is None:
+        if self.planner is None:
             self.reset(obs)
         ended = self.monitor.check(obs.car, obs.block, obs.goal, self.approach_from)
         if ended in ("goal", "passed") and self.path is not None and not self._near_end():
@@ -83,16 +159,48 @@ class HardwareMPC:
         prev = np.asarray(getattr(obs, "prev_command", (0.0, 0.0)) or (0.0, 0.0), dtype=float)
         self.rel = np.concatenate([self.rel, rel[None]])[-self.n :]
         self.ctl = np.concatenate([self.ctl, prev[None]])[-(self.n - 1) :] if self.n > 1 else np.zeros((0, 2))
-        history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
-        command, self.state, info = self.mpc.step(self.state, history, self.reference)
-        command = np.asarray(command, dtype=float)
+        self._since += 1
+        due = self._since >= self.planner_config.every
+        if not due and self.planner.latest() is None and not self.planner.busy:
+            due = True  # the first plan: as soon as the planner is free
+        if due:
+            history = History.from_arrays(self.rel, self.ctl, car, size=self.n)
+            if self.planner.submit((history, float(obs.t))):
+                self._since = 0
+        plan = self.planner.latest()  # raises PlannerError if the planner's thread failed
+        t = float(obs.t)
+        command = None if plan is None else plan.command_at(t)
+        self.plan_age = None if plan is None else plan.age(t)
+        if command is None or self.plan_age > self.planner_config.max_age:
+            # No plan yet, or the newest is too old: stop (steering held) until a fresh one comes.
+            if plan is None:
+                self.planning_cycles += 1
+            else:
+                self.stale_cycles += 1
+            self.status = "planning" if plan is None else "plan_stale"
+            return 0.0, self._steer
         stopping = landing.enabled and abs(command[0]) <= landing.stop_speed
         if stopping and (arrived or (at_rest and self._near_end())):
             self.status = "goal" if arrived else "stopped_off_goal"
             return 0.0, 0.0
         # Only a stop can mean "no finite rollout": read that flag from the device only then.
-        self.status = "no_finite_rollout" if command[0] == 0.0 and bool(info.stopped) else "push"
-        return float(command[0]), float(command[1])
+        self.status = "no_finite_rollout" if command[0] == 0.0 and bool(plan.info.stopped) else "push"
+        self._steer = command[1]
+        return command
+
+    def stats(self) -> dict:
+        """The planner's counts (plans made, requests refused while planning, cycles without a plan
+        or with a stale one) and its latency percentiles, ms."""
+        cfg = self.planner_config
+        out = {"mode": cfg.mode, "every": cfg.every, "max_age": cfg.max_age}
+        out.update(self.planner.stats() if self.planner is not None else {})
+        out.update(planning_cycles=self.planning_cycles, stale_cycles=self.stale_cycles)
+        return out
+
+    def close(self) -> None:
+        """Stops the planner's thread (mode ``async``)."""
+        if self.planner is not None:
+            self.planner.close()
 
     def _at_rest(self, obs, stop_speed: float) -> bool:
         """Whether car and block each moved slower than ``stop_speed`` m/s since the previous cycle
@@ -106,8 +214,19 @@ class HardwareMPC:
 
     def _near_end(self) -> bool:
         """Whether the MPC's progress along the path has come near its end (read from the device
-        only when the poses say the push may be over)."""
-        return bool(self.reference.near_end(float(self.state.progress), self.monitor.goal_tolerance))
+        only when the poses say the push may be over): the MPC state's when the MPC runs every cycle
+        on the loop's thread, else the newest plan's (a planner thread alone uses the state)."""
+        if self.planner is not None and not self._sends_first_command:
+            plan = self.planner.latest()
+            if plan is None:
+                return False
+            progress = plan.info.progress
+        else:
+            if self.state is None:
+                return False
+            progress = self.state.progress
+        # Reference.near_end's test on the host: a device op on the loop's thread would wait for a running plan.
+        return bool(float(progress) >= self.reference_length - (self.monitor.goal_tolerance + END_LAG))
 
 
 def _relative(car: np.ndarray, block: np.ndarray) -> np.ndarray:
@@ -117,10 +236,15 @@ def _relative(car: np.ndarray, block: np.ndarray) -> np.ndarray:
     return np.array([c * d[0] + s * d[1], -s * d[0] + c * d[1], (block[2] - car[2] + np.pi) % (2 * np.pi) - np.pi])
 
 
-def hardware_controller(name: str, params: dict):
+def hardware_controller(name: str, params: dict, rate_hz: float | None = None):
     """Factory used by :func:`hardware.controllers.make_controller` for ``mpc_<model>`` names. ``params``: ``set``
-    (settings overrides), ``model_dir``, ``path`` (reference points), and the push monitor's
-    ``goal_tolerance`` (default ``run.goal_tolerance``), ``lost_distance`` and ``lost_lateral`` m."""
+    (settings overrides), ``model_dir``, ``path`` (reference points), ``planner`` (a
+    :class:`~hardware.planner.PlannerConfig` as a mapping), and the push monitor's ``goal_tolerance``
+    (default ``run.goal_tolerance``), ``lost_distance`` and ``lost_lateral`` m.
+
+    ``rate_hz``: the loop's rate, when known. Then ``mpc.control_dt`` (the warm start's shift from one
+    plan to the next) defaults to ``planner.every / rate_hz``, and a model that reads a history (the
+    learned ones) must read rows one loop period apart: one row is recorded per cycle."""
     params = dict(params or {})
     given = params.pop("set", {})
     # "set": {"mpc.samples": 64} or the CLI's ["mpc.samples=64"]
@@ -132,14 +256,20 @@ def hardware_controller(name: str, params: dict):
             f"controller params 'set' must map fields to values ({{\"mpc.samples\": 64}}) or list "
             f'"field=value" strings, got {given!r}'
         )
+    planner = params.pop("planner", None) or {}
+    if not isinstance(planner, dict):
+        raise ConfigError(f"controller params 'planner' must be a mapping (mode, every, max_age), got {planner!r}")
+    planner = confio.from_dict(PlannerConfig, planner, "controller.params.planner.")
     # The onboard loop sends every command off the device: read it from pinned host memory.
-    overrides = ["mpc.command_on_host=true"] + list(given)
-    settings = config_lib.override(Settings(), overrides)
+    overrides = ["mpc.command_on_host=true"]
+    if rate_hz is not None:
+        overrides.append(f"mpc.control_dt={planner.every / rate_hz!r}")
+    settings = config_lib.override(Settings(), overrides + list(given))
     path, model_dir = params.pop("path", None), params.pop("model_dir", None)
     ends = {k: params.pop(k) for k in ("goal_tolerance", "lost_distance", "lost_lateral") if k in params}
     if params:
         raise ConfigError(
-            f"unknown controller params {sorted(params)}; known: set, model_dir, path, "
+            f"unknown controller params {sorted(params)}; known: set, model_dir, path, planner, "
             f"goal_tolerance, lost_distance, lost_lateral"
         )
     monitor = PushMonitor(
@@ -149,4 +279,9 @@ def hardware_controller(name: str, params: dict):
     )
     model_name = name[len("mpc_") :] if name.startswith("mpc_") else name
     mpc = build_mpc(settings, model_name, model_dir)
-    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor)
+    if rate_hz is not None and mpc.model.history_size > 1 and abs(mpc.model.dt * rate_hz - 1.0) > 1e-6:
+        raise ConfigError(
+            f"rate_hz={rate_hz}: the {mpc.model.name} model reads history rows {mpc.model.dt} s apart and "
+            f"the loop records one per cycle; run the loop at {1.0 / mpc.model.dt:g} Hz"
+        )
+    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor, planner)

@@ -4,8 +4,11 @@ Columns: ``t`` (cycle start, wall s), ``cycle``, ``car_x car_y car_theta block_x
 block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m), ``pose_age`` (s),
 ``speed`` (m/s), ``steer`` (rad), ``cycle_time`` (s from cycle start to command sent),
 ``lateness`` (s the cycle started after its slot), ``overrun`` (the cycle ended after its deadline),
-``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...). Flat columns so a metrics module can score
-either format the same way.
+``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ``planning``, ``plan_stale``, ...),
+``plan_age`` (s from the observation an MPC's plan started from to this cycle's, for the plan whose
+command went out; empty for other controllers), ``skipped`` (slots the loop skipped since the cycle
+before: no cycle ran in them). Flat columns so a metrics module can score either
+format the same way.
 
 The onboard loop (:mod:`hardware.control_loop`) writes it and :func:`pushjax.metrics.score_cycle_log`
 reads it, so it lives here, in the lower layer; it imports only the standard library (``import
@@ -37,6 +40,8 @@ COLUMNS = (
     "lateness",
     "overrun",
     "status",
+    "plan_age",
+    "skipped",
 )
 
 
@@ -96,7 +101,7 @@ def read_log(path: str | Path) -> list[dict]:
                     elif k == "overrun":
                         row[k] = v == "True"
                     else:
-                        row[k] = float(v) if k != "cycle" else int(v)
+                        row[k] = int(v) if k in ("cycle", "skipped") else float(v)
                 out.append(row)
         return out
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
