@@ -1,0 +1,250 @@
+"""Cycle cost of the onboard MPC controllers on this machine, built exactly as the control loop builds
+them, and the whole loop's deadlines and push for shipped loop configs.
+
+    python -m experiments.bench_onboard --out results/bench_onboard
+    python -m experiments.bench_onboard --controllers mpc_lstm --ks 16,64,256 --hs 4,6,12 --step-dts 0.02,0.12
+    python -m experiments.bench_onboard --no-grid --loops hardware/examples/loop_dry_run_lstm.json
+
+Grid: each controller comes from ``hardware.mpc_controller.hardware_controller(name, {"set": ...},
+rate_hz)`` (the shipped LSTM checkpoint, ``mpc.command_on_host``, the MPC inline every cycle: what a
+loop config with ``mpc.samples=K``, ``mpc.horizon=H``, ``mpc.step_dt=DT`` runs), and is called as
+the loop calls it, on a straight push whose block moves 1 cm a call (the history fills as it does
+in the loop). One call is one cycle's controller work: history, one MPC step, the command read.
+``repeat`` is the model steps per horizon step (``step_dt / model dt``: the shipped LSTM steps 0.02
+s, so the default ``step_dt`` of 0.12 s rolls each candidate 6 x H cells), ``model_steps`` is K x H
+x repeat per call. A setting ``fits`` a cycle when its p95 is under ``--budget-ms`` (15 ms of the
+20 ms period at 50 Hz). For one controller, H and DT, larger K are skipped once a K's median
+passes ``--stop-ms``.
+
+Loops: each config of ``--loops`` runs as ``python -m hardware.control_loop --config FILE`` would
+(``hardware.control_loop.run_config``; a ``sim`` source gets a scene written here, the log goes
+under ``--out``): cycles, deadline misses (``overruns``), slots skipped, controller time per cycle
+(p50 / p99 / max), wake-up lateness, plan age and planner latency, the final status, and PTE / DFC of
+the cycle log (:func:`pushjax.metrics.score_cycle_log`).
+
+Every row carries the 1-minute load average at its start and end (timings on a shared machine are
+upper bounds). Prints tables, writes ``bench_onboard.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from experiments import _common
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def observations(n: int, goal=(2.0, 0.5)):
+    """``n`` observations of a straight push toward ``goal``: car 0.27 m behind the block, both moving
+    1 cm per call along +x, 20 ms apart (the loop's cycles), each with the command before it."""
+    from hardware.controllers import Observation
+
+    return [
+        Observation(0.02 * i, (-0.27 + 0.01 * i, 0.0, 0.0), (0.01 * i, 0.0, 0.0), goal, 0.0, (0.5, 0.0))
+        for i in range(n)
+    ]
+
+
+def time_controller(name: str, sets: dict, calls: int, rate_hz: float, warmup: int = 3) -> dict:
+    """Builds ``name`` as the loop does and times ``calls`` calls after ``warmup`` (ms)."""
+    from hardware.mpc_controller import hardware_controller
+
+    start = _load()
+    t = time.perf_counter()
+    ctrl = hardware_controller(name, {"set": sets}, rate_hz)  # compiles the step (warm-up)
+    build_s = time.perf_counter() - t
+    obs = observations(calls + warmup)
+    ctrl.reset(obs[0])
+    samples = []
+    for i, o in enumerate(obs):
+        t = time.perf_counter()
+        ctrl(o)
+        if i >= warmup:
+            samples.append(time.perf_counter() - t)
+    ctrl.close()
+    ms = np.asarray(samples) * 1e3
+    mpc = ctrl.mpc
+    return {
+        "controller": name,
+        "K": mpc.num_candidates,
+        "H": mpc.config.horizon,
+        "step_dt": mpc.config.step_dt,
+        "repeat": mpc.repeat,
+        "model_steps": mpc.num_candidates * mpc.config.horizon * mpc.repeat,
+        "lookahead_s": round(mpc.config.horizon * mpc.config.step_dt, 3),
+        "build_s": round(build_s, 2),
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p95_ms": float(np.percentile(ms, 95)),
+        "min_ms": float(ms.min()),
+        "max_ms": float(ms.max()),
+        "calls": len(ms),
+        "load": [start, _load()],
+    }
+
+
+def run_loop(config: Path, out: Path, mjcf: Path | None) -> dict:
+    """One control-loop run of ``config`` (its sim source's scene replaced by ``mjcf``)."""
+    from hardware import confio
+    from hardware.control_loop import ControlLoopConfig, run_config
+    from pushjax import metrics
+    from pushjax.cyclelog import read_log
+
+    data = json.loads(config.read_text())
+    if data.get("source", {}).get("kind") == "sim" and mjcf is not None:
+        data["source"] = {**data["source"], "mjcf": str(mjcf)}
+    log = out / f"loop_{config.stem}.jsonl"
+    data["log"] = {"path": str(log)}
+    cfg = confio.from_dict(ControlLoopConfig, data)
+    start = _load()
+    t = time.perf_counter()
+    stats = run_config(cfg, emit=lambda e: None)
+    wall = time.perf_counter() - t
+    rows = read_log(log)
+    ms = np.array([r["cycle_time"] for r in rows]) * 1e3
+    late = np.array([r["lateness"] for r in rows]) * 1e3
+    ages = np.array([r["plan_age"] for r in rows if r.get("plan_age") is not None])
+    path = cfg.controller.get("params", {}).get("path")
+    score = metrics.score_cycle_log(log, reference=None if path is None else np.asarray(path, float))
+    planner = stats.get("planner") or {}
+    return {
+        "config": str(config),
+        "controller": cfg.controller["name"],
+        "rate_hz": cfg.rate_hz,
+        "final_status": stats["final_status"],
+        "cycles": stats["cycles"],
+        "overruns": stats["overruns"],
+        "skipped_slots": stats["skipped_slots"],
+        "cycle_ms_p50": float(np.percentile(ms, 50)),
+        "cycle_ms_p99": float(np.percentile(ms, 99)),
+        "cycle_ms_max": float(ms.max()),
+        "late_ms_p99": float(np.percentile(late, 99)),
+        "late_ms_max": float(late.max()),
+        "plan_age_ms_p50": float(np.percentile(ages, 50) * 1e3) if len(ages) else None,
+        "plan_age_ms_max": float(ages.max() * 1e3) if len(ages) else None,
+        "planner_ms_p50": planner.get("latency_ms_p50"),
+        "planner_ms_p95": planner.get("latency_ms_p95"),
+        "stale_cycles": planner.get("stale_cycles"),
+        "pte_cm": 100 * score["pte_m"],
+        "dfc_cm": 100 * score["dfc_m"],
+        "success": bool(score["success"]),
+        "wall_s": round(wall, 1),
+        "planner": planner,
+        "load": [start, _load()],
+    }
+
+
+GRID_COLUMNS = [
+    "controller",
+    "K",
+    "H",
+    "step_dt",
+    "repeat",
+    "model_steps",
+    "p50_ms",
+    "p95_ms",
+    "min_ms",
+    "max_ms",
+    "fits",
+    "load",
+]
+LOOP_COLUMNS = [
+    "config",
+    "final_status",
+    "cycles",
+    "overruns",
+    "skipped_slots",
+    "cycle_ms_p50",
+    "cycle_ms_p99",
+    "cycle_ms_max",
+    "late_ms_max",
+    "plan_age_ms_p50",
+    "plan_age_ms_max",
+    "planner_ms_p50",
+    "planner_ms_p95",
+    "pte_cm",
+    "dfc_cm",
+    "load",
+]
+
+
+def _ints(text: str) -> list[int]:
+    return [int(x) for x in text.split(",") if x]
+
+
+def _floats(text: str) -> list[float]:
+    return [float(x) for x in text.split(",") if x]
+
+
+@_common.clean_errors("bench_onboard")
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="results/bench_onboard")
+    p.add_argument("--controllers", default="mpc_stable,mpc_lstm", help="MPC names of the loop (mpc_<model>)")
+    p.add_argument("--ks", default="16,32,64,128,256,1024", help="mpc.samples")
+    p.add_argument("--hs", default="4,6,8,12", help="mpc.horizon")
+    p.add_argument("--step-dts", default="0.02,0.06,0.12", help="mpc.step_dt, s (the stable MPC: 0.12 only)")
+    p.add_argument("--calls", type=int, default=30, help="timed calls per setting")
+    p.add_argument("--rate-hz", type=float, default=50.0, help="the loop's rate the controllers are built for")
+    p.add_argument("--budget-ms", type=float, default=15.0, help="a setting fits when its p95 is below this")
+    p.add_argument("--stop-ms", type=float, default=150.0, help="larger K skipped once a median passes this")
+    p.add_argument("--no-grid", action="store_true", help="only the loops")
+    p.add_argument(
+        "--loops",
+        default="hardware/examples/loop_dry_run_lstm.json",
+        help="loop configs run end to end (comma-separated; empty: none)",
+    )
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    info = {**_common.device_info(), "cpus": os.cpu_count(), "command": " ".join(sys.argv)}
+    print(f"device: {info}")
+    grid, loops = [], []
+
+    def save():
+        _common.write_json(out, "bench_onboard", {"device": info, "grid": grid, "loops": loops}, quiet=True)
+
+    if not args.no_grid:
+        for name in [c for c in args.controllers.split(",") if c]:
+            dts = [0.12] if name == "mpc_stable" else _floats(args.step_dts)  # the stable model steps step_dt
+            for dt in dts:
+                for h in _ints(args.hs):
+                    for k in sorted(_ints(args.ks)):
+                        sets = {"mpc.samples": k, "mpc.horizon": h, "mpc.step_dt": dt}
+                        r = time_controller(name, sets, args.calls, args.rate_hz)
+                        r["fits"] = r["p95_ms"] < args.budget_ms
+                        grid.append(r)
+                        _common.print_table([r], GRID_COLUMNS)
+                        save()
+                        if r["p50_ms"] > args.stop_ms:
+                            break  # larger K only take longer
+        print(f"\nOne cycle's controller call (ms), fits: p95 < {args.budget_ms} ms")
+        _common.print_table(grid, GRID_COLUMNS)
+    configs = [Path(c) for c in args.loops.split(",") if c]
+    if configs:
+        from pushjax.sim.scene import SceneConfig, build_mjcf
+
+        mjcf = out / "scene.xml"
+        mjcf.write_text(build_mjcf(SceneConfig()))
+        for config in configs:
+            r = run_loop(config, out, mjcf)
+            loops.append(r)
+            save()
+        print("\nWhole loop (ms; PTE / DFC in cm)")
+        _common.print_table(loops, LOOP_COLUMNS)
+    save()
+    print(f"wrote {out / 'bench_onboard.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
