@@ -8,6 +8,12 @@ command ready (block_until_ready / torch.cuda.synchronize). ``--observations hos
 every controller its observation as a host array at each call, as from a simulator or motion capture,
 so each call pays one host-to-device transfer; ``device`` gives each one an array already on the
 device. Prints a table, writes bench_mpc.json.
+
+The learned models here are random networks stepping 0.02 s with ``mpc.step_dt = 0.02`` (one model
+step per horizon step; the LSTM has 128 units over a 50-row history), a kernel benchmark: each row
+says its ``model`` and ``step_dt``. They are not the onboard loop's ``mpc_lstm``, which runs the shipped
+checkpoint (200 units, 100-row history) at the default ``mpc.step_dt = 0.12`` s, six LSTM cells per
+horizon step: ``experiments.bench_onboard`` times the loop's controllers as the loop builds them.
 """
 
 from __future__ import annotations
@@ -98,6 +104,14 @@ def bench_model(model_name: str, step_dt: float):
     return model, model.init_params(key)
 
 
+def _describe(model) -> str:
+    """What a row's model is: ``lstm random h128/hist50 dt0.02``, ``stable dt0.12``, ..."""
+    cfg = getattr(model, "config", None)
+    if model.name == "lstm":
+        return f"lstm random h{cfg.hidden}/hist{cfg.history} dt{model.dt:g}"
+    return f"{model.name}{' random' if model.name in ('gp', 'transformer') else ''} dt{model.dt:g}"
+
+
 def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on_device: bool = False) -> dict:
     """pushjax's step; ``scheme="lattice"``: the original 9 x 3 library (729 sequences + warm start
     + stop), whatever ``k``. ``model_name``: stable, lstm or one of VARIANTS. ``on_device``: the
@@ -136,6 +150,8 @@ def ours(model_name: str, k: int, h: int, repeats: int, scheme: str = "mppi", on
     med, best = _common.time_call(call, repeats=repeats, warmup=2)
     return {
         "impl": f"pushjax-{model_name}" + ("-lattice" if scheme == "lattice" else ""),
+        "model": _describe(model),
+        "step_dt": cfg.step_dt,
         "K": mpc.num_candidates,
         "H": h,
         "compile_s": round(compile_s, 2),
@@ -305,7 +321,7 @@ def main(argv=None) -> int:
                 else:
                     record(r)
     print("\nController step latency (ms, median)")
-    _common.print_table(rows, ["impl", "K", "H", "compile_s", "ms", "best_ms"])
+    _common.print_table(rows, ["impl", "model", "step_dt", "K", "H", "compile_s", "ms", "best_ms"])
     _common.write_json(args.out, "bench_mpc", {"device": info, "rows": rows, "skipped_peers": skipped})
     return 0
 

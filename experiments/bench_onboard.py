@@ -29,6 +29,7 @@ upper bounds). Prints tables, writes ``bench_onboard.json``.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import sys
@@ -81,6 +82,7 @@ def time_controller(name: str, sets: dict, calls: int, rate_hz: float, warmup: i
         "step_dt": mpc.config.step_dt,
         "repeat": mpc.repeat,
         "model_steps": mpc.num_candidates * mpc.config.horizon * mpc.repeat,
+        "stream": mpc.streaming,
         "lookahead_s": round(mpc.config.horizon * mpc.config.step_dt, 3),
         "build_s": round(build_s, 2),
         "p50_ms": float(np.percentile(ms, 50)),
@@ -150,6 +152,7 @@ GRID_COLUMNS = [
     "step_dt",
     "repeat",
     "model_steps",
+    "stream",
     "p50_ms",
     "p95_ms",
     "min_ms",
@@ -177,6 +180,11 @@ LOOP_COLUMNS = [
 ]
 
 
+def _print_row(row: dict) -> None:
+    """One grid row as it is measured (the full table comes at the end)."""
+    print("  ".join(f"{c}={_common._fmt(row.get(c))}" for c in GRID_COLUMNS), flush=True)
+
+
 def _ints(text: str) -> list[int]:
     return [int(x) for x in text.split(",") if x]
 
@@ -193,6 +201,13 @@ def main(argv=None) -> int:
     p.add_argument("--ks", default="16,32,64,128,256,1024", help="mpc.samples")
     p.add_argument("--hs", default="4,6,8,12", help="mpc.horizon")
     p.add_argument("--step-dts", default="0.02,0.06,0.12", help="mpc.step_dt, s (the stable MPC: 0.12 only)")
+    p.add_argument(
+        "--stream",
+        choices=("off", "on", "both"),
+        default="off",
+        help="mpc.stream_history of the learned models (on: one LSTM cell per call encodes the history, "
+        "instead of the window)",
+    )
     p.add_argument("--calls", type=int, default=30, help="timed calls per setting")
     p.add_argument("--rate-hz", type=float, default=50.0, help="the loop's rate the controllers are built for")
     p.add_argument("--budget-ms", type=float, default=15.0, help="a setting fits when its p95 is below this")
@@ -215,18 +230,19 @@ def main(argv=None) -> int:
 
     if not args.no_grid:
         for name in [c for c in args.controllers.split(",") if c]:
-            dts = [0.12] if name == "mpc_stable" else _floats(args.step_dts)  # the stable model steps step_dt
-            for dt in dts:
-                for h in _ints(args.hs):
-                    for k in sorted(_ints(args.ks)):
-                        sets = {"mpc.samples": k, "mpc.horizon": h, "mpc.step_dt": dt}
-                        r = time_controller(name, sets, args.calls, args.rate_hz)
-                        r["fits"] = r["p95_ms"] < args.budget_ms
-                        grid.append(r)
-                        _common.print_table([r], GRID_COLUMNS)
-                        save()
-                        if r["p50_ms"] > args.stop_ms:
-                            break  # larger K only take longer
+            stable = name == "mpc_stable"
+            dts = [0.12] if stable else _floats(args.step_dts)  # the stable model steps step_dt
+            streams = [False] if stable else {"off": [False], "on": [True], "both": [False, True]}[args.stream]
+            for stream, dt, h in itertools.product(streams, dts, _ints(args.hs)):
+                for k in sorted(_ints(args.ks)):
+                    sets = {"mpc.samples": k, "mpc.horizon": h, "mpc.step_dt": dt, "mpc.stream_history": stream}
+                    r = time_controller(name, sets, args.calls, args.rate_hz)
+                    r["fits"] = r["p95_ms"] < args.budget_ms
+                    grid.append(r)
+                    _print_row(r)
+                    save()
+                    if r["p50_ms"] > args.stop_ms:
+                        break  # larger K only take longer
         print(f"\nOne cycle's controller call (ms), fits: p95 < {args.budget_ms} ms")
         _common.print_table(grid, GRID_COLUMNS)
     configs = [Path(c) for c in args.loops.split(",") if c]

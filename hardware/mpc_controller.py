@@ -97,7 +97,10 @@ class HardwareMPC:
         history = History.from_arrays(
             np.tile([0.27, 0.0, 0.0], (n, 1)), np.zeros((n - 1, 2)), np.array([-0.27, 0.0, 0.0]), size=n
         )
-        command, _, info = self.mpc.step(self.mpc.init(), history, Reference.from_points(pts))
+        reference = Reference.from_points(pts)
+        command, state, info = self.mpc.step(self.mpc.init(), history, reference)
+        if self.mpc.streaming:  # later calls carry the encoded history: a second program
+            command, _, info = self.mpc.step(state, history, reference)
         jax.block_until_ready((command, info))
 
     def reset(self, obs) -> None:
