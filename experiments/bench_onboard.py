@@ -3,7 +3,7 @@ them, and the whole loop's deadlines and push for shipped loop configs.
 
     python -m experiments.bench_onboard --out results/bench_onboard
     python -m experiments.bench_onboard --controllers mpc_lstm --ks 16,64,256 --hs 4,6,12 --step-dts 0.02,0.12
-    python -m experiments.bench_onboard --no-grid --loops hardware/examples/loop_dry_run_lstm.json
+    python -m experiments.bench_onboard --no-grid --loops hardware/examples/loop_mocap_lstm.json --goal 2.0,0.5
 
 Grid: each controller comes from ``hardware.mpc_controller.hardware_controller(name, {"set": ...},
 rate_hz)`` (the shipped LSTM checkpoint, ``mpc.command_on_host``, the MPC inline every cycle: what a
@@ -17,10 +17,12 @@ x repeat per call. A setting ``fits`` a cycle when its p95 is under ``--budget-m
 passes ``--stop-ms``.
 
 Loops: each config of ``--loops`` runs as ``python -m hardware.control_loop --config FILE`` would
-(``hardware.control_loop.run_config``; a ``sim`` source gets a scene written here, the log goes
-under ``--out``): cycles, deadline misses (``overruns``), slots skipped, controller time per cycle
-(p50 / p99 / max), wake-up lateness, plan age and planner latency, the final status, and PTE / DFC of
-the cycle log (:func:`pushjax.metrics.score_cycle_log`).
+(``hardware.control_loop.run_config``; the log goes under ``--out``). A ``sim`` source (the dry run:
+the in-process simulator steps once per cycle) gets a scene written here; a ``mocap`` source with a
+``udp`` sink runs against ``hardware.simulator`` (real time, mocap at 100 Hz) and ``hardware.car``
+processes on loopback, as on the car. Reported: cycles, deadline misses (``overruns``), slots
+skipped, controller time per cycle (p50 / p99 / max), wake-up lateness, plan age and planner
+latency, the final status, and PTE / DFC of the cycle log (:func:`pushjax.metrics.score_cycle_log`).
 
 Every row carries the 1-minute load average at its start and end (timings on a shared machine are
 upper bounds). Prints tables, writes ``bench_onboard.json``.
@@ -94,22 +96,73 @@ def time_controller(name: str, sets: dict, calls: int, rate_hz: float, warmup: i
     }
 
 
-def run_loop(config: Path, out: Path, mjcf: Path | None) -> dict:
-    """One control-loop run of ``config`` (its sim source's scene replaced by ``mjcf``)."""
+def run_loop(config: Path, out: Path, mjcf: Path, goal=None) -> dict:
+    """One control-loop run of ``config``: a ``sim`` source gets the scene ``mjcf``; a ``mocap``
+    source and ``udp`` sink run against a simulator and a car process on loopback (``--link``, as
+    :mod:`experiments.bench_hardware` does: the simulator keeps real time, the mocap stream comes at
+    100 Hz). ``goal`` (x, y) m replaces the config's."""
+    from hardware.control_loop import run_config
+
+    data = json.loads(config.read_text())
+    if goal is not None:
+        data["goal"] = list(goal)
+    log = out / f"loop_{config.stem}.jsonl"
+    data["log"] = {"path": str(log)}
+    if data.get("source", {}).get("kind") == "sim":
+        data["source"] = {**data["source"], "mjcf": str(mjcf)}
+        return _score(config, data, log, lambda cfg: run_config(cfg, emit=lambda e: None))
+    return _run_linked(config, data, log, mjcf, out)
+
+
+def _run_linked(config: Path, data: dict, log: Path, mjcf: Path, out: Path) -> dict:
+    """``data`` (a mocap / udp loop) against ``hardware.simulator`` and ``hardware.car`` processes."""
+    import socket
+
+    from hardware.control_loop import run_config
+    from hardware.testing import Proc
+
+    key_env = "PUSHJAX_BENCH_ONBOARD_KEY"
+    env = {key_env: os.urandom(16).hex()}
+    mocap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    mocap.bind(("127.0.0.1", 0))  # bound here and handed to the loop's source: no port race
+    procs = []
+    try:
+        sim_cfg = out / "link_sim.json"
+        sim_cfg.write_text(
+            json.dumps({"mjcf": str(mjcf), "mocap_port": mocap.getsockname()[1], "publish_hz": 100, "duration_s": 600})
+        )
+        procs.append(Proc(["-m", "hardware.simulator", "--config", str(sim_cfg)]))
+        act_port = procs[0].wait_event("listening", 60)["port"]
+        car_cfg = out / "link_car.json"
+        car_cfg.write_text(
+            json.dumps(
+                {"port": 0, "key_env": key_env, "duration_s": 600, "adapter": {"kind": "sim_link", "port": act_port}}
+            )
+        )
+        procs.append(Proc(["-m", "hardware.car", "--config", str(car_cfg)], env=env))
+        car_port = procs[1].wait_event("listening", 60)["port"]
+        os.environ[key_env] = env[key_env]
+        # the loop's source owns the socket from here (and closes it)
+        data["source"] = {k: v for k, v in data["source"].items() if k not in ("bind", "port")} | {"fd": mocap.detach()}
+        data["sink"] = {**data["sink"], "host": "127.0.0.1", "port": car_port, "key_env": key_env}
+        return _score(config, data, log, lambda cfg: run_config(cfg, emit=lambda e: None))
+    finally:
+        for p in procs:
+            p.kill()
+        mocap.close()  # a no-op once detached
+        os.environ.pop(key_env, None)
+
+
+def _score(config: Path, data: dict, log: Path, run) -> dict:
     from hardware import confio
-    from hardware.control_loop import ControlLoopConfig, run_config
+    from hardware.control_loop import ControlLoopConfig
     from pushjax import metrics
     from pushjax.cyclelog import read_log
 
-    data = json.loads(config.read_text())
-    if data.get("source", {}).get("kind") == "sim" and mjcf is not None:
-        data["source"] = {**data["source"], "mjcf": str(mjcf)}
-    log = out / f"loop_{config.stem}.jsonl"
-    data["log"] = {"path": str(log)}
     cfg = confio.from_dict(ControlLoopConfig, data)
     start = _load()
     t = time.perf_counter()
-    stats = run_config(cfg, emit=lambda e: None)
+    stats = run(cfg)
     wall = time.perf_counter() - t
     rows = read_log(log)
     ms = np.array([r["cycle_time"] for r in rows]) * 1e3
@@ -120,6 +173,8 @@ def run_loop(config: Path, out: Path, mjcf: Path | None) -> dict:
     planner = stats.get("planner") or {}
     return {
         "config": str(config),
+        "source": cfg.source["kind"],
+        "goal": list(cfg.goal),
         "controller": cfg.controller["name"],
         "rate_hz": cfg.rate_hz,
         "final_status": stats["final_status"],
@@ -162,6 +217,7 @@ GRID_COLUMNS = [
 ]
 LOOP_COLUMNS = [
     "config",
+    "source",
     "final_status",
     "cycles",
     "overruns",
@@ -213,6 +269,8 @@ def main(argv=None) -> int:
     p.add_argument("--budget-ms", type=float, default=15.0, help="a setting fits when its p95 is below this")
     p.add_argument("--stop-ms", type=float, default=150.0, help="larger K skipped once a median passes this")
     p.add_argument("--no-grid", action="store_true", help="only the loops")
+    p.add_argument("--goal", help="x,y m: the loops' goal in place of each config's")
+    p.add_argument("--repeats", type=int, default=1, help="runs of each loop config")
     p.add_argument(
         "--loops",
         default="hardware/examples/loop_dry_run_lstm.json",
@@ -251,10 +309,13 @@ def main(argv=None) -> int:
 
         mjcf = out / "scene.xml"
         mjcf.write_text(build_mjcf(SceneConfig()))
+        goal = _floats(args.goal) if args.goal else None
         for config in configs:
-            r = run_loop(config, out, mjcf)
-            loops.append(r)
-            save()
+            for _ in range(args.repeats):
+                r = run_loop(config, out, mjcf, goal)
+                loops.append(r)
+                _common.print_table([r], LOOP_COLUMNS)
+                save()
         print("\nWhole loop (ms; PTE / DFC in cm)")
         _common.print_table(loops, LOOP_COLUMNS)
     save()
