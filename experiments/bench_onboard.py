@@ -36,6 +36,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -64,7 +65,9 @@ def time_controller(name: str, sets: dict, calls: int, rate_hz: float, warmup: i
 
     start = _load()
     t = time.perf_counter()
-    ctrl = hardware_controller(name, {"set": sets}, rate_hz)  # compiles the step (warm-up)
+    with warnings.catch_warnings():  # the grid's slow settings warn that they overrun: measured here
+        warnings.simplefilter("ignore")
+        ctrl = hardware_controller(name, {"set": sets}, rate_hz)  # compiles the step (warm-up)
     build_s = time.perf_counter() - t
     obs = observations(calls + warmup)
     ctrl.reset(obs[0])

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
+import warnings
 
 import jax
 import numpy as np
@@ -80,6 +82,7 @@ class HardwareMPC:
         self._since = 0  # cycles since the last plan request
         self._steer = 0.0  # the last steering sent: held by the stops of a missing or stale plan
         self._last = None  # (t s, car xy, block xy) of the previous cycle: landing's rest test
+        self.step_s: float | None = None  # s of one compiled step, timed by warm_up
         if warmup:
             self.warm_up()
 
@@ -89,9 +92,9 @@ class HardwareMPC:
         (read alone, from the host memory of ``mpc.command_on_host``)."""
         return self.planner_config.mode == "inline" and self.planner_config.every == 1
 
-    def warm_up(self) -> None:
-        """One step on a straight push, with the history and reference shapes of the loop's calls,
-        so that the loop's first cycle does not compile."""
+    def warm_up(self) -> float:
+        """Steps on a straight push, with the history and reference shapes of the loop's calls, so
+        that the loop's first cycle does not compile; returns the seconds of a compiled step."""
         pts = self.path if self.path is not None else np.array([[0.0, 0.0], [1.0, 0.0]])
         n = self.n
         history = History.from_arrays(
@@ -99,9 +102,13 @@ class HardwareMPC:
         )
         reference = Reference.from_points(pts)
         command, state, info = self.mpc.step(self.mpc.init(), history, reference)
-        if self.mpc.streaming:  # later calls carry the encoded history: a second program
-            command, _, info = self.mpc.step(state, history, reference)
+        # Streamed, later calls carry the encoded history: a second program, compiled here too.
+        command, state, info = self.mpc.step(state, history, reference)
         jax.block_until_ready((command, info))
+        start = time.perf_counter()
+        jax.block_until_ready(self.mpc.step(state, history, reference)[0])
+        self.step_s = time.perf_counter() - start
+        return self.step_s
 
     def reset(self, obs) -> None:
         block = np.asarray(obs.block, dtype=float)
@@ -287,4 +294,15 @@ def hardware_controller(name: str, params: dict, rate_hz: float | None = None):
             f"rate_hz={rate_hz}: the {mpc.model.name} model reads history rows {mpc.model.dt} s apart and "
             f"the loop records one per cycle; run the loop at {1.0 / mpc.model.dt:g} Hz"
         )
-    return HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor, planner)
+    ctrl = HardwareMPC(mpc, np.asarray(path, dtype=float) if path is not None else None, monitor, planner)
+    period = 1.0 / (rate_hz or 50.0)
+    if planner.mode == "inline" and ctrl.step_s is not None and ctrl.step_s > 0.75 * period * planner.every:
+        warnings.warn(
+            f"{name}: one MPC step took {1e3 * ctrl.step_s:.0f} ms here, over three quarters of the "
+            f"{1e3 * period * planner.every:.0f} ms between plans: the loop's planning cycles will "
+            'overrun (miss their deadline). Plan on a thread of its own (controller.params.planner = {"mode": "async", '
+            '"every": 5}) or with fewer samples (hardware/examples/loop_dry_run_lstm.json; '
+            "python -m experiments.bench_onboard times the settings)",
+            stacklevel=2,
+        )
+    return ctrl
