@@ -4,6 +4,8 @@ them, and the whole loop's deadlines and push for shipped loop configs.
     python -m experiments.bench_onboard --out results/bench_onboard
     python -m experiments.bench_onboard --controllers mpc_lstm --ks 16,64,256 --hs 4,6,12 --step-dts 0.02,0.12
     python -m experiments.bench_onboard --no-grid --loops hardware/examples/loop_mocap_lstm.json --goal 2.0,0.5
+    python -m experiments.bench_onboard --no-grid --paths goal,arc:3:1 --repeats 3 \\
+        --variant 'k64={"set": {"mpc.samples": 64}}' --variant 'stable={"name": "mpc_stable"}'
 
 Grid: each controller comes from ``hardware.mpc_controller.hardware_controller(name, {"set": ...},
 rate_hz)`` (the shipped LSTM checkpoint, ``mpc.command_on_host``, the MPC inline every cycle: what a
@@ -23,6 +25,9 @@ the in-process simulator steps once per cycle) gets a scene written here; a ``mo
 processes on loopback, as on the car. Reported: cycles, deadline misses (``overruns``), slots
 skipped, controller time per cycle (p50 / p99 / max), wake-up lateness, plan age and planner
 latency, the final status, and PTE / DFC of the cycle log (:func:`pushjax.metrics.score_cycle_log`).
+``--paths`` pushes along the config's straight segment to its goal and / or an arc (the
+controller's ``path``); ``--variant`` changes the controller (its samples, horizon, planner, or
+another controller) for a comparison in one run.
 
 Every row carries the 1-minute load average at its start and end (timings on a shared machine are
 upper bounds). Prints tables, writes ``bench_onboard.json``.
@@ -99,17 +104,51 @@ def time_controller(name: str, sets: dict, calls: int, rate_hz: float, warmup: i
     }
 
 
-def run_loop(config: Path, out: Path, mjcf: Path, goal=None) -> dict:
-    """One control-loop run of ``config``: a ``sim`` source gets the scene ``mjcf``; a ``mocap``
-    source and ``udp`` sink run against a simulator and a car process on loopback (``--link``, as
-    :mod:`experiments.bench_hardware` does: the simulator keeps real time, the mocap stream comes at
-    100 Hz). ``goal`` (x, y) m replaces the config's."""
-    from hardware.control_loop import run_config
+def vary(data: dict, variant: dict) -> dict:
+    """``data`` (a loop config) with its controller changed by ``variant``: one with ``name`` replaces
+    the controller; otherwise its ``set`` and ``planner`` update the params' own, other keys replace."""
+    data = json.loads(json.dumps(data))
+    if "name" in variant:
+        data["controller"] = {"name": variant["name"], "params": variant.get("params", {})}
+        return data
+    params = data["controller"].setdefault("params", {})
+    for key, value in variant.items():
+        if key in ("set", "planner") and isinstance(value, dict):
+            params[key] = {**params.get(key, {}), **value}
+        else:
+            params[key] = value
+    return data
 
-    data = json.loads(config.read_text())
+
+def with_path(data: dict, spec: str, goal=None) -> dict:
+    """``data`` pushing along ``spec``: ``goal`` (the straight segment to ``goal`` or the config's own)
+    or ``arc:R:ANGLE`` (a left arc of radius R m turning ANGLE rad from the block's start at the origin,
+    its end the goal; the controller's ``path``)."""
+    data = json.loads(json.dumps(data))
     if goal is not None:
         data["goal"] = list(goal)
-    log = out / f"loop_{config.stem}.jsonl"
+    if spec == "goal":
+        return data
+    kind, *values = spec.split(":")
+    if kind != "arc" or len(values) != 2:
+        raise ValueError(f"--paths: {spec!r} is not 'goal' or 'arc:R:ANGLE'")
+    from pushjax.paths import arc
+
+    pts = arc(float(values[0]), float(values[1]))[:, :2]
+    data["controller"].setdefault("params", {})["path"] = np.round(pts, 4).tolist()
+    data["goal"] = [float(pts[-1, 0]), float(pts[-1, 1])]
+    return data
+
+
+def run_loop(config: Path, out: Path, mjcf: Path, data: dict | None = None, tag: str = "") -> dict:
+    """One control-loop run of ``config`` (or of ``data``, a variant of it): a ``sim`` source gets the
+    scene ``mjcf``; a ``mocap`` source and ``udp`` sink run against a simulator and a car process on
+    loopback (as :mod:`experiments.bench_hardware` does: the simulator keeps real time, the mocap
+    stream comes at 100 Hz)."""
+    from hardware.control_loop import run_config
+
+    data = json.loads(config.read_text()) if data is None else data
+    log = out / f"loop_{config.stem}{'_' + tag if tag else ''}.jsonl"
     data["log"] = {"path": str(log)}
     if data.get("source", {}).get("kind") == "sim":
         data["source"] = {**data["source"], "mjcf": str(mjcf)}
@@ -220,6 +259,8 @@ GRID_COLUMNS = [
 ]
 LOOP_COLUMNS = [
     "config",
+    "variant",
+    "path",
     "source",
     "final_status",
     "cycles",
@@ -273,6 +314,15 @@ def main(argv=None) -> int:
     p.add_argument("--stop-ms", type=float, default=150.0, help="larger K skipped once a median passes this")
     p.add_argument("--no-grid", action="store_true", help="only the loops")
     p.add_argument("--goal", help="x,y m: the loops' goal in place of each config's")
+    p.add_argument("--paths", default="goal", help="per loop: goal (the straight push) and/or arc:R:ANGLE")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="TAG=JSON",
+        help="also run each loop with its controller changed: JSON with name (a new controller) or "
+        "set / planner (merged into its params); repeatable",
+    )
     p.add_argument("--repeats", type=int, default=1, help="runs of each loop config")
     p.add_argument(
         "--loops",
@@ -313,12 +363,22 @@ def main(argv=None) -> int:
         mjcf = out / "scene.xml"
         mjcf.write_text(build_mjcf(SceneConfig()))
         goal = _floats(args.goal) if args.goal else None
-        for config in configs:
-            for _ in range(args.repeats):
-                r = run_loop(config, out, mjcf, goal)
-                loops.append(r)
-                _common.print_table([r], LOOP_COLUMNS)
-                save()
+        variants = [("", {})]
+        for v in args.variant:
+            tag, sep, text = v.partition("=")
+            if not sep:
+                raise ValueError(f"--variant {v!r}: expected TAG=JSON")
+            variants.append((tag, json.loads(text)))
+        for config, (tag, variant), spec, _ in itertools.product(
+            configs, variants, [p for p in args.paths.split(",") if p], range(args.repeats)
+        ):
+            data = with_path(vary(json.loads(config.read_text()), variant), spec, goal)
+            name = "_".join(x for x in (tag, spec.replace(":", "")) if x)
+            r = run_loop(config, out, mjcf, data, name)
+            r.update(variant=tag, path=spec)
+            loops.append(r)
+            _common.print_table([r], LOOP_COLUMNS)
+            save()
         print("\nWhole loop (ms; PTE / DFC in cm)")
         _common.print_table(loops, LOOP_COLUMNS)
     save()

@@ -256,3 +256,19 @@ def test_shipped_lstm_loop_config_loads_and_runs_dry_run_cycles(tmp_path):
     assert stats["planner"]["plans"] >= 1 and stats["controller_non_finite"] == 0
     pushing = [r for r in rows if r["status"] == "push"]
     assert pushing and all(r["plan_age"] is not None and r["speed"] > 0 for r in pushing)
+
+
+def test_the_factory_shifts_warm_starts_by_the_planning_period_and_checks_the_history_rate():
+    """Built for a loop at ``rate_hz``: ``mpc.control_dt`` is ``every / rate_hz``; a model that reads
+    a history (rows 0.02 s apart) at another loop rate is refused before anything compiles."""
+    from hardware.controllers import make_controller
+
+    ctrl = make_controller("mpc_stable", {"set": {"mpc.samples": 16}, "planner": {"mode": "async", "every": 5}}, 50.0)
+    assert ctrl.mpc.config.control_dt == pytest.approx(0.1) and isinstance(ctrl.step_s, float)
+    ctrl.close()
+    with pytest.raises(ConfigError, match="planner.every"):
+        make_controller("mpc_stable", {"planner": {"every": 0}}, 50.0)
+    with pytest.raises(ValueError, match="unknown field"):
+        make_controller("mpc_stable", {"planner": {"period": 0.1}}, 50.0)
+    with pytest.raises(ValueError, match="history rows 0.02 s apart.*50 Hz"):
+        make_controller("mpc_lstm", {"set": {"mpc.samples": 8, "mpc.horizon": 2}}, 100.0)
