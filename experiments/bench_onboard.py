@@ -332,7 +332,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    info = {**_common.device_info(), "cpus": os.cpu_count(), "command": " ".join(sys.argv)}
+    command = "python -m experiments.bench_onboard " + " ".join(sys.argv[1:] if argv is None else argv)
+    info = {**_common.device_info(), "cpus": os.cpu_count(), "command": command.strip()}
     print(f"device: {info}")
     grid, loops = [], []
 
