@@ -57,8 +57,10 @@ class PlannerConfig:
         confio.in_range(f"{path}max_age", self.max_age, 0.0, 10.0, lo_open=True)
 
 
-class PlannerError(RuntimeError):
-    """The planner's ``plan_fn`` raised (the original exception is its ``__cause__``)."""
+class PlannerError(Exception):
+    """The planner's ``plan_fn`` raised (the original exception is its ``__cause__``). Not a
+    RuntimeError: the control loop's command line prints its traceback (exit status 1) rather than
+    one line for a setup failure."""
 
 
 @dataclasses.dataclass(frozen=True)
