@@ -9,15 +9,21 @@
      "controller": {"name": "pure_pursuit", "params": {}},
      "log": {"path": "results/control_loop.jsonl", "format": null}}
 
-``source.kind``: ``mocap`` (UDP pose packets) or ``sim`` (in-process MuJoCo from ``source.mjcf``,
-stepped in lockstep; then ``sink.kind`` must be ``sim``). ``sink.kind``: ``udp`` (the car process),
-``sim`` or ``none``.
+``source.kind``: ``mocap`` (the project's UDP pose packets), ``sim`` (in-process MuJoCo from
+``source.mjcf``, stepped in lockstep; then ``sink.kind`` must be ``sim``), or a motion-capture system
+(:mod:`hardware.mocap`, each with ``bodies``, ``frame``, ``filter``, ``max_age`` and ``stats_window``):
+``natnet`` (OptiTrack Motive, direct), ``ros`` (``geometry_msgs/PoseStamped`` topics, such as
+``vrpn_client_ros``'s) or ``motioncapture`` (Vicon, Qualisys, VRPN and OptiTrack through the optional
+``motioncapture`` package). ``sink.kind``: ``udp`` (the car process), ``sim`` or ``none``.
 
 Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends after the next slot.
 An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
 catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
 On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
-latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts).
+latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts, and a
+motion-capture source's per-body statistics under ``source``). A motion-capture source's rate,
+latency and rejected / dropped / invalid counts go into every cycle's log row (``pose_*`` columns of
+:mod:`pushjax.cyclelog`).
 """
 
 from __future__ import annotations
@@ -35,6 +41,7 @@ from typing import Any
 from hardware import confio, udp
 from hardware.controllers import Observation, PushMonitor, make_controller
 from hardware.keys import load_key
+from hardware.mocap.build import MOCAP_KINDS, build_mocap_source
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
 from hardware.sender import CommandSender
 from hardware.signals import on_stop_signals
@@ -67,7 +74,7 @@ class ControlLoopConfig:
         confio.in_range(f"{path}pose_wait_s", self.pose_wait_s, 0.0, 600.0)
         for i, g in enumerate(self.goal):
             confio.in_range(f"{path}goal[{i}]", g, -1e4, 1e4)
-        kinds = {"source": ("mocap", "sim"), "sink": ("udp", "sim", "none")}
+        kinds = {"source": ("mocap", "sim", *MOCAP_KINDS), "sink": ("udp", "sim", "none")}
         for name, allowed in kinds.items():
             kind = getattr(self, name).get("kind")
             confio.require(kind in allowed, f"{path}{name}.kind", f"{kind!r} is not one of {', '.join(allowed)}")
@@ -127,6 +134,8 @@ def build_source(spec: dict):
         kw = _pick(spec, "source", ("mjcf", "car_pose", "block_pose"))
         confio.require("mjcf" in kw, "source.mjcf", "is required for the sim source")
         return SimSource(**kw)
+    if spec["kind"] in MOCAP_KINDS:
+        return build_mocap_source(spec)
     kw = _pick(spec, "source", ("bind", "port", "fd", "key_file", "key_env", "max_age", "allow_unauthenticated"))
     key = load_key(kw.pop("key_file", None), kw.pop("key_env", None), "source")
     return MocapSource(key=key, **kw)
@@ -173,6 +182,9 @@ class ControlLoop:
         status = "no_pose"
         speed, steer = 0.0, self._prev[1]
         row: dict[str, Any] = {"t": start_wall, "cycle": k, "goal_x": self.goal[0], "goal_y": self.goal[1]}
+        log_fields = getattr(self.source, "log_fields", None)  # motion-capture sources: rate, latency, counts
+        if log_fields is not None:
+            row.update(log_fields())
         if pose is not None:
             obs = Observation(pose.t, pose.car, pose.block, self.goal, start_wall - pose.t, self._prev)
             self.last_obs = obs
@@ -245,6 +257,7 @@ class ControlLoop:
 
     def stats(self) -> dict:
         obs = self.last_obs
+        summary = getattr(self.source, "summary", None)
         return {
             "cycles": self.cycles,
             "overruns": self.overruns,
@@ -255,6 +268,7 @@ class ControlLoop:
             "final_status": self.final_status,
             "block": list(obs.block) if obs else None,
             "car": list(obs.car) if obs else None,
+            **({"source": summary()} if summary is not None else {}),
         }
 
 

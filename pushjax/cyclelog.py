@@ -4,8 +4,13 @@ Columns: ``t`` (cycle start, wall s), ``cycle``, ``car_x car_y car_theta block_x
 block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m), ``pose_age`` (s),
 ``speed`` (m/s), ``steer`` (rad), ``cycle_time`` (s from cycle start to command sent),
 ``lateness`` (s the cycle started after its slot), ``overrun`` (the cycle ended after its deadline),
-``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...). Flat columns so a metrics module can score
-either format the same way.
+``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...); the pose source's statistics
+(motion-capture sources of :mod:`hardware.mocap`; empty / null for the others): ``pose_rate_hz``
+(accepted samples per second of the slower of car and block, over the source's window),
+``pose_latency`` (s, receive minus capture time, mean over the window; empty where the protocol gives
+no capture time), ``pose_rejected`` (jumps refused), ``pose_dropped`` (samples lost in transit) and
+``pose_invalid`` (tracking lost, non-finite) counts since the start. Flat columns so a metrics module
+can score either format the same way. Logs written before a column existed read back without it.
 
 The onboard loop (:mod:`hardware.control_loop`) writes it and :func:`pushjax.metrics.score_cycle_log`
 reads it, so it lives here, in the lower layer; it imports only the standard library (``import
@@ -37,7 +42,13 @@ COLUMNS = (
     "lateness",
     "overrun",
     "status",
+    "pose_rate_hz",
+    "pose_latency",
+    "pose_rejected",
+    "pose_dropped",
+    "pose_invalid",
 )
+INT_COLUMNS = ("cycle", "pose_rejected", "pose_dropped", "pose_invalid")
 
 
 def _clean(v):
@@ -96,7 +107,7 @@ def read_log(path: str | Path) -> list[dict]:
                     elif k == "overrun":
                         row[k] = v == "True"
                     else:
-                        row[k] = float(v) if k != "cycle" else int(v)
+                        row[k] = int(v) if k in INT_COLUMNS else float(v)
                 out.append(row)
         return out
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

@@ -68,7 +68,7 @@ LIGHT_THIRD_PARTY = ("numpy",)
 CAR_THIRD_PARTY = ("numpy", "mujoco", "serial")
 # The ROS node (hardware.ros, started by the `ros` adapter under the ROS interpreter) and what it imports.
 ROS_NODE = "hardware.ros"
-ROS_THIRD_PARTY = ("rospy", "rosgraph", "std_msgs", "genmsg", "genpy")
+ROS_THIRD_PARTY = ("rospy", "rosgraph", "std_msgs", "genmsg", "genpy", "geometry_msgs")
 # The one hardware module that may load JAX, and only when an ``mpc_*`` controller is asked for.
 MPC_BINDING = "hardware.mpc_controller"
 
