@@ -7,11 +7,16 @@ publisher's connection header (type and MD5 sum as they travel). Each recorded v
 against the gains computed here, along with the servo clip, the node's stop on silence (motor 0
 within ``timeout`` + margin, steering held, held until a stop), and the stop when the car process
 hangs or is killed. ``.ci/run`` installs the packages; without them these tests skip.
+
+The control loop's ``ros`` pose source (:mod:`hardware.mocap.ros`) meets a rospy publisher written
+here that streams ``geometry_msgs/PoseStamped`` for car and block at 120 Hz on ``vrpn_client_ros``'s
+topics, with a one-message jump and a half-second gap.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -30,14 +35,16 @@ from hardware.testing import Proc
 
 ROS_PYTHON = "/usr/bin/python3"
 ROOT = Path(__file__).resolve().parents[1]
-INSTALL = "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg"
+INSTALL = "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg python3-geometry-msgs"
 
 
 def _ros_missing() -> str | None:
     if shutil.which("roscore") is None or not os.path.exists(ROS_PYTHON):
         return f"ROS 1 not installed: {INSTALL}"
     probe = subprocess.run(
-        [ROS_PYTHON, "-c", "import rospy, genpy, genmsg, std_msgs.msg"], capture_output=True, timeout=60
+        [ROS_PYTHON, "-c", "import rospy, genpy, genmsg, std_msgs.msg, geometry_msgs.msg"],
+        capture_output=True,
+        timeout=60,
     )
     return None if probe.returncode == 0 else f"ROS 1 Python not importable by {ROS_PYTHON}: {INSTALL}"
 
@@ -403,3 +410,154 @@ def test_ackermann_md5_sums_are_upstreams():
     }
     assert got["md5"] == got["classes"] == got["bare"] == upstream
     assert got["types"] == {k: k for k in upstream}
+
+
+# The pose publisher: its own rospy node, as vrpn_client_ros would publish (Z-up "world" frame). Waits
+# for a subscriber on both topics, then streams: ``before`` messages, one of them (``jump``) with the
+# car 0.8 m off, a gap of ``gap`` s, ``after`` more messages. Stamps are ``lag`` s before the send.
+POSE_PUBLISHER = r"""
+import json, math, sys, time
+import rospy
+from geometry_msgs.msg import PoseStamped
+
+car_topic, block_topic = sys.argv[1:3]
+hz, gap, lag = (float(sys.argv[i]) for i in (3, 6, 8))
+before, jump, after = (int(sys.argv[i]) for i in (4, 5, 7))
+
+def out(**row):
+    sys.stdout.write(json.dumps(row) + "\n")
+    sys.stdout.flush()
+
+rospy.init_node("pushjax_test_poses", anonymous=True, disable_signals=True)
+pubs = [rospy.Publisher(t, PoseStamped, queue_size=100) for t in (car_topic, block_topic)]
+end = time.monotonic() + 30
+while any(p.get_num_connections() < 1 for p in pubs) and time.monotonic() < end:
+    time.sleep(0.02)
+out(event="connected")
+time.sleep(0.3)  # the subscriber side of each connection settles
+
+def msg(x, y, yaw, stamp):
+    m = PoseStamped()
+    m.header.stamp = rospy.Time.from_sec(stamp)
+    m.header.frame_id = "world"
+    m.pose.position.x, m.pose.position.y, m.pose.position.z = x, y, 0.05
+    m.pose.orientation.z, m.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+    return m
+
+t0 = time.monotonic()
+k = 0
+for n, phase in ((before, "before"), (after, "after")):
+    for i in range(n):
+        wait = t0 + k / hz - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        x = 0.4 * k / hz
+        now = time.time()
+        car_x = x + (0.8 if k == jump else 0.0)
+        pubs[0].publish(msg(car_x, 0.2, 0.1, now - lag))
+        pubs[1].publish(msg(x + 0.35, 0.2, -0.2, now - lag))
+        k += 1
+    if phase == "before":
+        out(event="gap_start", t=time.time())
+        time.sleep(gap)
+        t0 += gap
+        out(event="gap_end", t=time.time())
+out(event="done", t=time.time(), sent=k)
+time.sleep(1.0)
+"""
+
+
+def test_ros_pose_source_converts_rejects_jumps_stops_on_gaps_and_reports_rate(ros_env):
+    from hardware.control_loop import build_source
+
+    hz, before, jump, gap, after, lag = 120.0, 240, 120, 0.5, 120, 0.003
+    node_name = f"pushjax_poses_test_{os.getpid()}"
+    src = build_source(
+        {
+            "kind": "ros",
+            "node_name": node_name,
+            "frame": {"up": "z"},
+            "bodies": {"car": {"name": "mushr", "offset": [0.1, 0.0, 0.0]}, "block": {"name": "block"}},
+            "max_age": 0.1,
+        }
+    )
+    pub = None
+    try:
+        assert src.ready["event"] == "ready" and _node_pids_of(node_name, "hardware.ros.pose_node")
+        topics = ("/vrpn_client_node/mushr/pose", "/vrpn_client_node/block/pose")
+        args = ["-c", POSE_PUBLISHER, *topics, *map(str, (hz, before, jump, gap, after, lag))]
+        pub = Proc(args, env=ros_env, python=ROS_PYTHON)
+        pub.wait_event("connected", 60)
+        reads, fields = [], []
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            wall = time.time()
+            p = src.read(wall)
+            reads.append((wall, p))
+            fields.append((wall, src.log_fields()))
+            if any(e.get("event") == "done" for e in list(pub.events)) and wall > _event(pub, "done")["t"] + 0.3:
+                break
+            time.sleep(0.005)
+        gap_start, gap_end, done = (_event(pub, e)["t"] for e in ("gap_start", "gap_end", "done"))
+    finally:
+        if pub is not None:
+            pub.kill()
+        summary = src.summary()
+        src.close()
+    assert not _node_pids_of(node_name, "hardware.ros.pose_node"), "the pose node outlived its source"
+
+    poses = [p for _, p in reads if p is not None]
+    assert len(poses) > 200
+    for p in poses:  # converted (Z-up), offset along the car's heading, never the jump
+        x = p.block[0] - 0.35
+        assert p.car == pytest.approx((x + 0.1 * math.cos(0.1), 0.2 + 0.1 * math.sin(0.1), 0.1), abs=0.4 / hz + 1e-6)
+        assert p.block[1:] == pytest.approx((0.2, -0.2), abs=1e-6)
+        assert abs(p.car[0] - p.block[0] + 0.35 - 0.1 * math.cos(0.1)) < 0.4 / hz + 1e-6
+    assert summary["car"]["rejected"] == 1 and summary["block"]["rejected"] == 0
+    assert summary["car"]["received"] == before + after and summary["block"]["received"] == before + after
+    assert summary["car"]["dropped"] == 0 and summary["malformed"] == 0
+    # the gap: poses stop within max_age (+ a read period) and come back after it
+    during = [p for w, p in reads if gap_start + 0.1 + 0.02 < w < gap_end]
+    assert during and all(p is None for p in during)
+    assert any(p is not None for w, p in reads if w < gap_start) and any(p is not None for w, p in reads if w > gap_end)
+    assert all(p is None for w, p in reads if w > done + 0.1 + 0.02)
+    # rate and latency while streaming
+    mid = [f for w, f in fields if gap_start - 0.4 < w < gap_start - 0.05]
+    assert mid and all(90.0 <= f["pose_rate_hz"] <= 130.0 for f in mid), [f["pose_rate_hz"] for f in mid][:5]
+    assert all(lag <= f["pose_latency"] < lag + 0.05 for f in mid)
+    assert fields[-1][1]["pose_rejected"] == 1
+
+
+def _event(proc: Proc, name: str) -> dict:
+    return next(e for e in list(proc.events) if e.get("event") == name)
+
+
+def _node_pids_of(name: str, module: str) -> list[int]:
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != os.getpid():
+            try:
+                cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if name.encode() in cmdline and module.encode() in cmdline:
+                pids.append(int(entry))
+    return pids
+
+
+def test_ros_pose_source_reports_a_missing_master_and_the_example_starts(ros_env, monkeypatch, capfd):
+    from hardware.confio import load_json
+    from hardware.control_loop import ControlLoopConfig, build_source
+
+    cfg = load_json(ControlLoopConfig, ROOT / "hardware" / "examples" / "loop_ros_vrpn.json")
+    src = build_source({**cfg.source, "node_name": f"pushjax_poses_example_{os.getpid()}"})
+    try:
+        assert src.ready["master"] == ros_env["ROS_MASTER_URI"]
+        assert src.topics == {"car": "/vrpn_client_node/car/pose", "block": "/vrpn_client_node/block/pose"}
+        assert src.read(time.time()) is None  # nothing published
+    finally:
+        src.close()
+    monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{_free_port()}/")
+    with pytest.raises(OSError, match="exited with status 4"):
+        build_source({"kind": "ros", "start_timeout": 30})
+    assert "no ROS master at http://127.0.0.1:" in capfd.readouterr().err
