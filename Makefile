@@ -16,9 +16,10 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/python -m pip install -q -e .
 	touch $@
 
-# vesc: pyserial, which the serial VESC adapter's tests drive over a pseudo-terminal.
+# vesc: pyserial, which the serial VESC adapter's tests drive over a pseudo-terminal; mocap: the
+# motioncapture package, whose mock system the motioncapture pose source's test reads.
 $(VENV)/.installed-test: pyproject.toml $(VENV)/.installed
-	$(BIN)/python -m pip install -q -e '.[test,vesc]'
+	$(BIN)/python -m pip install -q -e '.[test,vesc,mocap]'
 	touch $@
 
 install: $(VENV)/.installed

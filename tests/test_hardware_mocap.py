@@ -301,3 +301,44 @@ def test_cycle_log_records_the_source_statistics_and_old_logs_still_read(tmp_pat
         old.write_text(json.dumps({k: row.get(k) for k in old_cols}) + "\n")
     back = read_log(old)
     assert back[0]["car_x"] == 0.1 and "pose_rate_hz" not in back[0]
+
+
+def test_motioncapture_source_with_the_packages_mock_system():
+    """The ``motioncapture`` package (optional extra ``mocap``) with its ``mock`` system: fixed poses
+    at 100 Hz through the package's own C++ loop, a thread and the shared checks."""
+    pytest.importorskip("motioncapture", reason="the optional extra: pip install -e '.[mocap]'")
+    yaw = 0.3
+    car = f"mushr(1.0,2.0,0.05,{math.cos(yaw / 2)},0,0,{math.sin(yaw / 2)})"
+    spec = {
+        "kind": "motioncapture",
+        "system": "mock",
+        "options": {"rigid_bodies": f"{car};block(1.4,2.1,0.05,1,0,0,0);wand(0,0,1,1,0,0,0)"},
+        "bodies": {"car": {"name": "mushr", "offset": [0.1, 0.0, 0.0]}, "block": {"name": "block"}},
+    }
+    src = build_source(spec)
+    try:
+        end = time.monotonic() + 5
+        p = None
+        while p is None and time.monotonic() < end:
+            p = src.read(time.time())
+            time.sleep(0.01)
+        assert p is not None
+        assert p.car == pytest.approx((1.0 + 0.1 * math.cos(yaw), 2.0 + 0.1 * math.sin(yaw), yaw), abs=1e-6)
+        assert p.block == pytest.approx((1.4, 2.1, 0.0), abs=1e-6)
+        time.sleep(1.1)
+        src.read(time.time())
+        fields = src.log_fields()
+        assert 50.0 <= fields["pose_rate_hz"] <= 110.0 and fields["pose_latency"] is None  # no capture times
+        assert src.summary()["frames"] > 50 and src.summary()["system"] == "mock"
+    finally:
+        src.close()
+    with pytest.raises(ConfigError, match="source.system"):
+        build_source({"kind": "motioncapture", "system": "kinect"})
+
+
+def test_motioncapture_source_without_the_package_says_how_to_install(monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "motioncapture", None)  # import fails as if not installed
+    with pytest.raises(ConfigError, match=r"source.kind: 'motioncapture' needs .*\[mocap\]"):
+        build_source({"kind": "motioncapture", "system": "vicon"})
