@@ -136,7 +136,8 @@ def build_source(spec: dict):
         return SimSource(**kw)
     if spec["kind"] in MOCAP_KINDS:
         return build_mocap_source(spec)
-    kw = _pick(spec, "source", ("bind", "port", "fd", "key_file", "key_env", "max_age", "allow_unauthenticated"))
+    fields = ("bind", "port", "fd", "key_file", "key_env", "max_age", "allow_unauthenticated", "filter", "stats_window")
+    kw = _pick(spec, "source", fields)
     key = load_key(kw.pop("key_file", None), kw.pop("key_env", None), "source")
     return MocapSource(key=key, **kw)
 

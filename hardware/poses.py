@@ -1,4 +1,5 @@
-"""Pose sources of the control loop: the UDP motion-capture stream, or an in-process simulator.
+"""Pose sources of the control loop: the UDP motion-capture stream, or an in-process simulator (the
+motion-capture systems' sources are in :mod:`hardware.mocap`).
 
 ``read(wall_now)`` returns the newest :class:`PoseSample` or ``None`` when none is fresh.
 """
@@ -15,6 +16,7 @@ from hardware import protocol, udp
 from hardware.confio import in_range, require_key_off_loopback
 from hardware.keys import check_key_bytes
 from hardware.limits import finite
+from hardware.mocap.filter import ROLES, BodyTracker, filter_config
 from hardware.mujoco_sim import MujocoSim
 
 
@@ -30,9 +32,14 @@ class PoseSample:
 class MocapSource:
     """Listens for pose packets on a UDP socket (``bind:port`` or inherited ``fd``). A packet is kept
     when it authenticates (with ``key``), its sequence number is newer than the last kept, and its
-    values are finite; ``read`` returns it while its age is at most ``max_age`` s (in (0, 10]: a frozen
-    pose must go stale). Like the car, it refuses a non-loopback ``bind`` without a key unless
-    ``allow_unauthenticated``: anyone on the network could otherwise steer the loop with fake poses."""
+    values are finite; each of its two poses then passes the jump filter every motion-capture source
+    shares (``filter``, :mod:`hardware.mocap.filter`), and ``read`` returns the last accepted car and
+    block while both are at most ``max_age`` s old (in (0, 10]: a frozen pose must go stale). Like the
+    car, it refuses a non-loopback ``bind`` without a key unless ``allow_unauthenticated``: anyone on
+    the network could otherwise steer the loop with fake poses. Its statistics (``log_fields``,
+    ``summary``) are those of the other sources: gaps in sequence numbers count as dropped, and the
+    latency is the time the loop reads a packet minus the packet's time (so it includes the wait in
+    the socket until the cycle reads it, and the two clocks' offset)."""
 
     def __init__(
         self,
@@ -42,8 +49,12 @@ class MocapSource:
         key: bytes | None = None,
         max_age: float = 0.1,
         allow_unauthenticated: bool = False,
+        filter: dict | None = None,  # the config field's name: shadows the builtin here only
+        stats_window: float = 1.0,
     ):
         in_range("source.max_age", max_age, 0.0, 10.0, lo_open=True)
+        in_range("source.stats_window", stats_window, 0.0, 60.0, lo_open=True)
+        self.tracker = BodyTracker(filter_config(filter), stats_window)
         check_key_bytes(key)
         if fd is None:
             require_key_off_loopback("source.bind", bind, key is not None, allow_unauthenticated)
@@ -61,10 +72,11 @@ class MocapSource:
         self._key = key
         self.max_age = max_age
         self._last_seq = -1
-        self.latest: PoseSample | None = None
         self.counts: Counter = Counter()
 
     def read(self, wall_now: float) -> PoseSample | None:
+        mono, now = time.monotonic(), time.time()
+        stats = self.tracker.stats
         for data in udp.drain(self.sock):
             d = protocol.decode_pose(data, self._key)
             if not d.ok:
@@ -76,14 +88,28 @@ class MocapSource:
                 continue
             if not finite(p.time, *p.car, *p.block):
                 self.counts["non_finite"] += 1
+                for role in ROLES:
+                    stats[role].count("received")
+                    stats[role].count("invalid")
                 continue
+            if self._last_seq >= 0:
+                for role in ROLES:
+                    stats[role].count("dropped", max(0, p.seq - self._last_seq - 1))
             self._last_seq = p.seq
-            self.latest = PoseSample(p.time, p.car, p.block)
             self.counts["ok"] += 1
-        if self.latest is None:
-            return None
-        age = wall_now - self.latest.t
-        return self.latest if -self.max_age <= age <= self.max_age else None
+            for role, pose in (("car", p.car), ("block", p.block)):
+                stats[role].count("received")
+                self.tracker.offer(role, p.time, pose, mono, now - p.time)
+        fresh = self.tracker.fresh(wall_now, self.max_age)
+        return None if fresh is None else PoseSample(*fresh)
+
+    def log_fields(self) -> dict:
+        """The cycle log's source columns (:meth:`hardware.mocap.filter.BodyTracker.log_fields`)."""
+        return self.tracker.log_fields(time.monotonic())
+
+    def summary(self) -> dict:
+        """Per body: counts, rate and latency; and the packet counts (``ok``, rejection reasons)."""
+        return {"kind": "mocap", **self.tracker.per_body(time.monotonic()), "packets": dict(self.counts)}
 
     def close(self) -> None:
         self.sock.close()

@@ -315,3 +315,33 @@ def test_control_loop_process_sends_latched_stop_on_sigterm(tmp_path, sig):
     assert any(c.arm for c in got[:10]) and sum(1 for c in got if c.speed > 0) >= 10
     assert got[-1].stop and got[-1].speed == 0.0
     assert final["cycles"] >= 10
+
+
+def test_mocap_source_shares_the_jump_filter_and_statistics():
+    """The project's UDP pose stream gets the checks of every motion-capture source: a one-packet
+    jump is refused, a sequence gap counts as dropped, and rate and latency reach the cycle log."""
+    src = MocapSource(port=0, max_age=0.5, filter={"max_speed": 1.0})
+    tx = udp.sender_socket()
+    try:
+        addr = (udp.LOOPBACK, src.port)
+        now = time.time()
+        seqs = [1, 2, 3, 5, 6]  # 4 lost on the way
+        xs = [0.0, 0.005, 0.5, 0.015, 0.02]  # the third packet jumps 0.5 m in 8 ms
+        for k, (seq, x) in enumerate(zip(seqs, xs)):
+            t = now - 0.04 + k / 120
+            tx.sendto(protocol.encode_pose(protocol.Pose(seq, t, (x, 0.0, 0.0), (x + 0.3, 0.0, 0.0))), addr)
+        end = time.monotonic() + 5
+        while src.counts["ok"] < 5 and time.monotonic() < end:
+            src.read(time.time())
+            time.sleep(0.005)
+        p = src.read(time.time())
+        assert p is not None and p.car == (0.02, 0.0, 0.0)
+        fields = src.log_fields()
+        assert fields["pose_rejected"] == 2 and fields["pose_dropped"] == 2  # car and block each
+        assert fields["pose_rate_hz"] == 4.0 and 0.0 < fields["pose_latency"] < 1.0
+        assert src.summary()["car"]["accepted"] == 4 and src.summary()["packets"]["ok"] == 5
+    finally:
+        tx.close()
+        src.close()
+    with pytest.raises(ConfigError, match="source.filter.reacquire"):
+        MocapSource(port=0, filter={"reacquire": 0})

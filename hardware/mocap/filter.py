@@ -137,3 +137,61 @@ class BodyStats:
         if not self._latency:
             return None
         return sum(lat for _, lat in self._latency) / len(self._latency)
+
+
+ROLES = ("car", "block")
+
+
+class BodyTracker:
+    """The car's and the block's filters, statistics and last accepted ``(capture time s, pose)``:
+    what every pose source keeps, the project's UDP one (:class:`hardware.poses.MocapSource`) too."""
+
+    def __init__(self, cfg: FilterConfig = FilterConfig(), window: float = 1.0):
+        self.filters = {role: JumpFilter(cfg) for role in ROLES}
+        self.stats = {role: BodyStats(window) for role in ROLES}
+        self.latest: dict[str, tuple[float, tuple[float, float, float]]] = {}
+
+    def offer(self, role: str, t: float, pose, mono: float, latency: float | None) -> str:
+        """Filters one finite sample captured at ``t`` (wall s); keeps it when accepted."""
+        verdict = self.filters[role].offer(t, pose)
+        stats = self.stats[role]
+        if verdict in ("accepted", "reacquired"):
+            if verdict == "reacquired":
+                stats.count("reacquired")
+            stats.accepted(mono, latency)
+            self.latest[role] = (t, tuple(pose))
+        else:
+            stats.count(verdict)
+        return verdict
+
+    def fresh(self, wall_now: float, max_age: float):
+        """``(older capture time, car, block)`` while both were captured within ``max_age`` s of
+        ``wall_now`` (either side: a capture time from the future means a clock is off); else None."""
+        if any(role not in self.latest for role in ROLES):
+            return None
+        (tc, car), (tb, block) = self.latest["car"], self.latest["block"]
+        if not all(-max_age <= wall_now - t <= max_age for t in (tc, tb)):
+            return None
+        return min(tc, tb), car, block
+
+    def log_fields(self, mono: float) -> dict:
+        """The cycle log's source columns: ``pose_rate_hz`` (the slower body's accepted samples per
+        second), ``pose_latency`` (s, mean over both bodies; None where the protocol gives no capture
+        time), ``pose_rejected``, ``pose_dropped`` and ``pose_invalid`` (counts since the start, both
+        bodies)."""
+        lat = [v for v in (self.stats[r].latency(mono) for r in ROLES) if v is not None]
+        total = lambda name: sum(self.stats[r].counts[name] for r in ROLES)
+        return {
+            "pose_rate_hz": min(self.stats[r].rate(mono) for r in ROLES),
+            "pose_latency": sum(lat) / len(lat) if lat else None,
+            "pose_rejected": total("rejected"),
+            "pose_dropped": total("dropped"),
+            "pose_invalid": total("invalid"),
+        }
+
+    def per_body(self, mono: float) -> dict:
+        """Per body: its counts, rate (Hz) and latency (s) now."""
+        return {
+            r: {**self.stats[r].counts, "rate_hz": self.stats[r].rate(mono), "latency": self.stats[r].latency(mono)}
+            for r in ROLES
+        }

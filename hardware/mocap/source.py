@@ -37,11 +37,9 @@ import time
 from collections.abc import Mapping, Sequence
 
 from hardware.confio import in_range, require
-from hardware.mocap.filter import BodyStats, FilterConfig, JumpFilter, filter_config
+from hardware.mocap.filter import ROLES, BodyTracker, FilterConfig, filter_config
 from hardware.mocap.frames import BodyOffset, WorldFrame, body_offset, normalized_quat, world_frame
 from hardware.poses import PoseSample
-
-ROLES = ("car", "block")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,9 +125,8 @@ class RigidBodySource:
         self.bodies = dict(bodies)
         self.frame = frame
         self.max_age = max_age
-        self.filters = {role: JumpFilter(filter_cfg) for role in ROLES}
-        self.stats = {role: BodyStats(stats_window) for role in ROLES}
-        self.latest: dict[str, tuple[float, tuple[float, float, float]]] = {}  # role: (t_capture, pose)
+        self.tracker = BodyTracker(filter_cfg, stats_window)
+        self.stats = self.tracker.stats
         self.port = None  # what the loop's ready line reports (NatNet: the data port)
 
     # -- what transports call -------------------------------------------------------------------
@@ -149,15 +146,8 @@ class RigidBodySource:
             stats.count("invalid")
             return "invalid"
         pose = self.bodies[s.role].offset.apply(pivot)
-        verdict = self.filters[s.role].offer(t, pose)
-        if verdict in ("accepted", "reacquired"):
-            if verdict == "reacquired":
-                stats.count("reacquired")
-            stats.accepted(mono, None if s.t_capture is None else s.t_receive - s.t_capture)
-            self.latest[s.role] = (t, pose)
-        else:
-            stats.count(verdict)
-        return verdict
+        latency = None if s.t_capture is None else s.t_receive - s.t_capture
+        return self.tracker.offer(s.role, t, pose, mono, latency)
 
     def dropped(self, role: str, n: int) -> None:
         """The transport knows it lost ``n`` samples of ``role``."""
@@ -170,44 +160,17 @@ class RigidBodySource:
     # -- what the control loop calls ------------------------------------------------------------
     def read(self, wall_now: float) -> PoseSample | None:
         self._poll()
-        if any(role not in self.latest for role in ROLES):
-            return None
-        (tc, car), (tb, block) = self.latest["car"], self.latest["block"]
-        for t in (tc, tb):
-            if not -self.max_age <= wall_now - t <= self.max_age:
-                return None
-        return PoseSample(min(tc, tb), car, block)
+        fresh = self.tracker.fresh(wall_now, self.max_age)
+        return None if fresh is None else PoseSample(*fresh)
 
     def log_fields(self, mono: float | None = None) -> dict:
-        """The cycle log's source columns: ``pose_rate_hz`` (the slower body's accepted samples per
-        second), ``pose_latency`` (s, mean over both bodies; None where the protocol gives no capture
-        time), ``pose_rejected``, ``pose_dropped`` and ``pose_invalid`` (counts since the start, both
-        bodies)."""
-        mono = time.monotonic() if mono is None else mono
-        lat = [v for v in (self.stats[r].latency(mono) for r in ROLES) if v is not None]
-        return {
-            "pose_rate_hz": min(self.stats[r].rate(mono) for r in ROLES),
-            "pose_latency": sum(lat) / len(lat) if lat else None,
-            "pose_rejected": sum(self.stats[r].counts["rejected"] for r in ROLES),
-            "pose_dropped": sum(self.stats[r].counts["dropped"] for r in ROLES),
-            "pose_invalid": sum(self.stats[r].counts["invalid"] for r in ROLES),
-        }
+        """The cycle log's source columns (:meth:`hardware.mocap.filter.BodyTracker.log_fields`)."""
+        return self.tracker.log_fields(time.monotonic() if mono is None else mono)
 
     def summary(self, mono: float | None = None) -> dict:
-        """Per body: counts, rate (Hz) and latency (s) now; for the loop's ``final`` line."""
-        mono = time.monotonic() if mono is None else mono
-        return {
-            "kind": self.kind,
-            **{
-                r: {
-                    "name": self.bodies[r].name,
-                    **self.stats[r].counts,
-                    "rate_hz": self.stats[r].rate(mono),
-                    "latency": self.stats[r].latency(mono),
-                }
-                for r in ROLES
-            },
-        }
+        """Per body: its name, counts, rate (Hz) and latency (s) now; for the loop's ``final`` line."""
+        per_body = self.tracker.per_body(time.monotonic() if mono is None else mono)
+        return {"kind": self.kind, **{r: {"name": self.bodies[r].name, **v} for r, v in per_body.items()}}
 
     def close(self) -> None:
         pass
