@@ -21,9 +21,10 @@ import time
 
 import pytest
 
-from hardware.confio import ConfigError, load_json
-from hardware.control_loop import ControlLoopConfig, build_source
+from hardware.confio import ConfigError, from_dict, load_json
+from hardware.control_loop import ControlLoopConfig, build_source, run_config
 from hardware.mocap import natnet
+from pushjax.cyclelog import read_log
 
 CLOCK_HZ = 10_000_000
 LATENCY_S = 0.004
@@ -350,3 +351,53 @@ def test_natnet_multicast_on_loopback():
             src.close()
     finally:
         server.close()
+
+
+def test_control_loop_logs_the_natnet_sources_rate_and_latency(tmp_path):
+    """run_config end to end: the loop's source is the natnet kind, its rows carry the pose_* columns
+    and its final line the per-body summary."""
+    server = SyntheticMotive((4, 1))
+    cfg = from_dict(
+        ControlLoopConfig,
+        {
+            "rate_hz": 50,
+            "duration_s": 10,
+            "max_cycles": 50,
+            "goal": [5.0, 0.0],
+            "pose_wait_s": 5,
+            "source": {
+                "kind": "natnet",
+                "multicast": None,
+                "command_port": server.port,
+                "data_port": 0,
+                "frame": {"up": "y"},
+                "bodies": {"car": {"name": "mushr"}, "block": {"name": "block"}},
+                "stats_window": 0.25,
+            },
+            "sink": {"kind": "none"},
+            "controller": {"name": "stop"},
+            "log": {"path": str(tmp_path / "loop.csv")},
+        },
+    )
+    events, streamers = [], []
+
+    def emit(e):
+        events.append(e)
+        if e["event"] == "ready":  # the data port is known now: start streaming to it
+            target = ("127.0.0.1", e["mocap_port"])
+            streamers.append(threading.Thread(target=server.stream, args=(target, 180, 120.0, planar), daemon=True))
+            streamers[0].start()
+
+    try:
+        stats = run_config(cfg, emit)
+    finally:
+        for t in streamers:
+            t.join(5)
+        server.close()
+    rows = read_log(tmp_path / "loop.csv")
+    posed = [r for r in rows if r["car_x"] is not None]
+    assert stats["cycles"] == 50 and len(posed) >= 45
+    assert all(r["pose_latency"] == pytest.approx(LATENCY_S, abs=1e-6) for r in posed[10:])
+    assert all(100.0 <= r["pose_rate_hz"] <= 140.0 for r in posed[20:]) and posed[-1]["pose_rejected"] == 0
+    final = events[-1]
+    assert final["event"] == "final" and final["source"]["kind"] == "natnet" and final["source"]["ids"]["car"] == 3
