@@ -342,3 +342,25 @@ def test_motioncapture_source_without_the_package_says_how_to_install(monkeypatc
     monkeypatch.setitem(sys.modules, "motioncapture", None)  # import fails as if not installed
     with pytest.raises(ConfigError, match=r"source.kind: 'motioncapture' needs .*\[mocap\]"):
         build_source({"kind": "motioncapture", "system": "vicon"})
+
+
+def test_every_motion_capture_example_names_only_known_fields():
+    """Each loop example with a motion-capture source: its fields are the kind's, and its bodies,
+    frame and filter parse (the natnet and ros examples are also started in their own tests)."""
+    from pathlib import Path
+
+    from hardware.confio import load_json
+    from hardware.mocap.build import BUILDERS
+    from hardware.mocap.source import common_options
+
+    examples = sorted((Path(__file__).resolve().parents[1] / "hardware" / "examples").glob("loop_*.json"))
+    seen = set()
+    for f in examples:
+        spec = load_json(ControlLoopConfig, f).source
+        if spec["kind"] not in BUILDERS:
+            continue
+        seen.add(spec["kind"])
+        assert set(spec) - {"kind"} <= set(BUILDERS[spec["kind"]].FIELDS), f.name
+        opts = common_options(spec, extra_body_fields=("topic",) if spec["kind"] == "ros" else ())
+        assert opts["bodies"]["car"].offset.dx == pytest.approx(0.108), f.name  # the README's worked example
+    assert seen == set(BUILDERS)
