@@ -4,7 +4,8 @@ onboard control loop.
 Layering: everything the car runs (``protocol``, ``keys``, ``limits``, ``receiver``, ``adapters``,
 ``car``, ``simulator``, ``sender``, ``fault_proxy``) imports only the standard library and numpy
 (the MuJoCo adapter and simulator add ``mujoco``). None of it imports JAX or pushjax. The control loop
-(``control_loop``, ``controllers``, ``mpc_controller``, ``poses``) sits above pushjax and is the only
+(``control_loop``, ``controllers``, ``mpc_controller``, ``poses``, and ``mocap``, its motion-capture
+sources) sits above pushjax and is the only
 place a pushjax MPC controller is built (``mpc_controller``, imported only for an ``mpc_*`` controller);
 its per-cycle log format is :mod:`pushjax.cyclelog`, which pushjax's metrics read too. This package
 module imports nothing, so ``import hardware.car`` stays light.
