@@ -3,7 +3,7 @@
 ``python -m hardware.control_loop --config FILE.json``. The config (all fields optional)::
 
     {"rate_hz": 50, "duration_s": 60, "max_cycles": null,
-     "goal": [1.5, 0.0], "stop_at_goal": true, "pose_wait_s": 5.0,
+     "goal": [1.5, 0.0], "stop_at_goal": true, "settle_s": 2.0, "pose_wait_s": 5.0,
      "source": {"kind": "mocap", "bind": "127.0.0.1", "port": 47040, "key_env": null, "max_age": 0.1},
      "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10},
      "controller": {"name": "pure_pursuit", "params": {}},
@@ -20,10 +20,15 @@ Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends aft
 An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
 catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
 On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
-latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts, and a
-motion-capture source's per-body statistics under ``source``). A motion-capture source's rate,
-latency and rejected / dropped / invalid counts go into every cycle's log row (``pose_*`` columns of
-:mod:`pushjax.cyclelog`).
+latched stop. When the push is over (the controller's terminal status) the loop first settles: it
+commands a stop and logs (status ``settle``) until car and block are at rest, for at most
+``settle_s`` s, so the log's last pose is where the block came to rest. ``reached_goal`` is
+:func:`pushjax.cyclelog.reached_goal` of that last posed row with the controller's goal tolerance
+(logged per row as ``goal_tolerance``), the definition :func:`pushjax.metrics.score_cycle_log`'s
+success applies too. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts, the
+goal error and tolerance, and a motion-capture source's per-body statistics under ``source``). A
+motion-capture source's rate, latency and rejected / dropped / invalid counts go into every cycle's
+log row (``pose_*`` columns of :mod:`pushjax.cyclelog`).
 """
 
 from __future__ import annotations
@@ -45,7 +50,10 @@ from hardware.mocap.build import MOCAP_KINDS, build_mocap_source
 from hardware.poses import MocapSource, SimSink, SimSource, wait_for_pose
 from hardware.sender import CommandSender
 from hardware.signals import on_stop_signals
-from pushjax.cyclelog import CycleLog
+from pushjax.cyclelog import GOAL_TOLERANCE, CycleLog, goal_error, reached_goal
+
+REST_SPEED = 0.02  # m/s: car and block slower than this over REST_WINDOW s are at rest (settling)
+REST_WINDOW = 0.2  # s: long enough that motion-capture noise of a millimetre reads as rest
 
 
 @dataclasses.dataclass(frozen=True)
@@ -53,13 +61,15 @@ class ControlLoopConfig:
     """``rate_hz``: control rate, Hz; ``duration_s``: run bound, s; ``max_cycles``: cycle bound;
     ``goal``: block goal (x m, y m); ``stop_at_goal``: end when the controller reports the push over
     (status ``goal``, ``passed`` or ``lost``; see :class:`hardware.controllers.PushMonitor`);
-    ``pose_wait_s``: how long to wait for the first pose, s."""
+    ``settle_s``: at most this long (s) the loop waits, stopped, for car and block to come to rest
+    once the push is over (0: it ends at once); ``pose_wait_s``: how long to wait for the first pose, s."""
 
     rate_hz: float = 50.0
     duration_s: float = 60.0
     max_cycles: int | None = None
     goal: tuple[float, float] = (1.5, 0.0)
     stop_at_goal: bool = True
+    settle_s: float = 2.0
     pose_wait_s: float = 5.0
     source: dict = dataclasses.field(default_factory=lambda: {"kind": "mocap"})
     sink: dict = dataclasses.field(default_factory=lambda: {"kind": "udp"})
@@ -72,6 +82,7 @@ class ControlLoopConfig:
         if self.max_cycles is not None:
             confio.in_range(f"{path}max_cycles", self.max_cycles, 1, None)
         confio.in_range(f"{path}pose_wait_s", self.pose_wait_s, 0.0, 600.0)
+        confio.in_range(f"{path}settle_s", self.settle_s, 0.0, 60.0)
         for i, g in enumerate(self.goal):
             confio.in_range(f"{path}goal[{i}]", g, -1e4, 1e4)
         kinds = {"source": ("mocap", "sim", *MOCAP_KINDS), "sink": ("udp", "sim", "none")}
@@ -151,7 +162,8 @@ def build_sink(spec: dict, source):
 
 
 class ControlLoop:
-    """Runs ``controller`` on poses from ``source`` at ``rate_hz`` and sends through ``sink``."""
+    """Runs ``controller`` on poses from ``source`` at ``rate_hz`` and sends through ``sink``; once
+    the push is over, settles for at most ``settle_s`` s (see the module docstring)."""
 
     def __init__(
         self,
@@ -162,8 +174,12 @@ class ControlLoop:
         rate_hz: float = 50.0,
         goal: tuple[float, float] = (1.5, 0.0),
         stop_at_goal: bool = True,
+        settle_s: float = 0.0,
     ):
         self.source, self.sink, self.controller, self.log = source, sink, controller, log
+        self.settle_s = settle_s
+        monitor = getattr(controller, "monitor", None)  # the push monitor's radius decides the goal
+        self.goal_tolerance = float(getattr(monitor, "goal_tolerance", GOAL_TOLERANCE))
         self.period = 1.0 / rate_hz
         self.goal = (float(goal[0]), float(goal[1]))
         self.stop_at_goal = stop_at_goal
@@ -171,8 +187,10 @@ class ControlLoop:
         self.cycles = self.overruns = self.skipped = self.no_pose = self.non_finite = 0
         self.cycle_times: list[float] = []
         self.lateness: list[float] = []
-        self.reached_goal = False
+        self.lost = False  # a cycle's status was "lost"
         self.final_status: str | None = None  # the controller's goal / passed / lost, once seen
+        self.last_posed: dict | None = None  # the last logged row with a pose: the goal is judged on it
+        self._settling: list[tuple[float, tuple, tuple]] | None = None  # (t, car, block) since the push ended
         self.last_obs: Observation | None = None
         self._reset_done = False
         self._prev = (0.0, 0.0)
@@ -183,6 +201,7 @@ class ControlLoop:
         status = "no_pose"
         speed, steer = 0.0, self._prev[1]
         row: dict[str, Any] = {"t": start_wall, "cycle": k, "goal_x": self.goal[0], "goal_y": self.goal[1]}
+        row["goal_tolerance"] = self.goal_tolerance
         log_fields = getattr(self.source, "log_fields", None)  # motion-capture sources: rate, latency, counts
         if log_fields is not None:
             row.update(log_fields())
@@ -192,8 +211,12 @@ class ControlLoop:
             if not self._reset_done:
                 self.controller.reset(obs)
                 self._reset_done = True
-            speed, steer = (float(v) for v in self.controller(obs))  # NumPy / JAX scalars too
-            status = getattr(self.controller, "status", "ok")
+            if self._settling is None:
+                speed, steer = (float(v) for v in self.controller(obs))  # NumPy / JAX scalars too
+                status = getattr(self.controller, "status", "ok")
+            else:  # the push is over: stop, and watch car and block come to rest
+                speed, status = 0.0, "settle"
+                self._settling.append((start_wall, pose.car, pose.block))
             if not (math.isfinite(speed) and math.isfinite(steer)):
                 self.non_finite += 1
                 speed, steer, status = 0.0, 0.0, "controller_non_finite"
@@ -206,6 +229,7 @@ class ControlLoop:
                 block_theta=pose.block[2],
                 pose_age=obs.pose_age,
             )
+            self.last_posed = row
         else:
             self.no_pose += 1
         self.sink.send(speed, steer)
@@ -220,8 +244,8 @@ class ControlLoop:
         self.lateness.append(start_mono - slot)
         if overrun:
             self.overruns += 1
-        if status == "goal":
-            self.reached_goal = True
+        if status == "lost":
+            self.lost = True
         if status in PushMonitor.TERMINAL:
             self.final_status = status
         return row
@@ -229,7 +253,7 @@ class ControlLoop:
     def run(self, duration_s: float, max_cycles: int | None = None) -> dict:
         """Runs the loop; always sends a stop at the end (also on exceptions, which propagate)."""
         t0 = time.monotonic()
-        k = 0
+        k, settle_end = 0, math.inf
         try:
             while (
                 self.running and time.monotonic() - t0 < duration_s and (max_cycles is None or self.cycles < max_cycles)
@@ -244,8 +268,11 @@ class ControlLoop:
                     self.log.write(row)
                 if isinstance(self.source, SimSource):
                     self.source.advance(self.period)
-                if self.final_status is not None and self.stop_at_goal:
-                    break  # at the goal, past it, or lost: the push is over
+                if self.final_status is not None and self.stop_at_goal:  # at the goal, past it, or lost
+                    if self._settling is None:
+                        self._settling, settle_end = [], time.monotonic() + self.settle_s
+                    if time.monotonic() >= settle_end or self._at_rest():
+                        break  # the push is over, car and block at rest (or settle_s passed)
                 k += 1
                 now = time.monotonic()
                 if t0 + k * self.period < now:  # overran: skip to the next future slot
@@ -255,6 +282,23 @@ class ControlLoop:
         finally:
             self.sink.stop()
         return self.stats()
+
+    def _at_rest(self) -> bool:
+        """Whether car and block each moved slower than REST_SPEED over the last REST_WINDOW s of
+        settling (judged on poses at least that far apart)."""
+        if not self._settling:
+            return False
+        t, car, block = self._settling[-1]
+        old = next((p for p in reversed(self._settling) if t - p[0] >= REST_WINDOW), None)
+        if old is None:
+            return False
+        limit = REST_SPEED * (t - old[0])
+        return all(math.hypot(a[0] - b[0], a[1] - b[1]) <= limit for a, b in ((car, old[1]), (block, old[2])))
+
+    @property
+    def reached_goal(self) -> bool:
+        """:func:`pushjax.cyclelog.reached_goal` of the last posed row (the score's definition)."""
+        return reached_goal(self.last_posed, self.lost, self.goal_tolerance)
 
     def stats(self) -> dict:
         obs = self.last_obs
@@ -267,6 +311,8 @@ class ControlLoop:
             "controller_non_finite": self.non_finite,
             "reached_goal": self.reached_goal,
             "final_status": self.final_status,
+            "goal_error": goal_error(self.last_posed) if self.last_posed is not None else None,
+            "goal_tolerance": self.goal_tolerance,
             "block": list(obs.block) if obs else None,
             "car": list(obs.car) if obs else None,
             **({"source": summary()} if summary is not None else {}),
@@ -284,7 +330,7 @@ def run_config(cfg: ControlLoopConfig, emit=lambda e: print(json.dumps(e), flush
         cleanup.callback(sink.stop)  # again after the loop's own stop: harmless, and covers early failures
         log = CycleLog(cfg.log["path"], cfg.log.get("format"))
         cleanup.callback(log.close)
-        loop = ControlLoop(source, sink, controller, log, cfg.rate_hz, cfg.goal, cfg.stop_at_goal)
+        loop = ControlLoop(source, sink, controller, log, cfg.rate_hz, cfg.goal, cfg.stop_at_goal, cfg.settle_s)
 
         def on_signal(*_):
             loop.running = False

@@ -14,6 +14,7 @@ from collections.abc import Mapping
 from typing import Any, Protocol
 
 from pushjax import registry
+from pushjax.cyclelog import GOAL_TOLERANCE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,7 +61,7 @@ class PushMonitor:
 
     def __init__(
         self,
-        goal_tolerance: float = 0.05,
+        goal_tolerance: float = GOAL_TOLERANCE,
         lost_distance: float = 0.5,
         lost_lateral: float = 0.2,
         bumper_offset: float = 0.22,
@@ -119,7 +120,7 @@ class PurePursuitPush:
         max_steer: float = 0.38,
         slow_radius: float = 0.3,
         min_speed: float = 0.27,
-        goal_tolerance: float = 0.05,
+        goal_tolerance: float = GOAL_TOLERANCE,
         lost_distance: float = 0.5,
         lost_lateral: float = 0.2,
     ):

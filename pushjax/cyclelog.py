@@ -1,16 +1,23 @@
 """Per-cycle log of the control loop, one flat record per cycle, as JSON lines or CSV.
 
 Columns: ``t`` (cycle start, wall s), ``cycle``, ``car_x car_y car_theta block_x block_y
-block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m), ``pose_age`` (s),
+block_theta`` (m, rad; empty / null without a fresh pose), ``goal_x goal_y`` (m), ``goal_tolerance``
+(m, the radius the loop's push monitor judged the goal with), ``pose_age`` (s),
 ``speed`` (m/s), ``steer`` (rad), ``cycle_time`` (s from cycle start to command sent),
 ``lateness`` (s the cycle started after its slot), ``overrun`` (the cycle ended after its deadline),
-``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ...); the pose source's statistics
+``status`` (``push``, ``goal``, ``lost``, ``no_pose``, ``settle``: the push is over and the loop
+waits, commanding a stop, for car and block to come to rest, ...); the pose source's statistics
 (motion-capture sources of :mod:`hardware.mocap`; empty / null for the others): ``pose_rate_hz``
 (accepted samples per second of the slower of car and block, over the source's window),
 ``pose_latency`` (s, receive minus capture time, mean over the window; empty where the protocol gives
 no capture time), ``pose_rejected`` (jumps refused), ``pose_dropped`` (samples lost in transit) and
 ``pose_invalid`` (tracking lost, non-finite) counts since the start. Flat columns so a metrics module
 can score either format the same way. Logs written before a column existed read back without it.
+
+Whether a push reached its goal has one definition, :func:`reached_goal`, which both the loop's
+``final`` line (``reached_goal``) and :func:`pushjax.metrics.score_cycle_log` (``success``, which adds
+that the block followed the path to its end) apply to the same row, the last one with a pose (the
+block at rest after the stop, since the loop logs until it settles), with the tolerance in it.
 
 The onboard loop (:mod:`hardware.control_loop`) writes it and :func:`pushjax.metrics.score_cycle_log`
 reads it, so it lives here, in the lower layer; it imports only the standard library (``import
@@ -35,6 +42,7 @@ COLUMNS = (
     "block_theta",
     "goal_x",
     "goal_y",
+    "goal_tolerance",
     "pose_age",
     "speed",
     "steer",
@@ -49,6 +57,36 @@ COLUMNS = (
     "pose_invalid",
 )
 INT_COLUMNS = ("cycle", "pose_rejected", "pose_dropped", "pose_invalid")
+# m: the thesis' success radius; the default of every push monitor and of logs without the column
+GOAL_TOLERANCE = 0.03
+POSE_COLUMNS = ("car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta")
+
+
+def has_pose(row: dict) -> bool:
+    """Whether ``row`` holds the car and block poses (a cycle with a fresh pose)."""
+    return all(row.get(k) not in (None, "") for k in POSE_COLUMNS)
+
+
+def goal_error(row: dict) -> float:
+    """m from the block of the posed ``row`` to its goal."""
+    return math.hypot(float(row["block_x"]) - float(row["goal_x"]), float(row["block_y"]) - float(row["goal_y"]))
+
+
+def reached_goal(last_posed: dict | None, lost: bool, tolerance: float | None = None) -> bool:
+    """The push reached its goal: it never lost the block (no row ``lost``) and its last posed row
+    ``last_posed`` has the block within ``tolerance`` m of the goal (None: the row's
+    ``goal_tolerance``, else :data:`GOAL_TOLERANCE`). False without a posed row."""
+    if last_posed is None or lost:
+        return False
+    if tolerance is None:
+        tolerance = row_tolerance(last_posed)
+    return goal_error(last_posed) <= tolerance
+
+
+def row_tolerance(row: dict) -> float:
+    """The goal tolerance (m) ``row`` was judged with: its ``goal_tolerance``, else :data:`GOAL_TOLERANCE`."""
+    v = row.get("goal_tolerance")
+    return GOAL_TOLERANCE if v in (None, "") else float(v)
 
 
 def _clean(v):

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from pushjax.cyclelog import read_log
+from pushjax.cyclelog import POSE_COLUMNS, goal_error, has_pose, reached_goal, read_log, row_tolerance
 from pushjax.paths import END_LAG
 
 TRACK_BACK, TRACK_AHEAD = 0.25, 1.0  # m: the window of :func:`path_progress`, as the MPC tracks its own
@@ -270,20 +270,24 @@ def aggregate(runs: list[dict]) -> dict:
     return out
 
 
-def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float = 0.03) -> dict:
+def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float | None = None) -> dict:
     """Thesis metrics of an onboard control-loop log (:mod:`pushjax.cyclelog`, JSON lines or CSV).
 
     Rows without a fresh pose are skipped. ``reference (M, 2+)`` defaults to the straight segment from
-    the block's first logged position to the logged goal. Adds ``cycles``, ``overruns`` and the
+    the block's first logged position to the logged goal. ``tolerance`` (m) defaults to the one the
+    loop judged with (the last posed row's ``goal_tolerance``; logs without it: the thesis' 3 cm).
+    ``success`` is :func:`pushjax.cyclelog.reached_goal` of the last posed row, the loop's own
+    ``reached_goal``, and the block followed the path to its end (``reached_end``); ``goal_error_m``
+    is that row's block to the logged goal. Adds ``goal_tolerance_m``, ``cycles``, ``overruns`` and the
     cycle-time percentiles (ms) to :func:`episode_metrics`.
     """
     rows = read_log(path)
-    keys = ("car_x", "car_y", "car_theta", "block_x", "block_y", "block_theta")
-    posed = [r for r in rows if all(r.get(k) not in (None, "") for k in keys)]
+    posed = [r for r in rows if has_pose(r)]
     if not posed:
         raise ValueError(f"cycle log {path} holds no rows with car and block poses")
-    car = np.array([[float(r[k]) for k in keys[:3]] for r in posed])
-    block = np.array([[float(r[k]) for k in keys[3:]] for r in posed])
+    tolerance = row_tolerance(posed[-1]) if tolerance is None else float(tolerance)
+    car = np.array([[float(r[k]) for k in POSE_COLUMNS[:3]] for r in posed])
+    block = np.array([[float(r[k]) for k in POSE_COLUMNS[3:]] for r in posed])
     c, s = np.cos(car[:, 2]), np.sin(car[:, 2])
     d = block[:, :2] - car[:, :2]
     slide = -s * d[:, 0] + c * d[:, 1]
@@ -292,6 +296,11 @@ def score_cycle_log(path, reference: np.ndarray | None = None, tolerance: float 
         reference = np.stack([block[0, :2], goal])
     lost = any(str(r.get("status")) == "lost" for r in rows)
     out = episode_metrics(block[:, :2], slide, np.asarray(reference, float), lost, tolerance)
+    out.update(
+        success=bool(reached_goal(posed[-1], lost, tolerance) and out["reached_end"]),
+        goal_error_m=goal_error(posed[-1]),
+        goal_tolerance_m=tolerance,
+    )
     times = np.array([float(r["cycle_time"]) for r in rows if r.get("cycle_time") not in (None, "")]) * 1e3
     out.update(
         cycles=len(rows),

@@ -147,10 +147,12 @@ class Ending(Scripted):
 def test_loop_ends_when_the_push_is_over_and_logs_numpy_commands(tmp_path, status):
     log = CycleLog(tmp_path / "log.jsonl")
     sink = FakeSink()
-    stats = ControlLoop(FakeSource(), sink, Ending(3, status), log, rate_hz=200.0).run(duration_s=5.0)
+    goal = (0.02, 0.0)  # 2 cm from the block: within the 3 cm tolerance, so only "lost" misses it
+    stats = ControlLoop(FakeSource(), sink, Ending(3, status), log, rate_hz=200.0, goal=goal).run(duration_s=5.0)
     log.close()
     rows = read_log(tmp_path / "log.jsonl")
-    assert stats["cycles"] == 4 and stats["final_status"] == status and stats["reached_goal"] == (status == "goal")
+    assert stats["cycles"] == 4 and stats["final_status"] == status and stats["reached_goal"] == (status != "lost")
+    assert stats["goal_error"] == pytest.approx(0.02) and stats["goal_tolerance"] == 0.03
     assert [r["status"] for r in rows] == ["push"] * 3 + [status] and rows[0]["speed"] == pytest.approx(0.3)
     assert sink.sent[-1] == (0.0, 0.0) and sink.stops == 1
     stats = ControlLoop(FakeSource(), FakeSink(), Ending(3, status), None, rate_hz=200.0, stop_at_goal=False).run(
@@ -345,3 +347,87 @@ def test_mocap_source_shares_the_jump_filter_and_statistics():
         src.close()
     with pytest.raises(ConfigError, match="source.filter.reacquire"):
         MocapSource(port=0, filter={"reacquire": 0})
+
+
+class Sliding:
+    """Poses along x: the block at ``x[k]`` on read k (the last value held), the car 0.31 m behind."""
+
+    def __init__(self, xs):
+        self.xs, self.reads = list(xs), 0
+
+    def read(self, wall):
+        x = self.xs[min(self.reads, len(self.xs) - 1)]
+        self.reads += 1
+        return PoseSample(wall, (x - 0.31, 0.0, 0.0), (x, 0.0, 0.0))
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("slide_to, reached", [(1.045, False), (1.01, True)])
+def test_the_loop_settles_and_judges_the_goal_as_the_score_does(tmp_path, slide_to, reached):
+    """The controller says "goal" with the block 2 cm short; the block slides on after the stop (to
+    4.5 cm past the goal, or to 1 cm past). The loop logs "settle" rows until both are at rest, and
+    its reached_goal is score_cycle_log's success: the same last row, the tolerance the log carries."""
+    from pushjax.metrics import score_cycle_log
+
+    xs = [0.9, 0.94, 0.98] + list(np.linspace(0.98, slide_to, 5)[1:])
+    log = CycleLog(tmp_path / "log.csv")
+    ctrl = Ending(2, "goal")
+    stats = ControlLoop(Sliding(xs), FakeSink(), ctrl, log, rate_hz=100.0, goal=(1.0, 0.0), settle_s=2.0).run(5.0)
+    log.close()
+    rows = read_log(tmp_path / "log.csv")
+    statuses = [r["status"] for r in rows]
+    assert statuses[:3] == ["push", "push", "goal"] and set(statuses[3:]) == {"settle"}
+    assert rows[-1]["block_x"] == pytest.approx(slide_to) and len(rows) < 60  # ended at rest, well before 2 s
+    assert stats["final_status"] == "goal" and stats["reached_goal"] is reached
+    assert all(r["goal_tolerance"] == 0.03 for r in rows)
+    score = score_cycle_log(tmp_path / "log.csv")
+    assert score["success"] is reached and score["goal_error_m"] == pytest.approx(stats["goal_error"])
+    assert score["goal_tolerance_m"] == 0.03
+    assert score_cycle_log(tmp_path / "log.csv", tolerance=0.05)["success"]  # an explicit tolerance wins
+
+
+def test_settling_ends_after_settle_s_when_the_block_never_rests(tmp_path):
+    xs = [0.0, 0.01, 0.02] + [0.02 + 0.01 * k for k in range(1, 1000)]  # 1 m/s at 100 Hz, forever
+    stats = ControlLoop(Sliding(xs), FakeSink(), Ending(2, "goal"), None, rate_hz=100.0, settle_s=0.3).run(5.0)
+    assert stats["final_status"] == "goal" and 25 <= stats["cycles"] - 3 <= 40
+
+
+def test_reached_goal_is_one_definition_for_old_and_new_logs():
+    from pushjax.cyclelog import GOAL_TOLERANCE, reached_goal
+
+    row = {"block_x": 1.04, "block_y": 0.0, "goal_x": 1.0, "goal_y": 0.0}  # 4 cm off
+    assert GOAL_TOLERANCE == 0.03 and not reached_goal(row, False)  # a log without the column: 3 cm
+    assert reached_goal({**row, "goal_tolerance": 0.05}, False) and not reached_goal(
+        {**row, "goal_tolerance": 0.05}, True
+    )
+    assert reached_goal(row, False, tolerance=0.041) and not reached_goal(None, False)
+
+
+@pytest.mark.parametrize("tolerance", [None, 0.05])
+def test_dry_run_reached_goal_and_the_score_agree(tmp_path, tolerance):
+    """Issue 27: the dry run of hardware/examples/loop_dry_run.json (pure pursuit to (1.0, 0.2)) said
+    reached_goal at the controller's 5 cm while the score, at 3 cm, said failure at 4.9 cm. Now the
+    controller's tolerance is the thesis' 3 cm by default, the log carries it, the loop settles
+    before judging, and both read the same row."""
+    from hardware.confio import load_json
+    from hardware.control_loop import run_config
+    from pushjax.metrics import score_cycle_log
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+
+    scene = tmp_path / "scene.xml"
+    scene.write_text(build_mjcf(SceneConfig()))
+    example = load_json(ControlLoopConfig, "hardware/examples/loop_dry_run.json")
+    params = {} if tolerance is None else {"goal_tolerance": tolerance}
+    spec = {
+        **{f: getattr(example, f) for f in ("rate_hz", "duration_s", "goal", "sink")},
+        "source": {**example.source, "mjcf": str(scene)},
+        "controller": {**example.controller, "params": params},
+        "log": {"path": str(tmp_path / "dry_run.csv")},
+    }
+    stats = run_config(from_dict(ControlLoopConfig, spec), emit=lambda e: None)
+    score = score_cycle_log(tmp_path / "dry_run.csv")
+    assert stats["final_status"] == "goal" and stats["goal_tolerance"] == (tolerance or 0.03)
+    assert stats["reached_goal"] == score["success"] and stats["goal_error"] == pytest.approx(score["goal_error_m"])
+    assert read_log(tmp_path / "dry_run.csv")[-1]["status"] == "settle"

@@ -107,7 +107,8 @@ def test_control_loop_car_and_simulator_push_block_to_goal(tmp_path, scene):
     assert car_final["counts"].get("ok", 0) > 50
     assert car_final["replaced_non_finite"] == 0
     rows = read_log(log_path)
-    assert len(rows) == final["cycles"] and rows[-1]["status"] == "goal"
+    assert len(rows) == final["cycles"] and [r["status"] for r in rows if r["status"] != "settle"][-1] == "goal"
+    assert rows[-1]["status"] == "settle"  # the loop logged until car and block came to rest
     assert {"t", "car_x", "block_x", "speed", "steer", "cycle_time", "overrun"} <= set(rows[0])
     # the car ends stopped: the loop's final stop packets reached the car and the simulator
     assert car_final["state"] == "disarmed"
