@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from hardware import udp
@@ -186,6 +187,45 @@ def test_mushr_mapping_matches_the_vesc_config():
 
 
 @pytest.mark.parametrize(
+    "mapping", [None, {"preset": "mushr_noetic"}, {"speed_to_erpm_offset": 300.0, "steer_to_servo_gain": -0.8}]
+)
+def test_the_simulated_vescs_inverse_mapping_undoes_the_forward_one(mapping):
+    """hardware.sim_vesc drives the simulator with speed_from_erpm and steer_from_servo: inside the
+    servo's clip (and where a trim does not zero a slow speed) they give back what erpm and servo
+    were given; beyond the clip the steering stops at the clip's end."""
+    m = load_mapping(mapping)
+    lo, hi = m.steer_range()
+    for speed in np.linspace(-0.93, 0.93, 37):
+        erpm = m.erpm(float(speed))
+        if erpm != 0.0 or speed == 0.0:
+            assert m.speed_from_erpm(erpm) == pytest.approx(speed, abs=1e-12)
+    for steer in np.linspace(lo, hi, 41):
+        assert m.steer_from_servo(m.servo(float(steer))) == pytest.approx(steer, abs=1e-12)
+    assert m.steer_from_servo(m.servo(hi + 0.2)) == pytest.approx(hi)
+    assert min(abs(m.steer_from_servo(0.0) - e) for e in (lo, hi)) < 1e-12  # below the servo's travel: its end
+    assert m.steer_from_servo(m.steer_to_servo_offset) == 0.0 and m.speed_from_erpm(0.0) == 0.0
+    with pytest.raises(ValueError):
+        m.speed_from_erpm(math.nan)
+    with pytest.raises(ValueError):
+        m.steer_from_servo(math.inf)
+
+
+def test_the_simulated_vesc_fields_are_its_arguments():
+    import inspect
+
+    from hardware.sim_vesc import VESC_FIELDS, SimVesc
+    from hardware.simulator import SimulatorConfig
+
+    assert VESC_FIELDS == tuple(p for p in inspect.signature(SimVesc.__init__).parameters if p != "self")
+    with pytest.raises(ConfigError, match="vesc.speed: unknown field"):
+        from_dict(SimulatorConfig, {"mjcf": "scene.xml", "vesc": {"speed": "/x"}})
+    with pytest.raises(ConfigError, match="vesc.python: no interpreter"):
+        SimVesc(python="/nonexistent/python3")
+    with pytest.raises(ConfigError, match="vesc.speed_topic"):
+        SimVesc(speed_topic="not a topic")
+
+
+@pytest.mark.parametrize(
     "mapping, field",
     [
         ({"speed_to_erpm_gain": math.nan}, "speed_to_erpm_gain"),
@@ -274,7 +314,8 @@ def test_ros_adapter_refuses_bad_fields_before_starting_a_node(spec, field):
 def test_ros_node_modules_keep_to_python_3_8_syntax():
     """ROS Noetic's Python is 3.8: what the ROS interpreter imports must parse there (ruff checks
     the same files with target py38)."""
-    files = [os.path.join(ROOT, "hardware", "ros", f) for f in ("__init__.py", "messages.py", "node.py")]
+    names = ("__init__.py", "messages.py", "node.py", "pose_node.py", "vesc_sim_node.py")
+    files = [os.path.join(ROOT, "hardware", "ros", f) for f in names]
     for path in [*files, os.path.join(ROOT, "hardware", "silence.py"), os.path.join(ROOT, "hardware", "__init__.py")]:
         with open(path) as f:
             ast.parse(f.read(), path, feature_version=(3, 8))

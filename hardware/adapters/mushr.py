@@ -70,6 +70,22 @@ class MushrMapping:
             self.steer_to_servo_gain * float(steer) + self.steer_to_servo_offset, self.servo_min, self.servo_max
         )
 
+    def speed_from_erpm(self, erpm: float) -> float:
+        """The speed (m/s) that ``erpm`` stands for: the inverse of :meth:`erpm` (0 ERPM is a stop;
+        raises on non-finite input). The simulated VESC (:mod:`hardware.sim_vesc`) drives with it."""
+        if not math.isfinite(float(erpm)):
+            raise ValueError(f"speed_from_erpm: non-finite ERPM {erpm!r}")
+        if erpm == 0.0:
+            return 0.0
+        return (float(erpm) - self.speed_to_erpm_offset) / self.speed_to_erpm_gain
+
+    def steer_from_servo(self, servo: float) -> float:
+        """The steering (rad) of servo position ``servo``, first clipped to [``servo_min``,
+        ``servo_max``] as the servo's travel is: the inverse of :meth:`servo` inside the clip."""
+        return (
+            clamp(float(servo), self.servo_min, self.servo_max) - self.steer_to_servo_offset
+        ) / self.steer_to_servo_gain
+
     def steer_range(self) -> tuple[float, float]:
         """Steering angles (rad) at the servo clip limits."""
         g, o = self.steer_to_servo_gain, self.steer_to_servo_offset
