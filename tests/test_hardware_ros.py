@@ -561,3 +561,48 @@ def test_ros_pose_source_reports_a_missing_master_and_the_example_starts(ros_env
     with pytest.raises(OSError, match="exited with status 4"):
         build_source({"kind": "ros", "start_timeout": 30})
     assert "no ROS master at http://127.0.0.1:" in capfd.readouterr().err
+
+
+def test_the_simulated_vesc_drives_the_simulator_from_the_ros_adapters_topics(ros_env, tmp_path):
+    """The car's ros adapter publishes ERPM and servo position for the stock Noetic mapping (a
+    negative servo gain); the simulator's simulated VESC inverts the same mapping, so the simulated
+    car drives forward and turns left for a positive steering command, and stays stopped after the
+    adapter's closing stop (the VESC has no timeout of its own: the stop is what halts it)."""
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+
+    scene = tmp_path / "scene.xml"
+    scene.write_text(build_mjcf(SceneConfig()))
+    mapping = {"preset": "mushr_noetic"}
+    suffix = os.getpid()
+    cfg = {
+        "mjcf": str(scene),
+        "port": 0,
+        "duration_s": 60,
+        "vesc": {"mapping": mapping, "node_name": f"pushjax_test_vesc_{suffix}", "python": ROS_PYTHON},
+    }
+    (tmp_path / "sim.json").write_text(json.dumps(cfg))
+    sim = Proc(["-m", "hardware.simulator", "--config", str(tmp_path / "sim.json")], env=ros_env)
+    adapter = None
+    try:
+        listening = sim.wait_event("listening", 60)
+        assert listening["vesc"]["event"] == "ready" and listening["natnet_port"] is None
+        adapter = make_adapter({"kind": "ros", "mapping": mapping, "node_name": f"pushjax_test_actuator_{suffix}"})
+        assert _node_pids_of(f"pushjax_test_vesc_{suffix}", "hardware.ros.vesc_sim_node")
+        _drive(adapter, 0.0, 0.2, stopped=True, ticks=50)  # the connections settle; the servo turns left
+        _drive(adapter, 0.5, 0.2, ticks=150)  # 1.5 s forward, steering left
+        adapter.close()
+        adapter = None
+        time.sleep(1.0)  # stopped: nothing moves any more
+    finally:
+        if adapter is not None:
+            adapter.close()
+        sim.terminate()
+        final = sim.wait_event("final", 20)
+        sim.kill()
+    x, y, theta = final["car"]
+    start_x = -(0.22 + 0.04 + 0.05)  # the default start: the bumper face 4 cm behind the block
+    assert x > start_x + 0.1 and theta > 0.05 and y > 0.0, final  # forward, and to the left
+    assert final["vesc"]["erpm"] > 100 and final["vesc"]["servo"] > 100 and final["vesc"]["malformed"] == 0
+    assert not _node_pids_of(f"pushjax_test_vesc_{suffix}", "hardware.ros.vesc_sim_node"), (
+        "the node outlived its simulator"
+    )
