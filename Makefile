@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 export JAX_COMPILATION_CACHE_DIR := $(CURDIR)/.jax_cache
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS := 0.5
 
-.PHONY: install install-test demo lint format test bench experiments assets clean
+.PHONY: install install-test demo lint format test bench experiments rehearsal assets clean
 
 $(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
@@ -43,6 +43,13 @@ test: lint
 
 bench: install
 	$(BIN)/python -m experiments.bench_sim --out results/bench
+
+# A hardware-in-the-loop rehearsal (needs ROS 1, as tests/test_hardware_ros.py does): roscore, the
+# simulator with a simulated VESC and a NatNet stream, the car with the ros adapter, the control loop
+# with mpc_stable on a planned 2 m push; about a minute on a 2-core CPU. CONFIG=FILE picks another
+# (hardware/examples/rehearsal_short.json: the tests' 1 m push).
+rehearsal: install
+	$(BIN)/python -m hardware.rehearsal --out results/rehearsal $(if $(CONFIG),--config $(CONFIG),)
 
 # The shipped LSTM checkpoint: the default 536-trajectory dataset and 2000 training steps, seed 0.
 # About 3 minutes on one H100 (data 50 s, training 90 s); hours on a 2-core CPU.

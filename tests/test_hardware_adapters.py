@@ -419,10 +419,11 @@ def test_example_configs_load():
 
     from hardware.confio import load_json
     from hardware.control_loop import ControlLoopConfig
+    from hardware.rehearsal import RehearsalConfig
     from hardware.simulator import SimulatorConfig
 
     examples = Path(__file__).resolve().parents[1] / "hardware" / "examples"
-    kinds = {"car": CarConfig, "loop": ControlLoopConfig, "sim": SimulatorConfig}
+    kinds = {"car": CarConfig, "loop": ControlLoopConfig, "sim": SimulatorConfig, "rehearsal": RehearsalConfig}
     files = sorted(examples.glob("*.json"))
     assert len(files) >= 5
     for f in files:
