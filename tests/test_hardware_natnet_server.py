@@ -216,3 +216,41 @@ def test_multicast_and_client_expiry():
             assert not lonely.clients and lonely.send(1, [], time.monotonic()) == 0  # expired: no one to send to
     finally:
         lonely.close()
+
+
+def test_frames_read_in_a_burst_keep_their_own_capture_times():
+    """The loop reads its source once a cycle (50 Hz), Motive streams at 120 Hz: frames wait in the
+    socket and arrive in twos and threes, each with its own exposure-to-transmit latency. Each keeps
+    the capture time of its own stamps (the server clock's offset is the least receive-minus-transmit
+    seen), so none is refused as old for a later frame's shorter latency, and the pose handed on is
+    as old as it is (it waited in the socket too)."""
+    server = ns.NatNetServer({"mushr": 11, "cube": 12}, version=(4, 1), command_port=0)
+    serving = Serving(server)
+    src = None
+    try:
+        src = _source(server)
+        hz, latencies = 120.0, (0.004, 0.009, 0.006)
+        _stream(server, src, 30, latency=0.006)  # read as they come: the offset settles
+        reads = []
+        t0 = time.monotonic()
+        for k in range(60):  # now read after every third frame only
+            time.sleep(max(0.0, t0 + k / hz - time.monotonic()))
+            now, latency = time.monotonic(), latencies[k % 3]
+            car = (0.3 * (30 + k) / hz, 0.1, 0.05)  # on from where the first 30 frames left it
+            bodies = [
+                ns.RigidBody(i, *ns.world_pose(*p, "y", 0.05)) for i, p in ((11, car), (12, (car[0] + 0.4, 0.1, 0.0)))
+            ]
+            server.send(530 + k, bodies, exposure_mono=now - latency, transmit_mono=now)
+            if k % 3 == 2:
+                time.sleep(0.004)
+                reads.append((time.time(), src.read(time.time()), latency))
+        s = src.summary()
+    finally:
+        if src is not None:
+            src.close()
+        serving.close()
+        server.close()
+    assert s["car"]["old"] == 0 and s["car"]["accepted"] == 90 and s["car"]["rejected"] == 0, s["car"]
+    for wall, p, latency in reads[2:]:
+        # the newest frame was exposed `latency` s before it was sent, and sent 4 ms before this read
+        assert p is not None and latency + 0.002 < wall - p.t < latency + 0.05

@@ -17,10 +17,13 @@ a f64 timestamp, then the camera mid-exposure, data-received and transmit times 
 does not need by their lengths; before 4.1 it walks them.
 
 Latency: the transmit time minus the camera mid-exposure time, in ticks over the clock frequency of
-the server info, is what Motive spent between the exposure and sending the frame; the capture time
-is the receive time minus that (the network's own transit, well under a millisecond on a wired LAN,
-is not included). Without the server info (a configured ``version``, no reply) the receive time stands
-in and the latency is unknown.
+the server info, is what Motive spent between the exposure and sending the frame. The capture time
+is the exposure stamp on this machine's clock (:class:`ServerClock`: the offset between Motive's
+clock and ours is the least receive-minus-transmit time seen, so a frame that waited in the socket,
+for the loop's next cycle, keeps its own capture time instead of the time it was read; the
+network's own transit, well under a millisecond on a wired LAN, is not included). Frames read
+together so stay in their order and spacing. Without the server info (a configured ``version``, no
+reply) the receive time stands in and the latency is unknown.
 
 Why not a package: ``natnet`` (PyPI, 0.3.0) decodes the same stream, but prints its warnings to
 stdout, which is the control loop's JSON-lines channel, misreads the 4.1 frame suffix, and does not
@@ -252,6 +255,28 @@ def decode_frame(payload: bytes, version) -> Frame:
     return Frame(number, bodies, timestamp, exposure, received, transmit)
 
 
+class ServerClock:
+    """Maps the server's clock (s) onto this machine's wall clock. ``offset(receive, transmit)`` is
+    the least ``receive - transmit`` seen: a datagram read late (it waited in the socket) cannot
+    lower it. It rises by at most ``drift`` s per s (the two clocks' drift; a falling difference is
+    followed at once) and jumps to a sample more than ``reset`` s above it (a clock stepped forward;
+    the next frames bring it back down if that sample was only late)."""
+
+    def __init__(self, drift: float = 1e-3, reset: float = 0.2):
+        self.drift, self.reset = drift, reset
+        self._offset: float | None = None
+        self._last = 0.0
+
+    def offset(self, receive: float, transmit: float) -> float:
+        sample = receive - transmit
+        if self._offset is None or sample - self._offset > self.reset:
+            self._offset = sample
+        else:
+            self._offset = min(sample, self._offset + self.drift * max(0.0, receive - self._last))
+        self._last = receive
+        return self._offset
+
+
 def _parse_version(text, path: str) -> tuple[int, int]:
     ok = isinstance(text, str) and len(text.split(".")) in (2, 3, 4) and all(p.isdigit() for p in text.split("."))
     require(ok, path, f"{text!r} is not a NatNet version like 4.1")
@@ -320,6 +345,7 @@ class NatNetSource(RigidBodySource):
         self.info: ServerInfo | None = None
         self.ids: dict[str, int] = {}  # role: rigid-body ID
         self.counts = {"frames": 0, "old_frames": 0, "foreign": 0, "undecodable": 0, "other": 0}
+        self.clock = ServerClock()
         self._last_frame: int | None = None
         self._keepalive = keepalive
         self._next_keepalive = 0.0
@@ -434,19 +460,20 @@ class NatNetSource(RigidBodySource):
                 self.dropped(role, frame.number - self._last_frame - 1)
         self._last_frame = frame.number
         self.counts["frames"] += 1
-        capture = None
+        capture, sent = None, wall
         clock = self.info.clock_hz if self.info is not None else None
         if clock and frame.stamp_exposure and frame.stamp_transmit >= frame.stamp_exposure:
             latency = (frame.stamp_transmit - frame.stamp_exposure) / clock
-            if latency <= 1.0:
-                capture = wall - latency
+            if latency <= 1.0:  # the exposure and the transmit time on our clock
+                sent = frame.stamp_transmit / clock + self.clock.offset(wall, frame.stamp_transmit / clock)
+                capture = sent - latency
         for role, rid in self.ids.items():
             body = frame.bodies.get(rid)
             if body is None:  # not in this frame: no pose for it
                 self.stats[role].count("received")
                 self.stats[role].count("invalid")
                 continue
-            self.ingest(RawSample(role, capture, wall, body.position, body.quat, body.valid), mono)
+            self.ingest(RawSample(role, capture, sent, body.position, body.quat, body.valid), mono)
 
     def _poll(self) -> None:
         if self.multicast is None and time.monotonic() >= self._next_keepalive:
