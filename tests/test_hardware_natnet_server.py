@@ -233,14 +233,14 @@ def test_frames_read_in_a_burst_keep_their_own_capture_times():
         _stream(server, src, 30, latency=0.006)  # read as they come: the offset settles
         reads = []
         t0 = time.monotonic()
-        for k in range(60):  # now read after every third frame only
-            time.sleep(max(0.0, t0 + k / hz - time.monotonic()))
-            now, latency = time.monotonic(), latencies[k % 3]
+        for k in range(60):  # exposures every 1/120 s, each sent after its latency; read every third
+            exposure, latency = t0 + k / hz, latencies[k % 3]
+            time.sleep(max(0.0, exposure + latency - time.monotonic()))
             car = (0.3 * (30 + k) / hz, 0.1, 0.05)  # on from where the first 30 frames left it
             bodies = [
                 ns.RigidBody(i, *ns.world_pose(*p, "y", 0.05)) for i, p in ((11, car), (12, (car[0] + 0.4, 0.1, 0.0)))
             ]
-            server.send(530 + k, bodies, exposure_mono=now - latency, transmit_mono=now)
+            server.send(530 + k, bodies, exposure_mono=exposure, transmit_mono=time.monotonic())
             if k % 3 == 2:
                 time.sleep(0.004)
                 reads.append((time.time(), src.read(time.time()), latency))
@@ -252,5 +252,25 @@ def test_frames_read_in_a_burst_keep_their_own_capture_times():
         server.close()
     assert s["car"]["old"] == 0 and s["car"]["accepted"] == 90 and s["car"]["rejected"] == 0, s["car"]
     for wall, p, latency in reads[2:]:
-        # the newest frame was exposed `latency` s before it was sent, and sent 4 ms before this read
+        # the newest frame was exposed at least `latency` s before it was sent, 4 ms before this read
         assert p is not None and latency + 0.002 < wall - p.t < latency + 0.05
+
+
+def test_the_server_clock_ignores_late_reads_and_follows_drift_and_steps():
+    clock = natnet.ServerClock(drift=1e-3, reset=0.2, window=1.0)
+    t = 10.0  # the server's transmit time, s; this machine's clock reads t + 90 (+ what waits)
+    for _ in range(100):
+        t += 0.01
+        assert clock.offset(t + 90.0, t) == pytest.approx(90.0)
+    read = t + 90.0 + 0.5  # a stall: the next 50 frames are all read at once, half a second late
+    burst = [clock.offset(read, t + 0.01 * k) for k in range(1, 51)]
+    assert max(burst) == pytest.approx(90.0, abs=1e-3)  # the late reads do not move it (drift only)
+    t += 0.5
+    for k in range(1, 301):  # this clock runs 500 ppm fast against the server's: followed
+        t += 0.01
+        drifted = clock.offset(t + 90.0 + 5e-4 * 0.01 * k, t)
+    assert drifted == pytest.approx(90.0 + 5e-4 * 3.0, abs=2e-4)
+    for _ in range(150):  # this clock was stepped 5 s forward: after a window of such samples, followed
+        t += 0.01
+        stepped = clock.offset(t + 95.0015, t)
+    assert stepped == pytest.approx(95.0015, abs=1e-3)

@@ -36,6 +36,7 @@ it has not met a real Motive here.
 from __future__ import annotations
 
 import dataclasses
+import math
 import socket
 import struct
 import time
@@ -257,22 +258,28 @@ def decode_frame(payload: bytes, version) -> Frame:
 
 class ServerClock:
     """Maps the server's clock (s) onto this machine's wall clock. ``offset(receive, transmit)`` is
-    the least ``receive - transmit`` seen: a datagram read late (it waited in the socket) cannot
-    lower it. It rises by at most ``drift`` s per s (the two clocks' drift; a falling difference is
-    followed at once) and jumps to a sample more than ``reset`` s above it (a clock stepped forward;
-    the next frames bring it back down if that sample was only late)."""
+    the least ``receive - transmit`` seen: a datagram read late (it waited in the socket while the
+    loop was busy) cannot raise it. It rises by at most ``drift`` s per s (the two clocks' drift; a
+    falling difference is followed at once), and when every sample of a ``window`` s lies more than
+    ``reset`` s above it (this machine's clock was stepped forward) it moves up to their least."""
 
-    def __init__(self, drift: float = 1e-3, reset: float = 0.2):
-        self.drift, self.reset = drift, reset
+    def __init__(self, drift: float = 1e-3, reset: float = 0.2, window: float = 1.0):
+        self.drift, self.reset, self.window = drift, reset, window
         self._offset: float | None = None
         self._last = 0.0
+        self._window_start, self._window_min = 0.0, math.inf
 
     def offset(self, receive: float, transmit: float) -> float:
         sample = receive - transmit
-        if self._offset is None or sample - self._offset > self.reset:
-            self._offset = sample
+        if self._offset is None:
+            self._offset, self._window_start = sample, receive
         else:
             self._offset = min(sample, self._offset + self.drift * max(0.0, receive - self._last))
+        self._window_min = min(self._window_min, sample)
+        if receive - self._window_start >= self.window:
+            if self._window_min - self._offset > self.reset:
+                self._offset = self._window_min
+            self._window_start, self._window_min = receive, math.inf
         self._last = receive
         return self._offset
 
