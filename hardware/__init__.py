@@ -7,6 +7,9 @@ Layering: everything the car runs (``protocol``, ``keys``, ``limits``, ``receive
 (``control_loop``, ``controllers``, ``mpc_controller``, ``poses``, and ``mocap``, its motion-capture
 sources) sits above pushjax and is the only
 place a pushjax MPC controller is built (``mpc_controller``, imported only for an ``mpc_*`` controller);
-its per-cycle log format is :mod:`pushjax.cyclelog`, which pushjax's metrics read too. This package
-module imports nothing, so ``import hardware.car`` stays light.
+its per-cycle log format is :mod:`pushjax.cyclelog`, which pushjax's metrics read too. The simulator
+stands in for the car's hardware (its simulated VESC, ``sim_vesc``, and its NatNet stream,
+``mocap.natnet_server``, standard library both), and ``rehearsal`` runs every process of the field
+on one machine against roscore. This package module imports nothing, so ``import hardware.car``
+stays light.
 """

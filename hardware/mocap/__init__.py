@@ -9,6 +9,9 @@ package (Vicon, Qualisys, VRPN, OptiTrack), over one shared layer:
 * :mod:`hardware.mocap.source`: the base every source shares (``read(wall_now)`` as
   :class:`hardware.poses.MocapSource` has it) and the body configuration.
 
+Beside them, :mod:`hardware.mocap.natnet_server` is the other end of the NatNet stream: an encoder and
+server of its own, through which the simulator plays OptiTrack Motive.
+
 Standard library (numpy only through the optional ``motioncapture`` package); no JAX. This package
 module imports nothing.
 """
