@@ -109,6 +109,42 @@ def test_mjx_oracle_model_plugs_into_the_mpc():
         model.init(env.mjx_model, History.from_arrays(np.zeros((1, 3)), np.zeros((0, 2)), np.zeros(3)))
 
 
+def test_mjx_oracle_takes_the_block_frictions_as_mujoco_compiles_them():
+    """MjxModel.with_physics (the robust MPC's worlds for the oracle) gives, leaf for leaf, the MJX
+    model that MuJoCo compiles from the scene with those frictions, traced values included."""
+    import dataclasses
+
+    import jax
+    import mujoco
+
+    from pushjax._mjx import mjx
+    from pushjax.models.mjx_model import MjxModel
+    from pushjax.mpc.robust import RobustConfig
+    from pushjax.sim.env import PushEnv
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+
+    scene = SceneConfig(car_model="planar")
+    env = PushEnv(scene)
+    model = MjxModel(env=env, dt=env.sim.control_dt)
+    assert model.physics == ("friction_block_bumper", "friction_block_ground")
+    values = {"friction_block_bumper": 0.3, "friction_block_ground": 0.7}
+    ref = mjx.put_model(mujoco.MjModel.from_xml_string(build_mjcf(dataclasses.replace(scene, **values))))
+    ours, carry = model.with_physics(env.mjx_model, "carry", values)
+    assert carry == "carry"
+    for a, b in zip(jax.tree.leaves(ours), jax.tree.leaves(ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    traced = jax.jit(lambda mu: model.with_physics(env.mjx_model, None, {"friction_block_bumper": mu})[0])(0.3)
+    half = mjx.put_model(
+        mujoco.MjModel.from_xml_string(build_mjcf(dataclasses.replace(scene, friction_block_bumper=0.3)))
+    )
+    np.testing.assert_allclose(np.asarray(traced.pair_friction), np.asarray(half.pair_friction), rtol=1e-6)
+    # The robust MPC accepts the oracle and spreads its worlds over both frictions (a step compiles for
+    # minutes on a CPU: measured by hand, not here).
+    mpc = MPC(MPCConfig(samples=8, horizon=3, step_dt=0.02, robust=RobustConfig(samples=2)), model, env.mjx_model)
+    physics, _ = mpc.robust_worlds()
+    assert mpc.evaluator.name == "robust" and sorted(physics) == sorted(model.physics)
+
+
 def test_mjx_oracle_may_step_its_own_physics_coarser_than_the_plant():
     from pushjax import config as config_lib
     from pushjax.config import ConfigError

@@ -2,18 +2,27 @@
 
 ``params`` is the MJX model (``env.mjx_model``), so it travels as a jit argument; the carry is the
 environment :class:`~pushjax.sim.env.State`, which ``History.sim_state`` must supply.
+
+Its physics (:attr:`MjxModel.physics`) are the two block frictions: the scene's contacts are explicit
+pairs whose friction is the pair's own (no mixing of geom values), so a friction sets the sliding
+coefficients of its pairs in ``params.pair_friction`` directly, traced values included, and the
+robust MPC's worlds (``mpc.robust``) simulate each candidate under their own frictions.
 """
 
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import mujoco
+import numpy as np
 from flax import struct
 
 from pushjax.models.base import History, PushModel
 from pushjax.sim.env import PushEnv, State
+from pushjax.sim.scene import build_mjcf
 
 
 class MjxCarry(struct.PyTreeNode):
@@ -27,10 +36,32 @@ class MjxModel(PushModel):
 
     env: PushEnv = None
     name: str = "mjx"
+    physics: ClassVar[tuple[str, ...]] = ("friction_block_bumper", "friction_block_ground")
 
     def __post_init__(self):
         if self.env is None:
             raise ValueError("MjxModel needs env=PushEnv(...) (the scene to simulate)")
+        # The contact pairs each friction sets, found as MuJoCo itself compiles them: the rows of
+        # pair_friction that move when the scene's value of that friction alone changes.
+        base = self.env.mj_model.pair_friction
+        rows = {}
+        for key in self.physics:
+            probe = dataclasses.replace(self.env.scene, **{key: getattr(self.env.scene, key) * 0.5 + 0.1})
+            moved = np.any(mujoco.MjModel.from_xml_string(build_mjcf(probe)).pair_friction != base, axis=1)
+            rows[key] = np.flatnonzero(moved)
+            if not len(rows[key]):
+                raise ValueError(f"the scene has no contact pair whose friction is {key}")
+        object.__setattr__(self, "_pair_rows", {k: np.asarray(v) for k, v in rows.items()})
+
+    def with_physics(self, params, carry: MjxCarry, values):
+        """``(params, carry)`` with the sliding friction of each given friction's contact pairs set
+        (``values``: ``friction_block_bumper`` and/or ``friction_block_ground``, traced welcome)."""
+        friction = params.pair_friction
+        for key, rows in self._pair_rows.items():
+            if key in values:
+                mu = jnp.asarray(values[key], friction.dtype)
+                friction = friction.at[rows, :2].set(mu)
+        return params.replace(pair_friction=friction), carry
 
     def init(self, params, history: History) -> MjxCarry:
         if history.sim_state is None:
