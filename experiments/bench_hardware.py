@@ -115,11 +115,12 @@ def bench_loop(controller: str, rate: float, duration: float, mjcf: Path, workdi
 def bench_receiver(n: int, key) -> dict:
     """Packets/s through Receiver.handle (in-process, injected clocks)."""
     wall0 = 1.7e9
+
+    def flags(i):  # a session: its opening stop, then one arming packet, then plain commands
+        return protocol.FLAG_OPEN | protocol.FLAG_STOP if i == 0 else protocol.FLAG_ARM if i == 1 else 0
+
     packets = [
-        protocol.encode_command(
-            protocol.Command(i + 1, wall0 + i * 1e-4, 0.5, 0.1, protocol.FLAG_ARM if i == 0 else 0), key
-        )
-        for i in range(n)
+        protocol.encode_command(protocol.Command(i + 1, wall0 + i * 1e-4, 0.5, 0.1, flags(i)), key) for i in range(n)
     ]
     rx = Receiver(ReceiverConfig(), key)
     t = time.perf_counter()
@@ -161,9 +162,9 @@ def bench_socket(n: int, key) -> dict:
     sender.close()
     handled = len(stamps)
     span = (stamps[-1] - t0) if stamps else float("nan")
-    # sent: n commands and the session's opening STOP
+    # sent: n commands and the session's opening stops
     return {
-        "sent": n + 1,
+        "sent": sender.sent,
         "handled": handled,
         "accepted": rx.counts["ok"],
         "authenticated": key is not None,

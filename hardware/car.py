@@ -2,16 +2,20 @@
 
 ``python -m hardware.car --config FILE.json``. The config (all fields optional)::
 
-    {"bind": "127.0.0.1", "port": 47010, "key_file": null, "key_env": null,
+    {"bind": "127.0.0.1", "port": 47010, "key_file": null, "key_env": null, "car_id": 0,
      "receiver": {"timeout": 0.2, "max_age": 0.1, "max_future": 0.05,
                   "limits": {"max_speed": 0.93, "min_steer": -0.38, "max_steer": 0.38,
                              "max_accel": 2.5, "max_steer_rate": 3.2}},
      "tick_hz": 100, "duration_s": null, "adapter": {"kind": "log", "path": "car_commands.jsonl"}}
 
 It binds loopback unless told otherwise, and refuses a non-loopback address without a key unless
-``allow_unauthenticated`` is true. It prints JSON lines to stdout: ``listening`` (with the port),
-``state`` on every arm / trip / stop, and ``final`` (counts per reason) on exit; never the key.
-SIGTERM / SIGINT stop it (the adapter is left stopped); SIGUSR1 re-arms (the next accepted packet arms).
+``allow_unauthenticated`` is true. It follows only packets addressed to its ``car_id`` and only
+sender sessions that opened after it started (a restarted car waits for a new session). It prints
+JSON lines to stdout: ``listening`` (with the port), ``state`` on every arm / trip / stop,
+``rejected`` the first time each rejection reason occurs (with a line saying what it means), and
+``final`` (counts per reason) on exit; never the key. SIGTERM / SIGINT stop it (the adapter is left
+stopped); SIGUSR1 re-arms (the next packet that passes the checks arms, and its session becomes the
+car's).
 Standard library and numpy only: this module never imports JAX or pushjax.
 """
 
@@ -28,17 +32,19 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from hardware import confio, udp
+from hardware import confio, protocol, udp
 from hardware.adapters import Adapter, guarded_apply, make_adapter
 from hardware.keys import load_key
-from hardware.receiver import Receiver, ReceiverConfig
+from hardware.receiver import REASON_TEXT, Receiver, ReceiverConfig
 from hardware.signals import on_stop_signals
 
 
 @dataclasses.dataclass(frozen=True)
 class CarConfig:
     """``bind``/``port``: UDP address of the command stream (port 0: any free port, reported on
-    stdout); ``key_file``/``key_env``: the shared HMAC key (unset: unauthenticated); ``tick_hz``: output
+    stdout); ``key_file``/``key_env``: the shared HMAC key (unset: unauthenticated); ``car_id``: this
+    car's id in [0, 65535], which every packet must name (give each car its own, and its own key);
+    ``tick_hz``: output
     and watchdog rate, Hz; ``duration_s``: stop after this long (None: run until signalled);
     ``adapter``: which actuators (see :mod:`hardware.adapters`: ``log``, ``mushr``, ``sim_link``,
     ``mujoco``, and on the real car ``ros`` or ``vesc_serial``). The tick period may be at most half
@@ -49,6 +55,7 @@ class CarConfig:
     key_file: str | None = None
     key_env: str | None = None
     allow_unauthenticated: bool = False
+    car_id: int = 0
     receiver: ReceiverConfig = dataclasses.field(default_factory=ReceiverConfig)
     tick_hz: float = 100.0
     duration_s: float | None = None
@@ -56,6 +63,10 @@ class CarConfig:
 
     def check(self, path: str = "") -> None:
         confio.in_range(f"{path}port", self.port, 0, 65535)
+        confio.require(
+            isinstance(self.car_id, int) and not isinstance(self.car_id, bool), f"{path}car_id", "must be an integer"
+        )
+        confio.in_range(f"{path}car_id", self.car_id, 0, 65535)
         confio.in_range(f"{path}tick_hz", self.tick_hz, 1.0, 2000.0)
         confio.require(
             self.tick_hz * self.receiver.timeout >= 2.0,
@@ -73,7 +84,8 @@ class CarConfig:
 class CarServer:
     """Receives datagrams on ``sock``, feeds the :class:`Receiver`, and applies its output through
     ``adapter`` every ``1 / tick_hz`` s, and also at once when the watchdog expires between two ticks
-    (so a stop never waits for the next tick). ``on_event`` gets dicts for state changes."""
+    (so a stop never waits for the next tick). ``on_event`` gets dicts for state changes and for the
+    first rejection of each reason. A receiver without ``started_wall`` gets the time ``run`` starts."""
 
     def __init__(
         self,
@@ -91,9 +103,19 @@ class CarServer:
         self.stop_event = threading.Event()
         self.replaced = 0  # non-finite outputs replaced by a stop (must stay 0)
         self.ticks = 0
+        self._reported: set[str] = set()
+
+    def _report(self, verdict) -> None:
+        if verdict.accepted or verdict.reason in self._reported:
+            return
+        self._reported.add(verdict.reason)
+        text = REASON_TEXT.get(verdict.reason, "")
+        self.on_event({"event": "rejected", "reason": verdict.reason, "detail": text, "wall": time.time()})
 
     def run(self, duration: float | None = None) -> None:
         """Runs until ``stop_event`` is set or ``duration`` s passed; always leaves the adapter stopped."""
+        if self.receiver.started_wall is None:
+            self.receiver.started_wall = time.time()
         start = time.monotonic()
         next_tick = start
         state = self.receiver.state
@@ -106,7 +128,7 @@ class CarServer:
                 readable, _, _ = select.select([self.sock], [], [], max(0.0, min(due - now, self.period)))
                 if readable:
                     for data in udp.drain(self.sock):
-                        self.receiver.handle(data, time.monotonic(), time.time())
+                        self._report(self.receiver.handle(data, time.monotonic(), time.time()))
                 now = time.monotonic()
                 scheduled = now >= next_tick
                 if scheduled or now > self.receiver.expires_at():
@@ -158,7 +180,8 @@ def main(argv=None) -> int:
         adapter.close()
         print(f"car: error: cannot listen on {cfg.bind}:{cfg.port}: {e}", file=sys.stderr)
         return 2
-    server = CarServer(sock, Receiver(cfg.receiver, key), adapter, cfg.tick_hz, _emit)
+    receiver = Receiver(cfg.receiver, key, cfg.car_id, started_wall=time.time())
+    server = CarServer(sock, receiver, adapter, cfg.tick_hz, _emit)
     on_stop_signals(server.stop_event.set)
     signal.signal(signal.SIGUSR1, lambda *_: server.receiver.rearm())
     _emit(
@@ -166,6 +189,8 @@ def main(argv=None) -> int:
             "event": "listening",
             "port": sock.getsockname()[1],
             "authenticated": key is not None,
+            "car_id": cfg.car_id,
+            "protocol": protocol.VERSION,
             "adapter": cfg.adapter["kind"],
         }
     )

@@ -110,7 +110,7 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
     signal.signal(signal.SIGTERM, stop)
     signal.signal(signal.SIGINT, stop)
     print(json.dumps({"event": "listening", "port": sock.getsockname()[1]}), file=out, flush=True)
-    last_seq, commands = -1, 0
+    session, last_seq, commands = None, -1, 0
     start = time.monotonic()
     try:
         while running[0] and time.monotonic() - start < cfg.duration_s:
@@ -118,10 +118,11 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
             if readable:
                 for data in udp.drain(sock):
                     d = protocol.decode_command(data)
-                    if d.ok and d.packet.seq > last_seq:
+                    # the newest car process's session: a restarted car numbers from 1 again
+                    if d.ok and (d.packet.session != session or d.packet.seq > last_seq):
                         cmd = d.packet
                         if finite(cmd.speed, cmd.steer):
-                            last_seq = cmd.seq
+                            session, last_seq = cmd.session, cmd.seq
                             rt.set_command(cmd.speed, cmd.steer)
                             commands += 1
             rt.advance_to(time.monotonic())

@@ -52,8 +52,8 @@ class RecordingReceiver(Receiver):
 class CarThread:
     """A CarServer on 127.0.0.1:0 in a thread, always stopped by ``close``."""
 
-    def __init__(self, key=KEY, timeout=TIMEOUT, max_age=0.1, tick_hz=100.0):
-        self.sock = udp.bind_udp(udp.LOOPBACK, 0)
+    def __init__(self, key=KEY, timeout=TIMEOUT, max_age=0.1, tick_hz=100.0, port=0):
+        self.sock = udp.bind_udp(udp.LOOPBACK, port)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         self.port = self.sock.getsockname()[1]
         self.receiver = RecordingReceiver(ReceiverConfig(timeout=timeout, max_age=max_age), key)
@@ -104,11 +104,16 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
     faults = Faults(loss=0.2, duplicate=0.1, reorder=0.1, corrupt=0.05, delay=(0.005, 0.005), reorder_delay=0.03)
     sent = {}
     with FaultProxy((udp.LOOPBACK, car.port), faults, seed=7) as proxy:
-        sender = CommandSender(*proxy.address, key=KEY, arm_packets=50, seq_start=1000)
+        sender = CommandSender(*proxy.address, key=KEY, arm_packets=50)
+        other = CommandSender(*proxy.address, key=KEY, arm_packets=0)  # a second sender with the key
         attacker = udp.sender_socket()
         captured = []
         start = time.monotonic()
         try:
+            for seq, data in enumerate(sender.opening(), 1):  # straight to the car: a lost opening
+                sent[seq] = (0.0, 0.0)  # would void the run; stops, steering 0
+                udp.send(attacker, data, (udp.LOOPBACK, car.port))
+            assert wait_until(lambda: car.receiver.session == sender.session, 5.0)
             for i in range(3000):
                 speed, steer = legit(sender.seq + 1)
                 data = sender.packet(speed, steer)
@@ -123,8 +128,9 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
                     replay = captured[max(0, len(captured) - 40)]
                     sender.seq += 1
                     bad = [math.nan, math.inf, -math.inf][i % 3]
-                    nan = encode_command(Command(sender.seq, time.time(), bad, 0.1), KEY)
-                    for d in (forged, unsigned, replay, nan):
+                    nan = encode_command(Command(sender.seq, time.time(), bad, 0.1, 0, sender.session), KEY)
+                    intruder = other.packet(0.9, 0.3)
+                    for d in (forged, unsigned, replay, nan, intruder):
                         udp.send(attacker, d, proxy.address)
                 if i % 5 == 0:  # about 1000 packets/s; bounded by the count and this deadline
                     time.sleep(max(0.0, start + i / 1000.0 - time.monotonic()))
@@ -134,6 +140,7 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
         finally:
             attacker.close()
             sender.close()
+            other.close()
         counts = dict(proxy.counts)
     rx = car.receiver
     seqs = [s for s, _, _ in rx.accepted]
@@ -146,7 +153,7 @@ def test_faulty_proxy_with_forged_replayed_and_nan_packets(car):
     )  # loss, corruption, reordering and jitter cost the rest
     assert car.adapter.non_finite == 0
     check_outputs(car.adapter, rx.config.limits)
-    for reason in ("old_seq", "auth_bad", "auth_missing", "non_finite"):
+    for reason in ("old_seq", "auth_bad", "auth_missing", "non_finite", "other_session"):
         assert rx.counts[reason] > 0, (reason, dict(rx.counts))
     assert 0.15 < counts["dropped"] / counts["received"] < 0.25
     assert counts["duplicated"] > 0 and counts["reordered"] > 0 and counts["corrupted"] > 0
@@ -172,7 +179,8 @@ def test_a_sender_that_stalls_while_arming_leaves_the_car_tripped_until_a_new_se
         for _ in range(15):  # the rest of the arming packets, then plain ones
             sender.send(0.4, 0.0)
             time.sleep(0.01)
-        assert wait_until(lambda: len(car.receiver.accepted) >= 19, 2.0)  # opening stop + 3 + 15
+        # the opening stops + 3 + 15
+        assert wait_until(lambda: len(car.receiver.accepted) >= CommandSender.OPEN_PACKETS + 18, 2.0)
         assert car.receiver.state == "tripped" and car.adapter.snapshot()[-1][3]
     finally:
         sender.close()
@@ -210,7 +218,9 @@ def test_replayed_packets_rejected_after_acceptance_and_when_stale():
     sock = udp.sender_socket()
     try:
         sender = CommandSender(udp.LOOPBACK, car.port, key=KEY)
-        packets = []
+        packets = sender.opening()
+        for data in packets:
+            udp.send(sock, data, (udp.LOOPBACK, car.port))
         for _ in range(20):
             packets.append(sender.packet(0.3, 0.0))
             udp.send(sock, packets[-1], (udp.LOOPBACK, car.port))
@@ -223,13 +233,16 @@ def test_replayed_packets_rejected_after_acceptance_and_when_stale():
         assert len(car.receiver.accepted) == n
     finally:
         car.close()
-    # a receiver that restarted has no sequence state, but the replays are stale by now
+    # a receiver that restarted has no session: the replayed opening began before it started, and
+    # the session's other packets belong to no session it follows (they are stale by now, too)
     time.sleep(0.15)
     fresh = CarThread()
     try:
+        assert wait_until(lambda: fresh.receiver.started_wall is not None, 5.0)
         for data in packets:
             udp.send(sock, data, (udp.LOOPBACK, fresh.port))
-        assert wait_until(lambda: fresh.receiver.counts["stale"] >= 15, 5.0)
+        counts = fresh.receiver.counts
+        assert wait_until(lambda: counts["no_session"] >= 15 and counts["before_start"] >= 2, 5.0), dict(counts)
         assert fresh.receiver.accepted == [] and fresh.receiver.state == "disarmed"
     finally:
         fresh.close()
@@ -354,3 +367,109 @@ def test_link_benchmark_runs_end_to_end(tmp_path):
     out = json.loads((tmp_path / "bench_hardware.json").read_text())
     assert out["control_loop"][0]["cycles"] > 0 and out["control_loop"][0]["car_accepted"] > 0
     assert all(row["accepted"] == row["sent"] for row in out["socket"])  # every queued packet accepted
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind((udp.LOOPBACK, 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("arm_packets", [10, 100])
+def test_a_car_restarted_inside_the_arming_window_needs_a_new_session(arm_packets):
+    """In-process: the car's server stops and a new one binds the same port within a few ms, while
+    the old session still sends its arming packets. The new car never arms on them."""
+    first = CarThread()
+    port = first.port
+    sender = CommandSender(udp.LOOPBACK, port, key=KEY, arm_packets=arm_packets)
+    second = None
+    try:
+        for _ in range(3):
+            sender.send(0.4, 0.0)
+            time.sleep(0.005)
+        assert wait_until(lambda: first.receiver.state == "armed", 2.0)
+        first.close()
+        second = CarThread(port=port)  # as a restarted car process binds it
+        assert sender.arm_left > 0
+        while sender.arm_left > 0 or sender.seq < arm_packets + 20:
+            sender.send(0.4, 0.0)
+            time.sleep(0.002)
+        assert wait_until(lambda: second.receiver.counts["no_session"] >= 10, 2.0)
+        assert second.receiver.state == "disarmed" and second.receiver.accepted == []
+        assert all(stopped for *_, stopped in second.adapter.snapshot())
+    finally:
+        sender.close()
+        first.close()
+    restarted = CommandSender(udp.LOOPBACK, port, key=KEY, arm_packets=arm_packets)
+    try:
+        for _ in range(5):
+            restarted.send(0.4, 0.0)
+            time.sleep(0.01)
+        assert wait_until(lambda: second.receiver.state == "armed", 2.0)
+    finally:
+        restarted.stop()
+        restarted.close()
+        second.close()
+
+
+def test_a_sigkilled_car_process_restarted_mid_session_stays_stopped(tmp_path):
+    """The issue's trial: the sender CLI arms with 100 packets at 50 Hz; the car process is SIGKILLed
+    and restarted on the same port inside that window. The restarted car reports the rejected
+    packets (``no_session``) and applies only stops until a new sender session."""
+    port = _free_udp_port()
+    env = {"PUSHJAX_TEST_KEY": "restart-test-key-0123456789"}
+
+    def start_car(name):
+        cfg = tmp_path / f"{name}.json"
+        log = tmp_path / f"{name}.jsonl"
+        spec = {
+            "port": port,
+            "key_env": "PUSHJAX_TEST_KEY",
+            "duration_s": 30,
+            "adapter": {"kind": "log", "path": str(log)},
+        }
+        cfg.write_text(json.dumps(spec))
+        return Proc(["-m", "hardware.car", "--config", str(cfg)], env=env), log
+
+    def sender_proc(duration):
+        args = ["-m", "hardware.sender", "--port", str(port), "--speed", "0.5", "--rate", "50"]
+        args += ["--duration", str(duration), "--arm-packets", "100", "--key-env", "PUSHJAX_TEST_KEY"]
+        return Proc(args, env=env)
+
+    procs = []
+    try:
+        car, log = start_car("first")
+        procs.append(car)
+        car.wait_event("listening", 20)
+        sender = sender_proc(20)
+        procs.append(sender)
+        sender.wait_event("sending", 20)
+        t_send = time.monotonic()
+        moving = lambda: any(r["speed"] > 0.2 and not r["stopped"] for r in _read_jsonl(log))
+        assert wait_until(moving, 10.0)
+        car.popen.kill()
+        t_kill = time.monotonic()
+        car.popen.wait(5)
+        again, log2 = start_car("second")
+        procs.append(again)
+        again.wait_event("listening", 20)
+        t_up = time.monotonic()
+        assert t_up - t_send < 100 / 50 - 0.3, "the restart came after the arming window; the trial says nothing"
+        rejected = again.wait_event("rejected", 10)
+        assert rejected["reason"] == "no_session" and "session" in rejected["detail"]
+        time.sleep(max(0.0, t_send + 100 / 50 + 0.5 - time.monotonic()))  # past the arming window
+        rows = _read_jsonl(log2)
+        assert rows and all(r["stopped"] and r["speed"] == 0.0 for r in rows)
+        # an operator starts the sender again: a new session opens after the restart and arms
+        sender.terminate()
+        fresh = sender_proc(2)
+        procs.append(fresh)
+        assert wait_until(lambda: any(not r["stopped"] and r["speed"] > 0.2 for r in _read_jsonl(log2)), 10.0)
+        fresh.popen.wait(10)
+        again.terminate()
+        final = again.wait_event("final", 10)
+    finally:
+        for p in procs:
+            p.kill()
+    assert final["counts"]["no_session"] > 20 and final["trips"] == 0 and final["state"] == "disarmed"
+    print(f"restart {1e3 * (t_up - t_kill):.0f} ms after SIGKILL")
