@@ -5,7 +5,8 @@
     {"rate_hz": 50, "duration_s": 60, "max_cycles": null,
      "goal": [1.5, 0.0], "stop_at_goal": true, "pose_wait_s": 5.0,
      "source": {"kind": "mocap", "bind": "127.0.0.1", "port": 47040, "key_env": null, "max_age": 0.1},
-     "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10},
+     "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10,
+              "car_id": 0},
      "controller": {"name": "pure_pursuit", "params": {}},
      "log": {"path": "results/control_loop.jsonl", "format": null}}
 
@@ -18,7 +19,9 @@
 
 Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends after the next slot.
 An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
-catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
+catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed)
+until its first pose; once it has had poses, a missing one (stale for ``source.max_age`` s) ends the
+push: a latched stop, status ``pose_lost``; only a new run (a new session) drives the car again.
 On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
 latched stop. Stdout: JSON lines ``ready`` (with the mocap port) and ``final`` (counts, and a
 motion-capture source's per-body statistics under ``source``). A motion-capture source's rate,
@@ -97,9 +100,15 @@ class UdpSink:
         key_file: str | None = None,
         key_env: str | None = None,
         arm_packets: int = 10,
+        car_id: int = 0,
     ):
         udp.check_port("sink.port", port)
-        self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets)
+        confio.require(
+            isinstance(car_id, int) and not isinstance(car_id, bool) and 0 <= car_id <= 65535,
+            "sink.car_id",
+            f"{car_id!r} must be an integer in [0, 65535]",
+        )
+        self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets, car_id)
 
     def send(self, speed: float, steer: float) -> None:
         self.sender.send(speed, steer)
@@ -147,7 +156,7 @@ def build_sink(spec: dict, source):
         return SimSink(source)
     if spec["kind"] == "none":
         return NullSink()
-    return UdpSink(**_pick(spec, "sink", ("host", "port", "key_file", "key_env", "arm_packets")))
+    return UdpSink(**_pick(spec, "sink", ("host", "port", "key_file", "key_env", "arm_packets", "car_id")))
 
 
 class ControlLoop:
@@ -208,7 +217,12 @@ class ControlLoop:
             )
         else:
             self.no_pose += 1
-        self.sink.send(speed, steer)
+            if self.last_obs is not None:  # poses stopped mid-push: stop now, latched, and end the run
+                status = self.final_status = "pose_lost"
+        if status == "pose_lost":
+            self.sink.stop()
+        else:
+            self.sink.send(speed, steer)
         self._prev = (speed, steer)
         end = time.monotonic()
         cycle_time = end - start_mono
@@ -244,8 +258,8 @@ class ControlLoop:
                     self.log.write(row)
                 if isinstance(self.source, SimSource):
                     self.source.advance(self.period)
-                if self.final_status is not None and self.stop_at_goal:
-                    break  # at the goal, past it, or lost: the push is over
+                if self.final_status is not None and (self.stop_at_goal or self.final_status == "pose_lost"):
+                    break  # at the goal, past it, lost, or blind: the push is over
                 k += 1
                 now = time.monotonic()
                 if t0 + k * self.period < now:  # overran: skip to the next future slot

@@ -186,11 +186,28 @@ def test_pose_wait_ends_on_a_signal_and_bad_sources_and_sinks_are_refused():
 
 def test_missing_pose_commands_zero_speed_and_non_finite_output_is_refused():
     sink = FakeSink()
-    loop = ControlLoop(FakeSource(missing=(1, 2)), sink, Scripted(value=(math.nan, 0.1)), None, rate_hz=200.0)
+    loop = ControlLoop(FakeSource(missing=(0, 1)), sink, Scripted(value=(math.nan, 0.1)), None, rate_hz=200.0)
     stats = loop.run(duration_s=5.0, max_cycles=5)
     assert stats["no_pose_cycles"] == 2 and stats["controller_non_finite"] == 3
     assert all(s == (0.0, 0.0) or s[0] == 0.0 for s in sink.sent)
     assert all(math.isfinite(v) for s in sink.sent for v in s)
+
+
+@pytest.mark.parametrize("stop_at_goal", [True, False])
+def test_poses_lost_mid_push_stop_the_car_latched_and_end_the_run(tmp_path, stop_at_goal):
+    """Before the first pose a missing one commands speed 0; once the push runs, a missing pose (the
+    stream died, or went stale for max_age) sends the latched stop at once and ends the run: a stream
+    that comes back must not restart the car on its own."""
+    sink = FakeSink()
+    log = CycleLog(tmp_path / "log.jsonl")
+    source = FakeSource(missing=(0, 1, 5, 6))
+    loop = ControlLoop(source, sink, Scripted(), log, rate_hz=200.0, stop_at_goal=stop_at_goal)
+    stats = loop.run(duration_s=5.0, max_cycles=20)
+    log.close()
+    assert stats["cycles"] == 6 and stats["final_status"] == "pose_lost" and stats["no_pose_cycles"] == 3
+    assert sink.sent == [(0.0, 0.0)] * 2 + [(0.3, 0.05)] * 3  # nothing sent after the loss but stops
+    assert sink.stops == 2  # the stop at the loss, and the loop's last one
+    assert [r["status"] for r in read_log(tmp_path / "log.jsonl")][-1] == "pose_lost"
 
 
 @pytest.mark.parametrize("suffix", [".jsonl", ".csv"])
