@@ -13,9 +13,10 @@ It binds loopback unless told otherwise, and refuses a non-loopback address with
 sender sessions that opened after it started (a restarted car waits for a new session). It prints
 JSON lines to stdout: ``listening`` (with the port), ``state`` on every arm / trip / stop,
 ``rejected`` the first time each rejection reason occurs (with a line saying what it means), and
-``final`` (counts per reason) on exit; never the key. SIGTERM / SIGINT stop it (the adapter is left
-stopped); SIGUSR1 re-arms (the next packet that passes the checks arms, and its session becomes the
-car's).
+``final`` (counts per reason) on exit; never the key. An adapter that fails mid-run (its ROS node
+or VESC guard ended) ends the car with one ``car: error:`` line and status 3, after the stop it could
+still send. SIGTERM / SIGINT stop it (the adapter is left stopped); SIGUSR1 re-arms (the next
+packet that passes the checks arms, and its session becomes the car's).
 Standard library and numpy only: this module never imports JAX or pushjax.
 """
 
@@ -196,6 +197,9 @@ def main(argv=None) -> int:
     )
     try:
         server.run(cfg.duration_s)
+    except OSError as e:  # the actuators failed mid-run (a ROS node or VESC guard ended, a port vanished)
+        print(f"car: error: {e}", file=sys.stderr)
+        return 3
     finally:
         sock.close()
         _emit({"event": "final", **server.stats()})

@@ -1,4 +1,5 @@
-"""The VESC motor controller's UART packet format and the three commands the car sends (stdlib only).
+"""The VESC motor controller's UART packet format: the three commands the car sends, and the two
+read-only queries that check the firmware's own command timeout (stdlib only).
 
 A packet is ``start, length, payload, crc16, end``: start byte 2 with a one-byte length for payloads
 under 256 bytes, start byte 3 with a two-byte big-endian length up to 65535; the CRC is CRC-16/XMODEM
@@ -7,7 +8,14 @@ big-endian; the end byte is 3. A payload starts with its command id:
 
 * ``COMM_SET_RPM`` (8): int32 big-endian electrical RPM (ERPM);
 * ``COMM_SET_SERVO_POS`` (12): int16 big-endian servo position x 1000 (position in [0, 1]);
-* ``COMM_ALIVE`` (30): no data; resets the firmware's command timeout.
+* ``COMM_ALIVE`` (30): no data; resets the firmware's command timeout;
+* ``COMM_FW_VERSION`` (0): no data; the reply holds the firmware's major and minor version (bytes 1, 2);
+* ``COMM_GET_APPCONF`` (17): no data; the reply is the app configuration. Its first fields have kept
+  their place since firmware 1.0: the controller id (u8) and then ``timeout_msec`` (u32 big endian),
+  the app command timeout that VESC Tool sets under App Settings > General > Timeout; firmware 3.50
+  (2019) and later put a u32 signature first. Any command reaching the firmware (RPM, servo, alive)
+  resets that timeout; once it runs out the firmware stops the motor (with the timeout brake current).
+  0 turns it off.
 
 Written here rather than taken from PyVESC: its last release (1.0.5, 2017) ships only a source archive
 and depends on PyCRC, which is unmaintained too; the format is a few lines with ``binascii``.
@@ -19,9 +27,12 @@ import binascii
 import math
 import struct
 
+COMM_FW_VERSION = 0
 COMM_SET_RPM = 8
 COMM_SET_SERVO_POS = 12
+COMM_GET_APPCONF = 17
 COMM_ALIVE = 30
+APPCONF_SIGNATURE_SINCE = (3, 50)  # firmware from which the app configuration starts with a signature
 
 INT32_MAX = 2**31 - 1
 MAX_PAYLOAD = 65535
@@ -59,3 +70,70 @@ def set_servo(position: float) -> bytes:
 def alive() -> bytes:
     """The keep-alive packet."""
     return frame(bytes([COMM_ALIVE]))
+
+
+def request(command: int) -> bytes:
+    """A query without data (``COMM_FW_VERSION``, ``COMM_GET_APPCONF``)."""
+    return frame(bytes([command]))
+
+
+class Deframer:
+    """Cuts the bytes read from the VESC into payloads: ``feed(data)`` returns the payloads of the
+    packets completed so far whose CRC and end byte are right, in order. Bytes that belong to no such
+    packet are skipped (``rejected`` counts them), also when they look like the start of a packet that
+    would never complete: a complete valid packet further on wins."""
+
+    MAX_BUFFER = 2 * (MAX_PAYLOAD + 6)
+
+    def __init__(self):
+        self.buf = bytearray()
+        self.rejected = 0
+
+    def _packet_at(self, i: int) -> tuple[int, bytes] | None:
+        """(end index, payload) of a complete valid packet starting at ``i``, else None."""
+        buf = self.buf
+        head = 2 if buf[i] == 2 else 3
+        if len(buf) < i + head:
+            return None
+        n = buf[i + 1] if head == 2 else int.from_bytes(buf[i + 1 : i + 3], "big")
+        end = i + head + n + 3
+        if n == 0 or len(buf) < end or buf[end - 1] != 3:
+            return None
+        payload = bytes(buf[i + head : i + head + n])
+        if crc16(payload) != int.from_bytes(buf[end - 3 : end - 1], "big"):
+            return None
+        return end, payload
+
+    def feed(self, data: bytes) -> list[bytes]:
+        self.buf += data
+        out = []
+        i = 0
+        while i < len(self.buf):
+            found = self._packet_at(i) if self.buf[i] in (2, 3) else None
+            if found is None:
+                i += 1
+                continue
+            end, payload = found
+            self.rejected += i
+            out.append(payload)
+            del self.buf[:end]
+            i = 0
+        if len(self.buf) > self.MAX_BUFFER:
+            self.rejected += len(self.buf)
+            self.buf.clear()
+        return out
+
+
+def firmware_version(payload: bytes) -> tuple[int, int]:
+    """(major, minor) from a ``COMM_FW_VERSION`` reply."""
+    if len(payload) < 3 or payload[0] != COMM_FW_VERSION:
+        raise ValueError(f"not a COMM_FW_VERSION reply: {payload[:8].hex()}")
+    return payload[1], payload[2]
+
+
+def app_timeout_ms(payload: bytes, version: tuple[int, int]) -> int:
+    """The app command timeout (ms; 0: off) from a ``COMM_GET_APPCONF`` reply of firmware ``version``."""
+    offset = 1 + (4 if tuple(version) >= APPCONF_SIGNATURE_SINCE else 0) + 1  # id, signature, controller id
+    if len(payload) < offset + 4 or payload[0] != COMM_GET_APPCONF:
+        raise ValueError(f"not a COMM_GET_APPCONF reply: {payload[:8].hex()}")
+    return struct.unpack_from(">I", payload, offset)[0]

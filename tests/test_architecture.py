@@ -60,6 +60,7 @@ CAR_SIDE = (
     "hardware.simulator",
     "hardware.fault_proxy",
     "hardware.ros",
+    "hardware.vesc_guard",
 )
 # pushjax modules that import only the standard library and numpy: the car side may import these.
 LIGHT_PUSHJAX = ("pushjax", "pushjax.registry", "pushjax.cyclelog")
