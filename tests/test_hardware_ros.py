@@ -147,11 +147,12 @@ class Recorder:
     def __init__(self, env: dict):
         self.proc = Proc(["-c", RECORDER, SPEED, SERVO, DRIVE], env=env, python=ROS_PYTHON)
 
-    def wait_connected(self, which: list[int], timeout: float = 30.0) -> None:
+    def wait_connected(self, which: list[int], timeout: float = 30.0, publishers: int = 1) -> None:
+        """Until each topic in ``which`` has ``publishers`` connections (2: a node and its standby)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             counts = [e["n"] for e in list(self.proc.events) if e.get("event") == "connections"]
-            if counts and all(counts[-1][i] >= 1 for i in which):
+            if counts and all(counts[-1][i] >= publishers for i in which):
                 return
             time.sleep(0.05)
         raise TimeoutError(f"recorder never connected to topics {which}: {counts[-1:]} {self.proc.stderr()}")
@@ -357,15 +358,151 @@ def test_car_process_through_the_ros_node_stops_when_the_car_hangs_or_dies(ros_e
         end = time.monotonic() + 5
         while _node_pids(node_name) and time.monotonic() < end:
             time.sleep(0.05)
-        assert not _node_pids(node_name), "the node outlived its car"
+        assert not _node_pids(node_name), "the nodes outlived their car"
         last = erpm_rows(t_kill)
-        assert last and last[-1]["data"] == 0.0 and last[-1]["t"] - t_kill < 0.5
+        assert last and last[-1]["data"] == 0.0
+        zero = next(r["t"] for r in last if r["data"] == 0.0)
+        assert zero - t_kill <= timeout + 0.02, zero - t_kill  # at once, in fact: the node's input closed
+        assert all(r["data"] == 0.0 for r in last if r["t"] >= zero)
         assert recorder.rows(SERVO)[-1]["data"] == pytest.approx(0.55 + 0.95 * 0.1)  # steering held
     finally:
         if sender is not None:
             sender.close()
         if car is not None:
             car.kill()
+        for pid in _node_pids(node_name):
+            os.kill(pid, signal.SIGKILL)
+        recorder.proc.kill()
+
+
+def _node_pid(name: str, role: str) -> int:
+    """The pid of the actuator node ``name`` of ``role`` (primary or standby)."""
+    for pid in _node_pids(name):
+        if f'"role": "{role}"'.encode() in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return pid
+    raise AssertionError(f"no {role} node {name}")
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stream:
+    """One sender session streaming a command at 50 Hz from a thread of this process."""
+
+    def __init__(self, port: int, speed: float = 0.5, steer: float = 0.1):
+        import threading  # only the streams of these tests use a thread
+
+        self.sender = CommandSender("127.0.0.1", port)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(speed, steer), daemon=True)
+        self._thread.start()
+
+    def _run(self, speed, steer):
+        while not self._stop.wait(0.02):
+            self.sender.send(speed, steer)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sender.close()
+
+
+TIMEOUT = 0.25  # the nodes' silence timeout in these tests; the receiver's watchdog is 0.2 s
+
+
+def _car_config(tmp_path, name, node_name, port):
+    cfg = tmp_path / f"{name}.json"
+    adapter = {"kind": "ros", "publish": "vesc", "timeout": TIMEOUT, "node_name": node_name}
+    cfg.write_text(json.dumps({"port": port, "adapter": adapter}))
+    return str(cfg)
+
+
+def _wait_for(cond, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_a_killed_ros_node_is_stopped_by_its_standby(ros_env, tmp_path):
+    """SIGKILL of the actuator node mid-push: it publishes nothing more, so its standby publishes the
+    stop (within the watchdog timeout + 20 ms); the car process fails its next command and ends with
+    one error line, and nothing publishes a moving command again."""
+    node_name = f"pushjax_actuator_kill_{os.getpid()}"
+    port = _free_udp_port()
+    recorder = Recorder(ros_env)
+    car = stream = None
+    try:
+        recorder.proc.wait_event("connections", 30)
+        car = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "car", node_name, port)], env=ros_env)
+        car.wait_event("listening", 60)
+        recorder.wait_connected([0, 1], publishers=2)
+        stream = Stream(port)
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.5 for r in recorder.rows(SPEED)), 10.0)
+        os.kill(_node_pid(node_name, "primary"), signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert car.popen.wait(10) == 3
+        assert "car: error: adapter: the ROS node ended" in car.stderr()
+        assert _wait_for(lambda: not _node_pids(node_name), 10.0), "the standby outlived its car"
+        time.sleep(0.3)  # the sender goes on: nothing may move the motor again
+        rows = [r for r in recorder.rows(SPEED) if r["t"] >= t_kill]
+        zero = next(r["t"] for r in rows if r["data"] == 0.0)
+        assert zero - t_kill <= 0.2 + 0.02, zero - t_kill
+        assert all(r["data"] == 0.0 for r in rows if r["t"] >= zero)
+        assert recorder.rows(SERVO)[-1]["data"] == pytest.approx(0.55 + 0.95 * 0.1)  # steering held
+        print(f"ROS node killed: motor at 0 after {1e3 * (zero - t_kill):.1f} ms")
+    finally:
+        if stream is not None:
+            stream.close()
+        if car is not None:
+            car.kill()
+        for pid in _node_pids(node_name):
+            os.kill(pid, signal.SIGKILL)
+        recorder.proc.kill()
+
+
+def test_a_sigkilled_car_restarted_mid_session_does_not_drive_until_a_new_session(ros_env, tmp_path):
+    """SIGKILL of the car process mid-push: its nodes publish the stop at once; a car started again on
+    the same port while the old sender session keeps sending stays at zero until a new session."""
+    node_name = f"pushjax_actuator_restart_{os.getpid()}"
+    port = _free_udp_port()
+    recorder = Recorder(ros_env)
+    procs, streams = [], []
+    try:
+        recorder.proc.wait_event("connections", 30)
+        car = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "car", node_name, port)], env=ros_env)
+        procs.append(car)
+        car.wait_event("listening", 60)
+        recorder.wait_connected([0, 1])
+        streams.append(Stream(port))
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.5 for r in recorder.rows(SPEED)), 10.0)
+        car.popen.kill()
+        t_kill = time.monotonic()
+        car.popen.wait(10)
+        assert _wait_for(lambda: not _node_pids(node_name), 10.0)
+        again = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "again", node_name, port)], env=ros_env)
+        procs.append(again)
+        again.wait_event("listening", 60)
+        assert again.wait_event("rejected", 10)["reason"] == "no_session"
+        time.sleep(0.5)
+        rows = [r for r in recorder.rows(SPEED) if r["t"] >= t_kill]
+        zero = next(r["t"] for r in rows if r["data"] == 0.0)
+        assert zero - t_kill <= 0.2 + 0.02, zero - t_kill
+        assert all(r["data"] == 0.0 for r in rows if r["t"] >= zero), "the restarted car followed the old session"
+        streams[0].close()
+        t_new = time.monotonic()
+        streams.append(Stream(port, speed=0.3))  # an operator starts the sender again
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.3 for r in recorder.rows(SPEED) if r["t"] >= t_new), 10.0)
+    finally:
+        for s in streams:
+            s.close()
+        for p in procs:
+            p.kill()
         for pid in _node_pids(node_name):
             os.kill(pid, signal.SIGKILL)
         recorder.proc.kill()

@@ -9,8 +9,11 @@ the Ackermann topic. The node inherits the environment (``ROS_MASTER_URI``, ``RO
 ``PYTHONPATH`` that ``/opt/ros/noetic/setup.bash`` sets).
 
 The node zeroes the motor on its own: ``timeout`` s after the last line (the car process hung, or a
-stall), and at once when its input closes (the car process ended, even by SIGKILL). It runs in its own
-session, so a Ctrl-C meant for the car does not end it before the car's last stop went out.
+stall), and at once when its input closes (the car process ended, even by SIGKILL). With ``standby``
+(the default) a second node reads the same lines and publishes a stop at once if the first one dies
+(killed, crashed) without publishing its own; the car process then ends on its next command. Both run
+in their own session, so a Ctrl-C meant for the car does not end them before the car's last stop
+went out.
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ _NODE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*$")
 # (yaml, numpy, ...) win over anything that sits beside hardware/ (a virtual environment's
 # site-packages when pushjax is installed there).
 _ROOT = str(Path(__file__).resolve().parents[2])
+PEER_WAIT_S = 4.0  # s the nodes get to end by themselves: the standby waits up to 3 s on its primary
 _BOOT = "import sys; sys.path.append(sys.argv.pop(1)); from hardware.ros.node import main; sys.exit(main())"
 
 
@@ -49,8 +53,9 @@ class RosAdapter(Adapter):
     straight to the ``vesc`` driver), ``ackermann`` (AckermannDriveStamped on ``ackermann_topic``,
     through the MuSHR mux and its safety inputs) or ``both``; ``frame_id``: of the Ackermann header;
     ``timeout``: s without a command before the node zeroes the motor; ``mapping``: the MuSHR gains;
-    ``python``: the ROS interpreter; ``node_name``: the ROS node's name; ``start_timeout``: s to wait
-    for the node. ``dropped`` counts lines the node was too slow to take (the pipe was full)."""
+    ``python``: the ROS interpreter; ``node_name``: the ROS node's name (the standby's adds
+    ``_standby``); ``standby``: start the standby node; ``start_timeout``: s to wait for the nodes.
+    ``dropped`` counts lines a node was too slow to take (its pipe was full)."""
 
     name = "ros"
 
@@ -66,6 +71,7 @@ class RosAdapter(Adapter):
         python: str = "/usr/bin/python3",
         node_name: str = "pushjax_actuator",
         start_timeout: float = 20.0,
+        standby: bool = True,
     ):
         require(publish in PUBLISH, "adapter.publish", f"{publish!r} is not one of {', '.join(PUBLISH)}")
         for field, topic in (
@@ -77,6 +83,7 @@ class RosAdapter(Adapter):
             require(ok, f"adapter.{field}", f"{topic!r} is not a ROS topic name (like /car/vesc/commands/motor/speed)")
         require(isinstance(frame_id, str), "adapter.frame_id", f"expected a string, got {frame_id!r}")
         require(isinstance(node_name, str) and _NODE.match(node_name) is not None, "adapter.node_name", "not a name")
+        require(isinstance(standby, bool), "adapter.standby", f"expected true or false, got {standby!r}")
         in_range("adapter.timeout", timeout, 0.02, 2.0)
         in_range("adapter.start_timeout", start_timeout, 0.0, 300.0, lo_open=True)
         require(
@@ -97,24 +104,49 @@ class RosAdapter(Adapter):
             "timeout": float(timeout),
             "node_name": node_name,
         }
-        self._proc = subprocess.Popen(
-            [python, "-c", _BOOT, _ROOT, "--settings", json.dumps(settings)],
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            bufsize=0,
-            start_new_session=True,
-        )
+        self._procs: list[subprocess.Popen] = []
         try:
-            self.ready = self._wait_ready(float(start_timeout))
+            peer_r, peer_w = os.pipe() if standby else (None, None)
+            try:
+                # the primary holds the pipe's write end (it never writes but its last byte); the
+                # standby the read end: end of file there tells it the primary is gone
+                self._start(python, {**settings, "role": "primary", "peer_fd": peer_w}, (peer_w,) if standby else ())
+                if standby:
+                    spec = {**settings, "role": "standby", "peer_fd": peer_r, "node_name": f"{node_name}_standby"}
+                    self._start(python, spec, (peer_r,))
+            finally:
+                for fd in (peer_r, peer_w):
+                    if fd is not None:
+                        os.close(fd)
+            end = time.monotonic() + float(start_timeout)
+            events = [
+                self._wait_ready(proc, max(0.0, end - time.monotonic()), float(start_timeout)) for proc in self._procs
+            ]
         except BaseException:
             self._end(0.0)
             raise
-        self._in = self._proc.stdin.fileno()
-        os.set_blocking(self._in, False)  # a stuck node makes the car drop lines, never stall
+        self.ready = events[0]
+        self.standby = events[1] if standby else None
+        self._proc = self._procs[0]
+        self._ins = [proc.stdin.fileno() for proc in self._procs]
+        for fd in self._ins:
+            os.set_blocking(fd, False)  # a stuck node makes the car drop lines, never stall
 
-    def _wait_ready(self, timeout: float) -> dict:
-        """The node's ready event; raises RosNodeError when it exits or stays silent for ``timeout`` s."""
-        out, buf, end = self._proc.stdout, b"", time.monotonic() + timeout
+    def _start(self, python: str, settings: dict, fds: tuple) -> None:
+        self._procs.append(
+            subprocess.Popen(
+                [python, "-c", _BOOT, _ROOT, "--settings", json.dumps(settings)],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                bufsize=0,
+                pass_fds=fds,
+                start_new_session=True,
+            )
+        )
+
+    def _wait_ready(self, proc: subprocess.Popen, left: float, timeout: float) -> dict:
+        """A node's ready event; raises RosNodeError when it exits or stays silent for ``left`` s."""
+        out, buf, end = proc.stdout, b"", time.monotonic() + left
         try:
             while b"\n" not in buf:
                 left = end - time.monotonic()
@@ -123,7 +155,7 @@ class RosAdapter(Adapter):
                 if select.select([out], [], [], left)[0]:
                     chunk = os.read(out.fileno(), 4096)
                     if not chunk:
-                        code = self._proc.wait(5.0)
+                        code = proc.wait(5.0)
                         raise RosNodeError(f"adapter: the ROS node exited with status {code} (its error is above)")
                     buf += chunk
         finally:
@@ -142,30 +174,39 @@ class RosAdapter(Adapter):
     def apply(self, speed: float, steer: float, stopped: bool) -> None:
         line = self._line(speed, steer, stopped)
         self._steer = steer
-        try:
-            os.write(self._in, line)  # below PIPE_BUF: written whole or not at all
-        except BlockingIOError:
-            self.dropped += 1
-        except BrokenPipeError:
-            raise RosNodeError(f"adapter: the ROS node ended (status {self._proc.poll()})") from None
+        ended = None
+        for fd, proc in zip(self._ins, self._procs):  # every node gets the line, also after one ended
+            try:
+                os.write(fd, line)  # below PIPE_BUF: written whole or not at all
+            except BlockingIOError:
+                self.dropped += 1
+            except BrokenPipeError:
+                ended = ended or proc
+        if ended is not None:
+            which = "ROS node" if ended is self._proc else "standby ROS node"
+            raise RosNodeError(f"adapter: the {which} ended (status {ended.poll()})")
 
     def _end(self, grace: float) -> None:
-        """Closes the node's input (it publishes its stop and exits), waits ``grace`` s, then ends it."""
-        if self._proc.stdin and not self._proc.stdin.closed:
-            self._proc.stdin.close()
-        for sig, wait in ((None, grace), ("terminate", 2.0), ("kill", 5.0)):
-            if sig is not None:
-                getattr(self._proc, sig)()
-            try:
-                self._proc.wait(wait)
-                return
-            except subprocess.TimeoutExpired:
-                continue
+        """Closes the nodes' input (they publish their stop and exit), waits ``grace`` s, then ends them."""
+        for proc in self._procs:
+            if proc.stdin and not proc.stdin.closed:
+                proc.stdin.close()
+        for proc in self._procs:
+            for sig, wait in ((None, grace), ("terminate", 2.0), ("kill", 5.0)):
+                if sig is not None:
+                    getattr(proc, sig)()
+                try:
+                    proc.wait(wait)
+                    break
+                except subprocess.TimeoutExpired:
+                    continue
 
     def close(self) -> None:
-        if self._proc.poll() is None:
-            try:
-                os.write(self._in, self._line(0.0, self._steer, True))
-            except OSError:  # full or gone: closing the input stops the node all the same
-                pass
-        self._end(3.0)
+        line = self._line(0.0, self._steer, True)
+        for fd, proc in zip(self._ins, self._procs):
+            if proc.poll() is None:
+                try:
+                    os.write(fd, line)
+                except OSError:  # full or gone: closing the input stops the node all the same
+                    pass
+        self._end(PEER_WAIT_S)

@@ -13,7 +13,15 @@ The node publishes it on the selected outputs (``publish``: ``vesc``, ``ackerman
 The VESC keeps its last command, so the node guards the motor itself (:mod:`hardware.silence`):
 ``timeout`` s after the last command it publishes speed 0 with the steering held, and holds the stop
 until a stop command arrives. End of input (the car process ended, however it ended), SIGTERM,
-SIGINT and SIGHUP publish the same stop before the node leaves. One line on stdout,
+SIGINT and SIGHUP publish the same stop before the node leaves.
+
+A node that is killed publishes nothing, so the adapter starts a second one, the standby
+(``role: standby``), which reads the same lines and publishes nothing but a stop: when the primary
+node ends without having published its own last stop. It learns that through a pipe whose write end
+only the primary holds (``peer_fd``: the read end in the standby's settings, the write end in the
+primary's): the primary writes one byte there after its final stop; end of file without that byte
+means it died (SIGKILL, a crash), and the standby publishes the stop at once and holds it. One line on
+stdout,
 ``{"event": "ready", ...}``, tells the adapter the publishers are up; everything else the node or
 rospy prints goes to stderr (JSON lines ``{"event": "ros_node", ...}`` for trips and the end).
 
@@ -38,6 +46,7 @@ EXIT_NO_ROS = 3
 EXIT_NO_MASTER = 4
 EXIT_SHUTDOWN = 5  # rospy shut the node down (another node took its name)
 FLUSH_S = 0.2  # s the last stop is given to leave rospy's queues before the node exits
+PEER_WAIT_S = 3.0  # s the standby waits, once its input closed, to learn how the primary ended
 INSTALL_HINT = (
     "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg "
     "(Debian), or source /opt/ros/noetic/setup.bash"
@@ -64,7 +73,8 @@ def parse_command(line: bytes):
 
 class Outputs:
     """The node's publishers; ``publish`` sends one command on each selected output and remembers
-    it, so a stop holds the steering of the last command sent."""
+    it, so a stop holds the steering of the last command sent (``remember``: hold without sending,
+    the standby's way)."""
 
     def __init__(self, rospy, float64, stamped, settings: dict):
         mode = settings["publish"]
@@ -95,6 +105,9 @@ class Outputs:
         self.held = (steer, servo)
         self.sent += 1
 
+    def remember(self, steer: float, servo: float) -> None:
+        self.held = (steer, servo)
+
     def stop(self) -> bool:
         """Publishes speed 0 with the steering held; False (nothing sent) before any command."""
         if self.held is None:
@@ -104,25 +117,52 @@ class Outputs:
         return True
 
 
-def run(fd: int, wake_fd: int, guard: SilenceGuard, out: Outputs, stopping, is_shutdown) -> int:
+class Peer:
+    """The standby's view of the primary node: ``read`` the pipe when it is readable; ``died`` once
+    it ended without its closing byte, ``done`` once it ended either way."""
+
+    def __init__(self, fd: int):
+        self.fd, self.clean, self.done = fd, False, False
+
+    def read(self) -> bool:
+        """True when the primary just died (the stop is then the standby's to publish)."""
+        data = os.read(self.fd, 512)
+        if data:
+            self.clean = True  # its closing byte: it published its own last stop
+            return False
+        self.done = True
+        return not self.clean
+
+    @property
+    def died(self) -> bool:
+        return self.done and not self.clean
+
+
+def run(fd: int, wake_fd: int, guard: SilenceGuard, out: Outputs, stopping, is_shutdown, peer=None) -> int:
     """Reads commands from ``fd`` until end of input, a stop signal (``stopping()``, woken through
-    ``wake_fd``) or rospy's shutdown; publishes each one, or a stop when ``guard`` says so. Returns
-    the exit status; the caller publishes the final stop."""
+    ``wake_fd``) or rospy's shutdown; publishes each one, or a stop when ``guard`` says so. With
+    ``peer`` (a :class:`Peer`) the node is the standby: it only remembers commands, and publishes a
+    stop when the primary dies. Returns the exit status; the caller publishes the final stop."""
     buf = b""
     counts = {"commands": 0, "replaced": 0, "malformed": 0}
     try:
         while not stopping():
             if is_shutdown():
                 return EXIT_SHUTDOWN
-            deadline = guard.deadline()
+            deadline = guard.deadline() if peer is None else None  # the standby waits on its peer
             wait = 0.5 if deadline is None else max(0.0, deadline - time.monotonic()) + 1e-4
-            readable, _, _ = select.select([fd, wake_fd], [], [], wait)
+            watched = [fd, wake_fd] + ([peer.fd] if peer is not None and not peer.done else [])
+            readable, _, _ = select.select(watched, [], [], wait)
             now = time.monotonic()
-            if guard.expired(now):  # before this read: a burst after a stall still finds it tripped
+            if peer is None and guard.expired(now):  # before this read: a burst after a stall is tripped
                 out.stop()
                 _emit(state="tripped", reason="silence", timeout=guard.timeout)
             if wake_fd in readable:
                 os.read(wake_fd, 512)
+            if peer is not None and peer.fd in readable and peer.read():
+                guard.trip()
+                out.stop()
+                _emit(state="tripped", reason="primary_died")
             if fd not in readable:
                 continue
             chunk = os.read(fd, 65536)
@@ -135,12 +175,15 @@ def run(fd: int, wake_fd: int, guard: SilenceGuard, out: Outputs, stopping, is_s
                 if cmd is None:
                     counts["malformed"] += 1
                     guard.trip()
-                    out.stop()
+                    if peer is None:
+                        out.stop()
                     continue
                 speed, steer, erpm, servo, stopped = cmd
                 counts["commands"] += 1
                 moving = not stopped and (speed != 0.0 or erpm != 0.0)
-                if guard.command(now, moving):
+                if peer is not None:
+                    out.remember(steer, servo)  # the standby publishes only stops
+                elif guard.command(now, moving):
                     out.publish(0.0 if stopped else speed, steer, 0.0 if stopped else erpm, servo)
                 else:
                     counts["replaced"] += 1
@@ -161,6 +204,9 @@ def main(argv=None) -> int:
     try:
         settings = json.loads(args.settings)
         guard = SilenceGuard(float(settings["timeout"]))
+        role, peer_fd = settings.get("role", "primary"), settings.get("peer_fd")
+        if role not in ("primary", "standby") or (role == "standby" and not isinstance(peer_fd, int)):
+            raise ValueError(f"role {role!r} with peer_fd {peer_fd!r}")
     except (ValueError, TypeError, KeyError) as e:
         print(f"ros node: error: bad --settings: {e}", file=sys.stderr)
         return EXIT_SETTINGS
@@ -192,12 +238,25 @@ def main(argv=None) -> int:
         signal.signal(sig, lambda *_: stop.append(True))
     control.write(json.dumps({"event": "ready", "pid": os.getpid(), "master": rosgraph.get_master_uri()}) + "\n")
     control.close()
+    peer = Peer(peer_fd) if role == "standby" else None
     code = 0
     try:
-        code = run(sys.stdin.fileno(), wake_r, guard, out, lambda: bool(stop), rospy.is_shutdown)
+        code = run(sys.stdin.fileno(), wake_r, guard, out, lambda: bool(stop), rospy.is_shutdown, peer)
     finally:
-        if not rospy.is_shutdown() and out.stop():
-            time.sleep(FLUSH_S)
+        if peer is None:
+            stopped = not rospy.is_shutdown() and (out.stop() or out.held is None)
+            if stopped and out.held is not None:
+                time.sleep(FLUSH_S)
+            if stopped and peer_fd is not None:
+                os.write(peer_fd, b"s")  # the standby need not stop the motor: this node did
+        else:
+            end = time.monotonic() + PEER_WAIT_S
+            while not peer.done and time.monotonic() < end:
+                if select.select([peer.fd], [], [], max(0.0, end - time.monotonic()))[0]:
+                    peer.read()
+            if (peer.died or not peer.done) and not rospy.is_shutdown() and out.stop():
+                _emit(state="stopped", reason="primary_died" if peer.died else "primary_silent")
+                time.sleep(FLUSH_S)
         rospy.signal_shutdown("pushjax actuator node ends")
     return code
 
