@@ -2,7 +2,8 @@
 onboard control loop.
 
 Layering: everything the car runs (``protocol``, ``keys``, ``limits``, ``receiver``, ``adapters``,
-``car``, ``simulator``, ``sender``, ``fault_proxy``) imports only the standard library and numpy
+``car``, ``simulator``, ``sender``, ``fault_proxy``, and ``vesc_guard``, the serial VESC adapter's
+guard process) imports only the standard library and numpy
 (the MuJoCo adapter and simulator add ``mujoco``). None of it imports JAX or pushjax. The control loop
 (``control_loop``, ``controllers``, ``mpc_controller``, ``poses``, and ``mocap``, its motion-capture
 sources) sits above pushjax and is the only
