@@ -4,6 +4,7 @@ with SIGKILL. Every loop is bounded in count and time; only 127.0.0.1 is used.""
 
 import json
 import math
+import os
 import socket
 import threading
 import time
@@ -473,3 +474,48 @@ def test_a_sigkilled_car_process_restarted_mid_session_stays_stopped(tmp_path):
             p.kill()
     assert final["counts"]["no_session"] > 20 and final["trips"] == 0 and final["state"] == "disarmed"
     print(f"restart {1e3 * (t_up - t_kill):.0f} ms after SIGKILL")
+
+
+def test_sigusr1_frees_a_car_whose_session_lost_its_numbers(tmp_path):
+    """A session whose numbers jumped out of reach (more than 65536 at once) gets nothing accepted any
+    more and the watchdog stops the car; ``kill -USR1`` (an operator) re-arms it on the next valid
+    packet, without restarting the car process."""
+    import signal
+
+    log = tmp_path / "car.jsonl"
+    cfg = tmp_path / "car.json"
+    cfg.write_text(json.dumps({"port": 0, "key_env": "PUSHJAX_TEST_KEY", "adapter": {"kind": "log", "path": str(log)}}))
+    env = {"PUSHJAX_TEST_KEY": "usr1-test-key-0123456789"}
+    car = Proc(["-m", "hardware.car", "--config", str(cfg)], env=env)
+    sender = None
+    try:
+        port = car.wait_event("listening", 20)["port"]
+        sender = CommandSender(udp.LOOPBACK, port, key=env["PUSHJAX_TEST_KEY"].encode())
+        moving = lambda since: any(
+            r["mono"] > since and not r["stopped"] and r["speed"] > 0.2 for r in _read_jsonl(log)
+        )
+        for _ in range(20):
+            sender.send(0.4, 0.0)
+            time.sleep(0.02)
+        assert wait_until(lambda: moving(0.0), 5.0)
+        sender.seq += 100_000  # numbers out of reach: every later packet is a seq_jump
+        t_jump = time.monotonic()
+        for _ in range(25):
+            sender.send(0.4, 0.0)
+            time.sleep(0.02)
+        assert not moving(t_jump + TIMEOUT + STOP_MARGIN)
+        os.kill(car.popen.pid, signal.SIGUSR1)
+        t_usr1 = time.monotonic()
+        for _ in range(20):
+            sender.send(0.4, 0.0)
+            time.sleep(0.02)
+        assert wait_until(lambda: moving(t_usr1), 5.0)
+        sender.stop()
+        time.sleep(0.1)
+        car.terminate()
+        final = car.wait_event("final", 10)
+    finally:
+        if sender is not None:
+            sender.close()
+        car.kill()
+    assert final["counts"]["seq_jump"] >= 20 and final["trips"] == 1 and final["state"] == "disarmed"
