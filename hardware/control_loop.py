@@ -5,7 +5,8 @@
     {"rate_hz": 50, "duration_s": 60, "max_cycles": null,
      "goal": [1.5, 0.0], "stop_at_goal": true, "settle_s": 2.0, "pose_wait_s": 5.0,
      "source": {"kind": "mocap", "bind": "127.0.0.1", "port": 47040, "key_env": null, "max_age": 0.1},
-     "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10},
+     "sink": {"kind": "udp", "host": "127.0.0.1", "port": 47010, "key_env": null, "arm_packets": 10,
+              "car_id": 0},
      "controller": {"name": "pure_pursuit", "params": {}},
      "log": {"path": "results/control_loop.jsonl", "format": null}}
 
@@ -18,7 +19,9 @@
 
 Timing: cycle ``k`` is due at ``t0 + k / rate_hz``; it overruns when it ends after the next slot.
 An overrun is counted and logged, and the schedule skips to the next future slot (no burst of
-catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed).
+catch-up cycles). Without a fresh pose the loop commands speed 0 (and keeps the car's watchdog fed)
+until its first pose; once it has had poses, a missing one (stale for ``source.max_age`` s) ends the
+push: a latched stop, status ``pose_lost``; only a new run (a new session) drives the car again.
 On exit, by signal, by ``duration_s`` / ``max_cycles``, at the goal, or on any exception, it sends a
 latched stop. When the push is over (the controller's terminal status) the loop first settles: it
 commands a stop and logs (status ``settle``) until car and block are at rest, for at most
@@ -108,9 +111,15 @@ class UdpSink:
         key_file: str | None = None,
         key_env: str | None = None,
         arm_packets: int = 10,
+        car_id: int = 0,
     ):
         udp.check_port("sink.port", port)
-        self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets)
+        confio.require(
+            isinstance(car_id, int) and not isinstance(car_id, bool) and 0 <= car_id <= 65535,
+            "sink.car_id",
+            f"{car_id!r} must be an integer in [0, 65535]",
+        )
+        self.sender = CommandSender(host, port, load_key(key_file, key_env, "sink"), arm_packets, car_id)
 
     def send(self, speed: float, steer: float) -> None:
         self.sender.send(speed, steer)
@@ -158,7 +167,7 @@ def build_sink(spec: dict, source):
         return SimSink(source)
     if spec["kind"] == "none":
         return NullSink()
-    return UdpSink(**_pick(spec, "sink", ("host", "port", "key_file", "key_env", "arm_packets")))
+    return UdpSink(**_pick(spec, "sink", ("host", "port", "key_file", "key_env", "arm_packets", "car_id")))
 
 
 class ControlLoop:
@@ -232,7 +241,12 @@ class ControlLoop:
             self.last_posed = row
         else:
             self.no_pose += 1
-        self.sink.send(speed, steer)
+            if self.last_obs is not None and self._settling is None:  # poses stopped mid-push: stop, latched, end
+                status = self.final_status = "pose_lost"
+        if status == "pose_lost":
+            self.sink.stop()
+        else:
+            self.sink.send(speed, steer)
         self._prev = (speed, steer)
         end = time.monotonic()
         cycle_time = end - start_mono
@@ -268,6 +282,8 @@ class ControlLoop:
                     self.log.write(row)
                 if isinstance(self.source, SimSource):
                     self.source.advance(self.period)
+                if self.final_status == "pose_lost":
+                    break  # blind: the push is over at once
                 if self.final_status is not None and self.stop_at_goal:  # at the goal, past it, or lost
                     if self._settling is None:
                         self._settling, settle_end = [], time.monotonic() + self.settle_s

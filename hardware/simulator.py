@@ -294,7 +294,7 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
             "vesc": vesc.ready if vesc is not None else None,
         }
         print(json.dumps(listening), file=out, flush=True)
-        last_seq, commands = -1, 0
+        session, last_seq, commands = None, -1, 0
         start = time.monotonic()
         inputs = [sock] + ([vesc] if vesc is not None else [])
         try:
@@ -303,10 +303,11 @@ def run(cfg: SimulatorConfig, out=sys.stdout) -> dict:
                 if sock in readable:
                     for data in udp.drain(sock):
                         d = protocol.decode_command(data)
-                        if d.ok and d.packet.seq > last_seq:
+                        # the newest car process's session: a restarted car numbers from 1 again
+                        if d.ok and (d.packet.session != session or d.packet.seq > last_seq):
                             cmd = d.packet
                             if finite(cmd.speed, cmd.steer):
-                                last_seq = cmd.seq
+                                session, last_seq = cmd.session, cmd.seq
                                 rt.set_command(cmd.speed, cmd.steer)
                                 commands += 1
                 if vesc is not None and vesc in readable:

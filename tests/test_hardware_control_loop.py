@@ -188,11 +188,28 @@ def test_pose_wait_ends_on_a_signal_and_bad_sources_and_sinks_are_refused():
 
 def test_missing_pose_commands_zero_speed_and_non_finite_output_is_refused():
     sink = FakeSink()
-    loop = ControlLoop(FakeSource(missing=(1, 2)), sink, Scripted(value=(math.nan, 0.1)), None, rate_hz=200.0)
+    loop = ControlLoop(FakeSource(missing=(0, 1)), sink, Scripted(value=(math.nan, 0.1)), None, rate_hz=200.0)
     stats = loop.run(duration_s=5.0, max_cycles=5)
     assert stats["no_pose_cycles"] == 2 and stats["controller_non_finite"] == 3
     assert all(s == (0.0, 0.0) or s[0] == 0.0 for s in sink.sent)
     assert all(math.isfinite(v) for s in sink.sent for v in s)
+
+
+@pytest.mark.parametrize("stop_at_goal", [True, False])
+def test_poses_lost_mid_push_stop_the_car_latched_and_end_the_run(tmp_path, stop_at_goal):
+    """Before the first pose a missing one commands speed 0; once the push runs, a missing pose (the
+    stream died, or went stale for max_age) sends the latched stop at once and ends the run: a stream
+    that comes back must not restart the car on its own."""
+    sink = FakeSink()
+    log = CycleLog(tmp_path / "log.jsonl")
+    source = FakeSource(missing=(0, 1, 5, 6))
+    loop = ControlLoop(source, sink, Scripted(), log, rate_hz=200.0, stop_at_goal=stop_at_goal)
+    stats = loop.run(duration_s=5.0, max_cycles=20)
+    log.close()
+    assert stats["cycles"] == 6 and stats["final_status"] == "pose_lost" and stats["no_pose_cycles"] == 3
+    assert sink.sent == [(0.0, 0.0)] * 2 + [(0.3, 0.05)] * 3  # nothing sent after the loss but stops
+    assert sink.stops == 2  # the stop at the loss, and the loop's last one
+    assert [r["status"] for r in read_log(tmp_path / "log.jsonl")][-1] == "pose_lost"
 
 
 @pytest.mark.parametrize("suffix", [".jsonl", ".csv"])
@@ -431,3 +448,19 @@ def test_dry_run_reached_goal_and_the_score_agree(tmp_path, tolerance):
     assert stats["final_status"] == "goal" and stats["goal_tolerance"] == (tolerance or 0.03)
     assert stats["reached_goal"] == score["success"] and stats["goal_error"] == pytest.approx(score["goal_error_m"])
     assert read_log(tmp_path / "dry_run.csv")[-1]["status"] == "settle"
+
+
+def test_poses_lost_while_settling_end_the_settling_not_the_verdict(tmp_path):
+    """The push is over ("goal") and the loop settles, stopped; the capture then goes dark. That is no
+    `pose_lost` (the push already ended, the car is commanded to stop): the loop waits out settle_s
+    and judges the goal on the last pose it had."""
+
+    class Dark(Sliding):
+        def read(self, wall):
+            return None if self.reads >= 5 else super().read(wall)
+
+    stats = ControlLoop(
+        Dark([0.97, 0.98, 0.99]), FakeSink(), Ending(2, "goal"), None, rate_hz=100.0, goal=(1.0, 0.0), settle_s=0.2
+    ).run(5.0)
+    assert stats["final_status"] == "goal" and stats["reached_goal"] and stats["goal_error"] == pytest.approx(0.01)
+    assert stats["no_pose_cycles"] >= 10  # it waited the settling out
