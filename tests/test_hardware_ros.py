@@ -7,11 +7,16 @@ publisher's connection header (type and MD5 sum as they travel). Each recorded v
 against the gains computed here, along with the servo clip, the node's stop on silence (motor 0
 within ``timeout`` + margin, steering held, held until a stop), and the stop when the car process
 hangs or is killed. ``.ci/run`` installs the packages; without them these tests skip.
+
+The control loop's ``ros`` pose source (:mod:`hardware.mocap.ros`) meets a rospy publisher written
+here that streams ``geometry_msgs/PoseStamped`` for car and block at 120 Hz on ``vrpn_client_ros``'s
+topics, with a one-message jump and a half-second gap.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import signal
@@ -30,14 +35,16 @@ from hardware.testing import Proc
 
 ROS_PYTHON = "/usr/bin/python3"
 ROOT = Path(__file__).resolve().parents[1]
-INSTALL = "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg"
+INSTALL = "apt-get install ros-core python3-rospy python3-std-msgs python3-genpy python3-genmsg python3-geometry-msgs"
 
 
 def _ros_missing() -> str | None:
     if shutil.which("roscore") is None or not os.path.exists(ROS_PYTHON):
         return f"ROS 1 not installed: {INSTALL}"
     probe = subprocess.run(
-        [ROS_PYTHON, "-c", "import rospy, genpy, genmsg, std_msgs.msg"], capture_output=True, timeout=60
+        [ROS_PYTHON, "-c", "import rospy, genpy, genmsg, std_msgs.msg, geometry_msgs.msg"],
+        capture_output=True,
+        timeout=60,
     )
     return None if probe.returncode == 0 else f"ROS 1 Python not importable by {ROS_PYTHON}: {INSTALL}"
 
@@ -140,11 +147,12 @@ class Recorder:
     def __init__(self, env: dict):
         self.proc = Proc(["-c", RECORDER, SPEED, SERVO, DRIVE], env=env, python=ROS_PYTHON)
 
-    def wait_connected(self, which: list[int], timeout: float = 30.0) -> None:
+    def wait_connected(self, which: list[int], timeout: float = 30.0, publishers: int = 1) -> None:
+        """Until each topic in ``which`` has ``publishers`` connections (2: a node and its standby)."""
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             counts = [e["n"] for e in list(self.proc.events) if e.get("event") == "connections"]
-            if counts and all(counts[-1][i] >= 1 for i in which):
+            if counts and all(counts[-1][i] >= publishers for i in which):
                 return
             time.sleep(0.05)
         raise TimeoutError(f"recorder never connected to topics {which}: {counts[-1:]} {self.proc.stderr()}")
@@ -350,15 +358,151 @@ def test_car_process_through_the_ros_node_stops_when_the_car_hangs_or_dies(ros_e
         end = time.monotonic() + 5
         while _node_pids(node_name) and time.monotonic() < end:
             time.sleep(0.05)
-        assert not _node_pids(node_name), "the node outlived its car"
+        assert not _node_pids(node_name), "the nodes outlived their car"
         last = erpm_rows(t_kill)
-        assert last and last[-1]["data"] == 0.0 and last[-1]["t"] - t_kill < 0.5
+        assert last and last[-1]["data"] == 0.0
+        zero = next(r["t"] for r in last if r["data"] == 0.0)
+        assert zero - t_kill <= timeout + 0.02, zero - t_kill  # at once, in fact: the node's input closed
+        assert all(r["data"] == 0.0 for r in last if r["t"] >= zero)
         assert recorder.rows(SERVO)[-1]["data"] == pytest.approx(0.55 + 0.95 * 0.1)  # steering held
     finally:
         if sender is not None:
             sender.close()
         if car is not None:
             car.kill()
+        for pid in _node_pids(node_name):
+            os.kill(pid, signal.SIGKILL)
+        recorder.proc.kill()
+
+
+def _node_pid(name: str, role: str) -> int:
+    """The pid of the actuator node ``name`` of ``role`` (primary or standby)."""
+    for pid in _node_pids(name):
+        if f'"role": "{role}"'.encode() in Path(f"/proc/{pid}/cmdline").read_bytes():
+            return pid
+    raise AssertionError(f"no {role} node {name}")
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Stream:
+    """One sender session streaming a command at 50 Hz from a thread of this process."""
+
+    def __init__(self, port: int, speed: float = 0.5, steer: float = 0.1):
+        import threading  # only the streams of these tests use a thread
+
+        self.sender = CommandSender("127.0.0.1", port)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(speed, steer), daemon=True)
+        self._thread.start()
+
+    def _run(self, speed, steer):
+        while not self._stop.wait(0.02):
+            self.sender.send(speed, steer)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sender.close()
+
+
+TIMEOUT = 0.25  # the nodes' silence timeout in these tests; the receiver's watchdog is 0.2 s
+
+
+def _car_config(tmp_path, name, node_name, port):
+    cfg = tmp_path / f"{name}.json"
+    adapter = {"kind": "ros", "publish": "vesc", "timeout": TIMEOUT, "node_name": node_name}
+    cfg.write_text(json.dumps({"port": port, "adapter": adapter}))
+    return str(cfg)
+
+
+def _wait_for(cond, timeout):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if cond():
+            return True
+        time.sleep(0.02)
+    return cond()
+
+
+def test_a_killed_ros_node_is_stopped_by_its_standby(ros_env, tmp_path):
+    """SIGKILL of the actuator node mid-push: it publishes nothing more, so its standby publishes the
+    stop (within the watchdog timeout + 20 ms); the car process fails its next command and ends with
+    one error line, and nothing publishes a moving command again."""
+    node_name = f"pushjax_actuator_kill_{os.getpid()}"
+    port = _free_udp_port()
+    recorder = Recorder(ros_env)
+    car = stream = None
+    try:
+        recorder.proc.wait_event("connections", 30)
+        car = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "car", node_name, port)], env=ros_env)
+        car.wait_event("listening", 60)
+        recorder.wait_connected([0, 1], publishers=2)
+        stream = Stream(port)
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.5 for r in recorder.rows(SPEED)), 10.0)
+        os.kill(_node_pid(node_name, "primary"), signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert car.popen.wait(10) == 3
+        assert "car: error: adapter: the ROS node ended" in car.stderr()
+        assert _wait_for(lambda: not _node_pids(node_name), 10.0), "the standby outlived its car"
+        time.sleep(0.3)  # the sender goes on: nothing may move the motor again
+        rows = [r for r in recorder.rows(SPEED) if r["t"] >= t_kill]
+        zero = next(r["t"] for r in rows if r["data"] == 0.0)
+        assert zero - t_kill <= 0.2 + 0.02, zero - t_kill
+        assert all(r["data"] == 0.0 for r in rows if r["t"] >= zero)
+        assert recorder.rows(SERVO)[-1]["data"] == pytest.approx(0.55 + 0.95 * 0.1)  # steering held
+        print(f"ROS node killed: motor at 0 after {1e3 * (zero - t_kill):.1f} ms")
+    finally:
+        if stream is not None:
+            stream.close()
+        if car is not None:
+            car.kill()
+        for pid in _node_pids(node_name):
+            os.kill(pid, signal.SIGKILL)
+        recorder.proc.kill()
+
+
+def test_a_sigkilled_car_restarted_mid_session_does_not_drive_until_a_new_session(ros_env, tmp_path):
+    """SIGKILL of the car process mid-push: its nodes publish the stop at once; a car started again on
+    the same port while the old sender session keeps sending stays at zero until a new session."""
+    node_name = f"pushjax_actuator_restart_{os.getpid()}"
+    port = _free_udp_port()
+    recorder = Recorder(ros_env)
+    procs, streams = [], []
+    try:
+        recorder.proc.wait_event("connections", 30)
+        car = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "car", node_name, port)], env=ros_env)
+        procs.append(car)
+        car.wait_event("listening", 60)
+        recorder.wait_connected([0, 1])
+        streams.append(Stream(port))
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.5 for r in recorder.rows(SPEED)), 10.0)
+        car.popen.kill()
+        t_kill = time.monotonic()
+        car.popen.wait(10)
+        assert _wait_for(lambda: not _node_pids(node_name), 10.0)
+        again = Proc(["-m", "hardware.car", "--config", _car_config(tmp_path, "again", node_name, port)], env=ros_env)
+        procs.append(again)
+        again.wait_event("listening", 60)
+        assert again.wait_event("rejected", 10)["reason"] == "no_session"
+        time.sleep(0.5)
+        rows = [r for r in recorder.rows(SPEED) if r["t"] >= t_kill]
+        zero = next(r["t"] for r in rows if r["data"] == 0.0)
+        assert zero - t_kill <= 0.2 + 0.02, zero - t_kill
+        assert all(r["data"] == 0.0 for r in rows if r["t"] >= zero), "the restarted car followed the old session"
+        streams[0].close()
+        t_new = time.monotonic()
+        streams.append(Stream(port, speed=0.3))  # an operator starts the sender again
+        assert _wait_for(lambda: any(r["data"] == -3500.0 * 0.3 for r in recorder.rows(SPEED) if r["t"] >= t_new), 10.0)
+    finally:
+        for s in streams:
+            s.close()
+        for p in procs:
+            p.kill()
         for pid in _node_pids(node_name):
             os.kill(pid, signal.SIGKILL)
         recorder.proc.kill()
@@ -403,3 +547,199 @@ def test_ackermann_md5_sums_are_upstreams():
     }
     assert got["md5"] == got["classes"] == got["bare"] == upstream
     assert got["types"] == {k: k for k in upstream}
+
+
+# The pose publisher: its own rospy node, as vrpn_client_ros would publish (Z-up "world" frame). Waits
+# for a subscriber on both topics, then streams: ``before`` messages, one of them (``jump``) with the
+# car 0.8 m off, a gap of ``gap`` s, ``after`` more messages. Stamps are ``lag`` s before the send.
+POSE_PUBLISHER = r"""
+import json, math, sys, time
+import rospy
+from geometry_msgs.msg import PoseStamped
+
+car_topic, block_topic = sys.argv[1:3]
+hz, gap, lag = (float(sys.argv[i]) for i in (3, 6, 8))
+before, jump, after = (int(sys.argv[i]) for i in (4, 5, 7))
+
+def out(**row):
+    sys.stdout.write(json.dumps(row) + "\n")
+    sys.stdout.flush()
+
+rospy.init_node("pushjax_test_poses", anonymous=True, disable_signals=True)
+pubs = [rospy.Publisher(t, PoseStamped, queue_size=100) for t in (car_topic, block_topic)]
+end = time.monotonic() + 30
+while any(p.get_num_connections() < 1 for p in pubs) and time.monotonic() < end:
+    time.sleep(0.02)
+out(event="connected")
+time.sleep(0.3)  # the subscriber side of each connection settles
+
+def msg(x, y, yaw, stamp):
+    m = PoseStamped()
+    m.header.stamp = rospy.Time.from_sec(stamp)
+    m.header.frame_id = "world"
+    m.pose.position.x, m.pose.position.y, m.pose.position.z = x, y, 0.05
+    m.pose.orientation.z, m.pose.orientation.w = math.sin(yaw / 2), math.cos(yaw / 2)
+    return m
+
+t0 = time.monotonic()
+k = 0
+for n, phase in ((before, "before"), (after, "after")):
+    for i in range(n):
+        wait = t0 + k / hz - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)
+        x = 0.4 * k / hz
+        now = time.time()
+        car_x = x + (0.8 if k == jump else 0.0)
+        pubs[0].publish(msg(car_x, 0.2, 0.1, now - lag))
+        pubs[1].publish(msg(x + 0.35, 0.2, -0.2, now - lag))
+        k += 1
+    if phase == "before":
+        out(event="gap_start", t=time.time())
+        time.sleep(gap)
+        t0 += gap
+        out(event="gap_end", t=time.time())
+out(event="done", t=time.time(), sent=k)
+time.sleep(1.0)
+"""
+
+
+def test_ros_pose_source_converts_rejects_jumps_stops_on_gaps_and_reports_rate(ros_env):
+    from hardware.control_loop import build_source
+
+    hz, before, jump, gap, after, lag = 120.0, 240, 120, 0.5, 120, 0.003
+    node_name = f"pushjax_poses_test_{os.getpid()}"
+    src = build_source(
+        {
+            "kind": "ros",
+            "node_name": node_name,
+            "frame": {"up": "z"},
+            "bodies": {"car": {"name": "mushr", "offset": [0.1, 0.0, 0.0]}, "block": {"name": "block"}},
+            "max_age": 0.1,
+        }
+    )
+    pub = None
+    try:
+        assert src.ready["event"] == "ready" and _node_pids_of(node_name, "hardware.ros.pose_node")
+        topics = ("/vrpn_client_node/mushr/pose", "/vrpn_client_node/block/pose")
+        args = ["-c", POSE_PUBLISHER, *topics, *map(str, (hz, before, jump, gap, after, lag))]
+        pub = Proc(args, env=ros_env, python=ROS_PYTHON)
+        pub.wait_event("connected", 60)
+        reads, fields = [], []
+        end = time.monotonic() + 30
+        while time.monotonic() < end:
+            wall = time.time()
+            p = src.read(wall)
+            reads.append((wall, p))
+            fields.append((wall, src.log_fields()))
+            if any(e.get("event") == "done" for e in list(pub.events)) and wall > _event(pub, "done")["t"] + 0.3:
+                break
+            time.sleep(0.005)
+        gap_start, gap_end, done = (_event(pub, e)["t"] for e in ("gap_start", "gap_end", "done"))
+    finally:
+        if pub is not None:
+            pub.kill()
+        summary = src.summary()
+        src.close()
+    assert not _node_pids_of(node_name, "hardware.ros.pose_node"), "the pose node outlived its source"
+
+    poses = [p for _, p in reads if p is not None]
+    assert len(poses) > 200
+    for p in poses:  # converted (Z-up), offset along the car's heading, never the jump
+        x = p.block[0] - 0.35
+        assert p.car == pytest.approx((x + 0.1 * math.cos(0.1), 0.2 + 0.1 * math.sin(0.1), 0.1), abs=0.4 / hz + 1e-6)
+        assert p.block[1:] == pytest.approx((0.2, -0.2), abs=1e-6)
+        assert abs(p.car[0] - p.block[0] + 0.35 - 0.1 * math.cos(0.1)) < 0.4 / hz + 1e-6
+    assert summary["car"]["rejected"] == 1 and summary["block"]["rejected"] == 0
+    assert summary["car"]["received"] == before + after and summary["block"]["received"] == before + after
+    assert summary["car"]["dropped"] == 0 and summary["malformed"] == 0
+    # the gap: poses stop within max_age (+ a read period) and come back after it
+    during = [p for w, p in reads if gap_start + 0.1 + 0.02 < w < gap_end]
+    assert during and all(p is None for p in during)
+    assert any(p is not None for w, p in reads if w < gap_start) and any(p is not None for w, p in reads if w > gap_end)
+    assert all(p is None for w, p in reads if w > done + 0.1 + 0.02)
+    # rate and latency while streaming
+    mid = [f for w, f in fields if gap_start - 0.4 < w < gap_start - 0.05]
+    assert mid and all(90.0 <= f["pose_rate_hz"] <= 130.0 for f in mid), [f["pose_rate_hz"] for f in mid][:5]
+    assert all(lag <= f["pose_latency"] < lag + 0.05 for f in mid)
+    assert fields[-1][1]["pose_rejected"] == 1
+
+
+def _event(proc: Proc, name: str) -> dict:
+    return next(e for e in list(proc.events) if e.get("event") == name)
+
+
+def _node_pids_of(name: str, module: str) -> list[int]:
+    pids = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit() and int(entry) != os.getpid():
+            try:
+                cmdline = Path(f"/proc/{entry}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if name.encode() in cmdline and module.encode() in cmdline:
+                pids.append(int(entry))
+    return pids
+
+
+def test_ros_pose_source_reports_a_missing_master_and_the_example_starts(ros_env, monkeypatch, capfd):
+    from hardware.confio import load_json
+    from hardware.control_loop import ControlLoopConfig, build_source
+
+    cfg = load_json(ControlLoopConfig, ROOT / "hardware" / "examples" / "loop_ros_vrpn.json")
+    src = build_source({**cfg.source, "node_name": f"pushjax_poses_example_{os.getpid()}"})
+    try:
+        assert src.ready["master"] == ros_env["ROS_MASTER_URI"]
+        assert src.topics == {"car": "/vrpn_client_node/car/pose", "block": "/vrpn_client_node/block/pose"}
+        assert src.read(time.time()) is None  # nothing published
+    finally:
+        src.close()
+    monkeypatch.setenv("ROS_MASTER_URI", f"http://127.0.0.1:{_free_port()}/")
+    with pytest.raises(OSError, match="exited with status 4"):
+        build_source({"kind": "ros", "start_timeout": 30})
+    assert "no ROS master at http://127.0.0.1:" in capfd.readouterr().err
+
+
+def test_the_simulated_vesc_drives_the_simulator_from_the_ros_adapters_topics(ros_env, tmp_path):
+    """The car's ros adapter publishes ERPM and servo position for the stock Noetic mapping (a
+    negative servo gain); the simulator's simulated VESC inverts the same mapping, so the simulated
+    car drives forward and turns left for a positive steering command, and stays stopped after the
+    adapter's closing stop (the VESC has no timeout of its own: the stop is what halts it)."""
+    from pushjax.sim.scene import SceneConfig, build_mjcf
+
+    scene = tmp_path / "scene.xml"
+    scene.write_text(build_mjcf(SceneConfig()))
+    mapping = {"preset": "mushr_noetic"}
+    suffix = os.getpid()
+    cfg = {
+        "mjcf": str(scene),
+        "port": 0,
+        "duration_s": 60,
+        "vesc": {"mapping": mapping, "node_name": f"pushjax_test_vesc_{suffix}", "python": ROS_PYTHON},
+    }
+    (tmp_path / "sim.json").write_text(json.dumps(cfg))
+    sim = Proc(["-m", "hardware.simulator", "--config", str(tmp_path / "sim.json")], env=ros_env)
+    adapter = None
+    try:
+        listening = sim.wait_event("listening", 60)
+        assert listening["vesc"]["event"] == "ready" and listening["natnet_port"] is None
+        adapter = make_adapter({"kind": "ros", "mapping": mapping, "node_name": f"pushjax_test_actuator_{suffix}"})
+        assert _node_pids_of(f"pushjax_test_vesc_{suffix}", "hardware.ros.vesc_sim_node")
+        _drive(adapter, 0.0, 0.2, stopped=True, ticks=50)  # the connections settle; the servo turns left
+        _drive(adapter, 0.5, 0.2, ticks=150)  # 1.5 s forward, steering left
+        adapter.close()
+        adapter = None
+        time.sleep(1.0)  # stopped: nothing moves any more
+    finally:
+        if adapter is not None:
+            adapter.close()
+        sim.terminate()
+        final = sim.wait_event("final", 20)
+        sim.kill()
+    x, y, theta = final["car"]
+    start_x = -(0.22 + 0.04 + 0.05)  # the default start: the bumper face 4 cm behind the block
+    assert x > start_x + 0.1 and theta > 0.05 and y > 0.0, final  # forward, and to the left
+    assert final["vesc"]["erpm"] > 100 and final["vesc"]["servo"] > 100 and final["vesc"]["malformed"] == 0
+    assert not _node_pids_of(f"pushjax_test_vesc_{suffix}", "hardware.ros.vesc_sim_node"), (
+        "the node outlived its simulator"
+    )
