@@ -36,8 +36,9 @@ format: install-test
 	$(BIN)/ruff format .
 	$(BIN)/ruff check --fix .
 
+# --durations=25: CI's log names the slowest tests (the suite must stay under 20 minutes on 2 CPU cores).
 test: lint
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q --durations=25 tests
 
 bench: install
 	$(BIN)/python -m experiments.bench_sim --out results/bench
