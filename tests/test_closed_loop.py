@@ -13,6 +13,7 @@ from pushjax.cli import main
 from pushjax.closed_loop import TIME_LIMIT, UNFINISHED, ClosedLoop, Variations, score
 from pushjax.config import ConfigError
 from pushjax.controllers import build_mpc
+from pushjax.models import History
 from pushjax.paths import Reference, parse
 from pushjax.settings import Settings
 from pushjax.sim.env import PushEnv
@@ -144,10 +145,39 @@ TWO_DEVICES = textwrap.dedent(f"""
 BACKGROUND_RUNS = {"test_two_devices_shard_the_batch_and_give_the_same_loops": (TWO_DEVICES, 2)}
 
 
-# Per-loop actuators: ideal, 40 ms of command delay (two control periods), a slow servo with motor lag.
-ACTUATED = Variations(
-    command_delay=[0.0, 0.04, 0.0], steer_rate=[float("inf"), float("inf"), 3.2], speed_time_constant=[0.0, 0.0, 0.1]
-)
+# One batch of 8 loops for the actuator, motion-capture and car-physics checks below (one compiled
+# program with actuator and motion-capture state; tests/test_experiments.py's issue-26 grid of 8
+# loops runs the same one). Loops 0-2, actuators: ideal, 40 ms of command delay (two control periods),
+# a slow servo with motor lag. Loops 3-5, motion capture: 20 ms late (one period), 25 frames/s (one
+# frame per two periods), frames lost. Loops 6-7, the car: its mass and tyre friction.
+INF = float("inf")
+ACTUATED = [
+    {},
+    {"command_delay": 0.04},
+    {"steer_rate": 3.2, "speed_time_constant": 0.1},
+]
+SEEN = [
+    {"observation_delay": 0.02},
+    {"observation_rate": 25.0},
+    {"drop_probability": 0.999},
+]
+CAR_PHYSICS = [
+    {"car_mass_scale": 1.0, "tyre_friction": 1.0},
+    {"car_mass_scale": 4.0, "tyre_friction": 0.4},
+]
+NEUTRAL = {
+    "command_delay": 0.0,
+    "steer_rate": INF,
+    "speed_time_constant": 0.0,
+    "observation_delay": 0.0,
+    "observation_rate": INF,
+    "drop_probability": 0.0,
+    "car_mass_scale": 1.0,
+    "tyre_friction": 1.0,
+}
+TIMED_ROWS = ACTUATED + SEEN + CAR_PHYSICS
+TIMED = Variations(**{k: [row.get(k, v) for row in TIMED_ROWS] for k, v in NEUTRAL.items()})
+TIMED_TIME = 1.0  # s
 
 
 @pytest.fixture(scope="module")
@@ -157,11 +187,19 @@ def timed_loop(loop):
     return ClosedLoop(loop.env, loop.mpc, chunk=SETTINGS.run.chunk)
 
 
+@pytest.fixture(scope="module")
+def timed_batch(timed_loop):
+    logs = timed_loop.run(Reference.from_points(PATH), variations=TIMED, max_time=TIMED_TIME)
+    assert timed_loop.last_batch == {"loops": 8, "padded": 8, "devices": 1}
+    assert timed_loop._chunk_batch._cache_size() == 1
+    return logs
+
+
 @pytest.mark.slow
-def test_batched_actuator_variations_delay_the_car_exactly(loop, timed_loop):
+def test_batched_actuator_variations_delay_the_car_exactly(loop, timed_batch):
     ref = Reference.from_points(PATH)
-    logs = timed_loop.run(ref, variations=ACTUATED, max_time=1.0)
-    nominal = loop.run(ref, max_time=1.0)[0]  # ideal actuators, no actuator state at all
+    logs = timed_batch[:3]
+    nominal = loop.run(ref, max_time=TIMED_TIME)[0]  # ideal actuators, no actuator state at all
     np.testing.assert_allclose(logs[0]["car"], nominal["car"], atol=2e-3)
     start = np.asarray(loop.env.reset().obs.car)
     # A command sent at t acts from t + 40 ms: the car stands still for the first two periods.
@@ -174,19 +212,10 @@ def test_batched_actuator_variations_delay_the_car_exactly(loop, timed_loop):
     assert np.abs(logs[2]["car"] - logs[0]["car"]).max() > 1e-3  # the slow servo and motor took effect
 
 
-# Per-loop motion capture: 20 ms late (one period), 25 frames/s (one frame per two periods), frames lost.
-SEEN = Variations(
-    observation_delay=[0.02, 0.0, 0.0],
-    observation_rate=[float("inf"), 25.0, float("inf")],
-    drop_probability=[0.0, 0.0, 0.999],
-)
-
-
 @pytest.mark.slow
-def test_the_controller_sees_late_framed_and_lost_poses_exactly(timed_loop):
-    loop = timed_loop
-    logs = loop.run(Reference.from_points(PATH), variations=SEEN, max_time=1.0)
-    start = np.asarray(loop.env.reset().obs.block)
+def test_the_controller_sees_late_framed_and_lost_poses_exactly(timed_loop, timed_batch):
+    logs = timed_batch[3:6]
+    start = np.asarray(timed_loop.env.reset().obs.block)
     late, framed, lost = (log["observed"] for log in logs)
     # One period late: each period sees the true pose of the period before.
     np.testing.assert_array_equal(late[1:], logs[0]["block"][:-1])
@@ -197,6 +226,9 @@ def test_the_controller_sees_late_framed_and_lost_poses_exactly(timed_loop):
     np.testing.assert_array_equal(framed[0], start)
     # Nearly every frame lost: the pose of the few that came through is held (mostly the start's).
     assert len({tuple(r) for r in lost}) <= 3 and np.all(lost[:5] == start)
+    # Loops with ideal motion capture in the same program observe the true pose bit for bit.
+    for log in timed_batch[:3] + timed_batch[6:]:
+        np.testing.assert_array_equal(log["observed"], log["block"])
 
 
 def test_mocap_settings_are_validated(timed_loop):
@@ -213,20 +245,19 @@ def test_mocap_settings_are_validated(timed_loop):
 
 
 @pytest.mark.slow
-def test_batched_car_mass_matches_the_rebuilt_scene(timed_loop):
+def test_batched_car_mass_matches_the_rebuilt_scene(timed_loop, timed_batch):
     """The car's mass (and, for the wheeled car, its tyre friction) varies per loop like the block's
     physics: loop i equals a single loop on the scene rebuilt with its values."""
     ref = Reference.from_points(PATH)
-    varied = Variations(car_mass_scale=[1.0, 4.0], tyre_friction=[1.0, 0.4])
-    logs = timed_loop.run(ref, variations=varied, max_time=1.0)
-    for i, row in enumerate(varied.rows()):
+    logs = timed_batch[6:]
+    for log, row in zip(logs, CAR_PHYSICS):
         scene = dataclasses.replace(
             SETTINGS.scene,
             chassis_mass=SETTINGS.scene.chassis_mass * row["car_mass_scale"],
             wheel_friction=row["tyre_friction"],
         )
-        single = timed_loop.run(ref, max_time=1.0, env_model=PushEnv(scene, SETTINGS.sim).mjx_model)[0]
-        np.testing.assert_allclose(logs[i]["car"], single["car"], atol=2e-3)
+        single = timed_loop.run(ref, max_time=TIMED_TIME, env_model=PushEnv(scene, SETTINGS.sim).mjx_model)[0]
+        np.testing.assert_allclose(log["car"], single["car"], atol=2e-3)
     assert np.abs(logs[1]["car"] - logs[0]["car"]).max() > 2e-3  # a four times heavier car moves otherwise
 
 
@@ -271,16 +302,25 @@ def test_a_batch_runs_one_reference_and_time_limit_per_loop(loop, varied_batch):
     assert logs[1]["block"][-1, 1] == pytest.approx(0.0, abs=0.03)  # the straight loop went straight
 
 
+# mpc.control_dt = 5 x sim.control_dt, episodes of 0.2 s (sim.max_steps=100), no landing: one loop
+# program serves the two tests below (each closed-loop program compiles for ~20 s on a CPU).
+HELD = config_lib.override(SETTINGS, ["mpc.control_dt=0.1", "sim.max_steps=100", "mpc.landing.enabled=false"])
+
+
+@pytest.fixture(scope="module")
+def held():
+    return ClosedLoop(PushEnv(HELD.scene, HELD.sim), build_mpc(HELD, "stable"), chunk=SETTINGS.run.chunk)
+
+
 @pytest.mark.slow
-def test_a_loop_that_passes_the_goal_ends_there(loop):
+def test_a_loop_that_passes_the_goal_ends_there(held):
     """A goal 30 cm to the side of a 0.4 m push cannot be reached: without landing (which stops
     abreast of it, tests/test_landing.py) the loop ends once the block is past it along the path's
-    final heading, not at the time limit."""
+    final heading, not at the time limit; judged every control period, also between MPC calls."""
     from pushjax.closed_loop import OVERSHOT
 
     side = np.array([[0.0, 0.3], [0.4, 0.3]])
-    unlanded = config_lib.override(SETTINGS, ["mpc.landing.enabled=false"])
-    loop = ClosedLoop(loop.env, build_mpc(unlanded, "stable"), chunk=SETTINGS.run.chunk)
+    loop = held
     log = loop.run(side, max_time=6.0)[0]
     assert log["finished"] and not log["success"] and log["lost"] == 0
     assert log["lost_reason"] == OVERSHOT
@@ -291,13 +331,10 @@ def test_a_loop_that_passes_the_goal_ends_there(loop):
 
 
 @pytest.mark.slow
-def test_a_slower_mpc_holds_each_command_and_loops_outlast_the_episode_limit(loop):
+def test_a_slower_mpc_holds_each_command_and_loops_outlast_the_episode_limit(loop, held):
     """mpc.control_dt = 5 x sim.control_dt: one MPC call per 5 periods, its command held; the first
-    call sees the same state as the every-period loop's, so both start with the same command. The
-    simulator's episodes here last 0.2 s (sim.max_steps=100), and the 1 s loop runs on past them.
-    (One loop program for both checks: each closed-loop program compiles for ~20 s on a CPU.)"""
-    slow = config_lib.override(SETTINGS, ["mpc.control_dt=0.1", "sim.max_steps=100"])
-    held = ClosedLoop(PushEnv(slow.scene, slow.sim), build_mpc(slow, "stable"), chunk=SETTINGS.run.chunk)
+    call sees the loop's starting state, so it sends the every-period MPC's command for it. The
+    simulator's episodes here last 0.2 s (sim.max_steps=100), and the 1 s loop runs on past them."""
     assert held.hold == 5
     log = held.run(PATH, max_time=1.0)[0]
     u = log["command"]
@@ -307,8 +344,13 @@ def test_a_slower_mpc_holds_each_command_and_loops_outlast_the_episode_limit(loo
     blocks = u.reshape(10, 5, 2)
     np.testing.assert_array_equal(blocks, np.repeat(blocks[:, :1], 5, axis=1))
     assert np.any(np.abs(np.diff(blocks[:, 0, 1])) > 0)  # it did replan
-    first = loop.run(PATH, max_time=0.02)[0]["command"][0]
-    np.testing.assert_allclose(u[0], first, atol=1e-6)
+    every = build_mpc(config_lib.override(SETTINGS, ["mpc.landing.enabled=false"]), "stable")
+    assert every.config.control_dt == SETTINGS.sim.control_dt
+    start = held.env.reset(0.0)
+    first = History.from_arrays(np.asarray(start.obs.block_rel)[None], np.zeros((0, 2)), np.asarray(start.obs.car))
+    want, _, _ = every.step(every.init(), first, Reference.from_points(PATH))
+    np.testing.assert_allclose(u[0], np.asarray(want), atol=1e-6)
+    slow = config_lib.override(SETTINGS, ["mpc.control_dt=0.1", "sim.max_steps=100"])
     with pytest.raises(ValueError, match="whole number of MPC calls"):
         ClosedLoop(loop.env, build_mpc(slow, "stable"), chunk=12)
     with pytest.raises(ConfigError, match="whole multiple"):

@@ -400,23 +400,27 @@ def test_path_lists_expand_sets_and_name_the_planner_references():
 
 @pytest.mark.slow
 def test_issue26_grid_runs_two_variants_on_the_same_loops_and_writes_the_report(tmp_path):
-    args = ["--grid", "issue26", "--paths", "straight:1,left-turn:2", "--loops", "2", "--max-time", "0.5"]
+    """Two paths x 4 sampled conditions: one batch of 8 loops with actuators and motion capture, the
+    program of tests/test_closed_loop.py's timed batch (same settings and batch size); the second
+    variant changes the MPC's seed only, so it runs that program too."""
+    args = ["--grid", "issue26", "--paths", "straight:1,left-turn:2", "--loops", "4", "--max-time", "0.5"]
     args += ["--set", "scene.car_model=planar", "--set", "mpc.samples=64", "--set", "run.chunk=25"]
-    args += ["--variant", "base=", "--variant", "k32=mpc.samples=32", "--step-calls", "3", "--out", str(tmp_path)]
+    args += ["--variant", "base=", "--variant", "seed1=mpc.seed=1", "--step-calls", "3", "--out", str(tmp_path)]
     assert robustness.main(args) == 0
     res = json.loads((tmp_path / "robustness.json").read_text())
-    assert res["grid"] == "issue26" and res["paths"] == ["straight:1", "left-turn:2"] and res["loops_per_path"] == 2
-    assert [v["name"] for v in res["variants"]] == ["base", "k32"]
-    assert res["variants"][1]["overrides"] == ["mpc.samples=32"]
+    assert res["grid"] == "issue26" and res["paths"] == ["straight:1", "left-turn:2"] and res["loops_per_path"] == 4
+    assert [v["name"] for v in res["variants"]] == ["base", "seed1"]
+    assert res["variants"][1]["overrides"] == ["mpc.seed=1"]
     a, b = (v["runs"] for v in res["variants"])
     keys = ("path", "condition", "offset_cm", "mu_bumper", "mu_ground", "mass_scale", "cmd_delay_ms", "obs_delay_ms")
-    assert len(a) == 4 and [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]  # the same loops
+    assert len(a) == 8 and [[r[k] for k in keys] for r in a] == [[r[k] for k in keys] for r in b]  # the same loops
+    assert [r["pte_m"] for r in a] != [r["pte_m"] for r in b]  # the variant's own seed: other samples
     for v in res["variants"]:
         assert v["step_ms"]["median"] > 0 and v["step_ms"]["calls"] == 3
-        assert v["tables"]["overall"]["runs"] == 4 and v["tables"]["worst_cell"] is not None
+        assert v["tables"]["overall"]["runs"] == 8 and v["tables"]["worst_cell"] is not None
         assert set(v["tables"]["cells"]) == {"mu_bumper:offset_cm", "cmd_delay_ms:obs_delay_ms"}
     md = (tmp_path / "robustness.md").read_text()
-    assert "## Variants" in md and "| k32 | stable | `mpc.samples=32` |" in md and "## Worst cell per variant" in md
+    assert "## Variants" in md and "| seed1 | stable | `mpc.seed=1` |" in md and "## Worst cell per variant" in md
     for png in ("heatmap.png", "heatmap_paths.png", "robustness.png"):
         assert (tmp_path / png).stat().st_size > 5000, png
 
