@@ -17,13 +17,16 @@ from pushjax.sim.env import PushEnv
 from pushjax.sim.physics import PHYSICS, RANDOMIZED, RandomizeConfig, physics_defaults, varied_scene
 from pushjax.sim.policies import DataConfig, episode_specs
 
-# Planar car, 0.6 s episodes (30 controls), 3 trajectories in shards of 2: small enough for a 2-core CPU.
+# Planar car, 0.8 s episodes (40 controls), 3 trajectories in shards of 2: small enough for a 2-core CPU.
+# The scene, sim, chunk and batch of tests/test_generate.py's dataset, so its compiled program serves
+# the unrandomized runs here.
+MAX_STEPS = 400
 OVERRIDES = [
     "scene.car_model=planar",
-    "sim.max_steps=300",
+    f"sim.max_steps={MAX_STEPS}",
     "data.trajectories=3",
     "data.shard_size=2",
-    "data.chunk_steps=15",
+    "data.chunk_steps=20",
 ]
 RANGES = {
     "friction_block_ground": [0.3, 0.9],
@@ -50,7 +53,7 @@ def randomized(tmp_path_factory):
 
 def test_draws_lie_in_their_ranges_are_reproducible_and_differ_between_trajectories():
     cfg = RANDOM.data
-    spec = episode_specs(cfg, np.arange(200), 300, DT)
+    spec = episode_specs(cfg, np.arange(200), MAX_STEPS, DT)
     assert sorted(spec.physics) == sorted(RANDOMIZED)
     for name, (lo, hi) in RANGES.items():
         v = spec.physics[name]
@@ -59,19 +62,19 @@ def test_draws_lie_in_their_ranges_are_reproducible_and_differ_between_trajector
     steps = spec.physics["command_delay"] / DT
     np.testing.assert_allclose(steps, np.round(steps), atol=1e-9)  # whole physics steps
     assert set(np.round(steps).astype(int)) == set(range(21))  # 0 .. 40 ms, every step drawn
-    again = episode_specs(cfg, np.array([17, 3]), 300, DT)  # by seed and index, not by batch
+    again = episode_specs(cfg, np.array([17, 3]), MAX_STEPS, DT)  # by seed and index, not by batch
     for name in RANGES:
         np.testing.assert_array_equal(again.physics[name], spec.physics[name][[17, 3]])
-    other_seed = episode_specs(dataclasses.replace(cfg, seed=1), np.arange(200), 300, DT)
+    other_seed = episode_specs(dataclasses.replace(cfg, seed=1), np.arange(200), MAX_STEPS, DT)
     assert not np.array_equal(other_seed.physics["mass_scale"], spec.physics["mass_scale"])
     # The controls and starts are those of the unrandomized data, and one range's draws do not depend on the others'.
-    plain = episode_specs(PLAIN.data, np.arange(200), 300, DT)
+    plain = episode_specs(PLAIN.data, np.arange(200), MAX_STEPS, DT)
     assert plain.physics == {}
     for field in ("policy", "heading", "offset", "yaw_offset", "segments"):
         np.testing.assert_array_equal(getattr(plain, field), getattr(spec, field))
     alone = dataclasses.replace(cfg, randomize=RandomizeConfig(mass_scale=(0.5, 2.0)))
     np.testing.assert_array_equal(
-        episode_specs(alone, np.arange(200), 300, DT).physics["mass_scale"], spec.physics["mass_scale"]
+        episode_specs(alone, np.arange(200), MAX_STEPS, DT).physics["mass_scale"], spec.physics["mass_scale"]
     )
 
 
@@ -93,7 +96,7 @@ def test_ranges_are_validated():
 
 def test_randomized_shards_round_trip_their_drawn_parameters(randomized):
     out, ds = randomized
-    spec = episode_specs(RANDOM.data, np.arange(3), 300, DT)
+    spec = episode_specs(RANDOM.data, np.arange(3), MAX_STEPS, DT)
     assert [t.index for t in ds.trajectories] == [0, 1, 2]
     for t in ds.trajectories:
         assert t.physics == {name: float(spec.physics[name][t.index]) for name in RANDOMIZED}
@@ -119,11 +122,12 @@ def test_a_randomized_trajectory_equals_its_episode_alone_on_the_rebuilt_scene(r
     )
     runner = gen.BatchRunner(PushEnv(scene, sim), PLAIN.data.redraw_every, PLAIN.data.chunk_steps)
     assert runner.env.actuated  # the sim's own (drawn) actuators on every row
-    alone = runner.run(episode_specs(PLAIN.data, [1], 300, DT))[0]
+    alone = runner.run(episode_specs(PLAIN.data, [1], MAX_STEPS, DT))[0]
     assert "physics" not in alone and alone["length"] == len(got.control)
-    # The same batch size (one row) through the randomized path: the same numbers (measured: equal bits).
+    # The same batch size (one row) through the randomized path: the same numbers (measured: equal bits;
+    # in batches of two they differ by float32 rounding, as below).
     ours = gen.cached_runner(RANDOM.scene, RANDOM.sim, RANDOM.data.redraw_every, RANDOM.data.chunk_steps)
-    one = ours.run(episode_specs(RANDOM.data, [1], 300, DT), batch=1)[0]
+    one = ours.run(episode_specs(RANDOM.data, [1], MAX_STEPS, DT), batch=1)[0]
     assert one["physics"] == v
     for key in ("car_pose", "block_pose", "control"):
         np.testing.assert_allclose(one[key], alone[key], atol=1e-6)
@@ -160,7 +164,7 @@ def test_default_settings_take_todays_path_and_write_todays_shards(tmp_path, mon
     with np.load(out / "shard-00000.npz") as z:
         assert not [f for f in z.files if f.startswith("physics_")]
     # The shard is the schema of before: exactly the old columns, packed from the old run's dicts.
-    spec = episode_specs(PLAIN.data, np.arange(2), 300, DT)
+    spec = episode_specs(PLAIN.data, np.arange(2), MAX_STEPS, DT)
     assert spec.physics == {}
     assert (out / "shard-00000.npz").read_bytes() == data_lib.pack_shard(runner.run(spec, batch=2))
     # The config hash is that of the settings without the randomize section (a dataset of an older
